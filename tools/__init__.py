@@ -1,0 +1,1 @@
+"""vismem.tools"""

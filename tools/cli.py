@@ -1,0 +1,81 @@
+"""The ``vismem`` command line: one entry point, one subcommand per job.
+
+Each subcommand lives in its own module, which exposes ``main(argv, prog) -> int`` with its
+own argparse parser (so ``python -m`` on the module works the same); modules are imported only when their subcommand runs, so the base
+(runtime-only) install never imports torch just to print ``--help`` or ``--version``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+from dataclasses import dataclass
+
+from vismem import __version__
+
+
+@dataclass(frozen=True)
+class Subcommand:
+    """A subcommand: its module (relative to ``vismem``), one-line help, and the extra it needs."""
+
+    module: str
+    help: str
+    extra: str | None = None
+
+
+SUBCOMMANDS: dict[str, Subcommand] = {
+    "ablation": Subcommand(
+        "tools.memory_ablation", "reproduce the paper's memory ablations (section VII-A to VII-C) as plots", "train"
+    ),
+}
+
+
+class UsageError(Exception):
+    """Bad input from the user: printed as one line, exit code 2."""
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="vismem",
+        description="Visual memory for robotic interestingness: train, export to ONNX, run onboard with MAVLink.",
+    )
+    parser.add_argument("--version", action="version", version=f"vismem {__version__}")
+    subparsers = parser.add_subparsers(dest="command", metavar="SUBCOMMAND")
+    for name, subcommand in SUBCOMMANDS.items():
+        extra = f" [needs vismem[{subcommand.extra}]]" if subcommand.extra else ""
+        subparsers.add_parser(name, help=subcommand.help + extra, add_help=False)
+    return parser
+
+
+def _load(name: str):
+    subcommand = SUBCOMMANDS[name]
+    try:
+        return importlib.import_module(f"vismem.{subcommand.module}")
+    except ModuleNotFoundError as error:
+        if subcommand.extra and error.name and error.name.split(".")[0] != "vismem":
+            raise UsageError(
+                f"'vismem {name}' needs the '{subcommand.extra}' extra ({error.name} is not installed): "
+                f"pip install 'vismem[{subcommand.extra}]'"
+            ) from error
+        raise
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else list(argv)
+    parser = build_parser()
+    # Top-level parse only decides which subcommand runs; the subcommand parses the rest itself.
+    known, _ = parser.parse_known_args(argv[:1] if argv and argv[0] in SUBCOMMANDS else argv)
+    if known.command is None:
+        parser.print_help()
+        return 0
+    try:
+        module = _load(known.command)
+        return int(module.main(argv[1:], prog=f"vismem {known.command}") or 0)
+    except UsageError as error:
+        print(f"vismem {known.command}: error: {error}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
