@@ -34,7 +34,7 @@ def test_wheel_metadata_declares_runtime_base_and_extras(built_wheel: Path) -> N
     assert "vismem = vismem.tools.cli:main" in entry_points
 
 
-def test_base_install_runs_without_torch(torch_free_python: Path) -> None:
+def test_base_install_runs_without_torch(torch_free_python: Path, tmp_path: Path) -> None:
     script = torch_free_python.parent / "vismem"
     version = subprocess.run([str(script), "--version"], capture_output=True, text=True, check=True)
     assert version.stdout.strip() == f"vismem {vismem.__version__}"
@@ -46,7 +46,10 @@ def test_base_install_runs_without_torch(torch_free_python: Path) -> None:
     assert missing.stderr.strip().count("\n") == 0
     assert "pip install 'vismem[train]'" in missing.stderr
     # The runtime package imports in the drone's environment.
-    subprocess.run([str(torch_free_python), "-c", "import vismem.runtime, onnxruntime, cv2, pymavlink"], check=True)
+    for cwd in (tmp_path, Path(__file__).resolve().parents[1]):  # also from the checkout: nothing may shadow the install
+        subprocess.run(
+            [str(torch_free_python), "-c", "import vismem.runtime.state, onnxruntime, cv2, pymavlink"], check=True, cwd=cwd
+        )
 
 
 def test_no_generic_top_level_names_importable_from_editable_install() -> None:
