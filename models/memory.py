@@ -23,6 +23,8 @@ from torch import nn
 SIMILARITY_CLIP = 1e-6
 #: Norms below this count as zero (black frames, empty cubes).
 NORM_EPS = 1e-8
+#: A usage-corrected writing vector summing to less than this falls back to the plain one.
+USAGE_SUM_EPS = 1e-12
 
 
 @dataclass(frozen=True)
@@ -69,6 +71,18 @@ def sharpened_softmax(similarity: torch.Tensor, rate: float, tangent: bool = Tru
     else:
         logits = rate * similarity
     return torch.softmax(logits, dim=-1)
+
+
+def usage_corrected(weights: torch.Tensor, usage: torch.Tensor) -> torch.Tensor:
+    """Eq. (writing-update): where w_i < u_i, w_i <- w_i (1 - u_i), renormalised to sum 1.
+
+    If the corrected weights sum to (almost) nothing - every cube fully used - the plain
+    writing vector is kept, as the paper says. Written without Python branching so the
+    exported graphs use this very function.
+    """
+    corrected = torch.where(weights < usage, weights * (1.0 - usage), weights)
+    total = corrected.sum()
+    return torch.where(total > USAGE_SUM_EPS, corrected / total.clamp_min(USAGE_SUM_EPS), weights)
 
 
 def cube_cosine(x: torch.Tensor, memory: torch.Tensor) -> torch.Tensor:
@@ -184,11 +198,7 @@ class VisualMemory(nn.Module):
         similarity = cube_cosine(x, self.memory)
         weights = sharpened_softmax(similarity, self.config.writing_rate, tangent=self.config.tangent_write)
         if self.config.use_usage:
-            usage = self.usage
-            corrected = torch.where(weights < usage, weights * (1.0 - usage), weights)
-            total = corrected.sum()
-            if total > 1e-12:
-                weights = corrected / total
+            weights = usage_corrected(weights, self.usage)
         return weights
 
     @torch.no_grad()

@@ -1,0 +1,87 @@
+"""Memory state files: checksummed, atomic, and exact through the Fourier-resident form."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from vismem.runtime.errors import StateError
+from vismem.runtime.state import MemoryState, from_resident, load_state, save_state, to_resident
+
+
+def _state(seed: int = 0, shape: tuple[int, ...] = (7, 5, 8, 6)) -> MemoryState:
+    rng = np.random.default_rng(seed)
+    return MemoryState(rng.standard_normal(shape).astype(np.float32), rng.uniform(0, 1, shape[0]).astype(np.float32))
+
+
+def test_save_load_round_trip_is_bit_exact(tmp_path: Path) -> None:
+    state = _state()
+    save_state(tmp_path / "s.npz", state)
+    loaded = load_state(tmp_path / "s.npz")
+    np.testing.assert_array_equal(loaded.memory, state.memory)
+    np.testing.assert_array_equal(loaded.usage, state.usage)
+    assert [p.name for p in tmp_path.iterdir()] == ["s.npz"]  # no temporary file left behind
+
+
+@pytest.mark.parametrize("shape", [(4, 16, 8, 8), (3, 5, 7, 3), (2, 3, 1, 1), (5, 2, 6, 9)])
+def test_resident_round_trip_is_exact(shape: tuple[int, ...]) -> None:
+    state = _state(1, shape)
+    size, channels, height, width = shape
+    resident = to_resident(state)
+    assert resident.spectrum.shape == (height * (width // 2 + 1), size, 2 * channels)
+    back = from_resident(resident, (channels, height, width))
+    assert np.abs(back.memory - state.memory).max() <= 1e-5 * np.abs(state.memory).max()
+    np.testing.assert_array_equal(back.usage, state.usage)
+    # The layout really is the 2-D DFT over (h, w), frequency-major, real parts then imaginary.
+    spectrum = np.fft.rfft2(state.memory.astype(np.float64))  # (N, C, h, w//2+1)
+    k = 1 % resident.spectrum.shape[0]
+    row, col = divmod(k, width // 2 + 1)
+    np.testing.assert_allclose(resident.spectrum[k, :, :channels], spectrum[:, :, row, col].real, atol=1e-4)
+    np.testing.assert_allclose(resident.spectrum[k, :, channels:], spectrum[:, :, row, col].imag, atol=1e-4)
+    np.testing.assert_allclose(resident.sqnorm, np.square(state.memory.astype(np.float64)).sum((1, 2, 3)), rtol=1e-6)
+
+
+def test_truncated_file_is_reported(tmp_path: Path) -> None:
+    path = tmp_path / "s.npz"
+    save_state(path, _state())
+    path.write_bytes(path.read_bytes()[:-200])
+    with pytest.raises(StateError, match=r"s\.npz: unreadable memory state"):
+        load_state(path)
+
+
+def test_flipped_byte_is_caught_by_the_checksum(tmp_path: Path) -> None:
+    path = tmp_path / "s.npz"
+    state = _state()
+    # Write an archive whose arrays are intact but whose memory differs from its checksum.
+    good = state.checksum()
+    state.memory[0, 0, 0, 0] += 1.0
+    np.savez(path, memory=state.memory, usage=state.usage, checksum=np.array(good), format_version=np.array(1))
+    with pytest.raises(StateError, match="checksum mismatch"):
+        load_state(path)
+
+
+def test_other_files_and_missing_files_are_reported(tmp_path: Path) -> None:
+    with pytest.raises(StateError, match="not found"):
+        load_state(tmp_path / "absent.npz")
+    (tmp_path / "text.npz").write_text("hello")
+    with pytest.raises(StateError, match="unreadable"):
+        load_state(tmp_path / "text.npz")
+    np.savez(tmp_path / "other.npz", weights=np.zeros(3))
+    with pytest.raises(StateError, match="missing checksum, format_version, memory, usage"):
+        load_state(tmp_path / "other.npz")
+
+
+def test_non_finite_state_is_never_saved(tmp_path: Path) -> None:
+    state = _state()
+    save_state(tmp_path / "s.npz", state)
+    state.memory[1, 2, 3, 4] = np.nan
+    with pytest.raises(StateError, match="non-finite"):
+        save_state(tmp_path / "s.npz", state)
+    np.testing.assert_array_equal(np.isfinite(load_state(tmp_path / "s.npz").memory), True)  # old copy intact
+
+
+def test_shapes_are_checked() -> None:
+    with pytest.raises(StateError, match=r"usage \(N,\)"):
+        MemoryState(np.zeros((3, 2, 4, 4), np.float32), np.zeros(4, np.float32))
