@@ -1,0 +1,462 @@
+"""From raw interest scores to events: a smoothed level and the policies that pick event frames.
+
+The online loop feeds every frame's raw score through a :class:`LevelSmoother` (the ``level``
+of the per-frame log) and asks an :class:`EventPolicy` whether the frame is an event. Two
+policies:
+
+- :class:`ThresholdPolicy`: level >= threshold, at least a minimum gap since the previous event
+  (seconds of ``t`` and/or frames) and at most a budget of events in any sliding 60 s window.
+- :class:`RankPolicy`: the online ranking of the paper's AUC-OP metric - a frame is an event when
+  its level ranks within the top K of the last n levels (the window ending at this frame; no
+  later frame is ever looked at), with the same gap/budget limits.
+
+Policies keep their tunable parameters as validated attributes, and expose them by name through
+``params()`` / ``set_param()`` so a MAVLink PARAM_SET can change them live (all values travel as
+floats there; integer parameters must then be integral, and 0 switches the budget off).
+"""
+
+from __future__ import annotations
+
+import bisect
+import math
+import numbers
+from collections import deque
+from typing import Protocol, runtime_checkable
+
+__all__ = ["LevelSmoother", "EventPolicy", "ThresholdPolicy", "RankPolicy", "BUDGET_WINDOW_S"]
+
+BUDGET_WINDOW_S = 60.0
+"""Length of the sliding window the per-minute budget is counted over, in seconds of ``t``."""
+
+
+# ----------------------------------------------------------------------------------------------
+# validation helpers: every message is one line naming the value at fault
+
+
+def _finite_float(name: str, value: float) -> float:
+    if isinstance(value, bool) or not isinstance(value, numbers.Real):
+        raise ValueError(f"{name} must be a number, got {value!r}")
+    out = float(value)
+    if not math.isfinite(out):
+        raise ValueError(f"{name} must be finite, got {value!r}")
+    return out
+
+
+def _non_negative_float(name: str, value: float) -> float:
+    out = _finite_float(name, value)
+    if out < 0:
+        raise ValueError(f"{name} must be >= 0, got {value!r}")
+    return out
+
+
+def _int(name: str, value: int, minimum: int) -> int:
+    """An integer >= minimum; integral floats (a MAVLink REAL32 such as 5.0) are accepted."""
+    if isinstance(value, bool):
+        raise ValueError(f"{name} must be an integer, got {value!r}")
+    if isinstance(value, numbers.Integral):
+        value = int(value)
+    elif isinstance(value, numbers.Real):
+        as_float = float(value)
+        if not math.isfinite(as_float) or as_float != int(as_float):
+            raise ValueError(f"{name} must be an integer, got {value!r}")
+        value = int(as_float)
+    else:
+        raise ValueError(f"{name} must be an integer, got {value!r}")
+    if value < minimum:
+        raise ValueError(f"{name} must be >= {minimum}, got {value!r}")
+    return int(value)
+
+
+def _budget(value: int | None) -> int | None:
+    """None or 0 means no budget; otherwise a positive integer."""
+    if value is None:
+        return None
+    out = _int("budget_per_minute", value, 0)
+    return out or None
+
+
+def _level(level: float) -> float:
+    out = float(level)
+    if math.isnan(out):
+        raise ValueError("level must not be NaN (the scorer must return a finite score)")
+    return out
+
+
+# ----------------------------------------------------------------------------------------------
+
+
+class LevelSmoother:
+    """Running mean of the last ``window`` raw scores; ``window=1`` passes scores through unchanged.
+
+    Smoothing keeps one noisy frame from firing an event and one dip from ending an episode.
+    During warm-up (fewer than ``window`` scores seen) the mean is over the scores seen so far.
+    O(1) per frame: a running sum, recomputed exactly from the window every ``window`` frames so
+    floating-point drift cannot accumulate over a long mission.
+    """
+
+    def __init__(self, window: int) -> None:
+        self._window = _int("window", window, 1)
+        self._values: deque[float] = deque()
+        self._sum = 0.0
+        self._since_resum = 0
+
+    @property
+    def window(self) -> int:
+        return self._window
+
+    @window.setter
+    def window(self, value: int) -> None:
+        """Change the window live; a smaller window drops the oldest scores at once."""
+        self._window = _int("window", value, 1)
+        while len(self._values) > self._window:
+            self._values.popleft()
+        self._resum()
+
+    def __len__(self) -> int:
+        return len(self._values)
+
+    @property
+    def level(self) -> float | None:
+        """The current level (None before the first score)."""
+        return self._sum / len(self._values) if self._values else None
+
+    def update(self, score: float) -> float:
+        """Add one raw score and return the smoothed level."""
+        value = _finite_float("score", score)
+        if self._window == 1:
+            self._values.clear()
+            self._values.append(value)
+            self._sum = value
+            return value
+        self._values.append(value)
+        self._sum += value
+        if len(self._values) > self._window:
+            self._sum -= self._values.popleft()
+        self._since_resum += 1
+        if self._since_resum >= self._window:
+            self._resum()
+        return self._sum / len(self._values)
+
+    __call__ = update
+
+    def reset(self) -> None:
+        """Forget all scores (e.g. after the memory was reset)."""
+        self._values.clear()
+        self._sum = 0.0
+        self._since_resum = 0
+
+    def _resum(self) -> None:
+        self._sum = math.fsum(self._values)
+        self._since_resum = 0
+
+
+# ----------------------------------------------------------------------------------------------
+
+
+@runtime_checkable
+class EventPolicy(Protocol):
+    """Decides, frame by frame and online, whether a frame is an event.
+
+    ``decide`` is called once per frame, in order, and returns the reason (``"threshold"``,
+    ``"rank"``) or None. ``params()`` / ``set_param()`` expose the tunable parameters by name as
+    floats for live tuning (MAVLink PARAM_SET); attributes of the same names may be set directly.
+    """
+
+    def decide(self, frame_index: int, t: float, level: float) -> str | None: ...
+
+    def params(self) -> dict[str, float]: ...
+
+    def set_param(self, name: str, value: float) -> None: ...
+
+    def reset(self) -> None: ...
+
+
+class _Gate:
+    """The limits both policies share: minimum gap (seconds and frames) and a sliding-window budget.
+
+    Only emitted events count: a candidate suppressed by the gap or the budget does not restart
+    the gap. If ``t`` or ``frame_index`` ever goes backwards (a looping file, a restarted source)
+    the history is cleared, since gaps measured across that jump would be meaningless.
+    """
+
+    def __init__(self, min_gap_s: float, min_gap_frames: int, budget_per_minute: int | None) -> None:
+        self.min_gap_s = min_gap_s
+        self.min_gap_frames = min_gap_frames
+        self.budget_per_minute = budget_per_minute
+        self._last_t: float | None = None
+        self._last_frame: int | None = None
+        self._seen_t: float | None = None
+        self._seen_frame: int | None = None
+        self._event_times: deque[float] = deque()
+
+    # validated attributes -------------------------------------------------------------------
+    @property
+    def min_gap_s(self) -> float:
+        return self._min_gap_s
+
+    @min_gap_s.setter
+    def min_gap_s(self, value: float) -> None:
+        self._min_gap_s = _non_negative_float("min_gap_s", value)
+
+    @property
+    def min_gap_frames(self) -> int:
+        return self._min_gap_frames
+
+    @min_gap_frames.setter
+    def min_gap_frames(self, value: int) -> None:
+        self._min_gap_frames = _int("min_gap_frames", value, 0)
+
+    @property
+    def budget_per_minute(self) -> int | None:
+        return self._budget
+
+    @budget_per_minute.setter
+    def budget_per_minute(self, value: int | None) -> None:
+        self._budget = _budget(value)
+
+    # -----------------------------------------------------------------------------------------
+    def observe(self, frame_index: int, t: float) -> None:
+        """Record the frame's position; clear the history if time or frame index went backwards."""
+        if (self._seen_t is not None and t < self._seen_t) or (
+            self._seen_frame is not None and frame_index < self._seen_frame
+        ):
+            self.reset()
+        self._seen_t, self._seen_frame = t, frame_index
+        while self._event_times and t - self._event_times[0] >= BUDGET_WINDOW_S:
+            self._event_times.popleft()
+
+    def allows(self, frame_index: int, t: float) -> bool:
+        if self._last_t is not None:
+            if self._min_gap_s > 0 and t - self._last_t < self._min_gap_s:
+                return False
+            if self._min_gap_frames > 0 and frame_index - self._last_frame < self._min_gap_frames:  # type: ignore[operator]
+                return False
+        if self._budget is not None and len(self._event_times) >= self._budget:
+            return False
+        return True
+
+    def fire(self, frame_index: int, t: float) -> None:
+        self._last_t, self._last_frame = t, frame_index
+        self._event_times.append(t)
+
+    def reset(self) -> None:
+        self._last_t = self._last_frame = None
+        self._seen_t = self._seen_frame = None
+        self._event_times.clear()
+
+    def params(self) -> dict[str, float]:
+        return {
+            "min_gap_s": float(self._min_gap_s),
+            "min_gap_frames": float(self._min_gap_frames),
+            "budget_per_minute": float(self._budget or 0),
+        }
+
+
+def _position(frame_index: int, t: float) -> tuple[int, float]:
+    return _int("frame_index", frame_index, 0), _finite_float("t", t)
+
+
+class ThresholdPolicy:
+    """Event when level >= threshold, subject to a minimum gap and a per-minute budget.
+
+    ``min_gap_s`` (seconds of ``t``) and ``min_gap_frames`` both have to have passed since the
+    last event (0 disables either); ``budget_per_minute`` caps the events in any sliding 60 s
+    window of ``t`` - an event exactly 60 s ago no longer counts (None or 0: no budget).
+    """
+
+    reason = "threshold"
+
+    def __init__(
+        self,
+        threshold: float,
+        min_gap_s: float = 0.0,
+        min_gap_frames: int = 0,
+        budget_per_minute: int | None = None,
+    ) -> None:
+        self.threshold = threshold
+        self._gate = _Gate(min_gap_s, min_gap_frames, budget_per_minute)
+
+    @property
+    def threshold(self) -> float:
+        return self._threshold
+
+    @threshold.setter
+    def threshold(self, value: float) -> None:
+        self._threshold = _finite_float("threshold", value)
+
+    min_gap_s = property(lambda self: self._gate.min_gap_s, lambda self, v: setattr(self._gate, "min_gap_s", v))
+    min_gap_frames = property(
+        lambda self: self._gate.min_gap_frames, lambda self, v: setattr(self._gate, "min_gap_frames", v)
+    )
+    budget_per_minute = property(
+        lambda self: self._gate.budget_per_minute, lambda self, v: setattr(self._gate, "budget_per_minute", v)
+    )
+
+    def decide(self, frame_index: int, t: float, level: float) -> str | None:
+        """Return ``"threshold"`` when this frame is an event, else None."""
+        frame_index, t = _position(frame_index, t)
+        level = _level(level)
+        self._gate.observe(frame_index, t)
+        if level >= self._threshold and self._gate.allows(frame_index, t):
+            self._gate.fire(frame_index, t)
+            return self.reason
+        return None
+
+    def params(self) -> dict[str, float]:
+        """The tunable parameters by name, as floats (budget 0 = off)."""
+        return {"threshold": self._threshold, **self._gate.params()}
+
+    def set_param(self, name: str, value: float) -> None:
+        """Set one parameter by name (validated; an unknown name is a ValueError)."""
+        if name not in self.params():
+            raise ValueError(f"unknown parameter {name!r} for ThresholdPolicy; known: {', '.join(self.params())}")
+        setattr(self, name, value)
+
+    def reset(self) -> None:
+        """Forget past events (gap and budget start afresh)."""
+        self._gate.reset()
+
+    def __repr__(self) -> str:
+        return f"ThresholdPolicy({', '.join(f'{k}={v:g}' for k, v in self.params().items())})"
+
+
+class RankPolicy:
+    """Online ranking as in the paper's AUC-OP: event when the level is in the top K of the last n.
+
+    The window is the ``window`` most recent levels ending at this frame (fewer during warm-up:
+    the frames seen so far, so the first frame is always in its own top K); no later frame is
+    ever used, so past decisions never depend on the future.
+
+    Ties are handled conservatively: the frame's rank is the number of levels in the window that
+    are >= its own (itself included), so a frame tied with others ranks below all of them, and an
+    event needs ``rank <= top_k``. A flat signal therefore gives events only while the window
+    holds at most K frames - except K = n, where every frame is an event.
+
+    ``min_history`` holds events back until that many frames were seen (1: no hold-off).
+    The same minimum gap and budget as :class:`ThresholdPolicy` apply on top.
+    Cost per frame: O(log n) search plus an O(n) memmove in a sorted list - microseconds for n
+    of a few thousand.
+    """
+
+    reason = "rank"
+
+    def __init__(
+        self,
+        top_k: int,
+        window: int,
+        min_gap_s: float = 0.0,
+        min_gap_frames: int = 0,
+        budget_per_minute: int | None = None,
+        min_history: int = 1,
+    ) -> None:
+        top_k = _int("top_k", top_k, 1)
+        window = _int("window", window, 1)
+        if top_k > window:
+            raise ValueError(f"top_k must be <= window, got top_k={top_k} and window={window}")
+        self._top_k, self._window = top_k, window
+        self.min_history = min_history
+        self._gate = _Gate(min_gap_s, min_gap_frames, budget_per_minute)
+        self._recent: deque[float] = deque()
+        self._sorted: list[float] = []
+        self._seen = 0
+        self._last_frame: int | None = None
+
+    # validated attributes -------------------------------------------------------------------
+    @property
+    def top_k(self) -> int:
+        return self._top_k
+
+    @top_k.setter
+    def top_k(self, value: int) -> None:
+        value = _int("top_k", value, 1)
+        if value > self._window:
+            raise ValueError(f"top_k must be <= window, got top_k={value} and window={self._window}")
+        self._top_k = value
+
+    @property
+    def window(self) -> int:
+        return self._window
+
+    @window.setter
+    def window(self, value: int) -> None:
+        """Change n live; a smaller window drops the oldest levels at once."""
+        value = _int("window", value, 1)
+        if value < self._top_k:
+            raise ValueError(f"window must be >= top_k, got window={value} and top_k={self._top_k}")
+        self._window = value
+        while len(self._recent) > value:
+            self._drop_oldest()
+
+    @property
+    def min_history(self) -> int:
+        return self._min_history
+
+    @min_history.setter
+    def min_history(self, value: int) -> None:
+        self._min_history = _int("min_history", value, 1)
+
+    min_gap_s = property(lambda self: self._gate.min_gap_s, lambda self, v: setattr(self._gate, "min_gap_s", v))
+    min_gap_frames = property(
+        lambda self: self._gate.min_gap_frames, lambda self, v: setattr(self._gate, "min_gap_frames", v)
+    )
+    budget_per_minute = property(
+        lambda self: self._gate.budget_per_minute, lambda self, v: setattr(self._gate, "budget_per_minute", v)
+    )
+
+    # -----------------------------------------------------------------------------------------
+    def rank(self, level: float) -> int:
+        """Conservative rank the level would have in the current window (ties count against it)."""
+        return len(self._sorted) - bisect.bisect_left(self._sorted, level)
+
+    def decide(self, frame_index: int, t: float, level: float) -> str | None:
+        """Add this frame's level to the window; return ``"rank"`` when it is an event, else None."""
+        frame_index, t = _position(frame_index, t)
+        level = _level(level)
+        if self._last_frame is not None and frame_index < self._last_frame:
+            self._clear_window()  # the source restarted: the old window is another sequence
+        self._last_frame = frame_index
+        self._gate.observe(frame_index, t)
+        self._recent.append(level)
+        bisect.insort(self._sorted, level)
+        if len(self._recent) > self._window:
+            self._drop_oldest()
+        self._seen += 1
+        if self._seen < self._min_history or self.rank(level) > self._top_k:
+            return None
+        if not self._gate.allows(frame_index, t):
+            return None
+        self._gate.fire(frame_index, t)
+        return self.reason
+
+    def params(self) -> dict[str, float]:
+        """The tunable parameters by name, as floats (budget 0 = off)."""
+        return {
+            "top_k": float(self._top_k),
+            "window": float(self._window),
+            "min_history": float(self._min_history),
+            **self._gate.params(),
+        }
+
+    def set_param(self, name: str, value: float) -> None:
+        """Set one parameter by name (validated; top_k <= window must keep holding)."""
+        if name not in self.params():
+            raise ValueError(f"unknown parameter {name!r} for RankPolicy; known: {', '.join(self.params())}")
+        setattr(self, name, value)
+
+    def reset(self) -> None:
+        """Forget the window and past events."""
+        self._clear_window()
+        self._gate.reset()
+        self._last_frame = None
+
+    def _clear_window(self) -> None:
+        self._recent.clear()
+        self._sorted.clear()
+        self._seen = 0
+
+    def _drop_oldest(self) -> None:
+        old = self._recent.popleft()
+        del self._sorted[bisect.bisect_left(self._sorted, old)]
+
+    def __repr__(self) -> str:
+        return f"RankPolicy({', '.join(f'{k}={v:g}' for k, v in self.params().items())})"

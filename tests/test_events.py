@@ -1,0 +1,295 @@
+"""Level smoothing and event policies: hand-computed values and brute-force references."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from vismem.runtime.events import BUDGET_WINDOW_S, EventPolicy, LevelSmoother, RankPolicy, ThresholdPolicy
+
+# ---------------------------------------------------------------------------------------------
+# LevelSmoother
+
+
+def test_smoother_is_running_mean_by_hand() -> None:
+    smoother = LevelSmoother(3)
+    got = [smoother.update(s) for s in [3.0, 6.0, 9.0, 0.0, 3.0]]
+    # warm-up means over what was seen, then the mean of the last three
+    assert got == pytest.approx([3.0, 4.5, 6.0, 5.0, 4.0])
+
+
+def test_smoother_matches_numpy_running_mean_on_long_random_input() -> None:
+    rng = np.random.default_rng(0)
+    scores = rng.random(5000) * 2
+    window = 25
+    smoother = LevelSmoother(window)
+    got = np.array([smoother.update(s) for s in scores])
+    want = np.array([scores[max(0, i - window + 1) : i + 1].mean() for i in range(len(scores))])
+    np.testing.assert_allclose(got, want, rtol=0, atol=1e-12)
+
+
+def test_smoother_window_one_is_identity() -> None:
+    smoother = LevelSmoother(1)
+    scores = [0.1, 0.9, 0.3, 0.0, 1.7]
+    assert [smoother.update(s) for s in scores] == scores
+
+
+def test_smoother_live_window_change_and_reset() -> None:
+    smoother = LevelSmoother(4)
+    for s in [1.0, 2.0, 3.0, 4.0]:
+        smoother.update(s)
+    smoother.window = 2  # keeps the two newest: 3, 4
+    assert smoother.level == pytest.approx(3.5)
+    assert smoother.update(6.0) == pytest.approx(5.0)
+    smoother.reset()
+    assert smoother.level is None
+    assert smoother.update(2.0) == 2.0
+
+
+@pytest.mark.parametrize("bad", [0, -1, 2.5, "3", True])
+def test_smoother_rejects_bad_windows(bad) -> None:
+    with pytest.raises(ValueError, match="window"):
+        LevelSmoother(bad)
+
+
+def test_smoother_rejects_non_finite_scores() -> None:
+    with pytest.raises(ValueError, match="score must be finite"):
+        LevelSmoother(3).update(float("nan"))
+
+
+# ---------------------------------------------------------------------------------------------
+# ThresholdPolicy
+
+
+def _run(policy: EventPolicy, levels, times=None) -> list[int]:
+    times = np.arange(len(levels)) / 10.0 if times is None else times
+    return [i for i, (t, lv) in enumerate(zip(times, levels)) if policy.decide(i, float(t), float(lv))]
+
+
+def test_policies_satisfy_the_protocol() -> None:
+    assert isinstance(ThresholdPolicy(0.5), EventPolicy)
+    assert isinstance(RankPolicy(1, 10), EventPolicy)
+
+
+def test_threshold_only() -> None:
+    policy = ThresholdPolicy(0.5)
+    levels = [0.1, 0.5, 0.49, 0.8, 0.2, 0.51]
+    assert _run(policy, levels) == [1, 3, 5]  # >= threshold, the boundary included
+    assert policy.decide(6, 0.6, 0.9) == "threshold"
+    assert policy.decide(7, 0.7, 0.1) is None
+
+
+def test_threshold_min_gap_in_seconds() -> None:
+    # 10 Hz, always above: with a 1 s gap the events are every 10 frames
+    policy = ThresholdPolicy(0.5, min_gap_s=1.0)
+    times = [i * 0.25 for i in range(20)]  # 4 Hz: exact binary fractions
+    assert _run(policy, [1.0] * 20, times) == [0, 4, 8, 12, 16]
+
+
+def test_threshold_min_gap_counts_only_emitted_events() -> None:
+    # frame 2 is held back by the gap; frame 3 is 3 frames after the event at 0, not 1 after 2
+    policy = ThresholdPolicy(0.5, min_gap_frames=3)
+    assert _run(policy, [1, 0, 1, 1, 1, 0, 1, 1]) == [0, 3, 6]
+
+
+def test_threshold_min_gap_in_frames_and_seconds_both_apply() -> None:
+    policy = ThresholdPolicy(0.5, min_gap_s=1.0, min_gap_frames=2)
+    # frames 0..9 at 0.5 s: the seconds gap (2 frames) and the frames gap (2) coincide
+    assert _run(policy, [1.0] * 10, [i * 0.5 for i in range(10)]) == [0, 2, 4, 6, 8]
+    policy = ThresholdPolicy(0.5, min_gap_s=1.0, min_gap_frames=3)
+    # frame gap is the stricter one
+    assert _run(policy, [1.0] * 10, [i * 0.5 for i in range(10)]) == [0, 3, 6, 9]
+    policy = ThresholdPolicy(0.5, min_gap_s=2.0, min_gap_frames=1)
+    # seconds gap is the stricter one
+    assert _run(policy, [1.0] * 10, [i * 0.5 for i in range(10)]) == [0, 4, 8]
+
+
+def test_budget_per_minute_constant_high_level_for_three_minutes() -> None:
+    policy = ThresholdPolicy(0.5, budget_per_minute=5)
+    n = 10 * 180  # 10 Hz for 3 minutes
+    times = np.arange(n) / 10.0
+    fired = _run(policy, [1.0] * n, times)
+    event_t = times[fired]
+    assert len(fired) == 15
+    for minute in range(3):
+        in_minute = (event_t >= 60 * minute) & (event_t < 60 * (minute + 1))
+        assert in_minute.sum() == 5
+    # the first five frames of each minute fire as soon as the oldest event left the window
+    # (10 Hz times such as 120.1 - 60.1 are not exact in binary; 8 Hz times are)
+    policy = ThresholdPolicy(0.5, budget_per_minute=5)
+    n = 8 * 180
+    fired = _run(policy, [1.0] * n, np.arange(n) * 0.125)
+    assert fired == [0, 1, 2, 3, 4, 480, 481, 482, 483, 484, 960, 961, 962, 963, 964]
+    # and no sliding window of 60 s holds more than 5 (brute force over every event as an end;
+    # an earlier event counts while end - t_e < 60 s, the policy's own definition)
+    for end in event_t:
+        assert ((end - event_t < BUDGET_WINDOW_S) & (event_t <= end)).sum() <= 5
+
+
+def test_budget_window_is_sliding_not_calendar_minutes() -> None:
+    # bursts at 50-59 s and at 60-69 s: calendar minutes would allow 5 + 5 within 20 s
+    policy = ThresholdPolicy(0.5, budget_per_minute=5)
+    times = [50.0 + i for i in range(20)]
+    fired = [t for i, t in enumerate(times) if policy.decide(i, t, 1.0)]
+    assert fired == [50.0, 51.0, 52.0, 53.0, 54.0]
+    # the sixth event is only allowed at >= 110 s
+    assert policy.decide(20, 109.5, 1.0) is None
+    assert policy.decide(21, 110.0, 1.0) == "threshold"
+
+
+def test_threshold_live_tuning_by_name_and_attribute() -> None:
+    policy = ThresholdPolicy(0.8, min_gap_s=0.0)
+    assert policy.params() == {"threshold": 0.8, "min_gap_s": 0.0, "min_gap_frames": 0.0, "budget_per_minute": 0.0}
+    assert policy.decide(0, 0.0, 0.6) is None
+    policy.set_param("threshold", 0.5)  # as a MAVLink PARAM_SET would
+    assert policy.decide(1, 0.1, 0.6) == "threshold"
+    policy.set_param("min_gap_frames", 5.0)  # REAL32 integral value
+    assert policy.min_gap_frames == 5
+    assert policy.decide(2, 0.2, 0.9) is None
+    policy.min_gap_s = 2.0
+    policy.set_param("budget_per_minute", 3.0)
+    assert policy.budget_per_minute == 3
+    policy.set_param("budget_per_minute", 0.0)  # 0 switches the budget off
+    assert policy.budget_per_minute is None
+    with pytest.raises(ValueError, match="unknown parameter 'gain'"):
+        policy.set_param("gain", 1.0)
+    with pytest.raises(ValueError, match="min_gap_frames must be an integer"):
+        policy.set_param("min_gap_frames", 2.5)
+    with pytest.raises(ValueError, match="threshold must be finite"):
+        policy.threshold = float("inf")
+
+
+@pytest.mark.parametrize(
+    "kwargs, message",
+    [
+        ({"threshold": float("nan")}, "threshold must be finite"),
+        ({"threshold": 0.5, "min_gap_s": -1.0}, "min_gap_s must be >= 0"),
+        ({"threshold": 0.5, "min_gap_frames": -2}, "min_gap_frames must be >= 0"),
+        ({"threshold": 0.5, "budget_per_minute": -1}, "budget_per_minute must be >= 0"),
+        ({"threshold": 0.5, "budget_per_minute": 1.5}, "budget_per_minute must be an integer"),
+    ],
+)
+def test_threshold_validation(kwargs, message) -> None:
+    with pytest.raises(ValueError, match=message):
+        ThresholdPolicy(**kwargs)
+
+
+def test_nan_level_is_rejected() -> None:
+    with pytest.raises(ValueError, match="NaN"):
+        ThresholdPolicy(0.5).decide(0, 0.0, float("nan"))
+    with pytest.raises(ValueError, match="NaN"):
+        RankPolicy(1, 5).decide(0, 0.0, float("nan"))
+
+
+def test_time_going_backwards_restarts_gap_and_budget() -> None:
+    policy = ThresholdPolicy(0.5, min_gap_s=10.0)
+    assert policy.decide(0, 100.0, 1.0) == "threshold"
+    assert policy.decide(1, 101.0, 1.0) is None
+    # a looping file: t starts again at 0 - the gap is not measured across the jump
+    assert policy.decide(0, 0.0, 1.0) == "threshold"
+
+
+# ---------------------------------------------------------------------------------------------
+# RankPolicy
+
+
+def _rank_reference(levels: np.ndarray, top_k: int, window: int) -> list[bool]:
+    """Brute force: frame t is an event iff #(levels in the last n ending at t that are >= its own) <= K."""
+    out = []
+    for t in range(len(levels)):
+        past = levels[max(0, t - window + 1) : t + 1]
+        out.append(int((past >= levels[t]).sum()) <= top_k)
+    return out
+
+
+@pytest.mark.parametrize("top_k, window", [(1, 1), (1, 10), (3, 10), (5, 50), (20, 300), (7, 7)])
+def test_rank_policy_equals_brute_force(top_k: int, window: int) -> None:
+    rng = np.random.default_rng(top_k * 1000 + window)
+    levels = rng.random(1500)
+    levels[rng.integers(0, 1500, 200)] = 0.5  # plenty of ties
+    policy = RankPolicy(top_k, window)
+    got = [policy.decide(i, i / 10.0, lv) is not None for i, lv in enumerate(levels)]
+    assert got == _rank_reference(levels, top_k, window)
+
+
+def test_rank_policy_by_hand_with_conservative_ties() -> None:
+    policy = RankPolicy(top_k=2, window=3)
+    levels = [0.5, 0.5, 0.5, 0.9, 0.1, 0.9, 0.9]
+    got = [policy.decide(i, float(i), lv) for i, lv in enumerate(levels)]
+    # frame 2: three 0.5s tie, each tie counts against it -> rank 3 > 2
+    # frame 6: window (0.1, 0.9, 0.9) -> rank 2 <= 2
+    assert got == ["rank", "rank", None, "rank", None, "rank", "rank"]
+    assert policy.rank(0.95) == 0 and policy.rank(0.9) == 2 and policy.rank(0.0) == 3
+
+
+def test_rank_policy_has_no_leakage() -> None:
+    rng = np.random.default_rng(7)
+    levels = rng.random(600)
+    first = RankPolicy(3, 40)
+    before = [first.decide(i, i / 10.0, lv) for i, lv in enumerate(levels)]
+    changed = levels.copy()
+    changed[300:] = rng.random(300) * 5  # the future is different
+    second = RankPolicy(3, 40)
+    after = [second.decide(i, i / 10.0, lv) for i, lv in enumerate(changed)]
+    assert after[:300] == before[:300]
+    assert after[300:] != before[300:]
+
+
+def test_rank_policy_k_equals_n_makes_every_frame_an_event() -> None:
+    rng = np.random.default_rng(3)
+    policy = RankPolicy(25, 25)
+    levels = np.concatenate([rng.random(200), np.full(50, 0.3)])
+    assert all(policy.decide(i, i / 10.0, lv) == "rank" for i, lv in enumerate(levels))
+
+
+def test_rank_policy_gap_budget_and_min_history() -> None:
+    # a rising ramp: every frame is the maximum of its window
+    ramp = np.linspace(0, 1, 50)
+    assert _run(RankPolicy(1, 10), ramp) == list(range(50))
+    assert _run(RankPolicy(1, 10, min_gap_frames=5), ramp) == list(range(0, 50, 5))
+    assert _run(RankPolicy(1, 10, min_history=10), ramp) == list(range(9, 50))
+    times = np.arange(50) * 2.0  # 0.5 Hz: 100 s in all
+    assert _run(RankPolicy(1, 10, budget_per_minute=2), ramp, times) == [0, 1, 30, 31]
+
+
+def test_rank_policy_live_tuning_keeps_k_le_n() -> None:
+    policy = RankPolicy(2, 5)
+    for i, lv in enumerate([0.1, 0.2, 0.3, 0.4, 0.5]):
+        policy.decide(i, float(i), lv)
+    assert policy.params()["top_k"] == 2.0 and policy.params()["window"] == 5.0
+    with pytest.raises(ValueError, match="top_k must be <= window"):
+        policy.set_param("top_k", 6.0)
+    with pytest.raises(ValueError, match="window must be >= top_k"):
+        policy.set_param("window", 1.0)
+    policy.set_param("window", 2.0)  # keeps the newest two levels: 0.4, 0.5
+    assert policy.rank(0.45) == 1
+    policy.set_param("top_k", 1.0)
+    assert policy.decide(5, 5.0, 0.45) is None  # window (0.5, 0.45): rank 2 > 1
+    assert policy.decide(6, 6.0, 0.46) == "rank"  # window (0.45, 0.46)
+
+
+@pytest.mark.parametrize(
+    "args, message",
+    [
+        ((0, 10), "top_k must be >= 1"),
+        ((1, 0), "window must be >= 1"),
+        ((11, 10), "top_k must be <= window"),
+        ((1.5, 10), "top_k must be an integer"),
+    ],
+)
+def test_rank_policy_validation(args, message) -> None:
+    with pytest.raises(ValueError, match=message):
+        RankPolicy(*args)
+
+
+def test_rank_policy_is_fast_for_large_windows() -> None:
+    import time
+
+    rng = np.random.default_rng(1)
+    levels = rng.random(20000)
+    policy = RankPolicy(50, 5000)
+    start = time.perf_counter()
+    for i, lv in enumerate(levels):
+        policy.decide(i, i / 30.0, lv)
+    per_frame_us = (time.perf_counter() - start) / len(levels) * 1e6
+    assert per_frame_us < 200  # a few microseconds in practice

@@ -1,0 +1,292 @@
+"""Run outputs: JSON Lines logs, density overlays, event JPEGs, annotated video, latency summary."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import cv2
+import numpy as np
+import pytest
+
+from vismem.runtime.errors import VismemError
+from vismem.runtime.outputs import (
+    AnnotatedVideoWriter,
+    JsonlLog,
+    LatencyStats,
+    density_overlay,
+    draw_level_bar,
+    format_summary,
+    save_event_jpeg,
+)
+
+# ---------------------------------------------------------------------------------------------
+# JSON Lines
+
+
+def test_jsonl_round_trip_with_numpy_values(tmp_path) -> None:
+    path = tmp_path / "logs" / "run.jsonl"  # parent folder is created
+    records = [
+        {"frame": np.int64(0), "t": np.float32(0.5), "score": np.float64(0.125), "level": 0.125, "event": False},
+        {
+            "frame": 1,
+            "t": 1.0,
+            "score": np.float32(0.75),
+            "event": np.bool_(True),
+            "reason": "threshold",
+            "latency_ms": {"encoder": np.float64(4.5), "read": 1.25},
+            "shape": (np.int32(7), 7),
+            "density_max": np.array(0.5),
+            "vec": np.array([1, 2, 3], dtype=np.uint8),
+            "bad": float("nan"),
+            "path": tmp_path / "x.jpg",
+        },
+    ]
+    with JsonlLog(path) as log:
+        for record in records:
+            log.write(record)
+        assert log.lines == 2
+    lines = path.read_text(encoding="utf-8").splitlines()
+    assert len(lines) == 2
+    first, second = (json.loads(line) for line in lines)
+    assert first == {"frame": 0, "t": 0.5, "score": 0.125, "level": 0.125, "event": False}
+    assert isinstance(first["frame"], int)
+    assert second["score"] == float(np.float32(0.75))
+    assert second["event"] is True
+    assert second["latency_ms"] == {"encoder": 4.5, "read": 1.25}
+    assert second["shape"] == [7, 7]
+    assert second["density_max"] == 0.5
+    assert second["vec"] == [1, 2, 3]
+    assert second["bad"] is None  # NaN is not JSON: written as null
+    assert second["path"] == str(tmp_path / "x.jpg")
+
+
+def test_jsonl_flushes_every_line_and_append_mode(tmp_path) -> None:
+    path = tmp_path / "run.jsonl"
+    log = JsonlLog(path)
+    log.write({"frame": 0})
+    # readable before close: a crash now loses nothing already written
+    assert path.read_text() == '{"frame":0}\n'
+    log.close()
+    assert log.closed
+    with JsonlLog(path, append=True) as log:
+        log.write({"frame": 1})
+    assert [json.loads(x)["frame"] for x in path.read_text().splitlines()] == [0, 1]
+    with JsonlLog(path) as log:  # write mode starts afresh
+        log.write({"frame": 2})
+    assert path.read_text() == '{"frame":2}\n'
+
+
+def test_jsonl_unencodable_record_leaves_no_partial_line(tmp_path) -> None:
+    path = tmp_path / "run.jsonl"
+    with JsonlLog(path) as log:
+        log.write({"frame": 0})
+        with pytest.raises(TypeError, match="cannot write a object"):
+            log.write({"frame": 1, "thing": object()})
+        log.write({"frame": 2})
+    assert [json.loads(x)["frame"] for x in path.read_text().splitlines()] == [0, 2]
+
+
+def test_jsonl_unwritable_path_is_one_line_error(tmp_path) -> None:
+    blocker = tmp_path / "file"
+    blocker.write_text("not a folder")
+    with pytest.raises(VismemError) as info:
+        JsonlLog(blocker / "run.jsonl")
+    assert str(blocker / "run.jsonl") in str(info.value) and "\n" not in str(info.value)
+
+
+# ---------------------------------------------------------------------------------------------
+# density overlay and level bar
+
+
+def test_density_overlay_hot_cell_is_red_at_its_location() -> None:
+    image = np.full((64, 96, 3), 128, np.uint8)
+    density = np.zeros((4, 6), np.float32)
+    density[1, 4] = 1.5  # row 1 -> y 16..31, column 4 -> x 64..79
+    out = density_overlay(image, density)
+    assert out.shape == (64, 96, 3) and out.dtype == np.uint8
+    b, g, r = (int(v) for v in out[24, 72])
+    assert r > b + 40 and r > g + 40  # red-ish at the hot cell
+    b, g, r = (int(v) for v in out[56, 8])
+    assert b > r + 40  # blue-ish far from it
+    assert not np.shares_memory(out, image) and (image == 128).all()  # the frame is not modified
+
+
+def test_density_overlay_fixed_scale_and_constant_map() -> None:
+    image = np.full((32, 32, 3), 100, np.uint8)
+    flat = density_overlay(image, np.full((8, 8), 0.7, np.float32))
+    blue = density_overlay(image, np.zeros((8, 8), np.float32), vmax=2.0)
+    np.testing.assert_array_equal(flat, blue)  # normalised constant map = bottom of the scale
+    # JET(0) is BGR (128, 0, 0): 0.55 * 100 + 0.45 * 128 = 112.6, 0.55 * 100 = 55
+    np.testing.assert_allclose(flat[0, 0], [113, 55, 55], atol=1)
+    half = density_overlay(image, np.full((8, 8), 1.0, np.float32), vmax=2.0)
+    assert not np.array_equal(half, blue)
+    with pytest.raises(ValueError, match="density map must be"):
+        density_overlay(image, np.zeros((2, 2, 2)))
+    with pytest.raises(ValueError, match="must be uint8"):
+        density_overlay(image.astype(np.float32), np.zeros((2, 2)))
+
+
+def test_level_bar_colours_height_and_threshold_tick() -> None:
+    image = np.zeros((100, 200, 3), np.uint8)
+    out = draw_level_bar(image, 0.5, threshold=0.8, event=True)
+    assert out.shape == image.shape and (image == 0).all()  # a copy
+    column = out[:, -1]
+    np.testing.assert_array_equal(column[99], [0, 0, 255])  # bottom: red (event)
+    np.testing.assert_array_equal(column[51], [0, 0, 255])  # half way up: still filled
+    np.testing.assert_array_equal(column[30], [40, 40, 40])  # above the level: the dark track
+    tick_row = int(round(0.2 * 99))
+    np.testing.assert_array_equal(column[tick_row], [255, 255, 255])  # threshold tick
+    red_rows = np.where((column == [0, 0, 255]).all(axis=1))[0]
+    assert red_rows.min() == 50 and red_rows.max() == 99  # height = level * H
+    # not an event: green below the threshold, yellow at or above it
+    green = draw_level_bar(image, 0.3, threshold=0.8, event=False)
+    np.testing.assert_array_equal(green[99, -1], [0, 200, 0])
+    yellow = draw_level_bar(image, 0.9, threshold=0.8, event=False)
+    np.testing.assert_array_equal(yellow[99, -1], [0, 215, 255])
+    # levels outside [0, 1] are clipped; the text is drawn left of the bar
+    full = draw_level_bar(image, 3.0, threshold=None, event=False)
+    assert (full[:, -1] == [0, 200, 0]).all()
+    assert full[:, :-6].any()  # the level text, left of the 6 px bar
+    empty = draw_level_bar(image, -1.0, threshold=None, event=False)
+    assert (empty[:, -1] == [40, 40, 40]).all()
+
+
+# ---------------------------------------------------------------------------------------------
+# event JPEG
+
+
+def test_save_event_jpeg_is_readable_with_the_right_size(tmp_path) -> None:
+    yy, xx = np.mgrid[0:72, 0:120]
+    image = np.stack([xx * 2, yy * 3, (xx + yy)], axis=-1).astype(np.uint8)  # smooth: JPEG keeps it
+    density = np.zeros((3, 5), np.float32)
+    density[0, 0] = 1.0
+    path = save_event_jpeg(tmp_path / "events" / "frame_000042.jpg", image, density, quality=95)
+    assert path == tmp_path / "events" / "frame_000042.jpg"
+    back = cv2.imread(str(path))
+    assert back is not None and back.shape == (72, 120, 3)
+    # it is the overlay, not the plain frame (JPEG is lossy: compare loosely)
+    want = density_overlay(image, density).astype(np.float32)
+    assert np.abs(back.astype(np.float32) - want).mean() < 8
+    assert not list((tmp_path / "events").glob(".*tmp"))  # no temporary left behind
+    plain = save_event_jpeg(tmp_path / "plain.jpeg", image, None)
+    assert cv2.imread(str(plain)).shape == (72, 120, 3)
+
+
+def test_save_event_jpeg_unwritable_path_is_one_line_vismem_error(tmp_path) -> None:
+    blocker = tmp_path / "file"
+    blocker.write_text("not a folder")
+    target = blocker / "events" / "frame.jpg"
+    with pytest.raises(VismemError) as info:
+        save_event_jpeg(target, np.zeros((8, 8, 3), np.uint8), np.zeros((2, 2)))
+    message = str(info.value)
+    assert str(target) in message and "\n" not in message
+    with pytest.raises(VismemError, match=r"\.jpg or \.jpeg"):
+        save_event_jpeg(tmp_path / "frame.png", np.zeros((8, 8, 3), np.uint8), None)
+    with pytest.raises(ValueError, match="quality"):
+        save_event_jpeg(tmp_path / "frame.jpg", np.zeros((8, 8, 3), np.uint8), None, quality=0)
+
+
+# ---------------------------------------------------------------------------------------------
+# annotated video
+
+
+def test_annotated_video_has_every_frame_with_the_bar(tmp_path) -> None:
+    path = tmp_path / "video" / "run.mp4"
+    levels = [0.1, 0.4, 0.9, 0.95, 0.2, 0.6, 0.7]
+    with AnnotatedVideoWriter(path, fps=10, frame_size=(96, 64)) as video:
+        for i, level in enumerate(levels):
+            frame = np.full((64, 96, 3), 20 * i, np.uint8)
+            video.write(frame, level, threshold=0.5, event=level > 0.85)
+        video.write_raw(np.zeros((32, 48, 3), np.uint8))  # another size: resized, not dropped
+        assert video.frames_written == len(levels) + 1
+    capture = cv2.VideoCapture(str(path))
+    frames = []
+    while True:
+        ok, frame = capture.read()
+        if not ok:
+            break
+        frames.append(frame)
+    capture.release()
+    assert len(frames) == len(levels) + 1
+    assert frames[0].shape == (64, 96, 3)
+    # frame 2 is an event: the bottom of the right edge is red after mp4v compression
+    b, g, r = (int(v) for v in frames[2][60, 93])
+    assert r > 150 and b < 100 and g < 100
+
+
+def test_annotated_video_errors(tmp_path) -> None:
+    blocker = tmp_path / "file"
+    blocker.write_text("not a folder")
+    with pytest.raises(VismemError) as info:
+        AnnotatedVideoWriter(blocker / "run.mp4", 10, (64, 48))
+    assert str(blocker / "run.mp4") in str(info.value) and "\n" not in str(info.value)
+    with pytest.raises(ValueError, match="fps"):
+        AnnotatedVideoWriter(tmp_path / "run.mp4", 0, (64, 48))
+    with pytest.raises(ValueError, match="frame_size"):
+        AnnotatedVideoWriter(tmp_path / "run.mp4", 10, (0, 48))
+
+
+# ---------------------------------------------------------------------------------------------
+# latency statistics and summary
+
+
+def test_latency_percentiles_equal_numpy() -> None:
+    stats = LatencyStats()
+    encoder = [float(v) for v in range(1, 101)]  # 1..100 ms
+    read = [2.0, 4.0, 4.0, 10.0]
+    for ms in encoder:
+        stats.add("encoder", ms)
+    for ms in read:
+        stats.add("read", ms)
+    table = stats.percentiles()
+    assert list(table) == ["encoder", "read"]
+    assert table["encoder"] == {"p50": 50.5, "p90": pytest.approx(90.1), "p99": pytest.approx(99.01), "max": 100.0, "mean": 50.5}
+    for name, data in (("encoder", encoder), ("read", read)):
+        row = table[name]
+        p50, p90, p99 = np.percentile(data, [50, 90, 99])
+        assert row["p50"] == pytest.approx(p50) and row["p90"] == pytest.approx(p90)
+        assert row["p99"] == pytest.approx(p99)
+        assert row["max"] == max(data) and row["mean"] == pytest.approx(np.mean(data))
+    assert table["read"]["p50"] == 4.0 and table["read"]["mean"] == 5.0
+    assert stats.counts() == {"encoder": 100, "read": 4}
+    with pytest.raises(ValueError, match="finite"):
+        stats.add("read", float("nan"))
+
+
+def test_latency_ring_keeps_the_most_recent_samples_and_times_blocks() -> None:
+    stats = LatencyStats(max_samples=3000)
+    for ms in range(5000):
+        stats.add("loop", float(ms))
+    assert stats.counts() == {"loop": 5000}
+    assert sorted(stats.values("loop")) == [float(v) for v in range(2000, 5000)]
+    assert stats.percentiles()["loop"]["p50"] == pytest.approx(np.percentile(np.arange(2000, 5000), 50))
+    with stats.time("block"):
+        sum(range(1000))
+    (elapsed,) = stats.values("block")
+    assert 0 <= elapsed < 1000
+
+
+def test_summary_mentions_fps_stages_drops_events_and_outputs() -> None:
+    stats = LatencyStats()
+    for ms in (4.0, 5.0, 6.0):
+        stats.add("encoder", ms)
+        stats.add("memory_read", ms / 2)
+    text = format_summary(
+        frames=250,
+        elapsed_s=10.0,
+        stats=stats,
+        dropped=5,
+        events=3,
+        outputs={"log": "/tmp/run.jsonl", "events": "/tmp/events"},
+    )
+    assert "25.00 FPS" in text
+    assert "encoder" in text and "memory_read" in text
+    assert "p50" in text and "p99" in text
+    assert "dropped   5 (2.0% of 255 captured)" in text
+    assert "events    3" in text
+    assert "/tmp/run.jsonl" in text and "/tmp/events" in text
+    encoder_line = next(line for line in text.splitlines() if line.strip().startswith("encoder"))
+    assert encoder_line.split()[1:] == ["5.00", "5.80", "5.98", "6.00", "5.00", "3"]
+    empty = format_summary(0, 0.0, LatencyStats(), 0, 0, {})
+    assert "FPS n/a" in empty and "no stages recorded" in empty and not math.isnan(len(empty))
