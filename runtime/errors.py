@@ -13,3 +13,7 @@ class BundleError(VismemError):
 
 class StateError(VismemError):
     """A memory state file that cannot be trusted (truncated, corrupted, wrong shape)."""
+
+
+class SourceError(VismemError):
+    """A frame source that cannot be opened or decoded (file, folder, camera index or URL)."""

@@ -1,0 +1,448 @@
+"""Frame sources: video file, image folder, camera index, GStreamer and a real live stream.
+
+The live tests serve bikes.mp4 with Debian's ffmpeg on 127.0.0.1 (mpegts over TCP, ffmpeg in
+listen mode, so a killed server is a dropped stream and a restarted one is the stream coming
+back; and over UDP, where a dead sender is silence that only the read timeout notices).
+Every wait is bounded; ffmpeg is killed in fixture teardown.
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import shutil
+import socket
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from vismem.runtime.errors import SourceError, VismemError
+from vismem.runtime.sources import Frame, LiveSource, open_source, source_kind, to_bgr
+
+
+def _load_media():
+    # pytest runs with --import-mode=importlib, so tests/ is not on sys.path: load by file.
+    name = "vismem_tests_media"
+    if name not in sys.modules:
+        spec = importlib.util.spec_from_file_location(name, Path(__file__).with_name("media.py"))
+        module = importlib.util.module_from_spec(spec)
+        sys.modules[name] = module
+        spec.loader.exec_module(module)
+    return sys.modules[name]
+
+
+sample_video = _load_media().sample_video
+
+
+@pytest.fixture(scope="module")
+def bikes() -> Path:
+    return sample_video("bikes.mp4")
+
+
+def _one_line_error(excinfo: pytest.ExceptionInfo, *needles: str) -> str:
+    message = str(excinfo.value)
+    assert isinstance(excinfo.value, VismemError)
+    assert "\n" not in message, message
+    for needle in needles:
+        assert needle in message, message
+    return message
+
+
+# ------------------------------------------------------------------------------------- kinds
+
+
+@pytest.mark.parametrize(
+    "spec, kind",
+    [
+        (0, "camera"),
+        ("0", "camera"),
+        ("12", "camera"),
+        ("rtsp://127.0.0.1:8554/cam", "stream"),
+        ("rtsps://127.0.0.1/cam", "stream"),
+        ("http://127.0.0.1:8080/video.mjpg", "stream"),
+        ("https://127.0.0.1/live.m3u8", "stream"),
+        ("udp://127.0.0.1:5600", "stream"),
+        ("tcp://127.0.0.1:5600", "stream"),
+        ("rtmp://127.0.0.1/live", "stream"),
+        ("udpsrc port=5600 ! decodebin ! videoconvert ! appsink", "gstreamer"),
+        ("gst:v4l2src", "gstreamer"),
+    ],
+)
+def test_source_kind(spec, kind) -> None:
+    assert source_kind(spec) == kind
+
+
+def test_source_kind_files_and_folders(tmp_path: Path, bikes: Path) -> None:
+    assert source_kind(bikes) == "video"
+    assert source_kind(str(tmp_path)) == "folder"
+
+
+def test_unknown_spec_is_one_line_error(tmp_path: Path) -> None:
+    missing = tmp_path / "nothing-here.mp4"
+    with pytest.raises(SourceError) as excinfo:
+        open_source(str(missing))
+    _one_line_error(excinfo, "no such file, folder, camera index or URL", str(missing))
+
+
+# -------------------------------------------------------------------------------- video file
+
+
+def test_video_file_every_frame_in_order(bikes: Path) -> None:
+    cap = cv2.VideoCapture(str(bikes))
+    count = int(cap.get(cv2.CAP_PROP_FRAME_COUNT))
+    cap.release()
+    assert count == 250
+    with open_source(bikes) as source:
+        assert not source.live and source.kind == "video"
+        assert source.fps == pytest.approx(25.0)
+        assert source.dropped == 0 and source.reconnects == 0
+        frames = [(f.index, f.pos_ms, f.image.shape, f.image.dtype) for f in source]
+    assert [f[0] for f in frames] == list(range(count))
+    assert all(shape == (272, 640, 3) and dtype == np.uint8 for _, _, shape, dtype in frames)
+    positions = [f[1] for f in frames]
+    assert positions[0] == pytest.approx(0.0) and positions[100] == pytest.approx(4000.0)
+    assert all(b > a for a, b in zip(positions, positions[1:]))
+
+
+def test_video_file_frame_range(bikes: Path) -> None:
+    with open_source(bikes) as source:
+        reference = {f.index: f.image for f in source if 98 <= f.index < 112}
+    with open_source(bikes, frame_range=(100, 110)) as source:
+        frames = list(source)
+    assert [f.index for f in frames] == list(range(100, 110))
+    for frame in frames:  # the seek lands on the right frames, not just the right count
+        assert np.array_equal(frame.image, reference[frame.index])
+    with open_source(bikes, frame_range=(245, None)) as source:
+        assert [f.index for f in source] == [245, 246, 247, 248, 249]
+    with pytest.raises(SourceError) as excinfo:
+        open_source(bikes, frame_range=(300, None))
+    _one_line_error(excinfo, str(bikes), "300")
+    with pytest.raises(SourceError):
+        open_source(bikes, frame_range=(5, 5))
+
+
+def test_corrupt_video_file_names_it(tmp_path: Path) -> None:
+    corrupt = tmp_path / "corrupt.mp4"
+    corrupt.write_bytes(np.random.default_rng(0).integers(0, 256, 64 * 1024, dtype=np.uint8).tobytes())
+    with pytest.raises(SourceError) as excinfo:
+        open_source(corrupt)
+    _one_line_error(excinfo, str(corrupt), "could not decode")
+
+
+def test_truncated_mp4_fails_at_open_naming_it(tmp_path: Path, bikes: Path) -> None:
+    truncated = tmp_path / "truncated.mp4"  # bikes.mp4 keeps its index (moov) at the end
+    truncated.write_bytes(bikes.read_bytes()[: bikes.stat().st_size // 2])
+    with pytest.raises(SourceError) as excinfo:
+        open_source(truncated)
+    _one_line_error(excinfo, str(truncated), "could not decode")
+
+
+def test_truncated_tail_ends_the_file_cleanly(tmp_path: Path) -> None:
+    full, cut = tmp_path / "full.avi", tmp_path / "cut.avi"
+    writer = cv2.VideoWriter(str(full), cv2.VideoWriter_fourcc(*"MJPG"), 10, (64, 48))
+    assert writer.isOpened()
+    for i in range(40):
+        writer.write(np.full((48, 64, 3), i * 5, np.uint8))
+    writer.release()
+    cut.write_bytes(full.read_bytes()[: full.stat().st_size * 6 // 10])
+    with open_source(full) as source:
+        assert [f.index for f in source] == list(range(40))
+    with open_source(cut) as source:  # frames decode up to the cut, then the file ends
+        frames = list(source)
+    assert 0 < len(frames) < 40 and [f.index for f in frames] == list(range(len(frames)))
+    assert all(abs(int(f.image[0, 0, 0]) - 5 * f.index) <= 3 for f in frames)
+
+
+def test_to_bgr_converts_grey_bgra_and_16_bit() -> None:
+    grey = np.full((4, 5), 7, np.uint8)
+    assert to_bgr(grey).shape == (4, 5, 3) and (to_bgr(grey) == 7).all()
+    bgra = np.zeros((4, 5, 4), np.uint8)
+    bgra[..., 2] = 200
+    out = to_bgr(bgra)
+    assert out.shape == (4, 5, 3) and (out[..., 2] == 200).all()
+    deep = np.full((4, 5, 3), 0xFF00, np.uint16)
+    assert to_bgr(deep).dtype == np.uint8 and (to_bgr(deep) == 0xFF).all()
+
+
+# ------------------------------------------------------------------------------------ folder
+
+
+def _solid(value: int, shape=(24, 32)) -> np.ndarray:
+    image = np.zeros((*shape, 3), np.uint8)
+    image[..., 0], image[..., 1], image[..., 2] = value, 255 - value, value // 2
+    return image
+
+
+def test_folder_natural_order_and_content(tmp_path: Path) -> None:
+    for name, value in {"frame10.png": 100, "frame2.png": 20, "frame1.jpg": 10, "frame03.png": 30}.items():
+        assert cv2.imwrite(str(tmp_path / name), _solid(value))
+    (tmp_path / "frame03.png").rename(tmp_path / "frame03.PNG")  # extensions match in any case
+    cv2.imwrite(str(tmp_path / "grey5.png"), np.full((24, 32), 77, np.uint8))
+    (tmp_path / "notes.txt").write_text("not an image")
+    (tmp_path / "sub.png").mkdir()
+    with open_source(tmp_path) as source:
+        assert source.kind == "folder" and not source.live and source.fps is None
+        frames = list(source)
+    names = [Path(f.path).name for f in frames]
+    assert names == ["frame1.jpg", "frame2.png", "frame03.PNG", "frame10.png", "grey5.png"]
+    assert [f.index for f in frames] == [0, 1, 2, 3, 4]
+    assert all(f.image.shape == (24, 32, 3) and f.image.dtype == np.uint8 for f in frames)
+    assert np.array_equal(frames[1].image, _solid(20))  # PNG: exact
+    assert np.array_equal(frames[3].image, _solid(100))
+    assert np.abs(frames[0].image.astype(int) - _solid(10)).max() <= 8  # JPEG: close
+    assert (frames[4].image == 77).all()
+    with open_source(tmp_path, frame_range=(1, 3)) as source:
+        assert [Path(f.path).name for f in source] == ["frame2.png", "frame03.PNG"]
+
+
+def test_folder_corrupt_image_names_it(tmp_path: Path) -> None:
+    cv2.imwrite(str(tmp_path / "a1.png"), _solid(1))
+    (tmp_path / "a2.png").write_bytes(b"\x89PNG\r\n\x1a\n this is not really a png")
+    cv2.imwrite(str(tmp_path / "a3.png"), _solid(3))
+    with open_source(tmp_path) as source:
+        assert next(source).index == 0
+        with pytest.raises(SourceError) as excinfo:
+            next(source)
+    _one_line_error(excinfo, str(tmp_path / "a2.png"), "could not decode")
+
+
+def test_empty_folder(tmp_path: Path) -> None:
+    with pytest.raises(SourceError) as excinfo:
+        open_source(tmp_path)
+    _one_line_error(excinfo, str(tmp_path), "no images")
+    (tmp_path / "readme.txt").write_text("still no images")
+    with pytest.raises(SourceError):
+        open_source(tmp_path)
+
+
+# ------------------------------------------------------------------------ camera, GStreamer
+
+
+def test_missing_camera_index_is_one_line_error() -> None:
+    start = time.monotonic()
+    with pytest.raises(SourceError) as excinfo:
+        open_source(97, open_timeout=5.0)
+    assert time.monotonic() - start < 8.0
+    _one_line_error(excinfo, "camera index 97")
+    with pytest.raises(SourceError):
+        open_source("97", frame_range=(0, 10))
+
+
+def _opencv_has_gstreamer() -> bool:
+    for line in cv2.getBuildInformation().splitlines():
+        if line.strip().startswith("GStreamer:"):
+            return "YES" in line
+    return False
+
+
+@pytest.mark.skipif(_opencv_has_gstreamer(), reason="this OpenCV build has GStreamer")
+def test_gstreamer_unavailable_is_clear() -> None:
+    pipeline = "videotestsrc num-buffers=10 ! videoconvert ! appsink"
+    for spec in (pipeline, "gst:" + pipeline):
+        with pytest.raises(SourceError) as excinfo:
+            open_source(spec)
+        _one_line_error(excinfo, "GStreamer is not available in this OpenCV build", pipeline)
+
+
+@pytest.mark.skipif(not _opencv_has_gstreamer(), reason="this OpenCV build has no GStreamer")
+def test_gstreamer_test_pipeline() -> None:
+    pipeline = (
+        "videotestsrc is-live=true ! video/x-raw,width=64,height=48 ! videoconvert ! appsink drop=true max-buffers=1"
+    )
+    with open_source(pipeline, open_timeout=10.0) as source:
+        frame = source.read(timeout=10.0)
+        assert frame is not None and frame.image.shape == (48, 64, 3)
+
+
+# ------------------------------------------------------------------------------- live stream
+
+FFMPEG = shutil.which("ffmpeg")
+needs_ffmpeg = pytest.mark.skipif(FFMPEG is None, reason="the ffmpeg binary is absent (apt-get install -y ffmpeg)")
+
+
+def _free_port(kind: int = socket.SOCK_STREAM) -> int:
+    with socket.socket(socket.AF_INET, kind) as probe:
+        probe.bind(("127.0.0.1", 0))
+        return probe.getsockname()[1]
+
+
+def _video_codec() -> list[str]:
+    encoders = subprocess.run([FFMPEG, "-hide_banner", "-encoders"], capture_output=True, text=True, timeout=20).stdout
+    if " libx264 " in encoders:
+        return ["-c:v", "libx264", "-preset", "ultrafast", "-tune", "zerolatency", "-g", "10"]
+    return ["-c:v", "mpeg4", "-q:v", "5", "-g", "10"]
+
+
+class Streamer:
+    """ffmpeg serving bikes.mp4 in a loop, in real time, as MPEG-TS on 127.0.0.1 only."""
+
+    def __init__(self, clip: Path, output: str) -> None:
+        self.clip, self.output = clip, output
+        self.process: subprocess.Popen | None = None
+
+    def start(self) -> None:
+        assert self.process is None
+        command = [FFMPEG, "-hide_banner", "-loglevel", "error", "-nostdin", "-re", "-stream_loop", "-1",
+                   "-i", str(self.clip), "-an", *_video_codec(), "-f", "mpegts", self.output]
+        self.process = subprocess.Popen(command, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+
+    def stop(self) -> None:
+        if self.process is not None:
+            self.process.kill()
+            self.process.wait(timeout=10)
+            self.process = None
+
+
+@pytest.fixture
+def tcp_stream(bikes: Path):
+    port = _free_port()
+    streamer = Streamer(bikes, f"tcp://127.0.0.1:{port}?listen=1")
+    streamer.url = f"tcp://127.0.0.1:{port}"
+    streamer.start()
+    try:
+        yield streamer
+    finally:
+        streamer.stop()
+
+
+def _open_live(url: str, **options) -> LiveSource:
+    # wait_for_stream: ffmpeg may not be listening yet; the first open is retried like a drop-out.
+    options = {"backoff_initial": 0.1, "backoff_max": 0.4, "wait_for_stream": True, "io_timeout": 3.0, **options}
+    source = open_source(url, **options)
+    assert isinstance(source, LiveSource) and source.live and source.kind == "stream"
+    return source
+
+
+def _wait_until(condition, timeout: float) -> bool:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if condition():
+            return True
+        time.sleep(0.05)
+    return condition()
+
+
+@needs_ffmpeg
+def test_live_stream_newest_frame_policy(tcp_stream: Streamer) -> None:
+    source = _open_live(tcp_stream.url)
+    try:
+        first = source.read(timeout=15.0)
+        assert isinstance(first, Frame) and first.image.shape == (272, 640, 3) and first.image.dtype == np.uint8
+        assert source.fps == pytest.approx(25.0)
+        indices = [first.index]
+        for _ in range(5):
+            frame = source.read(timeout=5.0)
+            assert frame is not None
+            indices.append(frame.index)
+        assert all(b > a for a, b in zip(indices, indices[1:]))  # never the same frame twice
+        started = time.monotonic()
+        source.read(timeout=0.0)  # a zero timeout never blocks
+        assert time.monotonic() - started < 0.1
+        # A slow consumer: the grabber keeps reading and keeps only the newest frame.
+        dropped_before = source.dropped
+        time.sleep(1.0)  # ~25 frames at 25 fps
+        frame = source.read(timeout=5.0)
+        assert frame is not None
+        assert frame.index - indices[-1] >= 10, (indices[-1], frame.index)
+        assert source.dropped - dropped_before >= 9
+        assert time.time() - frame.timestamp < 0.5  # it is fresh, not a backlog
+        # Iteration runs until close(), which stops the grabber promptly.
+        seen: list[int] = []
+        consumer = threading.Thread(target=lambda: seen.extend(f.index for f in source), daemon=True)
+        consumer.start()
+        assert _wait_until(lambda: len(seen) >= 3, 5.0)
+        started = time.monotonic()
+        source.close()
+        consumer.join(3.0)
+        assert not consumer.is_alive() and not source.running
+        assert time.monotonic() - started < 2.5
+        assert all(b > a for a, b in zip(seen, seen[1:]))
+        assert source.read(timeout=1.0) is None
+    finally:
+        source.close()
+
+
+@needs_ffmpeg
+def test_live_stream_drops_out_and_comes_back(tcp_stream: Streamer) -> None:
+    source = _open_live(tcp_stream.url)
+    try:
+        frame = source.read(timeout=15.0)
+        assert frame is not None
+        assert _wait_until(lambda: source.read(timeout=0.5) is not None, 5.0)
+        tcp_stream.stop()  # the stream drops out
+        reconnects_before = source.reconnects
+        # The consumer keeps a heartbeat with short timeouts while the grabber reconnects.
+        last = frame.index
+        deadline = time.monotonic() + 10.0
+        while source.reconnects < reconnects_before + 3 and time.monotonic() < deadline:
+            late = source.read(timeout=0.2)  # frames still in flight before the drop
+            if late is not None:
+                last = late.index
+        assert source.reconnects >= reconnects_before + 3
+        assert source.read(timeout=0.3) is None and source.running
+        tcp_stream.start()  # the stream comes back on the same address
+        back = source.read(timeout=20.0)
+        assert back is not None and back.index > last
+        assert back.image.shape == (272, 640, 3)
+        assert source.read(timeout=5.0) is not None
+    finally:
+        started = time.monotonic()
+        source.close()
+        assert not source.running and time.monotonic() - started < 2.5
+
+
+@needs_ffmpeg
+def test_live_stream_gives_up(tcp_stream: Streamer) -> None:
+    source = _open_live(tcp_stream.url, give_up_after=1.0)
+    try:
+        assert source.read(timeout=15.0) is not None
+        tcp_stream.stop()
+        with pytest.raises(SourceError) as excinfo:
+            deadline = time.monotonic() + 10.0
+            while time.monotonic() < deadline:
+                source.read(timeout=0.5)
+        _one_line_error(excinfo, tcp_stream.url, "gave up")
+        assert _wait_until(lambda: not source.running, 2.0)
+    finally:
+        source.close()
+
+
+def test_stream_not_running_is_one_line_error() -> None:
+    url = f"tcp://127.0.0.1:{_free_port()}"
+    start = time.monotonic()
+    with pytest.raises(SourceError) as excinfo:
+        open_source(url, io_timeout=2.0, open_timeout=5.0)
+    assert time.monotonic() - start < 6.0
+    _one_line_error(excinfo, url)
+
+
+@needs_ffmpeg
+def test_udp_stream_silent_dropout_and_return(bikes: Path) -> None:
+    # Over UDP a dead sender is silence: only the read/open timeouts notice it.
+    port = _free_port(socket.SOCK_DGRAM)
+    streamer = Streamer(bikes, f"udp://127.0.0.1:{port}?pkt_size=1316")
+    streamer.start()
+    source = None
+    try:
+        source = _open_live(f"udp://127.0.0.1:{port}", io_timeout=2.0)
+        last = source.read(timeout=15.0)
+        assert last is not None
+        streamer.stop()
+        before = source.reconnects
+        deadline = time.monotonic() + 10.0
+        while source.reconnects < before + 1 and time.monotonic() < deadline:
+            late = source.read(timeout=0.2)  # frames still in flight before the sender died
+            last = late or last
+        assert source.reconnects >= before + 1 and source.running
+        streamer.start()
+        back = source.read(timeout=20.0)
+        assert back is not None and back.index > last.index
+    finally:
+        if source is not None:
+            source.close()
+        streamer.stop()
