@@ -504,12 +504,12 @@ def load_weights(model: nn.Module, weights: str | Path, name: str = "model") -> 
     if wrong_shape:
         problems.append(f"{len(wrong_shape)} shape mismatches (file vs model): {_few(wrong_shape)}")
     if problems:
-        raise ValueError(f"weights file {path} does not match torchvision {name}: " + "; ".join(problems))
+        raise ValueError(f"weights file {path} does not match {name}: " + "; ".join(problems))
     try:
         model.load_state_dict(state, strict=True)
     except RuntimeError as err:  # anything the checks above did not foresee
         detail = " ".join(str(err).split())[:300]
-        raise ValueError(f"weights file {path} does not match torchvision {name}: {detail}") from None
+        raise ValueError(f"weights file {path} does not match {name}: {detail}") from None
     return model
 
 
@@ -524,7 +524,7 @@ def build_model(name: str, weights: str | Path | None = None) -> nn.Module:
     """Full torchvision-named classifier ``name``; local ``weights`` loaded strictly if given."""
     model = _spec(name).build()
     if weights is not None:
-        load_weights(model, weights, name)
+        load_weights(model, weights, f"torchvision {name}")
     return model
 
 

@@ -39,3 +39,23 @@ def torch_free_python(built_wheel: Path, tmp_path_factory: pytest.TempPathFactor
     probe = subprocess.run([str(python), "-c", "import torch"], capture_output=True)
     assert probe.returncode != 0, "the torch-free environment unexpectedly has torch"
     return python
+
+
+@pytest.fixture(scope="session")
+def default_bundle(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """The bundle `vismem export --out DIR` writes with every default (packaged EfficientNet-Lite0)."""
+    from vismem.tools.cli import main
+
+    out = tmp_path_factory.mktemp("bundles") / "default"
+    assert main(["export", "--out", str(out)]) == 0
+    return out
+
+
+@pytest.fixture(scope="session")
+def small_bundle(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A quick bundle for runtime tests: EfficientNet-Lite0 at 128 px (4x4 features), N = 20."""
+    from vismem.tools.cli import main
+
+    out = tmp_path_factory.mktemp("bundles") / "small"
+    assert main(["export", "--out", str(out), "--input-size", "128", "--memory-size", "20"]) == 0
+    return out

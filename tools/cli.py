@@ -13,6 +13,7 @@ import sys
 from dataclasses import dataclass
 
 from vismem import __version__
+from vismem.runtime.errors import VismemError
 
 
 @dataclass(frozen=True)
@@ -25,6 +26,10 @@ class Subcommand:
 
 
 SUBCOMMANDS: dict[str, Subcommand] = {
+    "export": Subcommand(
+        "export.cli", "export encoder + memory read/write to ONNX, verified against PyTorch, as a bundle", "train"
+    ),
+    "bench": Subcommand("tools.bench", "per-stage latency of a bundle in onnxruntime (preprocess, encoder, read, write)"),
     "ablation": Subcommand(
         "tools.memory_ablation", "reproduce the paper's memory ablations (section VII-A to VII-C) as plots", "train"
     ),
@@ -72,9 +77,12 @@ def main(argv: list[str] | None = None) -> int:
     try:
         module = _load(known.command)
         return int(module.main(argv[1:], prog=f"vismem {known.command}") or 0)
-    except UsageError as error:
+    except (UsageError, VismemError) as error:
         print(f"vismem {known.command}: error: {error}", file=sys.stderr)
         return 2
+    except KeyboardInterrupt:
+        print(f"vismem {known.command}: interrupted", file=sys.stderr)
+        return 130
 
 
 if __name__ == "__main__":

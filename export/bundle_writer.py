@@ -1,0 +1,184 @@
+"""Build a bundle: export the graphs into a temporary folder, check parity, then publish it.
+
+Nothing appears at the output path until every graph is written and parity has passed; the
+finished folder is moved into place with a rename, so a failed or interrupted export never
+leaves a partial bundle behind.
+"""
+
+from __future__ import annotations
+
+import datetime as _dt
+import json
+import os
+import shutil
+import tempfile
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from vismem import __version__
+from vismem.export.onnx_export import DEFAULT_OPSET, export_encoder, export_memory_graphs
+from vismem.export.parity import ParityReport, run_parity
+from vismem.models.encoders import DEFAULT_ENCODER, build_encoder, encoder_info
+from vismem.models.memory import MemoryConfig, VisualMemory
+from vismem.runtime import bundle as bundle_format
+from vismem.runtime.bundle import load_bundle, parse_manifest, sha256_file
+from vismem.runtime.errors import VismemError
+from vismem.runtime.state import MemoryState, save_state
+
+
+@dataclass
+class ExportOptions:
+    """Everything ``vismem export`` can set."""
+
+    out: Path
+    backbone: str = DEFAULT_ENCODER
+    weights: Path | None = None
+    input_width: int = 256
+    input_height: int = 256
+    memory: MemoryConfig = field(default_factory=MemoryConfig)
+    opset: int = DEFAULT_OPSET
+    seed: int = 0
+    parity_frames: list[np.ndarray] | None = None
+    int8_calibration: list[np.ndarray] | None = None
+    force: bool = False
+
+
+def default_real_frames() -> list[np.ndarray]:
+    """Real photos for parity when the user gives none: scikit-image's bundled samples, as BGR."""
+    try:
+        from skimage import data
+    except ImportError:
+        raise VismemError("parity needs real frames: pass --frames SRC, or pip install scikit-image") from None
+    return [np.ascontiguousarray(getattr(data, name)()[:, :, ::-1]) for name in ("astronaut", "coffee", "chelsea", "rocket")]
+
+
+def check_output_folder(out: Path, force: bool) -> None:
+    """Refuse outputs we could not write or would clobber: one line naming the folder."""
+    parent = out.resolve().parent
+    if out.exists() and not out.is_dir():
+        raise VismemError(f"--out {out}: exists and is not a folder")
+    if out.is_dir() and any(out.iterdir()):
+        if not (out / bundle_format.MANIFEST).exists():
+            raise VismemError(f"--out {out}: folder exists, is not empty and is not a bundle; choose another path")
+        if not force:
+            raise VismemError(f"--out {out}: a bundle already exists there; pass --force to replace it")
+    if not parent.is_dir():
+        raise VismemError(f"--out {out}: parent folder {parent} does not exist")
+    if not os.access(parent, os.W_OK | os.X_OK):
+        raise VismemError(f"--out {out}: parent folder {parent} is not writable")
+
+
+def build_manifest(options: ExportOptions, feature_shape: tuple[int, int, int], operators: dict) -> dict:
+    info = encoder_info(options.backbone)
+    config = options.memory
+    graphs = {
+        name: {"file": f"{name}.onnx", "inputs": list(inputs), "outputs": list(outputs), "operators": operators.get(name, {})}
+        for name, (inputs, outputs) in bundle_format.GRAPH_SIGNATURES.items()
+    }
+    return {
+        "format": bundle_format.FORMAT,
+        "format_version": bundle_format.FORMAT_VERSION,
+        "vismem_version": __version__,
+        "created": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
+        "backbone": {
+            "name": info.name,
+            "layer": info.layer,
+            "weights": str(options.weights) if options.weights else info.pretrained,
+            "stride": info.stride,
+        },
+        "input": {
+            "width": options.input_width,
+            "height": options.input_height,
+            "channel_order": info.channel_order,
+            "mean": list(info.mean),
+            "std": list(info.std),
+            "resize": "INTER_AREA",
+            "layout": "NCHW float32, pixels / 255 then (x - mean) / std",
+        },
+        "feature": dict(zip(("channels", "height", "width"), feature_shape)),
+        "memory": {
+            "size": config.size,
+            "reading_rate": config.reading_rate,
+            "writing_rate": config.writing_rate,
+            "read": "translation_invariant" if config.translation_invariant_read else "cosine",
+            "write": "tangent" if config.tangent_write else "softmax",
+            "usage": config.use_usage,
+            "representation": bundle_format.REPRESENTATION,
+            "initialisation": f"kaiming-uniform, seed {options.seed}",
+        },
+        "opset": options.opset,
+        "graphs": graphs,
+        "files": {},
+    }
+
+
+def write_bundle(options: ExportOptions, progress=print) -> tuple[Path, ParityReport]:
+    """Export, verify and publish a bundle at ``options.out``; raises VismemError on any failure."""
+    try:
+        feature_shape = encoder_info(options.backbone).feature_shape(options.input_width, options.input_height)
+    except ValueError as error:
+        raise VismemError(str(error)) from None
+    check_output_folder(options.out, options.force)
+    torch.manual_seed(options.seed)  # random-initialised backbones are reproducible
+    try:
+        encoder = build_encoder(options.backbone, options.weights)
+    except (ValueError, FileNotFoundError, RuntimeError) as error:
+        raise VismemError(str(error)) from None
+    try:
+        staging = Path(tempfile.mkdtemp(prefix=f".{options.out.name}.partial-", dir=options.out.resolve().parent))
+        staging.chmod(0o755)
+    except OSError as error:
+        raise VismemError(f"--out {options.out}: cannot create files next to it ({error.strerror})") from None
+    try:
+        progress(f"exporting {options.backbone} encoder at {options.input_width}x{options.input_height} -> feature {feature_shape}")
+        operators = {"encoder": export_encoder(encoder, options.input_width, options.input_height, staging / "encoder.onnx", options.opset)}
+        progress(f"exporting memory read/write graphs (N={options.memory.size})")
+        operators.update(export_memory_graphs(feature_shape, options.memory, staging, options.opset))
+        initial = VisualMemory(feature_shape, options.memory, generator=torch.Generator().manual_seed(options.seed))
+        state = MemoryState(initial.memory.numpy(), initial.usage.numpy())
+        save_state(staging / bundle_format.INITIAL_STATE, state)
+        manifest = build_manifest(options, feature_shape, operators)
+        _seal(staging, manifest)
+        progress("checking parity against PyTorch")
+        bundle = load_bundle(staging)
+        frames = options.parity_frames or default_real_frames()
+        report = run_parity(bundle, encoder, options.memory, state, frames)
+        manifest["parity"] = report.as_dict()
+        if options.int8_calibration:
+            from vismem.export.quantize import quantize_encoder
+
+            progress(f"quantizing the encoder to INT8 on {len(options.int8_calibration)} calibration frames")
+            manifest["int8"] = quantize_encoder(bundle, staging / "encoder.int8.onnx", options.int8_calibration)
+            manifest["graphs"]["encoder_int8"] = {"file": "encoder.int8.onnx", "inputs": ["image"], "outputs": ["feature"]}
+        _seal(staging, manifest)
+        if not report.passed:
+            raise VismemError("parity check failed, no bundle written: " + "; ".join(report.failures))
+        load_bundle(staging)  # what we publish must load
+        _publish(staging, options.out)
+    finally:
+        if staging.exists():
+            shutil.rmtree(staging, ignore_errors=True)
+    return options.out, report
+
+
+def _seal(folder: Path, manifest: dict) -> None:
+    """Record every file's sha256 and write the manifest."""
+    parse_manifest({**manifest, "files": {}}, str(folder / bundle_format.MANIFEST))
+    manifest["files"] = {
+        path.name: sha256_file(path) for path in sorted(folder.iterdir()) if path.name != bundle_format.MANIFEST
+    }
+    (folder / bundle_format.MANIFEST).write_text(json.dumps(manifest, indent=2) + "\n")
+
+
+def _publish(staging: Path, out: Path) -> None:
+    """Move the finished bundle into place; an old bundle there is replaced only at the very end."""
+    if out.exists():
+        retired = out.with_name(f".{out.name}.old-{os.getpid()}")
+        os.replace(out, retired)
+        os.replace(staging, out)
+        shutil.rmtree(retired, ignore_errors=True)
+    else:
+        os.replace(staging, out)

@@ -1,0 +1,116 @@
+"""``vismem export``: a backbone (packaged pretrained, or a local checkpoint) -> a verified bundle."""
+
+from __future__ import annotations
+
+import argparse
+import re
+from pathlib import Path
+
+from vismem.export.bundle_writer import ExportOptions, write_bundle
+from vismem.export.onnx_export import DEFAULT_OPSET
+from vismem.models.encoders import DEFAULT_ENCODER, ENCODERS
+from vismem.models.memory import MemoryConfig
+from vismem.runtime.errors import VismemError
+
+
+def parse_size(text: str) -> tuple[int, int]:
+    """'256' -> (256, 256); '320x256' -> (320, 256) as width x height."""
+    match = re.fullmatch(r"\s*(\d+)\s*(?:[xX]\s*(\d+))?\s*", text)
+    if not match:
+        raise argparse.ArgumentTypeError(f"input size must be PX or WIDTHxHEIGHT, got {text!r}")
+    width = int(match.group(1))
+    return width, int(match.group(2) or width)
+
+
+def read_frames(source: str, limit: int) -> list:
+    """Up to ``limit`` frames (BGR) spread evenly over an image folder or video."""
+    from vismem.runtime.sources import open_source
+
+    with open_source(source) as frames:
+        images = [frame.image for frame in frames]
+    if not images:
+        raise VismemError(f"--frames {source}: no frames")
+    step = max(1, len(images) // limit)
+    return images[::step][:limit]
+
+
+def build_parser(prog: str | None = None) -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog=prog,
+        description="Export the encoder and the memory read/write steps to ONNX, check them against PyTorch, "
+        "and write a bundle for 'vismem run'.",
+    )
+    parser.add_argument("--out", type=Path, required=True, help="bundle folder to write (must not exist, or --force)")
+    parser.add_argument("--backbone", default=DEFAULT_ENCODER, help=f"encoder: {', '.join(ENCODERS)} (default {DEFAULT_ENCODER})")
+    parser.add_argument(
+        "--checkpoint",
+        type=Path,
+        help="local weights for the backbone (a state dict of its full classifier, torchvision naming); "
+        "default: packaged ImageNet weights for efficientnet_lite0, random initialisation for the others",
+    )
+    parser.add_argument("--input-size", type=parse_size, default=(256, 256), metavar="PX|WxH",
+                        help="encoder input size, a multiple of the backbone stride (default 256: an 8x8 feature map)")
+    parser.add_argument("--memory-size", type=int, default=100, metavar="N", help="number of memory cubes N (default 100)")
+    parser.add_argument("--reading-rate", type=float, default=5.0, help="gamma_r (default 5)")
+    parser.add_argument("--writing-rate", type=float, default=5.0, help="gamma_w (default 5)")
+    parser.add_argument("--read", choices=("translation_invariant", "cosine"), default="translation_invariant",
+                        help="memory read: FFT cross-correlation (paper) or the plain cosine ablation")
+    parser.add_argument("--write", choices=("tangent", "softmax"), default="tangent",
+                        help="writing vector: softmax(gamma tan(pi/2 D)) (paper) or softmax(gamma D) ablation")
+    parser.add_argument("--no-usage", action="store_true", help="ablation: write without the usage vector")
+    parser.add_argument("--opset", type=int, default=DEFAULT_OPSET, help=f"ONNX opset (default {DEFAULT_OPSET})")
+    parser.add_argument("--seed", type=int, default=0, help="seed of the random initial memory (default 0)")
+    parser.add_argument("--frames", metavar="SRC", help="real frames (image folder or video) for the parity check; "
+                        "default: scikit-image's sample photos")
+    parser.add_argument("--int8", action="store_true", help="also write encoder.int8.onnx (static quantization)")
+    parser.add_argument("--calibration", metavar="SRC", help="frames for INT8 calibration (image folder or video; needed with --int8)")
+    parser.add_argument("--force", action="store_true", help="replace an existing bundle at --out")
+    return parser
+
+
+def main(argv: list[str] | None = None, prog: str | None = None) -> int:
+    """Parse the flags, export, print where the bundle is and its parity numbers."""
+    args = build_parser(prog).parse_args(argv)
+    if args.memory_size < 1:
+        raise VismemError(f"--memory-size must be >= 1, got {args.memory_size}")
+    if args.backbone not in ENCODERS:
+        raise VismemError(f"--backbone: unknown backbone {args.backbone!r}; choose one of {', '.join(ENCODERS)}")
+    if args.opset < DEFAULT_OPSET:
+        raise VismemError(f"--opset {args.opset}: the DFT export needs opset >= {DEFAULT_OPSET}")
+    if args.int8 and not args.calibration:
+        raise VismemError("--int8 needs --calibration SRC: frames that look like the mission's")
+    if args.checkpoint is not None and not args.checkpoint.is_file():
+        raise VismemError(f"--checkpoint {args.checkpoint}: file not found")
+    try:
+        config = MemoryConfig(
+            size=args.memory_size,
+            reading_rate=args.reading_rate,
+            writing_rate=args.writing_rate,
+            translation_invariant_read=args.read == "translation_invariant",
+            tangent_write=args.write == "tangent",
+            use_usage=not args.no_usage,
+        )
+    except ValueError as error:
+        raise VismemError(str(error)) from None
+    width, height = args.input_size
+    options = ExportOptions(
+        out=args.out,
+        backbone=args.backbone,
+        weights=args.checkpoint,
+        input_width=width,
+        input_height=height,
+        memory=config,
+        opset=args.opset,
+        seed=args.seed,
+        parity_frames=read_frames(args.frames, 8) if args.frames else None,
+        int8_calibration=read_frames(args.calibration, 64) if args.int8 else None,
+        force=args.force,
+    )
+    out, report = write_bundle(options)
+    print(
+        f"parity: encoder max rel diff {report.encoder_max_rel_diff:.1e}, score max diff {report.score_max_abs_diff:.1e}, "
+        f"memory rel error {report.memory_max_rel_error:.1e}, shifts identical"
+        + (f" ({report.shift_near_ties} float32 near-ties)" if report.shift_near_ties else "")
+    )
+    print(f"wrote bundle {out}/")
+    return 0

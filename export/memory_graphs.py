@@ -1,0 +1,179 @@
+"""The memory read and write steps on the Fourier-resident memory, as exportable torch modules.
+
+``vismem.models.memory.VisualMemory`` is the reference; these modules compute the same
+equations on the representation of ``vismem.runtime.state.ResidentMemory`` so that onnxruntime
+never transforms the whole memory (DESIGN.md section 3: ~1.9 s per read if it did):
+
+- per frame one forward DFT of the feature x (``torch.fft.rfft2`` -> ONNX ``DFT``);
+- the correlation spectra of all N cubes by one batched MatMul, then one inverse DFT of the N
+  correlation surfaces; the zero shift of those surfaces is <x, M_i> (the write's cosine);
+- the read-out f = sum_i r_i roll(M_i, -(a_i, b_i)) in the Fourier domain (a roll is a phase
+  ramp), then one inverse DFT of its C maps;
+- the write (M_i <- (1 - w_i) M_i + w_i x) directly on the spectrum, where it is exact
+  because the DFT is linear; ||M_i||^2 is updated in O(N) from <x, M_i> and ||x||^2.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+from torch import nn
+
+from vismem.models.memory import (
+    NORM_EPS,
+    MemoryConfig,
+    interest_score,
+    sharpened_softmax,
+    usage_corrected,
+)
+
+READ_INPUTS = ("feature", "memory_spectrum", "memory_sqnorm")
+READ_OUTPUTS = ("readout", "similarity", "shifts", "read_weights", "score")
+WRITE_INPUTS = ("feature", "memory_spectrum", "memory_sqnorm", "usage")
+WRITE_OUTPUTS = ("new_memory_spectrum", "new_memory_sqnorm", "new_usage", "write_weights")
+
+
+def parseval_weights(height: int, width: int) -> np.ndarray:
+    """Weight of each half-spectrum frequency (K,) in inner products: rfft2 drops the mirrored columns.
+
+    Column 0 and, for even widths, the Nyquist column stand for themselves; every other column
+    also stands for its complex-conjugate mirror, so it counts twice.
+    """
+    column = np.full(width // 2 + 1, 2.0)
+    column[0] = 1.0
+    if width % 2 == 0:
+        column[-1] = 1.0
+    return np.tile(column, height)
+
+
+def phase_table(height: int, width: int) -> np.ndarray:
+    """(h*w, K, 2): cos and sin of the phase ramp exp(+2 pi j (k a / h + l b / w)) for every shift (a, b).
+
+    Multiplying a spectrum by the ramp of shift (a, b) is roll(M, -(a, b)) in space.
+    """
+    half = width // 2 + 1
+    shift_rows, shift_cols = np.divmod(np.arange(height * width), width)
+    freq_rows, freq_cols = np.divmod(np.arange(height * half), half)
+    # Integer products reduced modulo the size first keep the angles small and exact.
+    turns = (np.outer(shift_rows, freq_rows) % height) / height + (np.outer(shift_cols, freq_cols) % width) / width
+    angle = 2.0 * np.pi * turns
+    return np.stack((np.cos(angle), np.sin(angle)), axis=-1)
+
+
+class FourierMemorySteps(nn.Module):
+    """Shared pieces of the read and write graphs for one feature shape and memory config."""
+
+    def __init__(self, feature_shape: tuple[int, int, int], config: MemoryConfig) -> None:
+        super().__init__()
+        self.channels, self.height, self.width = feature_shape
+        self.config = config
+        self.frequencies = self.height * (self.width // 2 + 1)
+        self.register_buffer("parseval", torch.tensor(parseval_weights(self.height, self.width), dtype=torch.float32))
+        if config.translation_invariant_read:
+            self.register_buffer("phases", torch.tensor(phase_table(self.height, self.width), dtype=torch.float32))
+
+    def feature_spectrum(self, x: torch.Tensor) -> torch.Tensor:
+        """rfft2 of x (C, h, w), packed like the memory: (K, 2C), real parts then imaginary."""
+        spectrum = torch.view_as_real(torch.fft.rfft2(x))  # (C, h, w//2+1, 2)
+        spectrum = spectrum.reshape(self.channels, self.frequencies, 2).permute(1, 2, 0)  # (K, 2, C)
+        return spectrum.reshape(self.frequencies, 2 * self.channels)
+
+    def inverse(self, real: torch.Tensor, imag: torch.Tensor) -> torch.Tensor:
+        """irfft2 of B half spectra given as (B, K) real and imaginary parts -> (B, h, w)."""
+        half = (real.shape[0], self.height, self.width // 2 + 1)
+        spectrum = torch.complex(real.reshape(half), imag.reshape(half))
+        return torch.fft.irfft2(spectrum, s=(self.height, self.width))
+
+    def inner_products(self, spectrum: torch.Tensor, memory: torch.Tensor) -> torch.Tensor:
+        """<x, M_i> for every cube (N,) by Parseval on the half spectra."""
+        real = torch.matmul(memory, spectrum.unsqueeze(-1)).squeeze(-1)  # (K, N): Re sum_c conj(X) M
+        return torch.matmul(self.parseval, real) / (self.height * self.width)
+
+    def norms(self, x: torch.Tensor, sqnorm: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Epsilon-guarded ||x|| and ||M_i|| (N,)."""
+        return torch.linalg.vector_norm(x).clamp_min(NORM_EPS), sqnorm.clamp_min(0.0).sqrt().clamp_min(NORM_EPS)
+
+    def read(self, x: torch.Tensor, memory: torch.Tensor, sqnorm: torch.Tensor):
+        """Eqs. (reading), (reading-vector), (cross-correlation) and the interest score."""
+        channels = self.channels
+        spectrum = self.feature_spectrum(x)
+        x_norm, cube_norms = self.norms(x, sqnorm)
+        size = memory.shape[1]
+        if self.config.translation_invariant_read:
+            real, imag = spectrum[:, :channels], spectrum[:, channels:]
+            # Columns: Re and Im of sum_c conj(X_c) M_i,c, for all cubes in one batched MatMul.
+            conjugate = torch.stack((spectrum, torch.cat((-imag, real), dim=-1)), dim=-1)  # (K, 2C, 2)
+            cross = torch.matmul(memory, conjugate)  # (K, N, 2)
+            correlation = self.inverse(cross[..., 0].transpose(0, 1), cross[..., 1].transpose(0, 1))  # (N, h, w)
+            best, flat_index = torch.max(correlation.reshape(size, -1), dim=1)
+            similarity = best / (x_norm * cube_norms)
+            weights = sharpened_softmax(similarity, self.config.reading_rate, tangent=True)
+            ramp = self.phases[flat_index]  # (N, K, 2)
+            coefficients = (weights[:, None, None] * ramp).permute(1, 2, 0)  # (K, 2, N)
+            mixed = torch.matmul(coefficients, memory)  # (K, 2, 2C)
+            readout_real = mixed[:, 0, :channels] - mixed[:, 1, channels:]
+            readout_imag = mixed[:, 0, channels:] + mixed[:, 1, :channels]
+            shifts = torch.stack((flat_index // self.width, flat_index % self.width), dim=1)
+        else:
+            similarity = self.inner_products(spectrum, memory) / (x_norm * cube_norms)
+            weights = sharpened_softmax(similarity, self.config.reading_rate, tangent=True)
+            mixed = torch.matmul(weights, memory)  # (K, 2C)
+            readout_real, readout_imag = mixed[:, :channels], mixed[:, channels:]
+            shifts = torch.zeros(size, 2, dtype=torch.int64)
+        readout = self.inverse(readout_real.transpose(0, 1), readout_imag.transpose(0, 1))  # (C, h, w)
+        score = interest_score(x, readout)
+        return readout, similarity, shifts, weights, score
+
+    def write(self, x: torch.Tensor, memory: torch.Tensor, sqnorm: torch.Tensor, usage: torch.Tensor):
+        """Eqs. (writing), (writing-vector), (cosine), (memory-usage), (writing-update)."""
+        spectrum = self.feature_spectrum(x)
+        inner = self.inner_products(spectrum, memory)
+        x_norm, cube_norms = self.norms(x, sqnorm)
+        cosine = inner / (x_norm * cube_norms)
+        weights = sharpened_softmax(cosine, self.config.writing_rate, tangent=self.config.tangent_write)
+        if self.config.use_usage:
+            weights = usage_corrected(weights, usage)
+        keep = 1.0 - weights
+        new_memory = memory * keep[None, :, None] + weights[None, :, None] * spectrum[:, None, :]
+        x_sqnorm = torch.square(x).sum()
+        new_sqnorm = (keep * keep * sqnorm + 2.0 * weights * keep * inner + weights * weights * x_sqnorm).clamp_min(0.0)
+        new_usage = weights + keep * usage
+        return new_memory, new_sqnorm, new_usage, weights
+
+
+class ReadGraph(nn.Module):
+    """read.onnx: (feature (1, C, h, w), memory_spectrum, memory_sqnorm) -> readout, S, shifts, r, score."""
+
+    def __init__(self, steps: FourierMemorySteps) -> None:
+        super().__init__()
+        self.steps = steps
+
+    def forward(self, feature: torch.Tensor, memory_spectrum: torch.Tensor, memory_sqnorm: torch.Tensor):
+        readout, similarity, shifts, weights, score = self.steps.read(feature[0], memory_spectrum, memory_sqnorm)
+        return readout.unsqueeze(0), similarity, shifts, weights, score
+
+
+class WriteGraph(nn.Module):
+    """write.onnx: (feature, memory_spectrum, memory_sqnorm, usage) -> the new state and the writing vector."""
+
+    def __init__(self, steps: FourierMemorySteps) -> None:
+        super().__init__()
+        self.steps = steps
+
+    def forward(
+        self, feature: torch.Tensor, memory_spectrum: torch.Tensor, memory_sqnorm: torch.Tensor, usage: torch.Tensor
+    ):
+        return self.steps.write(feature[0], memory_spectrum, memory_sqnorm, usage)
+
+
+def example_inputs(feature_shape: tuple[int, int, int], size: int, seed: int = 0) -> dict[str, torch.Tensor]:
+    """Representative inputs for tracing the graphs (values matter only for the exporter's checks)."""
+    generator = torch.Generator().manual_seed(seed)
+    channels, height, width = feature_shape
+    frequencies = height * (width // 2 + 1)
+    return {
+        "feature": torch.randn(1, channels, height, width, generator=generator),
+        "memory_spectrum": torch.randn(frequencies, size, 2 * channels, generator=generator),
+        "memory_sqnorm": torch.rand(size, generator=generator) + 1.0,
+        "usage": torch.rand(size, generator=generator) * 0.5,
+    }

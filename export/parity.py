@@ -1,0 +1,232 @@
+"""Parity of the exported graphs with PyTorch, checked at every export before a bundle is written.
+
+- Encoder: onnxruntime vs the torch encoder on random inputs and on real frames.
+- Memory: a 50-frame online loop (read, score, write) through the runtime's ``MemoryEngine``
+  on the exported graphs vs ``vismem.models.memory.VisualMemory``, fed the same features, the
+  reference stepping from the graphs' state at every frame: |score difference|, memory and
+  usage relative error, argmax shifts. The free-running divergence is reported beside them.
+
+Argmax shifts are compared exactly, except where the reference's two candidate correlation
+values are closer than float32 can tell apart (a genuine near-tie; both choices are correct).
+Such frames are counted in the report and their scores are left out of the score bound.
+The usage correction (eq. writing-update) has a discontinuity of the same kind: where a cube's
+writing weight and usage are both ~1, whether w_i < u_i decides between writing into that cube
+or spreading the write over the others. Frames where a weight is that close to its usage are
+counted as usage near-ties, and there the graphs' write must match the reference's write
+with either outcome of that branch.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, field
+
+import numpy as np
+import torch
+from torch import nn
+
+from vismem.models.memory import MemoryConfig, VisualMemory, cross_correlation, cube_cosine, sharpened_softmax
+from vismem.runtime.bundle import Bundle
+from vismem.runtime.engine import EncoderEngine, MemoryEngine
+from vismem.runtime.preprocess import Preprocessor
+from vismem.runtime.state import MemoryState
+
+SCORE_TOLERANCE = 1e-4
+MEMORY_TOLERANCE = 1e-3
+ENCODER_TOLERANCE = 1e-3  # max |difference| relative to max |reference feature|
+#: Relative gap between two correlation peaks below which the argmax is a float32 coin toss.
+TIE_TOLERANCE = 1e-5
+#: |w_i - u_i| below which the usage correction's branch (w_i < u_i) is a float32 coin toss.
+USAGE_TIE_TOLERANCE = 1e-6
+
+
+@dataclass
+class ParityReport:
+    """The numbers that go into the manifest; ``passed`` says whether all bounds hold."""
+
+    encoder_max_abs_diff: float = 0.0
+    encoder_max_rel_diff: float = 0.0
+    encoder_min_cosine: float = 1.0
+    encoder_inputs: int = 0
+    loop_frames: int = 0
+    score_max_abs_diff: float = 0.0
+    memory_max_rel_error: float = 0.0
+    usage_max_abs_error: float = 0.0
+    shift_mismatches: int = 0
+    shift_near_ties: int = 0
+    usage_near_ties: int = 0
+    free_running_score_max_abs_diff: float = 0.0
+    free_running_memory_rel_error: float = 0.0
+    tolerances: dict = field(
+        default_factory=lambda: {
+            "score_abs": SCORE_TOLERANCE,
+            "memory_rel": MEMORY_TOLERANCE,
+            "encoder_rel": ENCODER_TOLERANCE,
+            "shift_tie_rel": TIE_TOLERANCE,
+            "usage_tie_abs": USAGE_TIE_TOLERANCE,
+        }
+    )
+
+    @property
+    def failures(self) -> list[str]:
+        problems = []
+        if self.encoder_max_rel_diff > ENCODER_TOLERANCE:
+            problems.append(f"encoder differs by {self.encoder_max_rel_diff:.2e} (relative) > {ENCODER_TOLERANCE:g}")
+        if self.score_max_abs_diff > SCORE_TOLERANCE:
+            problems.append(f"score differs by {self.score_max_abs_diff:.2e} > {SCORE_TOLERANCE:g}")
+        if self.memory_max_rel_error > MEMORY_TOLERANCE:
+            problems.append(f"memory relative error {self.memory_max_rel_error:.2e} > {MEMORY_TOLERANCE:g}")
+        if self.shift_mismatches:
+            problems.append(f"{self.shift_mismatches} argmax shifts differ")
+        return problems
+
+    @property
+    def passed(self) -> bool:
+        return not self.failures
+
+    def as_dict(self) -> dict:
+        return {**asdict(self), "passed": self.passed}
+
+
+def check_encoder(encoder: nn.Module, engine: EncoderEngine, images: list[np.ndarray], report: ParityReport) -> None:
+    """Compare torch and onnxruntime features on the given preprocessed images (1, 3, H, W)."""
+    for image in images:
+        with torch.no_grad():
+            expected = encoder(torch.from_numpy(image)).numpy()
+        got = engine(image)
+        difference = float(np.abs(got - expected).max())
+        scale = float(np.abs(expected).max()) or 1.0
+        cosine = float(np.dot(got.ravel(), expected.ravel()) / (np.linalg.norm(got) * np.linalg.norm(expected) + 1e-30))
+        report.encoder_max_abs_diff = max(report.encoder_max_abs_diff, difference)
+        report.encoder_max_rel_diff = max(report.encoder_max_rel_diff, difference / scale)
+        report.encoder_min_cosine = min(report.encoder_min_cosine, cosine)
+        report.encoder_inputs += 1
+
+
+def _relative_error(got: np.ndarray, expected: np.ndarray) -> float:
+    return float(np.linalg.norm(got - expected) / max(np.linalg.norm(expected), 1e-30))
+
+
+def _reference(bundle: Bundle, config: MemoryConfig, state: MemoryState) -> VisualMemory:
+    memory = VisualMemory(bundle.feature_shape, config)
+    _assign(memory, state)
+    return memory
+
+
+def _assign(memory: VisualMemory, state: MemoryState) -> None:
+    memory.memory.copy_(torch.from_numpy(state.memory))
+    memory.usage.copy_(torch.from_numpy(state.usage))
+
+
+def _write_with_flipped_branch(
+    reference: VisualMemory, x: torch.Tensor, plain_weights: torch.Tensor, ambiguous: torch.Tensor
+) -> tuple[np.ndarray, np.ndarray]:
+    """The reference's write of x had the ambiguous w_i < u_i comparisons gone the other way."""
+    usage = reference.usage
+    less = (plain_weights < usage) ^ ambiguous
+    corrected = torch.where(less, plain_weights * (1.0 - usage), plain_weights)
+    total = corrected.sum()
+    weights = corrected / total if total > 1e-12 else plain_weights
+    memory = (1.0 - weights)[:, None, None, None] * reference.memory + weights[:, None, None, None] * x
+    return memory.numpy(), (weights + (1.0 - weights) * usage).numpy()
+
+
+def check_memory_loop(
+    bundle: Bundle, config: MemoryConfig, state: MemoryState, features: list[np.ndarray], report: ParityReport
+) -> None:
+    """Run the online loop on both implementations from ``state`` and record the differences.
+
+    Each frame starts the reference from the graphs' current state, so the bounds measure what
+    the graphs compute per frame. Left to run freely, two float32 implementations drift apart
+    wherever the tangent makes the writing vector ill-conditioned (two cubes with cos ~ 0.999
+    swap the write on a rounding difference); that drift is reported, not bounded.
+    """
+    reference = _reference(bundle, config, state)
+    free_running = _reference(bundle, config, state)
+    engine = MemoryEngine(bundle, state)
+    width = bundle.feature_shape[2]
+    for feature in features:
+        x = torch.from_numpy(feature[0])
+        _assign(reference, engine.state())
+        correlation = cross_correlation(x, reference.memory).flatten(1)  # what the read sees, before the write
+        plain_weights = sharpened_softmax(cube_cosine(x, reference.memory), config.writing_rate, config.tangent_write)
+        # Only a branch whose two outcomes differ (w_i u_i not negligible) can flip the write.
+        ambiguous = ((plain_weights - reference.usage).abs() <= USAGE_TIE_TOLERANCE) & (plain_weights * reference.usage > 1e-3)
+        alternative = None
+        if config.use_usage and bool(ambiguous.any()):
+            alternative = _write_with_flipped_branch(reference, x, plain_weights, ambiguous)
+        expected_score, expected = reference.observe(x)
+        free_score, _ = free_running.observe(x)
+        got = engine.observe(feature)
+        report.loop_frames += 1
+        mismatch = np.flatnonzero((got.shifts != expected.shifts.numpy()).any(axis=1))
+        tied = True
+        for cube in mismatch:
+            mine = int(got.shifts[cube, 0]) * width + int(got.shifts[cube, 1])
+            peak = correlation[cube].abs().max().clamp_min(1e-30)
+            gap = float((correlation[cube].max() - correlation[cube, mine]) / peak)
+            tied = tied and gap <= TIE_TOLERANCE
+        if len(mismatch) and tied:
+            report.shift_near_ties += 1
+        elif len(mismatch):
+            report.shift_mismatches += 1
+        else:
+            report.score_max_abs_diff = max(report.score_max_abs_diff, abs(got.score - float(expected_score)))
+        current = engine.state()
+        memory_error = _relative_error(current.memory, reference.memory.numpy())
+        usage_error = float(np.abs(current.usage - reference.usage.numpy()).max())
+        if alternative is not None:
+            report.usage_near_ties += 1
+            other_memory, other_usage = alternative
+            memory_error = min(memory_error, _relative_error(current.memory, other_memory))
+            usage_error = min(usage_error, float(np.abs(current.usage - other_usage).max()))
+        report.memory_max_rel_error = max(report.memory_max_rel_error, memory_error)
+        report.usage_max_abs_error = max(report.usage_max_abs_error, usage_error)
+        report.free_running_score_max_abs_diff = max(report.free_running_score_max_abs_diff, abs(got.score - float(free_score)))
+        report.free_running_memory_rel_error = max(
+            report.free_running_memory_rel_error, _relative_error(current.memory, free_running.memory.numpy())
+        )
+
+
+def pan_sequence(images_bgr: list[np.ndarray], frames: int) -> list[np.ndarray]:
+    """A camera pan over real photos: sliding crops, one photo after another (hard cuts between them).
+
+    Correlated like real footage (each frame shifts the previous one), with scene changes.
+    """
+    per_image = max(1, frames // max(1, len(images_bgr)))
+    sequence: list[np.ndarray] = []
+    for image in images_bgr:
+        height, width = image.shape[:2]
+        crop_w, crop_h = int(width * 0.7), int(height * 0.7)
+        for step in range(per_image):
+            if len(sequence) == frames:
+                break
+            left = int((width - crop_w) * step / max(1, per_image - 1))
+            top = int((height - crop_h) * (0.5 + 0.5 * np.sin(step / 5.0)) / 2)
+            sequence.append(image[top : top + crop_h, left : left + crop_w])
+    while len(sequence) < frames:
+        sequence.append(sequence[len(sequence) % len(sequence)])
+    return [np.ascontiguousarray(frame) for frame in sequence[:frames]]
+
+
+def run_parity(
+    bundle: Bundle,
+    encoder: nn.Module,
+    config: MemoryConfig,
+    state: MemoryState,
+    real_frames_bgr: list[np.ndarray],
+    loop_frames: int = 50,
+    seed: int = 0,
+) -> ParityReport:
+    """All parity checks for a freshly exported (not yet published) bundle folder."""
+    report = ParityReport()
+    preprocess = Preprocessor(bundle.input)
+    encoder_engine = EncoderEngine(bundle)
+    rng = np.random.default_rng(seed)
+    shape = (1, 3, bundle.input.height, bundle.input.width)
+    random_images = [rng.standard_normal(shape).astype(np.float32) for _ in range(2)]
+    real_images = [preprocess(frame).copy() for frame in real_frames_bgr]
+    check_encoder(encoder, encoder_engine, random_images + real_images, report)
+    frames = pan_sequence(real_frames_bgr, loop_frames)
+    features = [encoder_engine(preprocess(frame)) for frame in frames]
+    check_memory_loop(bundle, config, state, features, report)
+    return report

@@ -1,0 +1,209 @@
+"""The bundle: the directory ``vismem export`` writes and the drone loads (DESIGN.md section 4).
+
+``manifest.json`` says how to preprocess frames, the feature and memory shapes and settings,
+the graphs with their input and output names, and the sha256 of every other file. Loading
+checks all of it before anything runs, so a missing, truncated or tampered file is reported
+as one line naming it instead of failing somewhere inside onnxruntime.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from vismem.runtime.errors import BundleError, StateError
+from vismem.runtime.state import MemoryState, load_state
+
+FORMAT = "vismem-bundle"
+FORMAT_VERSION = 1
+MANIFEST = "manifest.json"
+INITIAL_STATE = "memory.npz"
+
+#: Graph name -> (input names, output names) the runtime relies on.
+GRAPH_SIGNATURES: dict[str, tuple[tuple[str, ...], tuple[str, ...]]] = {
+    "encoder": (("image",), ("feature",)),
+    "read": (
+        ("feature", "memory_spectrum", "memory_sqnorm"),
+        ("readout", "similarity", "shifts", "read_weights", "score"),
+    ),
+    "write": (
+        ("feature", "memory_spectrum", "memory_sqnorm", "usage"),
+        ("new_memory_spectrum", "new_memory_sqnorm", "new_usage", "write_weights"),
+    ),
+}
+REQUIRED_GRAPHS = ("encoder", "read", "write")
+READ_VARIANTS = ("translation_invariant", "cosine")
+WRITE_VARIANTS = ("tangent", "softmax")
+REPRESENTATION = "rfft2-frequency-major"  # see vismem.runtime.state.ResidentMemory
+
+
+def sha256_file(path: Path) -> str:
+    """Hex sha256 of a file's bytes."""
+    digest = hashlib.sha256()
+    with open(path, "rb") as handle:
+        for block in iter(lambda: handle.read(1 << 20), b""):
+            digest.update(block)
+    return digest.hexdigest()
+
+
+@dataclass(frozen=True)
+class InputSpec:
+    """How a BGR camera frame becomes the encoder's input tensor."""
+
+    width: int
+    height: int
+    channel_order: str  # "RGB" or "BGR": the order the encoder expects
+    mean: tuple[float, float, float]  # on the 0..1 scale, in channel_order
+    std: tuple[float, float, float]
+    resize: str  # an OpenCV interpolation name, e.g. "INTER_AREA"
+
+
+@dataclass(frozen=True)
+class MemorySpec:
+    """The memory's size, rates and variants, and how the graphs represent it."""
+
+    size: int
+    reading_rate: float
+    writing_rate: float
+    read: str
+    write: str
+    usage: bool
+    representation: str
+
+
+@dataclass(frozen=True)
+class Bundle:
+    """A verified bundle: its folder, parsed manifest and the pieces the runtime needs."""
+
+    path: Path
+    manifest: dict[str, Any]
+    input: InputSpec
+    feature_shape: tuple[int, int, int]
+    memory: MemorySpec
+
+    def graph_path(self, name: str) -> Path:
+        return self.path / self.manifest["graphs"][name]["file"]
+
+    def has_graph(self, name: str) -> bool:
+        return name in self.manifest["graphs"]
+
+    def initial_state(self) -> MemoryState:
+        """The memory the bundle starts from (already checksum-verified by ``load_state``)."""
+        try:
+            state = load_state(self.path / INITIAL_STATE)
+        except StateError as error:
+            raise BundleError(str(error)) from None
+        self.check_state(state, self.path / INITIAL_STATE)
+        return state
+
+    def check_state(self, state: MemoryState, origin: Path | str) -> None:
+        """A state belongs to this bundle only if N and (C, h, w) match."""
+        expected = (self.memory.size, *self.feature_shape)
+        if (state.size, *state.feature_shape) != expected:
+            raise StateError(
+                f"{origin}: memory state has shape {(state.size, *state.feature_shape)}, "
+                f"the bundle {self.path} needs (N, C, h, w) = {expected}"
+            )
+
+
+def _require(mapping: dict[str, Any], key: str, kind: type | tuple[type, ...], where: str) -> Any:
+    if not isinstance(mapping, dict) or key not in mapping:
+        raise BundleError(f"{where}: missing '{key}'")
+    value = mapping[key]
+    if not isinstance(value, kind) or isinstance(value, bool) and kind in (int, float, (int, float)):
+        raise BundleError(f"{where}: '{key}' must be {getattr(kind, '__name__', kind)}, got {value!r}")
+    return value
+
+
+def parse_manifest(manifest: dict[str, Any], where: str) -> tuple[InputSpec, tuple[int, int, int], MemorySpec]:
+    """Validate the manifest's structure and values; returns its typed parts."""
+    if manifest.get("format") != FORMAT:
+        raise BundleError(f"{where}: not a vismem bundle manifest (format {manifest.get('format')!r})")
+    version = manifest.get("format_version")
+    if version != FORMAT_VERSION:
+        raise BundleError(f"{where}: bundle format version {version!r}, this vismem reads version {FORMAT_VERSION}")
+    spec = _require(manifest, "input", dict, where)
+    number = (int, float)
+    input_spec = InputSpec(
+        width=_require(spec, "width", int, f"{where} input"),
+        height=_require(spec, "height", int, f"{where} input"),
+        channel_order=_require(spec, "channel_order", str, f"{where} input"),
+        mean=tuple(float(v) for v in _require(spec, "mean", list, f"{where} input")),  # type: ignore[arg-type]
+        std=tuple(float(v) for v in _require(spec, "std", list, f"{where} input")),  # type: ignore[arg-type]
+        resize=_require(spec, "resize", str, f"{where} input"),
+    )
+    if input_spec.width < 1 or input_spec.height < 1:
+        raise BundleError(f"{where}: input size must be positive, got {input_spec.width}x{input_spec.height}")
+    if input_spec.channel_order not in ("RGB", "BGR"):
+        raise BundleError(f"{where}: input channel_order must be RGB or BGR, got {input_spec.channel_order!r}")
+    if len(input_spec.mean) != 3 or len(input_spec.std) != 3 or min(input_spec.std) <= 0:
+        raise BundleError(f"{where}: input mean and std must be 3 values each, std > 0")
+    feature = _require(manifest, "feature", dict, where)
+    feature_shape = tuple(_require(feature, key, int, f"{where} feature") for key in ("channels", "height", "width"))
+    if min(feature_shape) < 1:
+        raise BundleError(f"{where}: feature shape must be positive, got {feature_shape}")
+    memory = _require(manifest, "memory", dict, where)
+    memory_spec = MemorySpec(
+        size=_require(memory, "size", int, f"{where} memory"),
+        reading_rate=float(_require(memory, "reading_rate", number, f"{where} memory")),
+        writing_rate=float(_require(memory, "writing_rate", number, f"{where} memory")),
+        read=_require(memory, "read", str, f"{where} memory"),
+        write=_require(memory, "write", str, f"{where} memory"),
+        usage=_require(memory, "usage", bool, f"{where} memory"),
+        representation=_require(memory, "representation", str, f"{where} memory"),
+    )
+    if memory_spec.size < 1:
+        raise BundleError(f"{where}: memory size must be >= 1, got {memory_spec.size}")
+    if memory_spec.read not in READ_VARIANTS or memory_spec.write not in WRITE_VARIANTS:
+        raise BundleError(f"{where}: unknown memory variant read={memory_spec.read!r} write={memory_spec.write!r}")
+    if memory_spec.representation != REPRESENTATION:
+        raise BundleError(f"{where}: memory representation {memory_spec.representation!r}, expected {REPRESENTATION!r}")
+    graphs = _require(manifest, "graphs", dict, where)
+    for name in REQUIRED_GRAPHS:
+        if name not in graphs:
+            raise BundleError(f"{where}: no '{name}' graph listed")
+    for name, graph in graphs.items():
+        if name not in GRAPH_SIGNATURES:
+            continue  # graphs this version does not use (e.g. a decoder) are carried along
+        inputs, outputs = GRAPH_SIGNATURES[name]
+        _require(graph, "file", str, f"{where} graph {name}")
+        if tuple(graph.get("inputs", ())) != inputs or tuple(graph.get("outputs", ())) != outputs:
+            raise BundleError(
+                f"{where}: graph '{name}' has inputs {graph.get('inputs')} and outputs {graph.get('outputs')}, "
+                f"expected {list(inputs)} and {list(outputs)}"
+            )
+    _require(manifest, "files", dict, where)
+    return input_spec, feature_shape, memory_spec  # type: ignore[return-value]
+
+
+def load_bundle(path: str | Path) -> Bundle:
+    """Open a bundle folder, verifying manifest, graph signatures and every file's sha256."""
+    path = Path(path)
+    manifest_path = path / MANIFEST
+    if not path.is_dir():
+        raise BundleError(f"{path}: bundle folder not found")
+    try:
+        manifest = json.loads(manifest_path.read_text())
+    except FileNotFoundError:
+        raise BundleError(f"{manifest_path}: missing (not a vismem bundle?)") from None
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as error:
+        raise BundleError(f"{manifest_path}: unreadable manifest ({error})") from None
+    if not isinstance(manifest, dict):
+        raise BundleError(f"{manifest_path}: manifest must be a JSON object")
+    input_spec, feature_shape, memory_spec = parse_manifest(manifest, str(manifest_path))
+    listed = manifest["files"]
+    needed = {graph["file"] for graph in manifest["graphs"].values()} | {INITIAL_STATE}
+    for name in sorted(needed - set(listed)):
+        raise BundleError(f"{manifest_path}: no checksum listed for {name}")
+    for name, expected in sorted(listed.items()):
+        file_path = path / name
+        if Path(name).is_absolute() or ".." in Path(name).parts:
+            raise BundleError(f"{manifest_path}: file name {name!r} points outside the bundle")
+        if not file_path.is_file():
+            raise BundleError(f"{file_path}: missing from the bundle")
+        if sha256_file(file_path) != expected:
+            raise BundleError(f"{file_path}: sha256 does not match the manifest (truncated or modified)")
+    return Bundle(path=path, manifest=manifest, input=input_spec, feature_shape=feature_shape, memory=memory_spec)

@@ -1,0 +1,200 @@
+"""onnxruntime sessions for a bundle: the encoder and the memory's read and write steps.
+
+The memory state lives in OrtValues between frames. The write graph's outputs are bound to a
+second, preallocated set of OrtValues and the two sets swap after each write (double
+buffering), so a frame never reallocates or copies the memory. The canonical spatial state
+is produced only when asked for (checkpoints, exit).
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+
+import numpy as np
+import onnxruntime as ort
+
+from vismem.runtime.bundle import GRAPH_SIGNATURES, Bundle
+from vismem.runtime.errors import BundleError, VismemError
+from vismem.runtime.state import MemoryState, ResidentMemory, from_resident, to_resident
+
+log = logging.getLogger(__name__)
+
+#: Names a user may give for execution providers, and what onnxruntime calls them.
+PROVIDER_ALIASES = {
+    "cpu": "CPUExecutionProvider",
+    "cuda": "CUDAExecutionProvider",
+    "tensorrt": "TensorrtExecutionProvider",
+}
+_STATE_NAMES = ("memory_spectrum", "memory_sqnorm", "usage")
+
+
+def resolve_providers(requested: list[str] | None) -> list[str]:
+    """Execution providers to use, in priority order, always ending with CPU.
+
+    A provider that is asked for but not present in this onnxruntime build is skipped with a
+    warning (a Jetson build has CUDA/TensorRT, a Pi build has only CPU).
+    """
+    available = ort.get_available_providers()
+    chosen: list[str] = []
+    for name in requested or ["cpu"]:
+        provider = PROVIDER_ALIASES.get(name.lower(), name)
+        if provider not in PROVIDER_ALIASES.values():
+            raise VismemError(f"unknown execution provider {name!r}; choose from {', '.join(PROVIDER_ALIASES)}")
+        if provider not in available:
+            log.warning("execution provider %s is not available in this onnxruntime (has %s); skipped", provider, available)
+            continue
+        if provider not in chosen:
+            chosen.append(provider)
+    if "CPUExecutionProvider" not in chosen:
+        chosen.append("CPUExecutionProvider")
+    return chosen
+
+
+_global_threads: int | None = None
+
+
+def use_global_thread_pool(threads: int | None) -> None:
+    """One onnxruntime thread pool shared by all of the process's sessions.
+
+    The encoder, read and write sessions run one after another every frame; with a pool
+    each, idle threads of one session spin while the next runs and steal its cores (measured
+    on 2 cores: encoder 21.7 -> 5.6 ms, read 10.3 -> 2.7 ms, write 11.3 -> 3.1 ms). The pool
+    is created once per process; a later, different thread count is ignored with a warning.
+    """
+    global _global_threads
+    wanted = int(threads or 0)
+    if _global_threads is None:
+        ort.set_global_thread_pool_sizes(wanted, 1)
+        _global_threads = wanted
+    elif wanted != _global_threads:
+        log.warning("onnxruntime thread pool already has %s threads; ignoring --threads %s", _global_threads or "default", wanted)
+
+
+def session_options(threads: int | None) -> ort.SessionOptions:
+    use_global_thread_pool(threads)
+    options = ort.SessionOptions()
+    options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+    options.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
+    options.log_severity_level = 3
+    options.use_per_session_threads = False
+    # Sharp writing/reading vectors put most weights far below float32's normal range;
+    # denormal arithmetic is ~100x slower on x86. Flushing them to zero changes no result
+    # beyond 1e-38 (measured: the online loop's read+write went from 2x slower to nominal).
+    options.add_session_config_entry("session.set_denormal_as_zero", "1")
+    return options
+
+
+def open_session(path, providers: list[str], threads: int | None) -> ort.InferenceSession:
+    """An InferenceSession, with onnxruntime's load errors turned into one line naming the file."""
+    try:
+        return ort.InferenceSession(str(path), sess_options=session_options(threads), providers=providers)
+    except Exception as error:  # onnxruntime raises its own exception types
+        detail = " ".join(str(error).split())[:200]
+        raise BundleError(f"{path}: onnxruntime cannot load this graph ({detail})") from None
+
+
+@dataclass
+class ReadOutput:
+    """One memory read: the recalled feature, per-cube similarities, shifts, weights and the score."""
+
+    readout: np.ndarray  # (1, C, h, w)
+    similarity: np.ndarray  # (N,)
+    shifts: np.ndarray  # (N, 2) int64
+    weights: np.ndarray  # (N,)
+    score: float
+
+
+class MemoryEngine:
+    """The bundle's read and write graphs over a memory state kept inside onnxruntime."""
+
+    def __init__(
+        self, bundle: Bundle, state: MemoryState, providers: list[str] | None = None, threads: int | None = None
+    ) -> None:
+        self.bundle = bundle
+        self.providers = resolve_providers(providers)
+        self.device = "cuda" if self.providers[0] in ("CUDAExecutionProvider", "TensorrtExecutionProvider") else "cpu"
+        self.read_session = open_session(bundle.graph_path("read"), self.providers, threads)
+        self.write_session = open_session(bundle.graph_path("write"), self.providers, threads)
+        self._check_signature("read", self.read_session)
+        self._check_signature("write", self.write_session)
+        self._current: dict[str, ort.OrtValue] = {}
+        self._spare: dict[str, ort.OrtValue] = {}
+        self.load(state)
+
+    def _check_signature(self, name: str, session: ort.InferenceSession) -> None:
+        inputs, outputs = GRAPH_SIGNATURES[name]
+        have = (tuple(i.name for i in session.get_inputs()), tuple(o.name for o in session.get_outputs()))
+        if have != (inputs, outputs):
+            raise BundleError(f"{self.bundle.graph_path(name)}: graph signature {have} is not the manifest's {(inputs, outputs)}")
+
+    def _ortvalue(self, array: np.ndarray) -> ort.OrtValue:
+        return ort.OrtValue.ortvalue_from_numpy(np.ascontiguousarray(array), self.device, 0)
+
+    def load(self, state: MemoryState) -> None:
+        """Replace the memory with ``state`` (canonical, checked against the bundle's shapes)."""
+        self.bundle.check_state(state, "memory state")
+        if not state.is_finite():
+            raise VismemError("refusing to load a memory state with non-finite values")
+        resident = to_resident(state)
+        arrays = dict(zip(_STATE_NAMES, (resident.spectrum, resident.sqnorm, resident.usage)))
+        self._current = {name: self._ortvalue(array) for name, array in arrays.items()}
+        self._spare = {name: self._ortvalue(np.empty_like(array)) for name, array in arrays.items()}
+
+    def state(self) -> MemoryState:
+        """The current memory as a canonical spatial state (a copy)."""
+        arrays = [self._current[name].numpy() for name in _STATE_NAMES]
+        return from_resident(ResidentMemory(*arrays), self.bundle.feature_shape)
+
+    def _feature(self, feature: np.ndarray | ort.OrtValue) -> ort.OrtValue:
+        if isinstance(feature, ort.OrtValue):
+            return feature
+        return self._ortvalue(np.asarray(feature, dtype=np.float32))
+
+    def read(self, feature: np.ndarray | ort.OrtValue) -> ReadOutput:
+        """Recall the memory for one feature (1, C, h, w); the memory is not changed."""
+        binding = self.read_session.io_binding()
+        binding.bind_ortvalue_input("feature", self._feature(feature))
+        binding.bind_ortvalue_input("memory_spectrum", self._current["memory_spectrum"])
+        binding.bind_ortvalue_input("memory_sqnorm", self._current["memory_sqnorm"])
+        for name in GRAPH_SIGNATURES["read"][1]:
+            binding.bind_output(name, "cpu")
+        self.read_session.run_with_iobinding(binding)
+        readout, similarity, shifts, weights, score = binding.copy_outputs_to_cpu()
+        return ReadOutput(readout, similarity, shifts, weights, float(score))
+
+    def write(self, feature: np.ndarray | ort.OrtValue) -> np.ndarray:
+        """Write one feature into the memory; returns the writing vector w (N,)."""
+        binding = self.write_session.io_binding()
+        binding.bind_ortvalue_input("feature", self._feature(feature))
+        for name in _STATE_NAMES:
+            binding.bind_ortvalue_input(name, self._current[name])
+        for name in _STATE_NAMES:
+            binding.bind_ortvalue_output(f"new_{name}", self._spare[name])
+        binding.bind_output("write_weights", "cpu")
+        self.write_session.run_with_iobinding(binding)
+        weights = binding.get_outputs()[-1].numpy()
+        self._current, self._spare = self._spare, self._current
+        return weights
+
+    def observe(self, feature: np.ndarray | ort.OrtValue) -> ReadOutput:
+        """Online learning for one frame: read and score, then write (paper section V-C)."""
+        feature = self._feature(feature)
+        result = self.read(feature)
+        self.write(feature)
+        return result
+
+
+class EncoderEngine:
+    """The bundle's encoder graph: preprocessed image (1, 3, H, W) -> feature (1, C, h, w)."""
+
+    def __init__(self, bundle: Bundle, providers: list[str] | None = None, threads: int | None = None) -> None:
+        self.providers = resolve_providers(providers)
+        self.session = open_session(bundle.graph_path("encoder"), self.providers, threads)
+        expected = (1, *bundle.feature_shape)
+        shape = tuple(self.session.get_outputs()[0].shape)
+        if shape != expected:
+            raise BundleError(f"{bundle.graph_path('encoder')}: feature shape {shape}, the manifest says {expected}")
+
+    def __call__(self, image: np.ndarray) -> np.ndarray:
+        return self.session.run(["feature"], {"image": image})[0]

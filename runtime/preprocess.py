@@ -1,0 +1,42 @@
+"""Camera frame -> encoder input, exactly as the bundle's manifest says (DESIGN.md section 4)."""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+
+from vismem.runtime.bundle import InputSpec
+from vismem.runtime.errors import VismemError
+
+
+class Preprocessor:
+    """BGR uint8 frame -> (1, 3, H, W) float32: resize, channel order, /255, (x - mean) / std.
+
+    Holds its output buffer, so the per-frame path allocates nothing large.
+    """
+
+    def __init__(self, spec: InputSpec) -> None:
+        self.spec = spec
+        try:
+            self.interpolation = int(getattr(cv2, spec.resize))
+        except AttributeError:
+            raise VismemError(f"unknown resize method {spec.resize!r} in the bundle manifest (an OpenCV INTER_* name)") from None
+        # (x / 255 - mean) / std == x * scale + offset, per channel.
+        std = np.asarray(spec.std, dtype=np.float32)
+        self.scale = (1.0 / (255.0 * std)).astype(np.float32)
+        self.offset = (-np.asarray(spec.mean, dtype=np.float32) / std).astype(np.float32)
+        self.output = np.empty((1, 3, spec.height, spec.width), dtype=np.float32)
+
+    def __call__(self, frame_bgr: np.ndarray) -> np.ndarray:
+        """The encoder input for one frame (the same buffer each call: copy it to keep it)."""
+        if frame_bgr.ndim == 2:
+            frame_bgr = cv2.cvtColor(frame_bgr, cv2.COLOR_GRAY2BGR)
+        elif frame_bgr.shape[2] == 4:
+            frame_bgr = cv2.cvtColor(frame_bgr, cv2.COLOR_BGRA2BGR)
+        resized = cv2.resize(frame_bgr, (self.spec.width, self.spec.height), interpolation=self.interpolation)
+        if self.spec.channel_order == "RGB":
+            resized = cv2.cvtColor(resized, cv2.COLOR_BGR2RGB)
+        for channel in range(3):
+            np.multiply(resized[:, :, channel], self.scale[channel], out=self.output[0, channel], casting="unsafe")
+            self.output[0, channel] += self.offset[channel]
+        return self.output

@@ -1,0 +1,136 @@
+"""The exported read/write graphs in onnxruntime vs the PyTorch module, for every variant and odd shapes."""
+
+from __future__ import annotations
+
+import itertools
+from pathlib import Path
+
+import numpy as np
+import onnx
+import onnxruntime as ort
+import pytest
+import torch
+from memory_oracle import OracleMemory
+
+from vismem.export.memory_graphs import READ_OUTPUTS, WRITE_OUTPUTS, parseval_weights
+from vismem.export.onnx_export import export_memory_graphs
+from vismem.models.memory import MemoryConfig, VisualMemory
+from vismem.runtime.state import MemoryState, ResidentMemory, from_resident, to_resident
+
+VARIANTS = {
+    "paper": MemoryConfig(size=6),
+    "cosine-read": MemoryConfig(size=6, translation_invariant_read=False),
+    "softmax-write": MemoryConfig(size=6, tangent_write=False),
+    "no-usage": MemoryConfig(size=6, use_usage=False),
+}
+
+
+class OrtMemory:
+    """Just enough of a runtime to drive the two graphs with numpy state."""
+
+    def __init__(self, folder: Path, state: MemoryState, shape: tuple[int, int, int]) -> None:
+        self.read_session = ort.InferenceSession(str(folder / "read.onnx"), providers=["CPUExecutionProvider"])
+        self.write_session = ort.InferenceSession(str(folder / "write.onnx"), providers=["CPUExecutionProvider"])
+        self.resident = to_resident(state)
+        self.shape = shape
+
+    def observe(self, x: np.ndarray) -> dict:
+        feature = x[None].astype(np.float32)
+        read = dict(zip(READ_OUTPUTS, self.read_session.run(None, {
+            "feature": feature, "memory_spectrum": self.resident.spectrum, "memory_sqnorm": self.resident.sqnorm})))
+        written = dict(zip(WRITE_OUTPUTS, self.write_session.run(None, {
+            "feature": feature, "memory_spectrum": self.resident.spectrum, "memory_sqnorm": self.resident.sqnorm,
+            "usage": self.resident.usage})))
+        self.resident = ResidentMemory(written["new_memory_spectrum"], written["new_memory_sqnorm"], written["new_usage"])
+        return {**read, **written}
+
+    def state(self) -> MemoryState:
+        return from_resident(self.resident, self.shape)
+
+
+def _rel(a: np.ndarray, b: np.ndarray) -> float:
+    return float(np.linalg.norm(a - b) / np.linalg.norm(b))
+
+
+CASES = [((8, 8, 8), "paper"), ((4, 6, 5), "paper"), *itertools.product([(5, 7, 3)], VARIANTS)]
+
+
+@pytest.mark.parametrize(("shape", "variant"), CASES)
+def test_graphs_follow_the_module_over_an_online_loop(tmp_path: Path, shape, variant: str) -> None:
+    """Read-score-write for 30 frames: same shifts as the module, and as close to float64 truth.
+
+    Both float32 implementations drift from the float64 oracle where the tangent makes the
+    writing vector extremely sensitive (slope ~1e4 near cos = 0.99); the graphs must not
+    drift more than the PyTorch reference does.
+    """
+    config = VARIANTS[variant]
+    operators = export_memory_graphs(shape, config, tmp_path)
+    assert operators["read"]["DFT"] >= 2 and operators["write"]["DFT"] >= 1
+    reference = VisualMemory(shape, config, generator=torch.Generator().manual_seed(1))
+    initial = MemoryState(reference.memory.numpy(), reference.usage.numpy())
+    graphs = OrtMemory(tmp_path, initial, shape)
+    oracle = OracleMemory(
+        initial.memory.astype(np.float64), initial.usage.astype(np.float64), config.reading_rate, config.writing_rate,
+        config.translation_invariant_read, config.tangent_write, config.use_usage,
+    )
+    rng = np.random.default_rng(2)
+    base = rng.standard_normal(shape)
+    for frame in range(30):
+        if frame == 18:
+            base = rng.standard_normal(shape)  # a new scene
+        x = np.roll(base, (frame % shape[1], (3 * frame) % shape[2]), axis=(1, 2)) + 0.2 * rng.standard_normal(shape)
+        x = x.astype(np.float32)
+        score, expected = reference.observe(torch.from_numpy(x))
+        true_score, _ = oracle.observe(x.astype(np.float64))
+        got = graphs.observe(x)
+        np.testing.assert_array_equal(got["shifts"], expected.shifts.numpy(), err_msg=f"frame {frame}")
+        assert abs(float(got["score"]) - true_score) <= max(1e-5, 3 * abs(float(score) - true_score)), f"frame {frame}"
+        state = graphs.state()
+        module_error = _rel(reference.memory.numpy(), oracle.memory)
+        assert _rel(state.memory, oracle.memory) <= max(1e-5, 3 * module_error), f"frame {frame}"
+        assert _rel(state.memory, reference.memory.numpy()) <= 1e-3, f"frame {frame}"
+        np.testing.assert_allclose(state.usage, oracle.usage, atol=1e-3)
+        np.testing.assert_allclose(got["new_memory_sqnorm"], np.square(state.memory).sum((1, 2, 3)), rtol=1e-4)
+
+
+def test_shifted_copy_is_recalled_only_with_translation_invariant_read(tmp_path: Path) -> None:
+    shape = (16, 8, 8)
+    rng = np.random.default_rng(3)
+    x = rng.standard_normal(shape).astype(np.float32)
+    shifted = np.roll(x, (3, 5), axis=(1, 2))
+    similarity = {}
+    for name in ("paper", "cosine-read"):
+        folder = tmp_path / name
+        folder.mkdir()
+        export_memory_graphs(shape, VARIANTS[name], folder)
+        reference = VisualMemory(shape, VARIANTS[name], generator=torch.Generator().manual_seed(0))
+        graphs = OrtMemory(folder, MemoryState(reference.memory.numpy(), reference.usage.numpy()), shape)
+        for _ in range(4):
+            graphs.observe(x)
+        got = graphs.observe(shifted)
+        best = int(np.argmax(got["read_weights"]))
+        similarity[name] = float(got["similarity"][best])
+        if name == "paper":
+            assert tuple(got["shifts"][best]) == (8 - 3, 8 - 5)  # roll(M, -(a, b)) aligns the cube with x
+            np.testing.assert_allclose(got["readout"][0], shifted, atol=1e-2)
+            assert float(got["score"]) < 1e-3
+        else:
+            assert float(got["score"]) > 0.5
+    assert similarity["paper"] > 0.999 and similarity["cosine-read"] < 0.5
+
+
+def test_graphs_use_only_standard_operators(tmp_path: Path) -> None:
+    export_memory_graphs((8, 4, 4), VARIANTS["paper"], tmp_path)
+    for name in ("read.onnx", "write.onnx"):
+        model = onnx.load(str(tmp_path / name))
+        assert {node.domain for node in model.graph.node} <= {"", "ai.onnx"}
+        assert not any(initializer.data_location == onnx.TensorProto.EXTERNAL for initializer in model.graph.initializer)
+
+
+def test_parseval_weights_give_inner_products() -> None:
+    rng = np.random.default_rng(4)
+    for height, width in [(8, 8), (5, 7), (3, 1), (4, 2)]:
+        a, b = rng.standard_normal((2, height, width))
+        fa, fb = np.fft.rfft2(a).ravel(), np.fft.rfft2(b).ravel()
+        inner = (parseval_weights(height, width) * (fa.conj() * fb).real).sum() / (height * width)
+        assert inner == pytest.approx(float((a * b).sum()), rel=1e-10, abs=1e-10)
