@@ -3,6 +3,10 @@
 On disk (``memory.npz`` in a bundle, and every state file the runtime saves) the state is
 canonical and spatial: ``memory`` (N, C, h, w) float32 and ``usage`` (N,) float32, plus a
 sha256 ``checksum`` over both, so a truncated or corrupted file is caught before it is used.
+An optional ``extra`` entry holds JSON metadata (frames processed, tuned parameters, time...);
+it is covered by the checksum too. A state without metadata is written exactly as before (no
+``extra`` entry, the same checksum), so files with and without it stay format version 1 and
+files from before ``extra`` existed still load.
 
 In the graphs the memory lives in the Fourier domain (``rfft2`` over h, w), split into real and
 imaginary float32 tensors: the write is linear, so it stays exact there, and a read then costs
@@ -13,10 +17,12 @@ from __future__ import annotations
 
 import hashlib
 import io
+import json
 import os
 import zipfile
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -25,12 +31,43 @@ from vismem.runtime.errors import StateError
 STATE_FORMAT_VERSION = 1
 
 
+def _json_default(value: Any) -> Any:
+    """Let numpy scalars and arrays (e.g. tuned parameters) into the metadata as plain JSON."""
+    if isinstance(value, np.generic):
+        return value.item()
+    if isinstance(value, np.ndarray):
+        return value.tolist()
+    raise TypeError(f"{type(value).__name__} is not JSON-serialisable")
+
+
+def extra_json(extra: dict[str, Any]) -> str:
+    """The canonical JSON text of a state's metadata (sorted keys, no spaces, ASCII, no NaN)."""
+    try:
+        return json.dumps(extra, sort_keys=True, separators=(",", ":"), allow_nan=False, default=_json_default)
+    except (TypeError, ValueError) as error:
+        raise StateError(f"memory state metadata (extra) must be JSON-serialisable: {error}") from None
+
+
+def _normalise_extra(extra: Any) -> dict[str, Any]:
+    """A plain-JSON deep copy of the metadata, so what is checksummed is what a reload gives back."""
+    if extra is None:
+        return {}
+    if not isinstance(extra, dict):
+        raise StateError(f"memory state metadata (extra) must be a dict, got {type(extra).__name__}")
+    return json.loads(extra_json(extra)) if extra else {}
+
+
 @dataclass
 class MemoryState:
-    """Canonical memory state: memory (N, C, h, w) and usage (N,), both float32."""
+    """Canonical memory state: memory (N, C, h, w) and usage (N,), both float32.
+
+    ``extra`` is optional JSON metadata saved and checksummed with the state (empty by default);
+    it is normalised to plain JSON values (tuples become lists, numpy scalars Python numbers).
+    """
 
     memory: np.ndarray
     usage: np.ndarray
+    extra: dict[str, Any] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
         self.memory = np.ascontiguousarray(self.memory, dtype=np.float32)
@@ -39,6 +76,7 @@ class MemoryState:
             raise StateError(
                 f"memory state must be memory (N, C, h, w) and usage (N,), got {self.memory.shape} and {self.usage.shape}"
             )
+        self.extra = _normalise_extra(self.extra)
 
     @property
     def size(self) -> int:
@@ -49,30 +87,37 @@ class MemoryState:
         return tuple(int(v) for v in self.memory.shape[1:])  # type: ignore[return-value]
 
     def checksum(self) -> str:
-        """sha256 over the shapes and bytes of memory and usage."""
+        """sha256 over the shapes and bytes of memory and usage, then the metadata's JSON if any.
+
+        Without metadata this is the original version-1 checksum, so older files still verify.
+        """
         digest = hashlib.sha256()
         digest.update(f"vismem-state-v{STATE_FORMAT_VERSION}:{self.memory.shape}:{self.usage.shape}".encode())
         digest.update(self.memory.tobytes())
         digest.update(self.usage.tobytes())
+        if self.extra:
+            digest.update(b"extra:" + extra_json(self.extra).encode("ascii"))
         return digest.hexdigest()
 
     def is_finite(self) -> bool:
         return bool(np.isfinite(self.memory).all() and np.isfinite(self.usage).all())
 
     def copy(self) -> "MemoryState":
-        return MemoryState(self.memory.copy(), self.usage.copy())
+        return MemoryState(self.memory.copy(), self.usage.copy(), self.extra)  # extra is deep-copied on init
 
 
 def state_bytes(state: MemoryState) -> bytes:
-    """The .npz encoding of a state (memory, usage, checksum, format version)."""
+    """The .npz encoding of a state (memory, usage, checksum, format version, and extra if any)."""
+    arrays: dict[str, np.ndarray] = {
+        "memory": state.memory,
+        "usage": state.usage,
+        "checksum": np.array(state.checksum()),
+        "format_version": np.array(STATE_FORMAT_VERSION),
+    }
+    if state.extra:
+        arrays["extra"] = np.array(extra_json(state.extra))  # a 0-d unicode array: no pickle needed
     buffer = io.BytesIO()
-    np.savez(
-        buffer,
-        memory=state.memory,
-        usage=state.usage,
-        checksum=np.array(state.checksum()),
-        format_version=np.array(STATE_FORMAT_VERSION),
-    )
+    np.savez(buffer, **arrays)
     return buffer.getvalue()
 
 
@@ -119,6 +164,7 @@ def load_state(path: str | os.PathLike) -> MemoryState:
             if version != STATE_FORMAT_VERSION:
                 raise StateError(f"{path}: state format version {version}, this vismem reads {STATE_FORMAT_VERSION}")
             memory, usage, stored = archive["memory"], archive["usage"], str(archive["checksum"])
+            extra = _read_extra(archive["extra"], path) if "extra" in archive.files else {}
     except StateError:
         raise
     except FileNotFoundError:
@@ -127,12 +173,25 @@ def load_state(path: str | os.PathLike) -> MemoryState:
         raise StateError(f"{path}: unreadable memory state (truncated or corrupted: {error})") from None
     if memory.dtype != np.float32 or usage.dtype != np.float32:
         raise StateError(f"{path}: memory and usage must be float32, got {memory.dtype} and {usage.dtype}")
-    state = MemoryState(memory, usage)
+    state = MemoryState(memory, usage, extra)
     if state.checksum() != stored:
         raise StateError(f"{path}: checksum mismatch (the memory state is corrupted)")
     if not state.is_finite():
         raise StateError(f"{path}: memory state holds non-finite values")
     return state
+
+
+def _read_extra(raw: np.ndarray, path: Path) -> dict[str, Any]:
+    """The metadata entry of a state file: a 0-d unicode array holding a JSON object."""
+    if raw.ndim != 0 or raw.dtype.kind != "U":
+        raise StateError(f"{path}: memory state metadata (extra) must be a JSON string, got {raw.dtype} {raw.shape}")
+    try:
+        extra = json.loads(str(raw[()]))
+    except ValueError as error:
+        raise StateError(f"{path}: unreadable memory state metadata (extra: {error})") from None
+    if not isinstance(extra, dict):
+        raise StateError(f"{path}: memory state metadata (extra) must be a JSON object, got {type(extra).__name__}")
+    return extra
 
 
 @dataclass

@@ -85,3 +85,50 @@ def test_non_finite_state_is_never_saved(tmp_path: Path) -> None:
 def test_shapes_are_checked() -> None:
     with pytest.raises(StateError, match=r"usage \(N,\)"):
         MemoryState(np.zeros((3, 2, 4, 4), np.float32), np.zeros(4, np.float32))
+
+
+def test_extra_metadata_round_trips_and_is_checksummed(tmp_path: Path) -> None:
+    plain = _state()
+    state = MemoryState(plain.memory, plain.usage, {"frames": 42, "tuned": {"threshold": np.float32(0.5)}, "seq": (1, 2)})
+    assert state.extra == {"frames": 42, "tuned": {"threshold": 0.5}, "seq": [1, 2]}  # plain JSON values
+    assert state.checksum() != plain.checksum()
+    save_state(tmp_path / "s.npz", state)
+    loaded = load_state(tmp_path / "s.npz")
+    assert loaded.extra == state.extra and loaded.checksum() == state.checksum()
+    assert loaded.copy().extra == state.extra and loaded.copy().extra is not loaded.extra
+    # Changing only the metadata inside an intact archive is caught like changed memory.
+    with np.load(tmp_path / "s.npz") as archive:
+        arrays = dict(archive)
+    arrays["extra"] = np.array('{"frames":43,"seq":[1,2],"tuned":{"threshold":0.5}}')
+    np.savez(tmp_path / "t.npz", **arrays)
+    with pytest.raises(StateError, match="checksum mismatch"):
+        load_state(tmp_path / "t.npz")
+    arrays["extra"] = np.array("{not json")
+    np.savez(tmp_path / "u.npz", **arrays)
+    with pytest.raises(StateError, match=r"u\.npz: unreadable memory state metadata"):
+        load_state(tmp_path / "u.npz")
+
+
+def test_files_without_extra_are_unchanged_and_still_load(tmp_path: Path) -> None:
+    state = _state()
+    assert state.extra == {}
+    save_state(tmp_path / "s.npz", state)
+    with np.load(tmp_path / "s.npz") as archive:
+        assert sorted(archive.files) == ["checksum", "format_version", "memory", "usage"]
+    # A file written before metadata existed: the original version-1 layout and checksum.
+    import hashlib
+
+    digest = hashlib.sha256()
+    digest.update(f"vismem-state-v1:{state.memory.shape}:{state.usage.shape}".encode())
+    digest.update(state.memory.tobytes())
+    digest.update(state.usage.tobytes())
+    np.savez(tmp_path / "old.npz", memory=state.memory, usage=state.usage, checksum=np.array(digest.hexdigest()), format_version=np.array(1))
+    assert load_state(tmp_path / "old.npz").extra == {}
+
+
+def test_bad_extra_metadata_is_refused() -> None:
+    plain = _state()
+    with pytest.raises(StateError, match="must be a dict"):
+        MemoryState(plain.memory, plain.usage, ["frames", 1])  # type: ignore[arg-type]
+    with pytest.raises(StateError, match="JSON-serialisable"):
+        MemoryState(plain.memory, plain.usage, {"value": float("nan")})
