@@ -31,6 +31,8 @@ READ_INPUTS = ("feature", "memory_spectrum", "memory_sqnorm")
 READ_OUTPUTS = ("readout", "similarity", "shifts", "read_weights", "score")
 WRITE_INPUTS = ("feature", "memory_spectrum", "memory_sqnorm", "usage")
 WRITE_OUTPUTS = ("new_memory_spectrum", "new_memory_sqnorm", "new_usage", "write_weights")
+STEP_INPUTS = WRITE_INPUTS
+STEP_OUTPUTS = READ_OUTPUTS + WRITE_OUTPUTS
 
 
 def parseval_weights(height: int, width: int) -> np.ndarray:
@@ -95,8 +97,11 @@ class FourierMemorySteps(nn.Module):
 
     def read(self, x: torch.Tensor, memory: torch.Tensor, sqnorm: torch.Tensor):
         """Eqs. (reading), (reading-vector), (cross-correlation) and the interest score."""
+        return self._read(x, self.feature_spectrum(x), memory, sqnorm)[:5]
+
+    def _read(self, x: torch.Tensor, spectrum: torch.Tensor, memory: torch.Tensor, sqnorm: torch.Tensor):
+        """The read, also returning <x, M_i> (N,), which the write of the same frame needs."""
         channels = self.channels
-        spectrum = self.feature_spectrum(x)
         x_norm, cube_norms = self.norms(x, sqnorm)
         size = memory.shape[1]
         if self.config.translation_invariant_read:
@@ -105,7 +110,9 @@ class FourierMemorySteps(nn.Module):
             conjugate = torch.stack((spectrum, torch.cat((-imag, real), dim=-1)), dim=-1)  # (K, 2C, 2)
             cross = torch.matmul(memory, conjugate)  # (K, N, 2)
             correlation = self.inverse(cross[..., 0].transpose(0, 1), cross[..., 1].transpose(0, 1))  # (N, h, w)
-            best, flat_index = torch.max(correlation.reshape(size, -1), dim=1)
+            flat = correlation.reshape(size, -1)
+            inner = flat[:, 0]  # zero shift: <x, M_i>
+            best, flat_index = torch.max(flat, dim=1)
             similarity = best / (x_norm * cube_norms)
             weights = sharpened_softmax(similarity, self.config.reading_rate, tangent=True)
             ramp = self.phases[flat_index]  # (N, K, 2)
@@ -115,19 +122,28 @@ class FourierMemorySteps(nn.Module):
             readout_imag = mixed[:, 0, channels:] + mixed[:, 1, :channels]
             shifts = torch.stack((flat_index // self.width, flat_index % self.width), dim=1)
         else:
-            similarity = self.inner_products(spectrum, memory) / (x_norm * cube_norms)
+            inner = self.inner_products(spectrum, memory)
+            similarity = inner / (x_norm * cube_norms)
             weights = sharpened_softmax(similarity, self.config.reading_rate, tangent=True)
             mixed = torch.matmul(weights, memory)  # (K, 2C)
             readout_real, readout_imag = mixed[:, :channels], mixed[:, channels:]
             shifts = torch.zeros(size, 2, dtype=torch.int64)
         readout = self.inverse(readout_real.transpose(0, 1), readout_imag.transpose(0, 1))  # (C, h, w)
         score = interest_score(x, readout)
-        return readout, similarity, shifts, weights, score
+        return readout, similarity, shifts, weights, score, inner
 
     def write(self, x: torch.Tensor, memory: torch.Tensor, sqnorm: torch.Tensor, usage: torch.Tensor):
         """Eqs. (writing), (writing-vector), (cosine), (memory-usage), (writing-update)."""
         spectrum = self.feature_spectrum(x)
-        inner = self.inner_products(spectrum, memory)
+        return self._write(x, spectrum, self.inner_products(spectrum, memory), memory, sqnorm, usage)
+
+    def step(self, x: torch.Tensor, memory: torch.Tensor, sqnorm: torch.Tensor, usage: torch.Tensor):
+        """Online learning in one pass: read and score, then write, sharing the DFT of x and <x, M_i>."""
+        spectrum = self.feature_spectrum(x)
+        readout, similarity, shifts, read_weights, score, inner = self._read(x, spectrum, memory, sqnorm)
+        return (readout, similarity, shifts, read_weights, score, *self._write(x, spectrum, inner, memory, sqnorm, usage))
+
+    def _write(self, x, spectrum, inner, memory, sqnorm, usage):
         x_norm, cube_norms = self.norms(x, sqnorm)
         cosine = inner / (x_norm * cube_norms)
         weights = sharpened_softmax(cosine, self.config.writing_rate, tangent=self.config.tangent_write)
@@ -151,6 +167,20 @@ class ReadGraph(nn.Module):
     def forward(self, feature: torch.Tensor, memory_spectrum: torch.Tensor, memory_sqnorm: torch.Tensor):
         readout, similarity, shifts, weights, score = self.steps.read(feature[0], memory_spectrum, memory_sqnorm)
         return readout.unsqueeze(0), similarity, shifts, weights, score
+
+
+class StepGraph(nn.Module):
+    """step.onnx: read, score and write of one frame (the online loop's hot path) in one graph."""
+
+    def __init__(self, steps: FourierMemorySteps) -> None:
+        super().__init__()
+        self.steps = steps
+
+    def forward(
+        self, feature: torch.Tensor, memory_spectrum: torch.Tensor, memory_sqnorm: torch.Tensor, usage: torch.Tensor
+    ):
+        readout, *rest = self.steps.step(feature[0], memory_spectrum, memory_sqnorm, usage)
+        return (readout.unsqueeze(0), *rest)
 
 
 class WriteGraph(nn.Module):

@@ -22,10 +22,13 @@ from torch import nn
 from vismem.export.memory_graphs import (
     READ_INPUTS,
     READ_OUTPUTS,
+    STEP_INPUTS,
+    STEP_OUTPUTS,
     WRITE_INPUTS,
     WRITE_OUTPUTS,
     FourierMemorySteps,
     ReadGraph,
+    StepGraph,
     WriteGraph,
     example_inputs,
 )
@@ -112,7 +115,7 @@ def export_encoder(encoder: nn.Module, width: int, height: int, path: Path, opse
 def export_memory_graphs(
     feature_shape: tuple[int, int, int], config: MemoryConfig, directory: Path, opset: int = DEFAULT_OPSET
 ) -> dict[str, dict[str, int]]:
-    """read.onnx and write.onnx for this feature shape and memory; returns op counts per graph."""
+    """read.onnx, write.onnx and the fused step.onnx for this feature shape and memory; op counts per graph."""
     steps = FourierMemorySteps(feature_shape, config)
     example = example_inputs(feature_shape, config.size)
     read_args = tuple(example[name] for name in READ_INPUTS)
@@ -120,6 +123,7 @@ def export_memory_graphs(
     operators = {
         "read": export_graph(ReadGraph(steps), read_args, READ_INPUTS, READ_OUTPUTS, directory / "read.onnx", opset),
         "write": export_graph(WriteGraph(steps), write_args, WRITE_INPUTS, WRITE_OUTPUTS, directory / "write.onnx", opset),
+        "step": export_graph(StepGraph(steps), write_args, STEP_INPUTS, STEP_OUTPUTS, directory / "step.onnx", opset),
     }
     if config.translation_invariant_read and operators["read"].get("DFT", 0) < 2:
         raise ExportError("read.onnx: expected the FFTs as ONNX DFT nodes, found none")

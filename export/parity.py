@@ -2,7 +2,7 @@
 
 - Encoder: onnxruntime vs the torch encoder on random inputs and on real frames.
 - Memory: a 50-frame online loop (read, score, write) through the runtime's ``MemoryEngine``
-  on the exported graphs vs ``vismem.models.memory.VisualMemory``, fed the same features, the
+  on the exported graphs (read + write, and the fused step) vs ``vismem.models.memory.VisualMemory``, fed the same features, the
   reference stepping from the graphs' state at every frame: |score difference|, memory and
   usage relative error, argmax shifts. The free-running divergence is reported beside them.
 
@@ -131,7 +131,12 @@ def _write_with_flipped_branch(
 
 
 def check_memory_loop(
-    bundle: Bundle, config: MemoryConfig, state: MemoryState, features: list[np.ndarray], report: ParityReport
+    bundle: Bundle,
+    config: MemoryConfig,
+    state: MemoryState,
+    features: list[np.ndarray],
+    report: ParityReport,
+    fused: bool = False,
 ) -> None:
     """Run the online loop on both implementations from ``state`` and record the differences.
 
@@ -156,7 +161,11 @@ def check_memory_loop(
             alternative = _write_with_flipped_branch(reference, x, plain_weights, ambiguous)
         expected_score, expected = reference.observe(x)
         free_score, _ = free_running.observe(x)
-        got = engine.observe(feature)
+        if fused:
+            got, _ = engine.observe(feature)
+        else:
+            got = engine.read(feature)
+            engine.write(feature)
         report.loop_frames += 1
         mismatch = np.flatnonzero((got.shifts != expected.shifts.numpy()).any(axis=1))
         tied = True
@@ -228,5 +237,6 @@ def run_parity(
     check_encoder(encoder, encoder_engine, random_images + real_images, report)
     frames = pan_sequence(real_frames_bgr, loop_frames)
     features = [encoder_engine(preprocess(frame)) for frame in frames]
-    check_memory_loop(bundle, config, state, features, report)
+    for fused in (False, True):
+        check_memory_loop(bundle, config, state, features, report, fused=fused)
     return report

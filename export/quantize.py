@@ -72,8 +72,8 @@ def quantize_encoder(bundle: Bundle, out_path: Path, frames_bgr: list[np.ndarray
     images = [preprocess(frame).copy() for frame in frames_bgr]
     held_out = images[1::4] or images[-1:]
     calibration = [image for index, image in enumerate(images) if index % 4 != 1] or images
-    # The quantizer opens onnxruntime sessions of its own, which cannot share the process's
-    # global thread pool (vismem.runtime.engine): it runs in a fresh interpreter.
+    # The quantizer opens onnxruntime sessions of its own, which cannot be created once the
+    # process uses onnxruntime's global thread pool (vismem.runtime.engine): a fresh interpreter.
     context = multiprocessing.get_context("spawn")
     with context.Pool(1) as pool:
         failure = pool.apply(_quantize_in_child, (str(bundle.graph_path("encoder")), str(out_path), calibration))

@@ -34,7 +34,9 @@ GRAPH_SIGNATURES: dict[str, tuple[tuple[str, ...], tuple[str, ...]]] = {
         ("new_memory_spectrum", "new_memory_sqnorm", "new_usage", "write_weights"),
     ),
 }
-REQUIRED_GRAPHS = ("encoder", "read", "write")
+#: The online loop's fused read-score-write: the write's inputs, the read's and write's outputs.
+GRAPH_SIGNATURES["step"] = (GRAPH_SIGNATURES["write"][0], GRAPH_SIGNATURES["read"][1] + GRAPH_SIGNATURES["write"][1])
+REQUIRED_GRAPHS = ("encoder", "read", "write", "step")
 READ_VARIANTS = ("translation_invariant", "cosine")
 WRITE_VARIANTS = ("tangent", "softmax")
 REPRESENTATION = "rfft2-frequency-major"  # see vismem.runtime.state.ResidentMemory

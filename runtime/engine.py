@@ -52,36 +52,53 @@ def resolve_providers(requested: list[str] | None) -> list[str]:
 
 
 _global_threads: int | None = None
+_global_pool_allowed = False
 
 
-def use_global_thread_pool(threads: int | None) -> None:
-    """One onnxruntime thread pool shared by all of the process's sessions.
+def allow_global_thread_pool() -> None:
+    """Let this process's sessions share one onnxruntime thread pool (for processes vismem owns).
 
-    The encoder, read and write sessions run one after another every frame; with a pool
-    each, idle threads of one session spin while the next runs and steal its cores (measured
-    on 2 cores: encoder 21.7 -> 5.6 ms, read 10.3 -> 2.7 ms, write 11.3 -> 3.1 ms). The pool
-    is created once per process; a later, different thread count is ignored with a warning.
+    The encoder and memory sessions run one after another every frame; with a pool each,
+    idle threads of one session spin while the next runs and steal its cores (measured on 2
+    cores: encoder 21.7 -> 5.6 ms, read 10.3 -> 2.7 ms, write 11.3 -> 3.1 ms; per-session pools
+    without spinning: 8.4, 3.2, 3.9 ms). onnxruntime's global pool is process-wide and makes
+    every later session in the process require it, so only the ``vismem`` command turns it on;
+    library users keep ordinary per-session pools.
     """
+    global _global_pool_allowed
+    _global_pool_allowed = True
+
+
+def _use_global_pool(threads: int | None) -> bool:
     global _global_threads
+    if not _global_pool_allowed:
+        return False
     wanted = int(threads or 0)
     if _global_threads is None:
         ort.set_global_thread_pool_sizes(wanted, 1)
         _global_threads = wanted
     elif wanted != _global_threads:
         log.warning("onnxruntime thread pool already has %s threads; ignoring --threads %s", _global_threads or "default", wanted)
+    return True
 
 
 def session_options(threads: int | None) -> ort.SessionOptions:
-    use_global_thread_pool(threads)
     options = ort.SessionOptions()
     options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
     options.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
     options.log_severity_level = 3
-    options.use_per_session_threads = False
     # Sharp writing/reading vectors put most weights far below float32's normal range;
     # denormal arithmetic is ~100x slower on x86. Flushing them to zero changes no result
     # beyond 1e-38 (measured: the online loop's read+write went from 2x slower to nominal).
     options.add_session_config_entry("session.set_denormal_as_zero", "1")
+    if _use_global_pool(threads):
+        options.use_per_session_threads = False
+    else:
+        if threads:
+            options.intra_op_num_threads = int(threads)
+        options.inter_op_num_threads = 1
+        # Sessions take turns every frame: a pool spinning for work steals the next one's cores.
+        options.add_session_config_entry("session.intra_op.allow_spinning", "0")
     return options
 
 
@@ -116,8 +133,10 @@ class MemoryEngine:
         self.device = "cuda" if self.providers[0] in ("CUDAExecutionProvider", "TensorrtExecutionProvider") else "cpu"
         self.read_session = open_session(bundle.graph_path("read"), self.providers, threads)
         self.write_session = open_session(bundle.graph_path("write"), self.providers, threads)
+        self.step_session = open_session(bundle.graph_path("step"), self.providers, threads)
         self._check_signature("read", self.read_session)
         self._check_signature("write", self.write_session)
+        self._check_signature("step", self.step_session)
         self._current: dict[str, ort.OrtValue] = {}
         self._spare: dict[str, ort.OrtValue] = {}
         self.load(state)
@@ -177,24 +196,45 @@ class MemoryEngine:
         self._current, self._spare = self._spare, self._current
         return weights
 
-    def observe(self, feature: np.ndarray | ort.OrtValue) -> ReadOutput:
-        """Online learning for one frame: read and score, then write (paper section V-C)."""
-        feature = self._feature(feature)
-        result = self.read(feature)
-        self.write(feature)
-        return result
+    def observe(self, feature: np.ndarray | ort.OrtValue) -> tuple[ReadOutput, np.ndarray]:
+        """Online learning for one frame in the fused step graph: read and score, then write.
+
+        Returns the read (computed before the write, paper section V-C) and the writing vector.
+        """
+        binding = self.step_session.io_binding()
+        binding.bind_ortvalue_input("feature", self._feature(feature))
+        for name in _STATE_NAMES:
+            binding.bind_ortvalue_input(name, self._current[name])
+        for name in GRAPH_SIGNATURES["read"][1]:
+            binding.bind_output(name, "cpu")
+        for name in _STATE_NAMES:
+            binding.bind_ortvalue_output(f"new_{name}", self._spare[name])
+        binding.bind_output("write_weights", "cpu")
+        self.step_session.run_with_iobinding(binding)
+        outputs = binding.get_outputs()
+        readout, similarity, shifts, weights, score = (value.numpy() for value in outputs[:5])
+        self._current, self._spare = self._spare, self._current
+        return ReadOutput(readout, similarity, shifts, weights, float(score)), outputs[-1].numpy()
 
 
 class EncoderEngine:
-    """The bundle's encoder graph: preprocessed image (1, 3, H, W) -> feature (1, C, h, w)."""
+    """The bundle's encoder graph: preprocessed image (1, 3, H, W) -> feature (1, C, h, w).
 
-    def __init__(self, bundle: Bundle, providers: list[str] | None = None, threads: int | None = None) -> None:
+    ``int8=True`` runs the bundle's optional INT8 encoder (``vismem export --int8``) instead.
+    """
+
+    def __init__(
+        self, bundle: Bundle, providers: list[str] | None = None, threads: int | None = None, int8: bool = False
+    ) -> None:
         self.providers = resolve_providers(providers)
-        self.session = open_session(bundle.graph_path("encoder"), self.providers, threads)
+        graph = "encoder_int8" if int8 else "encoder"
+        if not bundle.has_graph(graph):
+            raise BundleError(f"{bundle.path}: has no INT8 encoder; export it with 'vismem export --int8 --calibration SRC'")
+        self.session = open_session(bundle.graph_path(graph), self.providers, threads)
         expected = (1, *bundle.feature_shape)
         shape = tuple(self.session.get_outputs()[0].shape)
         if shape != expected:
-            raise BundleError(f"{bundle.graph_path('encoder')}: feature shape {shape}, the manifest says {expected}")
+            raise BundleError(f"{bundle.graph_path(graph)}: feature shape {shape}, the manifest says {expected}")
 
     def __call__(self, image: np.ndarray) -> np.ndarray:
         return self.session.run(["feature"], {"image": image})[0]

@@ -54,7 +54,7 @@ def test_registry_rejects_bad_names_and_sizes() -> None:
 def test_default_bundle_contents(default_bundle: Path) -> None:
     manifest = json.loads((default_bundle / "manifest.json").read_text())
     assert sorted(p.name for p in default_bundle.iterdir()) == [
-        "encoder.onnx", "manifest.json", "memory.npz", "read.onnx", "write.onnx"]
+        "encoder.onnx", "manifest.json", "memory.npz", "read.onnx", "step.onnx", "write.onnx"]
     assert manifest["backbone"]["name"] == "efficientnet_lite0"
     assert manifest["input"] == {**manifest["input"], "width": 256, "height": 256, "channel_order": "RGB",
                                  "resize": "INTER_AREA"}
@@ -75,7 +75,7 @@ def test_default_bundle_parity_report(default_bundle: Path) -> None:
     assert report["passed"] is True
     assert report["encoder_inputs"] >= 6  # random and real frames
     assert report["encoder_max_rel_diff"] <= 1e-3 and report["encoder_min_cosine"] > 0.9999
-    assert report["loop_frames"] == 50
+    assert report["loop_frames"] == 100  # 50 frames through read + write, 50 through the fused step
     assert report["score_max_abs_diff"] <= 1e-4
     assert report["memory_max_rel_error"] <= 1e-3
     assert report["shift_mismatches"] == 0

@@ -134,3 +134,22 @@ def test_parseval_weights_give_inner_products() -> None:
         fa, fb = np.fft.rfft2(a).ravel(), np.fft.rfft2(b).ravel()
         inner = (parseval_weights(height, width) * (fa.conj() * fb).real).sum() / (height * width)
         assert inner == pytest.approx(float((a * b).sum()), rel=1e-10, abs=1e-10)
+
+
+def test_fused_step_equals_read_then_write(tmp_path: Path) -> None:
+    shape = (12, 6, 5)
+    config = VARIANTS["paper"]
+    export_memory_graphs(shape, config, tmp_path)
+    reference = VisualMemory(shape, config, generator=torch.Generator().manual_seed(5))
+    graphs = OrtMemory(tmp_path, MemoryState(reference.memory.numpy(), reference.usage.numpy()), shape)
+    step = ort.InferenceSession(str(tmp_path / "step.onnx"), providers=["CPUExecutionProvider"])
+    rng = np.random.default_rng(6)
+    base = rng.standard_normal(shape)
+    for frame in range(10):
+        x = (np.roll(base, (frame, 2 * frame), axis=(1, 2)) + 0.1 * rng.standard_normal(shape)).astype(np.float32)
+        before = graphs.resident
+        fused = dict(zip(READ_OUTPUTS + WRITE_OUTPUTS, step.run(None, {
+            "feature": x[None], "memory_spectrum": before.spectrum, "memory_sqnorm": before.sqnorm, "usage": before.usage})))
+        separate = graphs.observe(x)
+        for name, value in separate.items():
+            np.testing.assert_allclose(fused[name], value, rtol=1e-5, atol=1e-5, err_msg=f"{name}, frame {frame}")

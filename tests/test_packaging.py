@@ -31,7 +31,7 @@ def test_wheel_metadata_declares_runtime_base_and_extras(built_wheel: Path) -> N
     train = [r for r in requires if "extra == \"train\"" in r]
     assert any(r.startswith("torch") for r in train) and any(r.startswith("onnx") for r in train)
     assert any("extra == \"dev\"" in r and r.startswith("pytest") for r in requires)
-    assert "vismem = vismem.tools.cli:main" in entry_points
+    assert "vismem = vismem.tools.cli:entry" in entry_points
 
 
 def test_base_install_runs_without_torch(torch_free_python: Path, tmp_path: Path) -> None:

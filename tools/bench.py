@@ -1,8 +1,11 @@
-"""Per-stage latency of a bundle in onnxruntime: preprocess, encoder, memory read, memory write.
+"""Per-stage latency of a bundle in onnxruntime: preprocess, encoder, memory read, write, fused step.
 
 ``vismem bench --bundle DIR [--threads 2] [--frames 200]`` runs the online loop's stages on
 real-looking input (a pan over a photo, or the frames of ``--source``) and prints median, p90
 and p99 per stage, as JSON with ``--json``. Torch-free: it measures what the drone runs.
+``read``/``write`` are the separate graphs (short-term learning uses them); ``step`` is the
+fused read-score-write graph the online loop runs. Each frame is written twice (by ``write``
+and by ``step``), which changes what is timed only through the memory's contents.
 """
 
 from __future__ import annotations
@@ -48,7 +51,7 @@ def benchmark(bundle_dir: str, frames: list[np.ndarray], threads: int, warmup: i
     preprocess = Preprocessor(bundle.input)
     encoder = EncoderEngine(bundle, providers, threads)
     memory = MemoryEngine(bundle, bundle.initial_state(), providers, threads)
-    stages: dict[str, list[float]] = {"preprocess": [], "encoder": [], "read": [], "write": [], "read+write": []}
+    stages: dict[str, list[float]] = {"preprocess": [], "encoder": [], "read": [], "write": [], "read+write": [], "step": []}
     for index, frame in enumerate(frames):
         start = time.perf_counter()
         image = preprocess(frame)
@@ -59,12 +62,15 @@ def benchmark(bundle_dir: str, frames: list[np.ndarray], threads: int, warmup: i
         read = time.perf_counter()
         memory.write(feature)
         written = time.perf_counter()
+        memory.observe(feature)
+        stepped = time.perf_counter()
         if index >= warmup:
             stages["preprocess"].append(1e3 * (prepared - start))
             stages["encoder"].append(1e3 * (encoded - prepared))
             stages["read"].append(1e3 * (read - encoded))
             stages["write"].append(1e3 * (written - read))
             stages["read+write"].append(1e3 * (written - encoded))
+            stages["step"].append(1e3 * (stepped - written))
     return {
         "bundle": str(bundle_dir),
         "backbone": bundle.manifest["backbone"]["name"],

@@ -29,6 +29,8 @@ SUBCOMMANDS: dict[str, Subcommand] = {
     "export": Subcommand(
         "export.cli", "export encoder + memory read/write to ONNX, verified against PyTorch, as a bundle", "train"
     ),
+    "learn": Subcommand("tools.learn", "short-term learning: write uninteresting images or a video into the memory"),
+    "run": Subcommand("tools.run", "the online loop on a camera, file, folder or stream; persistent memory, events"),
     "bench": Subcommand("tools.bench", "per-stage latency of a bundle in onnxruntime (preprocess, encoder, read, write)"),
     "ablation": Subcommand(
         "tools.memory_ablation", "reproduce the paper's memory ablations (section VII-A to VII-C) as plots", "train"
@@ -85,5 +87,13 @@ def main(argv: list[str] | None = None) -> int:
         return 130
 
 
+def entry() -> int:
+    """The ``vismem`` console script: this process is ours, so onnxruntime sessions may share one pool."""
+    from vismem.runtime.engine import allow_global_thread_pool
+
+    allow_global_thread_pool()
+    return main()
+
+
 if __name__ == "__main__":
-    raise SystemExit(main())
+    raise SystemExit(entry())

@@ -1,0 +1,121 @@
+"""``vismem run``: the online loop on a camera, file, folder or stream, with a persistent memory."""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import math
+import sys
+import time
+from pathlib import Path
+
+from vismem.runtime.bundle import load_bundle
+from vismem.runtime.engine import MemoryEngine
+from vismem.runtime.errors import VismemError
+from vismem.runtime.loop import LoopOptions, OnlineLoop
+from vismem.runtime.outputs import format_summary
+from vismem.runtime.persistence import Checkpointer, StateStore, install_signal_handlers
+from vismem.runtime.sources import open_source
+
+log = logging.getLogger("vismem.run")
+
+
+def add_run_arguments(parser: argparse.ArgumentParser) -> None:
+    """The flags of the online loop (shared with ``vismem demo``)."""
+    parser.add_argument("--state", type=Path, help="memory state file: resumed if present, checkpointed while running and at exit")
+    parser.add_argument("--checkpoint-every", type=float, default=30.0, metavar="SECONDS",
+                        help="checkpoint the state every this many seconds (default 30; 0 = every frame)")
+    parser.add_argument("--log", type=Path, metavar="FILE.jsonl", help="per-frame JSON Lines log")
+    parser.add_argument("--events", type=Path, metavar="DIR", help="folder for events.jsonl and a JPEG per interesting frame")
+    parser.add_argument("--video", type=Path, metavar="FILE.mp4", help="annotated video with the interest level bar")
+    parser.add_argument("--window", type=int, default=3, metavar="K", help="smooth the level over K frames (1 = no smoothing; default 3)")
+    parser.add_argument("--policy", choices=("threshold", "rank"), default="threshold",
+                        help="event policy: level >= --threshold, or top --rank-k of the last --rank-window frames")
+    parser.add_argument("--threshold", type=float, default=0.25, help="level threshold for an event (default 0.25)")
+    parser.add_argument("--min-gap", type=float, default=1.0, metavar="SECONDS", help="minimum time between events (default 1)")
+    parser.add_argument("--budget", type=int, metavar="N", help="at most N events in any 60 s")
+    parser.add_argument("--rank-k", type=int, default=1, metavar="K", help="rank policy: top K (default 1)")
+    parser.add_argument("--rank-window", type=int, default=100, metavar="N", help="rank policy: of the last N frames (default 100)")
+    parser.add_argument("--no-online", action="store_true", help="ablation: read only, never write frames into the memory")
+    parser.add_argument("--max-frames", type=int, metavar="N", help="stop after N frames")
+    parser.add_argument("--provider", action="append", metavar="EP", help="execution provider: cpu (default), cuda, tensorrt; repeat to list fallbacks")
+    parser.add_argument("--threads", type=int, default=None, help="onnxruntime threads (default: all cores)")
+    parser.add_argument("--int8", action="store_true", help="use the bundle's INT8 encoder (exported with --int8)")
+    parser.add_argument("--quiet", action="store_true", help="print only the summary")
+
+
+def build_parser(prog: str | None = None) -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog=prog, description="Score every frame's interest online and learn as it goes.")
+    parser.add_argument("--bundle", required=True, type=Path, help="bundle folder written by 'vismem export'")
+    parser.add_argument("--source", required=True, help="camera index, video file, image folder, or RTSP/HTTP/UDP/TCP/GStreamer URL")
+    add_run_arguments(parser)
+    return parser
+
+
+def loop_options(args: argparse.Namespace) -> LoopOptions:
+    if args.window < 1:
+        raise VismemError(f"--window must be >= 1, got {args.window}")
+    if args.policy == "rank" and not 1 <= args.rank_k <= args.rank_window:
+        raise VismemError(f"--rank-k must be between 1 and --rank-window ({args.rank_window}), got {args.rank_k}")
+    if not math.isfinite(args.threshold) or args.min_gap < 0:
+        raise VismemError("--threshold must be finite and --min-gap >= 0")
+    return LoopOptions(
+        window=args.window, policy=args.policy, threshold=args.threshold, min_gap_s=args.min_gap,
+        budget_per_minute=args.budget, rank_top_k=args.rank_k, rank_window=args.rank_window,
+        log_path=args.log, events_dir=args.events, video_path=args.video, max_frames=args.max_frames,
+        online_writes=not args.no_online, int8=args.int8,
+    )
+
+
+def run_online(args: argparse.Namespace, source_spec: str, out=print) -> OnlineLoop:
+    """Resume the memory, run the loop over the source, checkpoint, and print the summary."""
+    bundle = load_bundle(args.bundle)
+    options = loop_options(args)
+    source = open_source(source_spec)
+    store = StateStore(args.state, bundle) if args.state else None
+    if store:
+        state, message = store.resume()
+        out(message)
+    else:
+        state = bundle.initial_state()
+        out("memory: the bundle's initial memory (no --state: nothing is kept after this run)")
+    memory = MemoryEngine(bundle, state, args.provider, args.threads)
+    loop = OnlineLoop(bundle, memory, options, args.provider, args.threads)
+    checkpointer = (
+        Checkpointer(store, memory.state, args.checkpoint_every, get_extra=lambda: {"frames": loop.frames})
+        if store else None
+    )
+    started = time.perf_counter()
+    last_print = [started]
+
+    def on_idle() -> None:
+        if checkpointer:
+            checkpointer.maybe_save()
+        now = time.perf_counter()
+        if not args.quiet and now - last_print[0] >= 5.0 and loop.frames:
+            last_print[0] = now
+            out(f"  {loop.frames} frames, {loop.frames / (now - started):.1f} FPS, {loop.events} events")
+
+    try:
+        with install_signal_handlers(on_stop=lambda: setattr(loop, "stop_requested", True)) as handlers:
+            loop.run(source, on_idle=on_idle)
+            if handlers.signal_name:
+                out(f"stopping on {handlers.signal_name}")
+    finally:
+        source.close()
+        loop.close()
+        if checkpointer:
+            checkpointer.final_save()
+    elapsed = time.perf_counter() - started
+    outputs = {name: str(path) for name, path in (("log", args.log), ("events", args.events), ("video", args.video),
+                                                   ("state", args.state)) if path}
+    out(format_summary(loop.frames, elapsed, loop.latency, loop.dropped, loop.events, outputs))
+    return loop
+
+
+def main(argv: list[str] | None = None, prog: str | None = None) -> int:
+    """Parse the flags and run the online loop until the source ends or a signal stops it."""
+    args = build_parser(prog).parse_args(argv)
+    logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s", stream=sys.stderr)
+    run_online(args, args.source)
+    return 0
