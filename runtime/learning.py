@@ -1,0 +1,282 @@
+"""Short-term learning (paper section V-B): write known-uninteresting images into the memory.
+
+Before a mission the operator usually knows what is *not* interesting (the hangar, the
+corridor, the orchard rows). Short-term learning writes those images into the visual memory
+through the bundle's exported graphs - nothing is trained, the encoder stays frozen and the
+memory has no learnable parameters - so the online loop (``vismem run --state FILE``) starts
+from a memory to which these scenes are already familiar, i.e. scored low.
+
+The procedure (DESIGN.md section 2), per epoch and per image, in order:
+
+1. **write** the image's feature ``x`` into the memory (the ``write`` graph);
+2. **read** it back (the ``read`` graph), giving the recalled feature ``f`` and its score.
+
+The epoch's **read-back error** is a relative mean squared error::
+
+    error = mean_i ||x_i - f_i||^2 / mean_i ||x_i||^2
+
+(mean over the epoch's images of the MSE between ``x`` and ``f``, divided by the mean of
+``x^2`` over the same images). It is scale-free - 0 is perfect recall, 1 is as large as the
+features themselves, whatever the backbone's feature magnitude - and, because the features
+do not change between epochs, the denominator is a constant: stopping on it is stopping on the
+plain MSE the paper uses. Dividing the sums rather than averaging per-image ratios keeps a
+black frame (``x = 0``, tunnel lights off) from blowing it up. The paper measures the error
+after the decoder, in image space; vismem's bundles carry no decoder graph, so the error is
+measured in feature space, on the decoder's input - the same quantity the interest score is
+computed on. (A bundle manifest may list a ``decoder`` graph; the runtime carries it along
+unused, and the error here stays in feature space either way.) The epoch's mean interest
+score of the read-backs is tracked too.
+
+Learning stops when the error has not improved for ``patience`` epochs (3 in the paper) or
+at ``max_epochs``. "Improved" means lower than the best so far by more than a relative
+``tolerance`` (1e-6) and an absolute ``floor`` (1e-10: below that the recall is perfect to
+float32 precision and changes are rounding noise).
+
+The error is not monotone in the epochs - a write can move a cube that another image relied
+on (measured on bikes.mp4: 0.22, 0.012, 0.022, 0.0014, 4e-5, 8e-4, ...) - so the memory is
+snapshotted (``MemoryEngine.state()``) whenever an epoch sets a new best, and at the end the
+engine is loaded with the state at the end of the **best** epoch, not the last one. The
+result - what ``memory.state()`` returns afterwards and ``vismem learn`` saves - is therefore
+the memory that recalled the images best.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import time
+from dataclasses import dataclass, field
+from typing import Callable, Protocol
+
+import numpy as np
+
+from vismem.runtime.bundle import Bundle
+from vismem.runtime.engine import EncoderEngine, MemoryEngine
+from vismem.runtime.errors import SourceError, VismemError
+from vismem.runtime.preprocess import Preprocessor
+from vismem.runtime.sources import open_source, source_kind
+from vismem.runtime.state import MemoryState
+
+#: Relative improvement an epoch's error must beat the best by to count as an improvement.
+TOLERANCE = 1e-6
+#: Absolute improvement below which a change of the error is rounding noise.
+FLOOR = 1e-10
+
+
+class Progress(Protocol):
+    def update(self, n: int = 1, **postfix: object) -> None: ...
+
+    def close(self) -> None: ...
+
+
+#: ``progress(total, label)`` -> a bar (e.g. :class:`vismem.runtime.progress.ProgressBar`).
+ProgressFactory = Callable[[int | None, str], Progress]
+
+
+@dataclass
+class EpochResult:
+    """One epoch of short-term learning (``epoch`` counts from 1)."""
+
+    epoch: int
+    error: float  # relative read-back MSE, see the module docstring
+    score: float  # mean interest score of the read-backs
+    best: bool  # this epoch set a new best error
+    seconds: float
+
+
+@dataclass
+class LearnReport:
+    """What a short-term learning run did; the engine holds the best epoch's memory."""
+
+    epochs: int  # epochs run
+    errors: list[float]  # read-back error per epoch
+    scores: list[float]  # mean interest score per epoch
+    best_epoch: int  # 1-based; the engine's memory is the state at the end of this epoch
+    stopped_early: bool  # True: no improvement for `patience` epochs; False: the epoch limit
+    images: int
+    seconds: float  # learning (write + read) time
+    encode_seconds: float = 0.0  # feature encoding time, if the caller fills it in
+    max_epochs: int = 0
+    patience: int = 0
+    epoch_seconds: list[float] = field(default_factory=list)
+
+    @property
+    def best_error(self) -> float:
+        return self.errors[self.best_epoch - 1]
+
+    @property
+    def reason(self) -> str:
+        """Why learning stopped, in words."""
+        if self.stopped_early:
+            return f"early stop: no improvement for {self.patience} epoch{'s' if self.patience != 1 else ''}"
+        return f"epoch limit ({self.max_epochs}) reached"
+
+
+def _as_feature(feature: np.ndarray, shape: tuple[int, int, int], position: int) -> np.ndarray:
+    array = np.asarray(feature, dtype=np.float32)
+    if array.shape == shape:
+        array = array[None]
+    if array.shape != (1, *shape):
+        expected = (1, *shape)
+        raise VismemError(f"feature {position} has shape {array.shape}, the bundle's features are {expected}")
+    return np.ascontiguousarray(array)
+
+
+def improved(error: float, best: float, tolerance: float = TOLERANCE, floor: float = FLOOR) -> bool:
+    """Whether ``error`` beats ``best`` by more than the relative tolerance and the absolute floor."""
+    if not math.isfinite(best):
+        return math.isfinite(error)
+    return error < best - max(tolerance * abs(best), floor)
+
+
+def short_term_learning(
+    bundle: Bundle,
+    memory: MemoryEngine,
+    features: list[np.ndarray],
+    max_epochs: int = 20,
+    patience: int = 3,
+    progress: ProgressFactory | None = None,
+    *,
+    on_epoch: Callable[[EpochResult], None] | None = None,
+    tolerance: float = TOLERANCE,
+    floor: float = FLOOR,
+) -> LearnReport:
+    """Write then read every feature, for epochs, until the read-back error stops improving.
+
+    ``features`` are the frozen encoder's outputs, (1, C, h, w) or (C, h, w) each, in the
+    order they are written. ``memory`` starts from whatever it holds (the bundle's initial
+    memory or an earlier learned state) and ends holding the best epoch's memory (module
+    docstring). ``progress(total, label)``, if given, makes one bar per epoch; ``on_epoch`` is
+    called after each epoch with its :class:`EpochResult` (the command line prints it).
+    """
+    if max_epochs < 1:
+        raise VismemError(f"the epoch limit must be >= 1, got {max_epochs}")
+    if patience < 1:
+        raise VismemError(f"patience must be >= 1 epoch, got {patience}")
+    if not features:
+        raise VismemError("short-term learning needs at least one image")
+    shape = tuple(bundle.feature_shape)
+    batch = [_as_feature(feature, shape, position) for position, feature in enumerate(features)]
+    # The denominator is the same every epoch: the features are fixed.
+    energy = float(np.mean([np.mean(np.square(x, dtype=np.float64)) for x in batch]))
+    energy = max(energy, 1e-30)
+
+    start = time.perf_counter()
+    errors: list[float] = []
+    scores: list[float] = []
+    epoch_seconds: list[float] = []
+    best_error = math.inf
+    best_epoch = 0
+    best_state: MemoryState | None = None
+    stale = 0
+    stopped_early = False
+    for epoch in range(1, max_epochs + 1):
+        epoch_start = time.perf_counter()
+        bar = progress(len(batch), f"epoch {epoch}/{max_epochs}") if progress is not None else None
+        squared = 0.0
+        score_sum = 0.0
+        try:
+            for done, x in enumerate(batch, 1):
+                memory.write(x)
+                recalled = memory.read(x)
+                squared += float(np.mean(np.square(x - recalled.readout, dtype=np.float64)))
+                score_sum += recalled.score
+                if bar is not None:
+                    bar.update(error=squared / done / energy)
+        finally:
+            if bar is not None:
+                bar.close()
+        error = squared / len(batch) / energy
+        score = score_sum / len(batch)
+        if not math.isfinite(error):
+            raise VismemError(f"epoch {epoch}: the read-back error is not finite ({error}); the memory diverged")
+        is_best = improved(error, best_error, tolerance, floor)
+        if is_best:
+            best_error, best_epoch, stale = error, epoch, 0
+            best_state = memory.state()
+        else:
+            stale += 1
+        errors.append(error)
+        scores.append(score)
+        epoch_seconds.append(time.perf_counter() - epoch_start)
+        if on_epoch is not None:
+            on_epoch(EpochResult(epoch, error, score, is_best, epoch_seconds[-1]))
+        if stale >= patience:
+            stopped_early = True
+            break
+    if best_state is not None and best_epoch != len(errors):
+        memory.load(best_state)  # the memory at the end of the best epoch, not the last one
+    return LearnReport(
+        epochs=len(errors),
+        errors=errors,
+        scores=scores,
+        best_epoch=best_epoch,
+        stopped_early=stopped_early,
+        images=len(batch),
+        seconds=time.perf_counter() - start,
+        max_epochs=max_epochs,
+        patience=patience,
+        epoch_seconds=epoch_seconds,
+    )
+
+
+def _expected_count(source, frame_range: tuple[int, int | None] | None, every: int, limit: int | None) -> int | None:
+    """How many images the source will give (for the progress bar), if it can be known."""
+    total = len(source) if hasattr(source, "__len__") else getattr(source, "frame_count", 0)
+    if not total:
+        return limit
+    start, stop = frame_range if frame_range is not None else (0, None)
+    frames = max(0, min(total, stop if stop is not None else total) - start)
+    count = -(-frames // every)
+    return min(count, limit) if limit is not None else count
+
+
+def encode_frames(
+    bundle: Bundle,
+    source_spec: str | int | os.PathLike,
+    frame_range: tuple[int, int | None] | None = None,
+    every: int = 1,
+    encoder: EncoderEngine | None = None,
+    preprocess: Preprocessor | None = None,
+    progress: ProgressFactory | None = None,
+    *,
+    limit: int | None = None,
+) -> list[np.ndarray]:
+    """The frozen encoder's feature (1, C, h, w) of every ``every``-th frame of a source.
+
+    Each image is encoded once here and the features are kept in memory (C*h*w*4 bytes each,
+    e.g. 20 KiB at 128 px), since learning writes them again every epoch. ``source_spec`` is
+    anything :func:`~vismem.runtime.sources.open_source` takes; ``frame_range`` = [start,
+    stop) selects frames of a file or folder, and ``every`` counts from its first frame. A live
+    source (camera, stream) never ends, so it needs ``limit`` (the number of images to take);
+    ``limit`` caps files too. The encoder and preprocessor are made from the bundle unless given.
+    """
+    if every < 1:
+        raise VismemError(f"--every must be >= 1, got {every}")
+    if limit is not None and limit < 1:
+        raise VismemError(f"the image limit must be >= 1, got {limit}")
+    if source_kind(source_spec) not in ("folder", "video") and limit is None:
+        raise SourceError(f"{source_spec} is a live source and never ends: give the number of images to take")
+    encoder = encoder if encoder is not None else EncoderEngine(bundle)
+    preprocess = preprocess if preprocess is not None else Preprocessor(bundle.input)
+    source = open_source(source_spec, frame_range=frame_range)
+    features: list[np.ndarray] = []
+    bar = None
+    try:
+        if progress is not None:
+            bar = progress(_expected_count(source, frame_range, every, limit), "encoding")
+        for position, frame in enumerate(source):
+            if position % every:
+                continue
+            features.append(np.array(encoder(preprocess(frame.image)), dtype=np.float32, copy=True))
+            if bar is not None:
+                bar.update()
+            if limit is not None and len(features) >= limit:
+                break
+    finally:
+        if bar is not None:
+            bar.close()
+        source.close()
+    if not features:
+        raise SourceError(f"no images to learn from in {source_spec}")
+    return features

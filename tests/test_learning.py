@@ -1,0 +1,303 @@
+"""Short-term learning (paper section V-B): `vismem learn` and vismem.runtime.learning, on real footage.
+
+bikes.mp4 (250 frames) has hard cuts at frames 30, 76, 137, 187 and 242, so frames 0-29 are
+one scene and frame 100 is another.
+"""
+
+from __future__ import annotations
+
+import io
+import subprocess
+import sys
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+from media import sample_video
+
+from vismem.runtime.bundle import load_bundle
+from vismem.runtime.engine import MemoryEngine
+from vismem.runtime.errors import VismemError
+from vismem.runtime.learning import EpochResult, LearnReport, encode_frames, improved, short_term_learning
+from vismem.runtime.progress import ProgressBar
+from vismem.runtime.state import MemoryState, load_state, save_state
+from vismem.tools.cli import main as cli_main
+from vismem.tools.learn import parse_frames
+
+
+@pytest.fixture(scope="module")
+def bundle(small_bundle: Path):
+    return load_bundle(small_bundle)
+
+
+@pytest.fixture(scope="module")
+def video() -> Path:
+    return sample_video("bikes.mp4")
+
+
+@pytest.fixture(scope="module")
+def segment(bundle, video) -> list[np.ndarray]:
+    """Frames 0-39, every 2nd (20 images; the first scene and the start of the second)."""
+    return encode_frames(bundle, video, frame_range=(0, 40), every=2)
+
+
+class RecordingProgress:
+    """A progress factory that records its bars instead of drawing them."""
+
+    def __init__(self) -> None:
+        self.bars: list[dict] = []
+
+    def __call__(self, total, label):
+        record = {"total": total, "label": label, "count": 0, "postfix": {}, "closed": False}
+        self.bars.append(record)
+
+        class Bar:
+            def update(self, n=1, **postfix):
+                record["count"] += n
+                record["postfix"].update(postfix)
+
+            def close(self):
+                record["closed"] = True
+
+        return Bar()
+
+
+def learn(bundle, features, **kwargs) -> tuple[LearnReport, MemoryEngine]:
+    memory = MemoryEngine(bundle, bundle.initial_state())
+    return short_term_learning(bundle, memory, features, **kwargs), memory
+
+
+# ------------------------------------------------------------------------------------ library
+
+
+def test_encode_frames_encodes_each_selected_frame_once(bundle, video, segment) -> None:
+    assert len(segment) == 20
+    assert all(feature.shape == (1, *bundle.feature_shape) and feature.dtype == np.float32 for feature in segment)
+    assert not np.shares_memory(segment[0], segment[1])  # copies, not the encoder's buffer
+    progress = RecordingProgress()
+    tail = encode_frames(bundle, video, frame_range=(30, 36), every=3, progress=progress)
+    assert len(tail) == 2  # frames 30 and 33
+    assert progress.bars == [{"total": 2, "label": "encoding", "count": 2, "postfix": {}, "closed": True}]
+    assert len(encode_frames(bundle, video, frame_range=(0, 40), limit=3)) == 3
+
+
+def test_error_falls_and_early_stopping_keeps_the_best_epoch(bundle, segment) -> None:
+    progress = RecordingProgress()
+    epochs: list[EpochResult] = []
+    report, memory = learn(bundle, segment, max_epochs=20, patience=3, progress=progress, on_epoch=epochs.append)
+    print("errors per epoch:", [f"{e:.3g}" for e in report.errors], "best", report.best_epoch)
+    assert report.images == 20 and report.max_epochs == 20 and report.patience == 3
+    assert report.stopped_early and report.epochs < 20
+    assert report.epochs == report.best_epoch + 3  # stopped exactly `patience` epochs after the best
+    assert all(np.isfinite(report.errors)) and 0 < report.errors[0] < 1
+    assert report.best_error == min(report.errors) < 0.1 * report.errors[0]  # the memory learned the images
+    assert len(report.scores) == report.epochs and report.scores[report.best_epoch - 1] < report.scores[0]
+    assert [e.epoch for e in epochs] == list(range(1, report.epochs + 1))
+    assert [e.best for e in epochs].count(True) >= 2 and epochs[report.best_epoch - 1].best
+    assert not any(e.best for e in epochs[report.best_epoch :])
+    # One bar per epoch, each over all images.
+    assert [bar["label"] for bar in progress.bars] == [f"epoch {e}/20" for e in range(1, report.epochs + 1)]
+    assert all(bar["count"] == bar["total"] == 20 and bar["closed"] for bar in progress.bars)
+    # The engine ends holding the best epoch's memory, not the last one's: rerunning exactly
+    # up to the best epoch gives the same state.
+    if report.best_epoch != report.epochs:
+        _, rerun = learn(bundle, segment, max_epochs=report.best_epoch, patience=report.epochs)
+        learned, expected = memory.state(), rerun.state()
+        np.testing.assert_allclose(learned.memory, expected.memory, rtol=0, atol=1e-5 * np.abs(expected.memory).max())
+        np.testing.assert_allclose(learned.usage, expected.usage, atol=1e-6)
+
+
+def test_patience(bundle, segment) -> None:
+    impatient, _ = learn(bundle, segment, max_epochs=20, patience=1)
+    patient, _ = learn(bundle, segment, max_epochs=20, patience=3)
+    assert impatient.stopped_early and impatient.epochs == impatient.best_epoch + 1
+    assert impatient.epochs <= patient.epochs
+    assert impatient.errors == patient.errors[: impatient.epochs]  # same trajectory, cut earlier
+    limited, _ = learn(bundle, segment[:4], max_epochs=2, patience=3)
+    assert limited.epochs == 2 and not limited.stopped_early and "epoch limit" in limited.reason
+
+
+def test_improvement_needs_more_than_rounding_noise() -> None:
+    assert improved(0.5, float("inf"))
+    assert improved(0.4, 0.5) and not improved(0.5, 0.5) and not improved(0.6, 0.5)
+    assert not improved(0.5 * (1 - 1e-8), 0.5)  # below the relative tolerance
+    assert not improved(1e-14, 5e-14)  # both are perfect recall: no improvement
+
+
+def test_bad_arguments(bundle, segment) -> None:
+    memory = MemoryEngine(bundle, bundle.initial_state())
+    with pytest.raises(VismemError, match="epoch limit"):
+        short_term_learning(bundle, memory, segment, max_epochs=0)
+    with pytest.raises(VismemError, match="patience"):
+        short_term_learning(bundle, memory, segment, patience=0)
+    with pytest.raises(VismemError, match="at least one image"):
+        short_term_learning(bundle, memory, [])
+    with pytest.raises(VismemError, match="shape"):
+        short_term_learning(bundle, memory, [np.zeros((1, 3, 4, 4), np.float32)])
+
+
+def test_learned_scene_becomes_uninteresting_and_another_scene_does_not(bundle, video, tmp_path) -> None:
+    features = encode_frames(bundle, video, frame_range=(0, 30))
+    report, memory = learn(bundle, features, max_epochs=8, patience=3)
+    path = tmp_path / "learned.npz"
+    save_state(path, memory.state())
+    learned_state = load_state(path)
+    bundle.check_state(learned_state, path)  # fits the bundle
+
+    (other,) = encode_frames(bundle, video, frame_range=(100, 101))
+    # What `run` does with the state: a fresh engine, reading (scoring) only.
+    learned = MemoryEngine(bundle, learned_state)
+    initial = MemoryEngine(bundle, bundle.initial_state())
+    probes = [0, 10, 20, 29]
+    learned_scores = [learned.read(features[i]).score for i in probes]
+    initial_scores = [initial.read(features[i]).score for i in probes]
+    other_learned, other_initial = learned.read(other).score, initial.read(other).score
+    print(f"{report.epochs} epochs, errors {[f'{e:.3g}' for e in report.errors]}")
+    print(f"learned frames {probes}: {learned_scores} (initial memory {initial_scores})")
+    print(f"frame 100: {other_learned:.3f} (initial memory {other_initial:.3f})")
+    for after, before in zip(learned_scores, initial_scores):
+        assert after < 0.5 * before  # learning made the scene uninteresting
+    # A different scene stays interesting: well above every learned frame (measured: 0.91
+    # against at most 0.32; N = 20 cubes hold 30 images, so not every one is recalled exactly).
+    assert other_learned > 2 * max(learned_scores)
+    assert other_learned > 0.5 * other_initial
+
+
+# --------------------------------------------------------------------------------- command line
+
+
+def test_cli_learns_a_video_range(small_bundle, video, tmp_path, capsys) -> None:
+    out = tmp_path / "sub" / "learned.npz"
+    args = ["learn", "--bundle", str(small_bundle), "--source", str(video), "--frames", ":30", "--every", "3"]
+    assert cli_main([*args, "--state", str(out), "--epochs", "6"]) == 0
+    stdout = capsys.readouterr().out
+    state = load_state(out)
+    load_bundle(small_bundle).check_state(state, out)
+    assert "starting from the bundle's initial memory" in stdout
+    assert "encoded 10 images" in stdout
+    epoch_lines = [line for line in stdout.splitlines() if line.startswith("epoch ")]
+    assert epoch_lines and epoch_lines[0].startswith("epoch 1/6: read-back error ") and "(best)" in epoch_lines[0]
+    assert all("mean score" in line for line in epoch_lines) and len(epoch_lines) <= 6
+    assert "learned 10 images in" in stdout and "best epoch" in stdout
+    assert ("early stop" in stdout) != ("epoch limit" in stdout)
+    assert stdout.rstrip().endswith(f"wrote state {out}")
+
+    # An existing state of this bundle is the starting point, unless --fresh.
+    assert cli_main([*args, "--state", str(out), "--epochs", "2", "--quiet"]) == 0
+    quiet = capsys.readouterr().out
+    assert "epoch 1/" not in quiet and "learned 10 images" in quiet and "wrote state" in quiet
+    assert cli_main([*args, "--state", str(out), "--epochs", "1"]) == 0
+    assert f"starting from the existing state {out}" in capsys.readouterr().out
+    assert cli_main([*args, "--state", str(out), "--epochs", "1", "--fresh"]) == 0
+    assert "starting from the bundle's initial memory" in capsys.readouterr().out
+
+
+def test_cli_learns_a_folder_and_replaces_an_unusable_state(small_bundle, video, tmp_path, capsys) -> None:
+    folder = tmp_path / "uninteresting"
+    folder.mkdir()
+    capture = cv2.VideoCapture(str(video))
+    for index in range(4):
+        ok, image = capture.read()
+        assert ok
+        cv2.imwrite(str(folder / f"frame{index}.png"), image)
+    capture.release()
+    out = tmp_path / "learned.npz"
+    save_state(out, MemoryState(np.zeros((3, 2, 2, 2), np.float32), np.zeros(3, np.float32)))  # another bundle's
+    argv = ["learn", "--bundle", str(small_bundle), "--source", str(folder), "--state", str(out), "--epochs", "2"]
+    assert cli_main(argv) == 0
+    captured = capsys.readouterr()
+    assert "is not usable" in captured.err and "starting from the bundle's initial memory" in captured.out
+    assert "encoded 4 images" in captured.out
+    load_bundle(small_bundle).check_state(load_state(out), out)
+
+
+@pytest.mark.parametrize(
+    ("change", "message"),
+    [
+        ({"--bundle": "missing-bundle"}, "bundle folder not found"),
+        ({"--source": "no-such-video.mp4"}, "no such file"),
+        ({"--source": "empty"}, "no images"),
+        ({"--source": "broken.mp4"}, "could not decode"),
+        ({"--frames": "30"}, "START:STOP"),
+        ({"--frames": "a:b"}, "whole frame numbers"),
+        ({"--frames": "20:10"}, "START < STOP"),
+        ({"--frames": "5000:"}, "no frame there"),
+        ({"--epochs": "0"}, "--epochs must be >= 1"),
+        ({"--every": "0"}, "--every must be >= 1"),
+        ({"--epochs": "many"}, "invalid int"),
+        ({"--state": None}, "required: --state"),
+        ({"--state": "."}, "is a folder"),
+    ],
+)
+def test_cli_bad_input_is_one_line_and_exit_2(small_bundle, video, tmp_path, capsys, change, message) -> None:
+    (tmp_path / "empty").mkdir()
+    (tmp_path / "broken.mp4").write_bytes(b"not a video at all")
+    options = {"--bundle": str(small_bundle), "--source": str(video), "--state": "out.npz", "--frames": ":4"}
+    options.update(change)
+    argv = ["learn"]
+    for flag, value in options.items():
+        if value is not None:
+            path_like = flag in ("--bundle", "--source", "--state") and value not in (str(small_bundle), str(video))
+            argv += [flag, str(tmp_path / value) if path_like else value]
+    assert cli_main(argv) == 2
+    captured = capsys.readouterr()
+    lines = captured.err.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("vismem learn: error: ") and message in lines[0], captured.err
+    assert not (tmp_path / "out.npz").exists()
+
+
+def test_parse_frames() -> None:
+    assert parse_frames(":150") == (0, 150)
+    assert parse_frames("30:") == (30, None)
+    assert parse_frames("30:76") == (30, 76)
+    assert parse_frames(":") == (0, None)
+    for bad in ("150", "x:", "-1:5", "5:5", "1.5:3"):
+        with pytest.raises(VismemError):
+            parse_frames(bad)
+
+
+def test_learning_stays_torch_free() -> None:
+    code = (
+        "import sys, vismem.tools.learn, vismem.runtime.learning, vismem.runtime.progress; "
+        "bad = [m for m in sys.modules"
+        " if m.split('.')[0] == 'torch' or m.startswith(('vismem.models', 'vismem.export'))]; "
+        "assert not bad, bad"
+    )
+    subprocess.run([sys.executable, "-c", code], check=True)
+
+
+# ------------------------------------------------------------------------------------ progress
+
+
+def test_progress_bar_on_a_terminal_redraws_in_place_and_erases_itself() -> None:
+    stream = io.StringIO()
+    bar = ProgressBar(4, "epoch 1/3", stream=stream, tty=True, refresh=0)
+    for _ in range(4):
+        bar.update(error=0.5)
+    bar.close()
+    text = stream.getvalue()
+    assert "\n" not in text and text.count("\r") >= 5
+    assert "epoch 1/3 [" in text and "4/4" in text and "error=0.5" in text
+    assert text.endswith("\r") and text.rstrip("\r").split("\r")[-1].strip() == ""
+
+
+def test_progress_bar_in_a_log_writes_periodic_lines_only_for_long_jobs() -> None:
+    quick = io.StringIO()
+    bar = ProgressBar(3, "encoding", stream=quick, tty=False)
+    for _ in range(3):
+        bar.update()
+    bar.close()
+    assert quick.getvalue() == ""  # finished before the first interval: nothing in the log
+    slow = io.StringIO()
+    bar = ProgressBar(None, "encoding", stream=slow, tty=False, interval=0)
+    bar.update()
+    bar.update(2)
+    bar.close()
+    lines = slow.getvalue().splitlines()
+    assert "\r" not in slow.getvalue() and len(lines) == 3 and lines[-1].startswith("encoding 3 ")
+    silent = io.StringIO()
+    bar = ProgressBar(2, "x", stream=silent, tty=True, enabled=False)
+    bar.update()
+    bar.close()
+    assert silent.getvalue() == ""

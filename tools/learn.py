@@ -1,0 +1,219 @@
+"""Short-term learning on the drone (paper section V-B), torch-free: ``vismem learn``.
+
+``vismem learn --bundle DIR --source SRC --state FILE`` encodes the images of SRC (a folder
+of images, a video file, a frame range of one with ``--frames``) once with the bundle's
+frozen encoder, then writes them into the memory and reads them back, epoch after epoch,
+until the read-back error has not improved for ``--patience`` epochs (3, as in the paper) or
+``--epochs`` is reached. The memory of the best epoch is saved (atomically) to FILE, which
+``vismem run --state FILE`` starts from: the learned scenes are then uninteresting.
+
+If FILE already holds a state of this bundle, learning continues from it (so scenes can be
+added over several runs); ``--fresh`` starts from the bundle's initial memory instead.
+See vismem.runtime.learning for the error measure and the early-stopping rule.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import time
+from pathlib import Path
+
+from vismem.runtime.bundle import INITIAL_STATE, load_bundle
+from vismem.runtime.engine import PROVIDER_ALIASES, EncoderEngine, MemoryEngine
+from vismem.runtime.errors import StateError, VismemError
+from vismem.runtime.learning import EpochResult, encode_frames, short_term_learning
+from vismem.runtime.preprocess import Preprocessor
+from vismem.runtime.progress import ProgressBar
+from vismem.runtime.sources import source_kind
+from vismem.runtime.state import load_state, save_state
+
+
+class _Parser(argparse.ArgumentParser):
+    """argparse whose usage errors are one line (VismemError: 'vismem learn: error: ...', exit 2)."""
+
+    def error(self, message: str) -> None:  # type: ignore[override]
+        raise VismemError(f"{message} (see --help)")
+
+
+def parse_frames(text: str) -> tuple[int, int | None]:
+    """``START:STOP`` -> (start, stop), either side optional (``:150``, ``30:``, ``30:76``)."""
+    start_text, colon, stop_text = text.partition(":")
+    if not colon:
+        raise VismemError(f"--frames must be START:STOP (either side optional, e.g. :150 or 30:76), got {text!r}")
+    try:
+        start = int(start_text) if start_text.strip() else 0
+        stop = int(stop_text) if stop_text.strip() else None
+    except ValueError:
+        raise VismemError(f"--frames must be START:STOP with whole frame numbers, got {text!r}") from None
+    if start < 0 or (stop is not None and stop <= start):
+        raise VismemError(f"--frames START:STOP needs 0 <= START < STOP, got {text!r}")
+    return start, stop
+
+
+def build_parser(prog: str | None = None) -> argparse.ArgumentParser:
+    parser = _Parser(
+        prog=prog,
+        description="Short-term learning (paper section V-B), torch-free: write known-uninteresting images\n"
+        "into the visual memory, so that 'vismem run --state FILE' starts from a memory that finds them familiar.",
+        epilog=__doc__.split("\n\n", 1)[1],
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    parser.add_argument("--bundle", required=True, metavar="DIR", help="bundle folder written by 'vismem export'")
+    parser.add_argument(
+        "--source",
+        required=True,
+        metavar="SRC",
+        help="the uninteresting images: a folder of images, a video file (or a camera index / stream URL with --limit)",
+    )
+    parser.add_argument(
+        "--state",
+        required=True,
+        metavar="FILE",
+        help="output memory state file (.npz); if it already holds a state of this bundle, learning starts from it",
+    )
+    parser.add_argument(
+        "--fresh", action="store_true", help="start from the bundle's initial memory even if FILE exists"
+    )
+    parser.add_argument(
+        "--frames",
+        metavar="START:STOP",
+        help="frames [START, STOP) of the video or folder, either side optional (e.g. :150, 30:76)",
+    )
+    parser.add_argument("--every", type=int, default=1, metavar="K", help="take every K-th frame (default 1: all)")
+    parser.add_argument("--limit", type=int, metavar="N", help="take at most N images (needed for a live source)")
+    parser.add_argument("--epochs", type=int, default=20, metavar="E", help="epoch limit (default 20)")
+    parser.add_argument(
+        "--patience",
+        type=int,
+        default=3,
+        metavar="P",
+        help="stop when the read-back error has not improved for P epochs (default 3, the paper's)",
+    )
+    parser.add_argument(
+        "--threads", type=int, metavar="N", help="onnxruntime threads (default: onnxruntime's, all cores)"
+    )
+    parser.add_argument(
+        "--provider",
+        action="append",
+        choices=sorted(PROVIDER_ALIASES),
+        metavar="NAME",
+        help=f"execution provider ({', '.join(sorted(PROVIDER_ALIASES))}), repeatable, in priority order "
+        "(default cpu; CPU is always the fallback)",
+    )
+    parser.add_argument("--quiet", action="store_true", help="no progress bars or per-epoch lines: only the summary")
+    return parser
+
+
+def _check_output(path: Path) -> None:
+    """Fail before any work if the state file cannot be written."""
+    if path.is_dir():
+        raise VismemError(f"--state {path} is a folder; give a file name (e.g. {path / 'learned.npz'})")
+    parent = path.parent if str(path.parent) else Path(".")
+    try:
+        parent.mkdir(parents=True, exist_ok=True)
+    except OSError as error:
+        raise VismemError(f"cannot create the folder for --state {path}: {error.strerror or error}") from None
+    if not os.access(parent, os.W_OK):
+        raise VismemError(f"cannot write --state {path}: folder {parent} is not writable")
+
+
+def main(argv: list[str] | None = None, prog: str | None = None) -> int:
+    """Run short-term learning and save the learned memory state."""
+    args = build_parser(prog).parse_args(argv)
+    if args.epochs < 1:
+        raise VismemError(f"--epochs must be >= 1, got {args.epochs}")
+    if args.patience < 1:
+        raise VismemError(f"--patience must be >= 1, got {args.patience}")
+    if args.every < 1:
+        raise VismemError(f"--every must be >= 1, got {args.every}")
+    if args.limit is not None and args.limit < 1:
+        raise VismemError(f"--limit must be >= 1, got {args.limit}")
+    if args.threads is not None and args.threads < 0:
+        raise VismemError(f"--threads must be >= 0 (0: onnxruntime's default), got {args.threads}")
+    frame_range = parse_frames(args.frames) if args.frames is not None else None
+    state_path = Path(args.state).expanduser()
+    _check_output(state_path)
+    bundle = load_bundle(args.bundle)
+    # A missing file or folder fails here, before the graphs load.
+    if source_kind(args.source) not in ("folder", "video") and args.limit is None:
+        raise VismemError(f"--source {args.source} is live and never ends: give --limit N (the images to take)")
+
+    verbose = not args.quiet
+
+    def say(text: str) -> None:
+        if verbose:
+            print(text, flush=True)
+
+    def progress(total: int | None, label: str) -> ProgressBar:
+        return ProgressBar(total, label, enabled=verbose)
+
+    if state_path.exists() and not args.fresh:
+        try:
+            state = load_state(state_path)
+            bundle.check_state(state, state_path)
+            start_note = (
+                f"starting from the existing state {state_path} (--fresh starts from the bundle's initial memory)"
+            )
+        except StateError as error:
+            state = bundle.initial_state()
+            start_note = f"starting from the bundle's initial memory ({bundle.path / INITIAL_STATE})"
+            print(
+                f"vismem learn: warning: existing {state_path} is not usable ({error}); "
+                "starting from the bundle's initial memory and overwriting it",
+                file=sys.stderr,
+            )
+    else:
+        state = bundle.initial_state()
+        why = " (--fresh)" if args.fresh and state_path.exists() else ""
+        start_note = f"starting from the bundle's initial memory ({bundle.path / INITIAL_STATE}){why}"
+    say(start_note)
+
+    encoder = EncoderEngine(bundle, args.provider, args.threads)
+    memory = MemoryEngine(bundle, state, args.provider, args.threads)
+    encode_start = time.perf_counter()
+    features = encode_frames(
+        bundle,
+        args.source,
+        frame_range=frame_range,
+        every=args.every,
+        encoder=encoder,
+        preprocess=Preprocessor(bundle.input),
+        progress=progress,
+        limit=args.limit,
+    )
+    encode_seconds = time.perf_counter() - encode_start
+    selection = f" frames {args.frames}" if args.frames else ""
+    selection += f", every {args.every}" if args.every > 1 else ""
+    say(
+        f"encoded {len(features)} image{'s' if len(features) != 1 else ''} from {args.source}{selection} "
+        f"in {encode_seconds:.1f} s ({encoder.providers[0]})"
+    )
+
+    def on_epoch(result: EpochResult) -> None:
+        best = " (best)" if result.best else ""
+        say(
+            f"epoch {result.epoch}/{args.epochs}: read-back error {result.error:.4g}{best}, "
+            f"mean score {result.score:.4g}"
+        )
+
+    report = short_term_learning(
+        bundle, memory, features, max_epochs=args.epochs, patience=args.patience, progress=progress, on_epoch=on_epoch
+    )
+    report.encode_seconds = encode_seconds
+    save_state(state_path, memory.state())
+    print(
+        f"learned {report.images} image{'s' if report.images != 1 else ''} in {report.epochs} "
+        f"epoch{'s' if report.epochs != 1 else ''} ({report.reason}); best epoch {report.best_epoch}, "
+        f"read-back error {report.best_error:.4g}; {report.seconds + encode_seconds:.1f} s "
+        f"(encoding {encode_seconds:.1f} s, learning {report.seconds:.1f} s)"
+    )
+    print(f"wrote state {state_path}")
+    return 0
+
+
+if __name__ == "__main__":
+    from vismem.tools.cli import main as cli_main
+
+    raise SystemExit(cli_main(["learn", *sys.argv[1:]]))
