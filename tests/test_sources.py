@@ -25,18 +25,7 @@ from vismem.runtime.errors import SourceError, VismemError
 from vismem.runtime.sources import Frame, LiveSource, open_source, source_kind, to_bgr
 
 
-def _load_media():
-    # pytest runs with --import-mode=importlib, so tests/ is not on sys.path: load by file.
-    name = "vismem_tests_media"
-    if name not in sys.modules:
-        spec = importlib.util.spec_from_file_location(name, Path(__file__).with_name("media.py"))
-        module = importlib.util.module_from_spec(spec)
-        sys.modules[name] = module
-        spec.loader.exec_module(module)
-    return sys.modules[name]
-
-
-sample_video = _load_media().sample_video
+from media import FFMPEG, Streamer, free_port, needs_ffmpeg, sample_video  # noqa: E402
 
 
 @pytest.fixture(scope="module")
@@ -261,46 +250,9 @@ def test_gstreamer_test_pipeline() -> None:
 
 # ------------------------------------------------------------------------------- live stream
 
-FFMPEG = shutil.which("ffmpeg")
-needs_ffmpeg = pytest.mark.skipif(FFMPEG is None, reason="the ffmpeg binary is absent (apt-get install -y ffmpeg)")
-
-
-def _free_port(kind: int = socket.SOCK_STREAM) -> int:
-    with socket.socket(socket.AF_INET, kind) as probe:
-        probe.bind(("127.0.0.1", 0))
-        return probe.getsockname()[1]
-
-
-def _video_codec() -> list[str]:
-    encoders = subprocess.run([FFMPEG, "-hide_banner", "-encoders"], capture_output=True, text=True, timeout=20).stdout
-    if " libx264 " in encoders:
-        return ["-c:v", "libx264", "-preset", "ultrafast", "-tune", "zerolatency", "-g", "10"]
-    return ["-c:v", "mpeg4", "-q:v", "5", "-g", "10"]
-
-
-class Streamer:
-    """ffmpeg serving bikes.mp4 in a loop, in real time, as MPEG-TS on 127.0.0.1 only."""
-
-    def __init__(self, clip: Path, output: str) -> None:
-        self.clip, self.output = clip, output
-        self.process: subprocess.Popen | None = None
-
-    def start(self) -> None:
-        assert self.process is None
-        command = [FFMPEG, "-hide_banner", "-loglevel", "error", "-nostdin", "-re", "-stream_loop", "-1",
-                   "-i", str(self.clip), "-an", *_video_codec(), "-f", "mpegts", self.output]
-        self.process = subprocess.Popen(command, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-
-    def stop(self) -> None:
-        if self.process is not None:
-            self.process.kill()
-            self.process.wait(timeout=10)
-            self.process = None
-
-
 @pytest.fixture
 def tcp_stream(bikes: Path):
-    port = _free_port()
+    port = free_port()
     streamer = Streamer(bikes, f"tcp://127.0.0.1:{port}?listen=1")
     streamer.url = f"tcp://127.0.0.1:{port}"
     streamer.start()
@@ -413,7 +365,7 @@ def test_live_stream_gives_up(tcp_stream: Streamer) -> None:
 
 
 def test_stream_not_running_is_one_line_error() -> None:
-    url = f"tcp://127.0.0.1:{_free_port()}"
+    url = f"tcp://127.0.0.1:{free_port()}"
     start = time.monotonic()
     with pytest.raises(SourceError) as excinfo:
         open_source(url, io_timeout=2.0, open_timeout=5.0)
@@ -424,7 +376,7 @@ def test_stream_not_running_is_one_line_error() -> None:
 @needs_ffmpeg
 def test_udp_stream_silent_dropout_and_return(bikes: Path) -> None:
     # Over UDP a dead sender is silence: only the read/open timeouts notice it.
-    port = _free_port(socket.SOCK_DGRAM)
+    port = free_port(socket.SOCK_DGRAM)
     streamer = Streamer(bikes, f"udp://127.0.0.1:{port}?pkt_size=1316")
     streamer.start()
     source = None

@@ -1,0 +1,239 @@
+"""`vismem run`: the online loop end to end - sources, events, checkpoints, crashes, bad input."""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from media import Streamer, free_port, needs_ffmpeg, sample_video
+
+from vismem.export import parity
+from vismem.models.memory import MemoryConfig
+from vismem.runtime.bundle import load_bundle
+from vismem.runtime.engine import EncoderEngine, MemoryEngine
+from vismem.runtime.loop import LoopOptions, OnlineLoop, density_map
+from vismem.runtime.preprocess import Preprocessor
+from vismem.runtime.sources import open_source
+from vismem.runtime.state import load_state
+from vismem.tools.cli import main
+
+CUTS = (30, 76, 137, 187, 242)  # the hard cuts of bikes.mp4
+
+
+def _vismem(*args: str, python: str = sys.executable, **kwargs) -> subprocess.CompletedProcess:
+    command = [python, "-c", "from vismem.tools.cli import entry; raise SystemExit(entry())", *args]
+    return subprocess.run(command, capture_output=True, text=True, timeout=240, **kwargs)
+
+
+def _frames(log: Path) -> list[dict]:
+    return [json.loads(line) for line in log.read_text().splitlines()]
+
+
+def test_run_finds_the_scene_cuts_and_writes_every_output(small_bundle: Path, tmp_path: Path) -> None:
+    bikes = sample_video("bikes.mp4")
+    result = _vismem("run", "--bundle", str(small_bundle), "--source", str(bikes), "--log", str(tmp_path / "frames.jsonl"),
+                     "--events", str(tmp_path / "events"), "--video", str(tmp_path / "annotated.mp4"), "--state",
+                     str(tmp_path / "state.npz"), "--max-frames", "160")
+    assert result.returncode == 0, result.stderr
+    frames = _frames(tmp_path / "frames.jsonl")
+    assert [row["frame"] for row in frames] == list(range(160))  # a file gives every frame, in order
+    assert {"frame", "t", "score", "level", "event", "encoder_ms", "memory_ms"} <= set(frames[0])
+    events = [json.loads(line) for line in (tmp_path / "events" / "events.jsonl").read_text().splitlines()]
+    event_frames = [event["frame"] for event in events]
+    for cut in CUTS[:3]:
+        assert any(cut <= frame <= cut + 2 for frame in event_frames), f"cut {cut} missed: {event_frames}"
+    assert len(event_frames) <= 6  # the repeats in between are not interesting
+    for event in events:
+        assert Path(event["image"]).is_file() and event["image"].endswith(f"frame_{event['frame']:06d}.jpg")
+    assert (tmp_path / "annotated.mp4").stat().st_size > 10_000
+    assert load_state(tmp_path / "state.npz").extra["frames"] == 160
+    assert "FPS" in result.stdout and "encoder" in result.stdout and "events" in result.stdout
+
+
+def test_loop_scores_equal_the_parity_loop(small_bundle: Path) -> None:
+    """The loop's scores are the graphs' scores, and the graphs pass export parity on these frames."""
+    bundle = load_bundle(small_bundle)
+    loop = OnlineLoop(bundle, options=LoopOptions(window=1))
+    encoder, preprocess = EncoderEngine(bundle), Preprocessor(bundle.input)
+    separate = MemoryEngine(bundle, bundle.initial_state())
+    features = []
+    with open_source(sample_video("bikes.mp4"), frame_range=(20, 50)) as source:
+        for frame in source:
+            result = loop.process(frame, frame.index / 25)
+            feature = encoder(preprocess(frame.image))
+            features.append(feature)
+            expected = separate.read(feature)
+            separate.write(feature)
+            assert result.score == pytest.approx(expected.score, abs=1e-4)  # fused step vs read + write graphs
+            assert result.level == result.score  # window 1
+    memory = bundle.manifest["memory"]
+    config = MemoryConfig(size=memory["size"], reading_rate=memory["reading_rate"], writing_rate=memory["writing_rate"])
+    report = parity.ParityReport()
+    parity.check_memory_loop(bundle, config, bundle.initial_state(), features, report, fused=True)
+    assert report.passed, report.failures
+
+
+def test_density_map_is_one_minus_cosine_per_cell() -> None:
+    rng = np.random.default_rng(0)
+    x = rng.standard_normal((6, 3, 4))
+    f = x.copy()
+    f[:, 1, 2] = -x[:, 1, 2]  # one cell recalled exactly wrong
+    density = density_map(x, f)
+    assert density.shape == (3, 4)
+    assert density[1, 2] == pytest.approx(2.0) and np.abs(np.delete(density.ravel(), 6)).max() < 1e-12
+
+
+def test_rank_policy_and_no_online_ablation(small_bundle: Path, tmp_path: Path) -> None:
+    bikes = sample_video("bikes.mp4")
+    assert main(["run", "--bundle", str(small_bundle), "--source", str(bikes), "--policy", "rank", "--rank-k", "1",
+                 "--rank-window", "40", "--min-gap", "0", "--max-frames", "80", "--log", str(tmp_path / "rank.jsonl"),
+                 "--quiet"]) == 0
+    rows = _frames(tmp_path / "rank.jsonl")
+    levels = np.array([row["level"] for row in rows])
+    for index, row in enumerate(rows):  # an event iff no frame of the window so far is at least as high
+        window = levels[max(0, index - 39) : index + 1]
+        assert row["event"] == bool((window >= levels[index]).sum() <= 1)
+    assert main(["run", "--bundle", str(small_bundle), "--source", str(bikes), "--no-online", "--max-frames", "40",
+                 "--log", str(tmp_path / "frozen.jsonl"), "--state", str(tmp_path / "frozen.npz"), "--quiet"]) == 0
+    online = [row["score"] for row in rows[:40]]
+    frozen = [row["score"] for row in _frames(tmp_path / "frozen.jsonl")]
+    assert np.mean(frozen[5:29]) > 2 * np.mean(online[5:29])  # without writes the scene never becomes familiar
+
+
+def test_resume_continues_the_memory(small_bundle: Path, tmp_path: Path) -> None:
+    bikes, state = str(sample_video("bikes.mp4")), str(tmp_path / "state.npz")
+    first = _vismem("run", "--bundle", str(small_bundle), "--source", bikes, "--state", state, "--max-frames", "25",
+                    "--log", str(tmp_path / "first.jsonl"))
+    assert first.returncode == 0 and "no state file yet" in first.stdout
+    second = _vismem("run", "--bundle", str(small_bundle), "--source", bikes, "--state", state, "--max-frames", "25",
+                     "--log", str(tmp_path / "second.jsonl"))
+    assert second.returncode == 0 and "25 frames" in second.stdout and "resumed" in second.stdout.lower()
+    # The same 25 frames again: the memory remembers them, so the first frame is no longer new.
+    assert _frames(tmp_path / "second.jsonl")[0]["score"] < 0.5 * _frames(tmp_path / "first.jsonl")[0]["score"]
+
+
+def _start_run(bundle: Path, tmp_path: Path, *extra: str) -> subprocess.Popen:
+    bikes = str(sample_video("bikes.mp4"))
+    command = [sys.executable, "-c", "from vismem.tools.cli import entry; raise SystemExit(entry())", "run", "--bundle",
+               str(bundle), "--source", bikes, "--state", str(tmp_path / "state.npz"), "--checkpoint-every", "0.2",
+               "--log", str(tmp_path / "frames.jsonl"), "--threads", "1", *extra]
+    return subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+
+
+def _wait_for_checkpoint(tmp_path: Path, process: subprocess.Popen, timeout: float = 60.0) -> None:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline and process.poll() is None:
+        log = tmp_path / "frames.jsonl"
+        if (tmp_path / "state.npz").exists() and log.exists() and len(log.read_text().splitlines()) > 40:
+            return
+        time.sleep(0.1)
+    pytest.fail(f"no checkpoint within {timeout} s (rc={process.poll()})")
+
+
+def test_sigkill_mid_run_resumes_from_the_last_checkpoint(small_bundle: Path, tmp_path: Path) -> None:
+    process = _start_run(small_bundle, tmp_path)
+    _wait_for_checkpoint(tmp_path, process)
+    process.send_signal(signal.SIGKILL)
+    process.wait(timeout=10)
+    saved = load_state(tmp_path / "state.npz")  # complete and verified despite the kill
+    assert saved.extra["frames"] > 0
+    resumed = _vismem("run", "--bundle", str(small_bundle), "--source", str(sample_video("bikes.mp4")), "--state",
+                      str(tmp_path / "state.npz"), "--max-frames", "5")
+    assert resumed.returncode == 0, resumed.stderr
+    assert f"{saved.extra['frames']} frames" in resumed.stdout
+
+
+def test_sigterm_saves_and_summarises(small_bundle: Path, tmp_path: Path) -> None:
+    process = _start_run(small_bundle, tmp_path, "--checkpoint-every", "1000")
+    _wait_for_checkpoint_or_frames = time.monotonic() + 60
+    while time.monotonic() < _wait_for_checkpoint_or_frames:
+        log = tmp_path / "frames.jsonl"
+        if log.exists() and len(log.read_text().splitlines()) > 30:
+            break
+        time.sleep(0.1)
+    process.send_signal(signal.SIGTERM)
+    stdout, stderr = process.communicate(timeout=30)
+    assert process.returncode == 0, stderr
+    assert "stopping on SIGTERM" in stdout and "summary" in stdout
+    frames_logged = len((tmp_path / "frames.jsonl").read_text().splitlines())
+    assert load_state(tmp_path / "state.npz").extra["frames"] == frames_logged  # the exit checkpoint is current
+
+
+def test_corrupted_state_falls_back_and_says_so(small_bundle: Path, tmp_path: Path) -> None:
+    state = tmp_path / "state.npz"
+    state.write_bytes(b"PK\x03\x04 this is not a memory state")
+    result = _vismem("run", "--bundle", str(small_bundle), "--source", str(sample_video("bikes.mp4")), "--state",
+                     str(state), "--max-frames", "3")
+    assert result.returncode == 0, result.stderr
+    assert "initial memory" in result.stdout
+    assert list(tmp_path.glob("state.npz.corrupt-*")), "the damaged file is kept aside for inspection"
+    assert load_state(state).extra["frames"] == 3
+
+
+def test_bad_bundle_and_source_are_one_line_errors(small_bundle: Path, tmp_path: Path) -> None:
+    broken = tmp_path / "broken"
+    shutil.copytree(small_bundle, broken)
+    (broken / "step.onnx").write_bytes(b"garbage")
+    for args, needle in [
+        (["--bundle", str(broken), "--source", str(sample_video("bikes.mp4"))], "step.onnx: sha256 does not match"),
+        (["--bundle", str(tmp_path / "absent"), "--source", "0"], "bundle folder not found"),
+        (["--bundle", str(small_bundle), "--source", str(tmp_path / "nothing.mp4")], "no such file"),
+        (["--bundle", str(small_bundle), "--source", str(sample_video("bikes.mp4")), "--window", "0"], "--window must be"),
+    ]:
+        result = _vismem("run", *args)
+        assert result.returncode == 2, result.stderr
+        assert needle in result.stderr and result.stderr.strip().count("\n") == 0 and "Traceback" not in result.stderr
+
+
+def test_run_without_torch(torch_free_python: Path, small_bundle: Path, tmp_path: Path) -> None:
+    """The drone's environment: base install only, no torch anywhere."""
+    script = torch_free_python.parent / "vismem"
+    result = subprocess.run([str(script), "run", "--bundle", str(small_bundle), "--source", str(sample_video("bikes.mp4")),
+                             "--max-frames", "40", "--log", str(tmp_path / "frames.jsonl"), "--state",
+                             str(tmp_path / "state.npz")], capture_output=True, text=True, timeout=240)
+    assert result.returncode == 0, result.stderr
+    assert len(_frames(tmp_path / "frames.jsonl")) == 40
+    probe = subprocess.run([str(torch_free_python), "-c", "import torch"], capture_output=True)
+    assert probe.returncode != 0
+
+
+@needs_ffmpeg
+def test_live_stream_drop_out_keeps_the_memory(small_bundle: Path, tmp_path: Path) -> None:
+    port = free_port()
+    streamer = Streamer(sample_video("bikes.mp4"), f"tcp://127.0.0.1:{port}?listen=1")
+    streamer.start()
+    command = [sys.executable, "-c", "from vismem.tools.cli import entry; raise SystemExit(entry())", "run", "--bundle",
+               str(small_bundle), "--source", f"tcp://127.0.0.1:{port}", "--max-frames", "60", "--log",
+               str(tmp_path / "frames.jsonl")]
+    time.sleep(1.0)  # ffmpeg listening
+    process = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        deadline = time.monotonic() + 60
+        while time.monotonic() < deadline and not (
+            (tmp_path / "frames.jsonl").exists() and len((tmp_path / "frames.jsonl").read_text().splitlines()) >= 20
+        ):
+            time.sleep(0.1)
+        streamer.stop()  # the stream drops out
+        time.sleep(2.0)
+        before = len((tmp_path / "frames.jsonl").read_text().splitlines())
+        assert process.poll() is None, "the loop must wait for the stream, not exit"
+        streamer.start()  # and comes back
+        stdout, stderr = process.communicate(timeout=90)
+    finally:
+        streamer.stop()
+        if process.poll() is None:
+            process.kill()
+    assert process.returncode == 0, stderr
+    rows = _frames(tmp_path / "frames.jsonl")
+    assert len(rows) == 60 and before < 60
+    indices = [row["frame"] for row in rows]
+    assert indices == sorted(indices) and len(set(indices)) == 60  # live indices keep counting across the gap
