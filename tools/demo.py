@@ -1,0 +1,81 @@
+"""``vismem demo``: the main job on the bundled defaults, from a fresh clone, in one command.
+
+1. build the default bundle (packaged EfficientNet-Lite0, 256 px, N = 100) unless it exists;
+2. short-term learning: the clip's first scene (``bikes.mp4`` frames 0-29, its first 1.2 s)
+   is written into the memory as uninteresting;
+3. the online loop over the whole clip, from the learned memory: per-frame log, events with
+   their JPEGs and density maps, an annotated video, the memory state, MAVLink to the local
+   ground-station port when a MAVLink link is available;
+4. where everything is.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib.util
+import shutil
+from pathlib import Path
+
+from vismem.runtime.bundle import MANIFEST, load_bundle
+from vismem.runtime.errors import BundleError, VismemError
+from vismem.tools import learn, run
+from vismem.tools.samples import sample_video
+
+LEARN_FRAMES = ":30"  # bikes.mp4 cuts to a new scene at frame 30
+
+
+def build_parser(prog: str | None = None) -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog=prog, description=__doc__.splitlines()[0])
+    parser.add_argument("--out", type=Path, default=Path("runs/demo"), help="folder for everything the demo writes (default runs/demo)")
+    parser.add_argument("--bundle", type=Path, help="use this bundle instead of building runs/demo/bundle")
+    parser.add_argument("--source", help="video to run on (default: the bundled sample bikes.mp4)")
+    parser.add_argument("--learn-frames", default=LEARN_FRAMES, metavar="START:STOP",
+                        help=f"frames of the source learnt as uninteresting first (default {LEARN_FRAMES})")
+    parser.add_argument("--threads", type=int, default=None, help="onnxruntime threads (default: all cores)")
+    return parser
+
+
+def ensure_bundle(path: Path, out=print) -> Path:
+    """The default bundle at ``path``: reused if it loads, (re)built otherwise (needs the train extra)."""
+    if (path / MANIFEST).exists():
+        try:
+            load_bundle(path)
+            out(f"[1/3] bundle: reusing {path}")
+            return path
+        except BundleError as error:
+            out(f"[1/3] bundle at {path} is unusable ({error}); rebuilding it")
+    if importlib.util.find_spec("torch") is None:
+        raise VismemError("the demo builds its bundle with PyTorch: pip install 'vismem[train]', or pass --bundle DIR")
+    from vismem.export import cli as export_cli
+
+    out(f"[1/3] bundle: exporting the default bundle to {path}")
+    export_cli.main(["--out", str(path), "--force"] if path.exists() else ["--out", str(path)])
+    return path
+
+
+def main(argv: list[str] | None = None, prog: str | None = None) -> int:
+    """Build, learn, run; print where the results are."""
+    args = build_parser(prog).parse_args(argv)
+    out_dir: Path = args.out
+    out_dir.mkdir(parents=True, exist_ok=True)
+    bundle = args.bundle or ensure_bundle(out_dir / "bundle")
+    source = args.source or str(sample_video("bikes.mp4"))
+    state = out_dir / "state.npz"
+    run_dir = out_dir / "run"
+    if run_dir.exists():
+        shutil.rmtree(run_dir)  # each demo run starts clean
+    threads = ["--threads", str(args.threads)] if args.threads else []
+    print(f"[2/3] short-term learning: frames {args.learn_frames} of {source} as uninteresting")
+    learn.main(["--bundle", str(bundle), "--source", source, "--frames", args.learn_frames, "--state", str(state),
+                "--fresh", *threads])
+    print(f"[3/3] online: {source}")
+    run_args = run.build_parser().parse_args([
+        "--bundle", str(bundle), "--source", source, "--state", str(state), "--log", str(run_dir / "frames.jsonl"),
+        "--events", str(run_dir / "events"), "--video", str(run_dir / "annotated.mp4"), *threads,
+    ])
+    loop = run.run_online(run_args, source)
+    images = sorted((run_dir / "events").glob("*.jpg"))
+    print(f"\ninteresting frames ({len(images)}): {', '.join(str(p.stem.split('_')[-1].lstrip('0') or '0') for p in images)}")
+    print(f"results in {run_dir}/: frames.jsonl (every frame), events/ (events.jsonl + JPEGs with density maps), "
+          f"annotated.mp4; memory state {state}")
+    return 0 if loop.frames else 1
