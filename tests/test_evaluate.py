@@ -1,0 +1,211 @@
+"""``vismem eval`` end to end on bikes.mp4 with the small bundle, the label format, the local scores and sequences."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from media import sample_video
+from vismem.runtime.errors import VismemError
+from vismem.tools import evaluate, sequences
+from vismem.tools.cli import main as cli
+
+BIKES_CUTS = [30, 76, 137, 187, 242]
+PNG = b"\x89PNG\r\n\x1a\n"
+
+
+def _labels(tmp_path: Path) -> Path:
+    path = tmp_path / "bikes.labels.txt"
+    path.write_text("# bikes.mp4: the hard cuts\n30\n76  # the street\n\n137\n187\n242\n")
+    return path
+
+
+def _valid_png(path: Path, min_width: int) -> None:
+    assert path.read_bytes()[:8] == PNG
+    image = cv2.imread(str(path))
+    assert image is not None and image.shape[1] >= min_width and image.std() > 5  # decodes, not blank
+
+
+@pytest.fixture(scope="module")
+def bikes_eval(small_bundle: Path, tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, dict, str]:
+    out = tmp_path_factory.mktemp("eval")
+    labels = _labels(out)
+    printed: list[str] = []
+    args = evaluate.build_parser().parse_args([
+        "--bundle", str(small_bundle), "--source", str(sample_video()), "--labels", str(labels),
+        "--out", str(out / "run"), "--no-online", "--learn-frames", ":30", "--learn-epochs", "4", "--no-short-term",
+    ])
+    result = evaluate.run_evaluation(args, out=printed.append)
+    return out / "run", result, "\n".join(printed)
+
+
+def test_table_has_our_method_ablations_local_modes_and_both_baselines(bikes_eval) -> None:
+    out, result, printed = bikes_eval
+    names = [row["method"] for row in result["methods"]]
+    assert names == ["ours", "ours w/o online", "ours w/o short-term", "ours top-2 density", "ours nearest cell",
+                     "frame difference", "random"]
+    for name in names:
+        assert name in printed
+    assert result["frames"] == 250 and result["labels"] == BIKES_CUTS
+    for row in result["methods"]:
+        for key in ("auc_op@1", "auc_op@2", "auc_op@3", "auc_op@4", "precision", "auc_roc"):
+            assert 0.0 <= row[key] <= 1.0, (row["method"], key)
+        assert len(row["curves"]["x"]) == 200 and row["curves"]["x"][-1] == 1.0
+    saved = json.loads((out / "metrics.json").read_text())
+    assert [row["method"] for row in saved["methods"]] == names
+    assert saved["short_term"]["ours"]["images"] == 30
+
+
+def test_the_method_finds_the_cuts_and_frame_difference_does_too(bikes_eval) -> None:
+    _, result, _ = bikes_eval
+    rows = {row["method"]: row for row in result["methods"]}
+    # DESIGN.md section 7: the cuts are easy, for the memory and for frame difference alike.
+    assert rows["ours"]["auc_op@2"] > 0.9
+    assert rows["frame difference"]["auc_op@2"] > 0.9
+    assert rows["ours"]["auc_op@2"] > rows["random"]["auc_op@2"] + 0.2
+    assert result["events"]["ours"], "the threshold policy fired no event on the cuts"
+
+
+def test_pngs_and_scores_csv_are_written(bikes_eval) -> None:
+    out, _, _ = bikes_eval
+    _valid_png(out / "online_precision.png", 600)
+    _valid_png(out / "timeline.png", 800)
+    lines = (out / "scores.csv").read_text().splitlines()
+    assert lines[0].split(",")[:3] == ["frame", "label", "ours"]
+    assert len(lines) == 251
+    assert [int(line.split(",")[0]) for line in lines[1:] if line.split(",")[1] == "1"] == BIKES_CUTS
+
+
+def test_vismem_eval_command_no_online_without_plots(small_bundle: Path, tmp_path: Path, capsys) -> None:
+    labels = _labels(tmp_path)
+    code = cli(["eval", "--bundle", str(small_bundle), "--source", str(sample_video()), "--labels", str(labels),
+                "--out", str(tmp_path / "out"), "--no-online", "--no-local", "--no-plots", "--max-frames", "100",
+                "--signal", "level"])
+    assert code == 0
+    printed = capsys.readouterr().out
+    assert "ours w/o online" in printed and "frame difference" in printed and "random" in printed
+    assert "labelled frame(s) past frame 99 dropped" in printed
+    result = json.loads((tmp_path / "out" / "metrics.json").read_text())
+    assert result["frames"] == 100 and result["labels"] == [30, 76]
+    assert not (tmp_path / "out" / "timeline.png").exists()
+
+
+def test_usage_errors_are_one_line(small_bundle: Path, tmp_path: Path, capsys) -> None:
+    labels = _labels(tmp_path)
+    code = cli(["eval", "--bundle", str(small_bundle), "--source", str(sample_video()), "--labels", str(labels),
+                "--no-short-term", "--no-plots"])
+    assert code == 2 and "--learn-frames or --state" in capsys.readouterr().err
+    bad = tmp_path / "bad.txt"
+    bad.write_text("30\nthirty\n")
+    code = cli(["eval", "--bundle", str(small_bundle), "--source", str(sample_video()), "--labels", str(bad),
+                "--no-plots"])
+    assert code == 2 and "line 2" in capsys.readouterr().err
+
+
+# ------------------------------------------------------------------------------ label files
+
+
+def test_label_format_comments_blank_lines_and_ranges(tmp_path: Path) -> None:
+    text = "# header\n\n10\n  12 # trailing comment\n20-22\n10\n"
+    np.testing.assert_array_equal(evaluate.parse_labels(text), [10, 12, 20, 21, 22])
+    path = tmp_path / "labels.txt"
+    evaluate.write_labels(path, [5, 3, 3], comment="made by a test\nsecond line")
+    assert path.read_text() == "# made by a test\n# second line\n3\n5\n"
+    np.testing.assert_array_equal(evaluate.read_labels(path), [3, 5])
+    for bad in ("", "# only comments\n", "-3\n", "1.5\n", "9-4\n"):
+        with pytest.raises(VismemError):
+            evaluate.parse_labels(bad)
+
+
+# ------------------------------------------------------------------------------ local scores
+
+
+def test_nearest_cell_finds_known_cells_anywhere_and_tracks_writes() -> None:
+    from vismem.runtime.state import MemoryState
+
+    rng = np.random.default_rng(0)
+    memory = rng.standard_normal((3, 16, 4, 4)).astype(np.float32)
+    scorer = evaluate.NearestCellScorer(MemoryState(memory, np.zeros(3, np.float32)), k=1)
+    # A feature made of memory cells from other cubes and positions is fully known.
+    shuffled = memory[[2, 0, 1]][:, :, ::-1, :][0]
+    assert scorer.score(np.roll(shuffled, 2, axis=2)) == pytest.approx(0.0, abs=1e-5)
+    novel = rng.standard_normal((16, 4, 4)).astype(np.float32)
+    assert scorer.score(novel) > 0.3
+    # Writing it entirely into cube 1 (w = 1) makes it known; the copy matches the write rule.
+    scorer.write(novel, np.array([0.0, 1.0, 0.0], np.float32))
+    assert scorer.score(novel) == pytest.approx(0.0, abs=1e-5)
+    half = evaluate.NearestCellScorer(MemoryState(memory, np.zeros(3, np.float32)))
+    half.write(novel, np.array([0.5, 0.0, 0.0], np.float32))
+    expected = 0.5 * memory[0] + 0.5 * novel
+    np.testing.assert_allclose(half.cells[0], expected.reshape(16, -1).T, rtol=1e-5, atol=1e-6)
+
+
+def test_top_k_mean_and_trailing_mean() -> None:
+    assert evaluate.top_k_mean(np.array([[0.1, 0.9], [0.5, 0.3]]), 2) == pytest.approx(0.7)
+    assert evaluate.top_k_mean(np.array([1.0, 2.0]), 5) == pytest.approx(1.5)
+    np.testing.assert_allclose(evaluate.trailing_mean([1, 2, 3, 4], 2), [1, 1.5, 2.5, 3.5])
+    from vismem.runtime.events import LevelSmoother
+
+    smoother = LevelSmoother(3)
+    values = np.random.default_rng(2).random(20)
+    np.testing.assert_allclose(evaluate.trailing_mean(values, 3), [smoother.update(v) for v in values])
+
+
+def test_frame_difference_is_mean_absolute_difference() -> None:
+    a = np.zeros((4, 4, 3), np.uint8)
+    b = a.copy()
+    b[0, 0] = 255
+    assert evaluate.frame_difference(None, a) == 0.0
+    assert evaluate.frame_difference(a, b) == pytest.approx(255 * 3 / 48)
+
+
+# ------------------------------------------------------------------------------ sequences
+
+
+def test_aerial_survey_is_labelled_by_construction(tmp_path: Path) -> None:
+    meta = sequences.write_sequence(tmp_path, frames=150, ground="textures")
+    assert meta["label_frames"] == [80, 140]
+    assert evaluate.read_labels(meta["labels"]).tolist() == [80, 140]
+    kinds = {(event["frame"], event["kind"], event["labelled"]) for event in meta["events"]}
+    assert (120, "exposure", False) in kinds
+    capture = cv2.VideoCapture(meta["video"])
+    frames = []
+    while True:
+        ok, image = capture.read()
+        if not ok:
+            break
+        frames.append(image.astype(np.float32))
+    capture.release()
+    assert len(frames) == 150 and frames[0].shape == (240, 320, 3)
+    # The object appears at frame 80 at its recorded place, and nothing else differs.
+    images, _, events, _ = sequences.aerial_survey(150, ground="textures")
+    bare, _, _, _ = sequences.aerial_survey(150, ground="textures", objects=False)
+    assert all(np.array_equal(a, b) for a, b in zip(images[:80], bare[:80]))
+    obj = next(e for e in events if e.frame == 80)
+    difference = np.abs(images[80].astype(np.int16) - bare[80]).max(axis=2)
+    ys, xs = np.nonzero(difference > 30)
+    assert ys.size > 300  # about a 40 px object
+    centre = sequences.camera_path(150)[80]
+    assert abs(xs.mean() - (obj.x - centre[0] + 160)) < 6 and abs(ys.mean() - (obj.y - centre[1] + 120)) < 6
+    assert xs.max() - xs.min() <= 44 and ys.max() - ys.min() <= 44
+    # The exposure jump changes the whole frame.
+    assert images[120].mean() > 1.2 * images[119].mean()
+
+
+def test_base_install_evaluates_without_matplotlib(torch_free_python: Path, small_bundle: Path, tmp_path: Path) -> None:
+    import subprocess
+
+    script = torch_free_python.parent / "vismem"
+    labels = _labels(tmp_path)
+    common = [str(script), "eval", "--bundle", str(small_bundle), "--source", str(sample_video()),
+              "--labels", str(labels), "--out", str(tmp_path / "out"), "--max-frames", "80"]
+    missing = subprocess.run(common, capture_output=True, text=True)
+    assert missing.returncode == 2 and missing.stderr.strip().count("\n") == 0
+    assert "matplotlib" in missing.stderr and "--no-plots" in missing.stderr
+    done = subprocess.run([*common, "--no-plots"], capture_output=True, text=True)
+    assert done.returncode == 0, done.stderr
+    assert "frame difference" in done.stdout and (tmp_path / "out" / "metrics.json").is_file()

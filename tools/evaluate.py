@@ -1,0 +1,599 @@
+"""``vismem eval``: a labelled video -> the paper's AUC-OP, precision and AUC-ROC, against naive baselines.
+
+``vismem eval --bundle DIR --source VIDEO --labels FILE [--out DIR]`` runs the online loop of
+each bundle over every frame of VIDEO (decoded once, every frame in order), scores the frames,
+and prints one table row per method:
+
+- the bundle's method (``ours``, or named after its ablation variant: ``w/o invariance``,
+  ``w/o tangent``, ``w/o usage``) - the paper's global score, read before write;
+- ``--no-online``: the same bundle with no writes during the run (the paper's "w/o online");
+- ``--learn-frames START:STOP`` (or ``--state FILE``): short-term learning first (paper V-B) on
+  frames [START, STOP) of VIDEO; ``--no-short-term`` then adds the run without it;
+- the local scores (DESIGN section 7, issue 7 part 4, unless ``--no-local``), from the same run:
+  ``top-k density`` (mean of the k highest cells of the density map 1 - cos(x, f) per cell)
+  and ``nearest cell`` (each cell of x against every one of the memory's N*h*w cells wherever
+  it sits, 1 - the best cosine, mean of the k highest cells);
+- the naive baselines, on the same frames: ``frame difference`` (mean absolute difference of
+  the BGR frame to the previous one, 0 for the first frame) and ``random`` (seeded uniform).
+
+Metrics (``vismem.tools.metrics``): AUC-OP at delta = 1, 2, 3, 4 with a frame tolerance
+(``--tolerance``, default 1), precision at K and AUC-ROC. The signal scored is the raw
+per-frame score (``--signal level`` scores the smoothed level instead, with the same causal
+smoothing applied to every row, baselines included).
+
+Writes to ``--out`` (default ``runs/eval``): ``metrics.json`` (the table, the curves, each
+label's share of AUC-OP, the settings, the median ms per frame: for the method row the loop's
+preprocess + encoder + memory step, for ablation, local and baseline rows only their own extra
+work on the shared frame and feature), ``scores.csv`` (every method's score per frame and the labels),
+``online_precision.png`` (one panel per method, the paper's figure style: curves over n/N,
+AUC in brackets) and ``timeline.png`` (the level over the video with the labelled frames and
+the events of the threshold policy). The PNGs need matplotlib (in the dev and train extras);
+``--no-plots`` skips them.
+
+**Label file format.** Plain text, one labelled (interesting) frame per line, as a 0-based
+frame index in decode order (the first frame of the video is 0: the ``frame`` field of
+``vismem run --log``). ``#`` starts a comment, whole-line or after the index; blank lines are
+ignored; ``A-B`` labels the frames A to B inclusive. For example::
+
+    # bikes.mp4: the hard cuts to a new scene
+    30
+    76   # the street
+    137
+    185-187
+
+Labels past the last frame evaluated (``--max-frames``) are dropped with a note.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import math
+import os
+import platform
+import re
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Sequence
+
+# numpy's OpenBLAS keeps its own threads spinning after each product; on a small CPU they take
+# the cores from onnxruntime's pool (measured on 2 cores: the loop 22 -> 4.4 ms per frame and
+# the nearest-cell score 17 -> 0.3 ms with one BLAS thread). Effective when this module is the
+# first to load numpy, as under 'vismem eval'; an explicit setting is respected.
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+
+import cv2  # noqa: E402
+import numpy as np
+
+from vismem.runtime.bundle import Bundle, load_bundle
+from vismem.runtime.engine import MemoryEngine
+from vismem.runtime.errors import VismemError
+from vismem.runtime.learning import encode_frames, short_term_learning
+from vismem.runtime.loop import LoopOptions, OnlineLoop, density_map
+from vismem.runtime.sources import open_source
+from vismem.runtime.state import MemoryState, load_state
+from vismem.tools import metrics
+
+DEFAULT_OUT = Path("runs/eval")
+LOCAL_K = 2  # cells averaged by the local scores: a small object covers one or two
+
+
+# ------------------------------------------------------------------------------------- labels
+
+
+def parse_labels(text: str, origin: str = "labels") -> np.ndarray:
+    """The labelled frames of a label file's text (module docstring), sorted and unique."""
+    frames: list[int] = []
+    for number, raw in enumerate(text.splitlines(), 1):
+        line = raw.split("#", 1)[0].strip()
+        if not line:
+            continue
+        match = re.fullmatch(r"(\d+)\s*-\s*(\d+)", line)
+        if match and int(match[2]) >= int(match[1]):
+            frames.extend(range(int(match[1]), int(match[2]) + 1))
+        elif re.fullmatch(r"[+-]?\d+", line):
+            frames.append(int(line))
+        else:
+            raise VismemError(f"{origin} line {number}: expected a frame index or A-B range, got {raw.strip()!r}")
+        if frames and min(frames) < 0:
+            raise VismemError(f"{origin} line {number}: frame indices start at 0, got {raw.strip()!r}")
+    if not frames:
+        raise VismemError(f"{origin}: no labelled frames (one frame index per line; '#' starts a comment)")
+    return np.unique(np.asarray(frames, dtype=np.int64))
+
+
+def read_labels(path: str | os.PathLike) -> np.ndarray:
+    """Read a label file (module docstring)."""
+    try:
+        text = Path(path).read_text()
+    except OSError as error:
+        raise VismemError(f"cannot read the label file {path}: {error.strerror or error}") from None
+    return parse_labels(text, str(path))
+
+
+def write_labels(path: str | os.PathLike, frames: Sequence[int], comment: str = "") -> None:
+    """Write a label file: an optional comment block, then one frame index per line."""
+    lines = [f"# {line}".rstrip() for line in comment.splitlines()] if comment else []
+    lines += [str(int(frame)) for frame in sorted(set(int(f) for f in frames))]
+    Path(path).write_text("\n".join(lines) + "\n")
+
+
+# ------------------------------------------------------------------------------- local scores
+
+
+def top_k_mean(values: np.ndarray, k: int) -> float:
+    """Mean of the k largest entries."""
+    flat = np.asarray(values, dtype=np.float64).ravel()
+    k = max(1, min(int(k), flat.size))
+    return float(np.partition(flat, flat.size - k)[flat.size - k :].mean())
+
+
+class NearestCellScorer:
+    """Local novelty against every memory cell, wherever it sits (issue 7 part 4).
+
+    Each of the h*w cells of the feature x (a C-vector) is matched against all N*h*w cells of
+    the memory M by cosine; its novelty is 1 - the best match, and the frame's score is the
+    mean of the ``k`` most novel cells. New ground that looks like ground the memory holds
+    anywhere stays uninteresting; a small new object, which matches nothing, stands out.
+
+    The graphs keep M in the Fourier domain, so this keeps a spatial copy of its cells and
+    applies each write to it with the writing vector the step graph returns
+    (M_i <- (1 - w_i) M_i + w_i x, exact: the same update the graph makes). With
+    ``channels`` < C the cells are first projected by a fixed random orthonormal map (the
+    write is linear, so the projected copy stays exact); cosines are then approximate.
+    """
+
+    def __init__(self, state: MemoryState, k: int = LOCAL_K, channels: int | None = None, seed: int = 0) -> None:
+        memory = state.memory  # (N, C, h, w)
+        size, depth, height, width = memory.shape
+        self.k = k
+        self.cells_per_cube = height * width
+        self.projection: np.ndarray | None = None
+        if channels is not None and channels < depth:
+            rng = np.random.default_rng(seed)
+            basis, _ = np.linalg.qr(rng.standard_normal((depth, channels)))
+            self.projection = basis.astype(np.float32)
+        cells = memory.transpose(0, 2, 3, 1).reshape(size, height * width, depth)
+        self.cells = np.ascontiguousarray(self._project(cells), dtype=np.float32)  # (N, hw, c)
+        self.unit = np.empty_like(self.cells)
+        self._normalise(np.arange(size))
+
+    def _project(self, cells: np.ndarray) -> np.ndarray:
+        return cells @ self.projection if self.projection is not None else cells
+
+    def _normalise(self, cubes: np.ndarray) -> None:
+        block = self.cells[cubes]
+        norms = np.maximum(np.linalg.norm(block, axis=2, keepdims=True), 1e-8)
+        self.unit[cubes] = block / norms
+
+    def _cells_of(self, feature: np.ndarray) -> np.ndarray:
+        depth = feature.shape[0]
+        return self._project(feature.reshape(depth, -1).T.astype(np.float32))  # (hw, c)
+
+    def novelty(self, feature: np.ndarray) -> np.ndarray:
+        """1 - the best cosine of each cell of x (C, h, w) over all memory cells, as (h, w)."""
+        cells = self._cells_of(feature)
+        unit = cells / np.maximum(np.linalg.norm(cells, axis=1, keepdims=True), 1e-8)
+        best = (unit @ self.unit.reshape(-1, unit.shape[1]).T).max(axis=1)
+        return (1.0 - best).reshape(feature.shape[1:])
+
+    def score(self, feature: np.ndarray) -> float:
+        return top_k_mean(self.novelty(feature), self.k)
+
+    def write(self, feature: np.ndarray, weights: np.ndarray) -> None:
+        """Apply one memory write (the graph's writing vector w) to the cell copy."""
+        cubes = np.flatnonzero(weights > 1e-9)  # smaller weights move a cube by less than float32 resolution
+        if cubes.size == 0:
+            return
+        w = weights[cubes].astype(np.float32)[:, None, None]
+        self.cells[cubes] = (1.0 - w) * self.cells[cubes] + w * self._cells_of(feature)[None]
+        self._normalise(cubes)
+
+
+class _RecordingMemory(MemoryEngine):
+    """A MemoryEngine that keeps the last writing vector of the fused step (for the cell copy)."""
+
+    last_weights: np.ndarray | None = None
+
+    def observe(self, feature):
+        read, weights = super().observe(feature)
+        self.last_weights = weights
+        return read, weights
+
+
+# ------------------------------------------------------------------------------------ methods
+
+
+def variant_name(bundle: Bundle) -> str:
+    """'ours' for the paper's configuration, else the ablation it is."""
+    spec = bundle.memory
+    parts = []
+    if spec.read != "translation_invariant":
+        parts.append("w/o invariance")
+    if spec.write != "tangent":
+        parts.append("w/o tangent")
+    if not spec.usage:
+        parts.append("w/o usage")
+    return ", ".join(parts) or "ours"
+
+
+@dataclass
+class Series:
+    """One method's per-frame scores and how long each took."""
+
+    name: str
+    kind: str  # "method", "ablation", "local", "baseline"
+    bundle: str | None = None
+    scores: list[float] = field(default_factory=list)
+    ms: list[float] = field(default_factory=list)
+
+
+class _BundleRun:
+    """Everything scored with one bundle: the main loop, its ablation variants and local scores."""
+
+    def __init__(self, bundle_dir: Path, name: str, args: argparse.Namespace, source: str, out=print) -> None:
+        self.bundle = load_bundle(bundle_dir)
+        self.name = name
+        initial = self.bundle.initial_state()
+        learned: MemoryState | None = None
+        self.learn_report = None
+        if args.state:
+            learned = load_state(args.state)
+            self.bundle.check_state(learned, args.state)
+        options = LoopOptions(window=args.window, threshold=args.threshold, min_gap_s=args.min_gap)
+        memory = _RecordingMemory(self.bundle, learned or initial, args.provider, args.threads)
+        self.loop = OnlineLoop(self.bundle, memory, options, args.provider, args.threads)
+        if args.learn_frames:
+            features = encode_frames(self.bundle, source, args.learn_frames, encoder=self.loop.encoder,
+                                     preprocess=self.loop.preprocess)
+            self.learn_report = short_term_learning(self.bundle, memory, features, max_epochs=args.learn_epochs)
+            learned = memory.state()
+            out(f"{name}: short-term learning on frames {args.learn_frames[0]}:{args.learn_frames[1] or ''}: "
+                f"{self.learn_report.images} images, {self.learn_report.epochs} epochs "
+                f"({self.learn_report.reason}), {self.learn_report.seconds:.1f} s")
+        start = learned or initial
+        self.main = Series(name, "method", str(bundle_dir))
+        self.variants: list[tuple[Series, MemoryEngine, bool]] = []
+        if args.no_online:
+            self.variants.append((Series(f"{name} w/o online", "ablation", str(bundle_dir)),
+                                  MemoryEngine(self.bundle, start, args.provider, args.threads), False))
+        if args.no_short_term:
+            self.variants.append((Series(f"{name} w/o short-term", "ablation", str(bundle_dir)),
+                                  MemoryEngine(self.bundle, initial, args.provider, args.threads), True))
+        self.local: list[Series] = []
+        self.nearest: NearestCellScorer | None = None
+        if args.local:
+            self.topk = Series(f"{name} top-{args.local_k} density", "local", str(bundle_dir))
+            self.near = Series(f"{name} nearest cell", "local", str(bundle_dir))
+            self.local = [self.topk, self.near]
+            self.nearest = NearestCellScorer(start, args.local_k, args.local_channels)
+        self.levels: list[float] = []
+        self.events: list[int] = []
+        self.local_k = args.local_k
+
+    def process(self, frame, t: float) -> None:
+        result = self.loop.process(frame, t)
+        self.main.scores.append(result.score)
+        self.main.ms.append(result.latency_ms["total_ms"])
+        self.levels.append(result.level)
+        if result.event:
+            self.events.append(frame.index)
+        feature = result.feature[None]
+        for series, memory, online in self.variants:
+            began = time.perf_counter()
+            read = memory.observe(feature)[0] if online else memory.read(feature)
+            series.scores.append(read.score)
+            series.ms.append(1e3 * (time.perf_counter() - began))
+        if self.local:
+            began = time.perf_counter()
+            self.topk.scores.append(top_k_mean(density_map(result.feature, result.readout), self.local_k))
+            self.topk.ms.append(1e3 * (time.perf_counter() - began))
+            began = time.perf_counter()
+            self.near.scores.append(self.nearest.score(result.feature))
+            if self.loop.memory.last_weights is not None:
+                self.nearest.write(result.feature, self.loop.memory.last_weights)
+            self.near.ms.append(1e3 * (time.perf_counter() - began))
+
+    def series(self) -> list[Series]:
+        return [self.main, *(s for s, _, _ in self.variants), *self.local]
+
+    def close(self) -> None:
+        self.loop.close()
+
+
+def frame_difference(previous: np.ndarray | None, image: np.ndarray) -> float:
+    """Mean absolute difference to the previous frame over all pixels and channels (0 for the first)."""
+    if previous is None or previous.shape != image.shape:
+        return 0.0
+    return float(cv2.absdiff(previous, image).mean())
+
+
+def trailing_mean(values: np.ndarray, window: int) -> np.ndarray:
+    """Causal running mean over the last ``window`` values (fewer during warm-up), like the level."""
+    values = np.asarray(values, dtype=np.float64)
+    if window <= 1:
+        return values.copy()
+    sums = np.concatenate([[0.0], np.cumsum(values)])
+    index = np.arange(1, values.size + 1)
+    first = np.maximum(index - window, 0)
+    return (sums[index] - sums[first]) / (index - first)
+
+
+# ---------------------------------------------------------------------------------- the run
+
+
+def _names(bundles: list[Path], given: list[str] | None) -> list[str]:
+    if given:
+        if len(given) != len(bundles):
+            raise VismemError(f"--name was given {len(given)} times for {len(bundles)} bundles")
+        return given
+    names = [variant_name(load_bundle(path)) for path in bundles]
+    for i, name in enumerate(names):
+        if names.count(name) > 1:
+            names[i] = f"{name} [{bundles[i].name}]"
+    return names
+
+
+def run_evaluation(args: argparse.Namespace, out=print) -> dict:
+    """Score the video with every method, evaluate them, write the outputs; returns the JSON result."""
+    labels_all = read_labels(args.labels)
+    names = _names(args.bundle, args.name)
+    runs = [_BundleRun(path, name, args, args.source, out) for path, name in zip(args.bundle, names)]
+    difference = Series("frame difference", "baseline")
+    frame_indices: list[int] = []
+    previous = None
+    source = open_source(args.source)
+    fps = source.fps or 25.0
+    began = time.perf_counter()
+    try:
+        for frame in source:
+            if args.max_frames is not None and len(frame_indices) >= args.max_frames:
+                break
+            t = frame.pos_ms / 1e3 if frame.pos_ms else frame.index / fps
+            for run in runs:
+                run.process(frame, t)
+            started = time.perf_counter()
+            difference.scores.append(frame_difference(previous, frame.image))
+            difference.ms.append(1e3 * (time.perf_counter() - started))
+            previous = frame.image
+            frame_indices.append(frame.index)
+    finally:
+        source.close()
+        for run in runs:
+            run.close()
+    seconds = time.perf_counter() - began
+    frames = len(frame_indices)
+    if frames == 0:
+        raise VismemError(f"{args.source}: no frames decoded")
+    if frame_indices != list(range(frames)):
+        raise VismemError(f"{args.source}: frames did not decode in order from 0; cannot align the labels")
+    labels = labels_all[labels_all < frames]
+    if labels.size < labels_all.size:
+        out(f"note: {labels_all.size - labels.size} labelled frame(s) past frame {frames - 1} dropped")
+    if labels.size == 0:
+        raise VismemError(f"{args.labels}: no labelled frame within the {frames} frames evaluated")
+    randoms = Series("random", "baseline", scores=list(np.random.default_rng(args.seed).random(frames)))
+    series = [s for run in runs for s in run.series()] + [difference, randoms]
+
+    evaluations = []
+    for item in series:
+        signal = np.asarray(item.scores, dtype=np.float64)
+        if args.signal == "level":
+            signal = trailing_mean(signal, args.window)
+        evaluations.append(metrics.evaluate_scores(item.name, signal, labels, args.delta, tolerance=args.tolerance,
+                                                   k_min=args.k_min))
+    table = metrics.format_table(evaluations)
+    per_label = metrics.format_per_label(evaluations, 2.0 if 2.0 in args.delta else float(args.delta[0]))
+    main = runs[0]
+    result = {
+        "source": str(args.source),
+        "labels_file": str(args.labels),
+        "frames": frames,
+        "labels": labels.tolist(),
+        "signal": args.signal,
+        "settings": {
+            "deltas": [float(d) for d in args.delta], "tolerance": args.tolerance, "k_min": args.k_min,
+            "ties": "pessimistic", "window": args.window, "seed": args.seed, "learn_frames": args.learn_frames,
+            "state": str(args.state) if args.state else None, "local_k": args.local_k,
+            "local_channels": args.local_channels, "threshold": args.threshold,
+        },
+        "machine": f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores",
+        "seconds": round(seconds, 2),
+        "methods": [
+            {**evaluation.row(), "kind": item.kind, "bundle": item.bundle,
+             "ms_per_frame_median": round(float(np.median(item.ms)), 3) if item.ms else None,
+             **{key: value for key, value in evaluation.online.as_dict().items() if key in ("curves", "per_label")}}
+            for item, evaluation in zip(series, evaluations)
+        ],
+        "events": {run.name: run.events for run in runs},
+        "short_term": {
+            run.name: {"images": run.learn_report.images, "epochs": run.learn_report.epochs,
+                       "best_error": run.learn_report.best_error, "seconds": round(run.learn_report.seconds, 2)}
+            for run in runs if run.learn_report is not None
+        },
+        "table": table,
+        "per_label_table": per_label,
+    }
+    args.out.mkdir(parents=True, exist_ok=True)
+    json_path = args.json or args.out / "metrics.json"
+    Path(json_path).write_text(json.dumps(result, indent=2) + "\n")
+    _write_csv(args.out / "scores.csv", series, labels, frames)
+    outputs = {"json": str(json_path), "scores": str(args.out / "scores.csv")}
+    if not args.no_plots:
+        plt = _pyplot()
+        outputs["curves"] = str(plot_curves(plt, evaluations, args.out / "online_precision.png", args.tolerance))
+        outputs["timeline"] = str(plot_timeline(plt, main, series, labels, args.out / "timeline.png", args.source,
+                                                args.threshold))
+    result["outputs"] = outputs
+    out(f"{Path(args.source).name}: {frames} frames, {labels.size} labelled, tolerance {args.tolerance}, "
+        f"signal {args.signal}, {seconds:.1f} s")
+    out(table)
+    if labels.size <= 30:
+        out(per_label)
+    timing = ", ".join(f"{item.name} {np.median(item.ms):.2f}" for item in series if item.ms)
+    out(f"ms/frame (median): {timing}")
+    out("wrote " + ", ".join(outputs.values()))
+    return result
+
+
+def _write_csv(path: Path, series: list[Series], labels: np.ndarray, frames: int) -> None:
+    labelled = np.zeros(frames, dtype=int)
+    labelled[labels] = 1
+    with open(path, "w", newline="") as handle:
+        writer = csv.writer(handle)
+        writer.writerow(["frame", "label", *(s.name for s in series)])
+        for index in range(frames):
+            writer.writerow([index, labelled[index], *(f"{s.scores[index]:.6g}" for s in series)])
+
+
+# ------------------------------------------------------------------------------------ plots
+
+
+def _pyplot():
+    try:
+        import matplotlib
+    except ModuleNotFoundError:
+        raise VismemError("the plots need matplotlib (pip install matplotlib, or 'vismem[dev]'); "
+                          "or pass --no-plots") from None
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def plot_curves(plt, evaluations: Sequence[metrics.Evaluation], path: Path, tolerance: int) -> Path:
+    """One square panel per method: online precision over n/N per delta, AUC-OP in brackets (paper style)."""
+    columns = min(3, len(evaluations))
+    rows = math.ceil(len(evaluations) / columns)
+    figure, axes = plt.subplots(rows, columns, figsize=(3.6 * columns, 3.8 * rows), squeeze=False)
+    for axis in axes.ravel()[len(evaluations):]:
+        axis.set_visible(False)
+    for axis, evaluation in zip(axes.ravel(), evaluations):
+        online = evaluation.online
+        for i, delta in enumerate(online.deltas):
+            axis.plot(online.x, online.curves[i], label=f"[{online.auc[delta]:.2f}] $\\delta$={delta:g}")
+        axis.set_xlim(0, 1)
+        axis.set_ylim(0, 1.02)
+        axis.set_aspect("equal")
+        axis.grid(True)
+        axis.legend(loc="lower left", fontsize=8)
+        axis.set_title(evaluation.name, fontsize=10)
+        axis.set_xlabel("sequence length n/N")
+        axis.set_ylabel("online precision")
+    figure.suptitle(f"Curve of online precision ($\\tau$={tolerance})")
+    figure.tight_layout()
+    figure.savefig(path, dpi=110)
+    plt.close(figure)
+    return path
+
+
+def plot_timeline(plt, run: _BundleRun, series: list[Series], labels: np.ndarray, path: Path, source: str,
+                  threshold: float) -> Path:
+    """The main method's score and level with labels and events; the other rows normalised below."""
+    figure, (top, bottom) = plt.subplots(2, 1, figsize=(12, 6), sharex=True, gridspec_kw={"height_ratios": [3, 2]})
+    frames = np.arange(len(run.levels))
+    for axis in (top, bottom):
+        for label in labels:
+            axis.axvline(label, color="tab:green", alpha=0.35, linewidth=1.2)
+    top.plot(frames, run.main.scores, color="0.6", linewidth=0.8, label="score")
+    top.plot(frames, run.levels, color="tab:blue", linewidth=1.4, label=f"level (window {run.loop.options.window})")
+    top.axhline(threshold, color="tab:red", linestyle="--", linewidth=0.8, label=f"threshold {threshold:g}")
+    if run.events:
+        top.scatter(run.events, np.asarray(run.levels)[run.events], color="tab:red", marker="v", zorder=3,
+                    label=f"events ({len(run.events)})")
+    top.plot([], [], color="tab:green", alpha=0.6, label=f"labelled frames ({labels.size})")
+    top.set_ylabel("interest")
+    top.set_title(f"{Path(source).name}: {run.main.name}")
+    top.legend(loc="upper right", fontsize=8, ncol=3)
+    top.grid(True, alpha=0.3)
+    for item in series:
+        if item is run.main or item.name == "random":  # random is in the table; here it only hides the rest
+            continue
+        values = np.asarray(item.scores, dtype=np.float64)
+        span = values.max() - values.min()
+        normalised = (values - values.min()) / span if span > 0 else np.zeros_like(values)
+        bottom.plot(frames, normalised, label=item.name, linewidth=0.9)
+    bottom.set_ylabel("score (min-max)")
+    bottom.set_xlabel("frame")
+    bottom.legend(loc="upper right", fontsize=7, ncol=3)
+    bottom.grid(True, alpha=0.3)
+    figure.tight_layout()
+    figure.savefig(path, dpi=110)
+    plt.close(figure)
+    return path
+
+
+# ------------------------------------------------------------------------------ command line
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message: str) -> None:  # type: ignore[override]
+        raise VismemError(f"{message} (see --help)")
+
+
+def _frame_range(text: str) -> tuple[int, int | None]:
+    from vismem.tools.learn import parse_frames
+
+    return parse_frames(text)
+
+
+def build_parser(prog: str | None = None) -> argparse.ArgumentParser:
+    parser = _Parser(prog=prog, description="Evaluate a labelled video: the paper's AUC-OP, precision and AUC-ROC, "
+                     "against naive baselines.",
+                     epilog=__doc__.split("\n\n", 1)[1], formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--bundle", required=True, type=Path, action="append", metavar="DIR",
+                        help="bundle folder (repeat for several, e.g. the ablation variants)")
+    parser.add_argument("--name", action="append", help="table name for each --bundle, in order (default: from its variant)")
+    parser.add_argument("--source", required=True, help="video file or image folder (every frame is scored, in order)")
+    parser.add_argument("--labels", required=True, type=Path, help="label file: frame indices, one per line, '#' comments")
+    parser.add_argument("--out", type=Path, default=DEFAULT_OUT, help=f"output folder (default {DEFAULT_OUT})")
+    parser.add_argument("--json", type=Path, help="write the JSON result here (default OUT/metrics.json)")
+    parser.add_argument("--no-online", action="store_true", help="add the ablation without online learning (no writes)")
+    parser.add_argument("--learn-frames", type=_frame_range, metavar="START:STOP",
+                        help="short-term learning on these frames of --source before the run")
+    parser.add_argument("--learn-epochs", type=int, default=20, help="short-term learning epoch limit (default 20)")
+    parser.add_argument("--state", type=Path, help="start from this learned memory state (from 'vismem learn')")
+    parser.add_argument("--no-short-term", action="store_true",
+                        help="add the ablation without short-term learning (needs --learn-frames or --state)")
+    parser.add_argument("--no-local", dest="local", action="store_false", help="skip the local scores")
+    parser.add_argument("--local-k", type=int, default=LOCAL_K, help=f"cells averaged by the local scores (default {LOCAL_K})")
+    parser.add_argument("--local-channels", type=int, help="project cells to this many channels for 'nearest cell' (default: all)")
+    parser.add_argument("--delta", type=float, nargs="+", default=list(metrics.DEFAULT_DELTAS), help="deltas (default 1 2 3 4)")
+    parser.add_argument("--tolerance", type=int, default=metrics.DEFAULT_TOLERANCE, help="frame tolerance (default 1)")
+    parser.add_argument("--k-min", type=int, default=1, help="K_min of the online ranking (default 1)")
+    parser.add_argument("--signal", choices=("score", "level"), default="score",
+                        help="evaluate the raw score (default) or the smoothed level")
+    parser.add_argument("--window", type=int, default=3, help="level smoothing window, as in 'vismem run' (default 3)")
+    parser.add_argument("--threshold", type=float, default=0.25, help="event threshold on the level (timeline; default 0.25)")
+    parser.add_argument("--min-gap", type=float, default=1.0, help="minimum seconds between events (default 1)")
+    parser.add_argument("--seed", type=int, default=0, help="seed of the random baseline (default 0)")
+    parser.add_argument("--max-frames", type=int, help="evaluate only the first N frames")
+    parser.add_argument("--no-plots", action="store_true", help="skip the PNGs (no matplotlib needed)")
+    parser.add_argument("--provider", action="append", metavar="EP", help="execution provider: cpu (default), cuda, tensorrt")
+    parser.add_argument("--threads", type=int, help="onnxruntime threads (default: all cores)")
+    return parser
+
+
+def main(argv: list[str] | None = None, prog: str | None = None) -> int:
+    """Evaluate one or more bundles on a labelled video and print the table."""
+    args = build_parser(prog).parse_args(argv)
+    if args.no_short_term and not (args.learn_frames or args.state):
+        raise VismemError("--no-short-term compares against short-term learning: give --learn-frames or --state")
+    if args.window < 1 or args.tolerance < 0 or args.k_min < 1 or args.local_k < 1:
+        raise VismemError("--window, --k-min and --local-k must be >= 1 and --tolerance >= 0")
+    if args.max_frames is not None and args.max_frames < 1:
+        raise VismemError("--max-frames must be >= 1")
+    if not args.no_plots:
+        _pyplot()  # fail before the run, not after it
+    try:
+        run_evaluation(args)
+    except metrics.MetricError as error:
+        raise VismemError(str(error)) from None
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
