@@ -32,6 +32,8 @@ SUBCOMMANDS: dict[str, Subcommand] = {
     ),
     "learn": Subcommand("tools.learn", "short-term learning: write uninteresting images or a video into the memory"),
     "run": Subcommand("tools.run", "the online loop on a camera, file, folder or stream; persistent memory, events"),
+    "report": Subcommand("tools.report", "a run folder -> map.png, events.geojson/.kml and one self-contained report.html"),
+    "eval": Subcommand("tools.evaluate", "labelled video -> AUC-OP, precision, AUC-ROC against naive baselines; plots"),
     "bench": Subcommand("tools.bench", "per-stage latency of a bundle in onnxruntime (preprocess, encoder, read, write)"),
     "ablation": Subcommand(
         "tools.memory_ablation", "reproduce the paper's memory ablations (section VII-A to VII-C) as plots", "train"
