@@ -11,6 +11,11 @@ never transforms the whole memory (DESIGN.md section 3: ~1.9 s per read if it di
   ramp), then one inverse DFT of its C maps;
 - the write (M_i <- (1 - w_i) M_i + w_i x) directly on the spectrum, where it is exact
   because the DFT is linear; ||M_i||^2 is updated in O(N) from <x, M_i> and ||x||^2.
+
+The reading and writing rates (gamma_r, gamma_w) are scalar float32 graph *inputs*, the last
+of each graph's inputs, not constants: the runtime binds the manifest's values and can change
+them between frames (MAVLink live tuning) without re-exporting. Called from PyTorch without
+them, the modules use the config's rates.
 """
 
 from __future__ import annotations
@@ -27,11 +32,11 @@ from vismem.models.memory import (
     usage_corrected,
 )
 
-READ_INPUTS = ("feature", "memory_spectrum", "memory_sqnorm")
+READ_INPUTS = ("feature", "memory_spectrum", "memory_sqnorm", "reading_rate")
 READ_OUTPUTS = ("readout", "similarity", "shifts", "read_weights", "score")
-WRITE_INPUTS = ("feature", "memory_spectrum", "memory_sqnorm", "usage")
+WRITE_INPUTS = ("feature", "memory_spectrum", "memory_sqnorm", "usage", "writing_rate")
 WRITE_OUTPUTS = ("new_memory_spectrum", "new_memory_sqnorm", "new_usage", "write_weights")
-STEP_INPUTS = WRITE_INPUTS
+STEP_INPUTS = ("feature", "memory_spectrum", "memory_sqnorm", "usage", "reading_rate", "writing_rate")
 STEP_OUTPUTS = READ_OUTPUTS + WRITE_OUTPUTS
 
 
@@ -95,12 +100,14 @@ class FourierMemorySteps(nn.Module):
         """Epsilon-guarded ||x|| and ||M_i|| (N,)."""
         return torch.linalg.vector_norm(x).clamp_min(NORM_EPS), sqnorm.clamp_min(0.0).sqrt().clamp_min(NORM_EPS)
 
-    def read(self, x: torch.Tensor, memory: torch.Tensor, sqnorm: torch.Tensor):
+    def read(self, x: torch.Tensor, memory: torch.Tensor, sqnorm: torch.Tensor, reading_rate=None):
         """Eqs. (reading), (reading-vector), (cross-correlation) and the interest score."""
-        return self._read(x, self.feature_spectrum(x), memory, sqnorm)[:5]
+        return self._read(x, self.feature_spectrum(x), memory, sqnorm, reading_rate)[:5]
 
-    def _read(self, x: torch.Tensor, spectrum: torch.Tensor, memory: torch.Tensor, sqnorm: torch.Tensor):
+    def _read(self, x: torch.Tensor, spectrum: torch.Tensor, memory: torch.Tensor, sqnorm: torch.Tensor, reading_rate=None):
         """The read, also returning <x, M_i> (N,), which the write of the same frame needs."""
+        if reading_rate is None:
+            reading_rate = self.config.reading_rate
         channels = self.channels
         x_norm, cube_norms = self.norms(x, sqnorm)
         size = memory.shape[1]
@@ -114,7 +121,7 @@ class FourierMemorySteps(nn.Module):
             inner = flat[:, 0]  # zero shift: <x, M_i>
             best, flat_index = torch.max(flat, dim=1)
             similarity = best / (x_norm * cube_norms)
-            weights = sharpened_softmax(similarity, self.config.reading_rate, tangent=True)
+            weights = sharpened_softmax(similarity, reading_rate, tangent=True)
             ramp = self.phases[flat_index]  # (N, K, 2)
             coefficients = (weights[:, None, None] * ramp).permute(1, 2, 0)  # (K, 2, N)
             mixed = torch.matmul(coefficients, memory)  # (K, 2, 2C)
@@ -124,7 +131,7 @@ class FourierMemorySteps(nn.Module):
         else:
             inner = self.inner_products(spectrum, memory)
             similarity = inner / (x_norm * cube_norms)
-            weights = sharpened_softmax(similarity, self.config.reading_rate, tangent=True)
+            weights = sharpened_softmax(similarity, reading_rate, tangent=True)
             mixed = torch.matmul(weights, memory)  # (K, 2C)
             readout_real, readout_imag = mixed[:, :channels], mixed[:, channels:]
             shifts = torch.zeros(size, 2, dtype=torch.int64)
@@ -132,21 +139,25 @@ class FourierMemorySteps(nn.Module):
         score = interest_score(x, readout)
         return readout, similarity, shifts, weights, score, inner
 
-    def write(self, x: torch.Tensor, memory: torch.Tensor, sqnorm: torch.Tensor, usage: torch.Tensor):
+    def write(self, x: torch.Tensor, memory: torch.Tensor, sqnorm: torch.Tensor, usage: torch.Tensor, writing_rate=None):
         """Eqs. (writing), (writing-vector), (cosine), (memory-usage), (writing-update)."""
         spectrum = self.feature_spectrum(x)
-        return self._write(x, spectrum, self.inner_products(spectrum, memory), memory, sqnorm, usage)
+        return self._write(x, spectrum, self.inner_products(spectrum, memory), memory, sqnorm, usage, writing_rate)
 
-    def step(self, x: torch.Tensor, memory: torch.Tensor, sqnorm: torch.Tensor, usage: torch.Tensor):
+    def step(self, x: torch.Tensor, memory: torch.Tensor, sqnorm: torch.Tensor, usage: torch.Tensor,
+             reading_rate=None, writing_rate=None):
         """Online learning in one pass: read and score, then write, sharing the DFT of x and <x, M_i>."""
         spectrum = self.feature_spectrum(x)
-        readout, similarity, shifts, read_weights, score, inner = self._read(x, spectrum, memory, sqnorm)
-        return (readout, similarity, shifts, read_weights, score, *self._write(x, spectrum, inner, memory, sqnorm, usage))
+        readout, similarity, shifts, read_weights, score, inner = self._read(x, spectrum, memory, sqnorm, reading_rate)
+        written = self._write(x, spectrum, inner, memory, sqnorm, usage, writing_rate)
+        return (readout, similarity, shifts, read_weights, score, *written)
 
-    def _write(self, x, spectrum, inner, memory, sqnorm, usage):
+    def _write(self, x, spectrum, inner, memory, sqnorm, usage, writing_rate=None):
+        if writing_rate is None:
+            writing_rate = self.config.writing_rate
         x_norm, cube_norms = self.norms(x, sqnorm)
         cosine = inner / (x_norm * cube_norms)
-        weights = sharpened_softmax(cosine, self.config.writing_rate, tangent=self.config.tangent_write)
+        weights = sharpened_softmax(cosine, writing_rate, tangent=self.config.tangent_write)
         if self.config.use_usage:
             weights = usage_corrected(weights, usage)
         keep = 1.0 - weights
@@ -158,14 +169,15 @@ class FourierMemorySteps(nn.Module):
 
 
 class ReadGraph(nn.Module):
-    """read.onnx: (feature (1, C, h, w), memory_spectrum, memory_sqnorm) -> readout, S, shifts, r, score."""
+    """read.onnx: (feature (1, C, h, w), memory_spectrum, memory_sqnorm, reading_rate ()) -> readout, S, shifts, r, score."""
 
     def __init__(self, steps: FourierMemorySteps) -> None:
         super().__init__()
         self.steps = steps
 
-    def forward(self, feature: torch.Tensor, memory_spectrum: torch.Tensor, memory_sqnorm: torch.Tensor):
-        readout, similarity, shifts, weights, score = self.steps.read(feature[0], memory_spectrum, memory_sqnorm)
+    def forward(self, feature: torch.Tensor, memory_spectrum: torch.Tensor, memory_sqnorm: torch.Tensor,
+                reading_rate: torch.Tensor | None = None):
+        readout, similarity, shifts, weights, score = self.steps.read(feature[0], memory_spectrum, memory_sqnorm, reading_rate)
         return readout.unsqueeze(0), similarity, shifts, weights, score
 
 
@@ -177,26 +189,30 @@ class StepGraph(nn.Module):
         self.steps = steps
 
     def forward(
-        self, feature: torch.Tensor, memory_spectrum: torch.Tensor, memory_sqnorm: torch.Tensor, usage: torch.Tensor
+        self, feature: torch.Tensor, memory_spectrum: torch.Tensor, memory_sqnorm: torch.Tensor, usage: torch.Tensor,
+        reading_rate: torch.Tensor | None = None, writing_rate: torch.Tensor | None = None,
     ):
-        readout, *rest = self.steps.step(feature[0], memory_spectrum, memory_sqnorm, usage)
+        readout, *rest = self.steps.step(feature[0], memory_spectrum, memory_sqnorm, usage, reading_rate, writing_rate)
         return (readout.unsqueeze(0), *rest)
 
 
 class WriteGraph(nn.Module):
-    """write.onnx: (feature, memory_spectrum, memory_sqnorm, usage) -> the new state and the writing vector."""
+    """write.onnx: (feature, memory_spectrum, memory_sqnorm, usage, writing_rate ()) -> the new state and the writing vector."""
 
     def __init__(self, steps: FourierMemorySteps) -> None:
         super().__init__()
         self.steps = steps
 
     def forward(
-        self, feature: torch.Tensor, memory_spectrum: torch.Tensor, memory_sqnorm: torch.Tensor, usage: torch.Tensor
+        self, feature: torch.Tensor, memory_spectrum: torch.Tensor, memory_sqnorm: torch.Tensor, usage: torch.Tensor,
+        writing_rate: torch.Tensor | None = None,
     ):
-        return self.steps.write(feature[0], memory_spectrum, memory_sqnorm, usage)
+        return self.steps.write(feature[0], memory_spectrum, memory_sqnorm, usage, writing_rate)
 
 
-def example_inputs(feature_shape: tuple[int, int, int], size: int, seed: int = 0) -> dict[str, torch.Tensor]:
+def example_inputs(
+    feature_shape: tuple[int, int, int], size: int, seed: int = 0, reading_rate: float = 5.0, writing_rate: float = 5.0
+) -> dict[str, torch.Tensor]:
     """Representative inputs for tracing the graphs (values matter only for the exporter's checks)."""
     generator = torch.Generator().manual_seed(seed)
     channels, height, width = feature_shape
@@ -206,4 +222,6 @@ def example_inputs(feature_shape: tuple[int, int, int], size: int, seed: int = 0
         "memory_spectrum": torch.randn(frequencies, size, 2 * channels, generator=generator),
         "memory_sqnorm": torch.rand(size, generator=generator) + 1.0,
         "usage": torch.rand(size, generator=generator) * 0.5,
+        "reading_rate": torch.tensor(float(reading_rate), dtype=torch.float32),
+        "writing_rate": torch.tensor(float(writing_rate), dtype=torch.float32),
     }

@@ -115,15 +115,20 @@ def export_encoder(encoder: nn.Module, width: int, height: int, path: Path, opse
 def export_memory_graphs(
     feature_shape: tuple[int, int, int], config: MemoryConfig, directory: Path, opset: int = DEFAULT_OPSET
 ) -> dict[str, dict[str, int]]:
-    """read.onnx, write.onnx and the fused step.onnx for this feature shape and memory; op counts per graph."""
+    """read.onnx, write.onnx and the fused step.onnx for this feature shape and memory; op counts per graph.
+
+    The rates are scalar inputs of the graphs (``reading_rate``, ``writing_rate``), traced with
+    the config's values; the bundle manifest records those as the defaults the runtime binds.
+    """
     steps = FourierMemorySteps(feature_shape, config)
-    example = example_inputs(feature_shape, config.size)
+    example = example_inputs(feature_shape, config.size, reading_rate=config.reading_rate, writing_rate=config.writing_rate)
     read_args = tuple(example[name] for name in READ_INPUTS)
     write_args = tuple(example[name] for name in WRITE_INPUTS)
+    step_args = tuple(example[name] for name in STEP_INPUTS)
     operators = {
         "read": export_graph(ReadGraph(steps), read_args, READ_INPUTS, READ_OUTPUTS, directory / "read.onnx", opset),
         "write": export_graph(WriteGraph(steps), write_args, WRITE_INPUTS, WRITE_OUTPUTS, directory / "write.onnx", opset),
-        "step": export_graph(StepGraph(steps), write_args, STEP_INPUTS, STEP_OUTPUTS, directory / "step.onnx", opset),
+        "step": export_graph(StepGraph(steps), step_args, STEP_INPUTS, STEP_OUTPUTS, directory / "step.onnx", opset),
     }
     if config.translation_invariant_read and operators["read"].get("DFT", 0) < 2:
         raise ExportError("read.onnx: expected the FFTs as ONNX DFT nodes, found none")

@@ -18,7 +18,9 @@ from vismem.runtime.errors import BundleError, StateError
 from vismem.runtime.state import MemoryState, load_state
 
 FORMAT = "vismem-bundle"
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2
+"""Version 2: the reading and writing rates are scalar inputs of the memory graphs (live tuning).
+Version 1 bundles had them baked in as constants and must be re-exported."""
 MANIFEST = "manifest.json"
 INITIAL_STATE = "memory.npz"
 
@@ -26,16 +28,19 @@ INITIAL_STATE = "memory.npz"
 GRAPH_SIGNATURES: dict[str, tuple[tuple[str, ...], tuple[str, ...]]] = {
     "encoder": (("image",), ("feature",)),
     "read": (
-        ("feature", "memory_spectrum", "memory_sqnorm"),
+        ("feature", "memory_spectrum", "memory_sqnorm", "reading_rate"),
         ("readout", "similarity", "shifts", "read_weights", "score"),
     ),
     "write": (
-        ("feature", "memory_spectrum", "memory_sqnorm", "usage"),
+        ("feature", "memory_spectrum", "memory_sqnorm", "usage", "writing_rate"),
         ("new_memory_spectrum", "new_memory_sqnorm", "new_usage", "write_weights"),
     ),
 }
-#: The online loop's fused read-score-write: the write's inputs, the read's and write's outputs.
-GRAPH_SIGNATURES["step"] = (GRAPH_SIGNATURES["write"][0], GRAPH_SIGNATURES["read"][1] + GRAPH_SIGNATURES["write"][1])
+#: The online loop's fused read-score-write: the state, both rates; the read's and write's outputs.
+GRAPH_SIGNATURES["step"] = (
+    ("feature", "memory_spectrum", "memory_sqnorm", "usage", "reading_rate", "writing_rate"),
+    GRAPH_SIGNATURES["read"][1] + GRAPH_SIGNATURES["write"][1],
+)
 REQUIRED_GRAPHS = ("encoder", "read", "write", "step")
 READ_VARIANTS = ("translation_invariant", "cosine")
 WRITE_VARIANTS = ("tangent", "softmax")
@@ -126,7 +131,10 @@ def parse_manifest(manifest: dict[str, Any], where: str) -> tuple[InputSpec, tup
         raise BundleError(f"{where}: not a vismem bundle manifest (format {manifest.get('format')!r})")
     version = manifest.get("format_version")
     if version != FORMAT_VERSION:
-        raise BundleError(f"{where}: bundle format version {version!r}, this vismem reads version {FORMAT_VERSION}")
+        hint = ""
+        if isinstance(version, int) and not isinstance(version, bool) and version < FORMAT_VERSION:
+            hint = " (an older bundle: re-export it with 'vismem export --out DIR --force')"
+        raise BundleError(f"{where}: bundle format version {version!r}, this vismem reads version {FORMAT_VERSION}{hint}")
     spec = _require(manifest, "input", dict, where)
     number = (int, float)
     input_spec = InputSpec(

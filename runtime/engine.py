@@ -4,6 +4,10 @@ The memory state lives in OrtValues between frames. The write graph's outputs ar
 second, preallocated set of OrtValues and the two sets swap after each write (double
 buffering), so a frame never reallocates or copies the memory. The canonical spatial state
 is produced only when asked for (checkpoints, exit).
+
+The reading and writing rates are scalar inputs of the graphs (bundle format 2): they start at
+the manifest's values and can be changed between frames (``MemoryEngine.reading_rate`` /
+``writing_rate``, e.g. by a MAVLink PARAM_SET) without reloading anything.
 """
 
 from __future__ import annotations
@@ -139,7 +143,37 @@ class MemoryEngine:
         self._check_signature("step", self.step_session)
         self._current: dict[str, ort.OrtValue] = {}
         self._spare: dict[str, ort.OrtValue] = {}
+        self._rates: dict[str, ort.OrtValue] = {}
+        self.reading_rate = bundle.memory.reading_rate
+        self.writing_rate = bundle.memory.writing_rate
         self.load(state)
+
+    # The rates are kept as 0-d float32 OrtValues, rebuilt only when set.
+    @property
+    def reading_rate(self) -> float:
+        """gamma_r, the sharpness of the reading vector (> 0; the manifest's value at start)."""
+        return self._reading_rate
+
+    @reading_rate.setter
+    def reading_rate(self, value: float) -> None:
+        self._reading_rate = self._set_rate("reading_rate", value)
+
+    @property
+    def writing_rate(self) -> float:
+        """gamma_w, the sharpness of the writing vector (> 0; the manifest's value at start)."""
+        return self._writing_rate
+
+    @writing_rate.setter
+    def writing_rate(self, value: float) -> None:
+        self._writing_rate = self._set_rate("writing_rate", value)
+
+    def _set_rate(self, name: str, value: float) -> float:
+        rate = float(value)
+        if not (np.isfinite(rate) and rate > 0):
+            raise VismemError(f"{name} must be a finite number > 0, got {value!r}")
+        rate32 = np.float32(rate)
+        self._rates[name] = self._ortvalue(np.array(rate32, dtype=np.float32))
+        return float(rate32)
 
     def _check_signature(self, name: str, session: ort.InferenceSession) -> None:
         inputs, outputs = GRAPH_SIGNATURES[name]
@@ -176,6 +210,7 @@ class MemoryEngine:
         binding.bind_ortvalue_input("feature", self._feature(feature))
         binding.bind_ortvalue_input("memory_spectrum", self._current["memory_spectrum"])
         binding.bind_ortvalue_input("memory_sqnorm", self._current["memory_sqnorm"])
+        binding.bind_ortvalue_input("reading_rate", self._rates["reading_rate"])
         for name in GRAPH_SIGNATURES["read"][1]:
             binding.bind_output(name, "cpu")
         self.read_session.run_with_iobinding(binding)
@@ -188,6 +223,7 @@ class MemoryEngine:
         binding.bind_ortvalue_input("feature", self._feature(feature))
         for name in _STATE_NAMES:
             binding.bind_ortvalue_input(name, self._current[name])
+        binding.bind_ortvalue_input("writing_rate", self._rates["writing_rate"])
         for name in _STATE_NAMES:
             binding.bind_ortvalue_output(f"new_{name}", self._spare[name])
         binding.bind_output("write_weights", "cpu")
@@ -205,6 +241,8 @@ class MemoryEngine:
         binding.bind_ortvalue_input("feature", self._feature(feature))
         for name in _STATE_NAMES:
             binding.bind_ortvalue_input(name, self._current[name])
+        binding.bind_ortvalue_input("reading_rate", self._rates["reading_rate"])
+        binding.bind_ortvalue_input("writing_rate", self._rates["writing_rate"])
         for name in GRAPH_SIGNATURES["read"][1]:
             binding.bind_output(name, "cpu")
         for name in _STATE_NAMES:

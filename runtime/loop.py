@@ -6,15 +6,24 @@ itself). The level is the smoothed score; an event policy decides which frames a
 interesting; interesting frames are saved with their density map and handed to listeners
 (MAVLink, logs). The memory state stays inside onnxruntime and is checkpointed on a timer and
 at exit.
+
+Other threads (the MAVLink link) never touch the memory or the policy directly: they ``post``
+a request that ``run`` executes on the loop thread between frames (and while a live source is
+silent), so a live parameter change or a command is never concurrent with a frame.
+Listeners run before a frame is logged and may add ``notes`` (e.g. the MAVLink messages sent
+for an event) that the per-frame and events logs then carry; ``log_event`` adds other audit
+records (parameter changes, commands) to the events log.
 """
 
 from __future__ import annotations
 
 import logging
+import queue
 import time
+from collections import deque
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Callable, Protocol
+from typing import Any, Callable, Protocol
 
 import numpy as np
 
@@ -49,6 +58,7 @@ class FrameResult:
     feature: np.ndarray = field(repr=False)
     readout: np.ndarray = field(repr=False)
     image_path: Path | None = None
+    notes: dict[str, Any] = field(default_factory=dict)  # added by listeners, written to the logs
 
 
 class FrameListener(Protocol):
@@ -74,6 +84,8 @@ class LoopOptions:
     max_frames: int | None = None
     online_writes: bool = True  # False: the paper's "no online learning" ablation
     int8: bool = False
+    recent_frames: int = 25  # features kept for "mark the current scene uninteresting"
+    realtime: bool = False  # pace files and folders at their frame rate (replays, ground-station tests)
 
 
 def build_policy(options: LoopOptions) -> EventPolicy:
@@ -107,6 +119,9 @@ class OnlineLoop:
         self.events = 0
         self.dropped = 0
         self.stop_requested = False
+        self.mavlink = None  # the MAVLink link beside this loop, if any (set by ``vismem run``)
+        self.recent: deque[np.ndarray] = deque(maxlen=max(1, int(self.options.recent_frames)))
+        self._requests: queue.SimpleQueue[Callable[[], None]] = queue.SimpleQueue()
         self._log = JsonlLog(self.options.log_path) if self.options.log_path else None
         self._events_log = None
         if self.options.events_dir:
@@ -135,6 +150,7 @@ class OnlineLoop:
             "encoder_ms": 1e3 * (encoded - prepared),
             "memory_ms": 1e3 * (stepped - encoded),
         }
+        self.recent.append(np.array(feature, copy=True))
         result = FrameResult(frame, t, read.score, level, event, latency, feature[0], read.readout[0])
         if event:
             self.events += 1
@@ -143,10 +159,54 @@ class OnlineLoop:
         for stage, value in latency.items():
             self.latency.add(stage.removesuffix("_ms"), value)
         self.frames += 1
-        self._record(result)
         for listener in self.listeners:
-            listener.on_frame(result)
+            try:
+                listener.on_frame(result)
+            except Exception:  # a listener's bug must not stop the scoring
+                log.exception("frame listener %r failed", listener)
+        self._record(result)
         return result
+
+    # ------------------------------------------------------------------ requests from other threads
+
+    def post(self, request: Callable[[], None]) -> None:
+        """Run ``request()`` on the loop thread between frames (thread-safe, never blocks)."""
+        self._requests.put(request)
+
+    def drain_requests(self) -> int:
+        """Execute the posted requests (call on the loop thread); returns how many ran."""
+        done = 0
+        while True:
+            try:
+                request = self._requests.get_nowait()
+            except queue.Empty:
+                return done
+            done += 1
+            try:
+                request()
+            except Exception:
+                log.exception("request %r from another thread failed", request)
+
+    def reset_memory(self) -> None:
+        """Forget everything: the bundle's initial memory, a fresh level and no recent frames (loop thread)."""
+        self.memory.load(self.bundle.initial_state())
+        self.smoother.reset()
+        self.recent.clear()
+
+    def mark_uninteresting(self, frames: int | None = None) -> int:
+        """Write the last ``frames`` (default: all kept) features into the memory again, so the
+        current scene reads as familiar; returns how many were written (loop thread)."""
+        recent = list(self.recent)
+        if frames is not None and frames > 0:
+            recent = recent[-int(frames):]
+        for feature in recent:
+            self.memory.write(feature)
+        return len(recent)
+
+    def log_event(self, record: dict[str, Any]) -> None:
+        """Add an audit record (parameter change, command, re-sent message) to the events log."""
+        if self._events_log:
+            self._events_log.write({**record, "after_frame": self.frames - 1, "wall_time": time.time()})
 
     def _save_event(self, result: FrameResult) -> Path | None:
         if not self.options.events_dir:
@@ -163,6 +223,7 @@ class OnlineLoop:
             "level": result.level,
             "event": result.event is not None,
             **{key: round(value, 3) for key, value in result.latency_ms.items()},
+            **result.notes,
         }
         if self._log:
             self._log.write(record)
@@ -185,13 +246,16 @@ class OnlineLoop:
         (checkpoints, heartbeats), and after every frame.
         """
         fps = source.fps or 25.0
+        paced_from: tuple[float, float] | None = None  # (wall clock, t) of the first paced frame
         while not self.stop_requested:
+            self.drain_requests()
             if self.options.max_frames is not None and self.frames >= self.options.max_frames:
                 break
             frame = source.read(timeout=idle_s)
             if frame is None:
                 if not source.live:
                     break
+                self.drain_requests()
                 if on_idle:
                     on_idle()
                 continue
@@ -201,10 +265,29 @@ class OnlineLoop:
                 t = frame.pos_ms / 1e3
             else:
                 t = frame.index / fps
+            if self.options.realtime and not source.live:
+                if paced_from is None:
+                    paced_from = (time.perf_counter(), t)
+                self._wait_until(paced_from[0] + (t - paced_from[1]), on_idle, idle_s)
+                if self.stop_requested:
+                    break
             self.process(frame, t)
             self.dropped = source.dropped
             if on_idle:
                 on_idle()
+
+    def _wait_until(self, deadline: float, on_idle: Callable[[], None] | None, idle_s: float) -> None:
+        """Sleep until ``deadline`` (perf_counter), serving posted requests meanwhile."""
+        last_idle = time.perf_counter()
+        while not self.stop_requested:
+            now = time.perf_counter()
+            if now >= deadline:
+                return
+            time.sleep(min(deadline - now, 0.02))
+            self.drain_requests()
+            if on_idle and time.perf_counter() - last_idle >= idle_s:
+                on_idle()
+                last_idle = time.perf_counter()
 
     def close(self) -> None:
         for output in (self._log, self._events_log, self._video):

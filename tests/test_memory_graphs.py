@@ -28,24 +28,32 @@ VARIANTS = {
 class OrtMemory:
     """Just enough of a runtime to drive the two graphs with numpy state."""
 
-    def __init__(self, folder: Path, state: MemoryState, shape: tuple[int, int, int]) -> None:
+    def __init__(self, folder: Path, state: MemoryState, shape: tuple[int, int, int], config: MemoryConfig) -> None:
         self.read_session = ort.InferenceSession(str(folder / "read.onnx"), providers=["CPUExecutionProvider"])
         self.write_session = ort.InferenceSession(str(folder / "write.onnx"), providers=["CPUExecutionProvider"])
         self.resident = to_resident(state)
         self.shape = shape
+        self.rates = _rates(config)
 
     def observe(self, x: np.ndarray) -> dict:
         feature = x[None].astype(np.float32)
         read = dict(zip(READ_OUTPUTS, self.read_session.run(None, {
-            "feature": feature, "memory_spectrum": self.resident.spectrum, "memory_sqnorm": self.resident.sqnorm})))
+            "feature": feature, "memory_spectrum": self.resident.spectrum, "memory_sqnorm": self.resident.sqnorm,
+            "reading_rate": self.rates["reading_rate"]})))
         written = dict(zip(WRITE_OUTPUTS, self.write_session.run(None, {
             "feature": feature, "memory_spectrum": self.resident.spectrum, "memory_sqnorm": self.resident.sqnorm,
-            "usage": self.resident.usage})))
+            "usage": self.resident.usage, "writing_rate": self.rates["writing_rate"]})))
         self.resident = ResidentMemory(written["new_memory_spectrum"], written["new_memory_sqnorm"], written["new_usage"])
         return {**read, **written}
 
     def state(self) -> MemoryState:
         return from_resident(self.resident, self.shape)
+
+
+def _rates(config: MemoryConfig) -> dict[str, np.ndarray]:
+    """The graphs' scalar rate inputs (bundle format 2) for a config."""
+    return {"reading_rate": np.array(config.reading_rate, dtype=np.float32),
+            "writing_rate": np.array(config.writing_rate, dtype=np.float32)}
 
 
 def _rel(a: np.ndarray, b: np.ndarray) -> float:
@@ -68,7 +76,7 @@ def test_graphs_follow_the_module_over_an_online_loop(tmp_path: Path, shape, var
     assert operators["read"]["DFT"] >= 2 and operators["write"]["DFT"] >= 1
     reference = VisualMemory(shape, config, generator=torch.Generator().manual_seed(1))
     initial = MemoryState(reference.memory.numpy(), reference.usage.numpy())
-    graphs = OrtMemory(tmp_path, initial, shape)
+    graphs = OrtMemory(tmp_path, initial, shape, config)
     oracle = OracleMemory(
         initial.memory.astype(np.float64), initial.usage.astype(np.float64), config.reading_rate, config.writing_rate,
         config.translation_invariant_read, config.tangent_write, config.use_usage,
@@ -104,7 +112,7 @@ def test_shifted_copy_is_recalled_only_with_translation_invariant_read(tmp_path:
         folder.mkdir()
         export_memory_graphs(shape, VARIANTS[name], folder)
         reference = VisualMemory(shape, VARIANTS[name], generator=torch.Generator().manual_seed(0))
-        graphs = OrtMemory(folder, MemoryState(reference.memory.numpy(), reference.usage.numpy()), shape)
+        graphs = OrtMemory(folder, MemoryState(reference.memory.numpy(), reference.usage.numpy()), shape, VARIANTS[name])
         for _ in range(4):
             graphs.observe(x)
         got = graphs.observe(shifted)
@@ -141,7 +149,7 @@ def test_fused_step_equals_read_then_write(tmp_path: Path) -> None:
     config = VARIANTS["paper"]
     export_memory_graphs(shape, config, tmp_path)
     reference = VisualMemory(shape, config, generator=torch.Generator().manual_seed(5))
-    graphs = OrtMemory(tmp_path, MemoryState(reference.memory.numpy(), reference.usage.numpy()), shape)
+    graphs = OrtMemory(tmp_path, MemoryState(reference.memory.numpy(), reference.usage.numpy()), shape, config)
     step = ort.InferenceSession(str(tmp_path / "step.onnx"), providers=["CPUExecutionProvider"])
     rng = np.random.default_rng(6)
     base = rng.standard_normal(shape)
@@ -149,7 +157,35 @@ def test_fused_step_equals_read_then_write(tmp_path: Path) -> None:
         x = (np.roll(base, (frame, 2 * frame), axis=(1, 2)) + 0.1 * rng.standard_normal(shape)).astype(np.float32)
         before = graphs.resident
         fused = dict(zip(READ_OUTPUTS + WRITE_OUTPUTS, step.run(None, {
-            "feature": x[None], "memory_spectrum": before.spectrum, "memory_sqnorm": before.sqnorm, "usage": before.usage})))
+            "feature": x[None], "memory_spectrum": before.spectrum, "memory_sqnorm": before.sqnorm, "usage": before.usage,
+            **_rates(config)})))
         separate = graphs.observe(x)
         for name, value in separate.items():
             np.testing.assert_allclose(fused[name], value, rtol=1e-5, atol=1e-5, err_msg=f"{name}, frame {frame}")
+
+
+def test_rates_are_graph_inputs_that_match_the_module_at_any_value(tmp_path: Path) -> None:
+    """gamma_r and gamma_w are inputs (bundle format 2): other values than the exported ones give the
+    module's results with those rates, so the runtime can tune them live without re-exporting."""
+    shape = (6, 5, 4)
+    config = VARIANTS["paper"]
+    export_memory_graphs(shape, config, tmp_path)
+    step = ort.InferenceSession(str(tmp_path / "step.onnx"), providers=["CPUExecutionProvider"])
+    assert [i.name for i in step.get_inputs()][-2:] == ["reading_rate", "writing_rate"]
+    assert all(i.shape == [] for i in step.get_inputs()[-2:])
+    rng = np.random.default_rng(7)
+    x = rng.standard_normal(shape).astype(np.float32)
+    writes = {}
+    for rates in ((5.0, 5.0), (0.5, 20.0), (12.0, 1.0)):
+        tuned = MemoryConfig(size=config.size, reading_rate=rates[0], writing_rate=rates[1])
+        reference = VisualMemory(shape, tuned, generator=torch.Generator().manual_seed(8))
+        resident = to_resident(MemoryState(reference.memory.numpy(), reference.usage.numpy()))
+        got = dict(zip(READ_OUTPUTS + WRITE_OUTPUTS, step.run(None, {
+            "feature": x[None], "memory_spectrum": resident.spectrum, "memory_sqnorm": resident.sqnorm,
+            "usage": resident.usage, **_rates(tuned)})))
+        read = reference.read(torch.from_numpy(x))
+        np.testing.assert_allclose(got["read_weights"], read.weights.numpy(), rtol=1e-4, atol=1e-6)
+        reference.write(torch.from_numpy(x))
+        np.testing.assert_allclose(got["new_usage"], reference.usage.numpy(), rtol=1e-4, atol=1e-6)
+        writes[rates] = got["write_weights"]
+    assert np.abs(writes[(0.5, 20.0)] - writes[(12.0, 1.0)]).max() > 1e-3  # the rate really changes the write

@@ -4,8 +4,8 @@
 2. short-term learning: the clip's first scene (``bikes.mp4`` frames 0-29, its first 1.2 s)
    is written into the memory as uninteresting;
 3. the online loop over the whole clip, from the learned memory: per-frame log, events with
-   their JPEGs and density maps, an annotated video, the memory state, MAVLink to the local
-   ground-station port when a MAVLink link is available;
+   their JPEGs and density maps, an annotated video, the memory state, and MAVLink to the local
+   ground-station port (udpout:127.0.0.1:14550: open QGroundControl or MAVProxy to see the tags);
 4. where everything is.
 """
 
@@ -22,6 +22,9 @@ from vismem.tools import learn, run
 from vismem.tools.samples import sample_video
 
 LEARN_FRAMES = ":30"  # bikes.mp4 cuts to a new scene at frame 30
+#: Where the demo sends its MAVLink: the port a ground station (QGroundControl, MAVProxy) listens on
+#: by default. Nobody listening costs the loop nothing (UDP, sent from the link's own thread).
+DEMO_MAVLINK = "udpout:127.0.0.1:14550"
 
 
 def build_parser(prog: str | None = None) -> argparse.ArgumentParser:
@@ -72,6 +75,7 @@ def main(argv: list[str] | None = None, prog: str | None = None) -> int:
     run_args = run.build_parser().parse_args([
         "--bundle", str(bundle), "--source", source, "--state", str(state), "--log", str(run_dir / "frames.jsonl"),
         "--events", str(run_dir / "events"), "--video", str(run_dir / "annotated.mp4"), *threads,
+        "--mavlink", DEMO_MAVLINK,
     ])
     loop = run.run_online(run_args, source)
     images = sorted((run_dir / "events").glob("*.jpg"))

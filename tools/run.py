@@ -13,6 +13,7 @@ from vismem.runtime.bundle import load_bundle
 from vismem.runtime.engine import MemoryEngine
 from vismem.runtime.errors import VismemError
 from vismem.runtime.loop import LoopOptions, OnlineLoop
+from vismem.runtime.mavlink_params import EXTRA_KEY, LiveParameters
 from vismem.runtime.outputs import format_summary
 from vismem.runtime.persistence import Checkpointer, StateStore, install_signal_handlers
 from vismem.runtime.sources import open_source
@@ -41,7 +42,22 @@ def add_run_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--provider", action="append", metavar="EP", help="execution provider: cpu (default), cuda, tensorrt; repeat to list fallbacks")
     parser.add_argument("--threads", type=int, default=None, help="onnxruntime threads (default: all cores)")
     parser.add_argument("--int8", action="store_true", help="use the bundle's INT8 encoder (exported with --int8)")
+    parser.add_argument("--realtime", action="store_true",
+                        help="pace a video file or folder at its frame rate, as a camera would deliver it")
     parser.add_argument("--quiet", action="store_true", help="print only the summary")
+    mav = parser.add_argument_group("MAVLink (tags events to the autopilot and ground station; DESIGN.md section 6)")
+    mav.add_argument("--mavlink", metavar="URL",
+                     help="pymavlink link: udpout:HOST:PORT, udpin:HOST:PORT, tcp:HOST:PORT or a serial device "
+                          "/dev/ttyACM0[,BAUD] (default baud 57600)")
+    mav.add_argument("--mavlink-key", metavar="KEY",
+                     help="MAVLink 2 signing: a passphrase, or a file holding it (sha256 as MAVProxy's 'signing key'); "
+                          "everything sent is signed, unsigned input other than HEARTBEAT/RADIO_STATUS is rejected")
+    mav.add_argument("--mavlink-sysid", type=int, metavar="ID",
+                     help="system id to use (default: learned from the autopilot's HEARTBEAT; 1 until then)")
+    mav.add_argument("--geotag-max-age", type=float, default=1.0, metavar="SECONDS",
+                     help="geotag an event only with a position at most this old (default 1; INT_GEO_AGE)")
+    mav.add_argument("--score-rate", type=float, default=2.0, metavar="HZ",
+                     help="NAMED_VALUE_FLOAT INT_SCORE stream rate, 0 = off (default 2, at most 5; INT_STREAM_HZ)")
 
 
 def build_parser(prog: str | None = None) -> argparse.ArgumentParser:
@@ -63,14 +79,41 @@ def loop_options(args: argparse.Namespace) -> LoopOptions:
         window=args.window, policy=args.policy, threshold=args.threshold, min_gap_s=args.min_gap,
         budget_per_minute=args.budget, rank_top_k=args.rank_k, rank_window=args.rank_window,
         log_path=args.log, events_dir=args.events, video_path=args.video, max_frames=args.max_frames,
-        online_writes=not args.no_online, int8=args.int8,
+        online_writes=not args.no_online, int8=args.int8, realtime=getattr(args, "realtime", False),
     )
+
+
+#: Persisted parameters and the flag that sets each; a flag given with a non-default value wins.
+_PARAM_FLAGS = {"INT_THRESHOLD": "threshold", "INT_MIN_GAP": "min_gap", "INT_BUDGET": "budget",
+                "INT_STREAM_HZ": "score_rate", "INT_GEO_AGE": "geotag_max_age"}
+
+
+def live_parameters(loop: OnlineLoop, args: argparse.Namespace, saved: dict, out=print) -> LiveParameters:
+    """The loop's tunable parameters: from the flags, then the values tuned live in an earlier run
+    (persisted in the state's extra) unless a flag overrides them."""
+    try:
+        params = LiveParameters(loop, stream_hz=getattr(args, "score_rate", 2.0),
+                                geotag_max_age_s=getattr(args, "geotag_max_age", 1.0))
+    except ValueError as error:
+        raise VismemError(f"--score-rate / --geotag-max-age: {error}") from None
+    stored = saved.get(EXTRA_KEY) if isinstance(saved, dict) else None
+    if isinstance(stored, dict):
+        defaults = argparse.ArgumentParser()
+        add_run_arguments(defaults)
+        kept = {name: value for name, value in stored.items()
+                if not (name in _PARAM_FLAGS and getattr(args, _PARAM_FLAGS[name], None) != defaults.get_default(_PARAM_FLAGS[name]))}
+        current = params.values()
+        restored = {name: value for name, value in params.restore(kept).items() if value != current.get(name)}
+        if restored:
+            out("parameters: restored from the state " + ", ".join(f"{name}={value:g}" for name, value in restored.items()))
+    return params
 
 
 def run_online(args: argparse.Namespace, source_spec: str, out=print) -> OnlineLoop:
     """Resume the memory, run the loop over the source, checkpoint, and print the summary."""
     bundle = load_bundle(args.bundle)
     options = loop_options(args)
+    link_options = mavlink_options(args)  # a bad URL or key fails here, before the camera opens
     source = open_source(source_spec)
     store = StateStore(args.state, bundle) if args.state else None
     if store:
@@ -81,8 +124,11 @@ def run_online(args: argparse.Namespace, source_spec: str, out=print) -> OnlineL
         out("memory: the bundle's initial memory (no --state: nothing is kept after this run)")
     memory = MemoryEngine(bundle, state, args.provider, args.threads)
     loop = OnlineLoop(bundle, memory, options, args.provider, args.threads)
+    params = live_parameters(loop, args, state.extra, out)
+    link = start_mavlink(loop, params, link_options, out)
     checkpointer = (
-        Checkpointer(store, memory.state, args.checkpoint_every, get_extra=lambda: {"frames": loop.frames})
+        Checkpointer(store, memory.state, args.checkpoint_every,
+                     get_extra=lambda: {"frames": loop.frames, EXTRA_KEY: params.values()})
         if store else None
     )
     started = time.perf_counter()
@@ -103,6 +149,9 @@ def run_online(args: argparse.Namespace, source_spec: str, out=print) -> OnlineL
                 out(f"stopping on {handlers.signal_name}")
     finally:
         source.close()
+        if link:
+            link.close()
+        loop.drain_requests()  # what the link posted last (audit records) still reaches the events log
         loop.close()
         if checkpointer:
             checkpointer.final_save()
@@ -110,7 +159,36 @@ def run_online(args: argparse.Namespace, source_spec: str, out=print) -> OnlineL
     outputs = {name: str(path) for name, path in (("log", args.log), ("events", args.events), ("video", args.video),
                                                    ("state", args.state)) if path}
     out(format_summary(loop.frames, elapsed, loop.latency, loop.dropped, loop.events, outputs))
+    if link:
+        out("  " + link.summary())
+    loop.mavlink = link
     return loop
+
+
+def mavlink_options(args: argparse.Namespace):
+    """The MAVLink link's options if ``--mavlink`` was given (imports pymavlink only then), else None."""
+    url = getattr(args, "mavlink", None)
+    if not url:
+        if getattr(args, "mavlink_key", None) or getattr(args, "mavlink_sysid", None) is not None:
+            raise VismemError("--mavlink-key and --mavlink-sysid need --mavlink URL")
+        return None
+    from vismem.runtime.mavlink import MavlinkOptions, load_key
+
+    key = load_key(args.mavlink_key) if args.mavlink_key else None
+    return MavlinkOptions(url, sysid=args.mavlink_sysid, key=key)
+
+
+def start_mavlink(loop: OnlineLoop, params: LiveParameters, options, out=print):
+    """The MAVLink component beside the loop (None without ``--mavlink``)."""
+    if options is None:
+        return None
+    from vismem.runtime.mavlink import MavlinkLink
+
+    link = MavlinkLink(loop, params, options).start()
+    who = f"system {options.sysid}" if options.sysid is not None else "the autopilot's system id"
+    out(f"mavlink: {options.url} as component 191 of {who}{', signed' if options.key else ''}; "
+        f"parameters {', '.join(params.names())}")
+    return link
 
 
 def main(argv: list[str] | None = None, prog: str | None = None) -> int:
