@@ -1,0 +1,77 @@
+"""``vismem bench``: every stage, the memory footprint, learning throughput and --compare."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import pytest
+
+from vismem.tools import bench
+from vismem.tools.cli import main
+
+EXPECTED_STAGES = {"decode", "preprocess", "encoder", "read", "write", "read+write", "step", "score", "online step",
+                   "mavlink", "total"}
+
+
+def _bench_json(capsys, *args: str) -> dict:
+    assert main(["bench", *args, "--json"]) == 0
+    return json.loads(capsys.readouterr().out)
+
+
+def test_bench_json_has_every_stage(small_bundle, capsys) -> None:
+    result = _bench_json(capsys, "--bundle", str(small_bundle), "--frames", "4", "--warmup", "1",
+                         "--learn-images", "3", "--learn-epochs", "1", "--threads", "1")
+    assert set(result["stages_ms"]) == EXPECTED_STAGES
+    for name, stats in result["stages_ms"].items():
+        assert stats is not None, f"{name}: {result['mavlink_note']}"
+        assert {"median", "p90", "p99"} <= set(stats) and stats["median"] >= 0
+    assert result["frames_timed"] == 4 and result["warmup"] == 1 and result["threads"] == 1
+    assert result["providers"][-1] == "CPUExecutionProvider"
+    assert result["memory_size"] == 20 and result["feature_shape"] == [320, 4, 4]
+    assert result["memory_footprint"]["after_loop"]["peak_rss_mib"] > 10
+    learning = result["learning"]
+    assert learning["images"] == 3 and learning["epochs"] == 1 and learning["learn_images_per_s"] > 0
+    assert "compare" not in result
+
+
+def test_bench_table_on_synthetic_frames(small_bundle, capsys) -> None:
+    assert main(["bench", "--bundle", str(small_bundle), "--frames", "3", "--warmup", "0", "--source", "synthetic",
+                 "--learn-images", "0"]) == 0
+    out = capsys.readouterr().out
+    for name in EXPECTED_STAGES:
+        assert any(line.startswith(name + " ") for line in out.splitlines()), name
+    assert "machine:" in out and "threads" in out and "CPUExecutionProvider" in out
+    assert "RSS" in out and "short-term learning" not in out
+
+
+def test_bench_compare(small_bundle, capsys) -> None:
+    pytest.importorskip("torch")
+    result = _bench_json(capsys, "--bundle", str(small_bundle), "--frames", "3", "--warmup", "1",
+                         "--source", "synthetic", "--learn-images", "0", "--compare")
+    compare = result["compare"]
+    assert set(compare["ratio"]) == {"preprocess", "encoder", "step", "online step"}
+    assert all(ratio > 0 for ratio in compare["ratio"].values())
+    assert compare["stages_ms"]["online step"]["median"] > 0
+
+
+def test_bench_stays_torch_free() -> None:
+    code = ("import sys, vismem.tools.bench; "
+            "assert not any(m == 'torch' or m.startswith('torch.') for m in sys.modules), 'bench imported torch'")
+    subprocess.run([sys.executable, "-c", code], check=True)
+
+
+def test_compare_without_torch_is_one_line(monkeypatch) -> None:
+    import builtins
+
+    real_import = builtins.__import__
+
+    def no_torch(name, *args, **kwargs):
+        if name == "torch" or name.startswith("torch."):
+            raise ModuleNotFoundError(f"No module named {name!r}", name=name)
+        return real_import(name, *args, **kwargs)
+
+    monkeypatch.setattr(builtins, "__import__", no_torch)
+    with pytest.raises(bench.VismemError, match="--compare needs torch"):
+        bench._torch()
