@@ -75,11 +75,11 @@ def main(argv: list[str] | None = None, prog: str | None = None) -> int:
     run_args = run.build_parser().parse_args([
         "--bundle", str(bundle), "--source", source, "--state", str(state), "--log", str(run_dir / "frames.jsonl"),
         "--events", str(run_dir / "events"), "--video", str(run_dir / "annotated.mp4"), *threads,
-        "--mavlink", DEMO_MAVLINK,
+        "--mavlink", DEMO_MAVLINK, "--report",
     ])
     loop = run.run_online(run_args, source)
     images = sorted((run_dir / "events").glob("*.jpg"))
     print(f"\ninteresting frames ({len(images)}): {', '.join(str(p.stem.split('_')[-1].lstrip('0') or '0') for p in images)}")
     print(f"results in {run_dir}/: frames.jsonl (every frame), events/ (events.jsonl + JPEGs with density maps), "
-          f"annotated.mp4; memory state {state}")
+          f"annotated.mp4, report.html (flight review); memory state {state}")
     return 0 if loop.frames else 1

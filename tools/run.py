@@ -44,6 +44,9 @@ def add_run_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--int8", action="store_true", help="use the bundle's INT8 encoder (exported with --int8)")
     parser.add_argument("--realtime", action="store_true",
                         help="pace a video file or folder at its frame rate, as a camera would deliver it")
+    parser.add_argument("--report", action="store_true",
+                        help="when the run ends, write the flight review (report.html, map.png, events.geojson/.kml) "
+                        "next to --log / --events (needs matplotlib)")
     parser.add_argument("--quiet", action="store_true", help="print only the summary")
     mav = parser.add_argument_group("MAVLink (tags events to the autopilot and ground station; DESIGN.md section 6)")
     mav.add_argument("--mavlink", metavar="URL",
@@ -69,6 +72,8 @@ def build_parser(prog: str | None = None) -> argparse.ArgumentParser:
 
 
 def loop_options(args: argparse.Namespace) -> LoopOptions:
+    if args.report and not (args.log or args.events):
+        raise VismemError("--report needs --log FILE.jsonl or --events DIR to report on")
     if args.window < 1:
         raise VismemError(f"--window must be >= 1, got {args.window}")
     if args.policy == "rank" and not 1 <= args.rank_k <= args.rank_window:
@@ -162,6 +167,12 @@ def run_online(args: argparse.Namespace, source_spec: str, out=print) -> OnlineL
     if link:
         out("  " + link.summary())
     loop.mavlink = link
+    if args.report:
+        from vismem.tools.report import write_report
+
+        folder = args.log.parent if args.log else args.events.parent
+        files = write_report(folder, frames_log=args.log, events_dir=args.events, out_dir=folder)
+        out(f"  report  {files['html']} (map, timeline, events.geojson, events.kml beside it)")
     return loop
 
 
