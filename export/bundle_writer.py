@@ -19,7 +19,7 @@ import numpy as np
 import torch
 
 from vismem import __version__
-from vismem.export.onnx_export import DEFAULT_OPSET, export_encoder, export_memory_graphs
+from vismem.export.onnx_export import DEFAULT_OPSET, export_encoder, export_graph, export_memory_graphs
 from vismem.export.parity import ParityReport, run_parity
 from vismem.models.encoders import DEFAULT_ENCODER, build_encoder, encoder_info
 from vismem.models.memory import MemoryConfig, VisualMemory
@@ -27,6 +27,8 @@ from vismem.runtime import bundle as bundle_format
 from vismem.runtime.bundle import load_bundle, parse_manifest, sha256_file
 from vismem.runtime.errors import VismemError
 from vismem.runtime.state import MemoryState, save_state
+
+DECODER_TOLERANCE = 1e-3  # max |onnxruntime - torch| relative to max |torch| of decoder.onnx
 
 
 @dataclass
@@ -44,6 +46,9 @@ class ExportOptions:
     parity_frames: list[np.ndarray] | None = None
     int8_calibration: list[np.ndarray] | None = None
     force: bool = False
+    #: A ``vismem train`` checkpoint: its encoder replaces ``backbone``/``weights`` and its decoder
+    #: is exported as decoder.onnx (feature -> image).
+    training_checkpoint: Path | None = None
 
 
 def default_real_frames() -> list[np.ndarray]:
@@ -86,7 +91,7 @@ def build_manifest(options: ExportOptions, feature_shape: tuple[int, int, int], 
         "backbone": {
             "name": info.name,
             "layer": info.layer,
-            "weights": str(options.weights) if options.weights else info.pretrained,
+            "weights": str(options.weights or options.training_checkpoint or "") or info.pretrained,
             "stride": info.stride,
         },
         "input": {
@@ -123,8 +128,17 @@ def write_bundle(options: ExportOptions, progress=print) -> tuple[Path, ParityRe
         raise VismemError(str(error)) from None
     check_output_folder(options.out, options.force)
     torch.manual_seed(options.seed)  # random-initialised backbones are reproducible
+    decoder, training = None, None
     try:
-        encoder = build_encoder(options.backbone, options.weights)
+        if options.training_checkpoint is not None:
+            from vismem.models.autoencoder import load_autoencoder
+
+            autoencoder, training = load_autoencoder(options.training_checkpoint)
+            encoder, decoder = autoencoder.encoder, autoencoder.decoder
+            if training["model"]["encoder"] != options.backbone:
+                raise ValueError(f"--checkpoint {options.training_checkpoint}: trained with {training['model']['encoder']}, not {options.backbone}")
+        else:
+            encoder = build_encoder(options.backbone, options.weights)
     except (ValueError, FileNotFoundError, RuntimeError) as error:
         raise VismemError(str(error)) from None
     try:
@@ -137,16 +151,29 @@ def write_bundle(options: ExportOptions, progress=print) -> tuple[Path, ParityRe
         operators = {"encoder": export_encoder(encoder, options.input_width, options.input_height, staging / "encoder.onnx", options.opset)}
         progress(f"exporting memory read/write graphs (N={options.memory.size})")
         operators.update(export_memory_graphs(feature_shape, options.memory, staging, options.opset))
+        if decoder is not None:
+            progress("exporting the decoder (feature -> image)")
+            operators["decoder"] = export_graph(decoder, (torch.zeros(1, *feature_shape),), ("feature",), ("image",),
+                                                staging / "decoder.onnx", options.opset)
         initial = VisualMemory(feature_shape, options.memory, generator=torch.Generator().manual_seed(options.seed))
         state = MemoryState(initial.memory.numpy(), initial.usage.numpy())
         save_state(staging / bundle_format.INITIAL_STATE, state)
         manifest = build_manifest(options, feature_shape, operators)
+        if decoder is not None:
+            manifest["graphs"]["decoder"] = {"file": "decoder.onnx", "inputs": ["feature"], "outputs": ["image"],
+                                             "operators": operators["decoder"], "output": training["input"]["decoder_output"]}
+            manifest["training"] = {"checkpoint": str(options.training_checkpoint), **training["progress"],
+                                    "input": [training["input"]["width"], training["input"]["height"]]}
         _seal(staging, manifest)
         progress("checking parity against PyTorch")
         bundle = load_bundle(staging)
         frames = options.parity_frames or default_real_frames()
         report = run_parity(bundle, encoder, options.memory, state, frames)
         manifest["parity"] = report.as_dict()
+        if decoder is not None:
+            difference = manifest["parity"]["decoder_max_rel_diff"] = _decoder_parity(staging / "decoder.onnx", encoder, decoder, bundle)
+            if difference > DECODER_TOLERANCE:
+                raise VismemError(f"parity check failed, no bundle written: decoder differs by {difference:.2e} (relative) > {DECODER_TOLERANCE:g}")
         if options.int8_calibration:
             from vismem.export.quantize import quantize_encoder
 
@@ -162,6 +189,22 @@ def write_bundle(options: ExportOptions, progress=print) -> tuple[Path, ParityRe
         if staging.exists():
             shutil.rmtree(staging, ignore_errors=True)
     return options.out, report
+
+
+def _decoder_parity(path: Path, encoder: torch.nn.Module, decoder: torch.nn.Module, bundle) -> float:
+    """max |onnxruntime - torch| / max |torch| of decoder.onnx on the features of random inputs."""
+    from vismem.runtime.engine import open_session
+
+    session = open_session(path, ["CPUExecutionProvider"], None)
+    worst = 0.0
+    with torch.no_grad():
+        for seed in range(2):
+            image = torch.randn(1, 3, bundle.input.height, bundle.input.width, generator=torch.Generator().manual_seed(seed))
+            feature = encoder.eval()(image)
+            expected = decoder.eval()(feature).numpy()
+            got = session.run(["image"], {"feature": feature.numpy()})[0]
+            worst = max(worst, float(np.abs(got - expected).max() / max(np.abs(expected).max(), 1e-12)))
+    return worst
 
 
 def _seal(folder: Path, manifest: dict) -> None:

@@ -1,4 +1,4 @@
-"""``vismem export``: a backbone (packaged pretrained, or a local checkpoint) -> a verified bundle."""
+"""``vismem export``: a backbone (packaged pretrained, local weights, or a ``vismem train`` checkpoint) -> a verified bundle."""
 
 from __future__ import annotations
 
@@ -41,15 +41,17 @@ def build_parser(prog: str | None = None) -> argparse.ArgumentParser:
         "and write a bundle for 'vismem run'.",
     )
     parser.add_argument("--out", type=Path, required=True, help="bundle folder to write (must not exist, or --force)")
-    parser.add_argument("--backbone", default=DEFAULT_ENCODER, help=f"encoder: {', '.join(ENCODERS)} (default {DEFAULT_ENCODER})")
+    parser.add_argument("--backbone", help=f"encoder: {', '.join(ENCODERS)} (default {DEFAULT_ENCODER}, or the one a training checkpoint was trained with)")
     parser.add_argument(
         "--checkpoint",
         type=Path,
-        help="local weights for the backbone (a state dict of its full classifier, torchvision naming); "
+        help="a 'vismem train' checkpoint (last.pt/best.pt: its encoder, plus its decoder as decoder.onnx), or local "
+        "weights for the backbone (a state dict of its full classifier, torchvision naming); "
         "default: packaged ImageNet weights for efficientnet_lite0, random initialisation for the others",
     )
-    parser.add_argument("--input-size", type=parse_size, default=(256, 256), metavar="PX|WxH",
-                        help="encoder input size, a multiple of the backbone stride (default 256: an 8x8 feature map)")
+    parser.add_argument("--input-size", type=parse_size, metavar="PX|WxH",
+                        help="encoder input size, a multiple of the backbone stride (default 256: an 8x8 feature map; "
+                        "for a training checkpoint, the size it was trained at)")
     parser.add_argument("--memory-size", type=int, default=100, metavar="N", help="number of memory cubes N (default 100)")
     parser.add_argument("--reading-rate", type=float, default=5.0, help="gamma_r (default 5)")
     parser.add_argument("--writing-rate", type=float, default=5.0, help="gamma_w (default 5)")
@@ -73,6 +75,21 @@ def main(argv: list[str] | None = None, prog: str | None = None) -> int:
     args = build_parser(prog).parse_args(argv)
     if args.memory_size < 1:
         raise VismemError(f"--memory-size must be >= 1, got {args.memory_size}")
+    training_checkpoint = None
+    if args.checkpoint is not None and args.checkpoint.is_file():
+        from vismem.models.autoencoder import is_training_checkpoint, read_checkpoint
+
+        if is_training_checkpoint(args.checkpoint):
+            try:
+                trained = read_checkpoint(args.checkpoint)[1]
+            except ValueError as error:
+                raise VismemError(f"--checkpoint: {error}") from None
+            trained_with = trained["model"]["encoder"]
+            args.input_size = args.input_size or (trained["input"]["width"], trained["input"]["height"])
+            if args.backbone not in (None, trained_with):
+                raise VismemError(f"--checkpoint {args.checkpoint}: trained with backbone {trained_with}, not {args.backbone}")
+            args.backbone, training_checkpoint = trained_with, args.checkpoint
+    args.backbone = args.backbone or DEFAULT_ENCODER
     if args.backbone not in ENCODERS:
         raise VismemError(f"--backbone: unknown backbone {args.backbone!r}; choose one of {', '.join(ENCODERS)}")
     if args.opset < DEFAULT_OPSET:
@@ -92,11 +109,11 @@ def main(argv: list[str] | None = None, prog: str | None = None) -> int:
         )
     except ValueError as error:
         raise VismemError(str(error)) from None
-    width, height = args.input_size
+    width, height = args.input_size or (256, 256)
     options = ExportOptions(
         out=args.out,
         backbone=args.backbone,
-        weights=args.checkpoint,
+        weights=None if training_checkpoint else args.checkpoint,
         input_width=width,
         input_height=height,
         memory=config,
@@ -105,6 +122,7 @@ def main(argv: list[str] | None = None, prog: str | None = None) -> int:
         parity_frames=read_frames(args.frames, 8) if args.frames else None,
         int8_calibration=read_frames(args.calibration, 64) if args.int8 else None,
         force=args.force,
+        training_checkpoint=training_checkpoint,
     )
     out, report = write_bundle(options)
     print(

@@ -27,6 +27,7 @@ class Subcommand:
 
 SUBCOMMANDS: dict[str, Subcommand] = {
     "demo": Subcommand("tools.demo", "the main job on the bundled defaults: build, learn the first scene, run bikes.mp4"),
+    "train": Subcommand("tools.train", "long-term learning: train the autoencoder on images, videos or COCO (torchrun-able)", "train"),
     "export": Subcommand(
         "export.cli", "export encoder + memory read/write to ONNX, verified against PyTorch, as a bundle", "train"
     ),

@@ -1,0 +1,266 @@
+"""Long-term learning (issue 6): decoder, autoencoder, the training loop, torchrun/DDP, export.
+
+Everything runs on tiny data made here (generated pictures at 64 px), never a download.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+import torch
+
+from media import free_port
+from vismem.models.autoencoder import Autoencoder, is_training_checkpoint, load_autoencoder, normalize
+from vismem.models.decoder import Decoder, decoder_widths
+from vismem.models.encoders import ENCODERS, encoder_info
+from vismem.models.train import DEBUG_ENV, TrainConfig, scan_corpus, state_digest
+from vismem.tools.cli import main
+
+SIZE = 64
+TINY = ["--input-size", str(SIZE), "--decoder-width", "4", "--batch-size", "2", "--workers", "0", "--quiet"]
+
+
+def picture(seed: int, width: int = 96, height: int = 80) -> np.ndarray:
+    """A BGR test picture: a colour gradient with a few filled shapes."""
+    rng = np.random.default_rng(seed)
+    y, x = np.mgrid[0:height, 0:width].astype(np.float32)
+    image = np.stack([(x / width) * rng.uniform(80, 255), (y / height) * rng.uniform(80, 255),
+                      np.full_like(x, rng.uniform(0, 255))], axis=-1).astype(np.uint8)
+    for _ in range(3):
+        colour = tuple(int(c) for c in rng.integers(0, 256, 3))
+        centre = (int(rng.integers(10, width - 10)), int(rng.integers(10, height - 10)))
+        if rng.random() < 0.5:
+            cv2.circle(image, centre, int(rng.integers(5, 20)), colour, -1)
+        else:
+            cv2.rectangle(image, centre, (centre[0] + 15, centre[1] + 12), colour, -1)
+    return image
+
+
+def image_folder(root: Path, count: int = 6, broken: bool = False) -> Path:
+    """``count`` pictures in nested folders (png and jpg), optionally one undecodable file."""
+    (root / "sub").mkdir(parents=True, exist_ok=True)
+    for i in range(count):
+        folder = root / "sub" if i % 2 else root
+        cv2.imwrite(str(folder / f"img{i}.{'png' if i % 3 else 'jpg'}"), picture(i))
+    if broken:
+        (root / "broken.jpg").write_bytes(b"\xff\xd8 this is not a jpeg")
+    return root
+
+
+def run_cli(args: list[str], capsys) -> tuple[int, str, str]:
+    code = main(args)
+    captured = capsys.readouterr()
+    return code, captured.out, captured.err
+
+
+# ------------------------------------------------------------------------------ the model
+
+
+@pytest.mark.parametrize("name", sorted(ENCODERS))
+def test_decoder_restores_the_input_resolution_for_every_backbone(name: str) -> None:
+    torch.manual_seed(0)
+    model = Autoencoder(name, decoder_width=2).eval()
+    for width, height in ((SIZE, SIZE), (96, 64)):
+        x = torch.randn(1, 3, height, width)
+        with torch.no_grad():
+            feature = model.encode(x)
+            assert feature.shape == (1, *encoder_info(name).feature_shape(width, height))
+            assert model(x).shape == x.shape
+    assert len(model.decoder.blocks) == 5  # stride 32 = five x2 upsamplings
+    assert not any(p.requires_grad for p in model.encoder.parameters())
+
+
+def test_decoder_widths_and_trainable_encoder() -> None:
+    assert decoder_widths(32, 16) == [256, 128, 64, 32, 16]
+    with pytest.raises(ValueError):
+        decoder_widths(24)
+    assert Decoder(320, 32, 4)(torch.zeros(2, 320, 2, 3)).shape == (2, 3, 64, 96)
+    model = Autoencoder("mobilenet_v3_small", decoder_width=2, train_encoder=True)
+    trainable = [p for p in model.encoder.parameters() if p.requires_grad]
+    assert trainable and all(p.grad is None for p in trainable)
+    model.train()
+    assert model.encoder.training  # a trained encoder updates its batch-norm statistics
+    frozen = Autoencoder("mobilenet_v3_small", decoder_width=2).train()
+    assert not frozen.encoder.training and frozen.decoder.training
+
+
+def test_a_few_steps_lower_the_reconstruction_loss() -> None:
+    torch.manual_seed(0)
+    model = Autoencoder(decoder_width=4)
+    info = encoder_info("efficientnet_lite0")
+    images = torch.stack([torch.from_numpy(cv2.resize(picture(i), (SIZE, SIZE))[:, :, ::-1].transpose(2, 0, 1).copy()) for i in range(4)])
+    x = normalize(images, info)
+    optimizer = torch.optim.AdamW(model.decoder.parameters(), lr=1e-2)
+    losses = []
+    for _ in range(25):
+        loss = torch.nn.functional.mse_loss(model(x), x)
+        optimizer.zero_grad()
+        loss.backward()
+        optimizer.step()
+        losses.append(loss.item())
+    assert losses[-1] < 0.5 * losses[0], losses
+
+
+# --------------------------------------------------------------------------------- data
+
+
+def test_scanning_images_videos_and_coco_layout(tmp_path: Path) -> None:
+    folder = image_folder(tmp_path / "mixed", count=3)
+    writer = cv2.VideoWriter(str(folder / "sub" / "clip.avi"), cv2.VideoWriter_fourcc(*"MJPG"), 10, (96, 80))
+    for i in range(20):
+        writer.write(picture(100 + i))
+    writer.release()
+    (folder / "notes.txt").write_text("not an image")
+    corpus = scan_corpus(TrainConfig(data=[str(folder)], out=tmp_path / "o", frame_step=5, val_fraction=0.25))
+    names = sorted(item.name for item in corpus.train + corpus.val)
+    assert len(names) == 3 + 4 and sum("clip.avi@" in n for n in names) == 4  # frames 0, 5, 10, 15
+    assert len(corpus.val) == 2 and len(corpus.blobs) == 4
+    excluded = scan_corpus(TrainConfig(data=[str(folder)], out=tmp_path / "o", exclude=["*.avi"]))
+    assert len(excluded.train) + len(excluded.val) == 3
+
+    coco = tmp_path / "coco"
+    image_folder(coco / "train2017", count=4)
+    image_folder(coco / "val2017", count=2)
+    (coco / "annotations").mkdir()
+    (coco / "annotations" / "instances_train2017.json").write_text("{}")
+    corpus = scan_corpus(TrainConfig(data=[str(coco)], out=tmp_path / "o"))
+    assert len(corpus.train) == 4 and len(corpus.val) == 2
+    assert all("train2017" in i.name for i in corpus.train) and all("val2017" in i.name for i in corpus.val)
+
+
+@pytest.mark.parametrize("case", ["missing", "empty", "undecodable", "lonely"])
+def test_empty_or_unreadable_dataset_is_one_line_naming_the_path(tmp_path: Path, capsys, case: str) -> None:
+    data = tmp_path / "data"
+    if case != "missing":
+        data.mkdir()
+    if case == "empty":
+        (data / "readme.txt").write_text("no pictures here")
+    if case == "undecodable":
+        for i in range(3):
+            (data / f"bad{i}.png").write_bytes(b"garbage")
+    if case == "lonely":
+        cv2.imwrite(str(data / "one.png"), picture(0))
+    code, _, err = run_cli(["train", "--data", str(data), "--out", str(tmp_path / "run"), *TINY], capsys)
+    assert code == 2
+    assert err.count("\n") == 1 and str(data) in err and "Traceback" not in err, err
+    assert not (tmp_path / "run" / "last.pt").exists()
+
+
+def test_undecodable_image_is_skipped_and_counted(tmp_path: Path, capsys) -> None:
+    data = image_folder(tmp_path / "data", count=5, broken=True)
+    code, out, _ = run_cli(["train", "--data", str(data), "--out", str(tmp_path / "run"), "--epochs", "1",
+                            "--val-fraction", "0", *TINY], capsys)
+    assert code == 0
+    assert "skipped 1 image(s) that failed to decode" in out and "broken.jpg" in out
+    config = json.loads((tmp_path / "run" / "last.json").read_text())
+    assert config["data"]["skipped"] == [str(data / "broken.jpg")]
+
+
+# ------------------------------------------------------------------- checkpoints and resume
+
+
+def test_checkpoints_load_with_weights_only_and_resume_matches_an_uninterrupted_run(tmp_path: Path, capsys) -> None:
+    data = str(image_folder(tmp_path / "data", count=7))
+    base = ["train", "--data", data, "--epochs", "2", "--seed", "3", *TINY]
+
+    assert run_cli([*base, "--out", str(tmp_path / "straight")], capsys)[0] == 0
+    assert run_cli([*base, "--out", str(tmp_path / "split"), "--stop-after-epochs", "1"], capsys)[0] == 0
+    halfway = torch.load(tmp_path / "split" / "last.pt", weights_only=True)
+    assert halfway["epoch"] == 1 and halfway["step"] == 3  # 6 training images, batch 2
+    code, out, _ = run_cli([*base, "--out", str(tmp_path / "split"), "--resume"], capsys)
+    assert code == 0 and "resuming from" in out
+
+    straight = torch.load(tmp_path / "straight" / "last.pt", weights_only=True)
+    resumed = torch.load(tmp_path / "split" / "last.pt", weights_only=True)
+    assert (resumed["epoch"], resumed["step"]) == (straight["epoch"], straight["step"]) == (2, 6)
+    assert straight["model"].keys() == resumed["model"].keys()
+    for key, value in straight["model"].items():
+        assert torch.equal(value, resumed["model"][key]), key
+    assert [h["train_loss"] for h in straight["history"]] == [h["train_loss"] for h in resumed["history"]]
+
+    for name in ("last", "best"):
+        record = torch.load(tmp_path / "straight" / f"{name}.pt", weights_only=True)
+        assert record["format"] == "vismem-train-checkpoint" and all(isinstance(v, torch.Tensor) for v in record["model"].values())
+        config = json.loads((tmp_path / "straight" / f"{name}.json").read_text())
+        assert config["model"]["encoder"] == "efficientnet_lite0" and config["input"]["width"] == SIZE
+        assert is_training_checkpoint(tmp_path / "straight" / f"{name}.pt")
+    model, _ = load_autoencoder(tmp_path / "straight" / "last.pt")
+    assert model.decoder.width == 4
+    plain = tmp_path / "backbone.pt"  # a plain state dict is not mistaken for a training checkpoint
+    torch.save({"state_dict": model.encoder.state_dict()}, plain)
+    assert not is_training_checkpoint(plain) and not is_training_checkpoint(tmp_path / "missing.pt")
+
+    # a finished run resumed again trains nothing; a different architecture is refused
+    assert run_cli([*base, "--out", str(tmp_path / "split"), "--resume"], capsys)[0] == 0
+    code, _, err = run_cli(["train", "--data", data, "--out", str(tmp_path / "split"), "--resume",
+                            *TINY[:2], "--decoder-width", "8", *TINY[4:]], capsys)
+    assert code == 2 and "decoder_width" in err
+    code, _, err = run_cli([*base, "--out", str(tmp_path / "split")], capsys)
+    assert code == 2 and "--resume" in err
+
+
+# ------------------------------------------------------------------------------ torchrun
+
+
+def test_two_process_gloo_run_ends_with_identical_weights_and_one_checkpoint(tmp_path: Path) -> None:
+    data = image_folder(tmp_path / "data", count=9)
+    debug, out = tmp_path / "ranks", tmp_path / "run"
+    command = [sys.executable, "-m", "torch.distributed.run", "--nnodes", "1", "--nproc-per-node", "2",
+               "--master-addr", "127.0.0.1", "--master-port", str(free_port()),
+               "-m", "vismem.tools.train", "--data", str(data), "--out", str(out), "--epochs", "2",
+               "--device", "cpu", *TINY]
+    env = {**os.environ, DEBUG_ENV: str(debug), "OMP_NUM_THREADS": "1"}
+    result = subprocess.run(command, env=env, capture_output=True, text=True, timeout=240)
+    assert result.returncode == 0, result.stdout[-2000:] + result.stderr[-4000:]
+    ranks = [json.loads((debug / f"rank{r}.json").read_text()) for r in (0, 1)]
+    assert [r["world_size"] for r in ranks] == [2, 2] and {r["backend"] for r in ranks} == {"gloo"}
+    assert ranks[0]["sha256"] == ranks[1]["sha256"]
+    assert ranks[0]["step"] == ranks[1]["step"] == 2 * 2  # 8 training images / 2 ranks / batch 2, 2 epochs
+    assert [r["checkpoints_written"] for r in ranks] == [2, 0]  # rank 0 only, once per epoch
+    assert sorted(p.name for p in out.iterdir()) == ["best.json", "best.pt", "last.json", "last.pt"]
+    assert result.stdout.count("epoch 2/2:") == 1  # rank 0 logs, rank 1 is quiet
+    saved, _ = load_autoencoder(out / "last.pt")
+    assert state_digest(saved) == ranks[0]["sha256"]
+    assert json.loads((out / "last.json").read_text())["training"]["world_size"] == 2
+
+
+# -------------------------------------------------------------------------------- export
+
+
+def test_export_from_a_training_checkpoint_writes_decoder_onnx(tmp_path: Path, capsys) -> None:
+    import onnxruntime
+
+    from vismem.runtime.bundle import load_bundle
+
+    data = image_folder(tmp_path / "data", count=4)
+    run = tmp_path / "run"
+    assert run_cli(["train", "--data", str(data), "--out", str(run), "--epochs", "1", "--preview",
+                    str(tmp_path / "preview.png"), *TINY], capsys)[0] == 0
+    preview = cv2.imread(str(tmp_path / "preview.png"))
+    # held-out then training images, each row of inputs above its reconstructions
+    assert preview is not None and preview.shape[:2] == (4 * (SIZE + 4), 8 * (SIZE + 4))
+
+    bundle_dir = tmp_path / "bundle"
+    code, out, err = run_cli(["export", "--out", str(bundle_dir), "--checkpoint", str(run / "best.pt"),
+                              "--memory-size", "4"], capsys)
+    assert code == 0, err
+    bundle = load_bundle(bundle_dir)
+    assert (bundle.input.width, bundle.input.height) == (SIZE, SIZE)  # the size it was trained at
+    graph = bundle.manifest["graphs"]["decoder"]
+    assert graph["file"] == "decoder.onnx" and graph["inputs"] == ["feature"] and graph["outputs"] == ["image"]
+    assert "decoder.onnx" in bundle.manifest["files"] and bundle.manifest["parity"]["decoder_max_rel_diff"] < 1e-3
+    assert bundle.manifest["backbone"]["weights"] == str(run / "best.pt")
+    session = onnxruntime.InferenceSession(str(bundle_dir / "decoder.onnx"), providers=["CPUExecutionProvider"])
+    image = session.run(["image"], {"feature": np.zeros((1, *bundle.feature_shape), np.float32)})[0]
+    assert image.shape == (1, 3, SIZE, SIZE)
+
+    code, _, err = run_cli(["export", "--out", str(tmp_path / "b2"), "--checkpoint", str(run / "best.pt"),
+                            "--backbone", "resnet18"], capsys)
+    assert code == 2 and "efficientnet_lite0" in err
