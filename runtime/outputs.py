@@ -248,18 +248,23 @@ def save_event_jpeg(
     ok, encoded = cv2.imencode(".jpg", picture, [cv2.IMWRITE_JPEG_QUALITY, int(quality)])
     if not ok:
         raise VismemError(f"cannot encode event frame {path} as JPEG")
+    write_bytes_atomic(path, encoded.tobytes(), what="event frame")
+    return path
+
+
+def write_bytes_atomic(path: Path, data: bytes, what: str = "file") -> None:
+    """Write a file that readers (a ground station, a browser) see whole or not at all."""
     tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
-        tmp.write_bytes(encoded.tobytes())
+        tmp.write_bytes(data)
         os.replace(tmp, path)
     except OSError as exc:
         try:
             tmp.unlink()
         except OSError:
             pass
-        raise VismemError(f"cannot write event frame {path}: {exc.strerror or exc}") from None
-    return path
+        raise VismemError(f"cannot write {what} {path}: {exc.strerror or exc}") from None
 
 
 class AnnotatedVideoWriter:

@@ -64,6 +64,7 @@ from pathlib import Path
 from typing import Any, Iterable, Iterator, Mapping, Sequence
 
 from vismem.runtime.errors import VismemError
+from vismem.runtime.outputs import write_bytes_atomic
 
 __all__ = [
     "Position",
@@ -1100,16 +1101,7 @@ def render_html(run: RunData, out_dir: Path, timeline_png: bytes | None, map_png
 
 
 def _write_bytes(path: Path, data: bytes) -> None:
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    try:
-        tmp.write_bytes(data)
-        os.replace(tmp, path)
-    except OSError as error:
-        try:
-            tmp.unlink()
-        except OSError:
-            pass
-        raise VismemError(f"cannot write {path}: {error.strerror or error}") from None
+    write_bytes_atomic(path, data, what="report file")
 
 
 def write_report(run_dir: Path, frames_log: Path | None = None, events_dir: Path | None = None,
