@@ -150,7 +150,7 @@ class OnlineLoop:
             "encoder_ms": 1e3 * (encoded - prepared),
             "memory_ms": 1e3 * (stepped - encoded),
         }
-        self.recent.append(np.array(feature, copy=True))
+        self.recent.append(feature)  # the encoder hands out a new array each frame: no copy needed
         result = FrameResult(frame, t, read.score, level, event, latency, feature[0], read.readout[0])
         if event:
             self.events += 1

@@ -71,6 +71,7 @@ import numpy as np
 from vismem.runtime.bundle import Bundle, load_bundle
 from vismem.runtime.engine import MemoryEngine
 from vismem.runtime.errors import VismemError
+from vismem.tools.plotting import pyplot
 from vismem.runtime.learning import encode_frames, short_term_learning
 from vismem.runtime.loop import LoopOptions, OnlineLoop, density_map
 from vismem.runtime.sources import open_source
@@ -453,15 +454,7 @@ def _write_csv(path: Path, series: list[Series], labels: np.ndarray, frames: int
 
 
 def _pyplot():
-    try:
-        import matplotlib
-    except ModuleNotFoundError:
-        raise VismemError("the plots need matplotlib (pip install matplotlib, or 'vismem[dev]'); "
-                          "or pass --no-plots") from None
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    return plt
+    return pyplot("; or pass --no-plots")
 
 
 def plot_curves(plt, evaluations: Sequence[metrics.Evaluation], path: Path, tolerance: int) -> Path:

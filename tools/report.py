@@ -64,6 +64,7 @@ from pathlib import Path
 from typing import Any, Iterable, Iterator, Mapping, Sequence
 
 from vismem.runtime.errors import VismemError
+from vismem.tools.plotting import pyplot
 from vismem.runtime.outputs import write_bytes_atomic
 
 __all__ = [
@@ -597,15 +598,7 @@ def events_kml(events: Iterable[Event], base: Path, name: str = "vismem events")
 
 
 def _pyplot():
-    try:
-        import matplotlib
-    except ImportError:
-        raise VismemError("vismem report draws its PNGs with matplotlib: pip install matplotlib "
-                          "(or 'vismem[dev]' / 'vismem[train]')") from None
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    return plt
+    return pyplot()
 
 
 def _save_figure(figure, path: Path) -> None:
