@@ -35,9 +35,20 @@ from vismem.models.memory import (
 READ_INPUTS = ("feature", "memory_spectrum", "memory_sqnorm", "reading_rate")
 READ_OUTPUTS = ("readout", "similarity", "shifts", "read_weights", "score")
 WRITE_INPUTS = ("feature", "memory_spectrum", "memory_sqnorm", "usage", "writing_rate")
-WRITE_OUTPUTS = ("new_memory_spectrum", "new_memory_sqnorm", "new_usage", "write_weights")
+WRITE_OUTPUTS = ("written_cubes", "written_spectra", "new_memory_sqnorm", "new_usage", "write_weights")
 STEP_INPUTS = ("feature", "memory_spectrum", "memory_sqnorm", "usage", "reading_rate", "writing_rate")
 STEP_OUTPUTS = READ_OUTPUTS + WRITE_OUTPUTS
+
+#: A weight at or below 2**-24 (half a float32 ulp of 1) changes nothing that float32 keeps:
+#: 1 - w rounds to exactly 1, so the cube's update is only the sub-ulp term w * x. Both memory
+#: contractions over weights - the read-out and the write - touch only the cubes above it, which
+#: on video are one to a few of the N (the tangent makes the vectors that sharp).
+NEGLIGIBLE_WEIGHT = 2.0**-24
+
+
+def active_cubes(weights: torch.Tensor) -> torch.Tensor:
+    """Indices (k,) of the cubes whose weight is above ``NEGLIGIBLE_WEIGHT``, ascending."""
+    return torch.nonzero(weights > NEGLIGIBLE_WEIGHT).squeeze(1)
 
 
 def parseval_weights(height: int, width: int) -> np.ndarray:
@@ -122,9 +133,10 @@ class FourierMemorySteps(nn.Module):
             best, flat_index = torch.max(flat, dim=1)
             similarity = best / (x_norm * cube_norms)
             weights = sharpened_softmax(similarity, reading_rate, tangent=True)
-            ramp = self.phases[flat_index]  # (N, K, 2)
-            coefficients = (weights[:, None, None] * ramp).permute(1, 2, 0)  # (K, 2, N)
-            mixed = torch.matmul(coefficients, memory)  # (K, 2, 2C)
+            active = active_cubes(weights)
+            ramp = self.phases[flat_index[active]]  # (k, K, 2)
+            coefficients = (weights[active][:, None, None] * ramp).permute(1, 2, 0)  # (K, 2, k)
+            mixed = torch.matmul(coefficients, memory.index_select(1, active))  # (K, 2, 2C)
             readout_real = mixed[:, 0, :channels] - mixed[:, 1, channels:]
             readout_imag = mixed[:, 0, channels:] + mixed[:, 1, :channels]
             shifts = torch.stack((flat_index // self.width, flat_index % self.width), dim=1)
@@ -132,7 +144,8 @@ class FourierMemorySteps(nn.Module):
             inner = self.inner_products(spectrum, memory)
             similarity = inner / (x_norm * cube_norms)
             weights = sharpened_softmax(similarity, reading_rate, tangent=True)
-            mixed = torch.matmul(weights, memory)  # (K, 2C)
+            active = active_cubes(weights)
+            mixed = torch.matmul(weights[active], memory.index_select(1, active))  # (K, 2C)
             readout_real, readout_imag = mixed[:, :channels], mixed[:, channels:]
             shifts = torch.zeros(size, 2, dtype=torch.int64)
         readout = self.inverse(readout_real.transpose(0, 1), readout_imag.transpose(0, 1))  # (C, h, w)
@@ -160,12 +173,16 @@ class FourierMemorySteps(nn.Module):
         weights = sharpened_softmax(cosine, writing_rate, tangent=self.config.tangent_write)
         if self.config.use_usage:
             weights = usage_corrected(weights, usage)
-        keep = 1.0 - weights
-        new_memory = memory * keep[None, :, None] + weights[None, :, None] * spectrum[:, None, :]
+        new_usage = weights + (1.0 - weights) * usage
+        # Only the active cubes are rewritten (the graph returns them and the runtime puts them back
+        # in place); the norms follow the weights actually applied, so they match the stored cubes.
+        active = active_cubes(weights)
+        applied = torch.where(weights > NEGLIGIBLE_WEIGHT, weights, torch.zeros_like(weights))
+        keep = 1.0 - applied
+        cubes = memory.index_select(1, active) * keep[active][None, :, None] + applied[active][None, :, None] * spectrum[:, None, :]
         x_sqnorm = torch.square(x).sum()
-        new_sqnorm = (keep * keep * sqnorm + 2.0 * weights * keep * inner + weights * weights * x_sqnorm).clamp_min(0.0)
-        new_usage = weights + keep * usage
-        return new_memory, new_sqnorm, new_usage, weights
+        new_sqnorm = (keep * keep * sqnorm + 2.0 * applied * keep * inner + applied * applied * x_sqnorm).clamp_min(0.0)
+        return active, cubes, new_sqnorm, new_usage, weights
 
 
 class ReadGraph(nn.Module):

@@ -18,9 +18,10 @@ from vismem.runtime.errors import BundleError, StateError
 from vismem.runtime.state import MemoryState, load_state
 
 FORMAT = "vismem-bundle"
-FORMAT_VERSION = 2
-"""Version 2: the reading and writing rates are scalar inputs of the memory graphs (live tuning).
-Version 1 bundles had them baked in as constants and must be re-exported."""
+FORMAT_VERSION = 3
+"""Version 3: the write graphs return only the cubes they change (``written_cubes``,
+``written_spectra``), which the runtime puts back in place. Version 2 made the reading and
+writing rates scalar graph inputs (live tuning). Older bundles must be re-exported."""
 MANIFEST = "manifest.json"
 INITIAL_STATE = "memory.npz"
 
@@ -33,7 +34,7 @@ GRAPH_SIGNATURES: dict[str, tuple[tuple[str, ...], tuple[str, ...]]] = {
     ),
     "write": (
         ("feature", "memory_spectrum", "memory_sqnorm", "usage", "writing_rate"),
-        ("new_memory_spectrum", "new_memory_sqnorm", "new_usage", "write_weights"),
+        ("written_cubes", "written_spectra", "new_memory_sqnorm", "new_usage", "write_weights"),
     ),
 }
 #: The online loop's fused read-score-write: the state, both rates; the read's and write's outputs.

@@ -1,9 +1,11 @@
 """onnxruntime sessions for a bundle: the encoder and the memory's read and write steps.
 
-The memory state lives in OrtValues between frames. The write graph's outputs are bound to a
-second, preallocated set of OrtValues and the two sets swap after each write (double
-buffering), so a frame never reallocates or copies the memory. The canonical spatial state
-is produced only when asked for (checkpoints, exit).
+The memory state lives in host arrays that the graphs read through OrtValues bound to them
+(no copy per frame). The write graphs return only the cubes they changed - on video one to a
+few of the N - and the engine puts those back in place, so a frame never copies or rewrites the
+whole memory (``ResidentMemory.apply_write``). The canonical spatial state is produced only
+when asked for (checkpoints, exit). With a CUDA or TensorRT provider, onnxruntime copies the
+memory to the device for each graph run.
 
 The reading and writing rates are scalar inputs of the graphs (bundle format 2): they start at
 the manifest's values and can be changed between frames (``MemoryEngine.reading_rate`` /
@@ -141,8 +143,8 @@ class MemoryEngine:
         self._check_signature("read", self.read_session)
         self._check_signature("write", self.write_session)
         self._check_signature("step", self.step_session)
-        self._current: dict[str, ort.OrtValue] = {}
-        self._spare: dict[str, ort.OrtValue] = {}
+        self._resident: ResidentMemory | None = None
+        self._bound: dict[str, ort.OrtValue] = {}
         self._rates: dict[str, ort.OrtValue] = {}
         self.reading_rate = bundle.memory.reading_rate
         self.writing_rate = bundle.memory.writing_rate
@@ -181,8 +183,8 @@ class MemoryEngine:
         if have != (inputs, outputs):
             raise BundleError(f"{self.bundle.graph_path(name)}: graph signature {have} is not the manifest's {(inputs, outputs)}")
 
-    def _ortvalue(self, array: np.ndarray) -> ort.OrtValue:
-        return ort.OrtValue.ortvalue_from_numpy(np.ascontiguousarray(array), self.device, 0)
+    def _ortvalue(self, array: np.ndarray, device: str | None = None) -> ort.OrtValue:
+        return ort.OrtValue.ortvalue_from_numpy(np.ascontiguousarray(array), device or self.device, 0)
 
     def load(self, state: MemoryState) -> None:
         """Replace the memory with ``state`` (canonical, checked against the bundle's shapes)."""
@@ -191,13 +193,13 @@ class MemoryEngine:
             raise VismemError("refusing to load a memory state with non-finite values")
         resident = to_resident(state)
         arrays = dict(zip(_STATE_NAMES, (resident.spectrum, resident.sqnorm, resident.usage)))
-        self._current = {name: self._ortvalue(array) for name, array in arrays.items()}
-        self._spare = {name: self._ortvalue(np.empty_like(array)) for name, array in arrays.items()}
+        # Host OrtValues share the arrays' memory, so the in-place writes are what the next run sees.
+        self._bound = {name: self._ortvalue(array, "cpu") for name, array in arrays.items()}
+        self._resident = resident
 
     def state(self) -> MemoryState:
         """The current memory as a canonical spatial state (a copy)."""
-        arrays = [self._current[name].numpy() for name in _STATE_NAMES]
-        return from_resident(ResidentMemory(*arrays), self.bundle.feature_shape)
+        return from_resident(self._resident, self.bundle.feature_shape)
 
     def _feature(self, feature: np.ndarray | ort.OrtValue) -> ort.OrtValue:
         if isinstance(feature, ort.OrtValue):
@@ -208,8 +210,8 @@ class MemoryEngine:
         """Recall the memory for one feature (1, C, h, w); the memory is not changed."""
         binding = self.read_session.io_binding()
         binding.bind_ortvalue_input("feature", self._feature(feature))
-        binding.bind_ortvalue_input("memory_spectrum", self._current["memory_spectrum"])
-        binding.bind_ortvalue_input("memory_sqnorm", self._current["memory_sqnorm"])
+        binding.bind_ortvalue_input("memory_spectrum", self._bound["memory_spectrum"])
+        binding.bind_ortvalue_input("memory_sqnorm", self._bound["memory_sqnorm"])
         binding.bind_ortvalue_input("reading_rate", self._rates["reading_rate"])
         for name in GRAPH_SIGNATURES["read"][1]:
             binding.bind_output(name, "cpu")
@@ -222,14 +224,17 @@ class MemoryEngine:
         binding = self.write_session.io_binding()
         binding.bind_ortvalue_input("feature", self._feature(feature))
         for name in _STATE_NAMES:
-            binding.bind_ortvalue_input(name, self._current[name])
+            binding.bind_ortvalue_input(name, self._bound[name])
         binding.bind_ortvalue_input("writing_rate", self._rates["writing_rate"])
-        for name in _STATE_NAMES:
-            binding.bind_ortvalue_output(f"new_{name}", self._spare[name])
-        binding.bind_output("write_weights", "cpu")
+        for name in GRAPH_SIGNATURES["write"][1]:
+            binding.bind_output(name, "cpu")
         self.write_session.run_with_iobinding(binding)
-        weights = binding.get_outputs()[-1].numpy()
-        self._current, self._spare = self._spare, self._current
+        return self._apply_write([value.numpy() for value in binding.get_outputs()])
+
+    def _apply_write(self, written: list[np.ndarray]) -> np.ndarray:
+        """Put a write's changed cubes, norms and usage in place; returns the writing vector."""
+        cubes, spectra, sqnorm, usage, weights = written
+        self._resident.apply_write(cubes, spectra, sqnorm, usage)
         return weights
 
     def observe(self, feature: np.ndarray | ort.OrtValue) -> tuple[ReadOutput, np.ndarray]:
@@ -240,19 +245,16 @@ class MemoryEngine:
         binding = self.step_session.io_binding()
         binding.bind_ortvalue_input("feature", self._feature(feature))
         for name in _STATE_NAMES:
-            binding.bind_ortvalue_input(name, self._current[name])
+            binding.bind_ortvalue_input(name, self._bound[name])
         binding.bind_ortvalue_input("reading_rate", self._rates["reading_rate"])
         binding.bind_ortvalue_input("writing_rate", self._rates["writing_rate"])
-        for name in GRAPH_SIGNATURES["read"][1]:
+        for name in GRAPH_SIGNATURES["step"][1]:
             binding.bind_output(name, "cpu")
-        for name in _STATE_NAMES:
-            binding.bind_ortvalue_output(f"new_{name}", self._spare[name])
-        binding.bind_output("write_weights", "cpu")
         self.step_session.run_with_iobinding(binding)
-        outputs = binding.get_outputs()
-        readout, similarity, shifts, weights, score = (value.numpy() for value in outputs[:5])
-        self._current, self._spare = self._spare, self._current
-        return ReadOutput(readout, similarity, shifts, weights, float(score)), outputs[-1].numpy()
+        outputs = [value.numpy() for value in binding.get_outputs()]
+        readout, similarity, shifts, weights, score = outputs[:5]
+        write_weights = self._apply_write(outputs[5:])
+        return ReadOutput(readout, similarity, shifts, weights, float(score)), write_weights
 
 
 class EncoderEngine:

@@ -209,6 +209,31 @@ class ResidentMemory:
     sqnorm: np.ndarray
     usage: np.ndarray
 
+    def apply_write(self, cubes: np.ndarray, spectra: np.ndarray, sqnorm: np.ndarray, usage: np.ndarray) -> None:
+        """Put a write graph's result in place: the rewritten cubes' spectra, then all norms and usage.
+
+        The write graphs return only the cubes they changed (``written_cubes`` (k,) indices,
+        ``written_spectra`` (K, k, 2C)), so a frame moves k cubes instead of the whole memory.
+        The arrays are updated in place: buffers bound to onnxruntime stay valid. Shapes are
+        checked first, so a bad result changes nothing.
+        """
+        cubes = np.asarray(cubes)
+        frequencies, size, doubled = self.spectrum.shape
+        if (
+            cubes.ndim != 1
+            or spectra.shape != (frequencies, len(cubes), doubled)
+            or sqnorm.shape != (size,)
+            or usage.shape != (size,)
+            or (len(cubes) and not (0 <= cubes.min() and cubes.max() < size))
+        ):
+            raise StateError(
+                f"write result does not fit the memory {self.spectrum.shape}: cubes {cubes.shape}, spectra {spectra.shape}, "
+                f"sqnorm {sqnorm.shape}, usage {usage.shape}"
+            )
+        self.spectrum[:, cubes, :] = spectra
+        self.sqnorm[...] = sqnorm
+        self.usage[...] = usage
+
 
 def to_resident(state: MemoryState) -> ResidentMemory:
     """Canonical spatial state -> the graphs' Fourier-resident form (computed in float64)."""

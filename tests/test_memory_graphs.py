@@ -12,10 +12,11 @@ import pytest
 import torch
 from memory_oracle import OracleMemory
 
-from vismem.export.memory_graphs import READ_OUTPUTS, WRITE_OUTPUTS, parseval_weights
+from vismem.export.memory_graphs import NEGLIGIBLE_WEIGHT, READ_OUTPUTS, WRITE_OUTPUTS, parseval_weights
 from vismem.export.onnx_export import export_memory_graphs
 from vismem.models.memory import MemoryConfig, VisualMemory
-from vismem.runtime.state import MemoryState, ResidentMemory, from_resident, to_resident
+from vismem.runtime.errors import StateError
+from vismem.runtime.state import MemoryState, from_resident, to_resident
 
 VARIANTS = {
     "paper": MemoryConfig(size=6),
@@ -43,7 +44,9 @@ class OrtMemory:
         written = dict(zip(WRITE_OUTPUTS, self.write_session.run(None, {
             "feature": feature, "memory_spectrum": self.resident.spectrum, "memory_sqnorm": self.resident.sqnorm,
             "usage": self.resident.usage, "writing_rate": self.rates["writing_rate"]})))
-        self.resident = ResidentMemory(written["new_memory_spectrum"], written["new_memory_sqnorm"], written["new_usage"])
+        self.resident.apply_write(
+            written["written_cubes"], written["written_spectra"], written["new_memory_sqnorm"], written["new_usage"]
+        )
         return {**read, **written}
 
     def state(self) -> MemoryState:
@@ -155,7 +158,7 @@ def test_fused_step_equals_read_then_write(tmp_path: Path) -> None:
     base = rng.standard_normal(shape)
     for frame in range(10):
         x = (np.roll(base, (frame, 2 * frame), axis=(1, 2)) + 0.1 * rng.standard_normal(shape)).astype(np.float32)
-        before = graphs.resident
+        before = graphs.resident  # read before graphs.observe updates it in place
         fused = dict(zip(READ_OUTPUTS + WRITE_OUTPUTS, step.run(None, {
             "feature": x[None], "memory_spectrum": before.spectrum, "memory_sqnorm": before.sqnorm, "usage": before.usage,
             **_rates(config)})))
@@ -189,3 +192,39 @@ def test_rates_are_graph_inputs_that_match_the_module_at_any_value(tmp_path: Pat
         np.testing.assert_allclose(got["new_usage"], reference.usage.numpy(), rtol=1e-4, atol=1e-6)
         writes[rates] = got["write_weights"]
     assert np.abs(writes[(0.5, 20.0)] - writes[(12.0, 1.0)]).max() > 1e-3  # the rate really changes the write
+
+
+def test_write_returns_only_the_cubes_it_changes(tmp_path: Path) -> None:
+    """A sharp writing vector rewrites one cube: the graph returns that cube alone, every other cube
+    stays bit for bit as it was, and the result equals the module's dense write."""
+    shape = (16, 8, 8)
+    config = MemoryConfig(size=8)
+    export_memory_graphs(shape, config, tmp_path)
+    reference = VisualMemory(shape, config, generator=torch.Generator().manual_seed(9))
+    rng = np.random.default_rng(10)
+    x = rng.standard_normal(shape).astype(np.float32)
+    reference.memory[3] = torch.from_numpy(x + 0.01 * rng.standard_normal(shape).astype(np.float32))
+    graphs = OrtMemory(tmp_path, MemoryState(reference.memory.numpy(), reference.usage.numpy()), shape, config)
+    before = graphs.resident.spectrum.copy()
+    got = graphs.observe(x)
+    expected = reference.write(torch.from_numpy(x)).numpy()
+    assert got["written_cubes"].tolist() == np.flatnonzero(expected > NEGLIGIBLE_WEIGHT).tolist() == [3]
+    assert got["written_spectra"].shape == (8 * 5, 1, 32)
+    untouched = [cube for cube in range(8) if cube != 3]
+    np.testing.assert_array_equal(graphs.resident.spectrum[:, untouched], before[:, untouched])
+    assert _rel(graphs.state().memory, reference.memory.numpy()) <= 1e-5
+    np.testing.assert_allclose(got["new_memory_sqnorm"], np.square(graphs.state().memory).sum((1, 2, 3)), rtol=1e-4)
+
+
+def test_a_write_result_that_does_not_fit_changes_nothing() -> None:
+    rng = np.random.default_rng(11)
+    resident = to_resident(MemoryState(rng.standard_normal((4, 3, 4, 4)), np.zeros(4)))
+    before = (resident.spectrum.copy(), resident.sqnorm.copy(), resident.usage.copy())
+    cubes = np.array([1, 7])  # 7 is not a cube of a 4-cube memory
+    spectra = np.zeros((resident.spectrum.shape[0], 2, 6), dtype=np.float32)
+    with pytest.raises(StateError, match="does not fit"):
+        resident.apply_write(cubes, spectra, np.ones(4, np.float32), np.ones(4, np.float32))
+    with pytest.raises(StateError, match="does not fit"):
+        resident.apply_write(cubes[:1], spectra, np.ones(4, np.float32), np.ones(4, np.float32))
+    for kept, original in zip((resident.spectrum, resident.sqnorm, resident.usage), before):
+        np.testing.assert_array_equal(kept, original)
