@@ -29,6 +29,12 @@ from vismem.runtime.errors import VismemError
 from vismem.runtime.state import MemoryState, save_state
 
 DECODER_TOLERANCE = 1e-3  # max |onnxruntime - torch| relative to max |torch| of decoder.onnx
+#: The level threshold suggested per score mode (the runtime's default for --threshold): the
+#: modes' scales differ - a mean of the two most novel cells runs about twice the global mean.
+#: Set on the labelled clips (docs/results.md): near the 95th percentile of the unlabelled
+#: frames' level on bikes.mp4 and tree.avi, below the level at the cuts; nearest_cell's scale
+#: runs 10-20% below top_k_density's.
+EVENT_THRESHOLDS = {"global": 0.25, "top_k_density": 0.4, "nearest_cell": 0.35}
 
 
 @dataclass
@@ -81,8 +87,14 @@ def build_manifest(options: ExportOptions, feature_shape: tuple[int, int, int], 
     config = options.memory
     graphs = {
         name: {"file": f"{name}.onnx", "inputs": list(inputs), "outputs": list(outputs), "operators": operators.get(name, {})}
-        for name, (inputs, outputs) in bundle_format.GRAPH_SIGNATURES.items()
+        for name, (inputs, outputs) in bundle_format.graph_signatures(config.score).items()
     }
+    score = {"mode": config.score, "cells": config.score_cells, "event_threshold": EVENT_THRESHOLDS[config.score]}
+    if config.score == "nearest_cell":
+        channels = min(config.cell_channels, feature_shape[0])
+        score.update(cell_channels=channels, projection=bundle_format.CELL_PROJECTION,
+                     note=f"cells projected by a fixed random orthonormal map to {channels} channels" if channels < feature_shape[0]
+                     else "cells compared in all channels")
     return {
         "format": bundle_format.FORMAT,
         "format_version": bundle_format.FORMAT_VERSION,
@@ -113,6 +125,7 @@ def build_manifest(options: ExportOptions, feature_shape: tuple[int, int, int], 
             "usage": config.use_usage,
             "representation": bundle_format.REPRESENTATION,
             "initialisation": f"kaiming-uniform, seed {options.seed}",
+            "score": score,
         },
         "opset": options.opset,
         "graphs": graphs,
@@ -158,6 +171,8 @@ def write_bundle(options: ExportOptions, progress=print) -> tuple[Path, ParityRe
         initial = VisualMemory(feature_shape, options.memory, generator=torch.Generator().manual_seed(options.seed))
         state = MemoryState(initial.memory.numpy(), initial.usage.numpy())
         save_state(staging / bundle_format.INITIAL_STATE, state)
+        if options.memory.score == "nearest_cell":
+            np.save(staging / bundle_format.CELL_PROJECTION, initial.projection.numpy().astype(np.float32), allow_pickle=False)
         manifest = build_manifest(options, feature_shape, operators)
         if decoder is not None:
             manifest["graphs"]["decoder"] = {"file": "decoder.onnx", "inputs": ["feature"], "outputs": ["image"],

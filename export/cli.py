@@ -9,8 +9,13 @@ from pathlib import Path
 from vismem.export.bundle_writer import ExportOptions, write_bundle
 from vismem.export.onnx_export import DEFAULT_OPSET
 from vismem.models.encoders import DEFAULT_ENCODER, ENCODERS
-from vismem.models.memory import MemoryConfig
+from vismem.models.memory import SCORE_MODES, MemoryConfig
 from vismem.runtime.errors import VismemError
+
+#: The default score mode: on the labelled clips top-k density ties the paper's global score on
+#: hard cuts (bikes.mp4) and beats it where new things are small (vtest.avi, tree.avi, the
+#: aerial survey), at the same cost (docs/results.md). ``--score global`` is the paper's.
+DEFAULT_SCORE = "top_k_density"
 
 
 def parse_size(text: str) -> tuple[int, int]:
@@ -60,6 +65,16 @@ def build_parser(prog: str | None = None) -> argparse.ArgumentParser:
     parser.add_argument("--write", choices=("tangent", "softmax"), default="tangent",
                         help="writing vector: softmax(gamma tan(pi/2 D)) (paper) or softmax(gamma D) ablation")
     parser.add_argument("--no-usage", action="store_true", help="ablation: write without the usage vector")
+    parser.add_argument("--score", choices=SCORE_MODES, default=DEFAULT_SCORE,
+                        help=f"how a frame is scored (default {DEFAULT_SCORE}): top_k_density = mean of the k most novel "
+                        "cells of the density map 1 - cos(x, f) per cell; global = the paper's 1 - mean channel cosine "
+                        "of x and its recall; nearest_cell = each cell of x against every memory cell wherever it "
+                        "sits, mean of the k most novel. Measured on labelled clips in docs/results.md")
+    parser.add_argument("--score-cells", type=int, default=2, metavar="K",
+                        help="cells the local scores average: a small object covers one or two (default 2)")
+    parser.add_argument("--cell-channels", type=int, default=64, metavar="C",
+                        help="nearest_cell: project cells to this many channels to keep it fast (default 64; "
+                        "the backbone's channel count or more = no projection)")
     parser.add_argument("--opset", type=int, default=DEFAULT_OPSET, help=f"ONNX opset (default {DEFAULT_OPSET})")
     parser.add_argument("--seed", type=int, default=0, help="seed of the random initial memory (default 0)")
     parser.add_argument("--frames", metavar="SRC", help="real frames (image folder or video) for the parity check; "
@@ -106,6 +121,9 @@ def main(argv: list[str] | None = None, prog: str | None = None) -> int:
             translation_invariant_read=args.read == "translation_invariant",
             tangent_write=args.write == "tangent",
             use_usage=not args.no_usage,
+            score=args.score,
+            score_cells=args.score_cells,
+            cell_channels=args.cell_channels,
         )
     except ValueError as error:
         raise VismemError(str(error)) from None

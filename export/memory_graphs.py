@@ -12,8 +12,13 @@ never transforms the whole memory (DESIGN.md section 3: ~1.9 s per read if it di
 - the write (M_i <- (1 - w_i) M_i + w_i x) directly on the spectrum, where it is exact
   because the DFT is linear; ||M_i||^2 is updated in O(N) from <x, M_i> and ||x||^2.
 
-The reading and writing rates (gamma_r, gamma_w) are scalar float32 graph *inputs*, the last
-of each graph's inputs, not constants: the runtime binds the manifest's values and can change
+The score follows the config's mode (``vismem.models.memory.frame_score``, shared with the
+reference); the nearest-cell mode adds the projected memory cells and the projection as inputs
+and returns the rewritten cells. The write returns only the cubes it changes (see
+``NEGLIGIBLE_WEIGHT``). Input and output names: ``vismem.runtime.bundle.graph_signatures``.
+
+The reading and writing rates (gamma_r, gamma_w) are scalar float32 graph *inputs*, after the
+state inputs (and before the nearest-cell inputs), not constants: the runtime binds the manifest's values and can change
 them between frames (MAVLink live tuning) without re-exporting. Called from PyTorch without
 them, the modules use the config's rates.
 """
@@ -27,17 +32,13 @@ from torch import nn
 from vismem.models.memory import (
     NORM_EPS,
     MemoryConfig,
-    interest_score,
+    cell_projection,
+    frame_score,
+    project_cells,
     sharpened_softmax,
     usage_corrected,
 )
-
-READ_INPUTS = ("feature", "memory_spectrum", "memory_sqnorm", "reading_rate")
-READ_OUTPUTS = ("readout", "similarity", "shifts", "read_weights", "score")
-WRITE_INPUTS = ("feature", "memory_spectrum", "memory_sqnorm", "usage", "writing_rate")
-WRITE_OUTPUTS = ("written_cubes", "written_spectra", "new_memory_sqnorm", "new_usage", "write_weights")
-STEP_INPUTS = ("feature", "memory_spectrum", "memory_sqnorm", "usage", "reading_rate", "writing_rate")
-STEP_OUTPUTS = READ_OUTPUTS + WRITE_OUTPUTS
+from vismem.runtime.bundle import graph_signatures
 
 #: A weight at or below 2**-24 (half a float32 ulp of 1) changes nothing that float32 keeps:
 #: 1 - w rounds to exactly 1, so the cube's update is only the sub-ulp term w * x. Both memory
@@ -111,11 +112,12 @@ class FourierMemorySteps(nn.Module):
         """Epsilon-guarded ||x|| and ||M_i|| (N,)."""
         return torch.linalg.vector_norm(x).clamp_min(NORM_EPS), sqnorm.clamp_min(0.0).sqrt().clamp_min(NORM_EPS)
 
-    def read(self, x: torch.Tensor, memory: torch.Tensor, sqnorm: torch.Tensor, reading_rate=None):
-        """Eqs. (reading), (reading-vector), (cross-correlation) and the interest score."""
-        return self._read(x, self.feature_spectrum(x), memory, sqnorm, reading_rate)[:5]
+    def read(self, x: torch.Tensor, memory: torch.Tensor, sqnorm: torch.Tensor, reading_rate=None, cells=None, projection=None):
+        """Eqs. (reading), (reading-vector), (cross-correlation), the interest score and its per-cell map."""
+        return self._read(x, self.feature_spectrum(x), memory, sqnorm, reading_rate, cells, projection)[:6]
 
-    def _read(self, x: torch.Tensor, spectrum: torch.Tensor, memory: torch.Tensor, sqnorm: torch.Tensor, reading_rate=None):
+    def _read(self, x: torch.Tensor, spectrum: torch.Tensor, memory: torch.Tensor, sqnorm: torch.Tensor, reading_rate=None,
+              cells=None, projection=None):
         """The read, also returning <x, M_i> (N,), which the write of the same frame needs."""
         if reading_rate is None:
             reading_rate = self.config.reading_rate
@@ -149,23 +151,25 @@ class FourierMemorySteps(nn.Module):
             readout_real, readout_imag = mixed[:, :channels], mixed[:, channels:]
             shifts = torch.zeros(size, 2, dtype=torch.int64)
         readout = self.inverse(readout_real.transpose(0, 1), readout_imag.transpose(0, 1))  # (C, h, w)
-        score = interest_score(x, readout)
-        return readout, similarity, shifts, weights, score, inner
+        score, score_map = frame_score(x, readout, self.config, cells, projection)
+        return readout, similarity, shifts, weights, score, score_map, inner
 
-    def write(self, x: torch.Tensor, memory: torch.Tensor, sqnorm: torch.Tensor, usage: torch.Tensor, writing_rate=None):
+    def write(self, x: torch.Tensor, memory: torch.Tensor, sqnorm: torch.Tensor, usage: torch.Tensor, writing_rate=None,
+              cells=None, projection=None):
         """Eqs. (writing), (writing-vector), (cosine), (memory-usage), (writing-update)."""
         spectrum = self.feature_spectrum(x)
-        return self._write(x, spectrum, self.inner_products(spectrum, memory), memory, sqnorm, usage, writing_rate)
+        return self._write(x, spectrum, self.inner_products(spectrum, memory), memory, sqnorm, usage, writing_rate,
+                           cells, projection)
 
     def step(self, x: torch.Tensor, memory: torch.Tensor, sqnorm: torch.Tensor, usage: torch.Tensor,
-             reading_rate=None, writing_rate=None):
+             reading_rate=None, writing_rate=None, cells=None, projection=None):
         """Online learning in one pass: read and score, then write, sharing the DFT of x and <x, M_i>."""
         spectrum = self.feature_spectrum(x)
-        readout, similarity, shifts, read_weights, score, inner = self._read(x, spectrum, memory, sqnorm, reading_rate)
-        written = self._write(x, spectrum, inner, memory, sqnorm, usage, writing_rate)
-        return (readout, similarity, shifts, read_weights, score, *written)
+        *read, inner = self._read(x, spectrum, memory, sqnorm, reading_rate, cells, projection)
+        written = self._write(x, spectrum, inner, memory, sqnorm, usage, writing_rate, cells, projection)
+        return (*read, *written)
 
-    def _write(self, x, spectrum, inner, memory, sqnorm, usage, writing_rate=None):
+    def _write(self, x, spectrum, inner, memory, sqnorm, usage, writing_rate=None, cells=None, projection=None):
         if writing_rate is None:
             writing_rate = self.config.writing_rate
         x_norm, cube_norms = self.norms(x, sqnorm)
@@ -182,7 +186,12 @@ class FourierMemorySteps(nn.Module):
         cubes = memory.index_select(1, active) * keep[active][None, :, None] + applied[active][None, :, None] * spectrum[:, None, :]
         x_sqnorm = torch.square(x).sum()
         new_sqnorm = (keep * keep * sqnorm + 2.0 * applied * keep * inner + applied * applied * x_sqnorm).clamp_min(0.0)
-        return active, cubes, new_sqnorm, new_usage, weights
+        if self.config.score != "nearest_cell":
+            return active, cubes, new_sqnorm, new_usage, weights
+        # The projected memory cells of the nearest-cell score take the same (linear) update.
+        written_cells = (cells.index_select(0, active) * keep[active][:, None, None]
+                         + applied[active][:, None, None] * project_cells(x[None], projection))
+        return active, cubes, new_sqnorm, new_usage, weights, written_cells
 
 
 class ReadGraph(nn.Module):
@@ -193,9 +202,10 @@ class ReadGraph(nn.Module):
         self.steps = steps
 
     def forward(self, feature: torch.Tensor, memory_spectrum: torch.Tensor, memory_sqnorm: torch.Tensor,
-                reading_rate: torch.Tensor | None = None):
-        readout, similarity, shifts, weights, score = self.steps.read(feature[0], memory_spectrum, memory_sqnorm, reading_rate)
-        return readout.unsqueeze(0), similarity, shifts, weights, score
+                reading_rate: torch.Tensor | None = None, memory_cells: torch.Tensor | None = None,
+                cell_projection: torch.Tensor | None = None):
+        readout, *rest = self.steps.read(feature[0], memory_spectrum, memory_sqnorm, reading_rate, memory_cells, cell_projection)
+        return (readout.unsqueeze(0), *rest)
 
 
 class StepGraph(nn.Module):
@@ -208,8 +218,10 @@ class StepGraph(nn.Module):
     def forward(
         self, feature: torch.Tensor, memory_spectrum: torch.Tensor, memory_sqnorm: torch.Tensor, usage: torch.Tensor,
         reading_rate: torch.Tensor | None = None, writing_rate: torch.Tensor | None = None,
+        memory_cells: torch.Tensor | None = None, cell_projection: torch.Tensor | None = None,
     ):
-        readout, *rest = self.steps.step(feature[0], memory_spectrum, memory_sqnorm, usage, reading_rate, writing_rate)
+        readout, *rest = self.steps.step(feature[0], memory_spectrum, memory_sqnorm, usage, reading_rate, writing_rate,
+                                         memory_cells, cell_projection)
         return (readout.unsqueeze(0), *rest)
 
 
@@ -222,19 +234,22 @@ class WriteGraph(nn.Module):
 
     def forward(
         self, feature: torch.Tensor, memory_spectrum: torch.Tensor, memory_sqnorm: torch.Tensor, usage: torch.Tensor,
-        writing_rate: torch.Tensor | None = None,
+        writing_rate: torch.Tensor | None = None, memory_cells: torch.Tensor | None = None,
+        cell_projection: torch.Tensor | None = None,
     ):
-        return self.steps.write(feature[0], memory_spectrum, memory_sqnorm, usage, writing_rate)
+        return self.steps.write(feature[0], memory_spectrum, memory_sqnorm, usage, writing_rate, memory_cells, cell_projection)
 
 
-def example_inputs(
-    feature_shape: tuple[int, int, int], size: int, seed: int = 0, reading_rate: float = 5.0, writing_rate: float = 5.0
-) -> dict[str, torch.Tensor]:
+def example_inputs(feature_shape: tuple[int, int, int], config: MemoryConfig, seed: int = 0) -> dict[str, torch.Tensor]:
     """Representative inputs for tracing the graphs (values matter only for the exporter's checks)."""
     generator = torch.Generator().manual_seed(seed)
     channels, height, width = feature_shape
     frequencies = height * (width // 2 + 1)
+    size, reading_rate, writing_rate = config.size, config.reading_rate, config.writing_rate
+    projection = cell_projection(channels, config.cell_channels)
     return {
+        "memory_cells": torch.randn(size, height * width, projection.shape[1], generator=generator),
+        "cell_projection": projection,
         "feature": torch.randn(1, channels, height, width, generator=generator),
         "memory_spectrum": torch.randn(frequencies, size, 2 * channels, generator=generator),
         "memory_sqnorm": torch.rand(size, generator=generator) + 1.0,

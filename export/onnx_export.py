@@ -20,12 +20,6 @@ import torch
 from torch import nn
 
 from vismem.export.memory_graphs import (
-    READ_INPUTS,
-    READ_OUTPUTS,
-    STEP_INPUTS,
-    STEP_OUTPUTS,
-    WRITE_INPUTS,
-    WRITE_OUTPUTS,
     FourierMemorySteps,
     ReadGraph,
     StepGraph,
@@ -33,6 +27,7 @@ from vismem.export.memory_graphs import (
     example_inputs,
 )
 from vismem.models.memory import MemoryConfig
+from vismem.runtime.bundle import graph_signatures
 
 #: The opset the dynamo exporter produces natively (a request for an older one silently gives 18).
 DEFAULT_OPSET = 18
@@ -121,15 +116,12 @@ def export_memory_graphs(
     the config's values; the bundle manifest records those as the defaults the runtime binds.
     """
     steps = FourierMemorySteps(feature_shape, config)
-    example = example_inputs(feature_shape, config.size, reading_rate=config.reading_rate, writing_rate=config.writing_rate)
-    read_args = tuple(example[name] for name in READ_INPUTS)
-    write_args = tuple(example[name] for name in WRITE_INPUTS)
-    step_args = tuple(example[name] for name in STEP_INPUTS)
-    operators = {
-        "read": export_graph(ReadGraph(steps), read_args, READ_INPUTS, READ_OUTPUTS, directory / "read.onnx", opset),
-        "write": export_graph(WriteGraph(steps), write_args, WRITE_INPUTS, WRITE_OUTPUTS, directory / "write.onnx", opset),
-        "step": export_graph(StepGraph(steps), step_args, STEP_INPUTS, STEP_OUTPUTS, directory / "step.onnx", opset),
-    }
+    example = example_inputs(feature_shape, config)
+    operators = {}
+    for name, module in (("read", ReadGraph(steps)), ("write", WriteGraph(steps)), ("step", StepGraph(steps))):
+        inputs, outputs = graph_signatures(config.score)[name]
+        arguments = tuple(example[input_name] for input_name in inputs)
+        operators[name] = export_graph(module, arguments, inputs, outputs, directory / f"{name}.onnx", opset)
     if config.translation_invariant_read and operators["read"].get("DFT", 0) < 2:
         raise ExportError("read.onnx: expected the FFTs as ONNX DFT nodes, found none")
     return operators

@@ -25,6 +25,13 @@ SIMILARITY_CLIP = 1e-6
 NORM_EPS = 1e-8
 #: A usage-corrected writing vector summing to less than this falls back to the plain one.
 USAGE_SUM_EPS = 1e-12
+#: How a frame's interest is scored from its read (``MemoryConfig.score``):
+#: ``global`` - the paper's 1 - mean over channels of cos(x_c, f_c);
+#: ``top_k_density`` - the mean of the k most novel cells of the density map 1 - cos(x, f) per cell;
+#: ``nearest_cell`` - each cell of x against every cell of the memory wherever it sits, 1 - the
+#: best cosine, mean of the k most novel cells (new ground that looks like known ground stays
+#: uninteresting, a small new object stands out). The local modes go beyond the paper.
+SCORE_MODES = ("global", "top_k_density", "nearest_cell")
 
 
 @dataclass(frozen=True)
@@ -33,7 +40,10 @@ class MemoryConfig:
 
     ``translation_invariant_read=False`` is the paper's WOTI ablation (plain cosine read),
     ``tangent_write=False`` the softmax(gamma * D) writing vector of section VII-A, and
-    ``use_usage=False`` drops the usage correction of eq. (writing-update).
+    ``use_usage=False`` drops the usage correction of eq. (writing-update). ``score`` is one of
+    ``SCORE_MODES``; the local modes average the ``score_cells`` most novel cells, and
+    ``nearest_cell`` compares cells after a fixed orthonormal projection to ``cell_channels``
+    channels (all channels when that is >= C), which keeps its cost small.
     """
 
     size: int = 100
@@ -42,10 +52,17 @@ class MemoryConfig:
     translation_invariant_read: bool = True
     tangent_write: bool = True
     use_usage: bool = True
+    score: str = "global"
+    score_cells: int = 2
+    cell_channels: int = 64
 
     def __post_init__(self) -> None:
         if self.size < 1:
             raise ValueError(f"memory size N must be >= 1, got {self.size}")
+        if self.score not in SCORE_MODES:
+            raise ValueError(f"score mode must be one of {', '.join(SCORE_MODES)}, got {self.score!r}")
+        if self.score_cells < 1 or self.cell_channels < 1:
+            raise ValueError(f"score cells and cell channels must be >= 1, got {self.score_cells} and {self.cell_channels}")
         if not self.reading_rate > 0 or not self.writing_rate > 0:
             raise ValueError(
                 f"reading and writing rates must be > 0, got gamma_r={self.reading_rate}, "
@@ -127,6 +144,57 @@ def density_map(x: torch.Tensor, readout: torch.Tensor) -> torch.Tensor:
     return 1.0 - inner / (_norm(x, dim=0) * _norm(readout, dim=0))
 
 
+def top_k_mean(values: torch.Tensor, k: int) -> torch.Tensor:
+    """Mean of the k largest entries (all of them if there are fewer)."""
+    flat = values.flatten()
+    return torch.topk(flat, min(int(k), flat.shape[0])).values.mean()
+
+
+def cell_projection(channels: int, cell_channels: int, seed: int = 0) -> torch.Tensor:
+    """(C, c): fixed random orthonormal columns for the nearest-cell score; the identity if c >= C.
+
+    Random orthonormal projections keep cosines close (Johnson-Lindenstrauss), and the memory
+    write is linear, so projected memory cells can be updated exactly like the cubes.
+    """
+    if cell_channels >= channels:
+        return torch.eye(channels)
+    generator = torch.Generator().manual_seed(seed)
+    basis, _ = torch.linalg.qr(torch.randn(channels, cell_channels, generator=generator, dtype=torch.float64))
+    return basis.float()
+
+
+def project_cells(cubes: torch.Tensor, projection: torch.Tensor) -> torch.Tensor:
+    """The cells of cubes (n, C, h, w) as projected vectors (n, h*w, c)."""
+    return torch.matmul(cubes.flatten(2).transpose(1, 2), projection)
+
+
+def nearest_cell_novelty(cells: torch.Tensor, memory_cells: torch.Tensor) -> torch.Tensor:
+    """1 - the best cosine of each of the feature's cells (h*w, c) over all memory cells (N, h*w, c)."""
+    unit = cells / _norm(cells, dim=1)[:, None]
+    bank = memory_cells.reshape(-1, memory_cells.shape[-1])
+    cosine = torch.matmul(unit, bank.transpose(0, 1)) / _norm(bank, dim=1)[None, :]
+    return 1.0 - torch.max(cosine, dim=1).values
+
+
+def frame_score(
+    x: torch.Tensor, readout: torch.Tensor, config: MemoryConfig, memory_cells: torch.Tensor | None = None,
+    projection: torch.Tensor | None = None,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """The frame's interest score in the config's mode, and its per-cell map (h, w) for the saved frames.
+
+    The map is what the score summarises: the density map (paper VI-F) for ``global`` and
+    ``top_k_density``, the nearest-cell novelty for ``nearest_cell`` (which needs the memory's
+    projected cells and the projection).
+    """
+    if config.score == "nearest_cell":
+        novelty = nearest_cell_novelty(project_cells(x[None], projection)[0], memory_cells)
+        return top_k_mean(novelty, config.score_cells), novelty.reshape(x.shape[1:])
+    density = density_map(x, readout)
+    if config.score == "top_k_density":
+        return top_k_mean(density, config.score_cells), density
+    return interest_score(x, readout), density
+
+
 def _norm(tensor: torch.Tensor, dim: int | None = None) -> torch.Tensor:
     norm = torch.linalg.vector_norm(tensor) if dim is None else torch.linalg.vector_norm(tensor, dim=dim)
     return norm.clamp_min(NORM_EPS)
@@ -156,6 +224,8 @@ class VisualMemory(nn.Module):
         self.feature_shape = (channels, height, width)
         self.register_buffer("memory", torch.empty(self.config.size, channels, height, width))
         self.register_buffer("usage", torch.zeros(self.config.size))
+        if self.config.score == "nearest_cell":
+            self.register_buffer("projection", cell_projection(channels, self.config.cell_channels))
         self.reset(generator)
 
     @torch.no_grad()
@@ -210,15 +280,23 @@ class VisualMemory(nn.Module):
         self.memory.mul_((1.0 - weights)[:, None, None, None]).add_(weights[:, None, None, None] * x)
         return weights
 
-    @staticmethod
-    def score(x: torch.Tensor, readout: torch.Tensor) -> torch.Tensor:
-        """Interest of a frame: 1 - mean over channels of the spatial cosine of x and its recall."""
-        return interest_score(x, readout)
+    @torch.no_grad()
+    def score(self, x: torch.Tensor, readout: torch.Tensor) -> torch.Tensor:
+        """Interest of a frame in the config's score mode (the paper's: 1 - mean over channels of cos(x_c, f_c))."""
+        return self.score_and_map(x, readout)[0]
+
+    @torch.no_grad()
+    def score_and_map(self, x: torch.Tensor, readout: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """The score and its per-cell map (h, w), against the memory as it is now."""
+        x = self._check(x)
+        if self.config.score == "nearest_cell":
+            return frame_score(x, readout, self.config, project_cells(self.memory, self.projection), self.projection)
+        return frame_score(x, readout, self.config)
 
     @torch.no_grad()
     def observe(self, x: torch.Tensor) -> tuple[torch.Tensor, ReadResult]:
         """One step of online learning: read, score, then write (paper section V-C)."""
         result = self.read(x)
-        score = interest_score(self._check(x), result.readout)
+        score = self.score(x, result.readout)
         self.write(x)
         return score, result

@@ -14,34 +14,48 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from vismem.runtime.errors import BundleError, StateError
 from vismem.runtime.state import MemoryState, load_state
 
 FORMAT = "vismem-bundle"
 FORMAT_VERSION = 3
 """Version 3: the write graphs return only the cubes they change (``written_cubes``,
-``written_spectra``), which the runtime puts back in place. Version 2 made the reading and
+``written_spectra``), which the runtime puts back in place; the read returns ``score_map``; the
+score mode (global, top-k density, nearest cell) is in the manifest. Version 2 made the reading and
 writing rates scalar graph inputs (live tuning). Older bundles must be re-exported."""
 MANIFEST = "manifest.json"
 INITIAL_STATE = "memory.npz"
 
-#: Graph name -> (input names, output names) the runtime relies on.
-GRAPH_SIGNATURES: dict[str, tuple[tuple[str, ...], tuple[str, ...]]] = {
-    "encoder": (("image",), ("feature",)),
-    "read": (
-        ("feature", "memory_spectrum", "memory_sqnorm", "reading_rate"),
-        ("readout", "similarity", "shifts", "read_weights", "score"),
-    ),
-    "write": (
-        ("feature", "memory_spectrum", "memory_sqnorm", "usage", "writing_rate"),
-        ("written_cubes", "written_spectra", "new_memory_sqnorm", "new_usage", "write_weights"),
-    ),
-}
-#: The online loop's fused read-score-write: the state, both rates; the read's and write's outputs.
-GRAPH_SIGNATURES["step"] = (
-    ("feature", "memory_spectrum", "memory_sqnorm", "usage", "reading_rate", "writing_rate"),
-    GRAPH_SIGNATURES["read"][1] + GRAPH_SIGNATURES["write"][1],
-)
+SCORE_MODES = ("global", "top_k_density", "nearest_cell")  # see vismem.models.memory.SCORE_MODES
+#: The nearest-cell score's extra inputs: the memory's projected cells and the projection.
+CELL_INPUTS = ("memory_cells", "cell_projection")
+CELL_PROJECTION = "cell_projection.npy"
+
+
+def graph_signatures(score: str = "global") -> dict[str, tuple[tuple[str, ...], tuple[str, ...]]]:
+    """Graph name -> (input names, output names) the runtime relies on, for a bundle's score mode.
+
+    The read returns the score and its per-cell map (``score_map``, h x w); the writes return
+    only the cubes they change (``written_cubes`` indices, ``written_spectra``) for the runtime
+    to put in place. The nearest-cell mode adds ``CELL_INPUTS`` and ``written_cells``.
+    """
+    cells = score == "nearest_cell"
+    extra_inputs = CELL_INPUTS if cells else ()
+    read = (
+        ("feature", "memory_spectrum", "memory_sqnorm", "reading_rate", *extra_inputs),
+        ("readout", "similarity", "shifts", "read_weights", "score", "score_map"),
+    )
+    write = (
+        ("feature", "memory_spectrum", "memory_sqnorm", "usage", "writing_rate", *extra_inputs),
+        ("written_cubes", "written_spectra", "new_memory_sqnorm", "new_usage", "write_weights", *(("written_cells",) if cells else ())),
+    )
+    # The online loop's fused read-score-write: the state, both rates; the read's and write's outputs.
+    step = (("feature", "memory_spectrum", "memory_sqnorm", "usage", "reading_rate", "writing_rate", *extra_inputs), read[1] + write[1])
+    return {"encoder": (("image",), ("feature",)), "read": read, "write": write, "step": step}
+
+
 REQUIRED_GRAPHS = ("encoder", "read", "write", "step")
 READ_VARIANTS = ("translation_invariant", "cosine")
 WRITE_VARIANTS = ("tangent", "softmax")
@@ -80,6 +94,10 @@ class MemorySpec:
     write: str
     usage: bool
     representation: str
+    score: str = "global"
+    score_cells: int = 2
+    cell_channels: int = 0  # nearest_cell: channels of the projected cells
+    event_threshold: float = 0.25  # the level threshold the export suggests for this score mode
 
 
 @dataclass(frozen=True)
@@ -91,6 +109,25 @@ class Bundle:
     input: InputSpec
     feature_shape: tuple[int, int, int]
     memory: MemorySpec
+
+    @property
+    def signatures(self) -> dict[str, tuple[tuple[str, ...], tuple[str, ...]]]:
+        """The graphs' input and output names for this bundle's score mode."""
+        return graph_signatures(self.memory.score)
+
+    def cell_projection(self) -> np.ndarray | None:
+        """The nearest-cell score's projection (C, c) float32, or None in the other score modes."""
+        if self.memory.score != "nearest_cell":
+            return None
+        path = self.path / CELL_PROJECTION
+        try:
+            projection = np.load(path, allow_pickle=False)
+        except (OSError, ValueError) as error:
+            raise BundleError(f"{path}: unreadable cell projection ({error})") from None
+        expected = (self.feature_shape[0], self.memory.cell_channels)
+        if projection.dtype != np.float32 or projection.shape != expected:
+            raise BundleError(f"{path}: cell projection must be float32 {expected}, got {projection.dtype} {projection.shape}")
+        return projection
 
     def graph_path(self, name: str) -> Path:
         return self.path / self.manifest["graphs"][name]["file"]
@@ -124,6 +161,20 @@ def _require(mapping: dict[str, Any], key: str, kind: type | tuple[type, ...], w
     if not isinstance(value, kind) or isinstance(value, bool) and kind in (int, float, (int, float)):
         raise BundleError(f"{where}: '{key}' must be {getattr(kind, '__name__', kind)}, got {value!r}")
     return value
+
+
+def _score_spec(score: dict[str, Any], where: str) -> dict[str, Any]:
+    mode = _require(score, "mode", str, where)
+    if mode not in SCORE_MODES:
+        raise BundleError(f"{where}: unknown score mode {mode!r}; this vismem knows {', '.join(SCORE_MODES)}")
+    cells = _require(score, "cells", int, where)
+    channels = _require(score, "cell_channels", int, where) if mode == "nearest_cell" else 0
+    if cells < 1 or (mode == "nearest_cell" and channels < 1):
+        raise BundleError(f"{where}: score cells and cell_channels must be >= 1, got {cells} and {channels}")
+    threshold = float(_require(score, "event_threshold", (int, float), where))
+    if not 0.0 < threshold <= 2.0:
+        raise BundleError(f"{where}: event_threshold must be in (0, 2], got {threshold}")
+    return {"score": mode, "score_cells": cells, "cell_channels": channels, "event_threshold": threshold}
 
 
 def parse_manifest(manifest: dict[str, Any], where: str) -> tuple[InputSpec, tuple[int, int, int], MemorySpec]:
@@ -165,6 +216,7 @@ def parse_manifest(manifest: dict[str, Any], where: str) -> tuple[InputSpec, tup
         write=_require(memory, "write", str, f"{where} memory"),
         usage=_require(memory, "usage", bool, f"{where} memory"),
         representation=_require(memory, "representation", str, f"{where} memory"),
+        **_score_spec(_require(memory, "score", dict, f"{where} memory"), f"{where} memory score"),
     )
     if memory_spec.size < 1:
         raise BundleError(f"{where}: memory size must be >= 1, got {memory_spec.size}")
@@ -176,10 +228,11 @@ def parse_manifest(manifest: dict[str, Any], where: str) -> tuple[InputSpec, tup
     for name in REQUIRED_GRAPHS:
         if name not in graphs:
             raise BundleError(f"{where}: no '{name}' graph listed")
+    signatures = graph_signatures(memory_spec.score)
     for name, graph in graphs.items():
-        if name not in GRAPH_SIGNATURES:
+        if name not in signatures:
             continue  # graphs this version does not use (e.g. a decoder) are carried along
-        inputs, outputs = GRAPH_SIGNATURES[name]
+        inputs, outputs = signatures[name]
         _require(graph, "file", str, f"{where} graph {name}")
         if tuple(graph.get("inputs", ())) != inputs or tuple(graph.get("outputs", ())) != outputs:
             raise BundleError(
@@ -207,6 +260,8 @@ def load_bundle(path: str | Path) -> Bundle:
     input_spec, feature_shape, memory_spec = parse_manifest(manifest, str(manifest_path))
     listed = manifest["files"]
     needed = {graph["file"] for graph in manifest["graphs"].values()} | {INITIAL_STATE}
+    if memory_spec.score == "nearest_cell":
+        needed.add(CELL_PROJECTION)
     for name in sorted(needed - set(listed)):
         raise BundleError(f"{manifest_path}: no checksum listed for {name}")
     for name, expected in sorted(listed.items()):

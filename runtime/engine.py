@@ -20,7 +20,7 @@ from dataclasses import dataclass
 import numpy as np
 import onnxruntime as ort
 
-from vismem.runtime.bundle import GRAPH_SIGNATURES, Bundle
+from vismem.runtime.bundle import Bundle
 from vismem.runtime.errors import BundleError, VismemError
 from vismem.runtime.state import MemoryState, ResidentMemory, from_resident, to_resident
 
@@ -32,7 +32,6 @@ PROVIDER_ALIASES = {
     "cuda": "CUDAExecutionProvider",
     "tensorrt": "TensorrtExecutionProvider",
 }
-_STATE_NAMES = ("memory_spectrum", "memory_sqnorm", "usage")
 
 
 def resolve_providers(requested: list[str] | None) -> list[str]:
@@ -126,6 +125,7 @@ class ReadOutput:
     shifts: np.ndarray  # (N, 2) int64
     weights: np.ndarray  # (N,)
     score: float
+    score_map: np.ndarray  # (h, w): per-cell novelty the score summarises (the bundle's score mode)
 
 
 class MemoryEngine:
@@ -143,9 +143,10 @@ class MemoryEngine:
         self._check_signature("read", self.read_session)
         self._check_signature("write", self.write_session)
         self._check_signature("step", self.step_session)
+        self._projection = bundle.cell_projection()
         self._resident: ResidentMemory | None = None
+        # Graph inputs by name: the memory state, the rates, and the nearest-cell inputs if any.
         self._bound: dict[str, ort.OrtValue] = {}
-        self._rates: dict[str, ort.OrtValue] = {}
         self.reading_rate = bundle.memory.reading_rate
         self.writing_rate = bundle.memory.writing_rate
         self.load(state)
@@ -174,11 +175,11 @@ class MemoryEngine:
         if not (np.isfinite(rate) and rate > 0):
             raise VismemError(f"{name} must be a finite number > 0, got {value!r}")
         rate32 = np.float32(rate)
-        self._rates[name] = self._ortvalue(np.array(rate32, dtype=np.float32))
+        self._bound[name] = self._ortvalue(np.array(rate32, dtype=np.float32), "cpu")
         return float(rate32)
 
     def _check_signature(self, name: str, session: ort.InferenceSession) -> None:
-        inputs, outputs = GRAPH_SIGNATURES[name]
+        inputs, outputs = self.bundle.signatures[name]
         have = (tuple(i.name for i in session.get_inputs()), tuple(o.name for o in session.get_outputs()))
         if have != (inputs, outputs):
             raise BundleError(f"{self.bundle.graph_path(name)}: graph signature {have} is not the manifest's {(inputs, outputs)}")
@@ -191,10 +192,12 @@ class MemoryEngine:
         self.bundle.check_state(state, "memory state")
         if not state.is_finite():
             raise VismemError("refusing to load a memory state with non-finite values")
-        resident = to_resident(state)
-        arrays = dict(zip(_STATE_NAMES, (resident.spectrum, resident.sqnorm, resident.usage)))
+        resident = to_resident(state, self._projection)
+        arrays = {"memory_spectrum": resident.spectrum, "memory_sqnorm": resident.sqnorm, "usage": resident.usage}
+        if resident.cells is not None:
+            arrays.update(memory_cells=resident.cells, cell_projection=self._projection)
         # Host OrtValues share the arrays' memory, so the in-place writes are what the next run sees.
-        self._bound = {name: self._ortvalue(array, "cpu") for name, array in arrays.items()}
+        self._bound.update({name: self._ortvalue(array, "cpu") for name, array in arrays.items()})
         self._resident = resident
 
     def state(self) -> MemoryState:
@@ -206,55 +209,44 @@ class MemoryEngine:
             return feature
         return self._ortvalue(np.asarray(feature, dtype=np.float32))
 
+    def _run(self, graph: str, session: ort.InferenceSession, feature: np.ndarray | ort.OrtValue) -> dict[str, np.ndarray]:
+        """One graph run with the state and rates bound by name; its outputs on the host, by name."""
+        inputs, outputs = self.bundle.signatures[graph]
+        binding = session.io_binding()
+        binding.bind_ortvalue_input("feature", self._feature(feature))
+        for name in inputs[1:]:
+            binding.bind_ortvalue_input(name, self._bound[name])
+        for name in outputs:
+            binding.bind_output(name, "cpu")
+        session.run_with_iobinding(binding)
+        return dict(zip(outputs, (value.numpy() for value in binding.get_outputs())))
+
+    @staticmethod
+    def _read_output(outputs: dict[str, np.ndarray]) -> ReadOutput:
+        return ReadOutput(outputs["readout"], outputs["similarity"], outputs["shifts"], outputs["read_weights"],
+                          float(outputs["score"]), outputs["score_map"])
+
+    def _apply_write(self, outputs: dict[str, np.ndarray]) -> np.ndarray:
+        """Put a write's changed cubes, norms and usage in place; returns the writing vector."""
+        self._resident.apply_write(outputs["written_cubes"], outputs["written_spectra"], outputs["new_memory_sqnorm"],
+                                   outputs["new_usage"], outputs.get("written_cells"))
+        return outputs["write_weights"]
+
     def read(self, feature: np.ndarray | ort.OrtValue) -> ReadOutput:
         """Recall the memory for one feature (1, C, h, w); the memory is not changed."""
-        binding = self.read_session.io_binding()
-        binding.bind_ortvalue_input("feature", self._feature(feature))
-        binding.bind_ortvalue_input("memory_spectrum", self._bound["memory_spectrum"])
-        binding.bind_ortvalue_input("memory_sqnorm", self._bound["memory_sqnorm"])
-        binding.bind_ortvalue_input("reading_rate", self._rates["reading_rate"])
-        for name in GRAPH_SIGNATURES["read"][1]:
-            binding.bind_output(name, "cpu")
-        self.read_session.run_with_iobinding(binding)
-        readout, similarity, shifts, weights, score = binding.copy_outputs_to_cpu()
-        return ReadOutput(readout, similarity, shifts, weights, float(score))
+        return self._read_output(self._run("read", self.read_session, feature))
 
     def write(self, feature: np.ndarray | ort.OrtValue) -> np.ndarray:
         """Write one feature into the memory; returns the writing vector w (N,)."""
-        binding = self.write_session.io_binding()
-        binding.bind_ortvalue_input("feature", self._feature(feature))
-        for name in _STATE_NAMES:
-            binding.bind_ortvalue_input(name, self._bound[name])
-        binding.bind_ortvalue_input("writing_rate", self._rates["writing_rate"])
-        for name in GRAPH_SIGNATURES["write"][1]:
-            binding.bind_output(name, "cpu")
-        self.write_session.run_with_iobinding(binding)
-        return self._apply_write([value.numpy() for value in binding.get_outputs()])
-
-    def _apply_write(self, written: list[np.ndarray]) -> np.ndarray:
-        """Put a write's changed cubes, norms and usage in place; returns the writing vector."""
-        cubes, spectra, sqnorm, usage, weights = written
-        self._resident.apply_write(cubes, spectra, sqnorm, usage)
-        return weights
+        return self._apply_write(self._run("write", self.write_session, feature))
 
     def observe(self, feature: np.ndarray | ort.OrtValue) -> tuple[ReadOutput, np.ndarray]:
         """Online learning for one frame in the fused step graph: read and score, then write.
 
         Returns the read (computed before the write, paper section V-C) and the writing vector.
         """
-        binding = self.step_session.io_binding()
-        binding.bind_ortvalue_input("feature", self._feature(feature))
-        for name in _STATE_NAMES:
-            binding.bind_ortvalue_input(name, self._bound[name])
-        binding.bind_ortvalue_input("reading_rate", self._rates["reading_rate"])
-        binding.bind_ortvalue_input("writing_rate", self._rates["writing_rate"])
-        for name in GRAPH_SIGNATURES["step"][1]:
-            binding.bind_output(name, "cpu")
-        self.step_session.run_with_iobinding(binding)
-        outputs = [value.numpy() for value in binding.get_outputs()]
-        readout, similarity, shifts, weights, score = outputs[:5]
-        write_weights = self._apply_write(outputs[5:])
-        return ReadOutput(readout, similarity, shifts, weights, float(score)), write_weights
+        outputs = self._run("step", self.step_session, feature)
+        return self._read_output(outputs), self._apply_write(outputs)
 
 
 class EncoderEngine:

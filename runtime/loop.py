@@ -21,7 +21,7 @@ import logging
 import queue
 import time
 from collections import deque
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, Callable, Protocol
 
@@ -35,14 +35,6 @@ from vismem.runtime.preprocess import Preprocessor
 from vismem.runtime.sources import Frame, FrameSource
 
 log = logging.getLogger(__name__)
-NORM_EPS = 1e-8
-
-
-def density_map(feature: np.ndarray, readout: np.ndarray) -> np.ndarray:
-    """Per-cell novelty (paper VI-F): 1 - cosine over channels between x and its recall, (h, w)."""
-    inner = (feature * readout).sum(axis=0)
-    norms = np.maximum(np.linalg.norm(feature, axis=0), NORM_EPS) * np.maximum(np.linalg.norm(readout, axis=0), NORM_EPS)
-    return 1.0 - inner / norms
 
 
 @dataclass
@@ -56,7 +48,7 @@ class FrameResult:
     event: str | None  # the policy's reason, or None
     latency_ms: dict[str, float]
     feature: np.ndarray = field(repr=False)
-    readout: np.ndarray = field(repr=False)
+    score_map: np.ndarray = field(repr=False)  # (h, w): the per-cell novelty the score summarises
     image_path: Path | None = None
     notes: dict[str, Any] = field(default_factory=dict)  # added by listeners, written to the logs
 
@@ -73,7 +65,7 @@ class LoopOptions:
 
     window: int = 3
     policy: str = "threshold"  # or "rank"
-    threshold: float = 0.25
+    threshold: float | None = None  # None: the bundle's suggestion for its score mode
     min_gap_s: float = 1.0
     budget_per_minute: int | None = None
     rank_top_k: int = 1
@@ -108,6 +100,8 @@ class OnlineLoop:
     ) -> None:
         self.bundle = bundle if isinstance(bundle, Bundle) else load_bundle(bundle)
         self.options = options or LoopOptions()
+        if self.options.threshold is None:
+            self.options = replace(self.options, threshold=self.bundle.memory.event_threshold)
         self.preprocess = Preprocessor(self.bundle.input)
         self.encoder = EncoderEngine(self.bundle, providers, threads, int8=self.options.int8)
         self.memory = memory or MemoryEngine(self.bundle, self.bundle.initial_state(), providers, threads)
@@ -151,7 +145,7 @@ class OnlineLoop:
             "memory_ms": 1e3 * (stepped - encoded),
         }
         self.recent.append(feature)  # the encoder hands out a new array each frame: no copy needed
-        result = FrameResult(frame, t, read.score, level, event, latency, feature[0], read.readout[0])
+        result = FrameResult(frame, t, read.score, level, event, latency, feature[0], read.score_map)
         if event:
             self.events += 1
             result.image_path = self._save_event(result)
@@ -212,7 +206,7 @@ class OnlineLoop:
         if not self.options.events_dir:
             return None
         path = self.options.events_dir / f"frame_{result.frame.index:06d}.jpg"
-        save_event_jpeg(path, result.frame.image, density_map(result.feature, result.readout))
+        save_event_jpeg(path, result.frame.image, result.score_map)
         return path
 
     def _record(self, result: FrameResult) -> None:

@@ -203,13 +203,19 @@ class ResidentMemory:
     (row-major over h, w // 2 + 1). With frequency first, both memory contractions of a read
     are batched matrix products. ``sqnorm`` (N,) holds ||M_i||^2, kept up to date by the write
     graph and recomputed exactly here at every conversion. ``usage`` (N,) as in MemoryState.
+    ``cells`` (N, h*w, c), only for the nearest-cell score: every memory cell (a C-vector)
+    projected to c channels, derived from the spatial memory here and kept up to date by the
+    write graph.
     """
 
     spectrum: np.ndarray
     sqnorm: np.ndarray
     usage: np.ndarray
+    cells: np.ndarray | None = None
 
-    def apply_write(self, cubes: np.ndarray, spectra: np.ndarray, sqnorm: np.ndarray, usage: np.ndarray) -> None:
+    def apply_write(
+        self, cubes: np.ndarray, spectra: np.ndarray, sqnorm: np.ndarray, usage: np.ndarray, cells: np.ndarray | None = None
+    ) -> None:
         """Put a write graph's result in place: the rewritten cubes' spectra, then all norms and usage.
 
         The write graphs return only the cubes they changed (``written_cubes`` (k,) indices,
@@ -225,27 +231,38 @@ class ResidentMemory:
             or sqnorm.shape != (size,)
             or usage.shape != (size,)
             or (len(cubes) and not (0 <= cubes.min() and cubes.max() < size))
+            or (self.cells is None) != (cells is None)
+            or (cells is not None and cells.shape != (len(cubes), *self.cells.shape[1:]))
         ):
             raise StateError(
                 f"write result does not fit the memory {self.spectrum.shape}: cubes {cubes.shape}, spectra {spectra.shape}, "
-                f"sqnorm {sqnorm.shape}, usage {usage.shape}"
+                f"sqnorm {sqnorm.shape}, usage {usage.shape}, cells {None if cells is None else cells.shape}"
             )
         self.spectrum[:, cubes, :] = spectra
+        if cells is not None:
+            self.cells[cubes] = cells
         self.sqnorm[...] = sqnorm
         self.usage[...] = usage
 
 
-def to_resident(state: MemoryState) -> ResidentMemory:
-    """Canonical spatial state -> the graphs' Fourier-resident form (computed in float64)."""
+def to_resident(state: MemoryState, projection: np.ndarray | None = None) -> ResidentMemory:
+    """Canonical spatial state -> the graphs' Fourier-resident form (computed in float64).
+
+    With the nearest-cell score's ``projection`` (C, c), also the memory's projected cells.
+    """
     memory = state.memory.astype(np.float64)
     size, channels = memory.shape[:2]
     spectrum = np.fft.rfft2(memory).reshape(size, channels, -1).transpose(2, 0, 1)  # (K, N, C)
     packed = np.concatenate((spectrum.real, spectrum.imag), axis=-1)
     sqnorm = np.square(memory).reshape(size, -1).sum(axis=1)
+    cells = None
+    if projection is not None:
+        cells = np.ascontiguousarray(memory.reshape(size, channels, -1).transpose(0, 2, 1) @ projection, dtype=np.float32)
     return ResidentMemory(
         spectrum=np.ascontiguousarray(packed, dtype=np.float32),
         sqnorm=sqnorm.astype(np.float32),
         usage=state.usage.copy(),
+        cells=cells,
     )
 
 

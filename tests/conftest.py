@@ -53,9 +53,21 @@ def default_bundle(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 @pytest.fixture(scope="session")
 def small_bundle(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    """A quick bundle for runtime tests: EfficientNet-Lite0 at 128 px (4x4 features), N = 20."""
+    """A quick bundle for runtime tests: EfficientNet-Lite0 at 128 px (4x4 features), N = 20, default score mode."""
     from vismem.tools.cli import main
 
     out = tmp_path_factory.mktemp("bundles") / "small"
     assert main(["export", "--out", str(out), "--input-size", "128", "--memory-size", "20"]) == 0
     return out
+
+
+@pytest.fixture(scope="session")
+def small_score_bundles(small_bundle: Path, tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
+    """The small bundle in each score mode, by mode (the default export is top_k_density)."""
+    from vismem.tools.cli import main
+
+    bundles = {"top_k_density": small_bundle}
+    for mode in ("global", "nearest_cell"):
+        out = bundles[mode] = tmp_path_factory.mktemp("bundles") / mode
+        assert main(["export", "--out", str(out), "--input-size", "128", "--memory-size", "20", "--score", mode]) == 0
+    return bundles

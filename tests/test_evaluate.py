@@ -1,7 +1,8 @@
-"""``vismem eval`` end to end on bikes.mp4 with the small bundle, the label format, the local scores and sequences."""
+"""``vismem eval`` end to end on bikes.mp4 with the small bundles (global and local score modes), the label format and sequences."""
 
 from __future__ import annotations
 
+import csv
 import json
 from pathlib import Path
 
@@ -31,12 +32,13 @@ def _valid_png(path: Path, min_width: int) -> None:
 
 
 @pytest.fixture(scope="module")
-def bikes_eval(small_bundle: Path, tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, dict, str]:
+def bikes_eval(small_score_bundles: dict[str, Path], tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, dict, str]:
     out = tmp_path_factory.mktemp("eval")
     labels = _labels(out)
     printed: list[str] = []
     args = evaluate.build_parser().parse_args([
-        "--bundle", str(small_bundle), "--source", str(sample_video()), "--labels", str(labels),
+        "--bundle", str(small_score_bundles["global"]), "--bundle", str(small_score_bundles["top_k_density"]),
+        "--bundle", str(small_score_bundles["nearest_cell"]), "--source", str(sample_video()), "--labels", str(labels),
         "--out", str(out / "run"), "--no-online", "--learn-frames", ":30", "--learn-epochs", "4", "--no-short-term",
     ])
     result = evaluate.run_evaluation(args, out=printed.append)
@@ -46,8 +48,10 @@ def bikes_eval(small_bundle: Path, tmp_path_factory: pytest.TempPathFactory) -> 
 def test_table_has_our_method_ablations_local_modes_and_both_baselines(bikes_eval) -> None:
     out, result, printed = bikes_eval
     names = [row["method"] for row in result["methods"]]
-    assert names == ["ours", "ours w/o online", "ours w/o short-term", "ours top-2 density", "ours nearest cell",
-                     "frame difference", "random"]
+    nearest = "nearest cell top-2 (64 ch)"
+    assert names == ["ours", "ours w/o online", "ours w/o short-term",
+                     "top-2 density", "top-2 density w/o online", "top-2 density w/o short-term",
+                     nearest, f"{nearest} w/o online", f"{nearest} w/o short-term", "frame difference", "random"]
     for name in names:
         assert name in printed
     assert result["frames"] == 250 and result["labels"] == BIKES_CUTS
@@ -58,6 +62,11 @@ def test_table_has_our_method_ablations_local_modes_and_both_baselines(bikes_eva
     saved = json.loads((out / "metrics.json").read_text())
     assert [row["method"] for row in saved["methods"]] == names
     assert saved["short_term"]["ours"]["images"] == 30
+    # The same learning and writes: only the score differs, so the local rows' scores differ from ours.
+    with open(out / "scores.csv", newline="") as handle:
+        columns = list(zip(*csv.reader(handle)))
+    scores = {column[0]: np.array(column[1:], dtype=float) for column in columns}
+    assert min(np.abs(scores["ours"] - scores[name]).max() for name in ("top-2 density", nearest)) > 0.01
 
 
 def test_the_method_finds_the_cuts_and_frame_difference_does_too(bikes_eval) -> None:
@@ -83,11 +92,11 @@ def test_pngs_and_scores_csv_are_written(bikes_eval) -> None:
 def test_vismem_eval_command_no_online_without_plots(small_bundle: Path, tmp_path: Path, capsys) -> None:
     labels = _labels(tmp_path)
     code = cli(["eval", "--bundle", str(small_bundle), "--source", str(sample_video()), "--labels", str(labels),
-                "--out", str(tmp_path / "out"), "--no-online", "--no-local", "--no-plots", "--max-frames", "100",
+                "--out", str(tmp_path / "out"), "--no-online", "--no-plots", "--max-frames", "100",
                 "--signal", "level"])
     assert code == 0
     printed = capsys.readouterr().out
-    assert "ours w/o online" in printed and "frame difference" in printed and "random" in printed
+    assert "top-2 density w/o online" in printed and "frame difference" in printed and "random" in printed
     assert "labelled frame(s) past frame 99 dropped" in printed
     result = json.loads((tmp_path / "out" / "metrics.json").read_text())
     assert result["frames"] == 100 and result["labels"] == [30, 76]
@@ -121,32 +130,7 @@ def test_label_format_comments_blank_lines_and_ranges(tmp_path: Path) -> None:
             evaluate.parse_labels(bad)
 
 
-# ------------------------------------------------------------------------------ local scores
-
-
-def test_nearest_cell_finds_known_cells_anywhere_and_tracks_writes() -> None:
-    from vismem.runtime.state import MemoryState
-
-    rng = np.random.default_rng(0)
-    memory = rng.standard_normal((3, 16, 4, 4)).astype(np.float32)
-    scorer = evaluate.NearestCellScorer(MemoryState(memory, np.zeros(3, np.float32)), k=1)
-    # A feature made of memory cells from other cubes and positions is fully known.
-    shuffled = memory[[2, 0, 1]][:, :, ::-1, :][0]
-    assert scorer.score(np.roll(shuffled, 2, axis=2)) == pytest.approx(0.0, abs=1e-5)
-    novel = rng.standard_normal((16, 4, 4)).astype(np.float32)
-    assert scorer.score(novel) > 0.3
-    # Writing it entirely into cube 1 (w = 1) makes it known; the copy matches the write rule.
-    scorer.write(novel, np.array([0.0, 1.0, 0.0], np.float32))
-    assert scorer.score(novel) == pytest.approx(0.0, abs=1e-5)
-    half = evaluate.NearestCellScorer(MemoryState(memory, np.zeros(3, np.float32)))
-    half.write(novel, np.array([0.5, 0.0, 0.0], np.float32))
-    expected = 0.5 * memory[0] + 0.5 * novel
-    np.testing.assert_allclose(half.cells[0], expected.reshape(16, -1).T, rtol=1e-5, atol=1e-6)
-
-
-def test_top_k_mean_and_trailing_mean() -> None:
-    assert evaluate.top_k_mean(np.array([[0.1, 0.9], [0.5, 0.3]]), 2) == pytest.approx(0.7)
-    assert evaluate.top_k_mean(np.array([1.0, 2.0]), 5) == pytest.approx(1.5)
+def test_trailing_mean_is_the_level_smoothing() -> None:
     np.testing.assert_allclose(evaluate.trailing_mean([1, 2, 3, 4], 2), [1, 1.5, 2.5, 3.5])
     from vismem.runtime.events import LevelSmoother
 

@@ -68,6 +68,25 @@ def test_default_bundle_contents(default_bundle: Path) -> None:
     assert {node.domain for node in read_graph.graph.node} <= {"", "ai.onnx"}
     bundle = load_bundle(default_bundle)
     assert bundle.feature_shape == (320, 8, 8)
+    assert manifest["memory"]["score"] == {"mode": "top_k_density", "cells": 2, "event_threshold": 0.4}
+
+
+def test_nearest_cell_bundle_carries_its_projection(small_score_bundles: dict[str, Path], tmp_path: Path) -> None:
+    """The nearest-cell bundle: the projection file (checksummed) the graphs and the runtime share."""
+    folder = small_score_bundles["nearest_cell"]
+    manifest = json.loads((folder / "manifest.json").read_text())
+    assert manifest["memory"]["score"]["mode"] == "nearest_cell" and manifest["memory"]["score"]["cell_channels"] == 64
+    assert manifest["graphs"]["step"]["inputs"][-2:] == ["memory_cells", "cell_projection"]
+    assert manifest["graphs"]["step"]["outputs"][-1] == "written_cells" and manifest["parity"]["passed"]
+    bundle = load_bundle(folder)
+    projection = bundle.cell_projection()
+    assert projection.shape == (320, 64) and manifest["files"]["cell_projection.npy"] == sha256_file(folder / "cell_projection.npy")
+    np.testing.assert_allclose(projection.T @ projection, np.eye(64), atol=1e-5)
+    copy = tmp_path / "copy"
+    shutil.copytree(folder, copy)
+    (copy / "cell_projection.npy").unlink()
+    with pytest.raises(BundleError, match="cell_projection.npy: missing"):
+        load_bundle(copy)
 
 
 def test_default_bundle_parity_report(default_bundle: Path) -> None:
@@ -167,6 +186,7 @@ def test_int8_encoder_is_optional_and_measured(tmp_path: Path) -> None:
         (["--checkpoint", "MISSING"], "file not found"),
         (["--int8"], "--int8 needs --calibration"),
         (["--writing-rate", "-1"], "rates must be > 0"),
+        (["--score-cells", "0"], "score cells and cell channels must be >= 1"),
     ],
 )
 def test_bad_input_is_one_line_and_leaves_nothing(tmp_path: Path, capsys, extra: list[str], message: str) -> None:

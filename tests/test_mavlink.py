@@ -270,7 +270,8 @@ def test_component_speaks_the_protocols_to_a_ground_station(small_bundle: Path, 
         assert echo is not None and echo.param_value == 2.5 and loop.memory.writing_rate == 2.5
         gcs.mav.param_set_send(7, COMPONENT_ID, b"INT_THRESHOLD", 7.0, mavlink.MAV_PARAM_TYPE_REAL32)  # out of range
         echo = gcs.wait(lambda m: ours(m, "PARAM_VALUE") and m.param_id == "INT_THRESHOLD", 3)
-        assert echo is not None and echo.param_value == pytest.approx(0.25) and loop.policy.threshold == 0.25
+        threshold = load_bundle(small_bundle).memory.event_threshold  # unchanged: the bundle's default
+        assert echo is not None and echo.param_value == pytest.approx(threshold) and loop.policy.threshold == threshold
         gcs.mav.param_set_send(7, 1, b"INT_MIN_GAP", 9.0, mavlink.MAV_PARAM_TYPE_REAL32)  # for the autopilot, not us
         gcs.mav.param_set_send(7, COMPONENT_ID, b"INT_NOPE", 1.0, mavlink.MAV_PARAM_TYPE_REAL32)  # not ours
 
@@ -554,7 +555,8 @@ def test_vismem_run_tags_events_to_mavproxy_through_the_autopilot(small_bundle: 
     assert {v["param_id"] for v in values} == set(PARAMS) and {v["param_type"] for v in values} == {9}
     writes = [v["param_value"] for v in values if v["param_id"] == "INT_WRITE_RATE"]
     assert writes[-1] == 2.5
-    assert [v["param_value"] for v in values if v["param_id"] == "INT_THRESHOLD"][-1] == pytest.approx(0.25)  # 9 refused
+    default = load_bundle(small_bundle).memory.event_threshold
+    assert [v["param_value"] for v in values if v["param_id"] == "INT_THRESHOLD"][-1] == pytest.approx(default)  # 9 refused
     acks = {(a["data"]["command"], a["data"]["result"]) for a in ours if a["meta"]["type"] == "COMMAND_ACK"}
     assert acks >= {(CMD_MARK_UNINTERESTING, 0), (mavlink.MAV_CMD_DO_SET_SERVO, 3), (mavlink.MAV_CMD_REQUEST_MESSAGE, 0)}
 

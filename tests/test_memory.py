@@ -493,3 +493,58 @@ def test_defaults_follow_paper():
     assert module.memory.shape == (7, 4, 3, 3) and torch.all(module.usage == 0)
     bound = math.sqrt(6.0 / 36)
     assert float(module.memory.abs().max()) <= bound and float(module.memory.std()) > 0.3 * bound
+
+
+# ------------------------------------------------------------------ local score modes (issue 7 part 4)
+
+
+def test_top_k_mean_and_the_local_modes_on_a_hand_made_case() -> None:
+    from vismem.models.memory import frame_score, interest_score, top_k_mean
+
+    assert float(top_k_mean(torch.tensor([[0.1, 0.9], [0.5, 0.3]]), 2)) == pytest.approx(0.7)
+    assert float(top_k_mean(torch.tensor([1.0, 2.0]), 5)) == pytest.approx(1.5)
+    rng = np.random.default_rng(20)
+    x = torch.from_numpy(rng.standard_normal((6, 3, 4)))
+    recall = x.clone()
+    recall[:, 1, 2] = -x[:, 1, 2]  # one cell recalled exactly wrong: density 2 there, 0 elsewhere
+    for mode, expected in (("top_k_density", 1.0), ("global", None)):
+        score, score_map = frame_score(x, recall, MemoryConfig(score=mode, score_cells=2))
+        assert float(score_map[1, 2]) == pytest.approx(2.0) and float(score_map.abs().sum()) == pytest.approx(2.0)
+        if expected is not None:
+            assert float(score) == pytest.approx(expected)  # mean of the two most novel cells: (2 + 0) / 2
+        else:
+            assert float(score) == pytest.approx(float(interest_score(x, recall)))
+
+
+def test_nearest_cell_finds_known_cells_wherever_they_sit() -> None:
+    """A frame made of memory cells from other cubes and positions is known; a new cell is not."""
+    from vismem.models.memory import cell_projection, nearest_cell_novelty, project_cells
+
+    rng = np.random.default_rng(21)
+    memory = torch.from_numpy(rng.standard_normal((3, 16, 4, 4)).astype(np.float32))
+    identity = cell_projection(16, 64)
+    assert torch.equal(identity, torch.eye(16))  # c >= C: no projection
+    cells = project_cells(memory, identity)
+    known = torch.roll(torch.flip(memory[2], dims=(1,)), 2, dims=2)
+    assert float(nearest_cell_novelty(project_cells(known[None], identity)[0], cells).abs().max()) < 1e-5
+    novel = known.clone()
+    novel[:, 0, 0] = torch.from_numpy(rng.standard_normal(16).astype(np.float32))
+    novelty = nearest_cell_novelty(project_cells(novel[None], identity)[0], cells).reshape(4, 4)
+    brute = max(float(torch.nn.functional.cosine_similarity(novel[:, 0, 0], memory[i, :, a, b], dim=0))
+                for i in range(3) for a in range(4) for b in range(4))
+    assert float(novelty[0, 0]) == pytest.approx(1.0 - brute, abs=1e-5)
+    assert float(novelty.flatten()[1:].abs().max()) < 1e-5
+    module = VisualMemory((16, 4, 4), MemoryConfig(size=3, score="nearest_cell", score_cells=1))
+    module.memory.copy_(memory)
+    assert float(module.score(novel, module.read(novel).readout)) == pytest.approx(1.0 - brute, abs=1e-5)
+
+
+def test_cell_projection_is_orthonormal_and_fixed() -> None:
+    from vismem.models.memory import cell_projection
+
+    projection = cell_projection(320, 64)
+    assert projection.shape == (320, 64) and projection.dtype == torch.float32
+    torch.testing.assert_close(projection.T @ projection, torch.eye(64), atol=1e-5, rtol=0)
+    assert torch.equal(projection, cell_projection(320, 64))  # the bundle and the reference agree
+    with pytest.raises(ValueError, match="score mode"):
+        MemoryConfig(score="loudest")

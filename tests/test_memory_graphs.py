@@ -12,9 +12,10 @@ import pytest
 import torch
 from memory_oracle import OracleMemory
 
-from vismem.export.memory_graphs import NEGLIGIBLE_WEIGHT, READ_OUTPUTS, WRITE_OUTPUTS, parseval_weights
+from vismem.export.memory_graphs import NEGLIGIBLE_WEIGHT, parseval_weights
 from vismem.export.onnx_export import export_memory_graphs
-from vismem.models.memory import MemoryConfig, VisualMemory
+from vismem.models.memory import MemoryConfig, VisualMemory, cell_projection, project_cells
+from vismem.runtime.bundle import graph_signatures
 from vismem.runtime.errors import StateError
 from vismem.runtime.state import MemoryState, from_resident, to_resident
 
@@ -23,29 +24,35 @@ VARIANTS = {
     "cosine-read": MemoryConfig(size=6, translation_invariant_read=False),
     "softmax-write": MemoryConfig(size=6, tangent_write=False),
     "no-usage": MemoryConfig(size=6, use_usage=False),
+    "top-k-density": MemoryConfig(size=6, score="top_k_density"),
+    "nearest-cell": MemoryConfig(size=6, score="nearest_cell", cell_channels=3),
 }
 
 
 class OrtMemory:
-    """Just enough of a runtime to drive the two graphs with numpy state."""
+    """Just enough of a runtime to drive the read and write graphs with numpy state, by input name."""
 
     def __init__(self, folder: Path, state: MemoryState, shape: tuple[int, int, int], config: MemoryConfig) -> None:
         self.read_session = ort.InferenceSession(str(folder / "read.onnx"), providers=["CPUExecutionProvider"])
         self.write_session = ort.InferenceSession(str(folder / "write.onnx"), providers=["CPUExecutionProvider"])
-        self.resident = to_resident(state)
+        self.signatures = graph_signatures(config.score)
+        self.projection = cell_projection(shape[0], config.cell_channels).numpy() if config.score == "nearest_cell" else None
+        self.resident = to_resident(state, self.projection)
         self.shape = shape
         self.rates = _rates(config)
 
+    def inputs(self, graph: str, x: np.ndarray) -> dict[str, np.ndarray]:
+        available = {"feature": x[None].astype(np.float32), "memory_spectrum": self.resident.spectrum,
+                     "memory_sqnorm": self.resident.sqnorm, "usage": self.resident.usage,
+                     "memory_cells": self.resident.cells, "cell_projection": self.projection, **self.rates}
+        return {name: available[name] for name in self.signatures[graph][0]}
+
     def observe(self, x: np.ndarray) -> dict:
-        feature = x[None].astype(np.float32)
-        read = dict(zip(READ_OUTPUTS, self.read_session.run(None, {
-            "feature": feature, "memory_spectrum": self.resident.spectrum, "memory_sqnorm": self.resident.sqnorm,
-            "reading_rate": self.rates["reading_rate"]})))
-        written = dict(zip(WRITE_OUTPUTS, self.write_session.run(None, {
-            "feature": feature, "memory_spectrum": self.resident.spectrum, "memory_sqnorm": self.resident.sqnorm,
-            "usage": self.resident.usage, "writing_rate": self.rates["writing_rate"]})))
+        read = dict(zip(self.signatures["read"][1], self.read_session.run(None, self.inputs("read", x))))
+        written = dict(zip(self.signatures["write"][1], self.write_session.run(None, self.inputs("write", x))))
         self.resident.apply_write(
-            written["written_cubes"], written["written_spectra"], written["new_memory_sqnorm"], written["new_usage"]
+            written["written_cubes"], written["written_spectra"], written["new_memory_sqnorm"], written["new_usage"],
+            written.get("written_cells"),
         )
         return {**read, **written}
 
@@ -95,7 +102,10 @@ def test_graphs_follow_the_module_over_an_online_loop(tmp_path: Path, shape, var
         true_score, _ = oracle.observe(x.astype(np.float64))
         got = graphs.observe(x)
         np.testing.assert_array_equal(got["shifts"], expected.shifts.numpy(), err_msg=f"frame {frame}")
-        assert abs(float(got["score"]) - true_score) <= max(1e-5, 3 * abs(float(score) - true_score)), f"frame {frame}"
+        if config.score == "global":  # the oracle scores the paper's way
+            assert abs(float(got["score"]) - true_score) <= max(1e-5, 3 * abs(float(score) - true_score)), f"frame {frame}"
+        else:  # free-running (memory may drift by 1e-3): a local score follows the few cells it picks
+            assert abs(float(got["score"]) - float(score)) <= 1e-3, f"frame {frame}"
         state = graphs.state()
         module_error = _rel(reference.memory.numpy(), oracle.memory)
         assert _rel(state.memory, oracle.memory) <= max(1e-5, 3 * module_error), f"frame {frame}"
@@ -159,7 +169,7 @@ def test_fused_step_equals_read_then_write(tmp_path: Path) -> None:
     for frame in range(10):
         x = (np.roll(base, (frame, 2 * frame), axis=(1, 2)) + 0.1 * rng.standard_normal(shape)).astype(np.float32)
         before = graphs.resident  # read before graphs.observe updates it in place
-        fused = dict(zip(READ_OUTPUTS + WRITE_OUTPUTS, step.run(None, {
+        fused = dict(zip(graph_signatures()["step"][1], step.run(None, {
             "feature": x[None], "memory_spectrum": before.spectrum, "memory_sqnorm": before.sqnorm, "usage": before.usage,
             **_rates(config)})))
         separate = graphs.observe(x)
@@ -183,7 +193,7 @@ def test_rates_are_graph_inputs_that_match_the_module_at_any_value(tmp_path: Pat
         tuned = MemoryConfig(size=config.size, reading_rate=rates[0], writing_rate=rates[1])
         reference = VisualMemory(shape, tuned, generator=torch.Generator().manual_seed(8))
         resident = to_resident(MemoryState(reference.memory.numpy(), reference.usage.numpy()))
-        got = dict(zip(READ_OUTPUTS + WRITE_OUTPUTS, step.run(None, {
+        got = dict(zip(graph_signatures()["step"][1], step.run(None, {
             "feature": x[None], "memory_spectrum": resident.spectrum, "memory_sqnorm": resident.sqnorm,
             "usage": resident.usage, **_rates(tuned)})))
         read = reference.read(torch.from_numpy(x))
@@ -228,3 +238,27 @@ def test_a_write_result_that_does_not_fit_changes_nothing() -> None:
         resident.apply_write(cubes[:1], spectra, np.ones(4, np.float32), np.ones(4, np.float32))
     for kept, original in zip((resident.spectrum, resident.sqnorm, resident.usage), before):
         np.testing.assert_array_equal(kept, original)
+
+
+def test_nearest_cell_graphs_track_the_memory_cells_and_learn_a_new_object(tmp_path: Path) -> None:
+    """The nearest-cell read scores a new cell as novel; the writes keep the projected cells equal to
+    the projection of the memory they hold, and a repeated object stops being novel."""
+    shape = (16, 4, 4)
+    config = MemoryConfig(size=4, score="nearest_cell", score_cells=1, cell_channels=8)
+    export_memory_graphs(shape, config, tmp_path)
+    reference = VisualMemory(shape, config, generator=torch.Generator().manual_seed(12))
+    graphs = OrtMemory(tmp_path, MemoryState(reference.memory.numpy(), reference.usage.numpy()), shape, config)
+    rng = np.random.default_rng(13)
+    scene = rng.standard_normal(shape).astype(np.float32)
+    for _ in range(8):
+        graphs.observe(scene)
+    assert float(graphs.observe(np.roll(scene, (1, 2), axis=(1, 2)))["score"]) < 0.05  # known ground, shifted
+    with_object = scene.copy()
+    with_object[:, 2, 1] = 3.0 * rng.standard_normal(16)
+    first = graphs.observe(with_object)
+    assert float(first["score"]) > 0.3 and np.unravel_index(np.argmax(first["score_map"]), (4, 4)) == (2, 1)
+    for _ in range(8):
+        got = graphs.observe(with_object)
+    assert float(got["score"]) < 0.05
+    derived = project_cells(torch.from_numpy(graphs.state().memory), torch.from_numpy(graphs.projection)).numpy()
+    np.testing.assert_allclose(graphs.resident.cells, derived, rtol=1e-4, atol=1e-5)

@@ -20,7 +20,7 @@ from vismem.export import parity
 from vismem.models.memory import MemoryConfig
 from vismem.runtime.bundle import load_bundle
 from vismem.runtime.engine import EncoderEngine, MemoryEngine
-from vismem.runtime.loop import LoopOptions, OnlineLoop, density_map
+from vismem.runtime.loop import LoopOptions, OnlineLoop
 from vismem.runtime.preprocess import Preprocessor
 from vismem.runtime.sources import open_source
 from vismem.runtime.state import load_state
@@ -76,20 +76,23 @@ def test_loop_scores_equal_the_parity_loop(small_bundle: Path) -> None:
             assert result.score == pytest.approx(expected.score, abs=1e-4)  # fused step vs read + write graphs
             assert result.level == result.score  # window 1
     memory = bundle.manifest["memory"]
-    config = MemoryConfig(size=memory["size"], reading_rate=memory["reading_rate"], writing_rate=memory["writing_rate"])
+    config = MemoryConfig(size=memory["size"], reading_rate=memory["reading_rate"], writing_rate=memory["writing_rate"],
+                          score=memory["score"]["mode"], score_cells=memory["score"]["cells"])
     report = parity.ParityReport()
     parity.check_memory_loop(bundle, config, bundle.initial_state(), features, report, fused=True)
     assert report.passed, report.failures
 
 
-def test_density_map_is_one_minus_cosine_per_cell() -> None:
-    rng = np.random.default_rng(0)
-    x = rng.standard_normal((6, 3, 4))
-    f = x.copy()
-    f[:, 1, 2] = -x[:, 1, 2]  # one cell recalled exactly wrong
-    density = density_map(x, f)
-    assert density.shape == (3, 4)
-    assert density[1, 2] == pytest.approx(2.0) and np.abs(np.delete(density.ravel(), 6)).max() < 1e-12
+def test_score_map_is_one_minus_cosine_per_cell_of_the_feature_and_its_recall(small_bundle: Path) -> None:
+    """The paper's density map (VI-F), as the read graph returns it for the saved frames' overlay."""
+    bundle = load_bundle(small_bundle)
+    engine = MemoryEngine(bundle, bundle.initial_state())
+    x = np.random.default_rng(0).standard_normal((1, *bundle.feature_shape)).astype(np.float32)
+    read = engine.read(x)
+    feature, recall = x[0].astype(np.float64), read.readout[0].astype(np.float64)
+    expected = 1.0 - (feature * recall).sum(0) / (np.linalg.norm(feature, axis=0) * np.linalg.norm(recall, axis=0))
+    assert read.score_map.shape == bundle.feature_shape[1:]
+    np.testing.assert_allclose(read.score_map, expected, atol=1e-5)
 
 
 def test_rank_policy_and_no_online_ablation(small_bundle: Path, tmp_path: Path) -> None:

@@ -340,9 +340,11 @@ def profile_graphs(
 ) -> dict:
     """onnxruntime's per-node profile of the encoder, read, write and step graphs, by op type.
 
-    Each graph runs ``runs`` times on features of real frames (the memory written as it goes,
-    from the bundle's initial state) in a session of its own with profiling on; the op types'
-    summed kernel time per run (ms) and share of the graph's kernel time are returned.
+    Each graph runs ``runs`` times on features of real frames in a session of its own with
+    profiling on. The write and step graphs start from the bundle's initial memory and write it
+    as they go (sparse, in place, as the engine does); the read reads the memory the write's runs
+    left. The op types' summed kernel time per run (ms) and share of the graph's kernel time are
+    returned.
     """
     from vismem.runtime.engine import open_session, resolve_providers, session_options
     from vismem.runtime.state import to_resident
@@ -354,13 +356,13 @@ def profile_graphs(
     images = [preprocess(image) for image, _ in FrameFeed(source, runs)]
     encoder = EncoderEngine(bundle, None, threads)
     features = [encoder(image) for image in images]
-    resident = to_resident(bundle.initial_state())
     rates = {"reading_rate": np.array(bundle.memory.reading_rate, dtype=np.float32),
              "writing_rate": np.array(bundle.memory.writing_rate, dtype=np.float32)}
+    projection = bundle.cell_projection()
     folder = Path(out_dir or "runs/profile")
     folder.mkdir(parents=True, exist_ok=True)
     result: dict[str, dict] = {}
-    for graph in ("encoder", "read", "write", "step"):
+    for graph in ("encoder", "write", "read", "step"):
         options = session_options(threads)
         options.enable_profiling = True
         options.profile_file_prefix = str(folder / graph)
@@ -369,16 +371,19 @@ def profile_graphs(
         except Exception:  # noqa: BLE001 - open_session gives the one-line error
             open_session(bundle.graph_path(graph), providers, threads)
             raise
-        state = {"memory_spectrum": resident.spectrum, "memory_sqnorm": resident.sqnorm, "usage": resident.usage}
+        if graph != "read":  # the read reads the memory the write graph's runs wrote
+            resident = to_resident(bundle.initial_state(), projection)
+        state = {"memory_spectrum": resident.spectrum, "memory_sqnorm": resident.sqnorm, "usage": resident.usage,
+                 "memory_cells": resident.cells, "cell_projection": projection, **rates}
         names = [i.name for i in session.get_inputs()]
         outputs = [o.name for o in session.get_outputs()]
         for index in range(runs):
             feeds = {"image": images[index]} if graph == "encoder" else {"feature": features[index]}
-            feeds.update({name: value for name, value in {**state, **rates}.items() if name in names})
+            feeds.update({name: state[name] for name in names if name in state})
             values = dict(zip(outputs, session.run(None, feeds)))
-            for name in state:
-                if f"new_{name}" in values:
-                    state[name] = values[f"new_{name}"]
+            if "written_cubes" in values:  # the memory learns as in the loop (sparse writes, in place)
+                resident.apply_write(values["written_cubes"], values["written_spectra"], values["new_memory_sqnorm"],
+                                     values["new_usage"], values.get("written_cells"))
         trace = json.loads(Path(session.end_profiling()).read_text())
         by_op: dict[str, float] = {}
         for event in trace:

@@ -9,10 +9,9 @@ and prints one table row per method:
 - ``--no-online``: the same bundle with no writes during the run (the paper's "w/o online");
 - ``--learn-frames START:STOP`` (or ``--state FILE``): short-term learning first (paper V-B) on
   frames [START, STOP) of VIDEO; ``--no-short-term`` then adds the run without it;
-- the local scores (DESIGN section 7, issue 7 part 4, unless ``--no-local``), from the same run:
-  ``top-k density`` (mean of the k highest cells of the density map 1 - cos(x, f) per cell)
-  and ``nearest cell`` (each cell of x against every one of the memory's N*h*w cells wherever
-  it sits, 1 - the best cosine, mean of the k highest cells);
+- bundles exported with a local score mode (``vismem export --score top_k_density`` or
+  ``nearest_cell``; DESIGN section 7, issue 7 part 4) are rows named after their mode: the
+  graphs compute those scores, exactly as ``vismem run`` would;
 - the naive baselines, on the same frames: ``frame difference`` (mean absolute difference of
   the BGR frame to the previous one, 0 for the first frame) and ``random`` (seeded uniform).
 
@@ -23,8 +22,8 @@ smoothing applied to every row, baselines included).
 
 Writes to ``--out`` (default ``runs/eval``): ``metrics.json`` (the table, the curves, each
 label's share of AUC-OP, the settings, the median ms per frame: for the method row the loop's
-preprocess + encoder + memory step, for ablation, local and baseline rows only their own extra
-work on the shared frame and feature), ``scores.csv`` (every method's score per frame and the labels),
+preprocess + encoder + memory step, for ablation and baseline rows only their own extra work
+on the shared frame and feature), ``scores.csv`` (every method's score per frame and the labels),
 ``online_precision.png`` (one panel per method, the paper's figure style: curves over n/N,
 AUC in brackets) and ``timeline.png`` (the level over the video with the labelled frames and
 the events of the threshold policy). The PNGs need matplotlib (in the dev and train extras);
@@ -59,13 +58,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Sequence
 
-# numpy's OpenBLAS keeps its own threads spinning after each product; on a small CPU they take
-# the cores from onnxruntime's pool (measured on 2 cores: the loop 22 -> 4.4 ms per frame and
-# the nearest-cell score 17 -> 0.3 ms with one BLAS thread). Effective when this module is the
-# first to load numpy, as under 'vismem eval'; an explicit setting is respected.
-os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
-
-import cv2  # noqa: E402
+import cv2
 import numpy as np
 
 from vismem.runtime.bundle import Bundle, load_bundle
@@ -73,13 +66,12 @@ from vismem.runtime.engine import MemoryEngine
 from vismem.runtime.errors import VismemError
 from vismem.tools.plotting import pyplot
 from vismem.runtime.learning import encode_frames, short_term_learning
-from vismem.runtime.loop import LoopOptions, OnlineLoop, density_map
+from vismem.runtime.loop import LoopOptions, OnlineLoop
 from vismem.runtime.sources import open_source
 from vismem.runtime.state import MemoryState, load_state
 from vismem.tools import metrics
 
 DEFAULT_OUT = Path("runs/eval")
-LOCAL_K = 2  # cells averaged by the local scores: a small object covers one or two
 
 
 # ------------------------------------------------------------------------------------- labels
@@ -122,96 +114,18 @@ def write_labels(path: str | os.PathLike, frames: Sequence[int], comment: str = 
     Path(path).write_text("\n".join(lines) + "\n")
 
 
-# ------------------------------------------------------------------------------- local scores
-
-
-def top_k_mean(values: np.ndarray, k: int) -> float:
-    """Mean of the k largest entries."""
-    flat = np.asarray(values, dtype=np.float64).ravel()
-    k = max(1, min(int(k), flat.size))
-    return float(np.partition(flat, flat.size - k)[flat.size - k :].mean())
-
-
-class NearestCellScorer:
-    """Local novelty against every memory cell, wherever it sits (issue 7 part 4).
-
-    Each of the h*w cells of the feature x (a C-vector) is matched against all N*h*w cells of
-    the memory M by cosine; its novelty is 1 - the best match, and the frame's score is the
-    mean of the ``k`` most novel cells. New ground that looks like ground the memory holds
-    anywhere stays uninteresting; a small new object, which matches nothing, stands out.
-
-    The graphs keep M in the Fourier domain, so this keeps a spatial copy of its cells and
-    applies each write to it with the writing vector the step graph returns
-    (M_i <- (1 - w_i) M_i + w_i x, exact: the same update the graph makes). With
-    ``channels`` < C the cells are first projected by a fixed random orthonormal map (the
-    write is linear, so the projected copy stays exact); cosines are then approximate.
-    """
-
-    def __init__(self, state: MemoryState, k: int = LOCAL_K, channels: int | None = None, seed: int = 0) -> None:
-        memory = state.memory  # (N, C, h, w)
-        size, depth, height, width = memory.shape
-        self.k = k
-        self.cells_per_cube = height * width
-        self.projection: np.ndarray | None = None
-        if channels is not None and channels < depth:
-            rng = np.random.default_rng(seed)
-            basis, _ = np.linalg.qr(rng.standard_normal((depth, channels)))
-            self.projection = basis.astype(np.float32)
-        cells = memory.transpose(0, 2, 3, 1).reshape(size, height * width, depth)
-        self.cells = np.ascontiguousarray(self._project(cells), dtype=np.float32)  # (N, hw, c)
-        self.unit = np.empty_like(self.cells)
-        self._normalise(np.arange(size))
-
-    def _project(self, cells: np.ndarray) -> np.ndarray:
-        return cells @ self.projection if self.projection is not None else cells
-
-    def _normalise(self, cubes: np.ndarray) -> None:
-        block = self.cells[cubes]
-        norms = np.maximum(np.linalg.norm(block, axis=2, keepdims=True), 1e-8)
-        self.unit[cubes] = block / norms
-
-    def _cells_of(self, feature: np.ndarray) -> np.ndarray:
-        depth = feature.shape[0]
-        return self._project(feature.reshape(depth, -1).T.astype(np.float32))  # (hw, c)
-
-    def novelty(self, feature: np.ndarray) -> np.ndarray:
-        """1 - the best cosine of each cell of x (C, h, w) over all memory cells, as (h, w)."""
-        cells = self._cells_of(feature)
-        unit = cells / np.maximum(np.linalg.norm(cells, axis=1, keepdims=True), 1e-8)
-        best = (unit @ self.unit.reshape(-1, unit.shape[1]).T).max(axis=1)
-        return (1.0 - best).reshape(feature.shape[1:])
-
-    def score(self, feature: np.ndarray) -> float:
-        return top_k_mean(self.novelty(feature), self.k)
-
-    def write(self, feature: np.ndarray, weights: np.ndarray) -> None:
-        """Apply one memory write (the graph's writing vector w) to the cell copy."""
-        cubes = np.flatnonzero(weights > 1e-9)  # smaller weights move a cube by less than float32 resolution
-        if cubes.size == 0:
-            return
-        w = weights[cubes].astype(np.float32)[:, None, None]
-        self.cells[cubes] = (1.0 - w) * self.cells[cubes] + w * self._cells_of(feature)[None]
-        self._normalise(cubes)
-
-
-class _RecordingMemory(MemoryEngine):
-    """A MemoryEngine that keeps the last writing vector of the fused step (for the cell copy)."""
-
-    last_weights: np.ndarray | None = None
-
-    def observe(self, feature):
-        read, weights = super().observe(feature)
-        self.last_weights = weights
-        return read, weights
-
-
 # ------------------------------------------------------------------------------------ methods
 
 
 def variant_name(bundle: Bundle) -> str:
-    """'ours' for the paper's configuration, else the ablation it is."""
+    """'ours' for the paper's configuration, else the ablation or local score mode it is."""
     spec = bundle.memory
     parts = []
+    if spec.score == "top_k_density":
+        parts.append(f"top-{spec.score_cells} density")
+    elif spec.score == "nearest_cell":
+        channels = f" ({spec.cell_channels} ch)" if spec.cell_channels < bundle.feature_shape[0] else ""
+        parts.append(f"nearest cell top-{spec.score_cells}{channels}")
     if spec.read != "translation_invariant":
         parts.append("w/o invariance")
     if spec.write != "tangent":
@@ -226,14 +140,14 @@ class Series:
     """One method's per-frame scores and how long each took."""
 
     name: str
-    kind: str  # "method", "ablation", "local", "baseline"
+    kind: str  # "method", "ablation", "baseline"
     bundle: str | None = None
     scores: list[float] = field(default_factory=list)
     ms: list[float] = field(default_factory=list)
 
 
 class _BundleRun:
-    """Everything scored with one bundle: the main loop, its ablation variants and local scores."""
+    """Everything scored with one bundle: the main loop and its run-time ablations."""
 
     def __init__(self, bundle_dir: Path, name: str, args: argparse.Namespace, source: str, out=print) -> None:
         self.bundle = load_bundle(bundle_dir)
@@ -245,7 +159,7 @@ class _BundleRun:
             learned = load_state(args.state)
             self.bundle.check_state(learned, args.state)
         options = LoopOptions(window=args.window, threshold=args.threshold, min_gap_s=args.min_gap)
-        memory = _RecordingMemory(self.bundle, learned or initial, args.provider, args.threads)
+        memory = MemoryEngine(self.bundle, learned or initial, args.provider, args.threads)
         self.loop = OnlineLoop(self.bundle, memory, options, args.provider, args.threads)
         if args.learn_frames:
             features = encode_frames(self.bundle, source, args.learn_frames, encoder=self.loop.encoder,
@@ -264,16 +178,8 @@ class _BundleRun:
         if args.no_short_term:
             self.variants.append((Series(f"{name} w/o short-term", "ablation", str(bundle_dir)),
                                   MemoryEngine(self.bundle, initial, args.provider, args.threads), True))
-        self.local: list[Series] = []
-        self.nearest: NearestCellScorer | None = None
-        if args.local:
-            self.topk = Series(f"{name} top-{args.local_k} density", "local", str(bundle_dir))
-            self.near = Series(f"{name} nearest cell", "local", str(bundle_dir))
-            self.local = [self.topk, self.near]
-            self.nearest = NearestCellScorer(start, args.local_k, args.local_channels)
         self.levels: list[float] = []
         self.events: list[int] = []
-        self.local_k = args.local_k
 
     def process(self, frame, t: float) -> None:
         result = self.loop.process(frame, t)
@@ -288,18 +194,9 @@ class _BundleRun:
             read = memory.observe(feature)[0] if online else memory.read(feature)
             series.scores.append(read.score)
             series.ms.append(1e3 * (time.perf_counter() - began))
-        if self.local:
-            began = time.perf_counter()
-            self.topk.scores.append(top_k_mean(density_map(result.feature, result.readout), self.local_k))
-            self.topk.ms.append(1e3 * (time.perf_counter() - began))
-            began = time.perf_counter()
-            self.near.scores.append(self.nearest.score(result.feature))
-            if self.loop.memory.last_weights is not None:
-                self.nearest.write(result.feature, self.loop.memory.last_weights)
-            self.near.ms.append(1e3 * (time.perf_counter() - began))
 
     def series(self) -> list[Series]:
-        return [self.main, *(s for s, _, _ in self.variants), *self.local]
+        return [self.main, *(s for s, _, _ in self.variants)]
 
     def close(self) -> None:
         self.loop.close()
@@ -398,8 +295,7 @@ def run_evaluation(args: argparse.Namespace, out=print) -> dict:
         "settings": {
             "deltas": [float(d) for d in args.delta], "tolerance": args.tolerance, "k_min": args.k_min,
             "ties": "pessimistic", "window": args.window, "seed": args.seed, "learn_frames": args.learn_frames,
-            "state": str(args.state) if args.state else None, "local_k": args.local_k,
-            "local_channels": args.local_channels, "threshold": args.threshold,
+            "state": str(args.state) if args.state else None, "threshold": runs[0].loop.options.threshold,
         },
         "machine": f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores",
         "seconds": round(seconds, 2),
@@ -427,7 +323,7 @@ def run_evaluation(args: argparse.Namespace, out=print) -> dict:
         plt = _pyplot()
         outputs["curves"] = str(plot_curves(plt, evaluations, args.out / "online_precision.png", args.tolerance))
         outputs["timeline"] = str(plot_timeline(plt, main, series, labels, args.out / "timeline.png", args.source,
-                                                args.threshold))
+                                                main.loop.options.threshold))
     result["outputs"] = outputs
     out(f"{Path(args.source).name}: {frames} frames, {labels.size} labelled, tolerance {args.tolerance}, "
         f"signal {args.signal}, {seconds:.1f} s")
@@ -551,16 +447,14 @@ def build_parser(prog: str | None = None) -> argparse.ArgumentParser:
     parser.add_argument("--state", type=Path, help="start from this learned memory state (from 'vismem learn')")
     parser.add_argument("--no-short-term", action="store_true",
                         help="add the ablation without short-term learning (needs --learn-frames or --state)")
-    parser.add_argument("--no-local", dest="local", action="store_false", help="skip the local scores")
-    parser.add_argument("--local-k", type=int, default=LOCAL_K, help=f"cells averaged by the local scores (default {LOCAL_K})")
-    parser.add_argument("--local-channels", type=int, help="project cells to this many channels for 'nearest cell' (default: all)")
     parser.add_argument("--delta", type=float, nargs="+", default=list(metrics.DEFAULT_DELTAS), help="deltas (default 1 2 3 4)")
     parser.add_argument("--tolerance", type=int, default=metrics.DEFAULT_TOLERANCE, help="frame tolerance (default 1)")
     parser.add_argument("--k-min", type=int, default=1, help="K_min of the online ranking (default 1)")
     parser.add_argument("--signal", choices=("score", "level"), default="score",
                         help="evaluate the raw score (default) or the smoothed level")
     parser.add_argument("--window", type=int, default=3, help="level smoothing window, as in 'vismem run' (default 3)")
-    parser.add_argument("--threshold", type=float, default=0.25, help="event threshold on the level (timeline; default 0.25)")
+    parser.add_argument("--threshold", type=float,
+                        help="event threshold on the level (timeline; default: the first bundle's for its score mode)")
     parser.add_argument("--min-gap", type=float, default=1.0, help="minimum seconds between events (default 1)")
     parser.add_argument("--seed", type=int, default=0, help="seed of the random baseline (default 0)")
     parser.add_argument("--max-frames", type=int, help="evaluate only the first N frames")
@@ -575,8 +469,8 @@ def main(argv: list[str] | None = None, prog: str | None = None) -> int:
     args = build_parser(prog).parse_args(argv)
     if args.no_short_term and not (args.learn_frames or args.state):
         raise VismemError("--no-short-term compares against short-term learning: give --learn-frames or --state")
-    if args.window < 1 or args.tolerance < 0 or args.k_min < 1 or args.local_k < 1:
-        raise VismemError("--window, --k-min and --local-k must be >= 1 and --tolerance >= 0")
+    if args.window < 1 or args.tolerance < 0 or args.k_min < 1:
+        raise VismemError("--window and --k-min must be >= 1 and --tolerance >= 0")
     if args.max_frames is not None and args.max_frames < 1:
         raise VismemError("--max-frames must be >= 1")
     if not args.no_plots:

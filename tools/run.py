@@ -32,7 +32,9 @@ def add_run_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--window", type=int, default=3, metavar="K", help="smooth the level over K frames (1 = no smoothing; default 3)")
     parser.add_argument("--policy", choices=("threshold", "rank"), default="threshold",
                         help="event policy: level >= --threshold, or top --rank-k of the last --rank-window frames")
-    parser.add_argument("--threshold", type=float, default=0.25, help="level threshold for an event (default 0.25)")
+    parser.add_argument("--threshold", type=float,
+                        help="level threshold for an event (default: the bundle's for its score mode, "
+                        "0.4 for top_k_density, 0.25 for the paper's global score)")
     parser.add_argument("--min-gap", type=float, default=1.0, metavar="SECONDS", help="minimum time between events (default 1)")
     parser.add_argument("--budget", type=int, metavar="N", help="at most N events in any 60 s")
     parser.add_argument("--rank-k", type=int, default=1, metavar="K", help="rank policy: top K (default 1)")
@@ -78,7 +80,7 @@ def loop_options(args: argparse.Namespace) -> LoopOptions:
         raise VismemError(f"--window must be >= 1, got {args.window}")
     if args.policy == "rank" and not 1 <= args.rank_k <= args.rank_window:
         raise VismemError(f"--rank-k must be between 1 and --rank-window ({args.rank_window}), got {args.rank_k}")
-    if not math.isfinite(args.threshold) or args.min_gap < 0:
+    if (args.threshold is not None and not math.isfinite(args.threshold)) or args.min_gap < 0:
         raise VismemError("--threshold must be finite and --min-gap >= 0")
     return LoopOptions(
         window=args.window, policy=args.policy, threshold=args.threshold, min_gap_s=args.min_gap,
