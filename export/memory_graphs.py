@@ -8,7 +8,7 @@ never transforms the whole memory (DESIGN.md section 3: ~1.9 s per read if it di
 - the correlation spectra of all N cubes by one batched MatMul, then one inverse DFT of the N
   correlation surfaces; the zero shift of those surfaces is <x, M_i> (the write's cosine);
 - the read-out f = sum_i r_i roll(M_i, -(a_i, b_i)) in the Fourier domain (a roll is a phase
-  ramp), then one inverse DFT of its C maps;
+  ramp), over the cubes with a non-negligible r_i only, then one inverse DFT of its C maps;
 - the write (M_i <- (1 - w_i) M_i + w_i x) directly on the spectrum, where it is exact
   because the DFT is linear; ||M_i||^2 is updated in O(N) from <x, M_i> and ||x||^2.
 
@@ -17,10 +17,10 @@ reference); the nearest-cell mode adds the projected memory cells and the projec
 and returns the rewritten cells. The write returns only the cubes it changes (see
 ``NEGLIGIBLE_WEIGHT``). Input and output names: ``vismem.runtime.bundle.graph_signatures``.
 
-The reading and writing rates (gamma_r, gamma_w) are scalar float32 graph *inputs*, after the
-state inputs (and before the nearest-cell inputs), not constants: the runtime binds the manifest's values and can change
-them between frames (MAVLink live tuning) without re-exporting. Called from PyTorch without
-them, the modules use the config's rates.
+The reading and writing rates (gamma_r, gamma_w) are scalar float32 graph *inputs* after the
+state inputs (and before the nearest-cell inputs), not constants: the runtime binds the
+manifest's values and can change them between frames (MAVLink live tuning) without
+re-exporting. Called from PyTorch without them, the modules use the config's rates.
 """
 
 from __future__ import annotations
@@ -38,7 +38,6 @@ from vismem.models.memory import (
     sharpened_softmax,
     usage_corrected,
 )
-from vismem.runtime.bundle import graph_signatures
 
 #: A weight at or below 2**-24 (half a float32 ulp of 1) changes nothing that float32 keeps:
 #: 1 - w rounds to exactly 1, so the cube's update is only the sub-ulp term w * x. Both memory
