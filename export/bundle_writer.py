@@ -31,9 +31,14 @@ from vismem.runtime.state import MemoryState, save_state
 DECODER_TOLERANCE = 1e-3  # max |onnxruntime - torch| relative to max |torch| of decoder.onnx
 #: The level threshold suggested per score mode (the runtime's default for --threshold): the
 #: modes' scales differ - a mean of the two most novel cells runs about twice the global mean.
-#: Set on the labelled clips (docs/results.md): near the 95th percentile of the unlabelled
-#: frames' level on bikes.mp4 and tree.avi, below the level at the cuts; nearest_cell's scale
-#: runs 10-20% below top_k_density's.
+#: Set on the labelled clips (docs/results.md section 2, "Event thresholds"): near the 95th
+#: percentile of the unlabelled frames' level on bikes.mp4 and tree.avi, below the level at the
+#: cuts; nearest_cell's scale runs 10-20% below top_k_density's.
+#: The default score mode of an export: on the labelled clips top-k density ties the paper's
+#: global score on hard cuts (bikes.mp4) and beats it where new things are small (vtest.avi,
+#: tree.avi, the aerial survey), at the same cost (docs/results.md). ``score="global"`` is the
+#: paper's (and ``MemoryConfig``'s, the reference module's, default).
+DEFAULT_SCORE = "top_k_density"
 EVENT_THRESHOLDS = {"global": 0.25, "top_k_density": 0.4, "nearest_cell": 0.35}
 
 
@@ -46,7 +51,7 @@ class ExportOptions:
     weights: Path | None = None
     input_width: int = 256
     input_height: int = 256
-    memory: MemoryConfig = field(default_factory=MemoryConfig)
+    memory: MemoryConfig = field(default_factory=lambda: MemoryConfig(score=DEFAULT_SCORE))
     opset: int = DEFAULT_OPSET
     seed: int = 0
     parity_frames: list[np.ndarray] | None = None

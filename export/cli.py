@@ -6,16 +6,12 @@ import argparse
 import re
 from pathlib import Path
 
-from vismem.export.bundle_writer import ExportOptions, write_bundle
+from vismem.export.bundle_writer import DEFAULT_SCORE, ExportOptions, write_bundle
 from vismem.export.onnx_export import DEFAULT_OPSET
 from vismem.models.encoders import DEFAULT_ENCODER, ENCODERS
 from vismem.models.memory import SCORE_MODES, MemoryConfig
 from vismem.runtime.errors import VismemError
 
-#: The default score mode: on the labelled clips top-k density ties the paper's global score on
-#: hard cuts (bikes.mp4) and beats it where new things are small (vtest.avi, tree.avi, the
-#: aerial survey), at the same cost (docs/results.md). ``--score global`` is the paper's.
-DEFAULT_SCORE = "top_k_density"
 
 
 def parse_size(text: str) -> tuple[int, int]:

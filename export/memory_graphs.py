@@ -39,8 +39,9 @@ from vismem.models.memory import (
     usage_corrected,
 )
 
-#: A weight at or below 2**-24 (half a float32 ulp of 1) changes nothing that float32 keeps:
-#: 1 - w rounds to exactly 1, so the cube's update is only the sub-ulp term w * x. Both memory
+#: A weight at or below 2**-24 (the float32 spacing just below 1) moves a cube by at most about
+#: one float32 step: 1 - w is 1 or its lower neighbour, and w * x is below the cube's resolution
+#: wherever x is not far larger than the cube. Both memory
 #: contractions over weights - the read-out and the write - touch only the cubes above it, which
 #: on video are one to a few of the N (the tangent makes the vectors that sharp).
 NEGLIGIBLE_WEIGHT = 2.0**-24

@@ -41,7 +41,8 @@ class MemoryConfig:
     ``translation_invariant_read=False`` is the paper's WOTI ablation (plain cosine read),
     ``tangent_write=False`` the softmax(gamma * D) writing vector of section VII-A, and
     ``use_usage=False`` drops the usage correction of eq. (writing-update). ``score`` is one of
-    ``SCORE_MODES``; the local modes average the ``score_cells`` most novel cells, and
+    ``SCORE_MODES`` (here the paper's ``global`` by default; ``vismem export`` defaults to
+    ``top_k_density``, see ``vismem.export.bundle_writer.DEFAULT_SCORE``); the local modes average the ``score_cells`` most novel cells, and
     ``nearest_cell`` compares cells after a fixed orthonormal projection to ``cell_channels``
     channels (all channels when that is >= C), which keeps its cost small.
     """

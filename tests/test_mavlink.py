@@ -665,3 +665,22 @@ def test_signed_link_accepts_the_right_key_end_to_end_and_rejects_others(small_b
     rejected = int(out.split("rejected ")[1].split()[0])
     assert rejected >= 6, out  # 2 PARAM_SET, 2 COMMAND_LONG, 2 PARAM_REQUEST_READ; their HEARTBEATs are let through
     assert "signed" in out
+
+
+def test_a_threshold_tuned_for_another_score_mode_is_not_restored(small_bundle: Path) -> None:
+    """States from before score modes (scored the paper's way) or from another mode keep their other
+    tuned parameters, but their INT_THRESHOLD is on another scale: the bundle's default applies."""
+    from vismem.tools.run import build_parser, live_parameters, loop_options
+
+    args = build_parser().parse_args(["--bundle", str(small_bundle), "--source", "x.mp4"])
+    bundle = load_bundle(small_bundle)
+    assert bundle.memory.score == "top_k_density"
+    tuned = {"INT_THRESHOLD": 0.3, "INT_WRITE_RATE": 2.5}
+    for saved, threshold in (({"params": tuned}, bundle.memory.event_threshold),
+                             ({"score": "global", "params": tuned}, bundle.memory.event_threshold),
+                             ({"score": "top_k_density", "params": tuned}, 0.3)):
+        printed: list[str] = []
+        loop = OnlineLoop(bundle, options=loop_options(args))
+        live_parameters(loop, args, saved, out=printed.append)
+        assert loop.policy.threshold == pytest.approx(threshold) and loop.memory.writing_rate == 2.5, saved
+        assert any("INT_THRESHOLD was tuned for the global score" in line for line in printed) == (threshold != 0.3)

@@ -428,7 +428,8 @@ def compare_eager(
     encoder = build_encoder(bundle.manifest["backbone"]["name"]).eval()
     config = MemoryConfig(size=spec.size, reading_rate=spec.reading_rate, writing_rate=spec.writing_rate,
                           translation_invariant_read=spec.read == "translation_invariant",
-                          tangent_write=spec.write == "tangent", use_usage=bool(spec.usage))
+                          tangent_write=spec.write == "tangent", use_usage=bool(spec.usage),
+                          score=spec.score, score_cells=spec.score_cells, cell_channels=spec.cell_channels or 64)
     memory = VisualMemory(tuple(bundle.feature_shape), config, torch.Generator().manual_seed(0))
     initial = bundle.initial_state()
     with torch.no_grad():

@@ -295,7 +295,8 @@ def run_evaluation(args: argparse.Namespace, out=print) -> dict:
         "settings": {
             "deltas": [float(d) for d in args.delta], "tolerance": args.tolerance, "k_min": args.k_min,
             "ties": "pessimistic", "window": args.window, "seed": args.seed, "learn_frames": args.learn_frames,
-            "state": str(args.state) if args.state else None, "threshold": runs[0].loop.options.threshold,
+            "state": str(args.state) if args.state else None,
+            "thresholds": {run.name: run.loop.options.threshold for run in runs},
         },
         "machine": f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores",
         "seconds": round(seconds, 2),
@@ -454,7 +455,7 @@ def build_parser(prog: str | None = None) -> argparse.ArgumentParser:
                         help="evaluate the raw score (default) or the smoothed level")
     parser.add_argument("--window", type=int, default=3, help="level smoothing window, as in 'vismem run' (default 3)")
     parser.add_argument("--threshold", type=float,
-                        help="event threshold on the level (timeline; default: the first bundle's for its score mode)")
+                        help="event threshold on the level (events and timeline; default: each bundle's for its score mode)")
     parser.add_argument("--min-gap", type=float, default=1.0, help="minimum seconds between events (default 1)")
     parser.add_argument("--seed", type=int, default=0, help="seed of the random baseline (default 0)")
     parser.add_argument("--max-frames", type=int, help="evaluate only the first N frames")
@@ -471,6 +472,8 @@ def main(argv: list[str] | None = None, prog: str | None = None) -> int:
         raise VismemError("--no-short-term compares against short-term learning: give --learn-frames or --state")
     if args.window < 1 or args.tolerance < 0 or args.k_min < 1:
         raise VismemError("--window and --k-min must be >= 1 and --tolerance >= 0")
+    if args.threshold is not None and not math.isfinite(args.threshold):
+        raise VismemError(f"--threshold must be a finite number, got {args.threshold}")
     if args.max_frames is not None and args.max_frames < 1:
         raise VismemError("--max-frames must be >= 1")
     if not args.no_plots:

@@ -104,6 +104,14 @@ def live_parameters(loop: OnlineLoop, args: argparse.Namespace, saved: dict, out
     except ValueError as error:
         raise VismemError(f"--score-rate / --geotag-max-age: {error}") from None
     stored = saved.get(EXTRA_KEY) if isinstance(saved, dict) else None
+    # A threshold tuned for another score mode is on another scale (states from before score
+    # modes existed were all scored the paper's way): the bundle's own default applies instead.
+    saved_mode = saved.get("score", "global") if isinstance(saved, dict) else "global"
+    if isinstance(stored, dict) and "INT_THRESHOLD" in stored and saved_mode != loop.bundle.memory.score:
+        stored = {name: value for name, value in stored.items() if name != "INT_THRESHOLD"}
+        out(f"parameters: the state's INT_THRESHOLD was tuned for the {saved_mode} score, this bundle scores "
+            f"{loop.bundle.memory.score}: using {loop.policy.threshold:g}" if hasattr(loop.policy, "threshold") else
+            f"parameters: the state's INT_THRESHOLD was tuned for the {saved_mode} score; not restored")
     if isinstance(stored, dict):
         defaults = argparse.ArgumentParser()
         add_run_arguments(defaults)
@@ -135,7 +143,7 @@ def run_online(args: argparse.Namespace, source_spec: str, out=print) -> OnlineL
     link = start_mavlink(loop, params, link_options, out)
     checkpointer = (
         Checkpointer(store, memory.state, args.checkpoint_every,
-                     get_extra=lambda: {"frames": loop.frames, EXTRA_KEY: params.values()})
+                     get_extra=lambda: {"frames": loop.frames, "score": bundle.memory.score, EXTRA_KEY: params.values()})
         if store else None
     )
     started = time.perf_counter()
