@@ -129,13 +129,14 @@ class ReadOutput:
 
 
 class MemoryEngine:
-    """The bundle's read and write graphs over a memory state kept inside onnxruntime."""
+    """The bundle's read, write and step graphs over a memory state held in host arrays onnxruntime reads in place."""
 
     def __init__(
         self, bundle: Bundle, state: MemoryState, providers: list[str] | None = None, threads: int | None = None
     ) -> None:
         self.bundle = bundle
         self.providers = resolve_providers(providers)
+        self._signatures = bundle.signatures  # built once: _run looks them up every frame
         self.device = "cuda" if self.providers[0] in ("CUDAExecutionProvider", "TensorrtExecutionProvider") else "cpu"
         self.read_session = open_session(bundle.graph_path("read"), self.providers, threads)
         self.write_session = open_session(bundle.graph_path("write"), self.providers, threads)
@@ -179,7 +180,7 @@ class MemoryEngine:
         return float(rate32)
 
     def _check_signature(self, name: str, session: ort.InferenceSession) -> None:
-        inputs, outputs = self.bundle.signatures[name]
+        inputs, outputs = self._signatures[name]
         have = (tuple(i.name for i in session.get_inputs()), tuple(o.name for o in session.get_outputs()))
         if have != (inputs, outputs):
             raise BundleError(f"{self.bundle.graph_path(name)}: graph signature {have} is not the manifest's {(inputs, outputs)}")
@@ -211,7 +212,7 @@ class MemoryEngine:
 
     def _run(self, graph: str, session: ort.InferenceSession, feature: np.ndarray | ort.OrtValue) -> dict[str, np.ndarray]:
         """One graph run with the state and rates bound by name; its outputs on the host, by name."""
-        inputs, outputs = self.bundle.signatures[graph]
+        inputs, outputs = self._signatures[graph]
         binding = session.io_binding()
         binding.bind_ortvalue_input("feature", self._feature(feature))
         for name in inputs[1:]:

@@ -110,8 +110,7 @@ def live_parameters(loop: OnlineLoop, args: argparse.Namespace, saved: dict, out
     if isinstance(stored, dict) and "INT_THRESHOLD" in stored and saved_mode != loop.bundle.memory.score:
         stored = {name: value for name, value in stored.items() if name != "INT_THRESHOLD"}
         out(f"parameters: the state's INT_THRESHOLD was tuned for the {saved_mode} score, this bundle scores "
-            f"{loop.bundle.memory.score}: using {loop.policy.threshold:g}" if hasattr(loop.policy, "threshold") else
-            f"parameters: the state's INT_THRESHOLD was tuned for the {saved_mode} score; not restored")
+            f"{loop.bundle.memory.score}: not restored")
     if isinstance(stored, dict):
         defaults = argparse.ArgumentParser()
         add_run_arguments(defaults)
