@@ -87,6 +87,9 @@ class FourierMemorySteps(nn.Module):
         self.channels, self.height, self.width = feature_shape
         self.config = config
         self.frequencies = self.height * (self.width // 2 + 1)
+        # Column w - l holds the conjugate of column l of a real signal's spectrum (l > w // 2).
+        mirror = [self.width - column for column in range(self.width // 2 + 1, self.width)]
+        self.register_buffer("mirror_columns", torch.tensor(mirror, dtype=torch.int64))
         self.register_buffer("parseval", torch.tensor(parseval_weights(self.height, self.width), dtype=torch.float32))
         if config.translation_invariant_read:
             self.register_buffer("phases", torch.tensor(phase_table(self.height, self.width), dtype=torch.float32))
@@ -98,10 +101,20 @@ class FourierMemorySteps(nn.Module):
         return spectrum.reshape(self.frequencies, 2 * self.channels)
 
     def inverse(self, real: torch.Tensor, imag: torch.Tensor) -> torch.Tensor:
-        """irfft2 of B half spectra given as (B, K) real and imaginary parts -> (B, h, w)."""
+        """irfft2 of B half spectra given as (B, K) real and imaginary parts -> (B, h, w).
+
+        Written as two full complex inverse transforms (``DFT`` with ``inverse=1``, never with
+        ``onesided=1``: onnxruntime 1.18-1.24 refuse that pair and 1.26 computes it with other
+        shapes). After the inverse over h, every row is the half spectrum of a real signal, so
+        its missing columns are the conjugates of the columns mirrored about 0; the real part of
+        the full inverse over w is then exactly irfft2.
+        """
         half = (real.shape[0], self.height, self.width // 2 + 1)
-        spectrum = torch.complex(real.reshape(half), imag.reshape(half))
-        return torch.fft.irfft2(spectrum, s=(self.height, self.width))
+        rows = torch.view_as_real(torch.fft.ifft(torch.complex(real.reshape(half), imag.reshape(half)), dim=1))
+        mirrored = rows.index_select(2, self.mirror_columns)  # (B, h, w - w//2 - 1, 2)
+        full_real = torch.cat((rows[..., 0], mirrored[..., 0]), dim=2)
+        full_imag = torch.cat((rows[..., 1], -mirrored[..., 1]), dim=2)
+        return torch.view_as_real(torch.fft.ifft(torch.complex(full_real, full_imag), dim=2))[..., 0]
 
     def inner_products(self, spectrum: torch.Tensor, memory: torch.Tensor) -> torch.Tensor:
         """<x, M_i> for every cube (N,) by Parseval on the half spectra."""

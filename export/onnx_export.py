@@ -30,7 +30,11 @@ from vismem.models.memory import MemoryConfig
 from vismem.runtime.bundle import graph_signatures
 
 #: The opset the dynamo exporter produces natively (a request for an older one silently gives 18).
+#: 17 is the first with ``DFT``; every onnxruntime from 1.16 on implements 18.
 DEFAULT_OPSET = 18
+#: The IR version written into every graph: the one opset 18 needs, which onnxruntime 1.16 reads
+#: (the exporter writes IR 10, which onnxruntime before 1.18 refuses: "max supported IR version: 9").
+IR_VERSION = 8
 STANDARD_DOMAINS = {"", "ai.onnx"}
 
 
@@ -65,6 +69,7 @@ def export_graph(
             detail = " ".join(str(error).split())[:300]
             raise ExportError(f"ONNX export of {type(module).__name__} failed: {detail}") from error
     model = program.model_proto
+    model.ir_version = IR_VERSION
     onnx.save_model(model, str(path))
     return check_graph(path, input_names, output_names)
 
