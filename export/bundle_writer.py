@@ -174,7 +174,7 @@ def write_bundle(options: ExportOptions, progress=print) -> tuple[Path, ParityRe
             operators["decoder"] = export_graph(decoder, (torch.zeros(1, *feature_shape),), ("feature",), ("image",),
                                                 staging / "decoder.onnx", options.opset)
         initial = VisualMemory(feature_shape, options.memory, generator=torch.Generator().manual_seed(options.seed))
-        state = MemoryState(initial.memory.numpy(), initial.usage.numpy())
+        state = MemoryState(initial.memory.numpy(), initial.usage.numpy(), usage_complement=initial.usage_complement.numpy())
         save_state(staging / bundle_format.INITIAL_STATE, state)
         if options.memory.score == "nearest_cell":
             np.save(staging / bundle_format.CELL_PROJECTION, initial.projection.numpy().astype(np.float32), allow_pickle=False)

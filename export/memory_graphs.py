@@ -31,10 +31,12 @@ from torch import nn
 
 from vismem.models.memory import (
     NORM_EPS,
+    SIMILARITY_DTYPE,
     MemoryConfig,
     cell_projection,
     frame_score,
     project_cells,
+    addressing_weights,
     sharpened_softmax,
     usage_corrected,
 )
@@ -117,13 +119,23 @@ class FourierMemorySteps(nn.Module):
         return torch.view_as_real(torch.fft.ifft(torch.complex(full_real, full_imag), dim=2))[..., 0]
 
     def inner_products(self, spectrum: torch.Tensor, memory: torch.Tensor) -> torch.Tensor:
-        """<x, M_i> for every cube (N,) by Parseval on the half spectra."""
-        real = torch.matmul(memory, spectrum.unsqueeze(-1)).squeeze(-1)  # (K, N): Re sum_c conj(X) M
-        return torch.matmul(self.parseval, real) / (self.height * self.width)
+        """<x, M_i> for every cube (N,) by Parseval on the half spectra, in ``SIMILARITY_DTYPE``."""
+        real = torch.matmul(memory.to(SIMILARITY_DTYPE), spectrum.to(SIMILARITY_DTYPE).unsqueeze(-1)).squeeze(-1)
+        return torch.matmul(self.parseval.to(SIMILARITY_DTYPE), real) / (self.height * self.width)
+
+    def squared_norms(self, cubes: torch.Tensor) -> torch.Tensor:
+        """||M_i||^2 (k,) of cube spectra (K, k, 2C) by Parseval, in ``SIMILARITY_DTYPE``.
+
+        Recomputed from the stored cubes at every write, never carried by a recurrence, so no
+        norm drifts over a flight; kept in float64 like the similarities it divides.
+        """
+        energy = torch.square(cubes.to(SIMILARITY_DTYPE)).sum(dim=2)
+        return torch.matmul(self.parseval.to(SIMILARITY_DTYPE), energy) / (self.height * self.width)
 
     def norms(self, x: torch.Tensor, sqnorm: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """Epsilon-guarded ||x|| and ||M_i|| (N,)."""
-        return torch.linalg.vector_norm(x).clamp_min(NORM_EPS), sqnorm.clamp_min(0.0).sqrt().clamp_min(NORM_EPS)
+        """Epsilon-guarded ||x|| and ||M_i|| (N,), in ``SIMILARITY_DTYPE``."""
+        x_norm = torch.linalg.vector_norm(x.to(SIMILARITY_DTYPE)).clamp_min(NORM_EPS)
+        return x_norm, sqnorm.to(SIMILARITY_DTYPE).clamp_min(0.0).sqrt().clamp_min(NORM_EPS)
 
     def read(self, x: torch.Tensor, memory: torch.Tensor, sqnorm: torch.Tensor, reading_rate=None, cells=None, projection=None):
         """Eqs. (reading), (reading-vector), (cross-correlation), the interest score and its per-cell map."""
@@ -141,13 +153,13 @@ class FourierMemorySteps(nn.Module):
             real, imag = spectrum[:, :channels], spectrum[:, channels:]
             # Columns: Re and Im of sum_c conj(X_c) M_i,c, for all cubes in one batched MatMul.
             conjugate = torch.stack((spectrum, torch.cat((-imag, real), dim=-1)), dim=-1)  # (K, 2C, 2)
-            cross = torch.matmul(memory, conjugate)  # (K, N, 2)
+            cross = torch.matmul(memory.to(SIMILARITY_DTYPE), conjugate.to(SIMILARITY_DTYPE))  # (K, N, 2)
             correlation = self.inverse(cross[..., 0].transpose(0, 1), cross[..., 1].transpose(0, 1))  # (N, h, w)
             flat = correlation.reshape(size, -1)
             inner = flat[:, 0]  # zero shift: <x, M_i>
             best, flat_index = torch.max(flat, dim=1)
             similarity = best / (x_norm * cube_norms)
-            weights = sharpened_softmax(similarity, reading_rate, tangent=True)
+            weights = sharpened_softmax(1.0 - similarity, reading_rate, tangent=True).to(memory.dtype)
             active = active_cubes(weights)
             ramp = self.phases[flat_index[active]]  # (k, K, 2)
             coefficients = (weights[active][:, None, None] * ramp).permute(1, 2, 0)  # (K, 2, k)
@@ -158,53 +170,53 @@ class FourierMemorySteps(nn.Module):
         else:
             inner = self.inner_products(spectrum, memory)
             similarity = inner / (x_norm * cube_norms)
-            weights = sharpened_softmax(similarity, reading_rate, tangent=True)
+            weights = sharpened_softmax(1.0 - similarity, reading_rate, tangent=True).to(memory.dtype)
             active = active_cubes(weights)
             mixed = torch.matmul(weights[active], memory.index_select(1, active))  # (K, 2C)
             readout_real, readout_imag = mixed[:, :channels], mixed[:, channels:]
             shifts = torch.zeros(size, 2, dtype=torch.int64)
         readout = self.inverse(readout_real.transpose(0, 1), readout_imag.transpose(0, 1))  # (C, h, w)
         score, score_map = frame_score(x, readout, self.config, cells, projection)
-        return readout, similarity, shifts, weights, score, score_map, inner
+        return readout, similarity.to(memory.dtype), shifts, weights, score, score_map, inner
 
-    def write(self, x: torch.Tensor, memory: torch.Tensor, sqnorm: torch.Tensor, usage: torch.Tensor, writing_rate=None,
-              cells=None, projection=None):
+    def write(self, x: torch.Tensor, memory: torch.Tensor, sqnorm: torch.Tensor, usage_complement: torch.Tensor,
+              writing_rate=None, cells=None, projection=None):
         """Eqs. (writing), (writing-vector), (cosine), (memory-usage), (writing-update)."""
         spectrum = self.feature_spectrum(x)
-        return self._write(x, spectrum, self.inner_products(spectrum, memory), memory, sqnorm, usage, writing_rate,
-                           cells, projection)
+        return self._write(x, spectrum, self.inner_products(spectrum, memory), memory, sqnorm, usage_complement,
+                           writing_rate, cells, projection)
 
-    def step(self, x: torch.Tensor, memory: torch.Tensor, sqnorm: torch.Tensor, usage: torch.Tensor,
+    def step(self, x: torch.Tensor, memory: torch.Tensor, sqnorm: torch.Tensor, usage_complement: torch.Tensor,
              reading_rate=None, writing_rate=None, cells=None, projection=None):
         """Online learning in one pass: read and score, then write, sharing the DFT of x and <x, M_i>."""
         spectrum = self.feature_spectrum(x)
         *read, inner = self._read(x, spectrum, memory, sqnorm, reading_rate, cells, projection)
-        written = self._write(x, spectrum, inner, memory, sqnorm, usage, writing_rate, cells, projection)
+        written = self._write(x, spectrum, inner, memory, sqnorm, usage_complement, writing_rate, cells, projection)
         return (*read, *written)
 
-    def _write(self, x, spectrum, inner, memory, sqnorm, usage, writing_rate=None, cells=None, projection=None):
+    def _write(self, x, spectrum, inner, memory, sqnorm, usage_complement, writing_rate=None, cells=None, projection=None):
         if writing_rate is None:
             writing_rate = self.config.writing_rate
         x_norm, cube_norms = self.norms(x, sqnorm)
         cosine = inner / (x_norm * cube_norms)
-        weights = sharpened_softmax(cosine, writing_rate, tangent=self.config.tangent_write)
+        weights, complement = addressing_weights(1.0 - cosine, writing_rate, tangent=self.config.tangent_write)
         if self.config.use_usage:
-            weights = usage_corrected(weights, usage)
-        new_usage = weights + (1.0 - weights) * usage
+            weights, complement = usage_corrected(weights, complement, usage_complement.to(SIMILARITY_DTYPE))
+        # 1 - u' = (1 - w)(1 - u): exact in complements, where u itself rounds to 1 in float32.
+        new_usage_complement = (complement * usage_complement.to(SIMILARITY_DTYPE)).to(memory.dtype)
+        weights, complement = weights.to(memory.dtype), complement.to(memory.dtype)
         # Only the active cubes are rewritten (the graph returns them and the runtime puts them back
-        # in place); the norms follow the weights actually applied, so they match the stored cubes.
+        # in place); their norms are recomputed from the new spectra, so none drifts over a flight.
         active = active_cubes(weights)
-        applied = torch.where(weights > NEGLIGIBLE_WEIGHT, weights, torch.zeros_like(weights))
-        keep = 1.0 - applied
-        cubes = memory.index_select(1, active) * keep[active][None, :, None] + applied[active][None, :, None] * spectrum[:, None, :]
-        x_sqnorm = torch.square(x).sum()
-        new_sqnorm = (keep * keep * sqnorm + 2.0 * applied * keep * inner + applied * applied * x_sqnorm).clamp_min(0.0)
+        cubes = (memory.index_select(1, active) * complement[active][None, :, None]
+                 + weights[active][None, :, None] * spectrum[:, None, :])
+        new_sqnorm = sqnorm.to(SIMILARITY_DTYPE).scatter(0, active, self.squared_norms(cubes))
         if self.config.score != "nearest_cell":
-            return active, cubes, new_sqnorm, new_usage, weights
+            return active, cubes, new_sqnorm, new_usage_complement, weights
         # The projected memory cells of the nearest-cell score take the same (linear) update.
-        written_cells = (cells.index_select(0, active) * keep[active][:, None, None]
-                         + applied[active][:, None, None] * project_cells(x[None], projection))
-        return active, cubes, new_sqnorm, new_usage, weights, written_cells
+        written_cells = (cells.index_select(0, active) * complement[active][:, None, None]
+                         + weights[active][:, None, None] * project_cells(x[None], projection))
+        return active, cubes, new_sqnorm, new_usage_complement, weights, written_cells
 
 
 class ReadGraph(nn.Module):
@@ -229,28 +241,29 @@ class StepGraph(nn.Module):
         self.steps = steps
 
     def forward(
-        self, feature: torch.Tensor, memory_spectrum: torch.Tensor, memory_sqnorm: torch.Tensor, usage: torch.Tensor,
-        reading_rate: torch.Tensor | None = None, writing_rate: torch.Tensor | None = None,
+        self, feature: torch.Tensor, memory_spectrum: torch.Tensor, memory_sqnorm: torch.Tensor,
+        usage_complement: torch.Tensor, reading_rate: torch.Tensor | None = None, writing_rate: torch.Tensor | None = None,
         memory_cells: torch.Tensor | None = None, cell_projection: torch.Tensor | None = None,
     ):
-        readout, *rest = self.steps.step(feature[0], memory_spectrum, memory_sqnorm, usage, reading_rate, writing_rate,
+        readout, *rest = self.steps.step(feature[0], memory_spectrum, memory_sqnorm, usage_complement, reading_rate, writing_rate,
                                          memory_cells, cell_projection)
         return (readout.unsqueeze(0), *rest)
 
 
 class WriteGraph(nn.Module):
-    """write.onnx: (feature, memory_spectrum, memory_sqnorm, usage, writing_rate ()) -> the new state and the writing vector."""
+    """write.onnx: (feature, memory_spectrum, memory_sqnorm, usage_complement, writing_rate ()) -> new state, writing vector."""
 
     def __init__(self, steps: FourierMemorySteps) -> None:
         super().__init__()
         self.steps = steps
 
     def forward(
-        self, feature: torch.Tensor, memory_spectrum: torch.Tensor, memory_sqnorm: torch.Tensor, usage: torch.Tensor,
-        writing_rate: torch.Tensor | None = None, memory_cells: torch.Tensor | None = None,
+        self, feature: torch.Tensor, memory_spectrum: torch.Tensor, memory_sqnorm: torch.Tensor,
+        usage_complement: torch.Tensor, writing_rate: torch.Tensor | None = None, memory_cells: torch.Tensor | None = None,
         cell_projection: torch.Tensor | None = None,
     ):
-        return self.steps.write(feature[0], memory_spectrum, memory_sqnorm, usage, writing_rate, memory_cells, cell_projection)
+        return self.steps.write(feature[0], memory_spectrum, memory_sqnorm, usage_complement, writing_rate, memory_cells,
+                                cell_projection)
 
 
 def example_inputs(feature_shape: tuple[int, int, int], config: MemoryConfig, seed: int = 0) -> dict[str, torch.Tensor]:
@@ -265,8 +278,8 @@ def example_inputs(feature_shape: tuple[int, int, int], config: MemoryConfig, se
         "cell_projection": projection,
         "feature": torch.randn(1, channels, height, width, generator=generator),
         "memory_spectrum": torch.randn(frequencies, size, 2 * channels, generator=generator),
-        "memory_sqnorm": torch.rand(size, generator=generator) + 1.0,
-        "usage": torch.rand(size, generator=generator) * 0.5,
+        "memory_sqnorm": torch.rand(size, generator=generator, dtype=torch.float64) + 1.0,
+        "usage_complement": 1.0 - torch.rand(size, generator=generator) * 0.5,
         "reading_rate": torch.tensor(float(reading_rate), dtype=torch.float32),
         "writing_rate": torch.tensor(float(writing_rate), dtype=torch.float32),
     }

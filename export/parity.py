@@ -9,11 +9,12 @@
 Argmax shifts are compared exactly, except where the reference's two candidate correlation
 values are closer than float32 can tell apart (a genuine near-tie; both choices are correct).
 Such frames are counted in the report and their scores are left out of the score bound.
-The usage correction (eq. writing-update) has a discontinuity of the same kind: where a cube's
-writing weight and usage are both ~1, whether w_i < u_i decides between writing into that cube
-or spreading the write over the others. Frames where a weight is that close to its usage are
-counted as usage near-ties, and there the graphs' write must match the reference's write
-with either outcome of that branch.
+The usage correction (eq. writing-update) has a discontinuity of the same kind: whether
+w_i < u_i decides between writing into that cube or spreading the write over the others. Both
+sides decide it on the complements 1 - w_i and 1 - u_i, which keep their relative precision as
+w and u approach 1; frames where those are closer than float32 can tell (relative) are counted
+as usage near-ties, and there the graphs' write must match the reference's write with either
+outcome of that branch.
 """
 
 from __future__ import annotations
@@ -24,7 +25,14 @@ import numpy as np
 import torch
 from torch import nn
 
-from vismem.models.memory import MemoryConfig, VisualMemory, cross_correlation, cube_cosine, sharpened_softmax
+from vismem.models.memory import (
+    MemoryConfig,
+    VisualMemory,
+    addressing_weights,
+    cross_correlation,
+    cube_cosine,
+    normalised_with_complement,
+)
 from vismem.runtime.bundle import Bundle
 from vismem.runtime.engine import EncoderEngine, MemoryEngine
 from vismem.runtime.preprocess import Preprocessor
@@ -35,8 +43,8 @@ MEMORY_TOLERANCE = 1e-3
 ENCODER_TOLERANCE = 1e-3  # max |difference| relative to max |reference feature|
 #: Relative gap between two correlation peaks below which the argmax is a float32 coin toss.
 TIE_TOLERANCE = 1e-5
-#: |w_i - u_i| below which the usage correction's branch (w_i < u_i) is a float32 coin toss.
-USAGE_TIE_TOLERANCE = 1e-6
+#: Relative gap of 1 - w_i and 1 - u_i below which the usage correction's branch is a float32 coin toss.
+USAGE_TIE_TOLERANCE = 1e-5
 
 
 @dataclass
@@ -62,7 +70,7 @@ class ParityReport:
             "memory_rel": MEMORY_TOLERANCE,
             "encoder_rel": ENCODER_TOLERANCE,
             "shift_tie_rel": TIE_TOLERANCE,
-            "usage_tie_abs": USAGE_TIE_TOLERANCE,
+            "usage_tie_rel": USAGE_TIE_TOLERANCE,
         }
     )
 
@@ -113,21 +121,21 @@ def _reference(bundle: Bundle, config: MemoryConfig, state: MemoryState) -> Visu
 
 
 def _assign(memory: VisualMemory, state: MemoryState) -> None:
-    memory.memory.copy_(torch.from_numpy(state.memory))
-    memory.usage.copy_(torch.from_numpy(state.usage))
+    memory.assign(torch.from_numpy(state.memory), torch.from_numpy(state.usage), torch.from_numpy(state.usage_complement))
 
 
 def _write_with_flipped_branch(
-    reference: VisualMemory, x: torch.Tensor, plain_weights: torch.Tensor, ambiguous: torch.Tensor
+    reference: VisualMemory, x: torch.Tensor, plain: tuple[torch.Tensor, torch.Tensor], ambiguous: torch.Tensor
 ) -> tuple[np.ndarray, np.ndarray]:
     """The reference's write of x had the ambiguous w_i < u_i comparisons gone the other way."""
-    usage = reference.usage
-    less = (plain_weights < usage) ^ ambiguous
-    corrected = torch.where(less, plain_weights * (1.0 - usage), plain_weights)
-    total = corrected.sum()
-    weights = corrected / total if total > 1e-12 else plain_weights
-    memory = (1.0 - weights)[:, None, None, None] * reference.memory + weights[:, None, None, None] * x
-    return memory.numpy(), (weights + (1.0 - weights) * usage).numpy()
+    weights, complement = plain
+    unused = reference.usage_complement
+    less = (complement > unused) ^ ambiguous
+    corrected = torch.where(less, weights * unused, weights)
+    if corrected.sum() > 1e-12:
+        weights, complement = normalised_with_complement(corrected)
+    memory = complement[:, None, None, None] * reference.memory + weights[:, None, None, None] * x
+    return memory.numpy(), (1.0 - complement * unused).numpy()
 
 
 def check_memory_loop(
@@ -153,12 +161,15 @@ def check_memory_loop(
         x = torch.from_numpy(feature[0])
         _assign(reference, engine.state())
         correlation = cross_correlation(x, reference.memory).flatten(1)  # what the read sees, before the write
-        plain_weights = sharpened_softmax(cube_cosine(x, reference.memory), config.writing_rate, config.tangent_write)
+        plain = addressing_weights(1.0 - cube_cosine(x, reference.memory), config.writing_rate, config.tangent_write)
+        plain = (plain[0].float(), plain[1].float())
         # Only a branch whose two outcomes differ (w_i u_i not negligible) can flip the write.
-        ambiguous = ((plain_weights - reference.usage).abs() <= USAGE_TIE_TOLERANCE) & (plain_weights * reference.usage > 1e-3)
+        unused = reference.usage_complement
+        gap = (plain[1] - unused).abs() / torch.maximum(plain[1], unused).clamp_min(1e-30)
+        ambiguous = (gap <= USAGE_TIE_TOLERANCE) & (plain[0] * (1.0 - unused) > 1e-3)
         alternative = None
         if config.use_usage and bool(ambiguous.any()):
-            alternative = _write_with_flipped_branch(reference, x, plain_weights, ambiguous)
+            alternative = _write_with_flipped_branch(reference, x, plain, ambiguous)
         expected_score, expected = reference.observe(x)
         free_score, _ = free_running.observe(x)
         if fused:

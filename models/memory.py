@@ -21,6 +21,11 @@ from torch import nn
 
 #: Similarities are clipped to [-1 + SIMILARITY_CLIP, 1 - SIMILARITY_CLIP] before tan(pi/2 * .).
 SIMILARITY_CLIP = 1e-6
+#: The precision of the similarities and the addressing weights (the state stays float32): the
+#: tangent makes the weights 10^3 - 10^4 times as sensitive as the cosines where two cubes compete,
+#: and a float32 sum over C*h*w products is off by ~1e-6 - enough to steer a free-running memory
+#: away from the paper's equations. Sums of float32 values taken in float64 are exact to ~1e-16.
+SIMILARITY_DTYPE = torch.float64
 #: Norms below this count as zero (black frames, empty cubes).
 NORM_EPS = 1e-8
 #: A usage-corrected writing vector summing to less than this falls back to the plain one.
@@ -81,30 +86,60 @@ class ReadResult:
     weights: torch.Tensor  # r: (N,), the reading vector
 
 
-def sharpened_softmax(similarity: torch.Tensor, rate: float, tangent: bool = True) -> torch.Tensor:
-    """softmax(rate * tan(pi/2 * s)) - the paper's sparse addressing; softmax(rate * s) if not tangent."""
-    if tangent:
-        clipped = similarity.clamp(-1.0 + SIMILARITY_CLIP, 1.0 - SIMILARITY_CLIP)
-        logits = rate * torch.tan((math.pi / 2) * clipped)
-    else:
-        logits = rate * similarity
-    return torch.softmax(logits, dim=-1)
+def addressing_weights(dissimilarity: torch.Tensor, rate, tangent: bool = True) -> tuple[torch.Tensor, torch.Tensor]:
+    """softmax(rate * tan(pi/2 * s)) for s = 1 - dissimilarity, and its complement 1 - softmax.
 
-
-def usage_corrected(weights: torch.Tensor, usage: torch.Tensor) -> torch.Tensor:
-    """Eq. (writing-update): where w_i < u_i, w_i <- w_i (1 - u_i), renormalised to sum 1.
-
-    If the corrected weights sum to (almost) nothing - every cube fully used - the plain
-    writing vector is kept, as the paper says. Written without Python branching so the
-    exported graphs use this very function.
+    The paper's sparse addressing (eqs. writing-vector, reading-vector), written in the
+    dissimilarity d = 1 - s: tan(pi/2 (1 - d)) = 1 / tan(pi/2 d), which keeps relative precision
+    where s approaches 1 (a recalled scene). Without the tangent (section VII-A ablation) it is
+    softmax(-rate * d), which equals softmax(rate * s).
     """
-    corrected = torch.where(weights < usage, weights * (1.0 - usage), weights)
-    total = corrected.sum()
-    return torch.where(total > USAGE_SUM_EPS, corrected / total.clamp_min(USAGE_SUM_EPS), weights)
+    if tangent:
+        angle = (math.pi / 2) * dissimilarity.clamp(SIMILARITY_CLIP, 2.0 - SIMILARITY_CLIP)
+        logits = rate * torch.cos(angle) / torch.sin(angle)  # cot: onnxruntime has no float64 Tan
+    else:
+        logits = -rate * dissimilarity
+    return normalised_with_complement(torch.exp(logits - logits.max()))
+
+
+def sharpened_softmax(dissimilarity: torch.Tensor, rate, tangent: bool = True) -> torch.Tensor:
+    """The addressing weights alone (``addressing_weights`` without the complement)."""
+    return addressing_weights(dissimilarity, rate, tangent)[0]
+
+
+def normalised_with_complement(values: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """values / sum and 1 - that, the largest share's complement taken as the others' sum.
+
+    Only the largest share can approach 1, and its complement by subtraction keeps no relative
+    precision (1 - w is 0 or 6e-8 in float32 when w is within 1e-7 of 1).
+    """
+    total = values.sum()
+    share = values / total
+    largest = torch.arange(values.shape[0], device=values.device) == torch.argmax(values)
+    others = torch.where(largest, torch.zeros_like(values), values).sum() / total
+    return share, torch.where(largest, others.expand_as(share), 1.0 - share)
+
+
+def usage_corrected(
+    weights: torch.Tensor, complement: torch.Tensor, usage_complement: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Eq. (writing-update) in complements: where w_i < u_i, w_i <- w_i (1 - u_i), renormalised.
+
+    ``complement`` is 1 - w and ``usage_complement`` 1 - u: the test w_i < u_i becomes
+    1 - w_i > 1 - u_i, decided on values that keep their relative precision as w and u approach
+    1. If the corrected weights sum to (almost) nothing - every cube fully used - the plain
+    writing vector is kept, as the paper says. Returns the weights and their complements.
+    Written without Python branching so the exported graphs use this very function.
+    """
+    corrected = torch.where(complement > usage_complement, weights * usage_complement, weights)
+    share, share_complement = normalised_with_complement(corrected)
+    usable = corrected.sum() > USAGE_SUM_EPS
+    return torch.where(usable, share, weights), torch.where(usable, share_complement, complement)
 
 
 def cube_cosine(x: torch.Tensor, memory: torch.Tensor) -> torch.Tensor:
-    """D_i = cos(x, M_i) over all C*h*w values (eq. cosine), for every cube at once."""
+    """D_i = cos(x, M_i) over all C*h*w values (eq. cosine), for every cube at once, in ``SIMILARITY_DTYPE``."""
+    x, memory = x.to(SIMILARITY_DTYPE), memory.to(SIMILARITY_DTYPE)
     inner = torch.einsum("chw,nchw->n", x, memory)
     return inner / (_norm(x.flatten()) * _norm(memory.flatten(1), dim=1))
 
@@ -112,8 +147,9 @@ def cube_cosine(x: torch.Tensor, memory: torch.Tensor) -> torch.Tensor:
 def cross_correlation(x: torch.Tensor, memory: torch.Tensor) -> torch.Tensor:
     """g_i[a, b] = <x, roll(M_i, -(a, b))>, the circular cross-correlation of eq. (cross-correlation).
 
-    Computed by FFT: IDFT(sum_c conj(DFT x_c) * DFT M_i,c). Shape (N, h, w).
+    Computed by FFT: IDFT(sum_c conj(DFT x_c) * DFT M_i,c). Shape (N, h, w), in ``SIMILARITY_DTYPE``.
     """
+    x, memory = x.to(SIMILARITY_DTYPE), memory.to(SIMILARITY_DTYPE)
     height, width = x.shape[-2:]
     x_hat = torch.fft.rfft2(x)
     memory_hat = torch.fft.rfft2(memory)
@@ -206,10 +242,15 @@ class VisualMemory(nn.Module):
 
     Online learning calls ``read`` then ``score`` then ``write`` for each frame (no leakage
     from the frame into its own score); short-term learning writes then reads.
+
+    ``usage_complement`` (1 - u) is the state the write works on: its update
+    1 - u' = (1 - w)(1 - u) is exact in float32 where u itself rounds to 1, and the usage
+    correction compares it with 1 - w. ``usage`` is kept beside it as 1 - that, for display.
     """
 
     memory: torch.Tensor
     usage: torch.Tensor
+    usage_complement: torch.Tensor
 
     def __init__(
         self,
@@ -225,6 +266,7 @@ class VisualMemory(nn.Module):
         self.feature_shape = (channels, height, width)
         self.register_buffer("memory", torch.empty(self.config.size, channels, height, width))
         self.register_buffer("usage", torch.zeros(self.config.size))
+        self.register_buffer("usage_complement", torch.ones(self.config.size))
         if self.config.score == "nearest_cell":
             self.register_buffer("projection", cell_projection(channels, self.config.cell_channels))
         self.reset(generator)
@@ -236,6 +278,7 @@ class VisualMemory(nn.Module):
         bound = math.sqrt(6.0 / fan_in)
         self.memory.uniform_(-bound, bound, generator=generator)
         self.usage.zero_()
+        self.usage_complement.fill_(1.0)
 
     def _check(self, x: torch.Tensor) -> torch.Tensor:
         if tuple(x.shape) != self.feature_shape:
@@ -252,33 +295,48 @@ class VisualMemory(nn.Module):
             best, flat_index = correlation.flatten(1).max(dim=1)
             width = correlation.shape[-1]
             shifts = torch.stack((flat_index // width, flat_index % width), dim=1)
-            similarity = best / (_norm(x.flatten()) * _norm(memory.flatten(1), dim=1))
+            norms = _norm(x.flatten().to(SIMILARITY_DTYPE)) * _norm(memory.flatten(1).to(SIMILARITY_DTYPE), dim=1)
+            similarity = best / norms
             aligned = align_cubes(memory, shifts)
         else:
             similarity = cube_cosine(x, memory)
             shifts = torch.zeros(memory.shape[0], 2, dtype=torch.long, device=memory.device)
             aligned = memory
-        weights = sharpened_softmax(similarity, self.config.reading_rate, tangent=True)
+        weights = sharpened_softmax(1.0 - similarity, self.config.reading_rate, tangent=True).to(memory.dtype)
+        similarity = similarity.to(memory.dtype)
         readout = torch.einsum("n,nchw->chw", weights, aligned)
         return ReadResult(readout=readout, similarity=similarity, shifts=shifts, weights=weights)
 
     @torch.no_grad()
+    def assign(self, memory: torch.Tensor, usage: torch.Tensor, usage_complement: torch.Tensor | None = None) -> None:
+        """Set the state; without ``usage_complement`` it is taken as 1 - usage (all a usage alone can tell)."""
+        self.memory.copy_(memory)
+        self.usage.copy_(usage)
+        self.usage_complement.copy_(1.0 - self.usage if usage_complement is None else usage_complement)
+
+    @torch.no_grad()
     def writing_weights(self, x: torch.Tensor) -> torch.Tensor:
         """The writing vector w (eqs. writing-vector, writing-update) for x, without writing."""
+        return self.writing_vectors(x)[0]
+
+    @torch.no_grad()
+    def writing_vectors(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """The writing vector w and its complement 1 - w, each to its own relative precision."""
         x = self._check(x)
-        similarity = cube_cosine(x, self.memory)
-        weights = sharpened_softmax(similarity, self.config.writing_rate, tangent=self.config.tangent_write)
+        dissimilarity = 1.0 - cube_cosine(x, self.memory)
+        weights, complement = addressing_weights(dissimilarity, self.config.writing_rate, tangent=self.config.tangent_write)
         if self.config.use_usage:
-            weights = usage_corrected(weights, self.usage)
-        return weights
+            weights, complement = usage_corrected(weights, complement, self.usage_complement.to(SIMILARITY_DTYPE))
+        return weights.to(self.memory.dtype), complement.to(self.memory.dtype)
 
     @torch.no_grad()
     def write(self, x: torch.Tensor) -> torch.Tensor:
         """Write x into the memory (eqs. writing, memory-usage); returns the writing vector used."""
         x = self._check(x)
-        weights = self.writing_weights(x)
-        self.usage.mul_(1.0 - weights).add_(weights)
-        self.memory.mul_((1.0 - weights)[:, None, None, None]).add_(weights[:, None, None, None] * x)
+        weights, complement = self.writing_vectors(x)
+        self.usage_complement.mul_(complement)
+        self.usage.copy_(1.0 - self.usage_complement)
+        self.memory.mul_(complement[:, None, None, None]).add_(weights[:, None, None, None] * x)
         return weights
 
     @torch.no_grad()

@@ -20,8 +20,10 @@ from vismem.runtime.errors import BundleError, StateError
 from vismem.runtime.state import MemoryState, load_state
 
 FORMAT = "vismem-bundle"
-FORMAT_VERSION = 3
-"""Version 3: the write graphs return only the cubes they change (``written_cubes``,
+FORMAT_VERSION = 4
+"""Version 4: graphs every onnxruntime from 1.16 loads (IR 8, no one-sided inverse DFT); the write
+carries the usage as its complement 1 - u (``usage_complement``), exact where u rounds to 1; golden
+records for ``vismem check``. Version 3: the write graphs return only the cubes they change (``written_cubes``,
 ``written_spectra``), which the runtime puts back in place; the read returns ``score_map``; the
 score mode (global, top-k density, nearest cell) is in the manifest. Version 2 made the reading and
 writing rates scalar graph inputs (live tuning). Older bundles must be re-exported."""
@@ -48,11 +50,12 @@ def graph_signatures(score: str = "global") -> dict[str, tuple[tuple[str, ...], 
         ("readout", "similarity", "shifts", "read_weights", "score", "score_map"),
     )
     write = (
-        ("feature", "memory_spectrum", "memory_sqnorm", "usage", "writing_rate", *extra_inputs),
-        ("written_cubes", "written_spectra", "new_memory_sqnorm", "new_usage", "write_weights", *(("written_cells",) if cells else ())),
+        ("feature", "memory_spectrum", "memory_sqnorm", "usage_complement", "writing_rate", *extra_inputs),
+        ("written_cubes", "written_spectra", "new_memory_sqnorm", "new_usage_complement", "write_weights",
+         *(("written_cells",) if cells else ())),
     )
     # The online loop's fused read-score-write: the state, both rates; the read's and write's outputs.
-    step = (("feature", "memory_spectrum", "memory_sqnorm", "usage", "reading_rate", "writing_rate", *extra_inputs), read[1] + write[1])
+    step = (("feature", "memory_spectrum", "memory_sqnorm", "usage_complement", "reading_rate", "writing_rate", *extra_inputs), read[1] + write[1])
     return {"encoder": (("image",), ("feature",)), "read": read, "write": write, "step": step}
 
 

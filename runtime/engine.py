@@ -194,7 +194,8 @@ class MemoryEngine:
         if not state.is_finite():
             raise VismemError("refusing to load a memory state with non-finite values")
         resident = to_resident(state, self._projection)
-        arrays = {"memory_spectrum": resident.spectrum, "memory_sqnorm": resident.sqnorm, "usage": resident.usage}
+        arrays = {"memory_spectrum": resident.spectrum, "memory_sqnorm": resident.sqnorm,
+                  "usage_complement": resident.usage_complement}
         if resident.cells is not None:
             arrays.update(memory_cells=resident.cells, cell_projection=self._projection)
         # Host OrtValues share the arrays' memory, so the in-place writes are what the next run sees.
@@ -230,7 +231,7 @@ class MemoryEngine:
     def _apply_write(self, outputs: dict[str, np.ndarray]) -> np.ndarray:
         """Put a write's changed cubes, norms and usage in place; returns the writing vector."""
         self._resident.apply_write(outputs["written_cubes"], outputs["written_spectra"], outputs["new_memory_sqnorm"],
-                                   outputs["new_usage"], outputs.get("written_cells"))
+                                   outputs["new_usage_complement"], outputs.get("written_cells"))
         return outputs["write_weights"]
 
     def read(self, feature: np.ndarray | ort.OrtValue) -> ReadOutput:

@@ -178,7 +178,7 @@ class StateStore:
         as they were (both remain complete).
         """
         if extra is not None:
-            state = MemoryState(state.memory, state.usage, extra)
+            state = MemoryState(state.memory, state.usage, extra, state.usage_complement)
         self.bundle.check_state(state, self.path)
         if self.path.exists():
             if self._known_good is not None and _FileIdentity.of(self.path) == self._known_good:

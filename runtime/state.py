@@ -1,12 +1,14 @@
 """The memory state on disk and in the Fourier-resident form the graphs work on.
 
 On disk (``memory.npz`` in a bundle, and every state file the runtime saves) the state is
-canonical and spatial: ``memory`` (N, C, h, w) float32 and ``usage`` (N,) float32, plus a
-sha256 ``checksum`` over both, so a truncated or corrupted file is caught before it is used.
-An optional ``extra`` entry holds JSON metadata (frames processed, tuned parameters, time...);
-it is covered by the checksum too. A state without metadata is written exactly as before (no
-``extra`` entry, the same checksum), so files with and without it stay format version 1 and
-files from before ``extra`` existed still load.
+canonical and spatial: ``memory`` (N, C, h, w) float32, ``usage`` (N,) float32 and its
+complement ``usage_complement`` (N,) float32, 1 - u, which the write works on (it keeps relative
+precision where u rounds to 1 in float32), plus a sha256 ``checksum`` over all three, so a
+truncated or corrupted file is caught before it is used. An optional ``extra`` entry holds JSON
+metadata (frames processed, tuned parameters, time...), covered by the checksum too.
+
+Format version 2 added ``usage_complement``; a version-1 file still loads, its complement taken
+as 1 - usage (all that file can tell).
 
 In the graphs the memory lives in the Fourier domain (``rfft2`` over h, w), split into real and
 imaginary float32 tensors: the write is linear, so it stays exact there, and a read then costs
@@ -28,7 +30,8 @@ import numpy as np
 
 from vismem.runtime.errors import StateError
 
-STATE_FORMAT_VERSION = 1
+STATE_FORMAT_VERSION = 2
+READABLE_STATE_VERSIONS = (1, 2)
 
 
 def _json_default(value: Any) -> Any:
@@ -59,8 +62,9 @@ def _normalise_extra(extra: Any) -> dict[str, Any]:
 
 @dataclass
 class MemoryState:
-    """Canonical memory state: memory (N, C, h, w) and usage (N,), both float32.
+    """Canonical memory state: memory (N, C, h, w), usage (N,) and 1 - usage (N,), all float32.
 
+    ``usage_complement`` defaults to 1 - usage (computed in float64); the write keeps it exact.
     ``extra`` is optional JSON metadata saved and checksummed with the state (empty by default);
     it is normalised to plain JSON values (tuples become lists, numpy scalars Python numbers).
     """
@@ -68,13 +72,22 @@ class MemoryState:
     memory: np.ndarray
     usage: np.ndarray
     extra: dict[str, Any] = field(default_factory=dict)
+    usage_complement: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         self.memory = np.ascontiguousarray(self.memory, dtype=np.float32)
         self.usage = np.ascontiguousarray(self.usage, dtype=np.float32)
-        if self.memory.ndim != 4 or self.usage.shape != (self.memory.shape[0],):
+        if self.usage_complement is None:
+            self.usage_complement = 1.0 - self.usage.astype(np.float64)
+        self.usage_complement = np.ascontiguousarray(self.usage_complement, dtype=np.float32)
+        if (
+            self.memory.ndim != 4
+            or self.usage.shape != (self.memory.shape[0],)
+            or self.usage_complement.shape != self.usage.shape
+        ):
             raise StateError(
-                f"memory state must be memory (N, C, h, w) and usage (N,), got {self.memory.shape} and {self.usage.shape}"
+                f"memory state must be memory (N, C, h, w) and usage (N,) with its complement, got {self.memory.shape}, "
+                f"{self.usage.shape} and {self.usage_complement.shape}"
             )
         self.extra = _normalise_extra(self.extra)
 
@@ -86,24 +99,29 @@ class MemoryState:
     def feature_shape(self) -> tuple[int, int, int]:
         return tuple(int(v) for v in self.memory.shape[1:])  # type: ignore[return-value]
 
-    def checksum(self) -> str:
-        """sha256 over the shapes and bytes of memory and usage, then the metadata's JSON if any.
+    def checksum(self, version: int = STATE_FORMAT_VERSION) -> str:
+        """sha256 over the shapes and bytes of memory, usage (and its complement), then the metadata's JSON.
 
-        Without metadata this is the original version-1 checksum, so older files still verify.
+        ``version`` 1 is the checksum of files written before the complement existed.
         """
         digest = hashlib.sha256()
-        digest.update(f"vismem-state-v{STATE_FORMAT_VERSION}:{self.memory.shape}:{self.usage.shape}".encode())
+        digest.update(f"vismem-state-v{version}:{self.memory.shape}:{self.usage.shape}".encode())
         digest.update(self.memory.tobytes())
         digest.update(self.usage.tobytes())
+        if version >= 2:
+            digest.update(self.usage_complement.tobytes())
         if self.extra:
             digest.update(b"extra:" + extra_json(self.extra).encode("ascii"))
         return digest.hexdigest()
 
     def is_finite(self) -> bool:
-        return bool(np.isfinite(self.memory).all() and np.isfinite(self.usage).all())
+        return bool(
+            np.isfinite(self.memory).all() and np.isfinite(self.usage).all() and np.isfinite(self.usage_complement).all()
+        )
 
     def copy(self) -> "MemoryState":
-        return MemoryState(self.memory.copy(), self.usage.copy(), self.extra)  # extra is deep-copied on init
+        # extra is deep-copied on init
+        return MemoryState(self.memory.copy(), self.usage.copy(), self.extra, self.usage_complement.copy())
 
 
 def state_bytes(state: MemoryState) -> bytes:
@@ -111,6 +129,7 @@ def state_bytes(state: MemoryState) -> bytes:
     arrays: dict[str, np.ndarray] = {
         "memory": state.memory,
         "usage": state.usage,
+        "usage_complement": state.usage_complement,
         "checksum": np.array(state.checksum()),
         "format_version": np.array(STATE_FORMAT_VERSION),
     }
@@ -161,9 +180,11 @@ def load_state(path: str | os.PathLike) -> MemoryState:
             if missing:
                 raise StateError(f"{path}: not a vismem memory state (missing {', '.join(sorted(missing))})")
             version = int(archive["format_version"])
-            if version != STATE_FORMAT_VERSION:
-                raise StateError(f"{path}: state format version {version}, this vismem reads {STATE_FORMAT_VERSION}")
+            if version not in READABLE_STATE_VERSIONS:
+                readable = " and ".join(map(str, READABLE_STATE_VERSIONS))
+                raise StateError(f"{path}: state format version {version}, this vismem reads versions {readable}")
             memory, usage, stored = archive["memory"], archive["usage"], str(archive["checksum"])
+            complement = archive["usage_complement"] if version >= 2 else None
             extra = _read_extra(archive["extra"], path) if "extra" in archive.files else {}
     except StateError:
         raise
@@ -171,10 +192,10 @@ def load_state(path: str | os.PathLike) -> MemoryState:
         raise StateError(f"{path}: memory state file not found") from None
     except (OSError, ValueError, EOFError, zipfile.BadZipFile, KeyError) as error:
         raise StateError(f"{path}: unreadable memory state (truncated or corrupted: {error})") from None
-    if memory.dtype != np.float32 or usage.dtype != np.float32:
+    if memory.dtype != np.float32 or usage.dtype != np.float32 or (complement is not None and complement.dtype != np.float32):
         raise StateError(f"{path}: memory and usage must be float32, got {memory.dtype} and {usage.dtype}")
-    state = MemoryState(memory, usage, extra)
-    if state.checksum() != stored:
+    state = MemoryState(memory, usage, extra, complement)
+    if state.checksum(version) != stored:
         raise StateError(f"{path}: checksum mismatch (the memory state is corrupted)")
     if not state.is_finite():
         raise StateError(f"{path}: memory state holds non-finite values")
@@ -201,8 +222,9 @@ class ResidentMemory:
     ``spectrum`` (K, N, 2C) float32 with K = h * (w // 2 + 1): ``spectrum[k, i, c]`` and
     ``spectrum[k, i, C + c]`` are the real and imaginary parts of rfft2(M_i,c) at frequency k
     (row-major over h, w // 2 + 1). With frequency first, both memory contractions of a read
-    are batched matrix products. ``sqnorm`` (N,) holds ||M_i||^2, kept up to date by the write
-    graph and recomputed exactly here at every conversion. ``usage`` (N,) as in MemoryState.
+    are batched matrix products. ``sqnorm`` (N,) float64 holds ||M_i||^2, recomputed by the write
+    graph for the cubes it rewrites and here at every conversion. ``usage_complement`` (N,) is
+    1 - u as in MemoryState.
     ``cells`` (N, h*w, c), only for the nearest-cell score: every memory cell (a C-vector)
     projected to c channels, derived from the spatial memory here and kept up to date by the
     write graph.
@@ -210,11 +232,12 @@ class ResidentMemory:
 
     spectrum: np.ndarray
     sqnorm: np.ndarray
-    usage: np.ndarray
+    usage_complement: np.ndarray
     cells: np.ndarray | None = None
 
     def apply_write(
-        self, cubes: np.ndarray, spectra: np.ndarray, sqnorm: np.ndarray, usage: np.ndarray, cells: np.ndarray | None = None
+        self, cubes: np.ndarray, spectra: np.ndarray, sqnorm: np.ndarray, usage_complement: np.ndarray,
+        cells: np.ndarray | None = None,
     ) -> None:
         """Put a write graph's result in place: the rewritten cubes' spectra, then all norms and usage.
 
@@ -229,20 +252,21 @@ class ResidentMemory:
             cubes.ndim != 1
             or spectra.shape != (frequencies, len(cubes), doubled)
             or sqnorm.shape != (size,)
-            or usage.shape != (size,)
+            or usage_complement.shape != (size,)
             or (len(cubes) and not (0 <= cubes.min() and cubes.max() < size))
             or (self.cells is None) != (cells is None)
             or (cells is not None and cells.shape != (len(cubes), *self.cells.shape[1:]))
         ):
             raise StateError(
                 f"write result does not fit the memory {self.spectrum.shape}: cubes {cubes.shape}, spectra {spectra.shape}, "
-                f"sqnorm {sqnorm.shape}, usage {usage.shape}, cells {None if cells is None else cells.shape}"
+                f"sqnorm {sqnorm.shape}, usage_complement {usage_complement.shape}, "
+                f"cells {None if cells is None else cells.shape}"
             )
         self.spectrum[:, cubes, :] = spectra
         if cells is not None:
             self.cells[cubes] = cells
         self.sqnorm[...] = sqnorm
-        self.usage[...] = usage
+        self.usage_complement[...] = usage_complement
 
 
 def to_resident(state: MemoryState, projection: np.ndarray | None = None) -> ResidentMemory:
@@ -260,8 +284,8 @@ def to_resident(state: MemoryState, projection: np.ndarray | None = None) -> Res
         cells = np.ascontiguousarray(memory.reshape(size, channels, -1).transpose(0, 2, 1) @ projection, dtype=np.float32)
     return ResidentMemory(
         spectrum=np.ascontiguousarray(packed, dtype=np.float32),
-        sqnorm=sqnorm.astype(np.float32),
-        usage=state.usage.copy(),
+        sqnorm=sqnorm,  # float64, as the graphs divide by it (see vismem.models.memory.SIMILARITY_DTYPE)
+        usage_complement=state.usage_complement.copy(),
         cells=cells,
     )
 
@@ -276,4 +300,6 @@ def from_resident(resident: ResidentMemory, feature_shape: tuple[int, int, int])
     spectrum = (packed[..., :channels] + 1j * packed[..., channels:]).transpose(1, 2, 0)
     spectrum = spectrum.reshape(size, channels, height, width // 2 + 1)
     memory = np.fft.irfft2(spectrum, s=(height, width))
-    return MemoryState(memory.astype(np.float32), np.asarray(resident.usage, dtype=np.float32).copy())
+    complement = np.asarray(resident.usage_complement, dtype=np.float32).copy()
+    usage = (1.0 - complement.astype(np.float64)).astype(np.float32)
+    return MemoryState(memory.astype(np.float32), usage, usage_complement=complement)

@@ -190,3 +190,51 @@ class OracleMemory:
         value = self.score(x, result["f"])
         self.write(x)
         return value, result
+
+
+class FourierOracleMemory(OracleMemory):
+    """The same float64 oracle with eq:cross-correlation computed by FFT, for long sequences.
+
+    Brute force costs O(c h^2 w^2) per cube per frame (a quarter second a frame at the default
+    bundle's N = 100, 320 x 8 x 8); here the correlation of every shift comes from one float64
+    FFT as the paper writes it, and the first maximiser in row-major order is taken as before.
+    The tests check it against the brute-force read on random inputs.
+    """
+
+    def read(self, x) -> dict:
+        if not self.translation_invariant_read:
+            return super().read(x)
+        x = np.asarray(x, dtype=np.float64)
+        n, _, h, w = self.memory.shape
+        spectrum = np.sum(np.conj(np.fft.fft2(x))[None] * np.fft.fft2(self.memory), axis=1)
+        table = np.real(np.fft.ifft2(spectrum)).reshape(n, h * w)
+        table /= (guarded_norm(x) * guarded_norm(self.memory.reshape(n, -1), axis=1))[:, None]
+        flat = np.argmax(table, axis=1)
+        shifts = np.stack((flat // w, flat % w), axis=1).astype(np.int64)
+        similarity = table[np.arange(n), flat]
+        weights = softmax(self.reading_rate * tangent_map(similarity))
+        readout = np.zeros_like(x)
+        for i in np.flatnonzero(weights > 0):
+            readout += weights[i] * shifted(self.memory[i], shifts[i, 0], shifts[i, 1])
+        return {"S": similarity, "shifts": shifts, "r": weights, "f": readout}
+
+    def write(self, x) -> np.ndarray:
+        x = np.asarray(x, dtype=np.float64)
+        w = self.writing_weights(x)
+        self.usage = w + (1.0 - w) * self.usage
+        self.memory *= (1.0 - w)[:, None, None, None]
+        self.memory += w[:, None, None, None] * x[None]
+        return w
+
+    def writing_weights(self, x) -> np.ndarray:
+        x = np.asarray(x, dtype=np.float64)
+        n = self.memory.shape[0]
+        flat = self.memory.reshape(n, -1)
+        d = flat @ x.ravel() / (guarded_norm(x) * guarded_norm(flat, axis=1))
+        w = softmax(self.writing_rate * (tangent_map(d) if self.tangent_write else d))
+        if self.use_usage:
+            corrected = np.where(w < self.usage, w * (1.0 - self.usage), w)
+            total = float(np.sum(corrected))
+            if total > RENORM_MIN:
+                w = corrected / total
+        return w

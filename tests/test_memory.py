@@ -175,7 +175,7 @@ def test_matches_oracle(shape, size, flags, precision):
         if precision == "float32":
             x = x.astype(np.float32)
             oracle.memory = as_np(module.memory)
-            oracle.usage = as_np(module.usage)
+            oracle.usage = 1.0 - as_np(module.usage_complement)  # the module's state is 1 - u
         x64 = x.astype(np.float64)  # the oracle sees exactly what the module sees
         xt = torch.from_numpy(np.ascontiguousarray(x)).to(dtype)
         got = module.read(xt)
@@ -212,7 +212,7 @@ def test_usage_correction_matches_oracle_with_random_usage(size):
     module.memory[0] = t32(0.5 * x + 0.5 * module.memory[0].numpy())
     for trial in range(6):
         usage = rng.uniform(0, 1, size) if trial < 5 else np.ones(size)
-        module.usage.copy_(t32(usage))
+        module.assign(module.memory.clone(), t32(usage))
         oracle = OracleMemory(as_np(module.memory), usage)
         w_got = as_np(module.writing_weights(t32(x)))
         w_want = oracle.writing_weights(x.astype(np.float64))

@@ -43,7 +43,7 @@ class OrtMemory:
 
     def inputs(self, graph: str, x: np.ndarray) -> dict[str, np.ndarray]:
         available = {"feature": x[None].astype(np.float32), "memory_spectrum": self.resident.spectrum,
-                     "memory_sqnorm": self.resident.sqnorm, "usage": self.resident.usage,
+                     "memory_sqnorm": self.resident.sqnorm, "usage_complement": self.resident.usage_complement,
                      "memory_cells": self.resident.cells, "cell_projection": self.projection, **self.rates}
         return {name: available[name] for name in self.signatures[graph][0]}
 
@@ -51,7 +51,7 @@ class OrtMemory:
         read = dict(zip(self.signatures["read"][1], self.read_session.run(None, self.inputs("read", x))))
         written = dict(zip(self.signatures["write"][1], self.write_session.run(None, self.inputs("write", x))))
         self.resident.apply_write(
-            written["written_cubes"], written["written_spectra"], written["new_memory_sqnorm"], written["new_usage"],
+            written["written_cubes"], written["written_spectra"], written["new_memory_sqnorm"], written["new_usage_complement"],
             written.get("written_cells"),
         )
         return {**read, **written}
@@ -170,7 +170,7 @@ def test_fused_step_equals_read_then_write(tmp_path: Path) -> None:
         x = (np.roll(base, (frame, 2 * frame), axis=(1, 2)) + 0.1 * rng.standard_normal(shape)).astype(np.float32)
         before = graphs.resident  # read before graphs.observe updates it in place
         fused = dict(zip(graph_signatures()["step"][1], step.run(None, {
-            "feature": x[None], "memory_spectrum": before.spectrum, "memory_sqnorm": before.sqnorm, "usage": before.usage,
+            "feature": x[None], "memory_spectrum": before.spectrum, "memory_sqnorm": before.sqnorm, "usage_complement": before.usage_complement,
             **_rates(config)})))
         separate = graphs.observe(x)
         for name, value in separate.items():
@@ -195,11 +195,11 @@ def test_rates_are_graph_inputs_that_match_the_module_at_any_value(tmp_path: Pat
         resident = to_resident(MemoryState(reference.memory.numpy(), reference.usage.numpy()))
         got = dict(zip(graph_signatures()["step"][1], step.run(None, {
             "feature": x[None], "memory_spectrum": resident.spectrum, "memory_sqnorm": resident.sqnorm,
-            "usage": resident.usage, **_rates(tuned)})))
+            "usage_complement": resident.usage_complement, **_rates(tuned)})))
         read = reference.read(torch.from_numpy(x))
         np.testing.assert_allclose(got["read_weights"], read.weights.numpy(), rtol=1e-4, atol=1e-6)
         reference.write(torch.from_numpy(x))
-        np.testing.assert_allclose(got["new_usage"], reference.usage.numpy(), rtol=1e-4, atol=1e-6)
+        np.testing.assert_allclose(1.0 - got["new_usage_complement"], reference.usage.numpy(), rtol=1e-4, atol=1e-6)
         writes[rates] = got["write_weights"]
     assert np.abs(writes[(0.5, 20.0)] - writes[(12.0, 1.0)]).max() > 1e-3  # the rate really changes the write
 
@@ -229,14 +229,14 @@ def test_write_returns_only_the_cubes_it_changes(tmp_path: Path) -> None:
 def test_a_write_result_that_does_not_fit_changes_nothing() -> None:
     rng = np.random.default_rng(11)
     resident = to_resident(MemoryState(rng.standard_normal((4, 3, 4, 4)), np.zeros(4)))
-    before = (resident.spectrum.copy(), resident.sqnorm.copy(), resident.usage.copy())
+    before = (resident.spectrum.copy(), resident.sqnorm.copy(), resident.usage_complement.copy())
     cubes = np.array([1, 7])  # 7 is not a cube of a 4-cube memory
     spectra = np.zeros((resident.spectrum.shape[0], 2, 6), dtype=np.float32)
     with pytest.raises(StateError, match="does not fit"):
         resident.apply_write(cubes, spectra, np.ones(4, np.float32), np.ones(4, np.float32))
     with pytest.raises(StateError, match="does not fit"):
         resident.apply_write(cubes[:1], spectra, np.ones(4, np.float32), np.ones(4, np.float32))
-    for kept, original in zip((resident.spectrum, resident.sqnorm, resident.usage), before):
+    for kept, original in zip((resident.spectrum, resident.sqnorm, resident.usage_complement), before):
         np.testing.assert_array_equal(kept, original)
 
 

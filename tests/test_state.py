@@ -33,7 +33,9 @@ def test_resident_round_trip_is_exact(shape: tuple[int, ...]) -> None:
     assert resident.spectrum.shape == (height * (width // 2 + 1), size, 2 * channels)
     back = from_resident(resident, (channels, height, width))
     assert np.abs(back.memory - state.memory).max() <= 1e-5 * np.abs(state.memory).max()
-    np.testing.assert_array_equal(back.usage, state.usage)
+    # The graphs carry 1 - u; the usage comes back as 1 - that, within one float32 step.
+    np.testing.assert_array_equal(back.usage_complement, state.usage_complement)
+    np.testing.assert_allclose(back.usage, state.usage, rtol=0, atol=2**-24)
     # The layout really is the 2-D DFT over (h, w), frequency-major, real parts then imaginary.
     spectrum = np.fft.rfft2(state.memory.astype(np.float64))  # (N, C, h, w//2+1)
     k = 1 % resident.spectrum.shape[0]
@@ -109,12 +111,13 @@ def test_extra_metadata_round_trips_and_is_checksummed(tmp_path: Path) -> None:
         load_state(tmp_path / "u.npz")
 
 
-def test_files_without_extra_are_unchanged_and_still_load(tmp_path: Path) -> None:
+def test_version_1_files_still_load_with_the_complement_taken_from_usage(tmp_path: Path) -> None:
     state = _state()
     assert state.extra == {}
     save_state(tmp_path / "s.npz", state)
     with np.load(tmp_path / "s.npz") as archive:
-        assert sorted(archive.files) == ["checksum", "format_version", "memory", "usage"]
+        assert sorted(archive.files) == ["checksum", "format_version", "memory", "usage", "usage_complement"]
+        assert int(archive["format_version"]) == 2
     # A file written before metadata existed: the original version-1 layout and checksum.
     import hashlib
 
@@ -123,7 +126,26 @@ def test_files_without_extra_are_unchanged_and_still_load(tmp_path: Path) -> Non
     digest.update(state.memory.tobytes())
     digest.update(state.usage.tobytes())
     np.savez(tmp_path / "old.npz", memory=state.memory, usage=state.usage, checksum=np.array(digest.hexdigest()), format_version=np.array(1))
-    assert load_state(tmp_path / "old.npz").extra == {}
+    old = load_state(tmp_path / "old.npz")
+    assert old.extra == {}
+    np.testing.assert_array_equal(old.usage_complement, (1.0 - state.usage.astype(np.float64)).astype(np.float32))
+
+
+def test_the_complement_keeps_what_usage_rounds_away(tmp_path: Path) -> None:
+    """u = 1 - 1e-9 is 1.0 in float32; its complement survives a save and load exactly."""
+    state = _state()
+    complement = np.full(state.size, 1e-9, np.float32)
+    save_state(tmp_path / "s.npz", MemoryState(state.memory, np.ones(state.size, np.float32), usage_complement=complement))
+    loaded = load_state(tmp_path / "s.npz")
+    np.testing.assert_array_equal(loaded.usage, np.ones(state.size, np.float32))
+    np.testing.assert_array_equal(loaded.usage_complement, complement)
+    # The complement is covered by the checksum like the rest.
+    with np.load(tmp_path / "s.npz") as archive:
+        arrays = {name: archive[name] for name in archive.files}
+    arrays["usage_complement"] = np.full(state.size, 2e-9, np.float32)
+    np.savez(tmp_path / "tampered.npz", **arrays)
+    with pytest.raises(StateError, match="checksum"):
+        load_state(tmp_path / "tampered.npz")
 
 
 def test_bad_extra_metadata_is_refused() -> None:

@@ -373,7 +373,7 @@ def profile_graphs(
             raise
         if graph != "read":  # the read reads the memory the write graph's runs wrote
             resident = to_resident(bundle.initial_state(), projection)
-        state = {"memory_spectrum": resident.spectrum, "memory_sqnorm": resident.sqnorm, "usage": resident.usage,
+        state = {"memory_spectrum": resident.spectrum, "memory_sqnorm": resident.sqnorm, "usage_complement": resident.usage_complement,
                  "memory_cells": resident.cells, "cell_projection": projection, **rates}
         names = [i.name for i in session.get_inputs()]
         outputs = [o.name for o in session.get_outputs()]
@@ -383,7 +383,7 @@ def profile_graphs(
             values = dict(zip(outputs, session.run(None, feeds)))
             if "written_cubes" in values:  # the memory learns as in the loop (sparse writes, in place)
                 resident.apply_write(values["written_cubes"], values["written_spectra"], values["new_memory_sqnorm"],
-                                     values["new_usage"], values.get("written_cells"))
+                                     values["new_usage_complement"], values.get("written_cells"))
         trace = json.loads(Path(session.end_profiling()).read_text())
         by_op: dict[str, float] = {}
         for event in trace:
@@ -433,8 +433,8 @@ def compare_eager(
     memory = VisualMemory(tuple(bundle.feature_shape), config, torch.Generator().manual_seed(0))
     initial = bundle.initial_state()
     with torch.no_grad():
-        memory.memory.copy_(torch.from_numpy(np.ascontiguousarray(initial.memory, dtype=np.float32)))
-        memory.usage.copy_(torch.from_numpy(np.ascontiguousarray(initial.usage, dtype=np.float32)))
+        memory.assign(torch.from_numpy(initial.memory), torch.from_numpy(initial.usage),
+                      torch.from_numpy(initial.usage_complement))
     preprocess = Preprocessor(bundle.input)
     stages: dict[str, list[float]] = {"preprocess": [], "encoder": [], "step": [], "online step": []}
     with torch.inference_mode():

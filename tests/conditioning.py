@@ -1,0 +1,116 @@
+"""Free-running float32 graphs against the float64 oracle on real clips (the conditioning targets).
+
+Run as a script for the numbers: ``python tests/conditioning.py --bundle B [--clips bikes.mp4 ...]``.
+The graphs run exactly as ``vismem run`` does (``MemoryEngine.observe``, fused step) from the
+bundle's initial memory; the oracle (``memory_oracle.FourierOracleMemory``, float64) steps the
+paper's equations on the same encoder features from the same initial memory. Neither is ever
+re-synchronised to the other.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+from memory_oracle import FourierOracleMemory, density  # noqa: E402
+
+from vismem.runtime.bundle import Bundle, load_bundle  # noqa: E402
+from vismem.runtime.engine import EncoderEngine, MemoryEngine  # noqa: E402
+from vismem.runtime.events import LevelSmoother  # noqa: E402
+from vismem.runtime.preprocess import Preprocessor  # noqa: E402
+from vismem.runtime.sources import VideoFileSource  # noqa: E402
+from vismem.tools.samples import find_video  # noqa: E402
+
+CLIPS = ("bikes.mp4", "tree.avi", "vtest.avi")
+PERTURBATION = 1e-5  # relative feature noise: what another CPU's float32 encoder gives
+
+
+def clip_features(bundle: Bundle, clip: str, frames: int | None = None) -> np.ndarray:
+    """Encoder features (F, 1, C, h, w) of a sample clip's frames, as the run computes them."""
+    preprocess, encoder = Preprocessor(bundle.input), EncoderEngine(bundle)
+    features = []
+    with VideoFileSource(find_video(clip), (0, frames)) as source:
+        for frame in source:
+            features.append(encoder(preprocess(frame.image)))
+    return np.concatenate(features)[:, None]
+
+
+def graph_scores(bundle: Bundle, features: np.ndarray) -> np.ndarray:
+    """Per-frame scores of the bundle's fused step, free-running from its initial memory."""
+    engine = MemoryEngine(bundle, bundle.initial_state())
+    return np.array([engine.observe(feature)[0].score for feature in features])
+
+
+def oracle_scores(bundle: Bundle, features: np.ndarray) -> np.ndarray:
+    """Per-frame scores of the float64 oracle in the bundle's score mode (global or top-k density)."""
+    spec, state = bundle.memory, bundle.initial_state()
+    oracle = FourierOracleMemory(state.memory, state.usage, spec.reading_rate, spec.writing_rate,
+                                 spec.read == "translation_invariant", spec.write == "tangent", spec.usage)
+    scores = []
+    for feature in features:
+        x = feature[0].astype(np.float64)
+        readout = oracle.read(x)["f"]
+        if spec.score == "top_k_density":
+            scores.append(float(np.sort(density(x, readout).ravel())[-spec.score_cells:].mean()))
+        elif spec.score == "global":
+            scores.append(oracle.score(x, readout))
+        else:
+            raise ValueError(f"the float64 oracle has no {spec.score} score")
+        oracle.write(x)
+    return np.array(scores)
+
+
+def levels(scores: np.ndarray, window: int = 3) -> np.ndarray:
+    """The smoothed level the event policy thresholds, as the run computes it."""
+    smoother = LevelSmoother(window)
+    return np.array([smoother.update(float(score)) for score in scores])
+
+
+@dataclass
+class Deviation:
+    """How far the graphs' scores are from the oracle's over one clip."""
+
+    clip: str
+    frames: int
+    within_1e3: float  # fraction of frames with |d score| <= 1e-3
+    max_abs: float
+    event_frames_differ: int  # frames above the event threshold in one and not the other
+    perturbed_event_frames_differ: int  # the same, graphs on perturbed features vs unperturbed
+
+    def line(self) -> str:
+        return (f"{self.clip}: {self.frames} frames, {100 * self.within_1e3:.1f}% within 1e-3, max |d score| "
+                f"{self.max_abs:.2e}, event frames differing: {self.event_frames_differ} (oracle), "
+                f"{self.perturbed_event_frames_differ} (1e-5 perturbed features)")
+
+
+def deviation(bundle: Bundle, clip: str, frames: int | None = None, seed: int = 0) -> Deviation:
+    features = clip_features(bundle, clip, frames)
+    got, want = graph_scores(bundle, features), oracle_scores(bundle, features)
+    rng = np.random.default_rng(seed)
+    noisy = (features * (1.0 + PERTURBATION * rng.standard_normal(features.shape))).astype(np.float32)
+    perturbed = graph_scores(bundle, noisy)
+    threshold = bundle.memory.event_threshold
+    above, oracle_above, perturbed_above = (levels(s) >= threshold for s in (got, want, perturbed))
+    difference = np.abs(got - want)
+    return Deviation(clip, len(features), float(np.mean(difference <= 1e-3)), float(difference.max()),
+                     int(np.sum(above != oracle_above)), int(np.sum(above != perturbed_above)))
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--bundle", required=True, type=Path)
+    parser.add_argument("--clips", nargs="*", default=list(CLIPS))
+    args = parser.parse_args()
+    bundle = load_bundle(args.bundle)
+    for clip in args.clips:
+        print(deviation(bundle, clip).line(), flush=True)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,39 @@
+"""The float32 memory follows the paper's equations in float64 over whole real clips.
+
+Free-running (never re-synchronised) on the default bundle: at least 99 % of frames within 1e-3
+of the float64 oracle, none further than 1e-2, the same frames above the event threshold, and
+features perturbed by relative 1e-5 (another CPU's float32 encoder) change no such frame.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+from conditioning import CLIPS, deviation
+
+from vismem.runtime.bundle import load_bundle
+
+
+@pytest.mark.parametrize("clip", CLIPS)
+def test_free_running_graphs_follow_the_float64_equations(default_bundle: Path, clip: str) -> None:
+    result = deviation(load_bundle(default_bundle), clip)
+    print(result.line())
+    assert result.within_1e3 >= 0.99, result.line()
+    assert result.max_abs <= 1e-2, result.line()
+    assert result.event_frames_differ == 0, result.line()
+    assert result.perturbed_event_frames_differ == 0, result.line()
+
+
+def test_the_fourier_oracle_reads_like_the_brute_force_oracle() -> None:
+    import numpy as np
+    from memory_oracle import FourierOracleMemory, OracleMemory
+
+    rng = np.random.default_rng(3)
+    memory, x = rng.standard_normal((5, 3, 4, 6)), rng.standard_normal((3, 4, 6))
+    memory[2] = np.roll(x, (1, 2), axis=(1, 2)) + 0.1 * rng.standard_normal(x.shape)
+    want, got = OracleMemory(memory).read(x), FourierOracleMemory(memory).read(x)
+    np.testing.assert_array_equal(got["shifts"], want["shifts"])
+    for key in ("S", "r", "f"):
+        np.testing.assert_allclose(got[key], want[key], rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(FourierOracleMemory(memory).write(x), OracleMemory(memory).write(x), rtol=1e-12)
