@@ -134,7 +134,7 @@ class FourierMemorySteps(nn.Module):
 
     def norms(self, x: torch.Tensor, sqnorm: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Epsilon-guarded ||x|| and ||M_i|| (N,), in ``SIMILARITY_DTYPE``."""
-        x_norm = torch.linalg.vector_norm(x.to(SIMILARITY_DTYPE)).clamp_min(NORM_EPS)
+        x_norm = torch.linalg.vector_norm(x.to(SIMILARITY_DTYPE).flatten(), dim=0).clamp_min(NORM_EPS)
         return x_norm, sqnorm.to(SIMILARITY_DTYPE).clamp_min(0.0).sqrt().clamp_min(NORM_EPS)
 
     def read(self, x: torch.Tensor, memory: torch.Tensor, sqnorm: torch.Tensor, reading_rate=None, cells=None, projection=None):
@@ -159,7 +159,7 @@ class FourierMemorySteps(nn.Module):
             inner = flat[:, 0]  # zero shift: <x, M_i>
             best, flat_index = torch.max(flat, dim=1)
             similarity = best / (x_norm * cube_norms)
-            weights = sharpened_softmax(1.0 - similarity, reading_rate, tangent=True).to(memory.dtype)
+            weights = sharpened_softmax(1.0 - similarity, reading_rate, True, memory.dtype).to(memory.dtype)
             active = active_cubes(weights)
             ramp = self.phases[flat_index[active]]  # (k, K, 2)
             coefficients = (weights[active][:, None, None] * ramp).permute(1, 2, 0)  # (K, 2, k)
@@ -170,7 +170,7 @@ class FourierMemorySteps(nn.Module):
         else:
             inner = self.inner_products(spectrum, memory)
             similarity = inner / (x_norm * cube_norms)
-            weights = sharpened_softmax(1.0 - similarity, reading_rate, tangent=True).to(memory.dtype)
+            weights = sharpened_softmax(1.0 - similarity, reading_rate, True, memory.dtype).to(memory.dtype)
             active = active_cubes(weights)
             mixed = torch.matmul(weights[active], memory.index_select(1, active))  # (K, 2C)
             readout_real, readout_imag = mixed[:, :channels], mixed[:, channels:]
@@ -199,7 +199,7 @@ class FourierMemorySteps(nn.Module):
             writing_rate = self.config.writing_rate
         x_norm, cube_norms = self.norms(x, sqnorm)
         cosine = inner / (x_norm * cube_norms)
-        weights, complement = addressing_weights(1.0 - cosine, writing_rate, tangent=self.config.tangent_write)
+        weights, complement = addressing_weights(1.0 - cosine, writing_rate, self.config.tangent_write, memory.dtype)
         if self.config.use_usage:
             weights, complement = usage_corrected(weights, complement, usage_complement.to(SIMILARITY_DTYPE))
         # 1 - u' = (1 - w)(1 - u): exact in complements, where u itself rounds to 1 in float32.

@@ -27,14 +27,13 @@ from vismem.export.memory_graphs import (
     example_inputs,
 )
 from vismem.models.memory import MemoryConfig
-from vismem.runtime.bundle import graph_signatures
+from vismem.runtime.bundle import IR_VERSION, OPSET, graph_signatures
 
 #: The opset the dynamo exporter produces natively (a request for an older one silently gives 18).
 #: 17 is the first with ``DFT``; every onnxruntime from 1.16 on implements 18.
-DEFAULT_OPSET = 18
-#: The IR version written into every graph: the one opset 18 needs, which onnxruntime 1.16 reads
-#: (the exporter writes IR 10, which onnxruntime before 1.18 refuses: "max supported IR version: 9").
-IR_VERSION = 8
+DEFAULT_OPSET = OPSET
+#: IR_VERSION (runtime.bundle) is written into every graph: the one opset 18 needs, which
+#: onnxruntime 1.16 reads (the exporter writes IR 10, which releases before 1.18 refuse).
 STANDARD_DOMAINS = {"", "ai.onnx"}
 
 

@@ -86,7 +86,9 @@ class ReadResult:
     weights: torch.Tensor  # r: (N,), the reading vector
 
 
-def addressing_weights(dissimilarity: torch.Tensor, rate, tangent: bool = True) -> tuple[torch.Tensor, torch.Tensor]:
+def addressing_weights(
+    dissimilarity: torch.Tensor, rate, tangent: bool = True, tangent_dtype: torch.dtype | None = None
+) -> tuple[torch.Tensor, torch.Tensor]:
     """softmax(rate * tan(pi/2 * s)) for s = 1 - dissimilarity, and its complement 1 - softmax.
 
     The paper's sparse addressing (eqs. writing-vector, reading-vector), written in the
@@ -95,16 +97,19 @@ def addressing_weights(dissimilarity: torch.Tensor, rate, tangent: bool = True) 
     softmax(-rate * d), which equals softmax(rate * s).
     """
     if tangent:
-        angle = (math.pi / 2) * dissimilarity.clamp(SIMILARITY_CLIP, 2.0 - SIMILARITY_CLIP)
-        logits = rate * torch.cos(angle) / torch.sin(angle)  # cot: onnxruntime has no float64 Tan
+        # The tangent itself is taken in the state's precision (``tangent_dtype``): its relative
+        # error is that of the argument, and onnxruntime has no float64 Tan, Sin or Cos.
+        angle = ((math.pi / 2) * dissimilarity.clamp(SIMILARITY_CLIP, 2.0 - SIMILARITY_CLIP)).to(tangent_dtype or dissimilarity.dtype)
+        logits = rate / torch.tan(angle).to(dissimilarity.dtype)
     else:
         logits = -rate * dissimilarity
-    return normalised_with_complement(torch.exp(logits - logits.max()))
+    return normalised_with_complement(torch.exp(logits - logits.amax(dim=0)))
 
 
-def sharpened_softmax(dissimilarity: torch.Tensor, rate, tangent: bool = True) -> torch.Tensor:
+def sharpened_softmax(dissimilarity: torch.Tensor, rate, tangent: bool = True, tangent_dtype: torch.dtype | None = None
+                      ) -> torch.Tensor:
     """The addressing weights alone (``addressing_weights`` without the complement)."""
-    return addressing_weights(dissimilarity, rate, tangent)[0]
+    return addressing_weights(dissimilarity, rate, tangent, tangent_dtype)[0]
 
 
 def normalised_with_complement(values: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -113,10 +118,11 @@ def normalised_with_complement(values: torch.Tensor) -> tuple[torch.Tensor, torc
     Only the largest share can approach 1, and its complement by subtraction keeps no relative
     precision (1 - w is 0 or 6e-8 in float32 when w is within 1e-7 of 1).
     """
-    total = values.sum()
+    # Reductions name their axis: onnxruntime 1.16-1.17 fail on a ReduceSum without axes.
+    total = values.sum(dim=0)
     share = values / total
     largest = torch.arange(values.shape[0], device=values.device) == torch.argmax(values)
-    others = torch.where(largest, torch.zeros_like(values), values).sum() / total
+    others = torch.where(largest, torch.zeros_like(values), values).sum(dim=0) / total
     return share, torch.where(largest, others.expand_as(share), 1.0 - share)
 
 
@@ -133,7 +139,7 @@ def usage_corrected(
     """
     corrected = torch.where(complement > usage_complement, weights * usage_complement, weights)
     share, share_complement = normalised_with_complement(corrected)
-    usable = corrected.sum() > USAGE_SUM_EPS
+    usable = corrected.sum(dim=0) > USAGE_SUM_EPS
     return torch.where(usable, share, weights), torch.where(usable, share_complement, complement)
 
 
@@ -172,7 +178,7 @@ def interest_score(x: torch.Tensor, readout: torch.Tensor) -> torch.Tensor:
     """1 - mean over channels of cos(x_c, f_c), the cosine taken over the h*w cells."""
     inner = (x * readout).flatten(1).sum(dim=1)
     cosine = inner / (_norm(x.flatten(1), dim=1) * _norm(readout.flatten(1), dim=1))
-    return 1.0 - cosine.mean()
+    return 1.0 - cosine.mean(dim=0)
 
 
 def density_map(x: torch.Tensor, readout: torch.Tensor) -> torch.Tensor:
@@ -184,7 +190,7 @@ def density_map(x: torch.Tensor, readout: torch.Tensor) -> torch.Tensor:
 def top_k_mean(values: torch.Tensor, k: int) -> torch.Tensor:
     """Mean of the k largest entries (all of them if there are fewer)."""
     flat = values.flatten()
-    return torch.topk(flat, min(int(k), flat.shape[0])).values.mean()
+    return torch.topk(flat, min(int(k), flat.shape[0])).values.mean(dim=0)
 
 
 def cell_projection(channels: int, cell_channels: int, seed: int = 0) -> torch.Tensor:
@@ -233,7 +239,8 @@ def frame_score(
 
 
 def _norm(tensor: torch.Tensor, dim: int | None = None) -> torch.Tensor:
-    norm = torch.linalg.vector_norm(tensor) if dim is None else torch.linalg.vector_norm(tensor, dim=dim)
+    # Every reduction names its axis: onnxruntime 1.16-1.17 fail on reductions without axes.
+    norm = torch.linalg.vector_norm(tensor.flatten(), dim=0) if dim is None else torch.linalg.vector_norm(tensor, dim=dim)
     return norm.clamp_min(NORM_EPS)
 
 
@@ -302,7 +309,7 @@ class VisualMemory(nn.Module):
             similarity = cube_cosine(x, memory)
             shifts = torch.zeros(memory.shape[0], 2, dtype=torch.long, device=memory.device)
             aligned = memory
-        weights = sharpened_softmax(1.0 - similarity, self.config.reading_rate, tangent=True).to(memory.dtype)
+        weights = sharpened_softmax(1.0 - similarity, self.config.reading_rate, True, memory.dtype).to(memory.dtype)
         similarity = similarity.to(memory.dtype)
         readout = torch.einsum("n,nchw->chw", weights, aligned)
         return ReadResult(readout=readout, similarity=similarity, shifts=shifts, weights=weights)
@@ -324,7 +331,8 @@ class VisualMemory(nn.Module):
         """The writing vector w and its complement 1 - w, each to its own relative precision."""
         x = self._check(x)
         dissimilarity = 1.0 - cube_cosine(x, self.memory)
-        weights, complement = addressing_weights(dissimilarity, self.config.writing_rate, tangent=self.config.tangent_write)
+        weights, complement = addressing_weights(dissimilarity, self.config.writing_rate, self.config.tangent_write,
+                                                 self.memory.dtype)
         if self.config.use_usage:
             weights, complement = usage_corrected(weights, complement, self.usage_complement.to(SIMILARITY_DTYPE))
         return weights.to(self.memory.dtype), complement.to(self.memory.dtype)

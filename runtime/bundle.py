@@ -34,6 +34,11 @@ SCORE_MODES = ("global", "top_k_density", "nearest_cell")  # see vismem.models.m
 #: The nearest-cell score's extra inputs: the memory's projected cells and the projection.
 CELL_INPUTS = ("memory_cells", "cell_projection")
 CELL_PROJECTION = "cell_projection.npy"
+GOLDEN = "golden.npz"  # golden inputs and outputs for ``vismem check`` (vismem.runtime.golden)
+#: The graphs' IR version and opset, and the onnxruntime releases the compatibility matrix passed.
+IR_VERSION = 8
+OPSET = 18
+ONNXRUNTIME_TESTED = ("1.16.3", "1.32.0")
 
 
 def graph_signatures(score: str = "global") -> dict[str, tuple[tuple[str, ...], tuple[str, ...]]]:

@@ -76,8 +76,8 @@ def allow_global_thread_pool() -> None:
 
 def _use_global_pool(threads: int | None) -> bool:
     global _global_threads
-    if not _global_pool_allowed:
-        return False
+    if not _global_pool_allowed or not hasattr(ort, "set_global_thread_pool_sizes"):
+        return False  # onnxruntime before 1.20 has no process-wide pool: per-session pools, no spinning
     wanted = int(threads or 0)
     if _global_threads is None:
         ort.set_global_thread_pool_sizes(wanted, 1)
@@ -107,6 +107,33 @@ def session_options(threads: int | None) -> ort.SessionOptions:
     return options
 
 
+def _release(version: str) -> tuple[int, ...]:
+    """'1.16.3' -> (1, 16, 3); local or pre-release suffixes ('1.20.0+cu118', '1.19.0.dev1') are ignored."""
+    parts = []
+    for part in version.split("+")[0].split(".")[:3]:
+        digits = "".join(ch for ch in part if ch.isdigit()) if part[:1].isdigit() else ""
+        if not digits:
+            break
+        parts.append(int(digits))
+    return tuple(parts)
+
+
+def check_onnxruntime(bundle: Bundle) -> None:
+    """Refuse, in one line, an onnxruntime older than the releases the bundle's graphs were tested on."""
+    tested = bundle.manifest.get("portability", {}).get("onnxruntime_tested")
+    if not tested:
+        return
+    oldest, newest = tested
+    if _release(ort.__version__) < _release(oldest):
+        raise BundleError(
+            f"{bundle.path}: needs onnxruntime >= {oldest} (its graphs are tested on {oldest} to {newest}), "
+            f"this is {ort.__version__}: pip install 'onnxruntime>={oldest}'"
+        )
+    if _release(ort.__version__)[:2] > _release(newest)[:2]:
+        log.info("onnxruntime %s is newer than the releases this bundle was tested on (%s to %s); "
+                 "'vismem check' tells whether it reproduces the export", ort.__version__, oldest, newest)
+
+
 def open_session(path, providers: list[str], threads: int | None) -> ort.InferenceSession:
     """An InferenceSession, with onnxruntime's load errors turned into one line naming the file."""
     try:
@@ -134,6 +161,7 @@ class MemoryEngine:
     def __init__(
         self, bundle: Bundle, state: MemoryState, providers: list[str] | None = None, threads: int | None = None
     ) -> None:
+        check_onnxruntime(bundle)
         self.bundle = bundle
         self.providers = resolve_providers(providers)
         self._signatures = bundle.signatures  # built once: _run looks them up every frame
@@ -146,6 +174,7 @@ class MemoryEngine:
         self._check_signature("step", self.step_session)
         self._projection = bundle.cell_projection()
         self._resident: ResidentMemory | None = None
+        self.last_outputs: dict[str, np.ndarray] = {}  # the fused step's outputs of the last frame, by name
         # Graph inputs by name: the memory state, the rates, and the nearest-cell inputs if any.
         self._bound: dict[str, ort.OrtValue] = {}
         self.reading_rate = bundle.memory.reading_rate
@@ -234,6 +263,11 @@ class MemoryEngine:
                                    outputs["new_usage_complement"], outputs.get("written_cells"))
         return outputs["write_weights"]
 
+    def run_graph(self, graph: str, feature: np.ndarray | ort.OrtValue) -> dict[str, np.ndarray]:
+        """Every output of one graph ("read", "write" or "step") by name, the memory left unchanged."""
+        sessions = {"read": self.read_session, "write": self.write_session, "step": self.step_session}
+        return self._run(graph, sessions[graph], feature)
+
     def read(self, feature: np.ndarray | ort.OrtValue) -> ReadOutput:
         """Recall the memory for one feature (1, C, h, w); the memory is not changed."""
         return self._read_output(self._run("read", self.read_session, feature))
@@ -247,7 +281,7 @@ class MemoryEngine:
 
         Returns the read (computed before the write, paper section V-C) and the writing vector.
         """
-        outputs = self._run("step", self.step_session, feature)
+        outputs = self.last_outputs = self._run("step", self.step_session, feature)
         return self._read_output(outputs), self._apply_write(outputs)
 
 
@@ -260,6 +294,7 @@ class EncoderEngine:
     def __init__(
         self, bundle: Bundle, providers: list[str] | None = None, threads: int | None = None, int8: bool = False
     ) -> None:
+        check_onnxruntime(bundle)
         self.providers = resolve_providers(providers)
         graph = "encoder_int8" if int8 else "encoder"
         if not bundle.has_graph(graph):

@@ -31,6 +31,7 @@ SUBCOMMANDS: dict[str, Subcommand] = {
     "export": Subcommand(
         "export.cli", "export encoder + memory read/write to ONNX, verified against PyTorch, as a bundle", "train"
     ),
+    "check": Subcommand("tools.check", "on the device: verify a bundle and reproduce its golden outputs with this onnxruntime"),
     "learn": Subcommand("tools.learn", "short-term learning: write uninteresting images or a video into the memory"),
     "run": Subcommand("tools.run", "the online loop on a camera, file, folder or stream; persistent memory, events"),
     "report": Subcommand("tools.report", "a run folder -> map.png, events.geojson/.kml and one self-contained report.html"),

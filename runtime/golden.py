@@ -1,0 +1,111 @@
+"""Golden records: what the exporting machine's onnxruntime computed, for any device to reproduce.
+
+At export the bundle records one preprocessed image and a short online sequence of real
+features with every graph's outputs (``golden.npz``). ``vismem check`` runs the same inputs
+through the graphs with the installed onnxruntime and execution provider and compares: float
+outputs within a relative tolerance of their scale, integer outputs (argmax shifts of the cubes
+that take part in the read-out, the written cubes) equal. It is the first command to run on a
+drone after copying a bundle: a device that passes computes what the export computed.
+"""
+
+from __future__ import annotations
+
+import platform
+from dataclasses import dataclass, field
+
+import numpy as np
+import onnxruntime as ort
+
+from vismem.runtime.bundle import GOLDEN, Bundle
+from vismem.runtime.engine import EncoderEngine, MemoryEngine
+from vismem.runtime.errors import BundleError
+
+#: Relative deviation (max |got - recorded| / max |recorded|) a device may show on float outputs.
+TOLERANCE = 1e-5
+#: Per-frame outputs of the fused step recorded over the sequence (the read's and the write's).
+#: Only what the loop reports is compared over the free-running sequence: the addressing weights
+#: of a frame where two cubes compete move 10^2 times more than the scores do.
+SEQUENCE_OUTPUTS = ("score", "score_map")
+#: Too large to keep (every cube of a dense first write): checked through the norms they give
+#: (``new_memory_sqnorm``) and the frames after them.
+UNRECORDED = ("written_spectra", "written_cells")
+#: A weight at or below this leaves a cube out of the read-out and the write (export.memory_graphs).
+NEGLIGIBLE_WEIGHT = 2.0**-24
+
+
+def record(bundle: Bundle, image: np.ndarray, features: np.ndarray) -> dict[str, np.ndarray]:
+    """Run every graph on the golden inputs with this onnxruntime; the arrays ``golden.npz`` holds."""
+    arrays: dict[str, np.ndarray] = {"image": image, "encoder/feature": EncoderEngine(bundle)(image), "features": features}
+    arrays.update(_memory_outputs(bundle, features))
+    return arrays
+
+
+def _memory_outputs(bundle: Bundle, features: np.ndarray, providers: list[str] | None = None) -> dict[str, np.ndarray]:
+    engine = MemoryEngine(bundle, bundle.initial_state(), providers)
+    outputs: dict[str, np.ndarray] = {}
+    for graph in ("read", "write"):  # single shots from the initial memory
+        for name, value in engine.run_graph(graph, features[0]).items():
+            if name not in UNRECORDED:
+                outputs[f"{graph}/{name}"] = value
+    steps: dict[str, list[np.ndarray]] = {name: [] for name in (*SEQUENCE_OUTPUTS, "shifts", "written")}
+    for feature in features:
+        read, _ = engine.observe(feature)
+        last = engine.last_outputs
+        for name in SEQUENCE_OUTPUTS:
+            steps[name].append(np.asarray(last[name]))
+        # Shifts matter only for the cubes in the read-out; elsewhere a near-tie may go either way.
+        steps["shifts"].append(np.where((read.weights > NEGLIGIBLE_WEIGHT)[:, None], read.shifts, -1))
+        written = np.zeros(bundle.memory.size, bool)
+        written[last["written_cubes"]] = True
+        steps["written"].append(written)
+    outputs.update({f"step/{name}": np.stack(values) for name, values in steps.items()})
+    return outputs
+
+
+@dataclass
+class CheckReport:
+    """The outcome of ``vismem check``: per-output deviations and the software they came from."""
+
+    passed: bool
+    deviations: dict[str, float] = field(default_factory=dict)  # float outputs: relative deviation
+    mismatches: list[str] = field(default_factory=list)  # integer outputs that differ
+    versions: dict[str, str] = field(default_factory=dict)
+    providers: list[str] = field(default_factory=list)
+    tolerance: float = TOLERANCE
+
+    @property
+    def max_deviation(self) -> float:
+        return max(self.deviations.values(), default=0.0)
+
+
+def software_versions() -> dict[str, str]:
+    """The onnxruntime, numpy and Python that compute here, and the CPU architecture."""
+    return {"onnxruntime": ort.__version__, "numpy": np.__version__, "python": platform.python_version(),
+            "machine": platform.machine()}
+
+
+def check(bundle: Bundle, providers: list[str] | None = None, tolerance: float = TOLERANCE) -> CheckReport:
+    """Reproduce the bundle's golden records here; raises BundleError if the bundle has none."""
+    path = bundle.path / GOLDEN
+    try:
+        with np.load(path, allow_pickle=False) as archive:
+            golden = {name: archive[name] for name in archive.files}
+    except (OSError, ValueError) as error:
+        raise BundleError(f"{path}: unreadable golden records ({error})") from None
+    encoder = EncoderEngine(bundle, providers)
+    got = {"encoder/feature": encoder(golden["image"]), **_memory_outputs(bundle, golden["features"], providers)}
+    report = CheckReport(passed=True, versions=software_versions(), providers=encoder.providers, tolerance=tolerance)
+    for name, expected in sorted(golden.items()):
+        if name in ("image", "features"):
+            continue
+        actual = got.get(name)
+        if actual is None or actual.shape != expected.shape:
+            report.mismatches.append(f"{name}: shape {None if actual is None else actual.shape}, recorded {expected.shape}")
+        elif expected.dtype.kind in "biu":
+            if not np.array_equal(actual, expected):
+                report.mismatches.append(f"{name}: {int(np.sum(actual != expected))} of {expected.size} values differ")
+        else:
+            scale = max(float(np.abs(expected).max(initial=0.0)), 1e-12)
+            report.deviations[name] = float(np.abs(actual.astype(np.float64) - expected).max(initial=0.0) / scale)
+    report.passed = not report.mismatches and report.max_deviation <= tolerance
+    return report

@@ -1,0 +1,60 @@
+"""vismem check: does this device compute what the export computed? The first command after copying a bundle.
+
+Torch-free. It verifies the bundle (manifest, graph signatures, every file's sha256), then runs
+the golden inputs recorded at export through every graph with the installed onnxruntime and the
+chosen execution provider, and prints pass or fail with the largest deviations and the
+onnxruntime, numpy and Python versions. Exit status 0 when the device reproduces the export.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+
+from vismem.runtime.bundle import load_bundle
+from vismem.runtime.errors import VismemError
+from vismem.runtime.golden import TOLERANCE, check
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message: str) -> None:  # one line, exit 2, like every vismem command
+        raise VismemError(f"{message} (see --help)")
+
+
+def build_parser(prog: str | None = None) -> argparse.ArgumentParser:
+    parser = _Parser(prog=prog, description=__doc__.splitlines()[0])
+    parser.add_argument("--bundle", required=True, help="bundle folder written by 'vismem export'")
+    parser.add_argument("--provider", action="append", metavar="EP",
+                        help="execution provider: cpu (default), cuda, tensorrt; repeat to list fallbacks")
+    parser.add_argument("--tolerance", type=float, default=TOLERANCE,
+                        help=f"largest relative deviation of a float output that passes (default {TOLERANCE:g})")
+    parser.add_argument("--json", action="store_true", help="print the report as one JSON object")
+    return parser
+
+
+def main(argv: list[str] | None = None, prog: str | None = None) -> int:
+    args = build_parser(prog).parse_args(argv)
+    if not 0 < args.tolerance < 1:
+        raise VismemError(f"--tolerance must be in (0, 1), got {args.tolerance}")
+    bundle = load_bundle(args.bundle)
+    report = check(bundle, args.provider, args.tolerance)
+    if args.json:
+        print(json.dumps({"passed": report.passed, "max_deviation": report.max_deviation, "deviations": report.deviations,
+                          "mismatches": report.mismatches, "versions": report.versions, "providers": report.providers,
+                          "tolerance": report.tolerance}))
+        return 0 if report.passed else 1
+    versions = ", ".join(f"{name} {value}" for name, value in report.versions.items())
+    print(f"{bundle.path}: {versions}; providers {', '.join(report.providers)}")
+    worst = sorted(report.deviations.items(), key=lambda item: -item[1])[:3]
+    print("largest deviations: " + ", ".join(f"{name} {value:.1e}" for name, value in worst))
+    for mismatch in report.mismatches:
+        print(f"differs: {mismatch}")
+    verdict = "PASS" if report.passed else "FAIL"
+    print(f"{verdict}: max deviation {report.max_deviation:.1e} (tolerance {report.tolerance:g}), "
+          f"{len(report.mismatches)} integer outputs differ")
+    return 0 if report.passed else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())
