@@ -40,13 +40,8 @@ from vismem.models.memory import (
     sharpened_softmax,
     usage_corrected,
 )
+from vismem.runtime.bundle import NEGLIGIBLE_WEIGHT
 
-#: A weight at or below 2**-24 (the float32 spacing just below 1) moves a cube by at most about
-#: one float32 step: 1 - w is 1 or its lower neighbour, and w * x is below the cube's resolution
-#: wherever x is not far larger than the cube. Both memory
-#: contractions over weights - the read-out and the write - touch only the cubes above it, which
-#: on video are one to a few of the N (the tangent makes the vectors that sharp).
-NEGLIGIBLE_WEIGHT = 2.0**-24
 
 
 def active_cubes(weights: torch.Tensor) -> torch.Tensor:
@@ -159,7 +154,7 @@ class FourierMemorySteps(nn.Module):
             inner = flat[:, 0]  # zero shift: <x, M_i>
             best, flat_index = torch.max(flat, dim=1)
             similarity = best / (x_norm * cube_norms)
-            weights = sharpened_softmax(1.0 - similarity, reading_rate, True, memory.dtype).to(memory.dtype)
+            weights = sharpened_softmax(1.0 - similarity, reading_rate, tangent=True).to(memory.dtype)
             active = active_cubes(weights)
             ramp = self.phases[flat_index[active]]  # (k, K, 2)
             coefficients = (weights[active][:, None, None] * ramp).permute(1, 2, 0)  # (K, 2, k)
@@ -170,7 +165,7 @@ class FourierMemorySteps(nn.Module):
         else:
             inner = self.inner_products(spectrum, memory)
             similarity = inner / (x_norm * cube_norms)
-            weights = sharpened_softmax(1.0 - similarity, reading_rate, True, memory.dtype).to(memory.dtype)
+            weights = sharpened_softmax(1.0 - similarity, reading_rate, tangent=True).to(memory.dtype)
             active = active_cubes(weights)
             mixed = torch.matmul(weights[active], memory.index_select(1, active))  # (K, 2C)
             readout_real, readout_imag = mixed[:, :channels], mixed[:, channels:]
@@ -199,7 +194,7 @@ class FourierMemorySteps(nn.Module):
             writing_rate = self.config.writing_rate
         x_norm, cube_norms = self.norms(x, sqnorm)
         cosine = inner / (x_norm * cube_norms)
-        weights, complement = addressing_weights(1.0 - cosine, writing_rate, self.config.tangent_write, memory.dtype)
+        weights, complement = addressing_weights(1.0 - cosine, writing_rate, self.config.tangent_write)
         if self.config.use_usage:
             weights, complement = usage_corrected(weights, complement, usage_complement.to(SIMILARITY_DTYPE))
         # 1 - u' = (1 - w)(1 - u): exact in complements, where u itself rounds to 1 in float32.

@@ -86,30 +86,49 @@ class ReadResult:
     weights: torch.Tensor  # r: (N,), the reading vector
 
 
-def addressing_weights(
-    dissimilarity: torch.Tensor, rate, tangent: bool = True, tangent_dtype: torch.dtype | None = None
-) -> tuple[torch.Tensor, torch.Tensor]:
+def addressing_weights(dissimilarity: torch.Tensor, rate, tangent: bool = True) -> tuple[torch.Tensor, torch.Tensor]:
     """softmax(rate * tan(pi/2 * s)) for s = 1 - dissimilarity, and its complement 1 - softmax.
 
     The paper's sparse addressing (eqs. writing-vector, reading-vector), written in the
-    dissimilarity d = 1 - s: tan(pi/2 (1 - d)) = 1 / tan(pi/2 d), which keeps relative precision
+    dissimilarity d = 1 - s: tan(pi/2 (1 - d)) = cot(pi/2 d), which keeps relative precision
     where s approaches 1 (a recalled scene). Without the tangent (section VII-A ablation) it is
     softmax(-rate * d), which equals softmax(rate * s).
     """
     if tangent:
-        # The tangent itself is taken in the state's precision (``tangent_dtype``): its relative
-        # error is that of the argument, and onnxruntime has no float64 Tan, Sin or Cos.
-        angle = ((math.pi / 2) * dissimilarity.clamp(SIMILARITY_CLIP, 2.0 - SIMILARITY_CLIP)).to(tangent_dtype or dissimilarity.dtype)
-        logits = rate / torch.tan(angle).to(dissimilarity.dtype)
+        logits = rate * half_pi_cotangent(dissimilarity.clamp(SIMILARITY_CLIP, 2.0 - SIMILARITY_CLIP))
     else:
         logits = -rate * dissimilarity
     return normalised_with_complement(torch.exp(logits - logits.amax(dim=0)))
 
 
-def sharpened_softmax(dissimilarity: torch.Tensor, rate, tangent: bool = True, tangent_dtype: torch.dtype | None = None
-                      ) -> torch.Tensor:
+def sharpened_softmax(dissimilarity: torch.Tensor, rate, tangent: bool = True) -> torch.Tensor:
     """The addressing weights alone (``addressing_weights`` without the complement)."""
-    return addressing_weights(dissimilarity, rate, tangent, tangent_dtype)[0]
+    return addressing_weights(dissimilarity, rate, tangent)[0]
+
+
+#: Halvings of the angle before the Taylor series of tan (``half_pi_cotangent``).
+_TAN_HALVINGS = 5
+
+
+def half_pi_cotangent(dissimilarity: torch.Tensor) -> torch.Tensor:
+    """cot(pi/2 * d) for d in (0, 2), to the precision of d's dtype, from + - * / alone.
+
+    onnxruntime has no float64 Tan, Sin or Cos (some releases not even Cos), and the tangent of
+    a float32 argument loses what the float64 similarities gained. So: tan of the angle divided
+    by 2^5 (at most pi/64) by its Taylor series, doubled back up to the half angle
+    (tan 2x = 2 tan x / (1 - tan^2 x)), then cot a = (1 - t^2) / (2t) with t = tan(a / 2),
+    which stays finite at a = pi/2 and goes to -inf as d -> 2.
+    """
+    x = dissimilarity * (math.pi / 2 ** (_TAN_HALVINGS + 1))
+    square = x * x
+    # tan x = x + x^3/3 + 2x^5/15 + 17x^7/315 + 62x^9/2835 + 1382x^11/155925 (next term < 1e-17 here)
+    series = 1382.0 / 155925.0
+    for coefficient in (62.0 / 2835.0, 17.0 / 315.0, 2.0 / 15.0, 1.0 / 3.0, 1.0):
+        series = series * square + coefficient
+    tangent = x * series
+    for _ in range(_TAN_HALVINGS - 1):
+        tangent = 2.0 * tangent / (1.0 - tangent * tangent)
+    return (1.0 - tangent * tangent) / (2.0 * tangent)
 
 
 def normalised_with_complement(values: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -309,7 +328,7 @@ class VisualMemory(nn.Module):
             similarity = cube_cosine(x, memory)
             shifts = torch.zeros(memory.shape[0], 2, dtype=torch.long, device=memory.device)
             aligned = memory
-        weights = sharpened_softmax(1.0 - similarity, self.config.reading_rate, True, memory.dtype).to(memory.dtype)
+        weights = sharpened_softmax(1.0 - similarity, self.config.reading_rate, tangent=True).to(memory.dtype)
         similarity = similarity.to(memory.dtype)
         readout = torch.einsum("n,nchw->chw", weights, aligned)
         return ReadResult(readout=readout, similarity=similarity, shifts=shifts, weights=weights)
@@ -331,8 +350,7 @@ class VisualMemory(nn.Module):
         """The writing vector w and its complement 1 - w, each to its own relative precision."""
         x = self._check(x)
         dissimilarity = 1.0 - cube_cosine(x, self.memory)
-        weights, complement = addressing_weights(dissimilarity, self.config.writing_rate, self.config.tangent_write,
-                                                 self.memory.dtype)
+        weights, complement = addressing_weights(dissimilarity, self.config.writing_rate, self.config.tangent_write)
         if self.config.use_usage:
             weights, complement = usage_corrected(weights, complement, self.usage_complement.to(SIMILARITY_DTYPE))
         return weights.to(self.memory.dtype), complement.to(self.memory.dtype)

@@ -3,8 +3,9 @@
 At export the bundle records one preprocessed image and a short online sequence of real
 features with every graph's outputs (``golden.npz``). ``vismem check`` runs the same inputs
 through the graphs with the installed onnxruntime and execution provider and compares: float
-outputs within a relative tolerance of their scale, integer outputs (argmax shifts of the cubes
-that take part in the read-out, the written cubes) equal. It is the first command to run on a
+outputs within a relative tolerance of their scale (``TOLERANCE`` for each graph on recorded
+inputs, ``SEQUENCE_TOLERANCE`` for the scores of the free-running sequence), integer outputs
+(argmax shifts of the cubes that take part in the read-out, the written cubes) equal. It is the first command to run on a
 drone after copying a bundle: a device that passes computes what the export computed.
 """
 
@@ -16,12 +17,18 @@ from dataclasses import dataclass, field
 import numpy as np
 import onnxruntime as ort
 
-from vismem.runtime.bundle import GOLDEN, Bundle
+from vismem.runtime.bundle import GOLDEN, NEGLIGIBLE_WEIGHT, Bundle
 from vismem.runtime.engine import EncoderEngine, MemoryEngine
 from vismem.runtime.errors import BundleError
 
-#: Relative deviation (max |got - recorded| / max |recorded|) a device may show on float outputs.
+#: Relative deviation (max |got - recorded| / max |recorded|) a device may show on a graph's float
+#: outputs for recorded inputs (measured: <= 1.2e-7 on onnxruntime 1.16-1.32).
 TOLERANCE = 1e-5
+#: The same for the scores of the 50-frame free-running sequence, where each frame starts from
+#: the state the device itself computed: a 1e-7 difference in a kernel grows where two cubes
+#: compete, as the float64 equations do under 1e-7 feature noise (1.3e-4 on bikes.mp4); measured
+#: 5.2e-5 (score map) between onnxruntime 1.16-1.18 and 1.32, far below the 1e-3 an event could notice.
+SEQUENCE_TOLERANCE = 1e-4
 #: Per-frame outputs of the fused step recorded over the sequence (the read's and the write's).
 #: Only what the loop reports is compared over the free-running sequence: the addressing weights
 #: of a frame where two cubes compete move 10^2 times more than the scores do.
@@ -29,8 +36,6 @@ SEQUENCE_OUTPUTS = ("score", "score_map")
 #: Too large to keep (every cube of a dense first write): checked through the norms they give
 #: (``new_memory_sqnorm``) and the frames after them.
 UNRECORDED = ("written_spectra", "written_cells")
-#: A weight at or below this leaves a cube out of the read-out and the write (export.memory_graphs).
-NEGLIGIBLE_WEIGHT = 2.0**-24
 
 
 def record(bundle: Bundle, image: np.ndarray, features: np.ndarray) -> dict[str, np.ndarray]:
@@ -66,12 +71,21 @@ def _memory_outputs(bundle: Bundle, features: np.ndarray, providers: list[str] |
 class CheckReport:
     """The outcome of ``vismem check``: per-output deviations and the software they came from."""
 
-    passed: bool
     deviations: dict[str, float] = field(default_factory=dict)  # float outputs: relative deviation
+    limits: dict[str, float] = field(default_factory=dict)  # the tolerance each of them is held to
     mismatches: list[str] = field(default_factory=list)  # integer outputs that differ
     versions: dict[str, str] = field(default_factory=dict)
     providers: list[str] = field(default_factory=list)
-    tolerance: float = TOLERANCE
+
+    @property
+    def failures(self) -> list[str]:
+        over = [f"{name}: {value:.1e} > {self.limits[name]:g}" for name, value in self.deviations.items()
+                if not value <= self.limits[name]]
+        return over + self.mismatches
+
+    @property
+    def passed(self) -> bool:
+        return not self.failures
 
     @property
     def max_deviation(self) -> float:
@@ -84,7 +98,8 @@ def software_versions() -> dict[str, str]:
             "machine": platform.machine()}
 
 
-def check(bundle: Bundle, providers: list[str] | None = None, tolerance: float = TOLERANCE) -> CheckReport:
+def check(bundle: Bundle, providers: list[str] | None = None, tolerance: float = TOLERANCE,
+          sequence_tolerance: float = SEQUENCE_TOLERANCE) -> CheckReport:
     """Reproduce the bundle's golden records here; raises BundleError if the bundle has none."""
     path = bundle.path / GOLDEN
     try:
@@ -94,7 +109,7 @@ def check(bundle: Bundle, providers: list[str] | None = None, tolerance: float =
         raise BundleError(f"{path}: unreadable golden records ({error})") from None
     encoder = EncoderEngine(bundle, providers)
     got = {"encoder/feature": encoder(golden["image"]), **_memory_outputs(bundle, golden["features"], providers)}
-    report = CheckReport(passed=True, versions=software_versions(), providers=encoder.providers, tolerance=tolerance)
+    report = CheckReport(versions=software_versions(), providers=encoder.providers)
     for name, expected in sorted(golden.items()):
         if name in ("image", "features"):
             continue
@@ -107,5 +122,5 @@ def check(bundle: Bundle, providers: list[str] | None = None, tolerance: float =
         else:
             scale = max(float(np.abs(expected).max(initial=0.0)), 1e-12)
             report.deviations[name] = float(np.abs(actual.astype(np.float64) - expected).max(initial=0.0) / scale)
-    report.passed = not report.mismatches and report.max_deviation <= tolerance
+            report.limits[name] = sequence_tolerance if name.startswith("step/") else tolerance
     return report

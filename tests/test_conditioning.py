@@ -1,10 +1,8 @@
 """The float32 memory follows the paper's equations in float64 over whole real clips.
 
 Free-running (never re-synchronised) on the default bundle: at least 99 % of frames within 1e-3
-of the float64 oracle, the same frames above the event threshold, and features perturbed by
-relative 1e-5 (another CPU's float32 encoder) change no such frame. The largest deviation is
-bounded at MAX_DEVIATION: measured 1.2e-2 on bikes.mp4 (one frame where two cubes compete), above
-the 1e-2 the portable-bundles work aims for, which is why that bound is looser.
+of the float64 oracle, none further than 1e-2, the same frames above the event threshold, and
+features perturbed by relative 1e-5 (another CPU's float32 encoder) change no such frame.
 """
 
 from __future__ import annotations
@@ -16,15 +14,13 @@ from conditioning import CLIPS, deviation
 
 from vismem.runtime.bundle import load_bundle
 
-MAX_DEVIATION = 2e-2
-
 
 @pytest.mark.parametrize("clip", CLIPS)
 def test_free_running_graphs_follow_the_float64_equations(default_bundle: Path, clip: str) -> None:
     result = deviation(load_bundle(default_bundle), clip)
     print(result.line())
     assert result.within_1e3 >= 0.99, result.line()
-    assert result.max_abs <= MAX_DEVIATION, result.line()
+    assert result.max_abs <= 1e-2, result.line()
     assert result.event_frames_differ == 0, result.line()
     assert result.perturbed_event_frames_differ == 0, result.line()
 

@@ -2,8 +2,9 @@
 
 Each release is installed into its own ``pip install --target`` folder (with ``numpy<2`` where it
 needs it) and ``vismem check`` runs there on the default bundle and on one bundle per score mode:
-the golden outputs the newest release recorded at export (a 50-frame online sequence, read,
-write and encoder) must be reproduced within relative 1e-5, shifts and written cubes equal.
+the golden outputs the newest release recorded at export must be reproduced: each graph on
+recorded inputs within relative 1e-5, the scores of the 50-frame free-running sequence within
+1e-4, shifts and written cubes equal.
 """
 
 from __future__ import annotations
@@ -66,5 +67,5 @@ def test_every_release_reproduces_the_export(release: str, default_bundle: Path,
         report = check_with(release, bundle)
         assert report["versions"]["onnxruntime"] == release, report["versions"]
         print(f"onnxruntime {release} numpy {report['versions']['numpy']} {name}: "
-              f"max deviation {report['max_deviation']:.1e}, mismatches {report['mismatches']}")
+              f"max deviation {report['max_deviation']:.1e}, failures {report['failures']}")
         assert report["passed"], f"onnxruntime {release}, {name} bundle: {report}"

@@ -40,7 +40,10 @@ def test_run_finds_the_scene_cuts_and_writes_every_output(small_bundle: Path, tm
     bikes = sample_video("bikes.mp4")
     result = _vismem("run", "--bundle", str(small_bundle), "--source", str(bikes), "--log", str(tmp_path / "frames.jsonl"),
                      "--events", str(tmp_path / "events"), "--video", str(tmp_path / "annotated.mp4"), "--state",
-                     str(tmp_path / "state.npz"), "--max-frames", "160")
+                     str(tmp_path / "state.npz"), "--max-frames", "160", "--window", "1")
+    # --window 1: this small memory (N = 20, 4 x 4 cells) recalls a new scene after one write - the
+    # float64 equations agree (score 0.83 at the cut, 0.05 a frame later) - so a 3-frame mean
+    # dilutes the cut at 137 below the threshold; the raw score is what shows the cuts here.
     assert result.returncode == 0, result.stderr
     frames = _frames(tmp_path / "frames.jsonl")
     assert [row["frame"] for row in frames] == list(range(160))  # a file gives every frame, in order

@@ -14,7 +14,7 @@ import sys
 
 from vismem.runtime.bundle import load_bundle
 from vismem.runtime.errors import VismemError
-from vismem.runtime.golden import TOLERANCE, check
+from vismem.runtime.golden import SEQUENCE_TOLERANCE, TOLERANCE, check
 
 
 class _Parser(argparse.ArgumentParser):
@@ -28,31 +28,35 @@ def build_parser(prog: str | None = None) -> argparse.ArgumentParser:
     parser.add_argument("--provider", action="append", metavar="EP",
                         help="execution provider: cpu (default), cuda, tensorrt; repeat to list fallbacks")
     parser.add_argument("--tolerance", type=float, default=TOLERANCE,
-                        help=f"largest relative deviation of a float output that passes (default {TOLERANCE:g})")
+                        help=f"largest relative deviation of a graph's float output on recorded inputs (default {TOLERANCE:g})")
+    parser.add_argument("--sequence-tolerance", type=float, default=SEQUENCE_TOLERANCE,
+                        help="the same for the scores of the free-running 50-frame sequence, where kernel rounding "
+                             f"grows where two cubes compete (default {SEQUENCE_TOLERANCE:g})")
     parser.add_argument("--json", action="store_true", help="print the report as one JSON object")
     return parser
 
 
 def main(argv: list[str] | None = None, prog: str | None = None) -> int:
     args = build_parser(prog).parse_args(argv)
-    if not 0 < args.tolerance < 1:
-        raise VismemError(f"--tolerance must be in (0, 1), got {args.tolerance}")
+    for flag, value in (("--tolerance", args.tolerance), ("--sequence-tolerance", args.sequence_tolerance)):
+        if not 0 < value < 1:
+            raise VismemError(f"{flag} must be in (0, 1), got {value}")
     bundle = load_bundle(args.bundle)
-    report = check(bundle, args.provider, args.tolerance)
+    report = check(bundle, args.provider, args.tolerance, args.sequence_tolerance)
     if args.json:
         print(json.dumps({"passed": report.passed, "max_deviation": report.max_deviation, "deviations": report.deviations,
-                          "mismatches": report.mismatches, "versions": report.versions, "providers": report.providers,
-                          "tolerance": report.tolerance}))
+                          "limits": report.limits, "failures": report.failures, "versions": report.versions,
+                          "providers": report.providers}))
         return 0 if report.passed else 1
     versions = ", ".join(f"{name} {value}" for name, value in report.versions.items())
     print(f"{bundle.path}: {versions}; providers {', '.join(report.providers)}")
     worst = sorted(report.deviations.items(), key=lambda item: -item[1])[:3]
     print("largest deviations: " + ", ".join(f"{name} {value:.1e}" for name, value in worst))
-    for mismatch in report.mismatches:
-        print(f"differs: {mismatch}")
+    for failure in report.failures:
+        print(f"fails: {failure}")
     verdict = "PASS" if report.passed else "FAIL"
-    print(f"{verdict}: max deviation {report.max_deviation:.1e} (tolerance {report.tolerance:g}), "
-          f"{len(report.mismatches)} integer outputs differ")
+    print(f"{verdict}: max deviation {report.max_deviation:.1e} (tolerances {args.tolerance:g} per graph, "
+          f"{args.sequence_tolerance:g} over the sequence), {len(report.mismatches)} integer outputs differ")
     return 0 if report.passed else 1
 
 
