@@ -27,7 +27,7 @@ from vismem.runtime import bundle as bundle_format
 from vismem.runtime.bundle import load_bundle, parse_manifest, sha256_file
 from vismem.runtime import golden
 from vismem.runtime.engine import EncoderEngine
-from vismem.runtime.errors import VismemError
+from vismem.core.errors import VismemError
 from vismem.runtime.preprocess import Preprocessor
 from vismem.runtime.state import MemoryState, save_state
 

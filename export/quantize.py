@@ -17,7 +17,7 @@ from onnxruntime.quantization.shape_inference import quant_pre_process
 
 from vismem.runtime.bundle import Bundle
 from vismem.runtime.engine import open_session, resolve_providers
-from vismem.runtime.errors import VismemError
+from vismem.core.errors import VismemError
 from vismem.runtime.preprocess import Preprocessor
 
 

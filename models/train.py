@@ -50,9 +50,9 @@ from vismem.models.autoencoder import (
 )
 from vismem.models.decoder import DEFAULT_WIDTH
 from vismem.models.encoders import DEFAULT_ENCODER, EncoderInfo, encoder_info
-from vismem.runtime.errors import SourceError, VismemError
-from vismem.runtime.progress import ProgressBar
-from vismem.runtime.sources import IMAGE_EXTENSIONS, VideoFileSource
+from vismem.core.errors import SourceError, VismemError
+from vismem.core.progress import ProgressBar
+from vismem.core.sources import IMAGE_EXTENSIONS, VideoFileSource
 
 VIDEO_EXTENSIONS = frozenset({".mp4", ".avi", ".mov", ".mkv", ".webm", ".m4v", ".mpg", ".mpeg", ".wmv", ".flv"})
 #: COCO-style splits: ROOT/train2017 (or ROOT/images/train2017) and the val folder beside it.

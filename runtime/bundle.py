@@ -16,7 +16,7 @@ from typing import Any
 
 import numpy as np
 
-from vismem.runtime.errors import BundleError, StateError
+from vismem.core.errors import BundleError, StateError
 from vismem.runtime.state import MemoryState, load_state
 
 FORMAT = "vismem-bundle"

@@ -21,7 +21,7 @@ import numpy as np
 import onnxruntime as ort
 
 from vismem.runtime.bundle import Bundle
-from vismem.runtime.errors import BundleError, VismemError
+from vismem.core.errors import BundleError, VismemError
 from vismem.runtime.state import MemoryState, ResidentMemory, from_resident, to_resident
 
 log = logging.getLogger(__name__)

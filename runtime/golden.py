@@ -19,7 +19,7 @@ import onnxruntime as ort
 
 from vismem.runtime.bundle import GOLDEN, NEGLIGIBLE_WEIGHT, Bundle
 from vismem.runtime.engine import EncoderEngine, MemoryEngine
-from vismem.runtime.errors import BundleError
+from vismem.core.errors import BundleError
 
 #: Relative deviation (max |got - recorded| / max |recorded|) a device may show on a graph's float
 #: outputs for recorded inputs (measured: <= 1.2e-7 on onnxruntime 1.16-1.32).

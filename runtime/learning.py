@@ -52,9 +52,9 @@ import numpy as np
 
 from vismem.runtime.bundle import Bundle
 from vismem.runtime.engine import EncoderEngine, MemoryEngine
-from vismem.runtime.errors import SourceError, VismemError
+from vismem.core.errors import SourceError, VismemError
 from vismem.runtime.preprocess import Preprocessor
-from vismem.runtime.sources import open_source, source_kind
+from vismem.core.sources import open_source, source_kind
 from vismem.runtime.state import MemoryState
 
 #: Relative improvement an epoch's error must beat the best by to count as an improvement.
@@ -69,7 +69,7 @@ class Progress(Protocol):
     def close(self) -> None: ...
 
 
-#: ``progress(total, label)`` -> a bar (e.g. :class:`vismem.runtime.progress.ProgressBar`).
+#: ``progress(total, label)`` -> a bar (e.g. :class:`vismem.core.progress.ProgressBar`).
 ProgressFactory = Callable[[int | None, str], Progress]
 
 
@@ -246,7 +246,7 @@ def encode_frames(
 
     Each image is encoded once here and the features are kept in memory (C*h*w*4 bytes each,
     e.g. 20 KiB at 128 px), since learning writes them again every epoch. ``source_spec`` is
-    anything :func:`~vismem.runtime.sources.open_source` takes; ``frame_range`` = [start,
+    anything :func:`~vismem.core.sources.open_source` takes; ``frame_range`` = [start,
     stop) selects frames of a file or folder, and ``every`` counts from its first frame. A live
     source (camera, stream) never ends, so it needs ``limit`` (the number of images to take);
     ``limit`` caps files too. The encoder and preprocessor are made from the bundle unless given.

@@ -32,7 +32,7 @@ from vismem.runtime.engine import EncoderEngine, MemoryEngine
 from vismem.runtime.events import EventPolicy, LevelSmoother, RankPolicy, ThresholdPolicy
 from vismem.runtime.outputs import AnnotatedVideoWriter, JsonlLog, LatencyStats, save_event_jpeg
 from vismem.runtime.preprocess import Preprocessor
-from vismem.runtime.sources import Frame, FrameSource
+from vismem.core.sources import Frame, FrameSource
 
 log = logging.getLogger(__name__)
 

@@ -62,7 +62,7 @@ os.environ["MAVLINK20"] = "1"  # before pymavlink is imported: MAVLink 2 (signin
 
 from pymavlink import mavutil  # noqa: E402
 
-from vismem.runtime.errors import VismemError  # noqa: E402
+from vismem.core.errors import VismemError  # noqa: E402
 from vismem.runtime.mavlink_params import LiveParameters  # noqa: E402
 
 if mavutil.mavlink.WIRE_PROTOCOL_VERSION != "2.0":  # pymavlink was imported before, in MAVLink 1 mode

@@ -26,7 +26,7 @@ from typing import Any
 import cv2
 import numpy as np
 
-from vismem.runtime.errors import VismemError
+from vismem.core.errors import VismemError
 
 __all__ = [
     "JsonlLog",

@@ -36,7 +36,7 @@ from pathlib import Path
 from types import FrameType
 from typing import Any, Callable
 
-from vismem.runtime.errors import StateError
+from vismem.core.errors import StateError
 from vismem.runtime.state import MemoryState, _fsync_directory, load_state, save_state
 
 PREVIOUS_SUFFIX = ".prev"

@@ -6,7 +6,7 @@ import cv2
 import numpy as np
 
 from vismem.runtime.bundle import InputSpec
-from vismem.runtime.errors import VismemError
+from vismem.core.errors import VismemError
 
 
 class Preprocessor:

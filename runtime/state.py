@@ -28,7 +28,7 @@ from typing import Any
 
 import numpy as np
 
-from vismem.runtime.errors import StateError
+from vismem.core.errors import StateError
 
 STATE_FORMAT_VERSION = 2
 READABLE_STATE_VERSIONS = (1, 2)

@@ -258,7 +258,7 @@ def opencv_doc_clip(name: str) -> Path:
 
     Only the one clip is kept from the 96 MB package; skips (fails in CI) if it cannot be downloaded.
     """
-    from vismem.runtime.errors import VismemError
+    from vismem.core.errors import VismemError
     from vismem.tools.samples import OPENCV_DOC_DATA, opencv_doc_video
 
     try:

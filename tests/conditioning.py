@@ -24,7 +24,7 @@ from vismem.runtime.bundle import Bundle, load_bundle  # noqa: E402
 from vismem.runtime.engine import EncoderEngine, MemoryEngine  # noqa: E402
 from vismem.runtime.events import LevelSmoother  # noqa: E402
 from vismem.runtime.preprocess import Preprocessor  # noqa: E402
-from vismem.runtime.sources import VideoFileSource  # noqa: E402
+from vismem.core.sources import VideoFileSource  # noqa: E402
 from vismem.tools.samples import find_video  # noqa: E402
 
 CLIPS = ("bikes.mp4", "tree.avi", "vtest.avi")

@@ -9,7 +9,7 @@ from pathlib import Path
 
 import pytest
 
-from vismem.runtime.errors import VismemError
+from vismem.core.errors import VismemError
 from vismem.tools.samples import sample_video as _sample_video
 
 FFMPEG = shutil.which("ffmpeg")

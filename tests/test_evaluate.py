@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from media import sample_video
-from vismem.runtime.errors import VismemError
+from vismem.core.errors import VismemError
 from vismem.tools import evaluate, sequences
 from vismem.tools.cli import main as cli
 

@@ -18,7 +18,7 @@ from vismem.models.efficientnet_lite import load_pretrained_efficientnet_lite0
 from vismem.models.encoders import ENCODERS, build_encoder, encoder_info
 from vismem.runtime.bundle import load_bundle, sha256_file
 from vismem.runtime.engine import MemoryEngine
-from vismem.runtime.errors import BundleError
+from vismem.core.errors import BundleError
 from vismem.tools.cli import main
 
 
@@ -54,7 +54,7 @@ def test_registry_rejects_bad_names_and_sizes() -> None:
 def test_default_bundle_contents(default_bundle: Path) -> None:
     manifest = json.loads((default_bundle / "manifest.json").read_text())
     assert sorted(p.name for p in default_bundle.iterdir()) == [
-        "encoder.onnx", "manifest.json", "memory.npz", "read.onnx", "step.onnx", "write.onnx"]
+        "encoder.onnx", "golden.npz", "manifest.json", "memory.npz", "read.onnx", "step.onnx", "write.onnx"]
     assert manifest["backbone"]["name"] == "efficientnet_lite0"
     assert manifest["input"] == {**manifest["input"], "width": 256, "height": 256, "channel_order": "RGB",
                                  "resize": "INTER_AREA"}
@@ -66,6 +66,15 @@ def test_default_bundle_contents(default_bundle: Path) -> None:
     ops = [node.op_type for node in read_graph.graph.node]
     assert ops.count("DFT") >= 4  # rfft2 of x, the inverse of the N correlation surfaces and of f
     assert {node.domain for node in read_graph.graph.node} <= {"", "ai.onnx"}
+    # Portable: IR 8 / opset 18 (onnxruntime 1.16 reads them), no one-sided inverse DFT.
+    assert manifest["portability"]["ir_version"] == 8 and manifest["portability"]["opset"] == 18
+    assert manifest["portability"]["onnxruntime_tested"][0] == "1.16.3"
+    for name in ("encoder", "read", "write", "step"):
+        graph = onnx.load(str(default_bundle / f"{name}.onnx"))
+        assert graph.ir_version == 8 and [(o.domain, o.version) for o in graph.opset_import] == [("", 18)], name
+        for node in graph.graph.node:
+            flags = {a.name: onnx.helper.get_attribute_value(a) for a in node.attribute}
+            assert not (node.op_type == "DFT" and flags.get("onesided") and flags.get("inverse")), (name, node.name)
     bundle = load_bundle(default_bundle)
     assert bundle.feature_shape == (320, 8, 8)
     assert manifest["memory"]["score"] == {"mode": "top_k_density", "cells": 2, "event_threshold": 0.4}

@@ -7,7 +7,7 @@ from pathlib import Path
 import cv2
 import pytest
 
-from vismem.runtime.errors import VismemError
+from vismem.core.errors import VismemError
 from vismem.tools.evaluate import read_labels
 from vismem.tools.samples import find_video
 

@@ -18,9 +18,9 @@ from media import sample_video
 
 from vismem.runtime.bundle import load_bundle
 from vismem.runtime.engine import MemoryEngine
-from vismem.runtime.errors import VismemError
+from vismem.core.errors import VismemError
 from vismem.runtime.learning import EpochResult, LearnReport, encode_frames, improved, short_term_learning
-from vismem.runtime.progress import ProgressBar
+from vismem.core.progress import ProgressBar
 from vismem.runtime.state import MemoryState, load_state, save_state
 from vismem.tools.cli import main as cli_main
 from vismem.tools.learn import parse_frames
@@ -259,7 +259,7 @@ def test_parse_frames() -> None:
 
 def test_learning_stays_torch_free() -> None:
     code = (
-        "import sys, vismem.tools.learn, vismem.runtime.learning, vismem.runtime.progress; "
+        "import sys, vismem.tools.learn, vismem.runtime.learning, vismem.core.progress; "
         "bad = [m for m in sys.modules"
         " if m.split('.')[0] == 'torch' or m.startswith(('vismem.models', 'vismem.export'))]; "
         "assert not bad, bad"

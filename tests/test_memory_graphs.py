@@ -16,7 +16,7 @@ from vismem.export.memory_graphs import NEGLIGIBLE_WEIGHT, parseval_weights
 from vismem.export.onnx_export import export_memory_graphs
 from vismem.models.memory import MemoryConfig, VisualMemory, cell_projection, project_cells
 from vismem.runtime.bundle import graph_signatures
-from vismem.runtime.errors import StateError
+from vismem.core.errors import StateError
 from vismem.runtime.state import MemoryState, from_resident, to_resident
 
 VARIANTS = {

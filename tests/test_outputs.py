@@ -9,7 +9,7 @@ import cv2
 import numpy as np
 import pytest
 
-from vismem.runtime.errors import VismemError
+from vismem.core.errors import VismemError
 from vismem.runtime.outputs import (
     AnnotatedVideoWriter,
     JsonlLog,

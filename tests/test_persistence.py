@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 
 from vismem.runtime.bundle import INITIAL_STATE, Bundle, InputSpec, MemorySpec
-from vismem.runtime.errors import BundleError, StateError
+from vismem.core.errors import BundleError, StateError
 from vismem.runtime.persistence import Checkpointer, SignalHandlers, StateStore, install_signal_handlers
 from vismem.runtime.state import MemoryState, load_state, save_state
 

@@ -29,7 +29,7 @@ import cv2
 import numpy as np
 import pytest
 
-from vismem.runtime.errors import VismemError
+from vismem.core.errors import VismemError
 from vismem.runtime.outputs import JsonlLog, save_event_jpeg
 from vismem.tools import report
 from vismem.tools.cli import main as cli_main

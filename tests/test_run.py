@@ -20,7 +20,7 @@ from vismem.runtime.bundle import load_bundle
 from vismem.runtime.engine import EncoderEngine, MemoryEngine
 from vismem.runtime.loop import LoopOptions, OnlineLoop
 from vismem.runtime.preprocess import Preprocessor
-from vismem.runtime.sources import open_source
+from vismem.core.sources import open_source
 from vismem.runtime.state import load_state
 from vismem.tools.cli import main
 

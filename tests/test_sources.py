@@ -21,8 +21,8 @@ import cv2
 import numpy as np
 import pytest
 
-from vismem.runtime.errors import SourceError, VismemError
-from vismem.runtime.sources import Frame, LiveSource, open_source, source_kind, to_bgr
+from vismem.core.errors import SourceError, VismemError
+from vismem.core.sources import Frame, LiveSource, open_source, source_kind, to_bgr
 
 
 from media import FFMPEG, Streamer, free_port, needs_ffmpeg, sample_video  # noqa: E402

@@ -7,7 +7,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from vismem.runtime.errors import StateError
+from vismem.core.errors import StateError
 from vismem.runtime.state import MemoryState, from_resident, load_state, save_state, to_resident
 
 

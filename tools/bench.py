@@ -50,7 +50,7 @@ import onnxruntime as ort  # noqa: E402
 
 from vismem.runtime.bundle import Bundle, load_bundle  # noqa: E402
 from vismem.runtime.engine import EncoderEngine, MemoryEngine  # noqa: E402
-from vismem.runtime.errors import VismemError  # noqa: E402
+from vismem.core.errors import VismemError  # noqa: E402
 from vismem.runtime.learning import short_term_learning  # noqa: E402
 from vismem.runtime.loop import LoopOptions, OnlineLoop  # noqa: E402
 from vismem.runtime.preprocess import Preprocessor  # noqa: E402
@@ -98,7 +98,7 @@ class FrameFeed:
         self._given = 0
 
     def _open(self):
-        from vismem.runtime.sources import open_source, source_kind
+        from vismem.core.sources import open_source, source_kind
 
         if source_kind(self.spec) not in ("video", "folder"):
             raise VismemError(f"--source {self.spec}: give a video file or image folder (live sources do not replay)")
@@ -222,7 +222,7 @@ def benchmark(
     probe, mavlink_note = _mavlink_probe(loop)
     stages: dict[str, list[float]] = {name: [] for name in STAGES}
     feed = FrameFeed(source, frames + warmup)
-    from vismem.runtime.sources import Frame
+    from vismem.core.sources import Frame
 
     frame_shape = None
     for index, (image, decode_s) in enumerate(feed):

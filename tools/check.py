@@ -13,7 +13,7 @@ import json
 import sys
 
 from vismem.runtime.bundle import load_bundle
-from vismem.runtime.errors import VismemError
+from vismem.core.errors import VismemError
 from vismem.runtime.golden import SEQUENCE_TOLERANCE, TOLERANCE, check
 
 

@@ -13,7 +13,7 @@ import sys
 from dataclasses import dataclass
 
 from vismem import __version__
-from vismem.runtime.errors import VismemError
+from vismem.core.errors import VismemError
 
 
 @dataclass(frozen=True)
@@ -29,7 +29,7 @@ SUBCOMMANDS: dict[str, Subcommand] = {
     "demo": Subcommand("tools.demo", "the main job on the bundled defaults: build, learn the first scene, run bikes.mp4"),
     "train": Subcommand("tools.train", "long-term learning: train the autoencoder on images, videos or COCO (torchrun-able)", "train"),
     "export": Subcommand(
-        "export.cli", "export encoder + memory read/write to ONNX, verified against PyTorch, as a bundle", "train"
+        "tools.export", "export encoder + memory read/write to ONNX, verified against PyTorch, as a bundle", "train"
     ),
     "check": Subcommand("tools.check", "on the device: verify a bundle and reproduce its golden outputs with this onnxruntime"),
     "learn": Subcommand("tools.learn", "short-term learning: write uninteresting images or a video into the memory"),

@@ -17,7 +17,7 @@ import shutil
 from pathlib import Path
 
 from vismem.runtime.bundle import MANIFEST, load_bundle
-from vismem.runtime.errors import BundleError, VismemError
+from vismem.core.errors import BundleError, VismemError
 from vismem.tools import learn, run
 from vismem.tools.samples import sample_video
 

@@ -63,11 +63,11 @@ import numpy as np
 
 from vismem.runtime.bundle import Bundle, load_bundle
 from vismem.runtime.engine import MemoryEngine
-from vismem.runtime.errors import VismemError
+from vismem.core.errors import VismemError
 from vismem.tools.plotting import pyplot
 from vismem.runtime.learning import encode_frames, short_term_learning
 from vismem.runtime.loop import LoopOptions, OnlineLoop
-from vismem.runtime.sources import open_source
+from vismem.core.sources import open_source
 from vismem.runtime.state import MemoryState, load_state
 from vismem.tools import metrics
 

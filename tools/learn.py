@@ -22,11 +22,11 @@ from pathlib import Path
 
 from vismem.runtime.bundle import INITIAL_STATE, load_bundle
 from vismem.runtime.engine import PROVIDER_ALIASES, EncoderEngine, MemoryEngine
-from vismem.runtime.errors import StateError, VismemError
+from vismem.core.errors import StateError, VismemError
 from vismem.runtime.learning import EpochResult, encode_frames, short_term_learning
 from vismem.runtime.preprocess import Preprocessor
-from vismem.runtime.progress import ProgressBar
-from vismem.runtime.sources import source_kind
+from vismem.core.progress import ProgressBar
+from vismem.core.sources import source_kind
 from vismem.runtime.state import load_state, save_state
 
 

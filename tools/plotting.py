@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from vismem.runtime.errors import VismemError
+from vismem.core.errors import VismemError
 
 
 def pyplot(hint: str = ""):

@@ -63,7 +63,7 @@ from datetime import datetime, timezone
 from pathlib import Path
 from typing import Any, Iterable, Iterator, Mapping, Sequence
 
-from vismem.runtime.errors import VismemError
+from vismem.core.errors import VismemError
 from vismem.tools.plotting import pyplot
 from vismem.runtime.outputs import write_bytes_atomic
 

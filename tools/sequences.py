@@ -45,7 +45,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from vismem.runtime.errors import VismemError
+from vismem.core.errors import VismemError
 
 VIEW = (320, 240)  # width, height of the output frames
 FPS = 10.0

@@ -17,12 +17,12 @@ from pathlib import Path
 
 from vismem.models.decoder import DEFAULT_WIDTH
 from vismem.models.encoders import DEFAULT_ENCODER, ENCODERS
-from vismem.runtime.errors import VismemError
+from vismem.core.errors import VismemError
 
 
 def parse_size(text: str) -> tuple[int, int]:
     """'256' -> (256, 256); '320x256' -> (320, 256) as width x height."""
-    from vismem.export.cli import parse_size as parse
+    from vismem.tools.export import parse_size as parse
 
     return parse(text)
 

@@ -10,7 +10,7 @@
   out is reopened with exponential backoff (counted in ``reconnects``) while the consumer - and
   the memory it keeps - simply waits.
 
-Every problem the user can fix raises :class:`~vismem.runtime.errors.SourceError`, one line
+Every problem the user can fix raises :class:`~vismem.core.errors.SourceError`, one line
 naming the file or URL and what was expected.
 """
 
@@ -27,7 +27,7 @@ from typing import Callable, Iterator
 import cv2
 import numpy as np
 
-from vismem.runtime.errors import SourceError
+from vismem.core.errors import SourceError
 
 IMAGE_EXTENSIONS = frozenset({".jpg", ".jpeg", ".png", ".bmp", ".tif", ".tiff", ".webp"})
 URL_SCHEMES = ("rtsp://", "rtsps://", "http://", "https://", "udp://", "tcp://", "rtmp://", "rtmps://")

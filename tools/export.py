@@ -10,7 +10,7 @@ from vismem.export.bundle_writer import DEFAULT_SCORE, ExportOptions, write_bund
 from vismem.export.onnx_export import DEFAULT_OPSET
 from vismem.models.encoders import DEFAULT_ENCODER, ENCODERS
 from vismem.models.memory import SCORE_MODES, MemoryConfig
-from vismem.runtime.errors import VismemError
+from vismem.core.errors import VismemError
 
 
 
@@ -25,7 +25,7 @@ def parse_size(text: str) -> tuple[int, int]:
 
 def read_frames(source: str, limit: int) -> list:
     """Up to ``limit`` frames (BGR) spread evenly over an image folder or video."""
-    from vismem.runtime.sources import open_source
+    from vismem.core.sources import open_source
 
     with open_source(source) as frames:
         images = [frame.image for frame in frames]

@@ -1,0 +1,5 @@
+"""The torch-free core every layer shares: errors, progress reporting and frame sources.
+
+It imports nothing else of vismem, so the runtime (the drone), the models (training) and the
+tools can all build on it without depending on one another.
+"""

@@ -1,0 +1,69 @@
+"""vismem check: a device that computes what the export computed passes; one that does not fails."""
+
+from __future__ import annotations
+
+import json
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import onnxruntime as ort
+import pytest
+
+from vismem.runtime.bundle import GOLDEN, load_bundle, sha256_file
+from vismem.runtime.engine import MemoryEngine
+from vismem.core.errors import BundleError
+
+
+def _check(bundle: Path, *flags: str) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "vismem.tools.cli", "check", "--bundle", str(bundle), *flags],
+                          capture_output=True, text=True, timeout=300)
+
+
+def _reseal(folder: Path) -> None:
+    manifest = json.loads((folder / "manifest.json").read_text())
+    manifest["files"][GOLDEN] = sha256_file(folder / GOLDEN)
+    (folder / "manifest.json").write_text(json.dumps(manifest))
+
+
+def test_the_exporting_machine_passes_with_the_versions_printed(small_bundle: Path) -> None:
+    done = _check(small_bundle)
+    assert done.returncode == 0, done.stdout + done.stderr
+    assert "PASS" in done.stdout and f"onnxruntime {ort.__version__}" in done.stdout and "numpy" in done.stdout
+    report = json.loads(_check(small_bundle, "--json").stdout)
+    assert report["passed"] and report["max_deviation"] <= 1e-5 and report["providers"] == ["CPUExecutionProvider"]
+    assert {"encoder/feature", "read/readout", "write/new_memory_sqnorm", "step/score"} <= set(report["deviations"])
+
+
+def test_a_device_that_computes_otherwise_fails(small_bundle: Path, tmp_path: Path) -> None:
+    folder = tmp_path / "bundle"
+    shutil.copytree(small_bundle, folder)
+    with np.load(folder / GOLDEN) as archive:
+        golden = {name: archive[name] for name in archive.files}
+    golden["step/score"] = golden["step/score"] * (1 + 1e-3)  # a score 1e-3 off on every frame
+    golden["step/written"][3] = ~golden["step/written"][3]  # a different cube written at frame 3
+    np.savez(folder / GOLDEN, **golden)
+    _reseal(folder)
+    done = _check(folder)
+    assert done.returncode == 1 and "FAIL" in done.stdout
+    assert "step/score" in done.stdout and "step/written" in done.stdout
+
+
+def test_tampered_golden_records_fail_the_hash_check(small_bundle: Path, tmp_path: Path) -> None:
+    folder = tmp_path / "bundle"
+    shutil.copytree(small_bundle, folder)
+    (folder / GOLDEN).write_bytes((folder / GOLDEN).read_bytes()[:-10])
+    done = _check(folder)
+    assert done.returncode == 2 and "golden.npz: sha256 does not match" in done.stderr
+    assert len(done.stderr.strip().splitlines()) == 1
+
+
+def test_an_onnxruntime_older_than_the_tested_range_is_refused_in_one_line(
+    small_bundle: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    bundle = load_bundle(small_bundle)
+    monkeypatch.setattr(ort, "__version__", "1.15.1")
+    with pytest.raises(BundleError, match=r"needs onnxruntime >= 1\.16\.3 .* this is 1\.15\.1: pip install"):
+        MemoryEngine(bundle, bundle.initial_state())
