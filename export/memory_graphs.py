@@ -2,7 +2,7 @@
 
 ``vismem.models.memory.VisualMemory`` is the reference; these modules compute the same
 equations on the representation of ``vismem.runtime.state.ResidentMemory`` so that onnxruntime
-never transforms the whole memory (DESIGN.md section 3: ~1.9 s per read if it did):
+never transforms the whole memory (docs/design.md section 3: ~1.9 s per read if it did):
 
 - per frame one forward DFT of the feature x (``torch.fft.rfft2`` -> ONNX ``DFT``);
 - the correlation spectra of all N cubes by one batched MatMul, then one inverse DFT of the N

@@ -1,6 +1,6 @@
 """Optional INT8 encoder: onnxruntime static quantization (QDQ), calibrated on the user's frames.
 
-Never the default: on x86 without VNNI it gave no speed-up (DESIGN.md section 3); on ARM or a
+Never the default: on x86 without VNNI it gave no speed-up (docs/design.md section 3); on ARM or a
 Jetson it may. The report says what it bought on this machine - median latency of both
 encoders and the cosine between their features - so the user can decide with numbers.
 """

@@ -5,7 +5,7 @@ This is the reference implementation of the algorithm in the toolkit: the ONNX g
 NumPy oracle in the tests. It keeps the memory in its canonical spatial form
 ``memory`` (N, C, h, w) with the usage vector ``usage`` (N,).
 
-Details the paper leaves open follow ``DESIGN.md`` section 2: similarities are clipped
+Details the paper leaves open follow ``docs/design.md`` section 2: similarities are clipped
 before the tangent (float32 pi/2 is slightly above pi/2), every norm is guarded by an epsilon
 (a black frame must give a finite score), and the usage-corrected writing vector falls back to
 the plain one when the correction would leave nothing to normalise.

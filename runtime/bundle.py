@@ -1,4 +1,4 @@
-"""The bundle: the directory ``vismem export`` writes and the drone loads (DESIGN.md section 4).
+"""The bundle: the directory ``vismem export`` writes and the drone loads (docs/design.md section 4).
 
 ``manifest.json`` says how to preprocess frames, the feature and memory shapes and settings,
 the graphs with their input and output names, and the sha256 of every other file. Loading

@@ -6,7 +6,7 @@ through the bundle's exported graphs - nothing is trained, the encoder stays fro
 memory has no learnable parameters - so the online loop (``vismem run --state FILE``) starts
 from a memory to which these scenes are already familiar, i.e. scored low.
 
-The procedure (DESIGN.md section 2), per epoch and per image, in order:
+The procedure (docs/design.md section 2), per epoch and per image, in order:
 
 1. **write** the image's feature ``x`` into the memory (the ``write`` graph);
 2. **read** it back (the ``read`` graph), giving the recalled feature ``f`` and its score.

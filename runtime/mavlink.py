@@ -1,4 +1,4 @@
-"""MAVLink for the online loop (DESIGN.md section 6): tag interesting frames to the autopilot and
+"""MAVLink for the online loop (docs/design.md section 6): tag interesting frames to the autopilot and
 the ground station, geotagged, tunable live, optionally signed.
 
 One :class:`MavlinkLink` is one MAVLink 2 component on one pymavlink link (``udpout:``,

@@ -1,4 +1,4 @@
-"""Camera frame -> encoder input, exactly as the bundle's manifest says (DESIGN.md section 4)."""
+"""Camera frame -> encoder input, exactly as the bundle's manifest says (docs/design.md section 4)."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""Real MAVLink peers for the MAVLink tests, on loopback only (DESIGN.md section 6).
+"""Real MAVLink peers for the MAVLink tests, on loopback only (docs/design.md section 6).
 
 - An **autopilot stand-in** (there is no ArduPilot/PX4 SITL offline), run as a process:
   ``python tests/mavlink_peers.py --companion udpin:127.0.0.1:A --gcs udpout:127.0.0.1:B``.

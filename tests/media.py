@@ -1,4 +1,4 @@
-"""Sample media and a local stream server for tests (DESIGN.md section 7: nothing downloaded)."""
+"""Sample media and a local stream server for tests (docs/design.md section 7: nothing downloaded)."""
 
 from __future__ import annotations
 

@@ -1,6 +1,6 @@
 """An independent NumPy float64 oracle of the visual memory (Wang et al., T-RO 2021, sec. IV).
 
-Written from the paper's equations and ``DESIGN.md`` section 2 only - it deliberately shares
+Written from the paper's equations and ``docs/design.md`` section 2 only - it deliberately shares
 no code with ``vismem.models.memory`` and imports neither torch nor vismem. In particular the
 translation-invariant read is computed by brute force over every circular shift with
 ``np.roll`` (O(c h^2 w^2)), NOT by FFT as eq. (cross-correlation) suggests, so that it is
@@ -16,7 +16,7 @@ Equations implemented (labels as in ``paper/interestingness-tro2021.tex``):
                        (ablation, sec. VII-A: w = sigma(gamma_w * D), no tangent)
 - eq:writing-update    w_i <- unitnorm(w_i * (1 - u_i)) where w_i < u_i, else w_i
                        (u is the usage *before* this write; "unitnorm" = divide by the sum of
-                       the corrected vector; DESIGN.md: if that sum is ~0 (<= 1e-12) keep w)
+                       the corrected vector; docs/design.md: if that sum is ~0 (<= 1e-12) keep w)
 - eq:memory-usage      u(t) = (1 - w(t)) * u(t-1) + w(t),  u(0) = 0
 - eq:writing           M_i(t) = (1 - w_i(t)) M_i(t-1) + w_i(t) x(t)
 - eq:cross-correlation S_i = max_{(a,b)} cos(x, M_i^{(a,b)}),
@@ -26,10 +26,10 @@ Equations implemented (labels as in ``paper/interestingness-tro2021.tex``):
 - eq:reading-vector    r = sigma(gamma_r * tan(pi/2 * S))
 - eq:reading           f = sum_i r_i M_i^{(a_i, b_i)}
 - WOTI read ablation   S_i = D_i (plain cosine), (a_i, b_i) = (0, 0)
-- interest score       1 - mean_c cos(x_c, f_c), cosine over the h*w cells (DESIGN.md sec. 2)
-- density map          1 - cos over channels at every cell (paper VI-F, DESIGN.md sec. 2)
+- interest score       1 - mean_c cos(x_c, f_c), cosine over the h*w cells (docs/design.md section 2)
+- density map          1 - cos over channels at every cell (paper VI-F, docs/design.md section 2)
 
-Numerics (DESIGN.md sec. 2): D and S are clipped to [-1 + 1e-6, 1 - 1e-6] before the tangent,
+Numerics (docs/design.md section 2): D and S are clipped to [-1 + 1e-6, 1 - 1e-6] before the tangent,
 and every norm below 1e-8 is taken as 1e-8 (a black frame must give finite results).
 """
 
@@ -43,7 +43,7 @@ RENORM_MIN = 1e-12
 
 
 def guarded_norm(values: np.ndarray, axis=None) -> np.ndarray:
-    """Frobenius / vector norm with the DESIGN.md epsilon guard: max(||.||, 1e-8)."""
+    """Frobenius / vector norm with the docs/design.md epsilon guard: max(||.||, 1e-8)."""
     return np.maximum(np.sqrt(np.sum(np.square(values), axis=axis)), NORM_EPS)
 
 
@@ -166,7 +166,7 @@ class OracleMemory:
             total = float(np.sum(corrected))
             if total > RENORM_MIN:
                 w = corrected / total  # unitnorm
-            # else: keep the original w (DESIGN.md)
+            # else: keep the original w (docs/design.md)
         return w
 
     def write(self, x) -> np.ndarray:

@@ -72,7 +72,7 @@ def test_table_has_our_method_ablations_local_modes_and_both_baselines(bikes_eva
 def test_the_method_finds_the_cuts_and_frame_difference_does_too(bikes_eval) -> None:
     _, result, _ = bikes_eval
     rows = {row["method"]: row for row in result["methods"]}
-    # DESIGN.md section 7: the cuts are easy, for the memory and for frame difference alike.
+    # docs/design.md section 7: the cuts are easy, for the memory and for frame difference alike.
     assert rows["ours"]["auc_op@2"] > 0.9
     assert rows["frame difference"]["auc_op@2"] > 0.9
     assert rows["ours"]["auc_op@2"] > rows["random"]["auc_op@2"] + 0.2

@@ -1,4 +1,4 @@
-"""MAVLink (issue 5) against real peers on loopback: a headless MAVProxy ground station, an autopilot
+"""MAVLink against real peers on loopback: a headless MAVProxy ground station, an autopilot
 stand-in written with pymavlink (tests/mavlink_peers.py), rogue peers; and the pieces on their own.
 
 Every process and port is started here, bounded in time (timeouts on every wait, lifetimes on

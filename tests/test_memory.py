@@ -1,6 +1,6 @@
 """Tests of vismem.models.memory.VisualMemory against the independent NumPy oracle
 (tests/memory_oracle.py, float64, brute-force shifts) and behaviour tests from the paper
-(Wang et al., T-RO 2021, section IV; DESIGN.md section 2)."""
+(Wang et al., T-RO 2021, section IV; docs/design.md section 2)."""
 
 from __future__ import annotations
 
@@ -495,7 +495,7 @@ def test_defaults_follow_paper():
     assert float(module.memory.abs().max()) <= bound and float(module.memory.std()) > 0.3 * bound
 
 
-# ------------------------------------------------------------------ local score modes (issue 7 part 4)
+# ------------------------------------------------------------------ local score modes
 
 
 def test_top_k_mean_and_the_local_modes_on_a_hand_made_case() -> None:

@@ -1,4 +1,4 @@
-"""``vismem report``: map, GeoJSON/KML and the self-contained review page of a run folder (issue 8).
+"""``vismem report``: map, GeoJSON/KML and the self-contained review page of a run folder.
 
 The run folders are synthetic, written here in the layout and with the fields ``vismem run``
 writes (``runtime/loop.py``: frames.jsonl, events/events.jsonl, events/frame_NNNNNN.jpg with

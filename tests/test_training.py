@@ -1,4 +1,4 @@
-"""Long-term learning (issue 6): decoder, autoencoder, the training loop, torchrun/DDP, export.
+"""Long-term learning: decoder, autoencoder, the training loop, torchrun/DDP, export.
 
 Everything runs on tiny data made here (generated pictures at 64 px), never a download.
 """

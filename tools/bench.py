@@ -14,7 +14,7 @@ p90 (and p99) per stage after ``--warmup`` untimed frames:
   memory is written every frame exactly once);
 - ``score``: the level smoother and the event policy after the step;
 - ``online step``: preprocess + encoder + step + score as ``OnlineLoop.process`` runs them (the
-  loop's own per-frame time: issue 7's target, decoding excluded);
+  loop's own per-frame time: the 15 ms target, decoding excluded);
 - ``mavlink``: ``MavlinkLink.on_frame`` (what the loop thread pays: building and enqueueing the
   frame's messages; the link is not started, no thread sends them); ``n/a`` without pymavlink;
 - ``total``: decode + online step + mavlink, one loop iteration.

@@ -10,7 +10,7 @@ and prints one table row per method:
 - ``--learn-frames START:STOP`` (or ``--state FILE``): short-term learning first (paper V-B) on
   frames [START, STOP) of VIDEO; ``--no-short-term`` then adds the run without it;
 - bundles exported with a local score mode (``vismem export --score top_k_density`` or
-  ``nearest_cell``; DESIGN section 7, issue 7 part 4) are rows named after their mode: the
+  ``nearest_cell``; docs/design.md section 2) are rows named after their mode: the
   graphs compute those scores, exactly as ``vismem run`` would;
 - the naive baselines, on the same frames: ``frame difference`` (mean absolute difference of
   the BGR frame to the previous one, 0 for the first frame) and ``random`` (seeded uniform).

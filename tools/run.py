@@ -50,7 +50,7 @@ def add_run_arguments(parser: argparse.ArgumentParser) -> None:
                         help="when the run ends, write the flight review (report.html, map.png, events.geojson/.kml) "
                         "next to --log / --events (needs matplotlib)")
     parser.add_argument("--quiet", action="store_true", help="print only the summary")
-    mav = parser.add_argument_group("MAVLink (tags events to the autopilot and ground station; DESIGN.md section 6)")
+    mav = parser.add_argument_group("MAVLink (tags events to the autopilot and ground station; docs/design.md section 6)")
     mav.add_argument("--mavlink", metavar="URL",
                      help="pymavlink link: udpout:HOST:PORT, udpin:HOST:PORT, tcp:HOST:PORT or a serial device "
                           "/dev/ttyACM0[,BAUD] (default baud 57600)")

@@ -1,4 +1,4 @@
-"""Sample media that ships inside installed packages (DESIGN.md section 7): nothing is downloaded."""
+"""Sample media that ships inside installed packages (docs/design.md section 7): nothing is downloaded."""
 
 from __future__ import annotations
 

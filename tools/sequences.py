@@ -1,4 +1,4 @@
-"""Harder test sequences, labelled by construction (DESIGN.md section 7, issue 7 part 4).
+"""Harder test sequences, labelled by construction (docs/design.md section 7).
 
 The offline clips (bikes.mp4, tree.avi) only have hard cuts and a hand filling the frame:
 naive frame difference finds those as well as the memory. Real missions are harder: a moving
