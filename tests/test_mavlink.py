@@ -492,6 +492,7 @@ def test_vismem_run_tags_events_to_mavproxy_through_the_autopilot(small_bundle: 
         raise
     run = _vismem("run", "--bundle", str(small_bundle), "--source", str(bikes), "--realtime", "--state", str(state),
                   "--events", str(tmp_path / "events"), "--log", str(tmp_path / "frames.jsonl"), "--score-rate", "4",
+                  "--window", "1",  # raw scores: the small memory recalls a cut's scene one frame later (test_run)
                   "--mavlink", f"udpout:127.0.0.1:{companion}")
     try:
         assert gcs.wait_for("Detected vehicle 1:191", 30), gcs.output()

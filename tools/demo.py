@@ -49,7 +49,7 @@ def ensure_bundle(path: Path, out=print) -> Path:
             out(f"[1/3] bundle at {path} is unusable ({error}); rebuilding it")
     if importlib.util.find_spec("torch") is None:
         raise VismemError("the demo builds its bundle with PyTorch: pip install 'vismem[train]', or pass --bundle DIR")
-    from vismem.export import cli as export_cli
+    from vismem.tools import export as export_cli
 
     out(f"[1/3] bundle: exporting the default bundle to {path}")
     export_cli.main(["--out", str(path), "--force"] if path.exists() else ["--out", str(path)])
