@@ -45,7 +45,7 @@ from vismem.runtime.bundle import NEGLIGIBLE_WEIGHT
 
 
 def active_cubes(weights: torch.Tensor) -> torch.Tensor:
-    """Indices (k,) of the cubes whose weight is above ``NEGLIGIBLE_WEIGHT``, ascending."""
+    """Indices (k,) of the cubes whose reading weight is above ``NEGLIGIBLE_WEIGHT``, ascending."""
     return torch.nonzero(weights > NEGLIGIBLE_WEIGHT).squeeze(1)
 
 
@@ -87,15 +87,19 @@ class FourierMemorySteps(nn.Module):
         # Column w - l holds the conjugate of column l of a real signal's spectrum (l > w // 2).
         mirror = [self.width - column for column in range(self.width // 2 + 1, self.width)]
         self.register_buffer("mirror_columns", torch.tensor(mirror, dtype=torch.int64))
-        self.register_buffer("parseval", torch.tensor(parseval_weights(self.height, self.width), dtype=torch.float32))
+        self.register_buffer("parseval", torch.tensor(parseval_weights(self.height, self.width), dtype=SIMILARITY_DTYPE))
         if config.translation_invariant_read:
-            self.register_buffer("phases", torch.tensor(phase_table(self.height, self.width), dtype=torch.float32))
+            # (K, 2, h*w): gathered by shift into the read-out's (K, 2, k) coefficients with no
+            # transpose before the float64 MatMul (onnxruntime < 1.28 fuses that pair into a
+            # FusedMatMul that has no float64 kernel).
+            phases = torch.tensor(phase_table(self.height, self.width), dtype=SIMILARITY_DTYPE)
+            self.register_buffer("phases", phases.permute(1, 2, 0).contiguous())
 
     def feature_spectrum(self, x: torch.Tensor) -> torch.Tensor:
-        """rfft2 of x (C, h, w), packed like the memory: (K, 2C), real parts then imaginary."""
+        """rfft2 of x (C, h, w), packed like the memory: (K, 2C), real parts then imaginary, in ``SIMILARITY_DTYPE``."""
         spectrum = torch.view_as_real(torch.fft.rfft2(x))  # (C, h, w//2+1, 2)
         spectrum = spectrum.reshape(self.channels, self.frequencies, 2).permute(1, 2, 0)  # (K, 2, C)
-        return spectrum.reshape(self.frequencies, 2 * self.channels)
+        return spectrum.reshape(self.frequencies, 2 * self.channels).to(SIMILARITY_DTYPE)
 
     def inverse(self, real: torch.Tensor, imag: torch.Tensor) -> torch.Tensor:
         """irfft2 of B half spectra given as (B, K) real and imaginary parts -> (B, h, w).
@@ -114,23 +118,14 @@ class FourierMemorySteps(nn.Module):
         return torch.view_as_real(torch.fft.ifft(torch.complex(full_real, full_imag), dim=2))[..., 0]
 
     def inner_products(self, spectrum: torch.Tensor, memory: torch.Tensor) -> torch.Tensor:
-        """<x, M_i> for every cube (N,) by Parseval on the half spectra, in ``SIMILARITY_DTYPE``."""
-        real = torch.matmul(memory.to(SIMILARITY_DTYPE), spectrum.to(SIMILARITY_DTYPE).unsqueeze(-1)).squeeze(-1)
-        return torch.matmul(self.parseval.to(SIMILARITY_DTYPE), real) / (self.height * self.width)
-
-    def squared_norms(self, cubes: torch.Tensor) -> torch.Tensor:
-        """||M_i||^2 (k,) of cube spectra (K, k, 2C) by Parseval, in ``SIMILARITY_DTYPE``.
-
-        Recomputed from the stored cubes at every write, never carried by a recurrence, so no
-        norm drifts over a flight; kept in float64 like the similarities it divides.
-        """
-        energy = torch.square(cubes.to(SIMILARITY_DTYPE)).sum(dim=2)
-        return torch.matmul(self.parseval.to(SIMILARITY_DTYPE), energy) / (self.height * self.width)
+        """<x, M_i> for every cube (N,) by Parseval on the half spectra."""
+        real = torch.matmul(memory, spectrum.unsqueeze(-1)).squeeze(-1)  # (K, N): Re sum_c conj(X) M
+        return torch.matmul(self.parseval, real) / (self.height * self.width)
 
     def norms(self, x: torch.Tensor, sqnorm: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Epsilon-guarded ||x|| and ||M_i|| (N,), in ``SIMILARITY_DTYPE``."""
         x_norm = torch.linalg.vector_norm(x.to(SIMILARITY_DTYPE).flatten(), dim=0).clamp_min(NORM_EPS)
-        return x_norm, sqnorm.to(SIMILARITY_DTYPE).clamp_min(0.0).sqrt().clamp_min(NORM_EPS)
+        return x_norm, sqnorm.clamp_min(0.0).sqrt().clamp_min(NORM_EPS)
 
     def read(self, x: torch.Tensor, memory: torch.Tensor, sqnorm: torch.Tensor, reading_rate=None, cells=None, projection=None):
         """Eqs. (reading), (reading-vector), (cross-correlation), the interest score and its per-cell map."""
@@ -148,16 +143,15 @@ class FourierMemorySteps(nn.Module):
             real, imag = spectrum[:, :channels], spectrum[:, channels:]
             # Columns: Re and Im of sum_c conj(X_c) M_i,c, for all cubes in one batched MatMul.
             conjugate = torch.stack((spectrum, torch.cat((-imag, real), dim=-1)), dim=-1)  # (K, 2C, 2)
-            cross = torch.matmul(memory.to(SIMILARITY_DTYPE), conjugate.to(SIMILARITY_DTYPE))  # (K, N, 2)
+            cross = torch.matmul(memory, conjugate)  # (K, N, 2)
             correlation = self.inverse(cross[..., 0].transpose(0, 1), cross[..., 1].transpose(0, 1))  # (N, h, w)
             flat = correlation.reshape(size, -1)
             inner = flat[:, 0]  # zero shift: <x, M_i>
             best, flat_index = torch.max(flat, dim=1)
             similarity = best / (x_norm * cube_norms)
-            weights = sharpened_softmax(1.0 - similarity, reading_rate, tangent=True).to(memory.dtype)
+            weights = sharpened_softmax(similarity, reading_rate, tangent=True)
             active = active_cubes(weights)
-            ramp = self.phases[flat_index[active]]  # (k, K, 2)
-            coefficients = (weights[active][:, None, None] * ramp).permute(1, 2, 0)  # (K, 2, k)
+            coefficients = self.phases.index_select(2, flat_index[active]) * weights[active]  # (K, 2, k)
             mixed = torch.matmul(coefficients, memory.index_select(1, active))  # (K, 2, 2C)
             readout_real = mixed[:, 0, :channels] - mixed[:, 1, channels:]
             readout_imag = mixed[:, 0, channels:] + mixed[:, 1, :channels]
@@ -165,14 +159,15 @@ class FourierMemorySteps(nn.Module):
         else:
             inner = self.inner_products(spectrum, memory)
             similarity = inner / (x_norm * cube_norms)
-            weights = sharpened_softmax(1.0 - similarity, reading_rate, tangent=True).to(memory.dtype)
+            weights = sharpened_softmax(similarity, reading_rate, tangent=True)
             active = active_cubes(weights)
             mixed = torch.matmul(weights[active], memory.index_select(1, active))  # (K, 2C)
             readout_real, readout_imag = mixed[:, :channels], mixed[:, channels:]
             shifts = torch.zeros(size, 2, dtype=torch.int64)
-        readout = self.inverse(readout_real.transpose(0, 1), readout_imag.transpose(0, 1))  # (C, h, w)
+        # The read-out, score and map need no more than float32 (they feed nothing back).
+        readout = self.inverse(readout_real.transpose(0, 1).to(x.dtype), readout_imag.transpose(0, 1).to(x.dtype))
         score, score_map = frame_score(x, readout, self.config, cells, projection)
-        return readout, similarity.to(memory.dtype), shifts, weights, score, score_map, inner
+        return readout, similarity.to(x.dtype), shifts, weights.to(x.dtype), score, score_map, inner
 
     def write(self, x: torch.Tensor, memory: torch.Tensor, sqnorm: torch.Tensor, usage_complement: torch.Tensor,
               writing_rate=None, cells=None, projection=None):
@@ -194,24 +189,30 @@ class FourierMemorySteps(nn.Module):
             writing_rate = self.config.writing_rate
         x_norm, cube_norms = self.norms(x, sqnorm)
         cosine = inner / (x_norm * cube_norms)
-        weights, complement = addressing_weights(1.0 - cosine, writing_rate, self.config.tangent_write)
+        weights, complement = addressing_weights(cosine, writing_rate, self.config.tangent_write)
         if self.config.use_usage:
             weights, complement = usage_corrected(weights, complement, usage_complement.to(SIMILARITY_DTYPE))
         # 1 - u' = (1 - w)(1 - u): exact in complements, where u itself rounds to 1 in float32.
-        new_usage_complement = (complement * usage_complement.to(SIMILARITY_DTYPE)).to(memory.dtype)
-        weights, complement = weights.to(memory.dtype), complement.to(memory.dtype)
+        new_usage_complement = (complement * usage_complement.to(SIMILARITY_DTYPE)).to(usage_complement.dtype)
         # Only the active cubes are rewritten (the graph returns them and the runtime puts them back
-        # in place); their norms are recomputed from the new spectra, so none drifts over a flight.
-        active = active_cubes(weights)
+        # in place). ||M_i'||^2 = (1-w)^2 ||M_i||^2 + 2 w (1-w) <x, M_i> + w^2 ||x||^2, all float64.
+        # A cube is rewritten where w ||x|| is above 2^-24 ||M_i||: where the change w (x - M_i) is
+        # one that float32 could hold (a fixed cut-off on w would skip writes into small cubes,
+        # e.g. the initial random ones, that a large feature still moves).
+        applied = weights * x_norm > NEGLIGIBLE_WEIGHT * cube_norms
+        active = torch.nonzero(applied).squeeze(1)
         cubes = (memory.index_select(1, active) * complement[active][None, :, None]
                  + weights[active][None, :, None] * spectrum[:, None, :])
-        new_sqnorm = sqnorm.to(SIMILARITY_DTYPE).scatter(0, active, self.squared_norms(cubes))
+        rewritten = (complement * complement * sqnorm + 2.0 * weights * complement * inner
+                     + weights * weights * torch.square(x_norm)).clamp_min(0.0)
+        new_sqnorm = torch.where(applied, rewritten, sqnorm)
         if self.config.score != "nearest_cell":
-            return active, cubes, new_sqnorm, new_usage_complement, weights
+            return active, cubes, new_sqnorm, new_usage_complement, weights.to(x.dtype)
         # The projected memory cells of the nearest-cell score take the same (linear) update.
-        written_cells = (cells.index_select(0, active) * complement[active][:, None, None]
-                         + weights[active][:, None, None] * project_cells(x[None], projection))
-        return active, cubes, new_sqnorm, new_usage_complement, weights, written_cells
+        keep, take = complement[active].to(cells.dtype), weights[active].to(cells.dtype)
+        written_cells = (cells.index_select(0, active) * keep[:, None, None]
+                         + take[:, None, None] * project_cells(x[None], projection))
+        return active, cubes, new_sqnorm, new_usage_complement, weights.to(x.dtype), written_cells
 
 
 class ReadGraph(nn.Module):
@@ -272,7 +273,7 @@ def example_inputs(feature_shape: tuple[int, int, int], config: MemoryConfig, se
         "memory_cells": torch.randn(size, height * width, projection.shape[1], generator=generator),
         "cell_projection": projection,
         "feature": torch.randn(1, channels, height, width, generator=generator),
-        "memory_spectrum": torch.randn(frequencies, size, 2 * channels, generator=generator),
+        "memory_spectrum": torch.randn(frequencies, size, 2 * channels, generator=generator, dtype=SIMILARITY_DTYPE),
         "memory_sqnorm": torch.rand(size, generator=generator, dtype=torch.float64) + 1.0,
         "usage_complement": 1.0 - torch.rand(size, generator=generator) * 0.5,
         "reading_rate": torch.tensor(float(reading_rate), dtype=torch.float32),

@@ -161,7 +161,7 @@ def check_memory_loop(
         x = torch.from_numpy(feature[0])
         _assign(reference, engine.state())
         correlation = cross_correlation(x, reference.memory).flatten(1)  # what the read sees, before the write
-        plain = addressing_weights(1.0 - cube_cosine(x, reference.memory), config.writing_rate, config.tangent_write)
+        plain = addressing_weights(cube_cosine(x, reference.memory), config.writing_rate, config.tangent_write)
         plain = (plain[0].float(), plain[1].float())
         # Only a branch whose two outcomes differ (w_i u_i not negligible) can flip the write.
         unused = reference.usage_complement

@@ -6,7 +6,7 @@ NumPy oracle in the tests. It keeps the memory in its canonical spatial form
 ``memory`` (N, C, h, w) with the usage vector ``usage`` (N,).
 
 Details the paper leaves open follow ``docs/design.md`` section 2: similarities are clipped
-before the tangent (float32 pi/2 is slightly above pi/2), every norm is guarded by an epsilon
+before the tangent (it stays finite), every norm is guarded by an epsilon
 (a black frame must give a finite score), and the usage-corrected writing vector falls back to
 the plain one when the correction would leave nothing to normalise.
 """
@@ -19,7 +19,8 @@ from dataclasses import dataclass
 import torch
 from torch import nn
 
-#: Similarities are clipped to [-1 + SIMILARITY_CLIP, 1 - SIMILARITY_CLIP] before tan(pi/2 * .).
+#: Similarities are clipped to [-1 + SIMILARITY_CLIP, 1 - SIMILARITY_CLIP] before tan(pi/2 * .),
+#: which keeps the tangent finite (a frame identical to a cube would give +inf).
 SIMILARITY_CLIP = 1e-6
 #: The precision of the similarities and the addressing weights (the state stays float32): the
 #: tangent makes the weights 10^3 - 10^4 times as sensitive as the cosines where two cubes compete,
@@ -86,24 +87,30 @@ class ReadResult:
     weights: torch.Tensor  # r: (N,), the reading vector
 
 
-def addressing_weights(dissimilarity: torch.Tensor, rate, tangent: bool = True) -> tuple[torch.Tensor, torch.Tensor]:
-    """softmax(rate * tan(pi/2 * s)) for s = 1 - dissimilarity, and its complement 1 - softmax.
+def addressing_logits(similarity: torch.Tensor, rate: float | torch.Tensor, tangent: bool = True) -> torch.Tensor:
+    """rate * tan(pi/2 * s) (eqs. writing-vector, reading-vector); rate * s without the tangent.
 
-    The paper's sparse addressing (eqs. writing-vector, reading-vector), written in the
-    dissimilarity d = 1 - s: tan(pi/2 (1 - d)) = cot(pi/2 d), which keeps relative precision
-    where s approaches 1 (a recalled scene). Without the tangent (section VII-A ablation) it is
-    softmax(-rate * d), which equals softmax(rate * s).
+    The tangent is taken as cot(pi/2 (1 - s)), which stays finite and exact as s approaches 1 (a
+    recalled scene); s arrives in ``SIMILARITY_DTYPE``, so 1 - s loses nothing.
     """
-    if tangent:
-        logits = rate * half_pi_cotangent(dissimilarity.clamp(SIMILARITY_CLIP, 2.0 - SIMILARITY_CLIP))
-    else:
-        logits = -rate * dissimilarity
+    if not tangent:  # section VII-A ablation: softmax(gamma * D)
+        return rate * similarity
+    return rate * half_pi_cotangent((1.0 - similarity).clamp(SIMILARITY_CLIP, 2.0 - SIMILARITY_CLIP))
+
+
+def sharpened_softmax(similarity: torch.Tensor, rate: float | torch.Tensor, tangent: bool = True) -> torch.Tensor:
+    """softmax(rate * tan(pi/2 * s)) - the paper's sparse addressing (the reading vector)."""
+    logits = addressing_logits(similarity, rate, tangent)
+    exponent = torch.exp(logits - logits.amax(dim=0))
+    return exponent / exponent.sum(dim=0)
+
+
+def addressing_weights(
+    similarity: torch.Tensor, rate: float | torch.Tensor, tangent: bool = True
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """The sharpened softmax and its complement 1 - softmax, each to its own relative precision (the writing vector)."""
+    logits = addressing_logits(similarity, rate, tangent)
     return normalised_with_complement(torch.exp(logits - logits.amax(dim=0)))
-
-
-def sharpened_softmax(dissimilarity: torch.Tensor, rate, tangent: bool = True) -> torch.Tensor:
-    """The addressing weights alone (``addressing_weights`` without the complement)."""
-    return addressing_weights(dissimilarity, rate, tangent)[0]
 
 
 #: Halvings of the angle before the Taylor series of tan (``half_pi_cotangent``).
@@ -111,17 +118,18 @@ _TAN_HALVINGS = 5
 
 
 def half_pi_cotangent(dissimilarity: torch.Tensor) -> torch.Tensor:
-    """cot(pi/2 * d) for d in (0, 2), to the precision of d's dtype, from + - * / alone.
+    """cot(pi/2 * d) for d in (0, 2) from + - * / alone: relative error ~1e-15 for d <= 1 in float64.
 
     onnxruntime has no float64 Tan, Sin or Cos (some releases not even Cos), and the tangent of
-    a float32 argument loses what the float64 similarities gained. So: tan of the angle divided
-    by 2^5 (at most pi/64) by its Taylor series, doubled back up to the half angle
-    (tan 2x = 2 tan x / (1 - tan^2 x)), then cot a = (1 - t^2) / (2t) with t = tan(a / 2),
-    which stays finite at a = pi/2 and goes to -inf as d -> 2.
+    a float32 argument would lose what the float64 similarities gained. So: tan of the angle
+    divided by 2^5 (at most pi/64 for d <= 1) by its Taylor series, doubled back up to the half
+    angle (tan 2x = 2 tan x / (1 - tan^2 x)), then cot a = (1 - t^2) / (2t) with t = tan(a / 2),
+    which stays finite at a = pi/2 and goes to -inf as d -> 2. For d in (1, 2) - similarities
+    below 0, whose weights vanish - the series is good to ~1e-8.
     """
     x = dissimilarity * (math.pi / 2 ** (_TAN_HALVINGS + 1))
     square = x * x
-    # tan x = x + x^3/3 + 2x^5/15 + 17x^7/315 + 62x^9/2835 + 1382x^11/155925 (next term < 1e-17 here)
+    # tan x = x + x^3/3 + 2x^5/15 + 17x^7/315 + 62x^9/2835 + 1382x^11/155925 (next term < 1e-17 for x <= pi/64)
     series = 1382.0 / 155925.0
     for coefficient in (62.0 / 2835.0, 17.0 / 315.0, 2.0 / 15.0, 1.0 / 3.0, 1.0):
         series = series * square + coefficient
@@ -328,7 +336,7 @@ class VisualMemory(nn.Module):
             similarity = cube_cosine(x, memory)
             shifts = torch.zeros(memory.shape[0], 2, dtype=torch.long, device=memory.device)
             aligned = memory
-        weights = sharpened_softmax(1.0 - similarity, self.config.reading_rate, tangent=True).to(memory.dtype)
+        weights = sharpened_softmax(similarity, self.config.reading_rate, tangent=True).to(memory.dtype)
         similarity = similarity.to(memory.dtype)
         readout = torch.einsum("n,nchw->chw", weights, aligned)
         return ReadResult(readout=readout, similarity=similarity, shifts=shifts, weights=weights)
@@ -349,8 +357,8 @@ class VisualMemory(nn.Module):
     def writing_vectors(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """The writing vector w and its complement 1 - w, each to its own relative precision."""
         x = self._check(x)
-        dissimilarity = 1.0 - cube_cosine(x, self.memory)
-        weights, complement = addressing_weights(dissimilarity, self.config.writing_rate, self.config.tangent_write)
+        weights, complement = addressing_weights(cube_cosine(x, self.memory), self.config.writing_rate,
+                                                 self.config.tangent_write)
         if self.config.use_usage:
             weights, complement = usage_corrected(weights, complement, self.usage_complement.to(SIMILARITY_DTYPE))
         return weights.to(self.memory.dtype), complement.to(self.memory.dtype)

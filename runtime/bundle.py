@@ -34,9 +34,10 @@ SCORE_MODES = ("global", "top_k_density", "nearest_cell")  # see vismem.models.m
 #: The nearest-cell score's extra inputs: the memory's projected cells and the projection.
 CELL_INPUTS = ("memory_cells", "cell_projection")
 CELL_PROJECTION = "cell_projection.npy"
-#: A writing or reading weight at or below 2**-24 (the float32 spacing just below 1) moves a cube
-#: by at most about one float32 step: the read-out and the write leave such cubes out, and the
-#: write graphs return only the cubes above it.
+#: 2**-24, the float32 spacing just below 1. The read-out leaves out the cubes whose reading
+#: weight is at or below it; the write leaves out a cube where w ||x|| is at or below it times
+#: ||M_i|| (the change would be below the cube's float32 resolution) and returns only the cubes
+#: it rewrote.
 NEGLIGIBLE_WEIGHT = 2.0**-24
 GOLDEN = "golden.npz"  # golden inputs and outputs for ``vismem check`` (vismem.runtime.golden)
 #: The graphs' IR version and opset, and the onnxruntime releases the compatibility matrix passed.

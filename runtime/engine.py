@@ -172,9 +172,9 @@ class MemoryEngine:
         self._check_signature("read", self.read_session)
         self._check_signature("write", self.write_session)
         self._check_signature("step", self.step_session)
+        self._sessions = {"read": self.read_session, "write": self.write_session, "step": self.step_session}
         self._projection = bundle.cell_projection()
         self._resident: ResidentMemory | None = None
-        self.last_outputs: dict[str, np.ndarray] = {}  # the fused step's outputs of the last frame, by name
         # Graph inputs by name: the memory state, the rates, and the nearest-cell inputs if any.
         self._bound: dict[str, ort.OrtValue] = {}
         self.reading_rate = bundle.memory.reading_rate
@@ -265,8 +265,7 @@ class MemoryEngine:
 
     def run_graph(self, graph: str, feature: np.ndarray | ort.OrtValue) -> dict[str, np.ndarray]:
         """Every output of one graph ("read", "write" or "step") by name, the memory left unchanged."""
-        sessions = {"read": self.read_session, "write": self.write_session, "step": self.step_session}
-        return self._run(graph, sessions[graph], feature)
+        return self._run(graph, self._sessions[graph], feature)
 
     def read(self, feature: np.ndarray | ort.OrtValue) -> ReadOutput:
         """Recall the memory for one feature (1, C, h, w); the memory is not changed."""
@@ -281,7 +280,7 @@ class MemoryEngine:
 
         Returns the read (computed before the write, paper section V-C) and the writing vector.
         """
-        outputs = self.last_outputs = self._run("step", self.step_session, feature)
+        outputs = self._run("step", self.step_session, feature)
         return self._read_output(outputs), self._apply_write(outputs)
 
 

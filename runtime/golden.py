@@ -5,8 +5,9 @@ features with every graph's outputs (``golden.npz``). ``vismem check`` runs the 
 through the graphs with the installed onnxruntime and execution provider and compares: float
 outputs within a relative tolerance of their scale (``TOLERANCE`` for each graph on recorded
 inputs, ``SEQUENCE_TOLERANCE`` for the scores of the free-running sequence), integer outputs
-(argmax shifts of the cubes that take part in the read-out, the written cubes) equal. It is the first command to run on a
-drone after copying a bundle: a device that passes computes what the export computed.
+(argmax shifts of the cubes that take part in the read-out, the cubes a write rewrites) equal.
+It is the first command to run on a drone after copying a bundle: a device that passes computes
+what the export computed.
 """
 
 from __future__ import annotations
@@ -22,17 +23,13 @@ from vismem.runtime.engine import EncoderEngine, MemoryEngine
 from vismem.core.errors import BundleError
 
 #: Relative deviation (max |got - recorded| / max |recorded|) a device may show on a graph's float
-#: outputs for recorded inputs (measured: <= 1.2e-7 on onnxruntime 1.16-1.32).
+#: outputs for recorded inputs (measured: <= 2e-7 on onnxruntime 1.16-1.32).
 TOLERANCE = 1e-5
 #: The same for the scores of the 50-frame free-running sequence, where each frame starts from
 #: the state the device itself computed: a 1e-7 difference in a kernel grows where two cubes
 #: compete, as the float64 equations do under 1e-7 feature noise (1.3e-4 on bikes.mp4); measured
-#: 5.2e-5 (score map) between onnxruntime 1.16-1.18 and 1.32, far below the 1e-3 an event could notice.
+#: 2.1e-5 between onnxruntime 1.16-1.18 and 1.32, far below the 1e-3 an event could notice.
 SEQUENCE_TOLERANCE = 1e-4
-#: Per-frame outputs of the fused step recorded over the sequence (the read's and the write's).
-#: Only what the loop reports is compared over the free-running sequence: the addressing weights
-#: of a frame where two cubes compete move 10^2 times more than the scores do.
-SEQUENCE_OUTPUTS = ("score", "score_map")
 #: Too large to keep (every cube of a dense first write): checked through the norms they give
 #: (``new_memory_sqnorm``) and the frames after them.
 UNRECORDED = ("written_spectra", "written_cells")
@@ -46,23 +43,25 @@ def record(bundle: Bundle, image: np.ndarray, features: np.ndarray) -> dict[str,
 
 
 def _memory_outputs(bundle: Bundle, features: np.ndarray, providers: list[str] | None = None) -> dict[str, np.ndarray]:
+    """Single read and write shots from the initial memory, then the free-running online sequence.
+
+    Over the sequence only what the loop reports is kept (scores, score maps, the shifts of the
+    cubes in the read-out): where two cubes compete the addressing weights move 10^2 times more
+    than the scores. The single write shot checks the written cubes exactly.
+    """
     engine = MemoryEngine(bundle, bundle.initial_state(), providers)
     outputs: dict[str, np.ndarray] = {}
     for graph in ("read", "write"):  # single shots from the initial memory
         for name, value in engine.run_graph(graph, features[0]).items():
             if name not in UNRECORDED:
                 outputs[f"{graph}/{name}"] = value
-    steps: dict[str, list[np.ndarray]] = {name: [] for name in (*SEQUENCE_OUTPUTS, "shifts", "written")}
+    steps: dict[str, list[np.ndarray]] = {"score": [], "score_map": [], "shifts": []}
     for feature in features:
         read, _ = engine.observe(feature)
-        last = engine.last_outputs
-        for name in SEQUENCE_OUTPUTS:
-            steps[name].append(np.asarray(last[name]))
+        steps["score"].append(np.float32(read.score))
+        steps["score_map"].append(read.score_map)
         # Shifts matter only for the cubes in the read-out; elsewhere a near-tie may go either way.
         steps["shifts"].append(np.where((read.weights > NEGLIGIBLE_WEIGHT)[:, None], read.shifts, -1))
-        written = np.zeros(bundle.memory.size, bool)
-        written[last["written_cubes"]] = True
-        steps["written"].append(written)
     outputs.update({f"step/{name}": np.stack(values) for name, values in steps.items()})
     return outputs
 

@@ -219,11 +219,13 @@ def _read_extra(raw: np.ndarray, path: Path) -> dict[str, Any]:
 class ResidentMemory:
     """The memory as the graphs hold it between frames.
 
-    ``spectrum`` (K, N, 2C) float32 with K = h * (w // 2 + 1): ``spectrum[k, i, c]`` and
+    ``spectrum`` (K, N, 2C) float64 with K = h * (w // 2 + 1) (the similarities are taken in
+    float64, and a float64 resident memory saves them a cast of the whole memory every frame;
+    on disk the state is float32): ``spectrum[k, i, c]`` and
     ``spectrum[k, i, C + c]`` are the real and imaginary parts of rfft2(M_i,c) at frequency k
     (row-major over h, w // 2 + 1). With frequency first, both memory contractions of a read
-    are batched matrix products. ``sqnorm`` (N,) float64 holds ||M_i||^2, recomputed by the write
-    graph for the cubes it rewrites and here at every conversion. ``usage_complement`` (N,) is
+    are batched matrix products. ``sqnorm`` (N,) float64 holds ||M_i||^2, updated by the write
+    graph's float64 recurrence and recomputed here at every conversion. ``usage_complement`` (N,) is
     1 - u as in MemoryState.
     ``cells`` (N, h*w, c), only for the nearest-cell score: every memory cell (a C-vector)
     projected to c channels, derived from the spatial memory here and kept up to date by the
@@ -283,8 +285,8 @@ def to_resident(state: MemoryState, projection: np.ndarray | None = None) -> Res
     if projection is not None:
         cells = np.ascontiguousarray(memory.reshape(size, channels, -1).transpose(0, 2, 1) @ projection, dtype=np.float32)
     return ResidentMemory(
-        spectrum=np.ascontiguousarray(packed, dtype=np.float32),
-        sqnorm=sqnorm,  # float64, as the graphs divide by it (see vismem.models.memory.SIMILARITY_DTYPE)
+        spectrum=np.ascontiguousarray(packed),
+        sqnorm=sqnorm,
         usage_complement=state.usage_complement.copy(),
         cells=cells,
     )
