@@ -20,18 +20,16 @@ import torch
 
 from vismem import __version__
 from vismem.export.onnx_export import DEFAULT_OPSET, export_encoder, export_graph, export_memory_graphs
-from vismem.export.parity import ParityReport, pan_sequence, run_parity
+from vismem.export.parity import LOOP_FRAMES, ParityReport, run_parity
 from vismem.models.encoders import DEFAULT_ENCODER, build_encoder, encoder_info
 from vismem.models.memory import MemoryConfig, VisualMemory
 from vismem.runtime import bundle as bundle_format
 from vismem.runtime.bundle import load_bundle, parse_manifest, sha256_file
 from vismem.runtime import golden
-from vismem.runtime.engine import EncoderEngine
 from vismem.core.errors import VismemError
 from vismem.runtime.preprocess import Preprocessor
 from vismem.runtime.state import MemoryState, save_state
 
-GOLDEN_FRAMES = 50  # the online sequence 'vismem check' replays (and the compatibility matrix)
 DECODER_TOLERANCE = 1e-3  # max |onnxruntime - torch| relative to max |torch| of decoder.onnx
 #: The level threshold suggested per score mode (the runtime's default for --threshold): the
 #: modes' scales differ - a mean of the two most novel cells runs about twice the global mean.
@@ -139,9 +137,8 @@ def build_manifest(options: ExportOptions, feature_shape: tuple[int, int, int], 
         "opset": options.opset,
         "portability": {
             "ir_version": bundle_format.IR_VERSION,
-            "opset": options.opset,
             "onnxruntime_tested": list(bundle_format.ONNXRUNTIME_TESTED),
-            "golden": {"file": bundle_format.GOLDEN, "frames": GOLDEN_FRAMES, "tolerance": golden.TOLERANCE,
+            "golden": {"file": bundle_format.GOLDEN, "frames": LOOP_FRAMES, "tolerance": golden.TOLERANCE,
                        "sequence_tolerance": golden.SEQUENCE_TOLERANCE,
                        "recorded_with": golden.software_versions()},
         },
@@ -198,9 +195,9 @@ def write_bundle(options: ExportOptions, progress=print) -> tuple[Path, ParityRe
                                     "input": [training["input"]["width"], training["input"]["height"]]}
         _seal(staging, manifest)
         progress("checking parity against PyTorch")
-        bundle = load_bundle(staging)
+        bundle = load_bundle(staging, golden=False)  # recorded below, from this very bundle
         frames = options.parity_frames or default_real_frames()
-        report = run_parity(bundle, encoder, options.memory, state, frames)
+        report, features = run_parity(bundle, encoder, options.memory, state, frames)
         manifest["parity"] = report.as_dict()
         if decoder is not None:
             difference = manifest["parity"]["decoder_max_rel_diff"] = _decoder_parity(staging / "decoder.onnx", encoder, decoder, bundle)
@@ -213,8 +210,9 @@ def write_bundle(options: ExportOptions, progress=print) -> tuple[Path, ParityRe
             manifest["int8"] = quantize_encoder(bundle, staging / "encoder.int8.onnx", options.int8_calibration)
             manifest["graphs"]["encoder_int8"] = {"file": "encoder.int8.onnx", "inputs": ["image"], "outputs": ["feature"]}
         if report.passed:
-            progress(f"recording golden outputs for 'vismem check' ({GOLDEN_FRAMES} frames)")
-            np.savez(staging / bundle_format.GOLDEN, **golden_records(load_bundle(staging), frames))
+            progress(f"recording golden outputs for 'vismem check' ({len(features)} frames)")
+            image = Preprocessor(bundle.input)(frames[0]).copy()
+            np.savez(staging / bundle_format.GOLDEN, **golden.record(bundle, image, features))
         _seal(staging, manifest)
         if not report.passed:
             raise VismemError("parity check failed, no bundle written: " + "; ".join(report.failures))
@@ -224,14 +222,6 @@ def write_bundle(options: ExportOptions, progress=print) -> tuple[Path, ParityRe
         if staging.exists():
             shutil.rmtree(staging, ignore_errors=True)
     return options.out, report
-
-
-def golden_records(bundle, frames_bgr: list[np.ndarray]) -> dict[str, np.ndarray]:
-    """``vismem check``'s inputs and this onnxruntime's outputs: one image and an online pan over real frames."""
-    preprocess, encoder = Preprocessor(bundle.input), EncoderEngine(bundle)
-    image = preprocess(frames_bgr[0]).copy()
-    features = np.concatenate([encoder(preprocess(frame)) for frame in pan_sequence(frames_bgr, GOLDEN_FRAMES)])[:, None]
-    return golden.record(bundle, image, np.ascontiguousarray(features, np.float32))
 
 
 def _decoder_parity(path: Path, encoder: torch.nn.Module, decoder: torch.nn.Module, bundle) -> float:

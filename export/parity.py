@@ -31,7 +31,7 @@ from vismem.models.memory import (
     addressing_weights,
     cross_correlation,
     cube_cosine,
-    normalised_with_complement,
+    usage_corrected,
 )
 from vismem.runtime.bundle import Bundle
 from vismem.runtime.engine import EncoderEngine, MemoryEngine
@@ -39,6 +39,7 @@ from vismem.runtime.preprocess import Preprocessor
 from vismem.runtime.state import MemoryState
 
 SCORE_TOLERANCE = 1e-4
+LOOP_FRAMES = 50  # the online loop checked at export, recorded as the golden sequence too
 MEMORY_TOLERANCE = 1e-3
 ENCODER_TOLERANCE = 1e-3  # max |difference| relative to max |reference feature|
 #: Relative gap between two correlation peaks below which the argmax is a float32 coin toss.
@@ -121,19 +122,15 @@ def _reference(bundle: Bundle, config: MemoryConfig, state: MemoryState) -> Visu
 
 
 def _assign(memory: VisualMemory, state: MemoryState) -> None:
-    memory.assign(torch.from_numpy(state.memory), torch.from_numpy(state.usage), torch.from_numpy(state.usage_complement))
+    memory.assign(torch.from_numpy(state.memory), usage_complement=torch.from_numpy(state.usage_complement))
 
 
 def _write_with_flipped_branch(
     reference: VisualMemory, x: torch.Tensor, plain: tuple[torch.Tensor, torch.Tensor], ambiguous: torch.Tensor
 ) -> tuple[np.ndarray, np.ndarray]:
     """The reference's write of x had the ambiguous w_i < u_i comparisons gone the other way."""
-    weights, complement = plain
     unused = reference.usage_complement
-    less = (complement > unused) ^ ambiguous
-    corrected = torch.where(less, weights * unused, weights)
-    if corrected.sum() > 1e-12:
-        weights, complement = normalised_with_complement(corrected)
+    weights, complement = usage_corrected(*plain, unused, flipped=ambiguous)
     memory = complement[:, None, None, None] * reference.memory + weights[:, None, None, None] * x
     return memory.numpy(), (1.0 - complement * unused).numpy()
 
@@ -234,10 +231,14 @@ def run_parity(
     config: MemoryConfig,
     state: MemoryState,
     real_frames_bgr: list[np.ndarray],
-    loop_frames: int = 50,
+    loop_frames: int = LOOP_FRAMES,
     seed: int = 0,
-) -> ParityReport:
-    """All parity checks for a freshly exported (not yet published) bundle folder."""
+) -> tuple[ParityReport, np.ndarray]:
+    """All parity checks for a freshly exported (not yet published) bundle folder.
+
+    Returns the report and the online loop's features (F, 1, C, h, w), which the export also
+    records as the golden sequence.
+    """
     report = ParityReport()
     preprocess = Preprocessor(bundle.input)
     encoder_engine = EncoderEngine(bundle)
@@ -247,7 +248,7 @@ def run_parity(
     real_images = [preprocess(frame).copy() for frame in real_frames_bgr]
     check_encoder(encoder, encoder_engine, random_images + real_images, report)
     frames = pan_sequence(real_frames_bgr, loop_frames)
-    features = [encoder_engine(preprocess(frame)) for frame in frames]
+    features = np.stack([encoder_engine(preprocess(frame)) for frame in frames])
     for fused in (False, True):
-        check_memory_loop(bundle, config, state, features, report, fused=fused)
-    return report
+        check_memory_loop(bundle, config, state, list(features), report, fused=fused)
+    return report, features

@@ -154,7 +154,7 @@ def normalised_with_complement(values: torch.Tensor) -> tuple[torch.Tensor, torc
 
 
 def usage_corrected(
-    weights: torch.Tensor, complement: torch.Tensor, usage_complement: torch.Tensor
+    weights: torch.Tensor, complement: torch.Tensor, usage_complement: torch.Tensor, flipped: torch.Tensor | None = None
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """Eq. (writing-update) in complements: where w_i < u_i, w_i <- w_i (1 - u_i), renormalised.
 
@@ -162,9 +162,11 @@ def usage_corrected(
     1 - w_i > 1 - u_i, decided on values that keep their relative precision as w and u approach
     1. If the corrected weights sum to (almost) nothing - every cube fully used - the plain
     writing vector is kept, as the paper says. Returns the weights and their complements.
+    ``flipped`` (bool, N) turns those comparisons the other way (parity's near-ties).
     Written without Python branching so the exported graphs use this very function.
     """
-    corrected = torch.where(complement > usage_complement, weights * usage_complement, weights)
+    less = complement > usage_complement
+    corrected = torch.where(less if flipped is None else less ^ flipped, weights * usage_complement, weights)
     share, share_complement = normalised_with_complement(corrected)
     usable = corrected.sum(dim=0) > USAGE_SUM_EPS
     return torch.where(usable, share, weights), torch.where(usable, share_complement, complement)
@@ -279,11 +281,10 @@ class VisualMemory(nn.Module):
 
     ``usage_complement`` (1 - u) is the state the write works on: its update
     1 - u' = (1 - w)(1 - u) is exact in float32 where u itself rounds to 1, and the usage
-    correction compares it with 1 - w. ``usage`` is kept beside it as 1 - that, for display.
+    correction compares it with 1 - w. ``usage`` is derived from it.
     """
 
     memory: torch.Tensor
-    usage: torch.Tensor
     usage_complement: torch.Tensor
 
     def __init__(
@@ -299,7 +300,6 @@ class VisualMemory(nn.Module):
             raise ValueError(f"feature shape must be positive (C, h, w), got {feature_shape}")
         self.feature_shape = (channels, height, width)
         self.register_buffer("memory", torch.empty(self.config.size, channels, height, width))
-        self.register_buffer("usage", torch.zeros(self.config.size))
         self.register_buffer("usage_complement", torch.ones(self.config.size))
         if self.config.score == "nearest_cell":
             self.register_buffer("projection", cell_projection(channels, self.config.cell_channels))
@@ -311,8 +311,12 @@ class VisualMemory(nn.Module):
         fan_in = self.memory[0].numel()
         bound = math.sqrt(6.0 / fan_in)
         self.memory.uniform_(-bound, bound, generator=generator)
-        self.usage.zero_()
         self.usage_complement.fill_(1.0)
+
+    @property
+    def usage(self) -> torch.Tensor:
+        """u (N,), as 1 - the complement the write keeps (a new tensor)."""
+        return 1.0 - self.usage_complement
 
     def _check(self, x: torch.Tensor) -> torch.Tensor:
         if tuple(x.shape) != self.feature_shape:
@@ -342,11 +346,12 @@ class VisualMemory(nn.Module):
         return ReadResult(readout=readout, similarity=similarity, shifts=shifts, weights=weights)
 
     @torch.no_grad()
-    def assign(self, memory: torch.Tensor, usage: torch.Tensor, usage_complement: torch.Tensor | None = None) -> None:
-        """Set the state; without ``usage_complement`` it is taken as 1 - usage (all a usage alone can tell)."""
+    def assign(self, memory: torch.Tensor, usage: torch.Tensor | None = None,
+               usage_complement: torch.Tensor | None = None) -> None:
+        """Set the state from the usage's complement, or from a usage alone (its complement taken as 1 - it)."""
         self.memory.copy_(memory)
-        self.usage.copy_(usage)
-        self.usage_complement.copy_(1.0 - self.usage if usage_complement is None else usage_complement)
+        self.usage_complement.copy_(1.0 - usage.to(self.usage_complement.dtype) if usage_complement is None
+                                    else usage_complement)
 
     @torch.no_grad()
     def writing_weights(self, x: torch.Tensor) -> torch.Tensor:
@@ -369,7 +374,6 @@ class VisualMemory(nn.Module):
         x = self._check(x)
         weights, complement = self.writing_vectors(x)
         self.usage_complement.mul_(complement)
-        self.usage.copy_(1.0 - self.usage_complement)
         self.memory.mul_(complement[:, None, None, None]).add_(weights[:, None, None, None] * x)
         return weights
 

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import logging
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -18,6 +19,8 @@ import numpy as np
 
 from vismem.core.errors import BundleError, StateError
 from vismem.runtime.state import MemoryState, load_state
+
+log = logging.getLogger(__name__)
 
 FORMAT = "vismem-bundle"
 FORMAT_VERSION = 4
@@ -114,6 +117,28 @@ class MemorySpec:
 
 
 @dataclass(frozen=True)
+class Portability:
+    """Where the bundle's graphs are known to compute alike, and what ``vismem check`` holds a device to."""
+
+    ir_version: int
+    onnxruntime_oldest: str
+    onnxruntime_newest: str
+    tolerance: float  # a graph's float outputs on the golden inputs, relative
+    sequence_tolerance: float  # the scores of the free-running golden sequence, relative
+
+
+def release(version: str) -> tuple[int, ...]:
+    """'1.16.3' -> (1, 16, 3); local or pre-release suffixes ('1.20.0+cu118', '1.19.0.dev1') are ignored."""
+    parts = []
+    for part in version.split("+")[0].split(".")[:3]:
+        digits = part[: len(part) - len(part.lstrip("0123456789"))]
+        if not digits:
+            break
+        parts.append(int(digits))
+    return tuple(parts)
+
+
+@dataclass(frozen=True)
 class Bundle:
     """A verified bundle: its folder, parsed manifest and the pieces the runtime needs."""
 
@@ -122,6 +147,7 @@ class Bundle:
     input: InputSpec
     feature_shape: tuple[int, int, int]
     memory: MemorySpec
+    portability: Portability
 
     @property
     def signatures(self) -> dict[str, tuple[tuple[str, ...], tuple[str, ...]]]:
@@ -190,7 +216,24 @@ def _score_spec(score: dict[str, Any], where: str) -> dict[str, Any]:
     return {"score": mode, "score_cells": cells, "cell_channels": channels, "event_threshold": threshold}
 
 
-def parse_manifest(manifest: dict[str, Any], where: str) -> tuple[InputSpec, tuple[int, int, int], MemorySpec]:
+def _portability_spec(manifest: dict[str, Any], where: str) -> Portability:
+    portability = _require(manifest, "portability", dict, where)
+    where = f"{where} portability"
+    tested = _require(portability, "onnxruntime_tested", list, where)
+    if len(tested) != 2 or not all(isinstance(v, str) and len(release(v)) >= 2 for v in tested):
+        raise BundleError(f"{where}: onnxruntime_tested must be [oldest, newest] release strings, got {tested!r}")
+    golden = _require(portability, "golden", dict, where)
+    tolerances = [float(_require(golden, key, (int, float), f"{where} golden")) for key in ("tolerance", "sequence_tolerance")]
+    if not all(0.0 < value < 1.0 for value in tolerances):
+        raise BundleError(f"{where} golden: tolerances must be in (0, 1), got {tolerances}")
+    if _require(golden, "file", str, f"{where} golden") != GOLDEN:
+        raise BundleError(f"{where} golden: file must be {GOLDEN!r}")
+    return Portability(_require(portability, "ir_version", int, where), *tested, *tolerances)
+
+
+def parse_manifest(
+    manifest: dict[str, Any], where: str
+) -> tuple[InputSpec, tuple[int, int, int], MemorySpec, Portability]:
     """Validate the manifest's structure and values; returns its typed parts."""
     if manifest.get("format") != FORMAT:
         raise BundleError(f"{where}: not a vismem bundle manifest (format {manifest.get('format')!r})")
@@ -253,11 +296,14 @@ def parse_manifest(manifest: dict[str, Any], where: str) -> tuple[InputSpec, tup
                 f"expected {list(inputs)} and {list(outputs)}"
             )
     _require(manifest, "files", dict, where)
-    return input_spec, feature_shape, memory_spec  # type: ignore[return-value]
+    return input_spec, feature_shape, memory_spec, _portability_spec(manifest, where)  # type: ignore[return-value]
 
 
-def load_bundle(path: str | Path) -> Bundle:
-    """Open a bundle folder, verifying manifest, graph signatures and every file's sha256."""
+def load_bundle(path: str | Path, golden: bool = True) -> Bundle:
+    """Open a bundle folder, verifying manifest, graph signatures and every file's sha256.
+
+    ``golden=False`` is for the export, which loads its bundle before it records the golden outputs.
+    """
     path = Path(path)
     manifest_path = path / MANIFEST
     if not path.is_dir():
@@ -270,9 +316,10 @@ def load_bundle(path: str | Path) -> Bundle:
         raise BundleError(f"{manifest_path}: unreadable manifest ({error})") from None
     if not isinstance(manifest, dict):
         raise BundleError(f"{manifest_path}: manifest must be a JSON object")
-    input_spec, feature_shape, memory_spec = parse_manifest(manifest, str(manifest_path))
+    input_spec, feature_shape, memory_spec, portability = parse_manifest(manifest, str(manifest_path))
+    _check_onnxruntime(path, portability)
     listed = manifest["files"]
-    needed = {graph["file"] for graph in manifest["graphs"].values()} | {INITIAL_STATE}
+    needed = {graph["file"] for graph in manifest["graphs"].values()} | {INITIAL_STATE, *((GOLDEN,) if golden else ())}
     if memory_spec.score == "nearest_cell":
         needed.add(CELL_PROJECTION)
     for name in sorted(needed - set(listed)):
@@ -285,4 +332,20 @@ def load_bundle(path: str | Path) -> Bundle:
             raise BundleError(f"{file_path}: missing from the bundle")
         if sha256_file(file_path) != expected:
             raise BundleError(f"{file_path}: sha256 does not match the manifest (truncated or modified)")
-    return Bundle(path=path, manifest=manifest, input=input_spec, feature_shape=feature_shape, memory=memory_spec)
+    return Bundle(path=path, manifest=manifest, input=input_spec, feature_shape=feature_shape, memory=memory_spec,
+                  portability=portability)
+
+
+def _check_onnxruntime(path: Path, portability: Portability) -> None:
+    """Refuse, in one line, an onnxruntime older than the releases the bundle's graphs were tested on."""
+    import onnxruntime  # the runtime's own dependency; imported here so parsing a manifest needs none
+
+    oldest, newest = portability.onnxruntime_oldest, portability.onnxruntime_newest
+    if release(onnxruntime.__version__) < release(oldest):
+        raise BundleError(
+            f"{path}: needs onnxruntime >= {oldest} (its graphs are tested on {oldest} to {newest}), "
+            f"this is {onnxruntime.__version__}: pip install 'onnxruntime>={oldest}'"
+        )
+    if release(onnxruntime.__version__)[:2] > release(newest)[:2]:
+        log.info("onnxruntime %s is newer than the releases %s was tested on (%s to %s); "
+                 "'vismem check' tells whether it reproduces the export", onnxruntime.__version__, path, oldest, newest)

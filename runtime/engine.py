@@ -107,33 +107,6 @@ def session_options(threads: int | None) -> ort.SessionOptions:
     return options
 
 
-def _release(version: str) -> tuple[int, ...]:
-    """'1.16.3' -> (1, 16, 3); local or pre-release suffixes ('1.20.0+cu118', '1.19.0.dev1') are ignored."""
-    parts = []
-    for part in version.split("+")[0].split(".")[:3]:
-        digits = "".join(ch for ch in part if ch.isdigit()) if part[:1].isdigit() else ""
-        if not digits:
-            break
-        parts.append(int(digits))
-    return tuple(parts)
-
-
-def check_onnxruntime(bundle: Bundle) -> None:
-    """Refuse, in one line, an onnxruntime older than the releases the bundle's graphs were tested on."""
-    tested = bundle.manifest.get("portability", {}).get("onnxruntime_tested")
-    if not tested:
-        return
-    oldest, newest = tested
-    if _release(ort.__version__) < _release(oldest):
-        raise BundleError(
-            f"{bundle.path}: needs onnxruntime >= {oldest} (its graphs are tested on {oldest} to {newest}), "
-            f"this is {ort.__version__}: pip install 'onnxruntime>={oldest}'"
-        )
-    if _release(ort.__version__)[:2] > _release(newest)[:2]:
-        log.info("onnxruntime %s is newer than the releases this bundle was tested on (%s to %s); "
-                 "'vismem check' tells whether it reproduces the export", ort.__version__, oldest, newest)
-
-
 def open_session(path, providers: list[str], threads: int | None) -> ort.InferenceSession:
     """An InferenceSession, with onnxruntime's load errors turned into one line naming the file."""
     try:
@@ -161,7 +134,6 @@ class MemoryEngine:
     def __init__(
         self, bundle: Bundle, state: MemoryState, providers: list[str] | None = None, threads: int | None = None
     ) -> None:
-        check_onnxruntime(bundle)
         self.bundle = bundle
         self.providers = resolve_providers(providers)
         self._signatures = bundle.signatures  # built once: _run looks them up every frame
@@ -293,7 +265,6 @@ class EncoderEngine:
     def __init__(
         self, bundle: Bundle, providers: list[str] | None = None, threads: int | None = None, int8: bool = False
     ) -> None:
-        check_onnxruntime(bundle)
         self.providers = resolve_providers(providers)
         graph = "encoder_int8" if int8 else "encoder"
         if not bundle.has_graph(graph):

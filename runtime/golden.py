@@ -97,9 +97,11 @@ def software_versions() -> dict[str, str]:
             "machine": platform.machine()}
 
 
-def check(bundle: Bundle, providers: list[str] | None = None, tolerance: float = TOLERANCE,
-          sequence_tolerance: float = SEQUENCE_TOLERANCE) -> CheckReport:
-    """Reproduce the bundle's golden records here; raises BundleError if the bundle has none."""
+def check(bundle: Bundle, providers: list[str] | None = None, tolerance: float | None = None,
+          sequence_tolerance: float | None = None) -> CheckReport:
+    """Reproduce the bundle's golden records here, to the tolerances its manifest records unless given."""
+    tolerance = bundle.portability.tolerance if tolerance is None else tolerance
+    sequence_tolerance = bundle.portability.sequence_tolerance if sequence_tolerance is None else sequence_tolerance
     path = bundle.path / GOLDEN
     try:
         with np.load(path, allow_pickle=False) as archive:

@@ -62,32 +62,31 @@ def _normalise_extra(extra: Any) -> dict[str, Any]:
 
 @dataclass
 class MemoryState:
-    """Canonical memory state: memory (N, C, h, w), usage (N,) and 1 - usage (N,), all float32.
+    """Canonical memory state: memory (N, C, h, w), usage u (N,) and its complement 1 - u (N,), all float32.
 
-    ``usage_complement`` defaults to 1 - usage (computed in float64); the write keeps it exact.
+    Give either: the complement is what the write keeps exact, and wherever it is given the
+    usage is derived from it (1 - complement), so the two never disagree; from a usage alone
+    the complement is 1 - usage (all a usage can tell, as in version-1 files).
     ``extra`` is optional JSON metadata saved and checksummed with the state (empty by default);
     it is normalised to plain JSON values (tuples become lists, numpy scalars Python numbers).
     """
 
     memory: np.ndarray
-    usage: np.ndarray
+    usage: np.ndarray | None = None
     extra: dict[str, Any] = field(default_factory=dict)
     usage_complement: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         self.memory = np.ascontiguousarray(self.memory, dtype=np.float32)
-        self.usage = np.ascontiguousarray(self.usage, dtype=np.float32)
         if self.usage_complement is None:
-            self.usage_complement = 1.0 - self.usage.astype(np.float64)
+            if self.usage is None:
+                raise StateError("memory state needs a usage or its complement")
+            self.usage_complement = 1.0 - np.asarray(self.usage, dtype=np.float64)
         self.usage_complement = np.ascontiguousarray(self.usage_complement, dtype=np.float32)
-        if (
-            self.memory.ndim != 4
-            or self.usage.shape != (self.memory.shape[0],)
-            or self.usage_complement.shape != self.usage.shape
-        ):
+        self.usage = (1.0 - self.usage_complement.astype(np.float64)).astype(np.float32)
+        if self.memory.ndim != 4 or self.usage.shape != (self.memory.shape[0],):
             raise StateError(
-                f"memory state must be memory (N, C, h, w) and usage (N,) with its complement, got {self.memory.shape}, "
-                f"{self.usage.shape} and {self.usage_complement.shape}"
+                f"memory state must be memory (N, C, h, w) and usage (N,), got {self.memory.shape} and {self.usage.shape}"
             )
         self.extra = _normalise_extra(self.extra)
 
@@ -99,20 +98,9 @@ class MemoryState:
     def feature_shape(self) -> tuple[int, int, int]:
         return tuple(int(v) for v in self.memory.shape[1:])  # type: ignore[return-value]
 
-    def checksum(self, version: int = STATE_FORMAT_VERSION) -> str:
-        """sha256 over the shapes and bytes of memory, usage (and its complement), then the metadata's JSON.
-
-        ``version`` 1 is the checksum of files written before the complement existed.
-        """
-        digest = hashlib.sha256()
-        digest.update(f"vismem-state-v{version}:{self.memory.shape}:{self.usage.shape}".encode())
-        digest.update(self.memory.tobytes())
-        digest.update(self.usage.tobytes())
-        if version >= 2:
-            digest.update(self.usage_complement.tobytes())
-        if self.extra:
-            digest.update(b"extra:" + extra_json(self.extra).encode("ascii"))
-        return digest.hexdigest()
+    def checksum(self) -> str:
+        """sha256 over the shapes and bytes of memory, usage and its complement, then the metadata's JSON."""
+        return _checksum(self.memory, self.usage, self.usage_complement, self.extra)
 
     def is_finite(self) -> bool:
         return bool(
@@ -121,7 +109,22 @@ class MemoryState:
 
     def copy(self) -> "MemoryState":
         # extra is deep-copied on init
-        return MemoryState(self.memory.copy(), self.usage.copy(), self.extra, self.usage_complement.copy())
+        return MemoryState(self.memory.copy(), extra=self.extra, usage_complement=self.usage_complement.copy())
+
+
+def _checksum(
+    memory: np.ndarray, usage: np.ndarray, complement: np.ndarray | None, extra: dict[str, Any], version: int = STATE_FORMAT_VERSION
+) -> str:
+    """The state checksum; version 1 (files from before the complement) has none of it."""
+    digest = hashlib.sha256()
+    digest.update(f"vismem-state-v{version}:{memory.shape}:{usage.shape}".encode())
+    digest.update(memory.tobytes())
+    digest.update(usage.tobytes())
+    if version >= 2:
+        digest.update(complement.tobytes())
+    if extra:
+        digest.update(b"extra:" + extra_json(extra).encode("ascii"))
+    return digest.hexdigest()
 
 
 def state_bytes(state: MemoryState) -> bytes:
@@ -183,6 +186,8 @@ def load_state(path: str | os.PathLike) -> MemoryState:
             if version not in READABLE_STATE_VERSIONS:
                 readable = " and ".join(map(str, READABLE_STATE_VERSIONS))
                 raise StateError(f"{path}: state format version {version}, this vismem reads versions {readable}")
+            if version >= 2 and "usage_complement" not in archive.files:
+                raise StateError(f"{path}: not a vismem memory state (version {version} without usage_complement)")
             memory, usage, stored = archive["memory"], archive["usage"], str(archive["checksum"])
             complement = archive["usage_complement"] if version >= 2 else None
             extra = _read_extra(archive["extra"], path) if "extra" in archive.files else {}
@@ -192,11 +197,15 @@ def load_state(path: str | os.PathLike) -> MemoryState:
         raise StateError(f"{path}: memory state file not found") from None
     except (OSError, ValueError, EOFError, zipfile.BadZipFile, KeyError) as error:
         raise StateError(f"{path}: unreadable memory state (truncated or corrupted: {error})") from None
-    if memory.dtype != np.float32 or usage.dtype != np.float32 or (complement is not None and complement.dtype != np.float32):
-        raise StateError(f"{path}: memory and usage must be float32, got {memory.dtype} and {usage.dtype}")
-    state = MemoryState(memory, usage, extra, complement)
-    if state.checksum(version) != stored:
+    arrays = {"memory": memory, "usage": usage, **({} if complement is None else {"usage_complement": complement})}
+    wrong = {name: str(array.dtype) for name, array in arrays.items() if array.dtype != np.float32}
+    if wrong:
+        raise StateError(f"{path}: memory, usage and usage_complement must be float32, got {wrong}")
+    if _checksum(memory, usage, complement, extra, version) != stored:
         raise StateError(f"{path}: checksum mismatch (the memory state is corrupted)")
+    state = MemoryState(memory, usage, extra, complement)
+    if complement is not None and not np.array_equal(state.usage, usage):
+        raise StateError(f"{path}: usage is not 1 - usage_complement (the memory state is corrupted)")
     if not state.is_finite():
         raise StateError(f"{path}: memory state holds non-finite values")
     return state
@@ -303,5 +312,4 @@ def from_resident(resident: ResidentMemory, feature_shape: tuple[int, int, int])
     spectrum = spectrum.reshape(size, channels, height, width // 2 + 1)
     memory = np.fft.irfft2(spectrum, s=(height, width))
     complement = np.asarray(resident.usage_complement, dtype=np.float32).copy()
-    usage = (1.0 - complement.astype(np.float64)).astype(np.float32)
-    return MemoryState(memory.astype(np.float32), usage, usage_complement=complement)
+    return MemoryState(memory.astype(np.float32), usage_complement=complement)

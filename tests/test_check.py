@@ -13,7 +13,6 @@ import onnxruntime as ort
 import pytest
 
 from vismem.runtime.bundle import GOLDEN, load_bundle, sha256_file
-from vismem.runtime.engine import MemoryEngine
 from vismem.core.errors import BundleError
 
 
@@ -43,12 +42,25 @@ def test_a_device_that_computes_otherwise_fails(small_bundle: Path, tmp_path: Pa
     with np.load(folder / GOLDEN) as archive:
         golden = {name: archive[name] for name in archive.files}
     golden["step/score"] = golden["step/score"] * (1 + 1e-3)  # a score 1e-3 off on every frame
-    golden["step/written"][3] = ~golden["step/written"][3]  # a different cube written at frame 3
+    golden["write/written_cubes"] = golden["write/written_cubes"][1:]  # one cube fewer rewritten
+    golden["step/shifts"][3] = np.where(golden["step/shifts"][3] >= 0, (golden["step/shifts"][3] + 1) % 2, -1)
     np.savez(folder / GOLDEN, **golden)
     _reseal(folder)
     done = _check(folder)
     assert done.returncode == 1 and "FAIL" in done.stdout
-    assert "step/score" in done.stdout and "step/written" in done.stdout
+    for name in ("step/score", "write/written_cubes", "step/shifts"):
+        assert name in done.stdout, name
+
+
+def test_a_bad_portability_field_is_one_line(small_bundle: Path, tmp_path: Path) -> None:
+    folder = tmp_path / "bundle"
+    shutil.copytree(small_bundle, folder)
+    manifest = json.loads((folder / "manifest.json").read_text())
+    manifest["portability"]["onnxruntime_tested"] = ["1.16.3"]
+    (folder / "manifest.json").write_text(json.dumps(manifest))
+    done = _check(folder)
+    assert done.returncode == 2 and "onnxruntime_tested must be [oldest, newest]" in done.stderr
+    assert len(done.stderr.strip().splitlines()) == 1
 
 
 def test_tampered_golden_records_fail_the_hash_check(small_bundle: Path, tmp_path: Path) -> None:
@@ -63,7 +75,6 @@ def test_tampered_golden_records_fail_the_hash_check(small_bundle: Path, tmp_pat
 def test_an_onnxruntime_older_than_the_tested_range_is_refused_in_one_line(
     small_bundle: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    bundle = load_bundle(small_bundle)
     monkeypatch.setattr(ort, "__version__", "1.15.1")
     with pytest.raises(BundleError, match=r"needs onnxruntime >= 1\.16\.3 .* this is 1\.15\.1: pip install"):
-        MemoryEngine(bundle, bundle.initial_state())
+        load_bundle(small_bundle)

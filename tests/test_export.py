@@ -67,7 +67,7 @@ def test_default_bundle_contents(default_bundle: Path) -> None:
     assert ops.count("DFT") >= 4  # rfft2 of x, the inverse of the N correlation surfaces and of f
     assert {node.domain for node in read_graph.graph.node} <= {"", "ai.onnx"}
     # Portable: IR 8 / opset 18 (onnxruntime 1.16 reads them), no one-sided inverse DFT.
-    assert manifest["portability"]["ir_version"] == 8 and manifest["portability"]["opset"] == 18
+    assert manifest["portability"]["ir_version"] == 8 and manifest["opset"] == 18
     assert manifest["portability"]["onnxruntime_tested"][0] == "1.16.3"
     for name in ("encoder", "read", "write", "step"):
         graph = onnx.load(str(default_bundle / f"{name}.onnx"))

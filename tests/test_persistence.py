@@ -13,7 +13,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from vismem.runtime.bundle import INITIAL_STATE, Bundle, InputSpec, MemorySpec
+from vismem.runtime.bundle import INITIAL_STATE, Bundle, InputSpec, MemorySpec, Portability
 from vismem.core.errors import BundleError, StateError
 from vismem.runtime.persistence import Checkpointer, SignalHandlers, StateStore, install_signal_handlers
 from vismem.runtime.state import MemoryState, load_state, save_state
@@ -32,6 +32,7 @@ def _bundle(folder: Path, size: int = SIZE, feature: tuple[int, int, int] = FEAT
         input=InputSpec(32, 32, "RGB", (0.5, 0.5, 0.5), (0.25, 0.25, 0.25), "INTER_AREA"),
         feature_shape=feature,
         memory=MemorySpec(size, 0.5, 0.5, "translation_invariant", "tangent", True, "rfft2-frequency-major"),
+        portability=Portability(8, "1.16.3", "1.32.0", 1e-5, 1e-4),
     )
 
 

@@ -433,8 +433,7 @@ def compare_eager(
     memory = VisualMemory(tuple(bundle.feature_shape), config, torch.Generator().manual_seed(0))
     initial = bundle.initial_state()
     with torch.no_grad():
-        memory.assign(torch.from_numpy(initial.memory), torch.from_numpy(initial.usage),
-                      torch.from_numpy(initial.usage_complement))
+        memory.assign(torch.from_numpy(initial.memory), usage_complement=torch.from_numpy(initial.usage_complement))
     preprocess = Preprocessor(bundle.input)
     stages: dict[str, list[float]] = {"preprocess": [], "encoder": [], "step": [], "online step": []}
     with torch.inference_mode():

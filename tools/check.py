@@ -14,7 +14,7 @@ import sys
 
 from vismem.runtime.bundle import load_bundle
 from vismem.core.errors import VismemError
-from vismem.runtime.golden import SEQUENCE_TOLERANCE, TOLERANCE, check
+from vismem.runtime.golden import check
 
 
 class _Parser(argparse.ArgumentParser):
@@ -27,11 +27,12 @@ def build_parser(prog: str | None = None) -> argparse.ArgumentParser:
     parser.add_argument("--bundle", required=True, help="bundle folder written by 'vismem export'")
     parser.add_argument("--provider", action="append", metavar="EP",
                         help="execution provider: cpu (default), cuda, tensorrt; repeat to list fallbacks")
-    parser.add_argument("--tolerance", type=float, default=TOLERANCE,
-                        help=f"largest relative deviation of a graph's float output on recorded inputs (default {TOLERANCE:g})")
-    parser.add_argument("--sequence-tolerance", type=float, default=SEQUENCE_TOLERANCE,
+    parser.add_argument("--tolerance", type=float,
+                        help="largest relative deviation of a graph's float output on recorded inputs "
+                             "(default: the bundle's, 1e-5)")
+    parser.add_argument("--sequence-tolerance", type=float,
                         help="the same for the scores of the free-running 50-frame sequence, where kernel rounding "
-                             f"grows where two cubes compete (default {SEQUENCE_TOLERANCE:g})")
+                             "grows where two cubes compete (default: the bundle's, 1e-4)")
     parser.add_argument("--json", action="store_true", help="print the report as one JSON object")
     return parser
 
@@ -39,7 +40,7 @@ def build_parser(prog: str | None = None) -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None, prog: str | None = None) -> int:
     args = build_parser(prog).parse_args(argv)
     for flag, value in (("--tolerance", args.tolerance), ("--sequence-tolerance", args.sequence_tolerance)):
-        if not 0 < value < 1:
+        if value is not None and not 0 < value < 1:
             raise VismemError(f"{flag} must be in (0, 1), got {value}")
     bundle = load_bundle(args.bundle)
     report = check(bundle, args.provider, args.tolerance, args.sequence_tolerance)
@@ -55,8 +56,9 @@ def main(argv: list[str] | None = None, prog: str | None = None) -> int:
     for failure in report.failures:
         print(f"fails: {failure}")
     verdict = "PASS" if report.passed else "FAIL"
-    print(f"{verdict}: max deviation {report.max_deviation:.1e} (tolerances {args.tolerance:g} per graph, "
-          f"{args.sequence_tolerance:g} over the sequence), {len(report.mismatches)} integer outputs differ")
+    tolerances = sorted(set(report.limits.values()))
+    print(f"{verdict}: max deviation {report.max_deviation:.1e} (tolerances {', '.join(f'{t:g}' for t in tolerances)}), "
+          f"{len(report.mismatches)} integer outputs differ")
     return 0 if report.passed else 1
 
 

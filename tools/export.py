@@ -71,7 +71,7 @@ def build_parser(prog: str | None = None) -> argparse.ArgumentParser:
     parser.add_argument("--cell-channels", type=int, default=64, metavar="C",
                         help="nearest_cell: project cells to this many channels to keep it fast (default 64; "
                         "the backbone's channel count or more = no projection)")
-    parser.add_argument("--opset", type=int, default=DEFAULT_OPSET, help=f"ONNX opset (default {DEFAULT_OPSET})")
+    parser.add_argument("--opset", type=int, default=DEFAULT_OPSET, help=f"ONNX opset: {DEFAULT_OPSET}, the one the compatibility matrix tests")
     parser.add_argument("--seed", type=int, default=0, help="seed of the random initial memory (default 0)")
     parser.add_argument("--frames", metavar="SRC", help="real frames (image folder or video) for the parity check; "
                         "default: scikit-image's sample photos")
@@ -103,8 +103,9 @@ def main(argv: list[str] | None = None, prog: str | None = None) -> int:
     args.backbone = args.backbone or DEFAULT_ENCODER
     if args.backbone not in ENCODERS:
         raise VismemError(f"--backbone: unknown backbone {args.backbone!r}; choose one of {', '.join(ENCODERS)}")
-    if args.opset < DEFAULT_OPSET:
-        raise VismemError(f"--opset {args.opset}: the DFT export needs opset >= {DEFAULT_OPSET}")
+    if args.opset != DEFAULT_OPSET:
+        raise VismemError(f"--opset {args.opset}: bundles are exported at opset {DEFAULT_OPSET} (IR 8), which every "
+                          f"onnxruntime from 1.16 runs and the compatibility matrix tests")
     if args.int8 and not args.calibration:
         raise VismemError("--int8 needs --calibration SRC: frames that look like the mission's")
     if args.checkpoint is not None and not args.checkpoint.is_file():
