@@ -19,14 +19,19 @@ import numpy as np
 import torch
 
 from vismem import __version__
-from vismem.export.onnx_export import DEFAULT_OPSET, export_encoder, export_graph, export_memory_graphs
+from vismem.core.errors import VismemError
+from vismem.export.onnx_export import (
+    DEFAULT_OPSET,
+    export_encoder,
+    export_graph,
+    export_memory_graphs,
+)
 from vismem.export.parity import LOOP_FRAMES, ParityReport, run_parity
 from vismem.models.encoders import DEFAULT_ENCODER, build_encoder, encoder_info
 from vismem.models.memory import MemoryConfig, VisualMemory
 from vismem.runtime import bundle as bundle_format
-from vismem.runtime.bundle import load_bundle, parse_manifest, sha256_file
 from vismem.runtime import golden
-from vismem.core.errors import VismemError
+from vismem.runtime.bundle import load_bundle, parse_manifest, sha256_file
 from vismem.runtime.preprocess import Preprocessor
 from vismem.runtime.state import MemoryState, save_state
 

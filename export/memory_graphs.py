@@ -33,15 +33,14 @@ from vismem.models.memory import (
     NORM_EPS,
     SIMILARITY_DTYPE,
     MemoryConfig,
+    addressing_weights,
     cell_projection,
     frame_score,
     project_cells,
-    addressing_weights,
     sharpened_softmax,
     usage_corrected,
 )
 from vismem.runtime.bundle import NEGLIGIBLE_WEIGHT
-
 
 
 def active_cubes(weights: torch.Tensor) -> torch.Tensor:

@@ -12,12 +12,17 @@ import time
 from pathlib import Path
 
 import numpy as np
-from onnxruntime.quantization import CalibrationDataReader, QuantFormat, QuantType, quantize_static
+from onnxruntime.quantization import (
+    CalibrationDataReader,
+    QuantFormat,
+    QuantType,
+    quantize_static,
+)
 from onnxruntime.quantization.shape_inference import quant_pre_process
 
+from vismem.core.errors import VismemError
 from vismem.runtime.bundle import Bundle
 from vismem.runtime.engine import open_session, resolve_providers
-from vismem.core.errors import VismemError
 from vismem.runtime.preprocess import Preprocessor
 
 

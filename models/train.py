@@ -39,6 +39,9 @@ from torch.nn.parallel import DistributedDataParallel
 from torch.utils.data import DataLoader, Dataset, DistributedSampler
 
 from vismem import __version__
+from vismem.core.errors import SourceError, VismemError
+from vismem.core.progress import ProgressBar
+from vismem.core.sources import IMAGE_EXTENSIONS, VideoFileSource
 from vismem.models.autoencoder import (
     CHECKPOINT_FORMAT,
     CHECKPOINT_VERSION,
@@ -50,9 +53,6 @@ from vismem.models.autoencoder import (
 )
 from vismem.models.decoder import DEFAULT_WIDTH
 from vismem.models.encoders import DEFAULT_ENCODER, EncoderInfo, encoder_info
-from vismem.core.errors import SourceError, VismemError
-from vismem.core.progress import ProgressBar
-from vismem.core.sources import IMAGE_EXTENSIONS, VideoFileSource
 
 VIDEO_EXTENSIONS = frozenset({".mp4", ".avi", ".mov", ".mkv", ".webm", ".m4v", ".mpg", ".mpeg", ".wmv", ".flv"})
 #: COCO-style splits: ROOT/train2017 (or ROOT/images/train2017) and the val folder beside it.

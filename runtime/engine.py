@@ -20,8 +20,8 @@ from dataclasses import dataclass
 import numpy as np
 import onnxruntime as ort
 
-from vismem.runtime.bundle import Bundle
 from vismem.core.errors import BundleError, VismemError
+from vismem.runtime.bundle import Bundle
 from vismem.runtime.state import MemoryState, ResidentMemory, from_resident, to_resident
 
 log = logging.getLogger(__name__)

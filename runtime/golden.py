@@ -18,9 +18,9 @@ from dataclasses import dataclass, field
 import numpy as np
 import onnxruntime as ort
 
+from vismem.core.errors import BundleError
 from vismem.runtime.bundle import GOLDEN, NEGLIGIBLE_WEIGHT, Bundle
 from vismem.runtime.engine import EncoderEngine, MemoryEngine
-from vismem.core.errors import BundleError
 
 #: Relative deviation (max |got - recorded| / max |recorded|) a device may show on a graph's float
 #: outputs for recorded inputs (measured: <= 2e-7 on onnxruntime 1.16-1.32).

@@ -50,11 +50,11 @@ from typing import Callable, Protocol
 
 import numpy as np
 
+from vismem.core.errors import SourceError, VismemError
+from vismem.core.sources import open_source, source_kind
 from vismem.runtime.bundle import Bundle
 from vismem.runtime.engine import EncoderEngine, MemoryEngine
-from vismem.core.errors import SourceError, VismemError
 from vismem.runtime.preprocess import Preprocessor
-from vismem.core.sources import open_source, source_kind
 from vismem.runtime.state import MemoryState
 
 #: Relative improvement an epoch's error must beat the best by to count as an improvement.

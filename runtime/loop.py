@@ -27,12 +27,22 @@ from typing import Any, Callable, Protocol
 
 import numpy as np
 
+from vismem.core.sources import Frame, FrameSource
 from vismem.runtime.bundle import Bundle, load_bundle
 from vismem.runtime.engine import EncoderEngine, MemoryEngine
-from vismem.runtime.events import EventPolicy, LevelSmoother, RankPolicy, ThresholdPolicy
-from vismem.runtime.outputs import AnnotatedVideoWriter, JsonlLog, LatencyStats, save_event_jpeg
+from vismem.runtime.events import (
+    EventPolicy,
+    LevelSmoother,
+    RankPolicy,
+    ThresholdPolicy,
+)
+from vismem.runtime.outputs import (
+    AnnotatedVideoWriter,
+    JsonlLog,
+    LatencyStats,
+    save_event_jpeg,
+)
 from vismem.runtime.preprocess import Preprocessor
-from vismem.core.sources import Frame, FrameSource
 
 log = logging.getLogger(__name__)
 

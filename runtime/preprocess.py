@@ -5,8 +5,8 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
-from vismem.runtime.bundle import InputSpec
 from vismem.core.errors import VismemError
+from vismem.runtime.bundle import InputSpec
 
 
 class Preprocessor:

@@ -19,16 +19,18 @@ import os
 import shutil
 import subprocess
 import sys
-import tempfile
 import time
 from dataclasses import dataclass, replace
 from pathlib import Path
-from typing import NoReturn
 
-import pytest
+from platforms import (
+    APT_TIMEOUT,
+    SetupUnavailable,
+    cache_folder,
+    run_setup_step,
+    unavailable,
+)
 
-#: Environment variable naming the cache folder (default ~/.cache/vismem-tests).
-CACHE_ENV = "VISMEM_TEST_CACHE"
 SUITE = "trixie"
 DEBIAN_PACKAGES = ("base-files", "python3", "libgomp1", "libstdc++6")
 #: The base install's dependencies, pinned to the versions the x86 side runs where it has them, so a
@@ -49,44 +51,7 @@ CPUINFO = (
 #: Bumped whenever the way the cache folder is built changes.
 BUILD_FORMAT = 1
 #: Seconds allowed to each set-up step.
-APT_TIMEOUT, BOOTSTRAP_TIMEOUT, PIP_TIMEOUT, COMPILE_TIMEOUT = 300, 300, 300, 300
-
-
-class SetupUnavailable(Exception):
-    """A tool or the network needed to build the arm64 tree cannot be had on this machine."""
-
-
-def in_ci() -> bool:
-    """Whether this runs in CI, where an arm64 set-up that cannot be built fails rather than skips."""
-    return os.environ.get("CI", "").strip().lower() in ("true", "1", "yes")
-
-
-def unavailable(reason: str) -> NoReturn:
-    """Skip the test for a missing tool or network; fail it in CI."""
-    if in_ci():
-        pytest.fail(f"arm64 set-up failed in CI: {reason}", pytrace=False)
-    pytest.skip(f"arm64 set-up unavailable: {reason}")
-
-
-def cache_folder() -> Path:
-    """$VISMEM_TEST_CACHE, else ~/.cache/vismem-tests."""
-    return Path(os.environ.get(CACHE_ENV) or Path.home() / ".cache" / "vismem-tests").expanduser()
-
-
-def _run(command: list[str], timeout: float, *, network: bool = False, **kwargs) -> str:
-    """Run a set-up step; a failure of a network step is SetupUnavailable, of any other a RuntimeError."""
-    try:
-        result = subprocess.run(command, capture_output=True, text=True, timeout=timeout, **kwargs)
-    except subprocess.TimeoutExpired as error:
-        message = f"{' '.join(command[:4])} ... timed out after {timeout:.0f} s"
-        raise (SetupUnavailable if network else RuntimeError)(message) from error
-    except OSError as error:
-        raise SetupUnavailable(f"{command[0]}: {error}") from error
-    if result.returncode != 0:
-        tail = (result.stderr or result.stdout).strip().splitlines()[-5:]
-        message = f"{' '.join(command[:4])} ... exited {result.returncode}: " + " | ".join(tail)
-        raise (SetupUnavailable if network else RuntimeError)(message)
-    return result.stdout
+BOOTSTRAP_TIMEOUT, PIP_TIMEOUT, COMPILE_TIMEOUT = 300, 300, 300
 
 
 def _qemu() -> str | None:
@@ -104,9 +69,9 @@ def apt_install(packages: dict[str, str]) -> None:
     if os.geteuid() != 0:
         raise SetupUnavailable(f"{', '.join(missing)} missing and not root to install them ({hint})")
     env = {**os.environ, "DEBIAN_FRONTEND": "noninteractive"}
-    _run(["apt-get", "update", "-qq"], APT_TIMEOUT, network=True, env=env)
+    run_setup_step(["apt-get", "update", "-qq"], APT_TIMEOUT, network=True, env=env)
     install = ["apt-get", "install", "-y", "-qq", "--no-install-recommends", *missing]
-    _run(install, APT_TIMEOUT, network=True, env=env)
+    run_setup_step(install, APT_TIMEOUT, network=True, env=env)
 
 
 def _pins() -> list[str]:
@@ -166,12 +131,12 @@ class Arm64Python:
         again (6-9 s a run). One process (-j 1): workers would be subprocesses, which need binfmt."""
         rename = ["-s", str(strip), "-p", str(final)] if strip and final else []
         # pymavlink's MAVLink 1 dialects (tens of MB of generated source) are never imported: MAVLink 2 only.
-        _run(self.command("-m", "compileall", "-q", "-j", "1", *rename, "-x", r"pymavlink/dialects/v10/",
+        run_setup_step(self.command("-m", "compileall", "-q", "-j", "1", *rename, "-x", r"pymavlink/dialects/v10/",
                           str(folder)), timeout, env=self.env())
 
     def with_wheel(self, wheel: Path, target: Path) -> Arm64Python:
         """This interpreter with a pure-python wheel (no dependencies) installed into ``target`` too."""
-        _run([sys.executable, "-m", "pip", "install", "--quiet", "--no-deps", "--no-compile", "--target",
+        run_setup_step([sys.executable, "-m", "pip", "install", "--quiet", "--no-deps", "--no-compile", "--target",
               str(target), str(wheel)], PIP_TIMEOUT)
         self.compile(target)
         return replace(self, path=(target, *self.path))
@@ -188,16 +153,16 @@ def _build(folder: Path, final: Path, qemu: str) -> None:
     root, wheels, site = folder / "root", folder / "wheels", folder / "site"
     debian = ",".join(DEBIAN_PACKAGES)
     bootstrap = ["mmdebstrap", "--quiet", "--arch=arm64", "--variant=extract", f"--include={debian}"]
-    _run([*bootstrap, SUITE, str(root)], BOOTSTRAP_TIMEOUT, network=True)
+    run_setup_step([*bootstrap, SUITE, str(root)], BOOTSTRAP_TIMEOUT, network=True)
     (root / "proc").mkdir(exist_ok=True)
     (root / "proc" / "cpuinfo").write_text(CPUINFO)
     platform = [option for name in PLATFORMS for option in ("--platform", name)]
     target = [*platform, "--python-version", _python_version(root), "--implementation", "cp",
               "--only-binary=:all:"]
     pip = [sys.executable, "-m", "pip"]
-    _run([*pip, "download", "--quiet", *target, "--dest", str(wheels), *_pins()], PIP_TIMEOUT, network=True)
+    run_setup_step([*pip, "download", "--quiet", *target, "--dest", str(wheels), *_pins()], PIP_TIMEOUT, network=True)
     # The platform flags make pip accept aarch64 wheels; --ignore-requires-python, their cp313 metadata.
-    _run([*pip, "install", "--quiet", "--no-deps", "--no-compile", "--ignore-requires-python", *target,
+    run_setup_step([*pip, "install", "--quiet", "--no-deps", "--no-compile", "--ignore-requires-python", *target,
           "--target", str(site), *map(str, sorted(wheels.glob("*.whl")))], PIP_TIMEOUT)
     shutil.rmtree(wheels)
     arm = Arm64Python(folder, qemu)
@@ -251,42 +216,3 @@ def arm64_python() -> Arm64Python:
     except SetupUnavailable as error:
         unavailable(str(error))
     return Arm64Python(final, qemu)
-
-
-def opencv_doc_clip(name: str) -> Path:
-    """A clip of Debian's opencv-doc: vismem's own lookup first, else extracted once into the test cache.
-
-    Only the one clip is kept from the 96 MB package; skips (fails in CI) if it cannot be downloaded.
-    """
-    from vismem.core.errors import VismemError
-    from vismem.tools.samples import OPENCV_DOC_DATA, opencv_doc_video
-
-    try:
-        return opencv_doc_video(name)
-    except VismemError:
-        pass
-    cached = cache_folder() / "opencv-doc" / name
-    if cached.is_file():
-        return cached
-    try:
-        if shutil.which("apt-get") is None or shutil.which("dpkg-deb") is None:
-            raise SetupUnavailable(f"{name} not found and no apt-get/dpkg-deb to fetch opencv-doc")
-        cached.parent.mkdir(parents=True, exist_ok=True)
-        with tempfile.TemporaryDirectory(dir=cached.parent) as scratch:
-            try:
-                _run(["apt-get", "download", "-qq", "opencv-doc"], APT_TIMEOUT, network=True, cwd=scratch)
-            except SetupUnavailable:  # no package lists yet
-                if os.geteuid() != 0:
-                    raise
-                _run(["apt-get", "update", "-qq"], APT_TIMEOUT, network=True)
-                _run(["apt-get", "download", "-qq", "opencv-doc"], APT_TIMEOUT, network=True, cwd=scratch)
-            (deb,) = Path(scratch).glob("opencv-doc_*.deb")
-            member = f"./{OPENCV_DOC_DATA / name}"
-            tar = subprocess.Popen(["dpkg-deb", "--fsys-tarfile", str(deb)], stdout=subprocess.PIPE)
-            _run(["tar", "-x", "-C", scratch, member], APT_TIMEOUT, stdin=tar.stdout)
-            tar.stdout.close()
-            tar.wait(timeout=APT_TIMEOUT)
-            os.replace(Path(scratch) / member, cached)  # atomic: a partial clip is never reused
-    except SetupUnavailable as error:
-        unavailable(str(error))
-    return cached

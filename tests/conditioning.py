@@ -1,6 +1,6 @@
 """Free-running float32 graphs against the float64 oracle on real clips (the conditioning targets).
 
-Run as a script for the numbers: ``python tests/conditioning.py --bundle B [--clips bikes.mp4 ...]``.
+The numbers: ``pytest tests/test_conditioning.py -s`` prints one line per clip.
 The graphs run exactly as ``vismem run`` does (``MemoryEngine.observe``, fused step) from the
 bundle's initial memory; the oracle (``memory_oracle.FourierOracleMemory``, float64) steps the
 paper's equations on the same encoder features from the same initial memory. Neither is ever
@@ -9,23 +9,18 @@ re-synchronised to the other.
 
 from __future__ import annotations
 
-import argparse
-import sys
 from dataclasses import dataclass
-from pathlib import Path
 
 import numpy as np
+from media import sample_video
+from memory_oracle import FourierOracleMemory, density
+from platforms import opencv_doc_clip
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-
-from memory_oracle import FourierOracleMemory, density  # noqa: E402
-
-from vismem.runtime.bundle import Bundle, load_bundle  # noqa: E402
-from vismem.runtime.engine import EncoderEngine, MemoryEngine  # noqa: E402
-from vismem.runtime.events import LevelSmoother  # noqa: E402
-from vismem.runtime.preprocess import Preprocessor  # noqa: E402
-from vismem.core.sources import VideoFileSource  # noqa: E402
-from vismem.tools.samples import find_video  # noqa: E402
+from vismem.core.sources import VideoFileSource
+from vismem.runtime.bundle import Bundle
+from vismem.runtime.engine import EncoderEngine, MemoryEngine
+from vismem.runtime.events import LevelSmoother
+from vismem.runtime.preprocess import Preprocessor
 
 CLIPS = ("bikes.mp4", "tree.avi", "vtest.avi")
 PERTURBATION = 1e-5  # relative feature noise: what another CPU's float32 encoder gives
@@ -35,7 +30,8 @@ def clip_features(bundle: Bundle, clip: str, frames: int | None = None) -> np.nd
     """Encoder features (F, 1, C, h, w) of a sample clip's frames, as the run computes them."""
     preprocess, encoder = Preprocessor(bundle.input), EncoderEngine(bundle)
     features = []
-    with VideoFileSource(find_video(clip), (0, frames)) as source:
+    path = sample_video(clip) if clip == "bikes.mp4" else opencv_doc_clip(clip)
+    with VideoFileSource(path, (0, frames)) as source:
         for frame in source:
             features.append(encoder(preprocess(frame.image)))
     return np.concatenate(features)[:, None]
@@ -100,17 +96,3 @@ def deviation(bundle: Bundle, clip: str, frames: int | None = None, seed: int = 
     difference = np.abs(got - want)
     return Deviation(clip, len(features), float(np.mean(difference <= 1e-3)), float(difference.max()),
                      int(np.sum(above != oracle_above)), int(np.sum(above != perturbed_above)))
-
-
-def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--bundle", required=True, type=Path)
-    parser.add_argument("--clips", nargs="*", default=list(CLIPS))
-    args = parser.parse_args()
-    bundle = load_bundle(args.bundle)
-    for clip in args.clips:
-        print(deviation(bundle, clip).line(), flush=True)
-
-
-if __name__ == "__main__":
-    main()

@@ -217,24 +217,3 @@ class FourierOracleMemory(OracleMemory):
         for i in np.flatnonzero(weights > 0):
             readout += weights[i] * shifted(self.memory[i], shifts[i, 0], shifts[i, 1])
         return {"S": similarity, "shifts": shifts, "r": weights, "f": readout}
-
-    def write(self, x) -> np.ndarray:
-        x = np.asarray(x, dtype=np.float64)
-        w = self.writing_weights(x)
-        self.usage = w + (1.0 - w) * self.usage
-        self.memory *= (1.0 - w)[:, None, None, None]
-        self.memory += w[:, None, None, None] * x[None]
-        return w
-
-    def writing_weights(self, x) -> np.ndarray:
-        x = np.asarray(x, dtype=np.float64)
-        n = self.memory.shape[0]
-        flat = self.memory.reshape(n, -1)
-        d = flat @ x.ravel() / (guarded_norm(x) * guarded_norm(flat, axis=1))
-        w = softmax(self.writing_rate * (tangent_map(d) if self.tangent_write else d))
-        if self.use_usage:
-            corrected = np.where(w < self.usage, w * (1.0 - self.usage), w)
-            total = float(np.sum(corrected))
-            if total > RENORM_MIN:
-                w = corrected / total
-        return w

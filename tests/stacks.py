@@ -16,9 +16,8 @@ import shutil
 import subprocess
 from dataclasses import dataclass
 from pathlib import Path
-from typing import NoReturn
 
-import pytest
+from platforms import unavailable
 
 PYENV_ROOT = Path(os.environ.get("PYENV_ROOT") or Path.home() / ".pyenv")
 #: Seconds for one pip install: a cold install here takes ~25 s, a slow link several minutes.
@@ -98,18 +97,6 @@ def pyenv_pythons() -> dict[tuple[int, ...], Path]:
 def _which(name: str) -> Path | None:
     path = shutil.which(name)
     return Path(path) if path else None
-
-
-def release(version: str) -> tuple[int, ...]:
-    """The leading release numbers of a version string: '1.23.2' -> (1, 23, 2), '2.0.0rc1' -> (2, 0, 0)."""
-    return tuple(int(part) for part in re.findall(r"\d+", version.split("+")[0].split("rc")[0])[:3])
-
-
-def unavailable(reason: str) -> NoReturn:
-    """Skip: a missing interpreter or index is the machine's doing, not vismem's. Under CI (CI=true) fail."""
-    if os.environ.get("CI", "").strip().lower() == "true":
-        pytest.fail(f"{reason} (CI=true: required)", pytrace=False)
-    pytest.skip(reason)
 
 
 def clean_env() -> dict[str, str]:

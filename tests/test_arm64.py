@@ -17,7 +17,8 @@ from pathlib import Path
 
 import cv2
 import pytest
-from arm64 import Arm64Python, arm64_python, opencv_doc_clip
+from arm64 import Arm64Python, arm64_python
+from platforms import opencv_doc_clip
 
 #: tree.avi frames: the tree in wind (0-9), then the hand entering at the top right (labelled at 53-54).
 FRAMES = (*range(0, 10), *range(50, 60))

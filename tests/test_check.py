@@ -12,8 +12,8 @@ import numpy as np
 import onnxruntime as ort
 import pytest
 
-from vismem.runtime.bundle import GOLDEN, load_bundle, sha256_file
 from vismem.core.errors import BundleError
+from vismem.runtime.bundle import GOLDEN, load_bundle, sha256_file
 
 
 def _check(bundle: Path, *flags: str) -> subprocess.CompletedProcess:

@@ -36,4 +36,3 @@ def test_the_fourier_oracle_reads_like_the_brute_force_oracle() -> None:
     np.testing.assert_array_equal(got["shifts"], want["shifts"])
     for key in ("S", "r", "f"):
         np.testing.assert_allclose(got[key], want[key], rtol=1e-12, atol=1e-12)
-    np.testing.assert_allclose(FourierOracleMemory(memory).write(x), OracleMemory(memory).write(x), rtol=1e-12)

@@ -9,8 +9,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
-
 from media import sample_video
+
 from vismem.core.errors import VismemError
 from vismem.tools import evaluate, sequences
 from vismem.tools.cli import main as cli

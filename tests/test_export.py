@@ -13,12 +13,12 @@ import pytest
 import skimage.data
 import torch
 
+from vismem.core.errors import BundleError
 from vismem.export import parity
 from vismem.models.efficientnet_lite import load_pretrained_efficientnet_lite0
 from vismem.models.encoders import ENCODERS, build_encoder, encoder_info
 from vismem.runtime.bundle import load_bundle, sha256_file
 from vismem.runtime.engine import MemoryEngine
-from vismem.core.errors import BundleError
 from vismem.tools.cli import main
 
 

@@ -1,7 +1,7 @@
 """The folders' import rules, checked on every import statement (function-level ones included).
 
-core (errors, progress, sources) and runtime (the drone) import no torch and none of models,
-export or tools; core imports no runtime either. models (training) imports no runtime, export or
+core (errors, progress, sources) and runtime (the drone) import no torch or onnx and none of
+models, export or tools; core imports no runtime either. models (training) imports no runtime, export or
 tools; export imports no tools. CLIs live in tools/.
 """
 
@@ -13,9 +13,10 @@ from pathlib import Path
 import pytest
 
 REPO = Path(__file__).resolve().parents[1]
+#: onnx and onnxscript come with the train extra only; the drone's install has neither.
 FORBIDDEN = {
-    "core": ("torch", "vismem.runtime", "vismem.models", "vismem.export", "vismem.tools"),
-    "runtime": ("torch", "vismem.models", "vismem.export", "vismem.tools"),
+    "core": ("torch", "onnx", "onnxscript", "vismem.runtime", "vismem.models", "vismem.export", "vismem.tools"),
+    "runtime": ("torch", "onnx", "onnxscript", "vismem.models", "vismem.export", "vismem.tools"),
     "models": ("vismem.runtime", "vismem.export", "vismem.tools"),
     "export": ("vismem.tools",),
 }
@@ -47,3 +48,22 @@ def test_command_lines_live_in_tools() -> None:
     offenders = [str(path.relative_to(REPO)) for folder in FORBIDDEN for path in (REPO / folder).rglob("*.py")
                  if any(module == "argparse" for _, module in imported_modules(path))]
     assert not offenders, offenders
+
+
+def test_every_vismem_import_resolves() -> None:
+    """Function-level imports included: a module moved without its callers fails here, not in the field."""
+    import importlib
+
+    missing = []
+    for folder in ("core", "runtime", "models", "export", "tools"):
+        for path in sorted((REPO / folder).rglob("*.py")):
+            for node in ast.walk(ast.parse(path.read_text(), str(path))):
+                if isinstance(node, ast.ImportFrom) and node.level == 0 and (node.module or "").startswith("vismem"):
+                    module = importlib.import_module(node.module)
+                    for alias in node.names:
+                        if not hasattr(module, alias.name):
+                            try:
+                                importlib.import_module(f"{node.module}.{alias.name}")
+                            except ImportError:
+                                missing.append(f"{path.relative_to(REPO)}:{node.lineno}: {node.module}.{alias.name}")
+    assert not missing, "\n".join(missing)

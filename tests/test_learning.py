@@ -16,11 +16,17 @@ import numpy as np
 import pytest
 from media import sample_video
 
+from vismem.core.errors import VismemError
+from vismem.core.progress import ProgressBar
 from vismem.runtime.bundle import load_bundle
 from vismem.runtime.engine import MemoryEngine
-from vismem.core.errors import VismemError
-from vismem.runtime.learning import EpochResult, LearnReport, encode_frames, improved, short_term_learning
-from vismem.core.progress import ProgressBar
+from vismem.runtime.learning import (
+    EpochResult,
+    LearnReport,
+    encode_frames,
+    improved,
+    short_term_learning,
+)
 from vismem.runtime.state import MemoryState, load_state, save_state
 from vismem.tools.cli import main as cli_main
 from vismem.tools.learn import parse_frames

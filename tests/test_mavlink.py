@@ -23,12 +23,22 @@ import pytest
 
 os.environ["MAVLINK20"] = "1"
 
-from mavlink_peers import LAT0, MavProxy, Peer, mavlink, read_record, read_tlog, start_autopilot, stop_process  # noqa: E402
+from mavlink_peers import (  # noqa: E402
+    LAT0,
+    MavProxy,
+    Peer,
+    mavlink,
+    read_record,
+    read_tlog,
+    start_autopilot,
+    stop_process,
+)
 from media import free_port, sample_video  # noqa: E402
 
+from vismem.core.errors import VismemError  # noqa: E402
+from vismem.core.sources import Frame, FrameSource, open_source  # noqa: E402
 from vismem.runtime.bundle import load_bundle  # noqa: E402
 from vismem.runtime.engine import EncoderEngine, MemoryEngine  # noqa: E402
-from vismem.core.errors import VismemError  # noqa: E402
 from vismem.runtime.loop import LoopOptions, OnlineLoop  # noqa: E402
 from vismem.runtime.mavlink import (  # noqa: E402
     CMD_MARK_UNINTERESTING,
@@ -43,7 +53,6 @@ from vismem.runtime.mavlink import (  # noqa: E402
 )
 from vismem.runtime.mavlink_params import LiveParameters  # noqa: E402
 from vismem.runtime.preprocess import Preprocessor  # noqa: E402
-from vismem.core.sources import Frame, FrameSource, open_source  # noqa: E402
 from vismem.runtime.state import load_state  # noqa: E402
 
 KEY = "vismem-test-passphrase"

@@ -518,7 +518,11 @@ def test_top_k_mean_and_the_local_modes_on_a_hand_made_case() -> None:
 
 def test_nearest_cell_finds_known_cells_wherever_they_sit() -> None:
     """A frame made of memory cells from other cubes and positions is known; a new cell is not."""
-    from vismem.models.memory import cell_projection, nearest_cell_novelty, project_cells
+    from vismem.models.memory import (
+        cell_projection,
+        nearest_cell_novelty,
+        project_cells,
+    )
 
     rng = np.random.default_rng(21)
     memory = torch.from_numpy(rng.standard_normal((3, 16, 4, 4)).astype(np.float32))

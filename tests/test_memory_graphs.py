@@ -12,11 +12,16 @@ import pytest
 import torch
 from memory_oracle import OracleMemory
 
+from vismem.core.errors import StateError
 from vismem.export.memory_graphs import NEGLIGIBLE_WEIGHT, parseval_weights
 from vismem.export.onnx_export import export_memory_graphs
-from vismem.models.memory import MemoryConfig, VisualMemory, cell_projection, project_cells
+from vismem.models.memory import (
+    MemoryConfig,
+    VisualMemory,
+    cell_projection,
+    project_cells,
+)
 from vismem.runtime.bundle import graph_signatures
-from vismem.core.errors import StateError
 from vismem.runtime.state import MemoryState, from_resident, to_resident
 
 VARIANTS = {

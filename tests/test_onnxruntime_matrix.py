@@ -16,23 +16,15 @@ import sys
 from pathlib import Path
 
 import pytest
+from platforms import cache_folder, unavailable
 
 from vismem.runtime.bundle import ONNXRUNTIME_TESTED
 
 RELEASES = ("1.16.3", "1.17.3", "1.18.1", "1.20.1", "1.22.1", "1.24.4", "1.26.0", "1.28.0", ONNXRUNTIME_TESTED[1])
 NUMPY_1 = ("1.16", "1.17", "1.18")  # built against numpy 1.x
-CACHE = Path(os.environ.get("VISMEM_TEST_CACHE", Path.home() / ".cache" / "vismem-tests"))
-
-
-def _unavailable(reason: str) -> None:
-    if os.environ.get("CI") == "true":
-        pytest.fail(reason, pytrace=False)
-    pytest.skip(reason)
-
-
 def onnxruntime_folder(release: str) -> Path:
     """A folder holding onnxruntime ``release`` (and numpy 1.x where it needs it), installed once."""
-    folder = CACHE / f"onnxruntime-{release}"
+    folder = cache_folder() / f"onnxruntime-{release}"
     if (folder / ".complete").exists():
         return folder
     staging = folder.with_name(folder.name + f".partial-{os.getpid()}")
@@ -42,9 +34,9 @@ def onnxruntime_folder(release: str) -> Path:
     try:
         done = subprocess.run(command, capture_output=True, text=True, timeout=600)
     except subprocess.TimeoutExpired:
-        _unavailable(f"pip install onnxruntime=={release} timed out")
+        unavailable(f"pip install onnxruntime=={release} timed out")
     if done.returncode != 0:
-        _unavailable(f"pip install onnxruntime=={release} failed: {done.stderr.strip()[-300:]}")
+        unavailable(f"pip install onnxruntime=={release} failed: {done.stderr.strip()[-300:]}")
     (staging / ".complete").write_text(release)
     if folder.exists():
         subprocess.run(["rm", "-rf", str(folder)], check=True)

@@ -13,9 +13,20 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from vismem.runtime.bundle import INITIAL_STATE, Bundle, InputSpec, MemorySpec, Portability
 from vismem.core.errors import BundleError, StateError
-from vismem.runtime.persistence import Checkpointer, SignalHandlers, StateStore, install_signal_handlers
+from vismem.runtime.bundle import (
+    INITIAL_STATE,
+    Bundle,
+    InputSpec,
+    MemorySpec,
+    Portability,
+)
+from vismem.runtime.persistence import (
+    Checkpointer,
+    SignalHandlers,
+    StateStore,
+    install_signal_handlers,
+)
 from vismem.runtime.state import MemoryState, load_state, save_state
 
 SIZE, FEATURE = 4, (3, 5, 6)

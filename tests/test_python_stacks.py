@@ -18,7 +18,10 @@ from pathlib import Path
 
 import pytest
 from media import sample_video
-from stacks import Stack, install, installed_versions, make_venv, outdated, release, run, unavailable
+from platforms import unavailable
+from stacks import Stack, install, installed_versions, make_venv, outdated, run
+
+from vismem.runtime.bundle import ONNXRUNTIME_TESTED, release
 
 #: Largest |score| or |level| difference allowed from the reference, per frame. Scores are float32 graph
 #: outputs in [0, ~1.1]; export parity bounds ONNX against PyTorch at ~1e-5, and onnxruntime releases may
@@ -114,7 +117,7 @@ def _expect_versions(stack: Stack, versions: dict) -> None:
         assert release(versions["numpy"])[:2] == release(stack.numpy_series), versions
     if stack.onnxruntime_at_most:
         assert release(versions["onnxruntime"])[:2] <= stack.onnxruntime_at_most, versions
-    assert release(versions["onnxruntime"]) >= (1, 17), versions  # the floor pyproject.toml declares
+    assert release(versions["onnxruntime"]) >= release(ONNXRUNTIME_TESTED[0]), versions  # pyproject.toml's floor
 
 
 def _max_difference(reference: ClipRun, clip: ClipRun, key: str) -> float:

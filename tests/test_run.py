@@ -14,13 +14,13 @@ import numpy as np
 import pytest
 from media import Streamer, free_port, needs_ffmpeg, sample_video
 
+from vismem.core.sources import open_source
 from vismem.export import parity
 from vismem.models.memory import MemoryConfig
 from vismem.runtime.bundle import load_bundle
 from vismem.runtime.engine import EncoderEngine, MemoryEngine
 from vismem.runtime.loop import LoopOptions, OnlineLoop
 from vismem.runtime.preprocess import Preprocessor
-from vismem.core.sources import open_source
 from vismem.runtime.state import load_state
 from vismem.tools.cli import main
 

@@ -8,11 +8,7 @@ Every wait is bounded; ffmpeg is killed in fixture teardown.
 
 from __future__ import annotations
 
-import importlib.util
-import shutil
 import socket
-import subprocess
-import sys
 import threading
 import time
 from pathlib import Path
@@ -20,12 +16,10 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
+from media import Streamer, free_port, needs_ffmpeg, sample_video  # noqa: E402
 
 from vismem.core.errors import SourceError, VismemError
 from vismem.core.sources import Frame, LiveSource, open_source, source_kind, to_bgr
-
-
-from media import FFMPEG, Streamer, free_port, needs_ffmpeg, sample_video  # noqa: E402
 
 
 @pytest.fixture(scope="module")

@@ -8,7 +8,13 @@ import numpy as np
 import pytest
 
 from vismem.core.errors import StateError
-from vismem.runtime.state import MemoryState, from_resident, load_state, save_state, to_resident
+from vismem.runtime.state import (
+    MemoryState,
+    from_resident,
+    load_state,
+    save_state,
+    to_resident,
+)
 
 
 def _state(seed: int = 0, shape: tuple[int, ...] = (7, 5, 8, 6)) -> MemoryState:

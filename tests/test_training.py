@@ -15,9 +15,14 @@ import cv2
 import numpy as np
 import pytest
 import torch
-
 from media import free_port
-from vismem.models.autoencoder import Autoencoder, is_training_checkpoint, load_autoencoder, normalize
+
+from vismem.models.autoencoder import (
+    Autoencoder,
+    is_training_checkpoint,
+    load_autoencoder,
+    normalize,
+)
 from vismem.models.decoder import Decoder, decoder_widths
 from vismem.models.encoders import ENCODERS, encoder_info
 from vismem.models.train import DEBUG_ENV, TrainConfig, scan_corpus, state_digest

@@ -48,9 +48,9 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 import numpy as np  # noqa: E402
 import onnxruntime as ort  # noqa: E402
 
+from vismem.core.errors import VismemError  # noqa: E402
 from vismem.runtime.bundle import Bundle, load_bundle  # noqa: E402
 from vismem.runtime.engine import EncoderEngine, MemoryEngine  # noqa: E402
-from vismem.core.errors import VismemError  # noqa: E402
 from vismem.runtime.learning import short_term_learning  # noqa: E402
 from vismem.runtime.loop import LoopOptions, OnlineLoop  # noqa: E402
 from vismem.runtime.preprocess import Preprocessor  # noqa: E402

@@ -12,18 +12,14 @@ import argparse
 import json
 import sys
 
-from vismem.runtime.bundle import load_bundle
 from vismem.core.errors import VismemError
+from vismem.runtime.bundle import load_bundle
 from vismem.runtime.golden import check
-
-
-class _Parser(argparse.ArgumentParser):
-    def error(self, message: str) -> None:  # one line, exit 2, like every vismem command
-        raise VismemError(f"{message} (see --help)")
+from vismem.tools.cli import OneLineParser
 
 
 def build_parser(prog: str | None = None) -> argparse.ArgumentParser:
-    parser = _Parser(prog=prog, description=__doc__.splitlines()[0])
+    parser = OneLineParser(prog=prog, description=__doc__.splitlines()[0])
     parser.add_argument("--bundle", required=True, help="bundle folder written by 'vismem export'")
     parser.add_argument("--provider", action="append", metavar="EP",
                         help="execution provider: cpu (default), cuda, tensorrt; repeat to list fallbacks")

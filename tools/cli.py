@@ -43,6 +43,13 @@ SUBCOMMANDS: dict[str, Subcommand] = {
 }
 
 
+class OneLineParser(argparse.ArgumentParser):
+    """argparse whose usage errors are one line: 'vismem SUBCOMMAND: error: ...', exit status 2."""
+
+    def error(self, message: str) -> None:  # type: ignore[override]
+        raise VismemError(f"{message} (see --help)")
+
+
 class UsageError(Exception):
     """Bad input from the user: printed as one line, exit code 2."""
 

@@ -16,8 +16,8 @@ import importlib.util
 import shutil
 from pathlib import Path
 
-from vismem.runtime.bundle import MANIFEST, load_bundle
 from vismem.core.errors import BundleError, VismemError
+from vismem.runtime.bundle import MANIFEST, load_bundle
 from vismem.tools import learn, run
 from vismem.tools.samples import sample_video
 

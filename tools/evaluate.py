@@ -61,15 +61,16 @@ from typing import Sequence
 import cv2
 import numpy as np
 
+from vismem.core.errors import VismemError
+from vismem.core.sources import open_source
 from vismem.runtime.bundle import Bundle, load_bundle
 from vismem.runtime.engine import MemoryEngine
-from vismem.core.errors import VismemError
-from vismem.tools.plotting import pyplot
 from vismem.runtime.learning import encode_frames, short_term_learning
 from vismem.runtime.loop import LoopOptions, OnlineLoop
-from vismem.core.sources import open_source
 from vismem.runtime.state import MemoryState, load_state
 from vismem.tools import metrics
+from vismem.tools.cli import OneLineParser
+from vismem.tools.plotting import pyplot
 
 DEFAULT_OUT = Path("runs/eval")
 
@@ -419,11 +420,6 @@ def plot_timeline(plt, run: _BundleRun, series: list[Series], labels: np.ndarray
 # ------------------------------------------------------------------------------ command line
 
 
-class _Parser(argparse.ArgumentParser):
-    def error(self, message: str) -> None:  # type: ignore[override]
-        raise VismemError(f"{message} (see --help)")
-
-
 def _frame_range(text: str) -> tuple[int, int | None]:
     from vismem.tools.learn import parse_frames
 
@@ -431,7 +427,7 @@ def _frame_range(text: str) -> tuple[int, int | None]:
 
 
 def build_parser(prog: str | None = None) -> argparse.ArgumentParser:
-    parser = _Parser(prog=prog, description="Evaluate a labelled video: the paper's AUC-OP, precision and AUC-ROC, "
+    parser = OneLineParser(prog=prog, description="Evaluate a labelled video: the paper's AUC-OP, precision and AUC-ROC, "
                      "against naive baselines.",
                      epilog=__doc__.split("\n\n", 1)[1], formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--bundle", required=True, type=Path, action="append", metavar="DIR",

@@ -6,12 +6,11 @@ import argparse
 import re
 from pathlib import Path
 
+from vismem.core.errors import VismemError
 from vismem.export.bundle_writer import DEFAULT_SCORE, ExportOptions, write_bundle
 from vismem.export.onnx_export import DEFAULT_OPSET
 from vismem.models.encoders import DEFAULT_ENCODER, ENCODERS
 from vismem.models.memory import SCORE_MODES, MemoryConfig
-from vismem.core.errors import VismemError
-
 
 
 def parse_size(text: str) -> tuple[int, int]:

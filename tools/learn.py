@@ -20,21 +20,15 @@ import sys
 import time
 from pathlib import Path
 
-from vismem.runtime.bundle import INITIAL_STATE, load_bundle
-from vismem.runtime.engine import PROVIDER_ALIASES, EncoderEngine, MemoryEngine
 from vismem.core.errors import StateError, VismemError
-from vismem.runtime.learning import EpochResult, encode_frames, short_term_learning
-from vismem.runtime.preprocess import Preprocessor
 from vismem.core.progress import ProgressBar
 from vismem.core.sources import source_kind
+from vismem.runtime.bundle import INITIAL_STATE, load_bundle
+from vismem.runtime.engine import PROVIDER_ALIASES, EncoderEngine, MemoryEngine
+from vismem.runtime.learning import EpochResult, encode_frames, short_term_learning
+from vismem.runtime.preprocess import Preprocessor
 from vismem.runtime.state import load_state, save_state
-
-
-class _Parser(argparse.ArgumentParser):
-    """argparse whose usage errors are one line (VismemError: 'vismem learn: error: ...', exit 2)."""
-
-    def error(self, message: str) -> None:  # type: ignore[override]
-        raise VismemError(f"{message} (see --help)")
+from vismem.tools.cli import OneLineParser
 
 
 def parse_frames(text: str) -> tuple[int, int | None]:
@@ -53,7 +47,7 @@ def parse_frames(text: str) -> tuple[int, int | None]:
 
 
 def build_parser(prog: str | None = None) -> argparse.ArgumentParser:
-    parser = _Parser(
+    parser = OneLineParser(
         prog=prog,
         description="Short-term learning (paper section V-B), torch-free: write known-uninteresting images\n"
         "into the visual memory, so that 'vismem run --state FILE' starts from a memory that finds them familiar.",

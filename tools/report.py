@@ -64,8 +64,8 @@ from pathlib import Path
 from typing import Any, Iterable, Iterator, Mapping, Sequence
 
 from vismem.core.errors import VismemError
-from vismem.tools.plotting import pyplot
 from vismem.runtime.outputs import write_bytes_atomic
+from vismem.tools.plotting import pyplot
 
 __all__ = [
     "Position",

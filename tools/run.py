@@ -9,14 +9,14 @@ import sys
 import time
 from pathlib import Path
 
+from vismem.core.errors import VismemError
+from vismem.core.sources import open_source
 from vismem.runtime.bundle import load_bundle
 from vismem.runtime.engine import MemoryEngine
-from vismem.core.errors import VismemError
 from vismem.runtime.loop import LoopOptions, OnlineLoop
 from vismem.runtime.mavlink_params import EXTRA_KEY, LiveParameters
 from vismem.runtime.outputs import format_summary
 from vismem.runtime.persistence import Checkpointer, StateStore, install_signal_handlers
-from vismem.core.sources import open_source
 
 log = logging.getLogger("vismem.run")
 

@@ -15,9 +15,9 @@ import argparse
 import sys
 from pathlib import Path
 
+from vismem.core.errors import VismemError
 from vismem.models.decoder import DEFAULT_WIDTH
 from vismem.models.encoders import DEFAULT_ENCODER, ENCODERS
-from vismem.core.errors import VismemError
 
 
 def parse_size(text: str) -> tuple[int, int]:
