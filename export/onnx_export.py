@@ -32,8 +32,9 @@ from vismem.runtime.bundle import IR_VERSION, OPSET, graph_signatures
 #: The opset the dynamo exporter produces natively (a request for an older one silently gives 18).
 #: 17 is the first with ``DFT``; every onnxruntime from 1.16 on implements 18.
 DEFAULT_OPSET = OPSET
-#: IR_VERSION (runtime.bundle) is written into every graph: the one opset 18 needs, which
-#: onnxruntime 1.16 reads (the exporter writes IR 10, which releases before 1.18 refuse).
+# IR_VERSION (runtime.bundle) is written into every graph: the one opset 18 needs, which
+# onnxruntime 1.16 reads (the exporter writes IR 10, which releases before 1.18 refuse).
+
 STANDARD_DOMAINS = {"", "ai.onnx"}
 
 
