@@ -77,7 +77,7 @@ def allow_global_thread_pool() -> None:
 def _use_global_pool(threads: int | None) -> bool:
     global _global_threads
     if not _global_pool_allowed or not hasattr(ort, "set_global_thread_pool_sizes"):
-        return False  # onnxruntime before 1.20 has no process-wide pool: per-session pools, no spinning
+        return False  # onnxruntime < 1.24 has no process-wide pool in Python: per-session pools
     wanted = int(threads or 0)
     if _global_threads is None:
         ort.set_global_thread_pool_sizes(wanted, 1)
