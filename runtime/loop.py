@@ -4,15 +4,16 @@ Per frame: preprocess exactly as the manifest says, encode, then one fused step 
 reads the memory, scores the frame and writes it (read before write: a frame never explains
 itself). The level is the smoothed score; an event policy decides which frames are
 interesting; interesting frames are saved with their density map and handed to listeners
-(MAVLink, logs). The memory state stays inside onnxruntime and is checkpointed on a timer and
+(MAVLink, a GUI). The memory state stays inside onnxruntime and is checkpointed on a timer and
 at exit.
 
 Other threads (the MAVLink link) never touch the memory or the policy directly: they ``post``
 a request that ``run`` executes on the loop thread between frames (and while a live source is
 silent), so a live parameter change or a command is never concurrent with a frame.
-Listeners run before a frame is logged and may add ``notes`` (e.g. the MAVLink messages sent
-for an event) that the per-frame and events logs then carry; ``log_event`` adds other audit
-records (parameter changes, commands) to the events log.
+The loop writes the run records (``vismem.runtime.records``): a FrameRecord per frame, an
+EventRecord per interesting frame, geotagged from the ``VehicleState`` the MAVLink receiver
+feeds. Listeners only read a result; what they do they publish as their own records
+(``publish``), and live changes become AuditRecords (``audit``, on the loop thread).
 """
 
 from __future__ import annotations
@@ -36,13 +37,18 @@ from vismem.runtime.events import (
     RankPolicy,
     ThresholdPolicy,
 )
-from vismem.runtime.outputs import (
-    AnnotatedVideoWriter,
-    JsonlLog,
-    LatencyStats,
-    save_event_jpeg,
-)
+from vismem.runtime.outputs import AnnotatedVideoWriter, LatencyStats, save_event_jpeg
 from vismem.runtime.preprocess import Preprocessor
+from vismem.runtime.records import (
+    AuditRecord,
+    EventRecord,
+    FrameRecord,
+    Record,
+    RecordLog,
+    event_image_name,
+    events_log_in,
+)
+from vismem.runtime.vehicle import Geotag, VehicleState
 
 log = logging.getLogger(__name__)
 
@@ -55,16 +61,21 @@ class FrameResult:
     t: float  # seconds: video time for files, wall-clock for live sources
     score: float
     level: float
-    event: str | None  # the policy's reason, or None
+    reason: str | None  # why the event policy fired; None: not an event
     latency_ms: dict[str, float]
     feature: np.ndarray = field(repr=False)
     score_map: np.ndarray = field(repr=False)  # (h, w): the per-cell novelty the score summarises
-    image_path: Path | None = None
-    notes: dict[str, Any] = field(default_factory=dict)  # added by listeners, written to the logs
+    image_path: Path | None = None  # the saved event frame
+    geotag: Geotag | None = None  # where the vehicle was, if a fresh position was known
+
+    @property
+    def event(self) -> bool:
+        """Whether the event policy marked this frame interesting."""
+        return self.reason is not None
 
 
 class FrameListener(Protocol):
-    """Anything that wants each frame's result (the MAVLink link, a GUI, a test)."""
+    """Anything that wants each frame's result (the MAVLink link, a GUI, a test); it must not change it."""
 
     def on_frame(self, result: FrameResult) -> None: ...
 
@@ -107,6 +118,7 @@ class OnlineLoop:
         options: LoopOptions | None = None,
         providers: list[str] | None = None,
         threads: int | None = None,
+        vehicle: VehicleState | None = None,
     ) -> None:
         self.bundle = bundle if isinstance(bundle, Bundle) else load_bundle(bundle)
         self.options = options or LoopOptions()
@@ -123,14 +135,14 @@ class OnlineLoop:
         self.events = 0
         self.dropped = 0
         self.stop_requested = False
-        self.mavlink = None  # the MAVLink link beside this loop, if any (set by ``vismem run``)
-        self.recent: deque[np.ndarray] = deque(maxlen=max(1, int(self.options.recent_frames)))
+        self.vehicle = vehicle  # geotags for the records; None: no position source
+        self.recent_features: deque[np.ndarray] = deque(maxlen=max(1, int(self.options.recent_frames)))
         self._requests: queue.SimpleQueue[Callable[[], None]] = queue.SimpleQueue()
-        self._log = JsonlLog(self.options.log_path) if self.options.log_path else None
+        self._frames_log = RecordLog(self.options.log_path) if self.options.log_path else None
         self._events_log = None
         if self.options.events_dir:
             self.options.events_dir.mkdir(parents=True, exist_ok=True)
-            self._events_log = JsonlLog(self.options.events_dir / "events.jsonl")
+            self._events_log = RecordLog(events_log_in(self.options.events_dir))
         self._video: AnnotatedVideoWriter | None = None
 
     # ------------------------------------------------------------------ one frame
@@ -154,8 +166,9 @@ class OnlineLoop:
             "encoder_ms": 1e3 * (encoded - prepared),
             "memory_ms": 1e3 * (stepped - encoded),
         }
-        self.recent.append(feature)  # the encoder hands out a new array each frame: no copy needed
-        result = FrameResult(frame, t, read.score, level, event, latency, feature[0], read.score_map)
+        self.recent_features.append(feature)  # the encoder hands out a new array each frame: no copy needed
+        geotag = self.vehicle.geotag() if self.vehicle is not None else None
+        result = FrameResult(frame, t, read.score, level, event, latency, feature[0], read.score_map, geotag=geotag)
         if event:
             self.events += 1
             result.image_path = self._save_event(result)
@@ -195,51 +208,51 @@ class OnlineLoop:
         """Forget everything: the bundle's initial memory, a fresh level and no recent frames (loop thread)."""
         self.memory.load(self.bundle.initial_state())
         self.smoother.reset()
-        self.recent.clear()
+        self.recent_features.clear()
 
     def mark_uninteresting(self, frames: int | None = None) -> int:
         """Write the last ``frames`` (default: all kept) features into the memory again, so the
         current scene reads as familiar; returns how many were written (loop thread)."""
-        recent = list(self.recent)
+        recent = list(self.recent_features)
         if frames is not None and frames > 0:
             recent = recent[-int(frames):]
         for feature in recent:
             self.memory.write(feature)
         return len(recent)
 
-    def log_event(self, record: dict[str, Any]) -> None:
-        """Add an audit record (parameter change, command, re-sent message) to the events log."""
+    def audit(self, what: str, **details: Any) -> None:
+        """Record a live change (``what``: "param", "command" or "link") in the events log (loop thread)."""
+        self.publish(AuditRecord(what, self.frames - 1, time.time(), details))
+
+    def publish(self, record: Record) -> None:
+        """Add a record to the events log (any thread: the log is thread-safe); no events log, no-op."""
         if self._events_log:
-            self._events_log.write({**record, "after_frame": self.frames - 1, "wall_time": time.time()})
+            self._events_log.write(record)
 
     def _save_event(self, result: FrameResult) -> Path | None:
         if not self.options.events_dir:
             return None
-        path = self.options.events_dir / f"frame_{result.frame.index:06d}.jpg"
+        path = self.options.events_dir / event_image_name(result.frame.index)
         save_event_jpeg(path, result.frame.image, result.score_map)
         return path
 
     def _record(self, result: FrameResult) -> None:
-        record = {
-            "frame": result.frame.index,
-            "t": round(result.t, 4),
-            "score": result.score,
-            "level": result.level,
-            "event": result.event is not None,
-            **{key: round(value, 3) for key, value in result.latency_ms.items()},
-            **result.notes,
-        }
-        if self._log:
-            self._log.write(record)
-        if result.event and self._events_log:
-            self._events_log.write({**record, "reason": result.event, "image": str(result.image_path) if result.image_path else None,
-                                    "wall_time": time.time()})
+        latency = {key.removesuffix("_ms"): round(value, 3) for key, value in result.latency_ms.items()}
+        if self._frames_log:
+            self._frames_log.write(FrameRecord(result.frame.index, result.t, result.score, result.level, result.event,
+                                               latency, result.geotag))
+        if result.reason is not None and self._events_log:
+            utc_us = self.vehicle.utc_us() if self.vehicle is not None else 0
+            self._events_log.write(EventRecord(
+                result.frame.index, result.t, result.score, result.level, result.reason, time.time(),
+                image=result.image_path.name if result.image_path else None,
+                utc_s=utc_us / 1e6 if utc_us else None, geotag=result.geotag))
         if self.options.video_path:
             if self._video is None:
                 height, width = result.frame.image.shape[:2]
                 self._video = AnnotatedVideoWriter(self.options.video_path, 25.0, (width, height))
             threshold = getattr(self.policy, "threshold", None)
-            self._video.write(result.frame.image, result.level, threshold, result.event is not None)
+            self._video.write(result.frame.image, result.level, threshold, result.event)
 
     # ------------------------------------------------------------------ a whole source
 
@@ -294,6 +307,6 @@ class OnlineLoop:
                 last_idle = time.perf_counter()
 
     def close(self) -> None:
-        for output in (self._log, self._events_log, self._video):
+        for output in (self._frames_log, self._events_log, self._video):
             if output is not None:
                 output.close()

@@ -21,6 +21,7 @@ from vismem.runtime.bundle import load_bundle
 from vismem.runtime.engine import EncoderEngine, MemoryEngine
 from vismem.runtime.loop import LoopOptions, OnlineLoop
 from vismem.runtime.preprocess import Preprocessor
+from vismem.runtime.records import FrameRecord, read_records
 from vismem.runtime.state import load_state
 from vismem.tools.cli import main
 
@@ -32,8 +33,10 @@ def _vismem(*args: str, python: str = sys.executable, **kwargs) -> subprocess.Co
     return subprocess.run(command, capture_output=True, text=True, timeout=240, **kwargs)
 
 
-def _frames(log: Path) -> list[dict]:
-    return [json.loads(line) for line in log.read_text().splitlines()]
+def _frames(log: Path) -> list[FrameRecord]:
+    read = read_records(log)
+    assert read.skipped == 0
+    return read.frames
 
 
 def test_run_finds_the_scene_cuts_and_writes_every_output(small_bundle: Path, tmp_path: Path) -> None:
@@ -46,15 +49,18 @@ def test_run_finds_the_scene_cuts_and_writes_every_output(small_bundle: Path, tm
     # dilutes the cut at 137 below the threshold; the raw score is what shows the cuts here.
     assert result.returncode == 0, result.stderr
     frames = _frames(tmp_path / "frames.jsonl")
-    assert [row["frame"] for row in frames] == list(range(160))  # a file gives every frame, in order
-    assert {"frame", "t", "score", "level", "event", "encoder_ms", "memory_ms"} <= set(frames[0])
-    events = [json.loads(line) for line in (tmp_path / "events" / "events.jsonl").read_text().splitlines()]
-    event_frames = [event["frame"] for event in events]
+    assert [row.frame for row in frames] == list(range(160))  # a file gives every frame, in order
+    assert {"preprocess", "encoder", "memory", "total"} <= set(frames[0].latency_ms)
+    assert frames[40].t_s == pytest.approx(40 / 25, abs=1e-3)  # bikes.mp4 is 25 FPS: video time, not wall time
+    events = read_records(tmp_path / "events" / "events.jsonl").events
+    event_frames = [event.frame for event in events]
+    assert event_frames == [row.frame for row in frames if row.event]
     for cut in CUTS[:3]:
         assert any(cut <= frame <= cut + 2 for frame in event_frames), f"cut {cut} missed: {event_frames}"
     assert len(event_frames) <= 6  # the repeats in between are not interesting
     for event in events:
-        assert Path(event["image"]).is_file() and event["image"].endswith(f"frame_{event['frame']:06d}.jpg")
+        assert event.image == f"frame_{event.frame:06d}.jpg" and (tmp_path / "events" / event.image).is_file()
+        assert event.reason and event.geotag is None  # no MAVLink: no position, so no geotag
     assert (tmp_path / "annotated.mp4").stat().st_size > 10_000
     assert load_state(tmp_path / "state.npz").extra["frames"] == 160
     assert "FPS" in result.stdout and "encoder" in result.stdout and "events" in result.stdout
@@ -102,14 +108,14 @@ def test_rank_policy_and_no_online_ablation(small_bundle: Path, tmp_path: Path) 
                  "--rank-window", "40", "--min-gap", "0", "--max-frames", "80", "--log", str(tmp_path / "rank.jsonl"),
                  "--quiet"]) == 0
     rows = _frames(tmp_path / "rank.jsonl")
-    levels = np.array([row["level"] for row in rows])
+    levels = np.array([row.level for row in rows])
     for index, row in enumerate(rows):  # an event iff no frame of the window so far is at least as high
         window = levels[max(0, index - 39) : index + 1]
-        assert row["event"] == bool((window >= levels[index]).sum() <= 1)
+        assert row.event == bool((window >= levels[index]).sum() <= 1)
     assert main(["run", "--bundle", str(small_bundle), "--source", str(bikes), "--no-online", "--max-frames", "40",
                  "--log", str(tmp_path / "frozen.jsonl"), "--state", str(tmp_path / "frozen.npz"), "--quiet"]) == 0
-    online = [row["score"] for row in rows[:40]]
-    frozen = [row["score"] for row in _frames(tmp_path / "frozen.jsonl")]
+    online = [row.score for row in rows[:40]]
+    frozen = [row.score for row in _frames(tmp_path / "frozen.jsonl")]
     assert np.mean(frozen[5:29]) > 2 * np.mean(online[5:29])  # without writes the scene never becomes familiar
 
 
@@ -122,7 +128,7 @@ def test_resume_continues_the_memory(small_bundle: Path, tmp_path: Path) -> None
                      "--log", str(tmp_path / "second.jsonl"))
     assert second.returncode == 0 and "25 frames" in second.stdout and "resumed" in second.stdout.lower()
     # The same 25 frames again: the memory remembers them, so the first frame is no longer new.
-    assert _frames(tmp_path / "second.jsonl")[0]["score"] < 0.5 * _frames(tmp_path / "first.jsonl")[0]["score"]
+    assert _frames(tmp_path / "second.jsonl")[0].score < 0.5 * _frames(tmp_path / "first.jsonl")[0].score
 
 
 def _start_run(bundle: Path, tmp_path: Path, *extra: str) -> subprocess.Popen:
@@ -239,5 +245,5 @@ def test_live_stream_drop_out_keeps_the_memory(small_bundle: Path, tmp_path: Pat
     assert process.returncode == 0, stderr
     rows = _frames(tmp_path / "frames.jsonl")
     assert len(rows) == 60 and before < 60
-    indices = [row["frame"] for row in rows]
+    indices = [row.frame for row in rows]
     assert indices == sorted(indices) and len(set(indices)) == 60  # live indices keep counting across the gap

@@ -17,6 +17,7 @@ from vismem.runtime.loop import LoopOptions, OnlineLoop
 from vismem.runtime.mavlink_params import EXTRA_KEY, LiveParameters
 from vismem.runtime.outputs import format_summary
 from vismem.runtime.persistence import Checkpointer, StateStore, install_signal_handlers
+from vismem.runtime.vehicle import VehicleState
 
 log = logging.getLogger("vismem.run")
 
@@ -137,7 +138,9 @@ def run_online(args: argparse.Namespace, source_spec: str, out=print) -> OnlineL
         state = bundle.initial_state()
         out("memory: the bundle's initial memory (no --state: nothing is kept after this run)")
     memory = MemoryEngine(bundle, state, args.provider, args.threads)
-    loop = OnlineLoop(bundle, memory, options, args.provider, args.threads)
+    # The MAVLink receiver feeds the vehicle's position and clock; without a link nothing is geotagged.
+    vehicle = VehicleState(max_age_s=getattr(args, "geotag_max_age", 1.0)) if link_options else None
+    loop = OnlineLoop(bundle, memory, options, args.provider, args.threads, vehicle=vehicle)
     params = live_parameters(loop, args, state.extra, out)
     link = start_mavlink(loop, params, link_options, out)
     checkpointer = (
@@ -175,7 +178,6 @@ def run_online(args: argparse.Namespace, source_spec: str, out=print) -> OnlineL
     out(format_summary(loop.frames, elapsed, loop.latency, loop.dropped, loop.events, outputs))
     if link:
         out("  " + link.summary())
-    loop.mavlink = link
     if args.report:
         from vismem.tools.report import write_report
 
