@@ -20,6 +20,7 @@ import torch
 
 from vismem import __version__
 from vismem.core.errors import VismemError
+from vismem.core.memory_config import DEFAULT_SCORE
 from vismem.export.onnx_export import (
     DEFAULT_OPSET,
     export_encoder,
@@ -36,17 +37,6 @@ from vismem.runtime.preprocess import Preprocessor
 from vismem.runtime.state import MemoryState, save_state
 
 DECODER_TOLERANCE = 1e-3  # max |onnxruntime - torch| relative to max |torch| of decoder.onnx
-#: The level threshold suggested per score mode (the runtime's default for --threshold): the
-#: modes' scales differ - a mean of the two most novel cells runs about twice the global mean.
-#: Set on the labelled clips (docs/results.md section 2, "Event thresholds"): near the 95th
-#: percentile of the unlabelled frames' level on bikes.mp4 and tree.avi, below the level at the
-#: cuts; nearest_cell's scale runs 10-20% below top_k_density's.
-#: The default score mode of an export: on the labelled clips top-k density ties the paper's
-#: global score on hard cuts (bikes.mp4) and beats it where new things are small (vtest.avi,
-#: tree.avi, the aerial survey), at the same cost (docs/results.md). ``score="global"`` is the
-#: paper's (and ``MemoryConfig``'s, the reference module's, default).
-DEFAULT_SCORE = "top_k_density"
-EVENT_THRESHOLDS = {"global": 0.25, "top_k_density": 0.4, "nearest_cell": 0.35}
 
 
 @dataclass
@@ -101,7 +91,7 @@ def build_manifest(options: ExportOptions, feature_shape: tuple[int, int, int], 
         name: {"file": f"{name}.onnx", "inputs": list(inputs), "outputs": list(outputs), "operators": operators.get(name, {})}
         for name, (inputs, outputs) in bundle_format.graph_signatures(config.score).items()
     }
-    score = {"mode": config.score, "cells": config.score_cells, "event_threshold": EVENT_THRESHOLDS[config.score]}
+    score = {"mode": config.score, "cells": config.score_cells, "event_threshold": config.mode.event_threshold}
     if config.score == "nearest_cell":
         channels = min(config.cell_channels, feature_shape[0])
         score.update(cell_channels=channels, projection=bundle_format.CELL_PROJECTION,
@@ -132,8 +122,8 @@ def build_manifest(options: ExportOptions, feature_shape: tuple[int, int, int], 
             "size": config.size,
             "reading_rate": config.reading_rate,
             "writing_rate": config.writing_rate,
-            "read": "translation_invariant" if config.translation_invariant_read else "cosine",
-            "write": "tangent" if config.tangent_write else "softmax",
+            "read": config.read_variant,
+            "write": config.write_variant,
             "usage": config.use_usage,
             "representation": bundle_format.REPRESENTATION,
             "initialisation": f"kaiming-uniform, seed {options.seed}",

@@ -167,10 +167,11 @@ def check_memory_loop(
         alternative = None
         if config.use_usage and bool(ambiguous.any()):
             alternative = _write_with_flipped_branch(reference, x, plain, ambiguous)
-        expected_score, expected = reference.observe(x)
-        free_score, _ = free_running.observe(x)
+        expected = reference.observe(x)
+        expected_score = expected.score
+        free_score = free_running.observe(x).score
         if fused:
-            got, _ = engine.observe(feature)
+            got = engine.observe(feature)
         else:
             got = engine.read(feature)
             engine.write(feature)

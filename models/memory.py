@@ -19,6 +19,10 @@ from dataclasses import dataclass
 import torch
 from torch import nn
 
+from vismem.core.memory_config import SCORE_MODES, MemoryConfig
+
+__all__ = ["MemoryConfig", "SCORE_MODES", "ReadResult", "VisualMemory"]
+
 #: Similarities are clipped to [-1 + SIMILARITY_CLIP, 1 - SIMILARITY_CLIP] before tan(pi/2 * .),
 #: which keeps the tangent finite (a frame identical to a cube would give +inf).
 SIMILARITY_CLIP = 1e-6
@@ -31,60 +35,17 @@ SIMILARITY_DTYPE = torch.float64
 NORM_EPS = 1e-8
 #: A usage-corrected writing vector summing to less than this falls back to the plain one.
 USAGE_SUM_EPS = 1e-12
-#: How a frame's interest is scored from its read (``MemoryConfig.score``):
-#: ``global`` - the paper's 1 - mean over channels of cos(x_c, f_c);
-#: ``top_k_density`` - the mean of the k most novel cells of the density map 1 - cos(x, f) per cell;
-#: ``nearest_cell`` - each cell of x against every cell of the memory wherever it sits, 1 - the
-#: best cosine, mean of the k most novel cells (new ground that looks like known ground stays
-#: uninteresting, a small new object stands out). The local modes go beyond the paper.
-SCORE_MODES = ("global", "top_k_density", "nearest_cell")
-
-
-@dataclass(frozen=True)
-class MemoryConfig:
-    """Hyper-parameters and ablation switches of the visual memory.
-
-    ``translation_invariant_read=False`` is the paper's WOTI ablation (plain cosine read),
-    ``tangent_write=False`` the softmax(gamma * D) writing vector of section VII-A, and
-    ``use_usage=False`` drops the usage correction of eq. (writing-update). ``score`` is one of
-    ``SCORE_MODES`` (here the paper's ``global`` by default; ``vismem export`` defaults to
-    ``top_k_density``, see ``vismem.export.bundle_writer.DEFAULT_SCORE``); the local modes average the ``score_cells`` most novel cells, and
-    ``nearest_cell`` compares cells after a fixed orthonormal projection to ``cell_channels``
-    channels (all channels when that is >= C), which keeps its cost small.
-    """
-
-    size: int = 100
-    reading_rate: float = 5.0
-    writing_rate: float = 5.0
-    translation_invariant_read: bool = True
-    tangent_write: bool = True
-    use_usage: bool = True
-    score: str = "global"
-    score_cells: int = 2
-    cell_channels: int = 64
-
-    def __post_init__(self) -> None:
-        if self.size < 1:
-            raise ValueError(f"memory size N must be >= 1, got {self.size}")
-        if self.score not in SCORE_MODES:
-            raise ValueError(f"score mode must be one of {', '.join(SCORE_MODES)}, got {self.score!r}")
-        if self.score_cells < 1 or self.cell_channels < 1:
-            raise ValueError(f"score cells and cell channels must be >= 1, got {self.score_cells} and {self.cell_channels}")
-        if not self.reading_rate > 0 or not self.writing_rate > 0:
-            raise ValueError(
-                f"reading and writing rates must be > 0, got gamma_r={self.reading_rate}, "
-                f"gamma_w={self.writing_rate}"
-            )
 
 
 @dataclass
 class ReadResult:
-    """What a memory read gives back for one frame."""
+    """What a memory read gives back for one frame (``score``: set by ``observe``)."""
 
     readout: torch.Tensor  # f: (C, h, w), the recalled feature aligned with x
     similarity: torch.Tensor  # S: (N,), best cosine of x with each (shifted) cube
     shifts: torch.Tensor  # (N, 2) int64, (a_i, b_i): f uses roll(M_i, -(a_i, b_i))
     weights: torch.Tensor  # r: (N,), the reading vector
+    score: torch.Tensor | None = None  # the frame's interest, from the read before the write
 
 
 def addressing_logits(similarity: torch.Tensor, rate: float | torch.Tensor, tangent: bool = True) -> torch.Tensor:
@@ -391,9 +352,9 @@ class VisualMemory(nn.Module):
         return frame_score(x, readout, self.config)
 
     @torch.no_grad()
-    def observe(self, x: torch.Tensor) -> tuple[torch.Tensor, ReadResult]:
-        """One step of online learning: read, score, then write (paper section V-C)."""
+    def observe(self, x: torch.Tensor) -> ReadResult:
+        """One step of online learning: read and score, then write (paper section V-C); the read, scored."""
         result = self.read(x)
-        score = self.score(x, result.readout)
+        result.score = self.score(x, result.readout)
         self.write(x)
-        return score, result
+        return result

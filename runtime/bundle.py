@@ -18,6 +18,7 @@ from typing import Any
 import numpy as np
 
 from vismem.core.errors import BundleError, StateError
+from vismem.core.memory_config import READ_VARIANTS, SCORE_MODES, WRITE_VARIANTS, MemoryConfig
 from vismem.runtime.state import MemoryState, load_state
 
 log = logging.getLogger(__name__)
@@ -33,7 +34,6 @@ writing rates scalar graph inputs (live tuning). Older bundles must be re-export
 MANIFEST = "manifest.json"
 INITIAL_STATE = "memory.npz"
 
-SCORE_MODES = ("global", "top_k_density", "nearest_cell")  # see vismem.models.memory.SCORE_MODES
 #: The nearest-cell score's extra inputs: the memory's projected cells and the projection.
 CELL_INPUTS = ("memory_cells", "cell_projection")
 CELL_PROJECTION = "cell_projection.npy"
@@ -73,8 +73,6 @@ def graph_signatures(score: str = "global") -> dict[str, tuple[tuple[str, ...], 
 
 
 REQUIRED_GRAPHS = ("encoder", "read", "write", "step")
-READ_VARIANTS = ("translation_invariant", "cosine")
-WRITE_VARIANTS = ("tangent", "softmax")
 REPRESENTATION = "rfft2-frequency-major"  # see vismem.runtime.state.ResidentMemory
 
 
@@ -97,23 +95,6 @@ class InputSpec:
     mean: tuple[float, float, float]  # on the 0..1 scale, in channel_order
     std: tuple[float, float, float]
     resize: str  # an OpenCV interpolation name, e.g. "INTER_AREA"
-
-
-@dataclass(frozen=True)
-class MemorySpec:
-    """The memory's size, rates and variants, and how the graphs represent it."""
-
-    size: int
-    reading_rate: float
-    writing_rate: float
-    read: str
-    write: str
-    usage: bool
-    representation: str
-    score: str = "global"
-    score_cells: int = 2
-    cell_channels: int = 0  # nearest_cell: channels of the projected cells
-    event_threshold: float = 0.25  # the level threshold the export suggests for this score mode
 
 
 @dataclass(frozen=True)
@@ -146,7 +127,8 @@ class Bundle:
     manifest: dict[str, Any]
     input: InputSpec
     feature_shape: tuple[int, int, int]
-    memory: MemorySpec
+    memory: MemoryConfig
+    event_threshold: float  # the level threshold the export suggests for its score mode
     portability: Portability
 
     @property
@@ -202,18 +184,47 @@ def _require(mapping: dict[str, Any], key: str, kind: type | tuple[type, ...], w
     return value
 
 
-def _score_spec(score: dict[str, Any], where: str) -> dict[str, Any]:
+def _score_spec(score: dict[str, Any], where: str) -> tuple[dict[str, Any], float]:
+    """The score section: the MemoryConfig fields it sets, and the suggested event threshold."""
     mode = _require(score, "mode", str, where)
     if mode not in SCORE_MODES:
         raise BundleError(f"{where}: unknown score mode {mode!r}; this vismem knows {', '.join(SCORE_MODES)}")
     cells = _require(score, "cells", int, where)
-    channels = _require(score, "cell_channels", int, where) if mode == "nearest_cell" else 0
-    if cells < 1 or (mode == "nearest_cell" and channels < 1):
-        raise BundleError(f"{where}: score cells and cell_channels must be >= 1, got {cells} and {channels}")
+    fields: dict[str, Any] = {"score": mode, "score_cells": cells}
+    if mode == "nearest_cell":
+        fields["cell_channels"] = _require(score, "cell_channels", int, where)
+    if cells < 1 or fields.get("cell_channels", 1) < 1:
+        raise BundleError(f"{where}: score cells and cell_channels must be >= 1, got {cells} and {fields.get('cell_channels')}")
     threshold = float(_require(score, "event_threshold", (int, float), where))
     if not 0.0 < threshold <= 2.0:
         raise BundleError(f"{where}: event_threshold must be in (0, 2], got {threshold}")
-    return {"score": mode, "score_cells": cells, "cell_channels": channels, "event_threshold": threshold}
+    return fields, threshold
+
+
+def _memory_config(memory: dict[str, Any], where: str) -> tuple[MemoryConfig, float]:
+    """The manifest's memory section as the MemoryConfig it was exported from, and its event threshold."""
+    number = (int, float)
+    read = _require(memory, "read", str, where)
+    write = _require(memory, "write", str, where)
+    if read not in READ_VARIANTS or write not in WRITE_VARIANTS:
+        raise BundleError(f"{where}: unknown memory variant read={read!r} write={write!r}")
+    representation = _require(memory, "representation", str, where)
+    if representation != REPRESENTATION:
+        raise BundleError(f"{where}: memory representation {representation!r}, expected {REPRESENTATION!r}")
+    score, threshold = _score_spec(_require(memory, "score", dict, where), f"{where} score")
+    try:
+        config = MemoryConfig(
+            size=_require(memory, "size", int, where),
+            reading_rate=float(_require(memory, "reading_rate", number, where)),
+            writing_rate=float(_require(memory, "writing_rate", number, where)),
+            translation_invariant_read=READ_VARIANTS[read],
+            tangent_write=WRITE_VARIANTS[write],
+            use_usage=_require(memory, "usage", bool, where),
+            **score,
+        )
+    except ValueError as error:
+        raise BundleError(f"{where}: {error}") from None
+    return config, threshold
 
 
 def _portability_spec(manifest: dict[str, Any], where: str) -> Portability:
@@ -233,7 +244,7 @@ def _portability_spec(manifest: dict[str, Any], where: str) -> Portability:
 
 def parse_manifest(
     manifest: dict[str, Any], where: str
-) -> tuple[InputSpec, tuple[int, int, int], MemorySpec, Portability]:
+) -> tuple[InputSpec, tuple[int, int, int], MemoryConfig, float, Portability]:
     """Validate the manifest's structure and values; returns its typed parts."""
     if manifest.get("format") != FORMAT:
         raise BundleError(f"{where}: not a vismem bundle manifest (format {manifest.get('format')!r})")
@@ -263,28 +274,12 @@ def parse_manifest(
     feature_shape = tuple(_require(feature, key, int, f"{where} feature") for key in ("channels", "height", "width"))
     if min(feature_shape) < 1:
         raise BundleError(f"{where}: feature shape must be positive, got {feature_shape}")
-    memory = _require(manifest, "memory", dict, where)
-    memory_spec = MemorySpec(
-        size=_require(memory, "size", int, f"{where} memory"),
-        reading_rate=float(_require(memory, "reading_rate", number, f"{where} memory")),
-        writing_rate=float(_require(memory, "writing_rate", number, f"{where} memory")),
-        read=_require(memory, "read", str, f"{where} memory"),
-        write=_require(memory, "write", str, f"{where} memory"),
-        usage=_require(memory, "usage", bool, f"{where} memory"),
-        representation=_require(memory, "representation", str, f"{where} memory"),
-        **_score_spec(_require(memory, "score", dict, f"{where} memory"), f"{where} memory score"),
-    )
-    if memory_spec.size < 1:
-        raise BundleError(f"{where}: memory size must be >= 1, got {memory_spec.size}")
-    if memory_spec.read not in READ_VARIANTS or memory_spec.write not in WRITE_VARIANTS:
-        raise BundleError(f"{where}: unknown memory variant read={memory_spec.read!r} write={memory_spec.write!r}")
-    if memory_spec.representation != REPRESENTATION:
-        raise BundleError(f"{where}: memory representation {memory_spec.representation!r}, expected {REPRESENTATION!r}")
+    memory_config, event_threshold = _memory_config(_require(manifest, "memory", dict, where), f"{where} memory")
     graphs = _require(manifest, "graphs", dict, where)
     for name in REQUIRED_GRAPHS:
         if name not in graphs:
             raise BundleError(f"{where}: no '{name}' graph listed")
-    signatures = graph_signatures(memory_spec.score)
+    signatures = graph_signatures(memory_config.score)
     for name, graph in graphs.items():
         if name not in signatures:
             continue  # graphs this version does not use (e.g. a decoder) are carried along
@@ -296,7 +291,7 @@ def parse_manifest(
                 f"expected {list(inputs)} and {list(outputs)}"
             )
     _require(manifest, "files", dict, where)
-    return input_spec, feature_shape, memory_spec, _portability_spec(manifest, where)  # type: ignore[return-value]
+    return input_spec, feature_shape, memory_config, event_threshold, _portability_spec(manifest, where)  # type: ignore[return-value]
 
 
 def load_bundle(path: str | Path, golden: bool = True) -> Bundle:
@@ -316,11 +311,11 @@ def load_bundle(path: str | Path, golden: bool = True) -> Bundle:
         raise BundleError(f"{manifest_path}: unreadable manifest ({error})") from None
     if not isinstance(manifest, dict):
         raise BundleError(f"{manifest_path}: manifest must be a JSON object")
-    input_spec, feature_shape, memory_spec, portability = parse_manifest(manifest, str(manifest_path))
+    input_spec, feature_shape, memory_config, event_threshold, portability = parse_manifest(manifest, str(manifest_path))
     _check_onnxruntime(path, portability)
     listed = manifest["files"]
     needed = {graph["file"] for graph in manifest["graphs"].values()} | {INITIAL_STATE, *((GOLDEN,) if golden else ())}
-    if memory_spec.score == "nearest_cell":
+    if memory_config.score == "nearest_cell":
         needed.add(CELL_PROJECTION)
     for name in sorted(needed - set(listed)):
         raise BundleError(f"{manifest_path}: no checksum listed for {name}")
@@ -332,8 +327,8 @@ def load_bundle(path: str | Path, golden: bool = True) -> Bundle:
             raise BundleError(f"{file_path}: missing from the bundle")
         if sha256_file(file_path) != expected:
             raise BundleError(f"{file_path}: sha256 does not match the manifest (truncated or modified)")
-    return Bundle(path=path, manifest=manifest, input=input_spec, feature_shape=feature_shape, memory=memory_spec,
-                  portability=portability)
+    return Bundle(path=path, manifest=manifest, input=input_spec, feature_shape=feature_shape, memory=memory_config,
+                  event_threshold=event_threshold, portability=portability)
 
 
 def _check_onnxruntime(path: Path, portability: Portability) -> None:

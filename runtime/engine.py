@@ -117,7 +117,7 @@ def open_session(path, providers: list[str], threads: int | None) -> ort.Inferen
 
 
 @dataclass
-class ReadOutput:
+class ReadResult:
     """One memory read: the recalled feature, per-cube similarities, shifts, weights and the score."""
 
     readout: np.ndarray  # (1, C, h, w)
@@ -126,6 +126,7 @@ class ReadOutput:
     weights: np.ndarray  # (N,)
     score: float
     score_map: np.ndarray  # (h, w): per-cell novelty the score summarises (the bundle's score mode)
+    written: np.ndarray | None = None  # (N,) the writing vector, when the read was followed by its write
 
 
 class MemoryEngine:
@@ -225,8 +226,8 @@ class MemoryEngine:
         return dict(zip(outputs, (value.numpy() for value in binding.get_outputs())))
 
     @staticmethod
-    def _read_output(outputs: dict[str, np.ndarray]) -> ReadOutput:
-        return ReadOutput(outputs["readout"], outputs["similarity"], outputs["shifts"], outputs["read_weights"],
+    def _read_output(outputs: dict[str, np.ndarray]) -> ReadResult:
+        return ReadResult(outputs["readout"], outputs["similarity"], outputs["shifts"], outputs["read_weights"],
                           float(outputs["score"]), outputs["score_map"])
 
     def _apply_write(self, outputs: dict[str, np.ndarray]) -> np.ndarray:
@@ -239,7 +240,7 @@ class MemoryEngine:
         """Every output of one graph ("read", "write" or "step") by name, the memory left unchanged."""
         return self._run(graph, self._sessions[graph], feature)
 
-    def read(self, feature: np.ndarray | ort.OrtValue) -> ReadOutput:
+    def read(self, feature: np.ndarray | ort.OrtValue) -> ReadResult:
         """Recall the memory for one feature (1, C, h, w); the memory is not changed."""
         return self._read_output(self._run("read", self.read_session, feature))
 
@@ -247,13 +248,16 @@ class MemoryEngine:
         """Write one feature into the memory; returns the writing vector w (N,)."""
         return self._apply_write(self._run("write", self.write_session, feature))
 
-    def observe(self, feature: np.ndarray | ort.OrtValue) -> tuple[ReadOutput, np.ndarray]:
+    def observe(self, feature: np.ndarray | ort.OrtValue) -> ReadResult:
         """Online learning for one frame in the fused step graph: read and score, then write.
 
-        Returns the read (computed before the write, paper section V-C) and the writing vector.
+        Returns the read, computed before the write (paper section V-C); ``written`` holds the
+        writing vector.
         """
         outputs = self._run("step", self.step_session, feature)
-        return self._read_output(outputs), self._apply_write(outputs)
+        read = self._read_output(outputs)
+        read.written = self._apply_write(outputs)
+        return read
 
 
 class EncoderEngine:

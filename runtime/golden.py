@@ -57,7 +57,7 @@ def _memory_outputs(bundle: Bundle, features: np.ndarray, providers: list[str] |
                 outputs[f"{graph}/{name}"] = value
     steps: dict[str, list[np.ndarray]] = {"score": [], "score_map": [], "shifts": []}
     for feature in features:
-        read, _ = engine.observe(feature)
+        read = engine.observe(feature)
         steps["score"].append(np.float32(read.score))
         steps["score_map"].append(read.score_map)
         # Shifts matter only for the cubes in the read-out; elsewhere a near-tie may go either way.

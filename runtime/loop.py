@@ -123,7 +123,7 @@ class OnlineLoop:
         self.bundle = bundle if isinstance(bundle, Bundle) else load_bundle(bundle)
         self.options = options or LoopOptions()
         if self.options.threshold is None:
-            self.options = replace(self.options, threshold=self.bundle.memory.event_threshold)
+            self.options = replace(self.options, threshold=self.bundle.event_threshold)
         self.preprocess = Preprocessor(self.bundle.input)
         self.encoder = EncoderEngine(self.bundle, providers, threads, int8=self.options.int8)
         self.memory = memory or MemoryEngine(self.bundle, self.bundle.initial_state(), providers, threads)
@@ -155,7 +155,7 @@ class OnlineLoop:
         feature = self.encoder(image)
         encoded = time.perf_counter()
         if self.options.online_writes:
-            read, _ = self.memory.observe(feature)
+            read = self.memory.observe(feature)
         else:
             read = self.memory.read(feature)
         stepped = time.perf_counter()

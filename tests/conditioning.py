@@ -40,14 +40,14 @@ def clip_features(bundle: Bundle, clip: str, frames: int | None = None) -> np.nd
 def graph_scores(bundle: Bundle, features: np.ndarray) -> np.ndarray:
     """Per-frame scores of the bundle's fused step, free-running from its initial memory."""
     engine = MemoryEngine(bundle, bundle.initial_state())
-    return np.array([engine.observe(feature)[0].score for feature in features])
+    return np.array([engine.observe(feature).score for feature in features])
 
 
 def oracle_scores(bundle: Bundle, features: np.ndarray) -> np.ndarray:
     """Per-frame scores of the float64 oracle in the bundle's score mode (global or top-k density)."""
     spec, state = bundle.memory, bundle.initial_state()
     oracle = FourierOracleMemory(state.memory, state.usage, spec.reading_rate, spec.writing_rate,
-                                 spec.read == "translation_invariant", spec.write == "tangent", spec.usage)
+                                 spec.translation_invariant_read, spec.tangent_write, spec.use_usage)
     scores = []
     for feature in features:
         x = feature[0].astype(np.float64)
@@ -91,7 +91,7 @@ def deviation(bundle: Bundle, clip: str, frames: int | None = None, seed: int = 
     rng = np.random.default_rng(seed)
     noisy = (features * (1.0 + PERTURBATION * rng.standard_normal(features.shape))).astype(np.float32)
     perturbed = graph_scores(bundle, noisy)
-    threshold = bundle.memory.event_threshold
+    threshold = bundle.event_threshold
     above, oracle_above, perturbed_above = (levels(s) >= threshold for s in (got, want, perturbed))
     difference = np.abs(got - want)
     return Deviation(clip, len(features), float(np.mean(difference <= 1e-3)), float(difference.max()),

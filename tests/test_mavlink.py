@@ -279,7 +279,7 @@ def test_component_speaks_the_protocols_to_a_ground_station(small_bundle: Path, 
         assert echo is not None and echo.param_value == 2.5 and loop.memory.writing_rate == 2.5
         gcs.mav.param_set_send(7, COMPONENT_ID, b"INT_THRESHOLD", 7.0, mavlink.MAV_PARAM_TYPE_REAL32)  # out of range
         echo = gcs.wait(lambda m: ours(m, "PARAM_VALUE") and m.param_id == "INT_THRESHOLD", 3)
-        threshold = load_bundle(small_bundle).memory.event_threshold  # unchanged: the bundle's default
+        threshold = load_bundle(small_bundle).event_threshold  # unchanged: the bundle's default
         assert echo is not None and echo.param_value == pytest.approx(threshold) and loop.policy.threshold == threshold
         gcs.mav.param_set_send(7, 1, b"INT_MIN_GAP", 9.0, mavlink.MAV_PARAM_TYPE_REAL32)  # for the autopilot, not us
         gcs.mav.param_set_send(7, COMPONENT_ID, b"INT_NOPE", 1.0, mavlink.MAV_PARAM_TYPE_REAL32)  # not ours
@@ -565,7 +565,7 @@ def test_vismem_run_tags_events_to_mavproxy_through_the_autopilot(small_bundle: 
     assert {v["param_id"] for v in values} == set(PARAMS) and {v["param_type"] for v in values} == {9}
     writes = [v["param_value"] for v in values if v["param_id"] == "INT_WRITE_RATE"]
     assert writes[-1] == 2.5
-    default = load_bundle(small_bundle).memory.event_threshold
+    default = load_bundle(small_bundle).event_threshold
     assert [v["param_value"] for v in values if v["param_id"] == "INT_THRESHOLD"][-1] == pytest.approx(default)  # 9 refused
     acks = {(a["data"]["command"], a["data"]["result"]) for a in ours if a["meta"]["type"] == "COMMAND_ACK"}
     assert acks >= {(CMD_MARK_UNINTERESTING, 0), (mavlink.MAV_CMD_DO_SET_SERVO, 3), (mavlink.MAV_CMD_REQUEST_MESSAGE, 0)}
@@ -583,8 +583,8 @@ def test_vismem_run_tags_events_to_mavproxy_through_the_autopilot(small_bundle: 
     with open_source(bikes) as source:
         for frame in source:
             features.append(encoder(preprocess(frame.image)))
-            scores.append(tuned.observe(features[-1])[0].score)
-            plain.append(untouched.observe(features[-1])[0].score)
+            scores.append(tuned.observe(features[-1]).score)
+            plain.append(untouched.observe(features[-1]).score)
             for change in changes:
                 if change["after_frame"] == frame.index:
                     if change["name"] == "INT_WRITE_RATE":
@@ -686,8 +686,8 @@ def test_a_threshold_tuned_for_another_score_mode_is_not_restored(small_bundle: 
     bundle = load_bundle(small_bundle)
     assert bundle.memory.score == "top_k_density"
     tuned = {"INT_THRESHOLD": 0.3, "INT_WRITE_RATE": 2.5}
-    for saved, threshold in (({"params": tuned}, bundle.memory.event_threshold),
-                             ({"score": "global", "params": tuned}, bundle.memory.event_threshold),
+    for saved, threshold in (({"params": tuned}, bundle.event_threshold),
+                             ({"score": "global", "params": tuned}, bundle.event_threshold),
                              ({"score": "top_k_density", "params": tuned}, 0.3)):
         printed: list[str] = []
         loop = OnlineLoop(bundle, options=loop_options(args))

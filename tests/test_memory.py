@@ -262,7 +262,8 @@ def test_online_sequence_matches_oracle(name, nonneg):
     frames = _correlated_sequence(shape, 50, seed=6, nonneg=nonneg)
     scores = []
     for t, x in enumerate(frames):
-        score, result = module.observe(t32(x))
+        result = module.observe(t32(x))
+        score = result.score
         want_score, want = oracle.observe(x.astype(np.float64))
         scores.append(want_score)
         assert abs(float(score) - want_score) <= 1e-5, f"frame {t}: {float(score)} vs {want_score}"
@@ -346,7 +347,7 @@ def test_repeated_frame_loses_interest(config, live_above, final_below):
     gen = torch.Generator().manual_seed(31)
     module = VisualMemory(shape, config, generator=gen)
     x = torch.relu(torch.randn(shape, generator=gen))
-    scores = [float(module.observe(x)[0]) for _ in range(40)]
+    scores = [float(module.observe(x).score) for _ in range(40)]
     assert scores[0] > 0.5
     # strictly decreasing while the frame is still interesting (the tangent write learns the
     # frame exactly within a few steps; without it the score decays geometrically and
@@ -387,7 +388,8 @@ def test_black_and_constant_frames_stay_finite(flags):
     black = np.zeros(shape, dtype=np.float32)
     constant = np.full(shape, 3.0, dtype=np.float32)
 
-    score, result = module.observe(t32(black))
+    result = module.observe(t32(black))
+    score = result.score
     want_score, _ = oracle.observe(black.astype(np.float64))
     # cos(0, f) = 0 with guarded norms, so a black frame scores exactly 1
     assert float(score) == pytest.approx(1.0, abs=1e-6) and want_score == pytest.approx(1.0, abs=1e-12)
@@ -398,7 +400,8 @@ def test_black_and_constant_frames_stay_finite(flags):
     # shifts are not compared; S, r and the write do not depend on the tie-break. The readout
     # (and hence the score) does, so it is checked against eq. reading with the module's shifts.
     memory_before = oracle.memory.copy()
-    score, result = module.observe(t32(constant))
+    result = module.observe(t32(constant))
+    score = result.score
     want_score, want = oracle.observe(constant.astype(np.float64))
     np.testing.assert_allclose(as_np(result.similarity), want["S"], atol=1e-5)
     np.testing.assert_allclose(as_np(result.weights), want["r"], atol=1e-5)
@@ -425,7 +428,8 @@ def test_black_and_constant_frames_stay_finite(flags):
     assert _finite(module)
     assert float(module.memory.abs().max()) < 1e-8
     for frame in (black, constant):
-        score, result = module.observe(t32(frame))
+        result = module.observe(t32(frame))
+        score = result.score
         assert math.isfinite(float(score)) and 0.0 <= float(score) <= 2.0
         assert torch.isfinite(result.readout).all() and torch.isfinite(result.weights).all()
         assert float(result.weights.sum()) == pytest.approx(1.0, abs=1e-5)

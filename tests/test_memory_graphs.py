@@ -103,7 +103,8 @@ def test_graphs_follow_the_module_over_an_online_loop(tmp_path: Path, shape, var
             base = rng.standard_normal(shape)  # a new scene
         x = np.roll(base, (frame % shape[1], (3 * frame) % shape[2]), axis=(1, 2)) + 0.2 * rng.standard_normal(shape)
         x = x.astype(np.float32)
-        score, expected = reference.observe(torch.from_numpy(x))
+        expected = reference.observe(torch.from_numpy(x))
+        score = expected.score
         true_score, _ = oracle.observe(x.astype(np.float64))
         got = graphs.observe(x)
         np.testing.assert_array_equal(got["shifts"], expected.shifts.numpy(), err_msg=f"frame {frame}")

@@ -14,11 +14,11 @@ import numpy as np
 import pytest
 
 from vismem.core.errors import BundleError, StateError
+from vismem.core.memory_config import MemoryConfig
 from vismem.runtime.bundle import (
     INITIAL_STATE,
     Bundle,
     InputSpec,
-    MemorySpec,
     Portability,
 )
 from vismem.runtime.persistence import (
@@ -42,7 +42,8 @@ def _bundle(folder: Path, size: int = SIZE, feature: tuple[int, int, int] = FEAT
         manifest={},
         input=InputSpec(32, 32, "RGB", (0.5, 0.5, 0.5), (0.25, 0.25, 0.25), "INTER_AREA"),
         feature_shape=feature,
-        memory=MemorySpec(size, 0.5, 0.5, "translation_invariant", "tangent", True, "rfft2-frequency-major"),
+        memory=MemoryConfig(size, 0.5, 0.5),
+        event_threshold=0.25,
         portability=Portability(8, "1.16.3", "1.32.0", 1e-5, 1e-4),
     )
 

@@ -16,7 +16,6 @@ from media import Streamer, free_port, needs_ffmpeg, sample_video
 
 from vismem.core.sources import open_source
 from vismem.export import parity
-from vismem.models.memory import MemoryConfig
 from vismem.runtime.bundle import load_bundle
 from vismem.runtime.engine import EncoderEngine, MemoryEngine
 from vismem.runtime.loop import LoopOptions, OnlineLoop
@@ -82,11 +81,8 @@ def test_loop_scores_equal_the_parity_loop(small_bundle: Path) -> None:
             separate.write(feature)
             assert result.score == pytest.approx(expected.score, abs=1e-4)  # fused step vs read + write graphs
             assert result.level == result.score  # window 1
-    memory = bundle.manifest["memory"]
-    config = MemoryConfig(size=memory["size"], reading_rate=memory["reading_rate"], writing_rate=memory["writing_rate"],
-                          score=memory["score"]["mode"], score_cells=memory["score"]["cells"])
     report = parity.ParityReport()
-    parity.check_memory_loop(bundle, config, bundle.initial_state(), features, report, fused=True)
+    parity.check_memory_loop(bundle, bundle.memory, bundle.initial_state(), features, report, fused=True)
     assert report.passed, report.failures
 
 

@@ -269,7 +269,7 @@ def benchmark(
         "input": f"{bundle.input.width}x{bundle.input.height}",
         "feature_shape": list(bundle.feature_shape),
         "memory_size": bundle.memory.size,
-        "memory": {"read": bundle.memory.read, "write": bundle.memory.write, "usage": bundle.memory.usage},
+        "memory": {"read": bundle.memory.read_variant, "write": bundle.memory.write_variant, "usage": bundle.memory.use_usage},
         "source": source,
         "frame_shape": list(frame_shape) if frame_shape else None,
         "threads": threads,
@@ -420,17 +420,12 @@ def compare_eager(
     """The naive PyTorch eager pipeline of the bundle's model on the same frames: per-stage ms."""
     torch = _torch()
     from vismem.models.encoders import build_encoder
-    from vismem.models.memory import MemoryConfig, VisualMemory
+    from vismem.models.memory import VisualMemory
 
     if threads:
         torch.set_num_threads(int(threads))
-    spec = bundle.memory
     encoder = build_encoder(bundle.manifest["backbone"]["name"]).eval()
-    config = MemoryConfig(size=spec.size, reading_rate=spec.reading_rate, writing_rate=spec.writing_rate,
-                          translation_invariant_read=spec.read == "translation_invariant",
-                          tangent_write=spec.write == "tangent", use_usage=bool(spec.usage),
-                          score=spec.score, score_cells=spec.score_cells, cell_channels=spec.cell_channels or 64)
-    memory = VisualMemory(tuple(bundle.feature_shape), config, torch.Generator().manual_seed(0))
+    memory = VisualMemory(tuple(bundle.feature_shape), bundle.memory, torch.Generator().manual_seed(0))
     initial = bundle.initial_state()
     with torch.no_grad():
         memory.assign(torch.from_numpy(initial.memory), usage_complement=torch.from_numpy(initial.usage_complement))

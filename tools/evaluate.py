@@ -118,24 +118,6 @@ def write_labels(path: str | os.PathLike, frames: Sequence[int], comment: str = 
 # ------------------------------------------------------------------------------------ methods
 
 
-def variant_name(bundle: Bundle) -> str:
-    """'ours' for the paper's configuration, else the ablation or local score mode it is."""
-    spec = bundle.memory
-    parts = []
-    if spec.score == "top_k_density":
-        parts.append(f"top-{spec.score_cells} density")
-    elif spec.score == "nearest_cell":
-        channels = f" ({spec.cell_channels} ch)" if spec.cell_channels < bundle.feature_shape[0] else ""
-        parts.append(f"nearest cell top-{spec.score_cells}{channels}")
-    if spec.read != "translation_invariant":
-        parts.append("w/o invariance")
-    if spec.write != "tangent":
-        parts.append("w/o tangent")
-    if not spec.usage:
-        parts.append("w/o usage")
-    return ", ".join(parts) or "ours"
-
-
 @dataclass
 class Series:
     """One method's per-frame scores and how long each took."""
@@ -192,7 +174,7 @@ class _BundleRun:
         feature = result.feature[None]
         for series, memory, online in self.variants:
             began = time.perf_counter()
-            read = memory.observe(feature)[0] if online else memory.read(feature)
+            read = memory.observe(feature) if online else memory.read(feature)
             series.scores.append(read.score)
             series.ms.append(1e3 * (time.perf_counter() - began))
 
@@ -229,7 +211,7 @@ def _names(bundles: list[Path], given: list[str] | None) -> list[str]:
         if len(given) != len(bundles):
             raise VismemError(f"--name was given {len(given)} times for {len(bundles)} bundles")
         return given
-    names = [variant_name(load_bundle(path)) for path in bundles]
+    names = [(bundle := load_bundle(path)).memory.variant_name(bundle.feature_shape[0]) for path in bundles]
     for i, name in enumerate(names):
         if names.count(name) > 1:
             names[i] = f"{name} [{bundles[i].name}]"

@@ -7,10 +7,10 @@ import re
 from pathlib import Path
 
 from vismem.core.errors import VismemError
-from vismem.export.bundle_writer import DEFAULT_SCORE, ExportOptions, write_bundle
+from vismem.core.memory_config import DEFAULT_SCORE, READ_VARIANTS, SCORE_MODES, WRITE_VARIANTS, MemoryConfig
+from vismem.export.bundle_writer import ExportOptions, write_bundle
 from vismem.export.onnx_export import DEFAULT_OPSET
 from vismem.models.encoders import DEFAULT_ENCODER, ENCODERS
-from vismem.models.memory import SCORE_MODES, MemoryConfig
 
 
 def parse_size(text: str) -> tuple[int, int]:
@@ -52,24 +52,25 @@ def build_parser(prog: str | None = None) -> argparse.ArgumentParser:
     parser.add_argument("--input-size", type=parse_size, metavar="PX|WxH",
                         help="encoder input size, a multiple of the backbone stride (default 256: an 8x8 feature map; "
                         "for a training checkpoint, the size it was trained at)")
-    parser.add_argument("--memory-size", type=int, default=100, metavar="N", help="number of memory cubes N (default 100)")
-    parser.add_argument("--reading-rate", type=float, default=5.0, help="gamma_r (default 5)")
-    parser.add_argument("--writing-rate", type=float, default=5.0, help="gamma_w (default 5)")
-    parser.add_argument("--read", choices=("translation_invariant", "cosine"), default="translation_invariant",
+    memory = MemoryConfig(score=DEFAULT_SCORE)  # the defaults, written once: in the dataclass
+    parser.add_argument("--memory-size", type=int, default=memory.size, metavar="N",
+                        help=f"number of memory cubes N (default {memory.size})")
+    parser.add_argument("--reading-rate", type=float, default=memory.reading_rate, help=f"gamma_r (default {memory.reading_rate:g})")
+    parser.add_argument("--writing-rate", type=float, default=memory.writing_rate, help=f"gamma_w (default {memory.writing_rate:g})")
+    parser.add_argument("--read", choices=tuple(READ_VARIANTS), default=memory.read_variant,
                         help="memory read: FFT cross-correlation (paper) or the plain cosine ablation")
-    parser.add_argument("--write", choices=("tangent", "softmax"), default="tangent",
+    parser.add_argument("--write", choices=tuple(WRITE_VARIANTS), default=memory.write_variant,
                         help="writing vector: softmax(gamma tan(pi/2 D)) (paper) or softmax(gamma D) ablation")
     parser.add_argument("--no-usage", action="store_true", help="ablation: write without the usage vector")
-    parser.add_argument("--score", choices=SCORE_MODES, default=DEFAULT_SCORE,
-                        help=f"how a frame is scored (default {DEFAULT_SCORE}): top_k_density = mean of the k most novel "
-                        "cells of the density map 1 - cos(x, f) per cell; global = the paper's 1 - mean channel cosine "
-                        "of x and its recall; nearest_cell = each cell of x against every memory cell wherever it "
-                        "sits, mean of the k most novel. Measured on labelled clips in docs/results.md")
-    parser.add_argument("--score-cells", type=int, default=2, metavar="K",
-                        help="cells the local scores average: a small object covers one or two (default 2)")
-    parser.add_argument("--cell-channels", type=int, default=64, metavar="C",
-                        help="nearest_cell: project cells to this many channels to keep it fast (default 64; "
-                        "the backbone's channel count or more = no projection)")
+    modes = "; ".join(f"{mode.name} = {mode.summary}" for mode in SCORE_MODES.values())
+    parser.add_argument("--score", choices=tuple(SCORE_MODES), default=DEFAULT_SCORE,
+                        help=f"how a frame is scored (default {DEFAULT_SCORE}): {modes}. Measured on labelled clips in "
+                        "docs/results.md")
+    parser.add_argument("--score-cells", type=int, default=memory.score_cells, metavar="K",
+                        help=f"cells the local scores average: a small object covers one or two (default {memory.score_cells})")
+    parser.add_argument("--cell-channels", type=int, default=memory.cell_channels, metavar="C",
+                        help=f"nearest_cell: project cells to this many channels to keep it fast (default "
+                        f"{memory.cell_channels}; the backbone's channel count or more = no projection)")
     parser.add_argument("--opset", type=int, default=DEFAULT_OPSET, help=f"ONNX opset: {DEFAULT_OPSET}, the one the compatibility matrix tests")
     parser.add_argument("--seed", type=int, default=0, help="seed of the random initial memory (default 0)")
     parser.add_argument("--frames", metavar="SRC", help="real frames (image folder or video) for the parity check; "
@@ -114,8 +115,8 @@ def main(argv: list[str] | None = None, prog: str | None = None) -> int:
             size=args.memory_size,
             reading_rate=args.reading_rate,
             writing_rate=args.writing_rate,
-            translation_invariant_read=args.read == "translation_invariant",
-            tangent_write=args.write == "tangent",
+            translation_invariant_read=READ_VARIANTS[args.read],
+            tangent_write=WRITE_VARIANTS[args.write],
             use_usage=not args.no_usage,
             score=args.score,
             score_cells=args.score_cells,

@@ -10,6 +10,7 @@ import time
 from pathlib import Path
 
 from vismem.core.errors import VismemError
+from vismem.core.memory_config import PAPER_SCORE, SCORE_MODES
 from vismem.core.sources import open_source
 from vismem.runtime.bundle import load_bundle
 from vismem.runtime.engine import MemoryEngine
@@ -33,9 +34,9 @@ def add_run_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--window", type=int, default=3, metavar="K", help="smooth the level over K frames (1 = no smoothing; default 3)")
     parser.add_argument("--policy", choices=("threshold", "rank"), default="threshold",
                         help="event policy: level >= --threshold, or top --rank-k of the last --rank-window frames")
+    suggested = ", ".join(f"{mode.event_threshold:g} for {mode.name}" for mode in SCORE_MODES.values())
     parser.add_argument("--threshold", type=float,
-                        help="level threshold for an event (default: the bundle's for its score mode, "
-                        "0.4 for top_k_density, 0.25 for the paper's global score)")
+                        help=f"level threshold for an event (default: the bundle's for its score mode: {suggested})")
     parser.add_argument("--min-gap", type=float, default=1.0, metavar="SECONDS", help="minimum time between events (default 1)")
     parser.add_argument("--budget", type=int, metavar="N", help="at most N events in any 60 s")
     parser.add_argument("--rank-k", type=int, default=1, metavar="K", help="rank policy: top K (default 1)")
@@ -107,7 +108,7 @@ def live_parameters(loop: OnlineLoop, args: argparse.Namespace, saved: dict, out
     stored = saved.get(EXTRA_KEY) if isinstance(saved, dict) else None
     # A threshold tuned for another score mode is on another scale (states from before score
     # modes existed were all scored the paper's way): the bundle's own default applies instead.
-    saved_mode = saved.get("score", "global") if isinstance(saved, dict) else "global"
+    saved_mode = saved.get("score", PAPER_SCORE) if isinstance(saved, dict) else PAPER_SCORE
     if isinstance(stored, dict) and "INT_THRESHOLD" in stored and saved_mode != loop.bundle.memory.score:
         stored = {name: value for name, value in stored.items() if name != "INT_THRESHOLD"}
         out(f"parameters: the state's INT_THRESHOLD was tuned for the {saved_mode} score, this bundle scores "

@@ -1,0 +1,135 @@
+"""The memory's hyper-parameters and the table of score modes: one torch-free definition that
+training, export, the runtime and the command line all use (docs/design.md section 2).
+
+A bundle's manifest stores the same settings (``read``/``write`` as variant names); the writer
+and the reader translate through :meth:`MemoryConfig.read_variant` and friends, so a setting has
+one name and one default everywhere.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+__all__ = [
+    "ScoreMode",
+    "SCORE_MODES",
+    "DEFAULT_SCORE",
+    "PAPER_SCORE",
+    "READ_VARIANTS",
+    "WRITE_VARIANTS",
+    "MemoryConfig",
+    "score_mode",
+]
+
+
+@dataclass(frozen=True)
+class ScoreMode:
+    """How a frame's interest is scored from its read, and the level threshold it suggests."""
+
+    name: str
+    summary: str  # one clause for help texts
+    event_threshold: float  # the level threshold an export suggests (the runtime's --threshold default)
+    local: bool  # averages the ``score_cells`` most novel cells of the density map
+
+    def label(self, score_cells: int, cell_channels: int | None = None) -> str:
+        """The variant's name in evaluation tables: "" for the paper's global score."""
+        if self.name == "top_k_density":
+            return f"top-{score_cells} density"
+        if self.name == "nearest_cell":
+            return f"nearest cell top-{score_cells}" + (f" ({cell_channels} ch)" if cell_channels else "")
+        return ""
+
+
+#: The score modes. ``global`` is the paper's; the local modes go beyond it (a small new object
+#: covers one or two feature cells). The thresholds sit near the 95th percentile of the unlabelled
+#: frames' level on the labelled clips and below the level at their cuts (docs/results.md section 2):
+#: a mean of the two most novel cells runs about twice the global mean, nearest_cell 10-20 % below
+#: top_k_density.
+SCORE_MODES: dict[str, ScoreMode] = {
+    mode.name: mode
+    for mode in (
+        ScoreMode("global", "the paper's 1 - mean channel cosine of x and its recall", 0.25, False),
+        ScoreMode("top_k_density", "mean of the k most novel cells of the density map 1 - cos(x, f) per cell",
+                  0.4, True),
+        ScoreMode("nearest_cell", "each cell of x against every memory cell wherever it sits, mean of the k most novel",
+                  0.35, True),
+    )
+}
+#: What ``vismem export`` writes unless told otherwise: top-k density ties the paper's global score
+#: on hard cuts and beats it where new things are small, at the same cost (docs/results.md).
+DEFAULT_SCORE = "top_k_density"
+#: The paper's score, the reference module's default.
+PAPER_SCORE = "global"
+#: Manifest names of the read and write variants -> whether it is the paper's.
+READ_VARIANTS = {"translation_invariant": True, "cosine": False}
+WRITE_VARIANTS = {"tangent": True, "softmax": False}
+
+
+def score_mode(name: str) -> ScoreMode:
+    """The score mode called ``name``; ValueError naming the known ones otherwise."""
+    try:
+        return SCORE_MODES[name]
+    except (KeyError, TypeError):
+        raise ValueError(f"score mode must be one of {', '.join(SCORE_MODES)}, got {name!r}") from None
+
+
+@dataclass(frozen=True)
+class MemoryConfig:
+    """Hyper-parameters and ablation switches of the visual memory.
+
+    ``translation_invariant_read=False`` is the paper's WOTI ablation (plain cosine read),
+    ``tangent_write=False`` the softmax(gamma * D) writing vector of section VII-A, and
+    ``use_usage=False`` drops the usage correction of eq. (writing-update). ``score`` names a
+    :data:`SCORE_MODES` entry (the paper's ``global`` here; ``vismem export`` defaults to
+    :data:`DEFAULT_SCORE`); the local modes average the ``score_cells`` most novel cells, and
+    ``nearest_cell`` compares cells after a fixed orthonormal projection to ``cell_channels``
+    channels (all channels when that is >= C), which keeps its cost small.
+    """
+
+    size: int = 100
+    reading_rate: float = 5.0
+    writing_rate: float = 5.0
+    translation_invariant_read: bool = True
+    tangent_write: bool = True
+    use_usage: bool = True
+    score: str = PAPER_SCORE
+    score_cells: int = 2
+    cell_channels: int = 64
+
+    def __post_init__(self) -> None:
+        if self.size < 1:
+            raise ValueError(f"memory size N must be >= 1, got {self.size}")
+        score_mode(self.score)
+        if self.score_cells < 1 or self.cell_channels < 1:
+            raise ValueError(f"score cells and cell channels must be >= 1, got {self.score_cells} and {self.cell_channels}")
+        if not self.reading_rate > 0 or not self.writing_rate > 0:
+            raise ValueError(
+                f"reading and writing rates must be > 0, got gamma_r={self.reading_rate}, "
+                f"gamma_w={self.writing_rate}"
+            )
+
+    @property
+    def read_variant(self) -> str:
+        """The read's name in a manifest."""
+        return "translation_invariant" if self.translation_invariant_read else "cosine"
+
+    @property
+    def write_variant(self) -> str:
+        """The write's name in a manifest."""
+        return "tangent" if self.tangent_write else "softmax"
+
+    @property
+    def mode(self) -> ScoreMode:
+        return SCORE_MODES[self.score]
+
+    def variant_name(self, feature_channels: int | None = None) -> str:
+        """'ours' for the paper's configuration, else its score mode and ablations, as tables name them."""
+        channels = self.cell_channels if feature_channels and self.cell_channels < feature_channels else None
+        parts = [self.mode.label(self.score_cells, channels)] if self.mode.local else []
+        if not self.translation_invariant_read:
+            parts.append("w/o invariance")
+        if not self.tangent_write:
+            parts.append("w/o tangent")
+        if not self.use_usage:
+            parts.append("w/o usage")
+        return ", ".join(parts) or "ours"
