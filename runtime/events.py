@@ -86,29 +86,29 @@ def _level(level: float) -> float:
 
 
 class LevelSmoother:
-    """Running mean of the last ``window`` raw scores; ``window=1`` passes scores through unchanged.
+    """Running mean of the last ``frames`` raw scores; ``frames=1`` passes scores through unchanged.
 
     Smoothing keeps one noisy frame from firing an event and one dip from ending an episode.
-    During warm-up (fewer than ``window`` scores seen) the mean is over the scores seen so far.
-    O(1) per frame: a running sum, recomputed exactly from the window every ``window`` frames so
+    During warm-up (fewer than ``frames`` scores seen) the mean is over the scores seen so far.
+    O(1) per frame: a running sum, recomputed exactly from the window every ``frames`` frames so
     floating-point drift cannot accumulate over a long mission.
     """
 
-    def __init__(self, window: int) -> None:
-        self._window = _int("window", window, 1)
+    def __init__(self, frames: int) -> None:
+        self._frames = _int("frames", frames, 1)
         self._values: deque[float] = deque()
         self._sum = 0.0
         self._since_resum = 0
 
     @property
-    def window(self) -> int:
-        return self._window
+    def frames(self) -> int:
+        return self._frames
 
-    @window.setter
-    def window(self, value: int) -> None:
-        """Change the window live; a smaller window drops the oldest scores at once."""
-        self._window = _int("window", value, 1)
-        while len(self._values) > self._window:
+    @frames.setter
+    def frames(self, value: int) -> None:
+        """Change the smoothing live; fewer frames drop the oldest scores at once."""
+        self._frames = _int("frames", value, 1)
+        while len(self._values) > self._frames:
             self._values.popleft()
         self._resum()
 
@@ -123,17 +123,17 @@ class LevelSmoother:
     def update(self, score: float) -> float:
         """Add one raw score and return the smoothed level."""
         value = _finite_float("score", score)
-        if self._window == 1:
+        if self._frames == 1:
             self._values.clear()
             self._values.append(value)
             self._sum = value
             return value
         self._values.append(value)
         self._sum += value
-        if len(self._values) > self._window:
+        if len(self._values) > self._frames:
             self._sum -= self._values.popleft()
         self._since_resum += 1
-        if self._since_resum >= self._window:
+        if self._since_resum >= self._frames:
             self._resum()
         return self._sum / len(self._values)
 

@@ -84,7 +84,7 @@ class FrameListener(Protocol):
 class LoopOptions:
     """Settings of the online loop that are not in the bundle."""
 
-    window: int = 3
+    smoothing_frames: int = 3  # the level is the mean score of this many frames
     policy: str = "threshold"  # or "rank"
     threshold: float | None = None  # None: the bundle's suggestion for its score mode
     min_gap_s: float = 1.0
@@ -127,7 +127,7 @@ class OnlineLoop:
         self.preprocess = Preprocessor(self.bundle.input)
         self.encoder = EncoderEngine(self.bundle, providers, threads, int8=self.options.int8)
         self.memory = memory or MemoryEngine(self.bundle, self.bundle.initial_state(), providers, threads)
-        self.smoother = LevelSmoother(self.options.window)
+        self.smoother = LevelSmoother(self.options.smoothing_frames)
         self.policy = build_policy(self.options)
         self.latency = LatencyStats()
         self.listeners: list[FrameListener] = []

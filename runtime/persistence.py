@@ -247,9 +247,6 @@ class Checkpointer:
         self.last_error: str | None = None
         self._next_due = clock() + self.interval_s
 
-    def due(self, now: float | None = None) -> bool:
-        return (self.clock() if now is None else now) >= self._next_due
-
     def maybe_save(self, now: float | None = None) -> bool:
         """Save if ``interval_s`` has passed since the last attempt; True if a save succeeded."""
         now = self.clock() if now is None else now

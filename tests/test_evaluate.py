@@ -13,6 +13,7 @@ from media import sample_video
 
 from vismem.core.errors import VismemError
 from vismem.tools import evaluate, sequences
+from vismem.tools import labels as label_files
 from vismem.tools.cli import main as cli
 
 BIKES_CUTS = [30, 76, 137, 187, 242]
@@ -120,14 +121,14 @@ def test_usage_errors_are_one_line(small_bundle: Path, tmp_path: Path, capsys) -
 
 def test_label_format_comments_blank_lines_and_ranges(tmp_path: Path) -> None:
     text = "# header\n\n10\n  12 # trailing comment\n20-22\n10\n"
-    np.testing.assert_array_equal(evaluate.parse_labels(text), [10, 12, 20, 21, 22])
+    np.testing.assert_array_equal(label_files.parse_labels(text), [10, 12, 20, 21, 22])
     path = tmp_path / "labels.txt"
-    evaluate.write_labels(path, [5, 3, 3], comment="made by a test\nsecond line")
+    label_files.write_labels(path, [5, 3, 3], comment="made by a test\nsecond line")
     assert path.read_text() == "# made by a test\n# second line\n3\n5\n"
-    np.testing.assert_array_equal(evaluate.read_labels(path), [3, 5])
+    np.testing.assert_array_equal(label_files.read_labels(path), [3, 5])
     for bad in ("", "# only comments\n", "-3\n", "1.5\n", "9-4\n"):
         with pytest.raises(VismemError):
-            evaluate.parse_labels(bad)
+            label_files.parse_labels(bad)
 
 
 def test_trailing_mean_is_the_level_smoothing() -> None:
@@ -153,7 +154,7 @@ def test_frame_difference_is_mean_absolute_difference() -> None:
 def test_aerial_survey_is_labelled_by_construction(tmp_path: Path) -> None:
     meta = sequences.write_sequence(tmp_path, frames=150, ground="textures")
     assert meta["label_frames"] == [80, 140]
-    assert evaluate.read_labels(meta["labels"]).tolist() == [80, 140]
+    assert label_files.read_labels(meta["labels"]).tolist() == [80, 140]
     kinds = {(event["frame"], event["kind"], event["labelled"]) for event in meta["events"]}
     assert (120, "exposure", False) in kinds
     capture = cv2.VideoCapture(meta["video"])

@@ -28,7 +28,7 @@ def test_smoother_matches_numpy_running_mean_on_long_random_input() -> None:
     np.testing.assert_allclose(got, want, rtol=0, atol=1e-12)
 
 
-def test_smoother_window_one_is_identity() -> None:
+def test_smoother_of_one_frame_is_identity() -> None:
     smoother = LevelSmoother(1)
     scores = [0.1, 0.9, 0.3, 0.0, 1.7]
     assert [smoother.update(s) for s in scores] == scores
@@ -38,7 +38,7 @@ def test_smoother_live_window_change_and_reset() -> None:
     smoother = LevelSmoother(4)
     for s in [1.0, 2.0, 3.0, 4.0]:
         smoother.update(s)
-    smoother.window = 2  # keeps the two newest: 3, 4
+    smoother.frames = 2  # keeps the two newest: 3, 4
     assert smoother.level == pytest.approx(3.5)
     assert smoother.update(6.0) == pytest.approx(5.0)
     smoother.reset()
@@ -47,8 +47,8 @@ def test_smoother_live_window_change_and_reset() -> None:
 
 
 @pytest.mark.parametrize("bad", [0, -1, 2.5, "3", True])
-def test_smoother_rejects_bad_windows(bad) -> None:
-    with pytest.raises(ValueError, match="window"):
+def test_smoother_rejects_bad_frame_counts(bad) -> None:
+    with pytest.raises(ValueError, match="frames must be"):
         LevelSmoother(bad)
 
 

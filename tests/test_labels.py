@@ -8,7 +8,7 @@ import cv2
 import pytest
 
 from vismem.core.errors import VismemError
-from vismem.tools.evaluate import read_labels
+from vismem.tools.labels import read_labels
 from vismem.tools.samples import find_video
 
 LABELS = Path(__file__).resolve().parents[1] / "data" / "labels"

@@ -361,7 +361,7 @@ def test_dead_absent_or_slow_peers_never_slow_the_scoring(small_bundle: Path, cl
         "absent serial": "/dev/ttyVISMEM_ABSENT,57600",
         "slow tcp": f"tcp:127.0.0.1:{slow_server.getsockname()[1]}",
     }
-    loop = OnlineLoop(small_bundle, options=LoopOptions(threshold=0.0, min_gap_s=0.0, window=1))
+    loop = OnlineLoop(small_bundle, options=LoopOptions(threshold=0.0, min_gap_s=0.0, smoothing_frames=1))
     params = LiveParameters(loop, stream_hz=5.0)
     medians, counters = {}, {}
     try:
@@ -402,7 +402,7 @@ def test_link_loss_never_pauses_scoring_and_stale_positions_are_not_used(small_b
     the same per-frame latency, events in the gap are not geotagged, streams are requested again
     and the positions after it are the new autopilot's."""
     port = _udp_port()
-    loop = OnlineLoop(small_bundle, options=LoopOptions(threshold=0.0, min_gap_s=0.25, window=1))
+    loop = OnlineLoop(small_bundle, options=LoopOptions(threshold=0.0, min_gap_s=0.25, smoothing_frames=1))
     params = LiveParameters(loop, stream_hz=2.0, geotag_max_age_s=0.5)
     unlinked = Recorder()  # the same paced frames without any MAVLink: the latency to compare with
     loop.listeners.append(unlinked)

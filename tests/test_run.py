@@ -42,7 +42,7 @@ def test_run_finds_the_scene_cuts_and_writes_every_output(small_bundle: Path, tm
     bikes = sample_video("bikes.mp4")
     result = _vismem("run", "--bundle", str(small_bundle), "--source", str(bikes), "--log", str(tmp_path / "frames.jsonl"),
                      "--events", str(tmp_path / "events"), "--video", str(tmp_path / "annotated.mp4"), "--state",
-                     str(tmp_path / "state.npz"), "--max-frames", "160", "--window", "1")
+                     str(tmp_path / "state.npz"), "--max-frames", "160", "--smooth", "1")
     # --window 1: this small memory (N = 20, 4 x 4 cells) recalls a new scene after one write - the
     # float64 equations agree (score 0.83 at the cut, 0.05 a frame later) - so a 3-frame mean
     # dilutes the cut at 137 below the threshold; the raw score is what shows the cuts here.
@@ -68,7 +68,7 @@ def test_run_finds_the_scene_cuts_and_writes_every_output(small_bundle: Path, tm
 def test_loop_scores_equal_the_parity_loop(small_bundle: Path) -> None:
     """The loop's scores are the graphs' scores, and the graphs pass export parity on these frames."""
     bundle = load_bundle(small_bundle)
-    loop = OnlineLoop(bundle, options=LoopOptions(window=1))
+    loop = OnlineLoop(bundle, options=LoopOptions(smoothing_frames=1))
     encoder, preprocess = EncoderEngine(bundle), Preprocessor(bundle.input)
     separate = MemoryEngine(bundle, bundle.initial_state())
     features = []
@@ -193,7 +193,7 @@ def test_bad_bundle_and_source_are_one_line_errors(small_bundle: Path, tmp_path:
         (["--bundle", str(broken), "--source", str(sample_video("bikes.mp4"))], "step.onnx: sha256 does not match"),
         (["--bundle", str(tmp_path / "absent"), "--source", "0"], "bundle folder not found"),
         (["--bundle", str(small_bundle), "--source", str(tmp_path / "nothing.mp4")], "no such file"),
-        (["--bundle", str(small_bundle), "--source", str(sample_video("bikes.mp4")), "--window", "0"], "--window must be"),
+        (["--bundle", str(small_bundle), "--source", str(sample_video("bikes.mp4")), "--smooth", "0"], "--smooth must be"),
     ]:
         result = _vismem("run", *args)
         assert result.returncode == 2, result.stderr

@@ -29,18 +29,7 @@ AUC in brackets) and ``timeline.png`` (the level over the video with the labelle
 the events of the threshold policy). The PNGs need matplotlib (in the dev and train extras);
 ``--no-plots`` skips them.
 
-**Label file format.** Plain text, one labelled (interesting) frame per line, as a 0-based
-frame index in decode order (the first frame of the video is 0: the ``frame`` field of
-``vismem run --log``). ``#`` starts a comment, whole-line or after the index; blank lines are
-ignored; ``A-B`` labels the frames A to B inclusive. For example::
-
-    # bikes.mp4: the hard cuts to a new scene
-    30
-    76   # the street
-    137
-    185-187
-
-Labels past the last frame evaluated (``--max-frames``) are dropped with a note.
+The label file format is in ``vismem.tools.labels``. Labels past the last frame evaluated (``--max-frames``) are dropped with a note.
 """
 
 from __future__ import annotations
@@ -51,7 +40,6 @@ import json
 import math
 import os
 import platform
-import re
 import sys
 import time
 from dataclasses import dataclass, field
@@ -63,56 +51,17 @@ import numpy as np
 
 from vismem.core.errors import VismemError
 from vismem.core.sources import open_source
-from vismem.runtime.bundle import Bundle, load_bundle
+from vismem.runtime.bundle import load_bundle
 from vismem.runtime.engine import MemoryEngine
 from vismem.runtime.learning import encode_frames, short_term_learning
 from vismem.runtime.loop import LoopOptions, OnlineLoop
 from vismem.runtime.state import MemoryState, load_state
 from vismem.tools import metrics
 from vismem.tools.cli import OneLineParser
+from vismem.tools.labels import read_labels
 from vismem.tools.plotting import pyplot
 
 DEFAULT_OUT = Path("runs/eval")
-
-
-# ------------------------------------------------------------------------------------- labels
-
-
-def parse_labels(text: str, origin: str = "labels") -> np.ndarray:
-    """The labelled frames of a label file's text (module docstring), sorted and unique."""
-    frames: list[int] = []
-    for number, raw in enumerate(text.splitlines(), 1):
-        line = raw.split("#", 1)[0].strip()
-        if not line:
-            continue
-        match = re.fullmatch(r"(\d+)\s*-\s*(\d+)", line)
-        if match and int(match[2]) >= int(match[1]):
-            frames.extend(range(int(match[1]), int(match[2]) + 1))
-        elif re.fullmatch(r"[+-]?\d+", line):
-            frames.append(int(line))
-        else:
-            raise VismemError(f"{origin} line {number}: expected a frame index or A-B range, got {raw.strip()!r}")
-        if frames and min(frames) < 0:
-            raise VismemError(f"{origin} line {number}: frame indices start at 0, got {raw.strip()!r}")
-    if not frames:
-        raise VismemError(f"{origin}: no labelled frames (one frame index per line; '#' starts a comment)")
-    return np.unique(np.asarray(frames, dtype=np.int64))
-
-
-def read_labels(path: str | os.PathLike) -> np.ndarray:
-    """Read a label file (module docstring)."""
-    try:
-        text = Path(path).read_text()
-    except OSError as error:
-        raise VismemError(f"cannot read the label file {path}: {error.strerror or error}") from None
-    return parse_labels(text, str(path))
-
-
-def write_labels(path: str | os.PathLike, frames: Sequence[int], comment: str = "") -> None:
-    """Write a label file: an optional comment block, then one frame index per line."""
-    lines = [f"# {line}".rstrip() for line in comment.splitlines()] if comment else []
-    lines += [str(int(frame)) for frame in sorted(set(int(f) for f in frames))]
-    Path(path).write_text("\n".join(lines) + "\n")
 
 
 # ------------------------------------------------------------------------------------ methods
@@ -141,7 +90,7 @@ class _BundleRun:
         if args.state:
             learned = load_state(args.state)
             self.bundle.check_state(learned, args.state)
-        options = LoopOptions(window=args.window, threshold=args.threshold, min_gap_s=args.min_gap)
+        options = LoopOptions(smoothing_frames=args.smooth, threshold=args.threshold, min_gap_s=args.min_gap)
         memory = MemoryEngine(self.bundle, learned or initial, args.provider, args.threads)
         self.loop = OnlineLoop(self.bundle, memory, options, args.provider, args.threads)
         if args.learn_frames:
@@ -263,7 +212,7 @@ def run_evaluation(args: argparse.Namespace, out=print) -> dict:
     for item in series:
         signal = np.asarray(item.scores, dtype=np.float64)
         if args.signal == "level":
-            signal = trailing_mean(signal, args.window)
+            signal = trailing_mean(signal, args.smooth)
         evaluations.append(metrics.evaluate_scores(item.name, signal, labels, args.delta, tolerance=args.tolerance,
                                                    k_min=args.k_min))
     table = metrics.format_table(evaluations)
@@ -277,7 +226,7 @@ def run_evaluation(args: argparse.Namespace, out=print) -> dict:
         "signal": args.signal,
         "settings": {
             "deltas": [float(d) for d in args.delta], "tolerance": args.tolerance, "k_min": args.k_min,
-            "ties": "pessimistic", "window": args.window, "seed": args.seed, "learn_frames": args.learn_frames,
+            "ties": "pessimistic", "smooth": args.smooth, "seed": args.seed, "learn_frames": args.learn_frames,
             "state": str(args.state) if args.state else None,
             "thresholds": {run.name: run.loop.options.threshold for run in runs},
         },
@@ -372,7 +321,7 @@ def plot_timeline(plt, run: _BundleRun, series: list[Series], labels: np.ndarray
         for label in labels:
             axis.axvline(label, color="tab:green", alpha=0.35, linewidth=1.2)
     top.plot(frames, run.main.scores, color="0.6", linewidth=0.8, label="score")
-    top.plot(frames, run.levels, color="tab:blue", linewidth=1.4, label=f"level (window {run.loop.options.window})")
+    top.plot(frames, run.levels, color="tab:blue", linewidth=1.4, label=f"level (mean of {run.loop.options.smoothing_frames} frames)")
     top.axhline(threshold, color="tab:red", linestyle="--", linewidth=0.8, label=f"threshold {threshold:g}")
     if run.events:
         top.scatter(run.events, np.asarray(run.levels)[run.events], color="tab:red", marker="v", zorder=3,
@@ -431,7 +380,9 @@ def build_parser(prog: str | None = None) -> argparse.ArgumentParser:
     parser.add_argument("--k-min", type=int, default=1, help="K_min of the online ranking (default 1)")
     parser.add_argument("--signal", choices=("score", "level"), default="score",
                         help="evaluate the raw score (default) or the smoothed level")
-    parser.add_argument("--window", type=int, default=3, help="level smoothing window, as in 'vismem run' (default 3)")
+    parser.add_argument("--smooth", "--window", dest="smooth", type=int, default=LoopOptions.smoothing_frames, metavar="K",
+                        help=f"the level is the mean score of the last K frames, as in 'vismem run' (default "
+                        f"{LoopOptions.smoothing_frames})")
     parser.add_argument("--threshold", type=float,
                         help="event threshold on the level (events and timeline; default: each bundle's for its score mode)")
     parser.add_argument("--min-gap", type=float, default=1.0, help="minimum seconds between events (default 1)")
@@ -448,8 +399,8 @@ def main(argv: list[str] | None = None, prog: str | None = None) -> int:
     args = build_parser(prog).parse_args(argv)
     if args.no_short_term and not (args.learn_frames or args.state):
         raise VismemError("--no-short-term compares against short-term learning: give --learn-frames or --state")
-    if args.window < 1 or args.tolerance < 0 or args.k_min < 1:
-        raise VismemError("--window and --k-min must be >= 1 and --tolerance >= 0")
+    if args.smooth < 1 or args.tolerance < 0 or args.k_min < 1:
+        raise VismemError("--smooth and --k-min must be >= 1 and --tolerance >= 0")
     if args.threshold is not None and not math.isfinite(args.threshold):
         raise VismemError(f"--threshold must be a finite number, got {args.threshold}")
     if args.max_frames is not None and args.max_frames < 1:

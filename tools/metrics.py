@@ -51,6 +51,8 @@ from typing import Iterable, Sequence
 
 import numpy as np
 
+from vismem.tools.labels import read_labels
+
 DEFAULT_DELTAS = (1.0, 2.0, 3.0, 4.0)
 DEFAULT_TOLERANCE = 1
 TIES = ("pessimistic", "optimistic")
@@ -396,7 +398,7 @@ def main(argv: list[str] | None = None, prog: str | None = None) -> int:
     """``python -m vismem.tools.metrics`` scores a file, or ``--bench`` times the metric."""
     parser = argparse.ArgumentParser(prog=prog, description="AUC-OP, precision and AUC-ROC of a score file against a label file.")
     parser.add_argument("--scores", help="text file: one score per line (frame 0 first)")
-    parser.add_argument("--labels", help="label file (see vismem.tools.evaluate: frame indices, one per line, '#' comments)")
+    parser.add_argument("--labels", help="label file (see vismem.tools.labels: frame indices, one per line, '#' comments)")
     parser.add_argument("--tolerance", type=int, default=DEFAULT_TOLERANCE, help="frame tolerance (default 1)")
     parser.add_argument("--bench", action="store_true", help="time the metric on 30,000 random frames instead")
     parser.add_argument("--frames", type=int, default=30_000, help="--bench: sequence length (default 30000)")
@@ -408,8 +410,6 @@ def main(argv: list[str] | None = None, prog: str | None = None) -> int:
         return 0
     if not args.scores or not args.labels:
         parser.error("give --scores and --labels, or --bench")
-    from vismem.tools.evaluate import read_labels
-
     scores = np.loadtxt(args.scores, dtype=np.float64, ndmin=1)
     print(format_table([evaluate_scores("scores", scores, read_labels(args.labels), tolerance=args.tolerance)]))
     return 0

@@ -31,7 +31,9 @@ def add_run_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--log", type=Path, metavar="FILE.jsonl", help="per-frame JSON Lines log")
     parser.add_argument("--events", type=Path, metavar="DIR", help="folder for events.jsonl and a JPEG per interesting frame")
     parser.add_argument("--video", type=Path, metavar="FILE.mp4", help="annotated video with the interest level bar")
-    parser.add_argument("--window", type=int, default=3, metavar="K", help="smooth the level over K frames (1 = no smoothing; default 3)")
+    parser.add_argument("--smooth", "--window", dest="smooth", type=int, default=LoopOptions.smoothing_frames, metavar="K",
+                        help=f"the level is the mean score of the last K frames (1 = the raw score; default "
+                        f"{LoopOptions.smoothing_frames})")
     parser.add_argument("--policy", choices=("threshold", "rank"), default="threshold",
                         help="event policy: level >= --threshold, or top --rank-k of the last --rank-window frames")
     suggested = ", ".join(f"{mode.event_threshold:g} for {mode.name}" for mode in SCORE_MODES.values())
@@ -78,14 +80,14 @@ def build_parser(prog: str | None = None) -> argparse.ArgumentParser:
 def loop_options(args: argparse.Namespace) -> LoopOptions:
     if args.report and not (args.log or args.events):
         raise VismemError("--report needs --log FILE.jsonl or --events DIR to report on")
-    if args.window < 1:
-        raise VismemError(f"--window must be >= 1, got {args.window}")
+    if args.smooth < 1:
+        raise VismemError(f"--smooth must be >= 1, got {args.smooth}")
     if args.policy == "rank" and not 1 <= args.rank_k <= args.rank_window:
         raise VismemError(f"--rank-k must be between 1 and --rank-window ({args.rank_window}), got {args.rank_k}")
     if (args.threshold is not None and not math.isfinite(args.threshold)) or args.min_gap < 0:
         raise VismemError("--threshold must be finite and --min-gap >= 0")
     return LoopOptions(
-        window=args.window, policy=args.policy, threshold=args.threshold, min_gap_s=args.min_gap,
+        smoothing_frames=args.smooth, policy=args.policy, threshold=args.threshold, min_gap_s=args.min_gap,
         budget_per_minute=args.budget, rank_top_k=args.rank_k, rank_window=args.rank_window,
         log_path=args.log, events_dir=args.events, video_path=args.video, max_frames=args.max_frames,
         online_writes=not args.no_online, int8=args.int8, realtime=getattr(args, "realtime", False),

@@ -256,7 +256,7 @@ def aerial_survey(frames: int = FRAMES, ground: str = "auto", images: str | os.P
 def write_sequence(out_dir: str | os.PathLike, frames: int = FRAMES, ground: str = "auto",
                    images: str | os.PathLike | None = None, seed: int = 0, name: str = "aerial_survey") -> dict:
     """Write NAME.mp4, NAME.labels.txt and NAME.json into ``out_dir``; returns their paths and the events."""
-    from vismem.tools.evaluate import write_labels
+    from vismem.tools.labels import write_labels
 
     images_out, labels, events, source = aerial_survey(frames, ground, images, seed)
     folder = Path(out_dir)
