@@ -143,45 +143,22 @@ def build_manifest(options: ExportOptions, feature_shape: tuple[int, int, int], 
 
 
 def write_bundle(options: ExportOptions, progress=print) -> tuple[Path, ParityReport]:
-    """Export, verify and publish a bundle at ``options.out``; raises VismemError on any failure."""
+    """Export, verify and publish a bundle at ``options.out``; raises VismemError on any failure.
+
+    Everything is written into a staging folder beside ``out``, checked against PyTorch, sealed
+    with its hashes and only then moved into place: a failed export leaves nothing behind.
+    """
     try:
         feature_shape = encoder_info(options.backbone).feature_shape(options.input_width, options.input_height)
     except ValueError as error:
         raise VismemError(str(error)) from None
     check_output_folder(options.out, options.force)
     torch.manual_seed(options.seed)  # random-initialised backbones are reproducible
-    decoder, training = None, None
+    encoder, decoder, training = _networks(options)
+    staging = _staging_folder(options.out)
     try:
-        if options.training_checkpoint is not None:
-            from vismem.models.autoencoder import load_autoencoder
-
-            autoencoder, training = load_autoencoder(options.training_checkpoint)
-            encoder, decoder = autoencoder.encoder, autoencoder.decoder
-            if training["model"]["encoder"] != options.backbone:
-                raise ValueError(f"--checkpoint {options.training_checkpoint}: trained with {training['model']['encoder']}, not {options.backbone}")
-        else:
-            encoder = build_encoder(options.backbone, options.weights)
-    except (ValueError, FileNotFoundError, RuntimeError) as error:
-        raise VismemError(str(error)) from None
-    try:
-        staging = Path(tempfile.mkdtemp(prefix=f".{options.out.name}.partial-", dir=options.out.resolve().parent))
-        staging.chmod(0o755)
-    except OSError as error:
-        raise VismemError(f"--out {options.out}: cannot create files next to it ({error.strerror})") from None
-    try:
-        progress(f"exporting {options.backbone} encoder at {options.input_width}x{options.input_height} -> feature {feature_shape}")
-        operators = {"encoder": export_encoder(encoder, options.input_width, options.input_height, staging / "encoder.onnx", options.opset)}
-        progress(f"exporting memory read/write graphs (N={options.memory.size})")
-        operators.update(export_memory_graphs(feature_shape, options.memory, staging, options.opset))
-        if decoder is not None:
-            progress("exporting the decoder (feature -> image)")
-            operators["decoder"] = export_graph(decoder, (torch.zeros(1, *feature_shape),), ("feature",), ("image",),
-                                                staging / "decoder.onnx", options.opset)
-        initial = VisualMemory(feature_shape, options.memory, generator=torch.Generator().manual_seed(options.seed))
-        state = MemoryState(initial.memory.numpy(), initial.usage.numpy(), usage_complement=initial.usage_complement.numpy())
-        save_state(staging / bundle_format.INITIAL_STATE, state)
-        if options.memory.score == "nearest_cell":
-            np.save(staging / bundle_format.CELL_PROJECTION, initial.projection.numpy().astype(np.float32), allow_pickle=False)
+        operators = _export_graphs(options, encoder, decoder, feature_shape, staging, progress)
+        state = _initial_memory(options, feature_shape, staging)
         manifest = build_manifest(options, feature_shape, operators)
         if decoder is not None:
             manifest["graphs"]["decoder"] = {"file": "decoder.onnx", "inputs": ["feature"], "outputs": ["image"],
@@ -189,34 +166,97 @@ def write_bundle(options: ExportOptions, progress=print) -> tuple[Path, ParityRe
             manifest["training"] = {"checkpoint": str(options.training_checkpoint), **training["progress"],
                                     "input": [training["input"]["width"], training["input"]["height"]]}
         _seal(staging, manifest)
-        progress("checking parity against PyTorch")
-        bundle = load_bundle(staging, golden=False)  # recorded below, from this very bundle
-        frames = options.parity_frames or default_real_frames()
-        report, features = run_parity(bundle, encoder, options.memory, state, frames)
-        manifest["parity"] = report.as_dict()
-        if decoder is not None:
-            difference = manifest["parity"]["decoder_max_rel_diff"] = _decoder_parity(staging / "decoder.onnx", encoder, decoder, bundle)
-            if difference > DECODER_TOLERANCE:
-                raise VismemError(f"parity check failed, no bundle written: decoder differs by {difference:.2e} (relative) > {DECODER_TOLERANCE:g}")
-        if options.int8_calibration:
-            from vismem.export.quantize import quantize_encoder
-
-            progress(f"quantizing the encoder to INT8 on {len(options.int8_calibration)} calibration frames")
-            manifest["int8"] = quantize_encoder(bundle, staging / "encoder.int8.onnx", options.int8_calibration)
-            manifest["graphs"]["encoder_int8"] = {"file": "encoder.int8.onnx", "inputs": ["image"], "outputs": ["feature"]}
-        if report.passed:
-            progress(f"recording golden outputs for 'vismem check' ({len(features)} frames)")
-            image = Preprocessor(bundle.input)(frames[0]).copy()
-            np.savez(staging / bundle_format.GOLDEN, **golden.record(bundle, image, features))
-        _seal(staging, manifest)
-        if not report.passed:
-            raise VismemError("parity check failed, no bundle written: " + "; ".join(report.failures))
+        report = _verify(options, encoder, decoder, state, staging, manifest, progress)
         load_bundle(staging)  # what we publish must load
         _publish(staging, options.out)
     finally:
         if staging.exists():
             shutil.rmtree(staging, ignore_errors=True)
     return options.out, report
+
+
+def _networks(options: ExportOptions) -> tuple[torch.nn.Module, torch.nn.Module | None, dict | None]:
+    """The encoder to export, and the decoder and training record when it comes from a training checkpoint."""
+    try:
+        if options.training_checkpoint is None:
+            return build_encoder(options.backbone, options.weights), None, None
+        from vismem.models.autoencoder import load_autoencoder
+
+        autoencoder, training = load_autoencoder(options.training_checkpoint)
+        if training["model"]["encoder"] != options.backbone:
+            raise ValueError(f"--checkpoint {options.training_checkpoint}: trained with {training['model']['encoder']}, "
+                             f"not {options.backbone}")
+        return autoencoder.encoder, autoencoder.decoder, training
+    except (ValueError, FileNotFoundError, RuntimeError) as error:
+        raise VismemError(str(error)) from None
+
+
+def _staging_folder(out: Path) -> Path:
+    """A private folder beside ``out`` (same file system, so publishing it is a rename)."""
+    try:
+        staging = Path(tempfile.mkdtemp(prefix=f".{out.name}.partial-", dir=out.resolve().parent))
+        staging.chmod(0o755)
+    except OSError as error:
+        raise VismemError(f"--out {out}: cannot create files next to it ({error.strerror})") from None
+    return staging
+
+
+def _export_graphs(options: ExportOptions, encoder: torch.nn.Module, decoder: torch.nn.Module | None,
+                   feature_shape: tuple[int, int, int], staging: Path, progress) -> dict:
+    """encoder.onnx, the memory graphs and the decoder; returns each graph's operator counts."""
+    progress(f"exporting {options.backbone} encoder at {options.input_width}x{options.input_height} -> feature {feature_shape}")
+    operators = {"encoder": export_encoder(encoder, options.input_width, options.input_height, staging / "encoder.onnx",
+                                           options.opset)}
+    progress(f"exporting memory read/write graphs (N={options.memory.size})")
+    operators.update(export_memory_graphs(feature_shape, options.memory, staging, options.opset))
+    if decoder is not None:
+        progress("exporting the decoder (feature -> image)")
+        operators["decoder"] = export_graph(decoder, (torch.zeros(1, *feature_shape),), ("feature",), ("image",),
+                                            staging / "decoder.onnx", options.opset)
+    return operators
+
+
+def _initial_memory(options: ExportOptions, feature_shape: tuple[int, int, int], staging: Path) -> MemoryState:
+    """The seeded initial memory (and the nearest-cell projection), saved into the bundle."""
+    initial = VisualMemory(feature_shape, options.memory, generator=torch.Generator().manual_seed(options.seed))
+    state = MemoryState(initial.memory.numpy(), initial.usage.numpy(), usage_complement=initial.usage_complement.numpy())
+    save_state(staging / bundle_format.INITIAL_STATE, state)
+    if options.memory.score == "nearest_cell":
+        np.save(staging / bundle_format.CELL_PROJECTION, initial.projection.numpy().astype(np.float32), allow_pickle=False)
+    return state
+
+
+def _verify(options: ExportOptions, encoder: torch.nn.Module, decoder: torch.nn.Module | None, state: MemoryState,
+            staging: Path, manifest: dict, progress) -> ParityReport:
+    """Parity against PyTorch, the INT8 encoder and the golden records; seals the manifest again.
+
+    Raises VismemError when parity fails: no bundle without parity.
+    """
+    progress("checking parity against PyTorch")
+    bundle = load_bundle(staging, golden=False)  # recorded below, from this very bundle
+    frames = options.parity_frames or default_real_frames()
+    report, features = run_parity(bundle, encoder, options.memory, state, frames)
+    manifest["parity"] = report.as_dict()
+    if decoder is not None:
+        difference = manifest["parity"]["decoder_max_rel_diff"] = _decoder_parity(staging / "decoder.onnx", encoder,
+                                                                                   decoder, bundle)
+        if difference > DECODER_TOLERANCE:
+            raise VismemError(f"parity check failed, no bundle written: decoder differs by {difference:.2e} (relative) "
+                              f"> {DECODER_TOLERANCE:g}")
+    if options.int8_calibration:
+        from vismem.export.quantize import quantize_encoder
+
+        progress(f"quantizing the encoder to INT8 on {len(options.int8_calibration)} calibration frames")
+        manifest["int8"] = quantize_encoder(bundle, staging / "encoder.int8.onnx", options.int8_calibration)
+        manifest["graphs"]["encoder_int8"] = {"file": "encoder.int8.onnx", "inputs": ["image"], "outputs": ["feature"]}
+    if report.passed:
+        progress(f"recording golden outputs for 'vismem check' ({len(features)} frames)")
+        image = Preprocessor(bundle.input)(frames[0]).copy()
+        np.savez(staging / bundle_format.GOLDEN, **golden.record(bundle, image, features))
+    _seal(staging, manifest)
+    if not report.passed:
+        raise VismemError("parity check failed, no bundle written: " + "; ".join(report.failures))
+    return report
 
 
 def _decoder_parity(path: Path, encoder: torch.nn.Module, decoder: torch.nn.Module, bundle) -> float:

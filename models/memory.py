@@ -315,13 +315,9 @@ class VisualMemory(nn.Module):
                                     else usage_complement)
 
     @torch.no_grad()
-    def writing_weights(self, x: torch.Tensor) -> torch.Tensor:
-        """The writing vector w (eqs. writing-vector, writing-update) for x, without writing."""
-        return self.writing_vectors(x)[0]
-
-    @torch.no_grad()
     def writing_vectors(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """The writing vector w and its complement 1 - w, each to its own relative precision."""
+        """The writing vector w (eqs. writing-vector, writing-update) and its complement 1 - w, each to
+        its own relative precision, without writing."""
         x = self._check(x)
         weights, complement = addressing_weights(cube_cosine(x, self.memory), self.config.writing_rate,
                                                  self.config.tangent_write)

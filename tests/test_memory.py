@@ -214,7 +214,7 @@ def test_usage_correction_matches_oracle_with_random_usage(size):
         usage = rng.uniform(0, 1, size) if trial < 5 else np.ones(size)
         module.assign(module.memory.clone(), t32(usage))
         oracle = OracleMemory(as_np(module.memory), usage)
-        w_got = as_np(module.writing_weights(t32(x)))
+        w_got = as_np(module.writing_vectors(t32(x))[0])
         w_want = oracle.writing_weights(x.astype(np.float64))
         np.testing.assert_allclose(w_got, w_want, atol=1e-6)
         assert w_got.sum() == pytest.approx(1.0, abs=1e-5)
@@ -472,7 +472,7 @@ def test_wrong_feature_shape_raises():
     module = VisualMemory((8, 5, 4), MemoryConfig(size=3), generator=torch.Generator().manual_seed(0))
     for bad in [(8, 4, 5), (1, 8, 5, 4), (8, 5), (7, 5, 4)]:
         x = torch.zeros(bad)
-        for call in (module.read, module.write, module.writing_weights, module.observe):
+        for call in (module.read, module.write, module.writing_vectors, module.observe):
             with pytest.raises(ValueError):
                 call(x)
     before = module.memory.clone()

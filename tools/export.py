@@ -86,20 +86,7 @@ def main(argv: list[str] | None = None, prog: str | None = None) -> int:
     args = build_parser(prog).parse_args(argv)
     if args.memory_size < 1:
         raise VismemError(f"--memory-size must be >= 1, got {args.memory_size}")
-    training_checkpoint = None
-    if args.checkpoint is not None and args.checkpoint.is_file():
-        from vismem.models.autoencoder import is_training_checkpoint, read_checkpoint
-
-        if is_training_checkpoint(args.checkpoint):
-            try:
-                trained = read_checkpoint(args.checkpoint)[1]
-            except ValueError as error:
-                raise VismemError(f"--checkpoint: {error}") from None
-            trained_with = trained["model"]["encoder"]
-            args.input_size = args.input_size or (trained["input"]["width"], trained["input"]["height"])
-            if args.backbone not in (None, trained_with):
-                raise VismemError(f"--checkpoint {args.checkpoint}: trained with backbone {trained_with}, not {args.backbone}")
-            args.backbone, training_checkpoint = trained_with, args.checkpoint
+    training_checkpoint = _training_checkpoint(args)
     args.backbone = args.backbone or DEFAULT_ENCODER
     if args.backbone not in ENCODERS:
         raise VismemError(f"--backbone: unknown backbone {args.backbone!r}; choose one of {', '.join(ENCODERS)}")
@@ -110,21 +97,8 @@ def main(argv: list[str] | None = None, prog: str | None = None) -> int:
         raise VismemError("--int8 needs --calibration SRC: frames that look like the mission's")
     if args.checkpoint is not None and not args.checkpoint.is_file():
         raise VismemError(f"--checkpoint {args.checkpoint}: file not found")
-    try:
-        config = MemoryConfig(
-            size=args.memory_size,
-            reading_rate=args.reading_rate,
-            writing_rate=args.writing_rate,
-            translation_invariant_read=READ_VARIANTS[args.read],
-            tangent_write=WRITE_VARIANTS[args.write],
-            use_usage=not args.no_usage,
-            score=args.score,
-            score_cells=args.score_cells,
-            cell_channels=args.cell_channels,
-        )
-    except ValueError as error:
-        raise VismemError(str(error)) from None
-    width, height = args.input_size or (256, 256)
+    config = _memory_config(args)
+    width, height = args.input_size or (ExportOptions.input_width, ExportOptions.input_height)
     options = ExportOptions(
         out=args.out,
         backbone=args.backbone,
@@ -147,3 +121,40 @@ def main(argv: list[str] | None = None, prog: str | None = None) -> int:
     )
     print(f"wrote bundle {out}/")
     return 0
+
+
+def _training_checkpoint(args: argparse.Namespace) -> Path | None:
+    """The --checkpoint if it is a training checkpoint (vismem train): it then sets the backbone and input size."""
+    if args.checkpoint is None or not args.checkpoint.is_file():
+        return None
+    from vismem.models.autoencoder import is_training_checkpoint, read_checkpoint
+
+    if not is_training_checkpoint(args.checkpoint):
+        return None  # backbone weights
+    try:
+        trained = read_checkpoint(args.checkpoint)[1]
+    except ValueError as error:
+        raise VismemError(f"--checkpoint: {error}") from None
+    trained_with = trained["model"]["encoder"]
+    args.input_size = args.input_size or (trained["input"]["width"], trained["input"]["height"])
+    if args.backbone not in (None, trained_with):
+        raise VismemError(f"--checkpoint {args.checkpoint}: trained with backbone {trained_with}, not {args.backbone}")
+    args.backbone = trained_with
+    return args.checkpoint
+
+
+def _memory_config(args: argparse.Namespace) -> MemoryConfig:
+    try:
+        return MemoryConfig(
+            size=args.memory_size,
+            reading_rate=args.reading_rate,
+            writing_rate=args.writing_rate,
+            translation_invariant_read=READ_VARIANTS[args.read],
+            tangent_write=WRITE_VARIANTS[args.write],
+            use_usage=not args.no_usage,
+            score=args.score,
+            score_cells=args.score_cells,
+            cell_channels=args.cell_channels,
+        )
+    except ValueError as error:
+        raise VismemError(str(error)) from None

@@ -18,6 +18,7 @@ from vismem.runtime.loop import LoopOptions, OnlineLoop
 from vismem.runtime.mavlink_params import EXTRA_KEY, LiveParameters
 from vismem.runtime.outputs import format_summary
 from vismem.runtime.persistence import Checkpointer, StateStore, install_signal_handlers
+from vismem.runtime.state import MemoryState
 from vismem.runtime.vehicle import VehicleState
 
 log = logging.getLogger("vismem.run")
@@ -133,13 +134,7 @@ def run_online(args: argparse.Namespace, source_spec: str, out=print) -> OnlineL
     options = loop_options(args)
     link_options = mavlink_options(args)  # a bad URL or key fails here, before the camera opens
     source = open_source(source_spec)
-    store = StateStore(args.state, bundle) if args.state else None
-    if store:
-        state, message = store.resume()
-        out(message)
-    else:
-        state = bundle.initial_state()
-        out("memory: the bundle's initial memory (no --state: nothing is kept after this run)")
+    store, state = _resume(bundle, args.state, out)
     memory = MemoryEngine(bundle, state, args.provider, args.threads)
     # The MAVLink receiver feeds the vehicle's position and clock; without a link nothing is geotagged.
     vehicle = VehicleState(max_age_s=getattr(args, "geotag_max_age", 1.0)) if link_options else None
@@ -175,7 +170,23 @@ def run_online(args: argparse.Namespace, source_spec: str, out=print) -> OnlineL
         loop.close()
         if checkpointer:
             checkpointer.final_save()
-    elapsed = time.perf_counter() - started
+    _summarise(loop, link, args, time.perf_counter() - started, out)
+    return loop
+
+
+def _resume(bundle, state_path: Path | None, out=print) -> tuple[StateStore | None, MemoryState]:
+    """The state store (``--state``) and the memory to start from: resumed, else the bundle's initial one."""
+    if state_path is None:
+        out("memory: the bundle's initial memory (no --state: nothing is kept after this run)")
+        return None, bundle.initial_state()
+    store = StateStore(state_path, bundle)
+    state, message = store.resume()
+    out(message)
+    return store, state
+
+
+def _summarise(loop: OnlineLoop, link, args: argparse.Namespace, elapsed: float, out=print) -> None:
+    """The end-of-run summary, and the flight review with ``--report``."""
     outputs = {name: str(path) for name, path in (("log", args.log), ("events", args.events), ("video", args.video),
                                                    ("state", args.state)) if path}
     out(format_summary(loop.frames, elapsed, loop.latency, loop.dropped, loop.events, outputs))
@@ -187,7 +198,6 @@ def run_online(args: argparse.Namespace, source_spec: str, out=print) -> OnlineL
         folder = args.log.parent if args.log else args.events.parent
         files = write_report(folder, frames_log=args.log, events_dir=args.events, out_dir=folder)
         out(f"  report  {files['html']} (map, timeline, events.geojson, events.kml beside it)")
-    return loop
 
 
 def mavlink_options(args: argparse.Namespace):
