@@ -1,12 +1,12 @@
 """``vismem report``: map, GeoJSON/KML and the self-contained review page of a run folder.
 
-The run folders are synthetic, written here in the layout and with the fields ``vismem run``
-writes (``runtime/loop.py``: frames.jsonl, events/events.jsonl, events/frame_NNNNNN.jpg with
-density overlays; ``runtime/mavlink.py``: ``geotagged``, ``image_index`` and the
-CAMERA_IMAGE_CAPTURED sent, lat/lon degE7 and alt mm, under ``mavlink``). The page is opened in
-a real headless Chromium driven over the DevTools protocol on 127.0.0.1 (a small websocket
-client below): no failed request, nothing but file: and data: URLs, one thumbnail per event,
-a click shows the frame large, and a screenshot is taken.
+The run folders are synthetic, written here with the one writer of run records (``RecordLog``)
+in the layout ``vismem run`` writes (``RunLayout``: frames.jsonl, events/events.jsonl and a
+density-overlay JPEG per event; the MAVLink link's MessageRecords with the
+CAMERA_IMAGE_CAPTURED index, its link AuditRecords). The page is opened in a real headless
+Chromium driven over the DevTools protocol on 127.0.0.1 (a small websocket client below): no
+failed request, nothing but file: and data: URLs, one thumbnail per event, a click shows the
+frame large, and a screenshot is taken.
 """
 
 from __future__ import annotations
@@ -15,6 +15,7 @@ import base64
 import json
 import math
 import os
+import re
 import shutil
 import signal
 import socket
@@ -23,6 +24,7 @@ import subprocess
 import time
 import urllib.parse
 import xml.etree.ElementTree as ET
+from datetime import datetime, timezone
 from pathlib import Path
 
 import cv2
@@ -30,7 +32,17 @@ import numpy as np
 import pytest
 
 from vismem.core.errors import VismemError
-from vismem.runtime.outputs import JsonlLog, save_event_jpeg
+from vismem.runtime.outputs import save_event_jpeg
+from vismem.runtime.records import (
+    AuditRecord,
+    EventRecord,
+    FrameRecord,
+    MessageRecord,
+    RecordLog,
+    RunLayout,
+    event_image_name,
+)
+from vismem.runtime.vehicle import Geotag
 from vismem.tools import report
 from vismem.tools.cli import main as cli_main
 
@@ -39,6 +51,7 @@ pytest.importorskip("matplotlib", reason="vismem report draws its PNGs with matp
 KML = "{http://www.opengis.net/kml/2.2}"
 LAT0, LON0, ALT0 = 40.4406, -79.9959, 240.0  # Pittsburgh, a short flight over the Point
 FPS = 10.0
+EPOCH = 1_797_000_000.0  # the flight's wall clock at frame 0 (December 2026)
 CHROMIUM = shutil.which("chromium") or ("/usr/bin/chromium" if Path("/usr/bin/chromium").exists() else None)
 
 
@@ -46,14 +59,14 @@ CHROMIUM = shutil.which("chromium") or ("/usr/bin/chromium" if Path("/usr/bin/ch
 # synthetic run folders, as vismem run writes them
 
 
-def _position(frame: int) -> tuple[float, float, float, float]:
+def _position(frame: int) -> Geotag:
     """A gentle arc: ~3 m/s east then north-east, climbing from 10 m to 30 m above home."""
     s = frame / FPS
     east, north = 3.0 * s, 0.04 * (3.0 * s) ** 1.5
     lat = LAT0 + north / 111_195.0
     lon = LON0 + east / (111_195.0 * math.cos(math.radians(LAT0)))
     relative = 10.0 + 0.5 * s
-    return lat, lon, ALT0 + relative, relative
+    return Geotag(lat, lon, ALT0 + relative, relative, 0.08, 1)
 
 
 def _frame_image(index: int, size: tuple[int, int] = (480, 270)) -> np.ndarray:
@@ -61,69 +74,62 @@ def _frame_image(index: int, size: tuple[int, int] = (480, 270)) -> np.ndarray:
     y, x = np.mgrid[0:height, 0:width]
     image = np.stack([(x * 255 // width), (y * 255 // height), np.full_like(x, (index * 37) % 255)], axis=-1)
     image = image.astype(np.uint8)
-    cv2.circle(image, (int(width * (0.2 + 0.6 * ((index * 0.13) % 1))), height // 2), height // 6, (255, 255, 255), -1)
+    cv2.circle(image, (int(width * (0.2 + 0.6 * ((index * 0.13) % 1))), height // 2), height // 6,
+               (255, 255, 255), -1)
     cv2.putText(image, f"frame {index}", (12, 30), cv2.FONT_HERSHEY_SIMPLEX, 0.8, (0, 0, 0), 2)
     return image
 
 
-def _capture(index: int, image_index: int, image: Path, geotagged: bool, time_utc_us: int) -> dict:
-    lat, lon, alt, relative = _position(index) if geotagged else (0.0, 0.0, 0.0, 0.0)
-    return {"msg": "CAMERA_IMAGE_CAPTURED", "time_boot_ms": int(index * 100), "time_utc": time_utc_us, "camera_id": 0,
-            "lat": int(round(lat * 1e7)), "lon": int(round(lon * 1e7)), "alt": int(round(alt * 1e3)),
-            "relative_alt": int(round(relative * 1e3)), "q": [None] * 4, "image_index": image_index,
-            "capture_result": 1, "file_url": image.resolve().as_uri(), "geotagged": geotagged,
-            "position_age_s": 0.08 if geotagged else None}
+def _capture(index: int, image_index: int, geotag: Geotag | None) -> MessageRecord:
+    """What the MAVLink link records sending for an event: CAMERA_IMAGE_CAPTURED and INT_FRAME."""
+    lat, lon = (round(geotag.lat_deg * 1e7), round(geotag.lon_deg * 1e7)) if geotag else (0, 0)
+    return MessageRecord(EPOCH + index / FPS, [
+        {"msg": "CAMERA_IMAGE_CAPTURED", "time_utc": int((EPOCH + index / FPS) * 1e6), "lat": lat, "lon": lon,
+         "image_index": image_index, "capture_result": 1, "file_url": event_image_name(index)},
+        {"msg": "NAMED_VALUE_INT", "name": "INT_FRAME", "value": index}], frame=index, image_index=image_index)
+
+
+def _level(index: int, events: tuple[int, ...]) -> tuple[float, float]:
+    score = 0.08 + 0.03 * math.sin(index / 3.0) + (0.8 if index in events else 0.0)
+    level = 0.1 + 0.02 * math.sin(index / 5.0) + (0.35 + 0.05 * (index % 4) if index in events else 0.0)
+    return score, level
 
 
 def make_run(root: Path, frames: int = 120, events: tuple[int, ...] = (5, 22, 40, 63, 85, 104),
-             geotag: bool = True, untagged: tuple[int, ...] = (22,), track: bool = True,
-             image_prefix: str = "runs/flight/run/events") -> tuple[Path, list[int]]:
+             geotag: bool = True, untagged: tuple[int, ...] = (22,), track: bool = True) -> tuple[Path, list[int]]:
     """A run folder: frames.jsonl, events/events.jsonl and a density-overlay JPEG per event.
 
-    ``geotag``: events carry MAVLink geotags (those in ``untagged`` are "not geotagged"), and with
-    ``track`` every frame of the per-frame log carries its position too (``geotagged`` and
-    ``position`` [lat, lon degE7, alt, relative alt mm], as runtime/mavlink.py notes it). Image paths are logged relative to another working folder, as ``vismem run`` does.
+    ``geotag``: the events carry geotags (those in ``untagged`` do not: no fresh position), the
+    autopilot's UTC time and the link's MessageRecords; with ``track`` every frame's FrameRecord
+    carries its geotag too (but the untagged events').
     """
-    run = root / "run"
-    events_dir = run / "events"
-    events_dir.mkdir(parents=True)
-    epoch = 1_797_000_000.0
-    with JsonlLog(run / "frames.jsonl") as frames_log, JsonlLog(events_dir / "events.jsonl") as events_log:
+    layout = RunLayout(root / "run")
+    layout.events_dir.mkdir(parents=True)
+    with RecordLog(layout.frames_log) as frames_log, RecordLog(layout.events_log) as events_log:
         if geotag:
-            events_log.write({"kind": "mavlink", "what": "streams requested (autopilot heard)", "after_frame": 0,
-                              "wall_time": epoch})
+            events_log.write(AuditRecord("link", -1, EPOCH, {"state": "autopilot heard", "system_id": 1}))
         image_index = 0
         for index in range(frames):
             t = index / FPS
-            score = 0.08 + 0.03 * math.sin(index / 3.0) + (0.8 if index in events else 0.0)
-            level = 0.1 + 0.02 * math.sin(index / 5.0) + (0.35 + 0.05 * (index % 4) if index in events else 0.0)
-            record = {"frame": index, "t": round(t, 4), "score": score, "level": level, "event": index in events,
-                      "preprocess_ms": 1.1, "encoder_ms": 9.5, "memory_ms": 3.2, "total_ms": 14.0 + index % 5}
-            if geotag and track:  # as runtime/mavlink.py notes every frame: lat, lon degE7, alt, relative alt mm
-                lat, lon, alt, relative = _position(index)
-                record.update(geotagged=True, position=[round(lat * 1e7), round(lon * 1e7), round(alt * 1e3),
-                                                        round(relative * 1e3)])
+            score, level = _level(index, events)
+            tagged = geotag and index not in untagged
+            latency = {"preprocess": 1.1, "encoder": 9.5, "memory": 3.2, "total": 14.0 + index % 5}
+            frames_log.write(FrameRecord(index, round(t, 4), score, level, index in events, latency,
+                                         _position(index) if tagged and track else None))
             if index in events:
-                image = events_dir / f"frame_{index:06d}.jpg"
+                name = event_image_name(index)
                 density = np.random.default_rng(index).random((4, 4)).astype(np.float32)
-                save_event_jpeg(image, _frame_image(index), density)
+                save_event_jpeg(layout.events_dir / name, _frame_image(index), density)
+                events_log.write(EventRecord(index, round(t, 4), score, level, "threshold", EPOCH + t, name,
+                                             utc_s=EPOCH + t - 0.25 if geotag else None,
+                                             geotag=_position(index) if tagged else None))
                 if geotag:
-                    tagged = index not in untagged
-                    if not tagged:
-                        record.pop("position", None)
-                    record.update(geotagged=tagged, image_index=image_index, mavlink=[
-                        _capture(index, image_index, image, tagged, int((epoch + t) * 1e6)),
-                        {"msg": "NAMED_VALUE_INT", "time_boot_ms": int(index * 100), "name": "INT_FRAME", "value": index}])
+                    events_log.write(_capture(index, image_index, _position(index) if tagged else None))
                     image_index += 1
-                frames_log.write(record)
-                events_log.write({**record, "reason": "threshold", "image": f"{image_prefix}/{image.name}",
-                                  "wall_time": epoch + t})
-            else:
-                frames_log.write(record)
             if geotag and index == 50:
-                events_log.write({"kind": "param", "name": "INT_THRESHOLD", "value": 0.3, "previous": 0.25,
-                                  "source": [255, 190], "after_frame": index, "wall_time": epoch + t})
-    return run, list(events)
+                events_log.write(AuditRecord("param", index, EPOCH + t,
+                                             {"name": "INT_THRESHOLD", "value": 0.3, "previous": 0.25}))
+    return layout.root, list(events)
 
 
 @pytest.fixture(scope="module")
@@ -145,34 +151,25 @@ def _png(path: Path) -> np.ndarray:
 
 
 # ---------------------------------------------------------------------------------------------
-# reading positions
+# reading the records
 
 
-def test_position_fields_accepted() -> None:
-    capture = {"msg": "CAMERA_IMAGE_CAPTURED", "lat": 404406000, "lon": -799959000, "alt": 250000,
-               "relative_alt": 10000, "geotagged": True}
-    position = report.position_of({"frame": 1, "geotagged": True, "mavlink": [capture]})
-    assert position == report.Position(40.4406, -79.9959, 250.0, 10.0)  # degE7 and mm -> degrees and metres
-    # "not geotagged": MAVLink's zeros, the record's flag or the message's flag
-    assert report.position_of({"frame": 1, "geotagged": False, "mavlink": [capture]}) is None
-    assert report.position_of({"frame": 1, "mavlink": [{**capture, "geotagged": False}]}) is None
-    assert report.position_of({"frame": 1, "mavlink": [{**capture, "lat": 0, "lon": 0}]}) is None
-    assert report.position_of({"frame": 1, "mavlink": [{"msg": "NAMED_VALUE_FLOAT", "value": 0.3}]}) is None
-    # per-frame fields: degrees and metres, nested, MAVLink integer units, GLOBAL_POSITION_INT
-    assert report.position_of({"lat": 40.44, "lon": -79.99, "alt": 250.5}) == report.Position(40.44, -79.99, 250.5, None)
-    assert report.position_of({"position": {"latitude": 40.44, "longitude": -79.99, "relative_alt": 12.0}}) == \
-        report.Position(40.44, -79.99, None, 12.0)
-    assert report.position_of({"lat": 404400000, "lon": -799900000, "alt": 250500}) == report.Position(40.44, -79.99, 250.5, None)
-    assert report.position_of({"lat_e7": 404400000, "lon_e7": -799900000}) == report.Position(40.44, -79.99, None, None)
-    glob = {"msg": "GLOBAL_POSITION_INT", "lat": 404400000, "lon": -799900000, "alt": 250500, "relative_alt": 10500}
-    assert report.position_of({"mavlink": [glob]}) == report.Position(40.44, -79.99, 250.5, 10.5)
-    # the per-frame note of runtime/mavlink.py: [lat, lon degE7, alt, relative alt mm]; degrees as floats
-    assert report.position_of({"frame": 2, "geotagged": True, "position": [404400000, -799900000, 250500, 10500]}) == \
-        report.Position(40.44, -79.99, 250.5, 10.5)
-    assert report.position_of({"frame": 2, "geotagged": False, "position": [404400000, -799900000, 250500, 10500]}) is None
-    assert report.position_of({"position": [40.44, -79.99]}) == report.Position(40.44, -79.99, None, None)
-    assert report.position_of({"lat": 91.0, "lon": 0.5}) is None
-    assert report.position_of({"frame": 3, "t": 0.1, "score": 0.2}) is None
+def test_the_run_is_read_from_the_records(geotagged_run, plain_run) -> None:
+    run_dir, events, _ = geotagged_run
+    run = report.load_run(run_dir)
+    assert [e.frame for e in run.events] == events and [e.number for e in run.events] == [1, 2, 3, 4, 5, 6]
+    assert [e.image_index for e in run.events] == [0, 1, 2, 3, 4, 5]  # the link's MessageRecord of each frame
+    assert [e.geotagged for e in run.events] == [f != 22 for f in events]
+    first = run.events[0]
+    assert first.geotag == _position(5) and first.reason == "threshold" and first.t_s == 0.5
+    assert first.image == (run_dir / "events" / "frame_000005.jpg").resolve() and first.logged_image == "frame_000005.jpg"
+    assert first.time_utc == datetime.fromtimestamp(EPOCH + 0.5 - 0.25, tz=timezone.utc)  # the autopilot's UTC
+    assert run.audit == {"link": 1, "param": 1} and run.messages_sent == 12 and run.skipped_lines == 0
+    assert run.track == [_position(i) for i in range(120) if i != 22] and run.track_source == "per-frame log"
+    assert run.frames[7].latency_ms["total"] == 16.0
+    plain = report.load_run(plain_run[0])
+    assert plain.events[0].time_utc == datetime.fromtimestamp(EPOCH + 1.2, tz=timezone.utc)  # no UTC: wall clock
+    assert plain.events[0].image_index is None and not plain.track and plain.track_source == ""
 
 
 # ---------------------------------------------------------------------------------------------
@@ -187,11 +184,11 @@ def test_geojson_one_point_per_geotagged_event_lon_lat_alt(geotagged_run) -> Non
     assert [f["properties"]["frame"] for f in collection["features"]] == tagged  # one per geotagged event, in order
     for feature in collection["features"]:
         frame = feature["properties"]["frame"]
-        lat, lon, alt, relative = _position(frame)
+        position = _position(frame)
         assert feature["type"] == "Feature" and feature["geometry"]["type"] == "Point"
         x, y, z = feature["geometry"]["coordinates"]
-        assert x == pytest.approx(lon, abs=2e-7) and y == pytest.approx(lat, abs=2e-7)  # [lon, lat, alt]
-        assert z == pytest.approx(alt, abs=1e-3)
+        assert x == pytest.approx(position.lon_deg, abs=2e-7) and y == pytest.approx(position.lat_deg, abs=2e-7)
+        assert z == pytest.approx(position.alt_m, abs=1e-3)  # [lon, lat, alt]
         properties = feature["properties"]
         assert properties["number"] == events.index(frame) + 1  # numbered like the events, untagged ones included
         assert properties["t"] == pytest.approx(frame / FPS)
@@ -199,7 +196,8 @@ def test_geojson_one_point_per_geotagged_event_lon_lat_alt(geotagged_run) -> Non
         assert properties["image"] == f"events/frame_{frame:06d}.jpg"  # relative to the run folder
         assert (run_dir / properties["image"]).is_file()
         assert properties["time"].startswith("2026-") and properties["time"].endswith("Z")
-        assert properties["relative_alt_m"] == pytest.approx(relative, abs=1e-3)
+        assert properties["relative_alt_m"] == pytest.approx(position.relative_alt_m, abs=1e-3)
+        assert properties["image_index"] == events.index(frame) and properties["position_age_s"] == 0.08
 
 
 def test_kml_is_valid_xml_with_a_placemark_per_geotagged_event(geotagged_run) -> None:
@@ -211,10 +209,11 @@ def test_kml_is_valid_xml_with_a_placemark_per_geotagged_event(geotagged_run) ->
     tagged = [f for f in events if f != 22]
     assert len(placemarks) == len(tagged)
     for placemark, frame in zip(placemarks, tagged):
-        lat, lon, alt, _ = _position(frame)
+        position = _position(frame)
         lon_text, lat_text, alt_text = placemark.find(f"{KML}Point/{KML}coordinates").text.split(",")  # lon,lat,alt
-        assert float(lon_text) == pytest.approx(lon, abs=2e-7) and float(lat_text) == pytest.approx(lat, abs=2e-7)
-        assert float(alt_text) == pytest.approx(alt, abs=1e-3)
+        assert float(lon_text) == pytest.approx(position.lon_deg, abs=2e-7)
+        assert float(lat_text) == pytest.approx(position.lat_deg, abs=2e-7)
+        assert float(alt_text) == pytest.approx(position.alt_m, abs=1e-3)
         assert placemark.find(f"{KML}Point/{KML}altitudeMode").text == "absolute"
         data = {d.get("name"): d.find(f"{KML}value").text for d in placemark.iter(f"{KML}Data")}
         assert int(data["frame"]) == frame and float(data["level"]) > 0.4
@@ -224,16 +223,21 @@ def test_kml_is_valid_xml_with_a_placemark_per_geotagged_event(geotagged_run) ->
 
 
 def test_geojson_and_kml_of_no_geotagged_events_are_empty(tmp_path: Path) -> None:
-    event = report.Event(1, 10, 1.0, 0.5, 0.9, "threshold", None, "events/frame_000010.jpg", None)
+    event = report.Event(1, 10, 1.0, 0.5, 0.9, "threshold", None, "frame_000010.jpg", None)
     assert report.events_geojson([event], tmp_path) == {"type": "FeatureCollection", "features": []}
     root = ET.fromstring(report.events_kml([event], tmp_path))
     assert root.find(f"{KML}Document") is not None and not root.findall(f".//{KML}Placemark")
-    # a position without altitude: two coordinates, clamped to the ground
-    event.position = report.Position(40.44, -79.99)
+    event.geotag = Geotag(40.44, -79.99, 250.5, 10.5, 0.1)
     (feature,) = report.events_geojson([event], tmp_path)["features"]
-    assert feature["geometry"]["coordinates"] == [-79.99, 40.44]
-    coordinates = ET.fromstring(report.events_kml([event], tmp_path)).find(f".//{KML}coordinates").text
-    assert coordinates == "-79.9900000,40.4400000"
+    assert feature["geometry"]["coordinates"] == [-79.99, 40.44, 250.5]
+    assert feature["properties"]["image"] == "frame_000010.jpg"  # not found: the name the log gives
+    # an altitude that is no number (NaN in a hand-edited log): two coordinates, clamped to the ground
+    event.geotag = Geotag(40.44, -79.99, math.nan, math.nan, 0.1)
+    (feature,) = report.events_geojson([event], tmp_path)["features"]
+    assert feature["geometry"]["coordinates"] == [-79.99, 40.44] and feature["properties"]["alt_m"] is None
+    point = ET.fromstring(report.events_kml([event], tmp_path)).find(f".//{KML}Point")
+    assert point.find(f"{KML}coordinates").text == "-79.9900000,40.4400000"
+    assert point.find(f"{KML}altitudeMode").text == "clampToGround"
 
 
 # ---------------------------------------------------------------------------------------------
@@ -244,15 +248,12 @@ def test_report_of_a_geotagged_run(geotagged_run) -> None:
     run_dir, events, paths = geotagged_run
     assert set(paths) == {"map", "timeline", "geojson", "kml", "html"}
     assert all(path.parent == run_dir and path.is_file() for path in paths.values())
+    assert {key: path.name for key, path in paths.items()} == RunLayout.REPORT
     assert paths["map"].name == "map.png" and paths["html"].name == "report.html"
     map_image, timeline = _png(paths["map"]), _png(paths["timeline"])
     assert map_image.shape[0] > 400 and map_image.shape[1] > 800 and map_image.std() > 20
     assert timeline.shape[1] > 1000
-    run = report.load_run(run_dir)
-    assert run.track_source == "per-frame log" and len(run.track) == 120 - 1  # the untagged event has no position
-    assert [e.frame for e in run.events] == events and all(e.image is not None for e in run.events)
-    assert [e.geotagged for e in run.events] == [f != 22 for f in events]
-    assert run.audit == {"mavlink": 1, "param": 1}
+    assert not list(run_dir.glob(".*.tmp"))  # written atomically: no temporary file left over
     page = paths["html"].read_text()
     assert page.count('class="thumb"') == len(events)
     assert "http://" not in page and "https://" not in page  # nothing to fetch
@@ -260,6 +261,7 @@ def test_report_of_a_geotagged_run(geotagged_run) -> None:
     assert "Nothing was geotagged" not in page and "1 of 6 events were not geotagged" in page
     assert 'href="events/frame_000005.jpg"' in page  # the full-size frame, relative to the page
     assert "40.44" in page and "79.99" in page and "° W" in page
+    assert "1 MAVLink link notes, 1 parameter changes, 12 MAVLink messages sent" in page
 
 
 def test_report_without_geotags_has_timeline_thumbnails_and_a_note(plain_run) -> None:
@@ -276,17 +278,16 @@ def test_report_without_geotags_has_timeline_thumbnails_and_a_note(plain_run) ->
 
 
 def test_empty_run_says_so(tmp_path: Path, capsys) -> None:
-    run_dir = tmp_path / "empty"
-    (run_dir / "events").mkdir(parents=True)
-    JsonlLog(run_dir / "frames.jsonl").close()
-    JsonlLog(run_dir / "events" / "events.jsonl").close()
-    assert cli_main(["report", str(run_dir)]) == 0
+    layout = RunLayout(tmp_path / "empty")
+    RecordLog(layout.frames_log).close()
+    RecordLog(layout.events_log).close()
+    assert cli_main(["report", str(layout.root)]) == 0
     assert "empty" in capsys.readouterr().out
-    page = (run_dir / "report.html").read_text()
+    page = layout.report_file("html").read_text()
     assert 'id="empty-note"' in page and 'class="thumb"' not in page
-    assert json.loads((run_dir / "events.geojson").read_text())["features"] == []
-    for name in ("map.png", "timeline.png", "events.kml"):
-        assert (run_dir / name).stat().st_size > 0
+    assert json.loads(layout.report_file("geojson").read_text())["features"] == []
+    for name in ("map", "timeline", "kml"):
+        assert layout.report_file(name).stat().st_size > 0
 
 
 def test_overrides_a_torn_line_and_a_folder_that_is_no_run(tmp_path: Path, capsys) -> None:
@@ -296,7 +297,7 @@ def test_overrides_a_torn_line_and_a_folder_that_is_no_run(tmp_path: Path, capsy
     (run / "frames.jsonl").rename(logs / "flight.jsonl")
     shutil.move(str(run / "events"), str(logs / "ev"))
     with open(logs / "flight.jsonl", "a") as handle:
-        handle.write('{"frame": 30, "t": 3.0, "sco')  # cut off mid-line by a power failure
+        handle.write('{"schema": 1, "kind": "frame", "frame": 30, "t_s": 3.0, "sco')  # cut off by a power failure
     out = tmp_path / "review"
     paths = report.write_report(run, frames_log=logs / "flight.jsonl", events_dir=logs / "ev", out_dir=out)
     assert paths["html"] == out / "report.html"
@@ -306,11 +307,46 @@ def test_overrides_a_torn_line_and_a_folder_that_is_no_run(tmp_path: Path, capsy
     page = paths["html"].read_text()
     assert page.count('class="thumb"') == 2 and "1 skipped" in page
     assert page.count('class="thumb" href="data:image/jpeg;base64,') == 2  # frames outside the page's folder: embedded
-    assert json.loads(paths["geojson"].read_text())["features"][0]["properties"]["image"] == str((logs / "ev" / "frame_000004.jpg").resolve())
+    image = json.loads(paths["geojson"].read_text())["features"][0]["properties"]["image"]
+    assert image == str((logs / "ev" / "frame_000004.jpg").resolve())
     with pytest.raises(VismemError, match="no per-frame log"):
         report.write_report(tmp_path)
     assert cli_main(["report", str(tmp_path / "missing")]) == 2
     assert "no run folder" in capsys.readouterr().err
+
+
+def test_a_log_that_is_no_run_log_is_one_line(tmp_path: Path, capsys) -> None:
+    layout = RunLayout(tmp_path / "old")
+    layout.root.mkdir()
+    layout.frames_log.write_text(json.dumps({"frame": 0, "t": 0.0, "score": 0.1, "lat": 40.44, "lon": -79.99}) + "\n")
+    assert cli_main(["report", str(layout.root)]) == 2
+    error = capsys.readouterr().err.strip()
+    assert error == f"vismem report: error: {layout.frames_log} line 1: not a vismem run log " \
+                    '(expected "schema": 1 on every line)'
+    assert not layout.report_file("html").exists()
+
+
+def test_an_image_outside_the_events_folder_is_neither_linked_nor_embedded(tmp_path: Path) -> None:
+    run, events = make_run(tmp_path, frames=30, events=(4, 20), geotag=False)
+    outside = tmp_path / "secret.jpg"
+    save_event_jpeg(outside, _frame_image(99), None)
+    layout = RunLayout(run)
+    # a symbolic link that leads out of the events folder
+    (layout.events_dir / event_image_name(20)).unlink()
+    (layout.events_dir / event_image_name(20)).symlink_to(outside)
+    # and a record whose image names a path out of it (the reader skips that line)
+    with RecordLog(layout.events_log, append=True) as log:
+        log.write(EventRecord(25, 2.5, 0.9, 0.6, "threshold", EPOCH + 2.5, "../secret.jpg"))
+    loaded = report.load_run(run)
+    assert [e.frame for e in loaded.events] == [4, 20] and loaded.skipped_lines == 1
+    assert loaded.events[0].image == (layout.events_dir / "frame_000004.jpg").resolve()
+    assert loaded.events[1].image is None and loaded.events[1].logged_image == "frame_000020.jpg"
+    paths = report.write_report(run, embed_frames=True)
+    page = paths["html"].read_text()
+    assert page.count('class="thumb"') == 1 and "image not found: frame_000020.jpg" in page
+    embedded = [base64.b64decode(data) for data in re.findall(r"data:image/jpeg;base64,([A-Za-z0-9+/=]+)", page)]
+    assert len(embedded) == 2 and outside.read_bytes() not in embedded  # event 4: its thumbnail and its frame
+    assert "secret" not in page and "1 skipped" in page
 
 
 def test_missing_matplotlib_is_one_line(monkeypatch, tmp_path: Path) -> None:
