@@ -86,7 +86,8 @@ def _capture(index: int, image_index: int, geotag: Geotag | None) -> MessageReco
     return MessageRecord(EPOCH + index / FPS, [
         {"msg": "CAMERA_IMAGE_CAPTURED", "time_utc": int((EPOCH + index / FPS) * 1e6), "lat": lat, "lon": lon,
          "image_index": image_index, "capture_result": 1, "file_url": event_image_name(index)},
-        {"msg": "NAMED_VALUE_INT", "name": "INT_FRAME", "value": index}], frame=index, image_index=image_index)
+        {"msg": "NAMED_VALUE_INT", "name": "INT_FRAME", "value": index}],
+        frame=index, image_index=image_index)
 
 
 def _level(index: int, events: tuple[int, ...]) -> tuple[float, float]:
@@ -96,7 +97,8 @@ def _level(index: int, events: tuple[int, ...]) -> tuple[float, float]:
 
 
 def make_run(root: Path, frames: int = 120, events: tuple[int, ...] = (5, 22, 40, 63, 85, 104),
-             geotag: bool = True, untagged: tuple[int, ...] = (22,), track: bool = True) -> tuple[Path, list[int]]:
+             geotag: bool = True, untagged: tuple[int, ...] = (22,),
+             track: bool = True) -> tuple[Path, list[int]]:
     """A run folder: frames.jsonl, events/events.jsonl and a density-overlay JPEG per event.
 
     ``geotag``: the events carry geotags (those in ``untagged`` do not: no fresh position), the
@@ -162,13 +164,14 @@ def test_the_run_is_read_from_the_records(geotagged_run, plain_run) -> None:
     assert [e.geotagged for e in run.events] == [f != 22 for f in events]
     first = run.events[0]
     assert first.geotag == _position(5) and first.reason == "threshold" and first.t_s == 0.5
-    assert first.image == (run_dir / "events" / "frame_000005.jpg").resolve() and first.logged_image == "frame_000005.jpg"
-    assert first.time_utc == datetime.fromtimestamp(EPOCH + 0.5 - 0.25, tz=timezone.utc)  # the autopilot's UTC
+    assert first.image == (run_dir / "events" / "frame_000005.jpg").resolve()
+    assert first.logged_image == "frame_000005.jpg"
+    assert first.time_utc == datetime.fromtimestamp(EPOCH + 0.25, tz=timezone.utc)  # the autopilot's UTC
     assert run.audit == {"link": 1, "param": 1} and run.messages_sent == 12 and run.skipped_lines == 0
     assert run.track == [_position(i) for i in range(120) if i != 22] and run.track_source == "per-frame log"
     assert run.frames[7].latency_ms["total"] == 16.0
     plain = report.load_run(plain_run[0])
-    assert plain.events[0].time_utc == datetime.fromtimestamp(EPOCH + 1.2, tz=timezone.utc)  # no UTC: wall clock
+    assert plain.events[0].time_utc == datetime.fromtimestamp(EPOCH + 1.2, tz=timezone.utc)  # wall clock
     assert plain.events[0].image_index is None and not plain.track and plain.track_source == ""
 
 
@@ -181,16 +184,18 @@ def test_geojson_one_point_per_geotagged_event_lon_lat_alt(geotagged_run) -> Non
     collection = json.loads(paths["geojson"].read_text())
     assert collection["type"] == "FeatureCollection"
     tagged = [f for f in events if f != 22]
-    assert [f["properties"]["frame"] for f in collection["features"]] == tagged  # one per geotagged event, in order
+    # one per geotagged event, in order
+    assert [f["properties"]["frame"] for f in collection["features"]] == tagged
     for feature in collection["features"]:
         frame = feature["properties"]["frame"]
         position = _position(frame)
         assert feature["type"] == "Feature" and feature["geometry"]["type"] == "Point"
         x, y, z = feature["geometry"]["coordinates"]
-        assert x == pytest.approx(position.lon_deg, abs=2e-7) and y == pytest.approx(position.lat_deg, abs=2e-7)
+        assert x == pytest.approx(position.lon_deg, abs=2e-7)
+        assert y == pytest.approx(position.lat_deg, abs=2e-7)
         assert z == pytest.approx(position.alt_m, abs=1e-3)  # [lon, lat, alt]
         properties = feature["properties"]
-        assert properties["number"] == events.index(frame) + 1  # numbered like the events, untagged ones included
+        assert properties["number"] == events.index(frame) + 1  # numbered like the events, untagged ones too
         assert properties["t"] == pytest.approx(frame / FPS)
         assert properties["level"] > 0.4 and properties["reason"] == "threshold"
         assert properties["image"] == f"events/frame_{frame:06d}.jpg"  # relative to the run folder
@@ -210,7 +215,7 @@ def test_kml_is_valid_xml_with_a_placemark_per_geotagged_event(geotagged_run) ->
     assert len(placemarks) == len(tagged)
     for placemark, frame in zip(placemarks, tagged):
         position = _position(frame)
-        lon_text, lat_text, alt_text = placemark.find(f"{KML}Point/{KML}coordinates").text.split(",")  # lon,lat,alt
+        lon_text, lat_text, alt_text = placemark.find(f"{KML}Point/{KML}coordinates").text.split(",")
         assert float(lon_text) == pytest.approx(position.lon_deg, abs=2e-7)
         assert float(lat_text) == pytest.approx(position.lat_deg, abs=2e-7)
         assert float(alt_text) == pytest.approx(position.alt_m, abs=1e-3)
@@ -297,16 +302,18 @@ def test_overrides_a_torn_line_and_a_folder_that_is_no_run(tmp_path: Path, capsy
     (run / "frames.jsonl").rename(logs / "flight.jsonl")
     shutil.move(str(run / "events"), str(logs / "ev"))
     with open(logs / "flight.jsonl", "a") as handle:
-        handle.write('{"schema": 1, "kind": "frame", "frame": 30, "t_s": 3.0, "sco')  # cut off by a power failure
+        handle.write('{"schema": 1, "kind": "frame", "frame": 30, "t_s": 3.0, "sco')  # a power failure
     out = tmp_path / "review"
     paths = report.write_report(run, frames_log=logs / "flight.jsonl", events_dir=logs / "ev", out_dir=out)
     assert paths["html"] == out / "report.html"
     loaded = report.load_run(run, logs / "flight.jsonl", logs / "ev")
     assert len(loaded.frames) == 30 and loaded.skipped_lines == 1
-    assert loaded.track_source == "event positions" and len(loaded.track) == 2  # no per-frame positions: the events joined
+    # no per-frame positions: the events' positions joined
+    assert loaded.track_source == "event positions" and len(loaded.track) == 2
     page = paths["html"].read_text()
     assert page.count('class="thumb"') == 2 and "1 skipped" in page
-    assert page.count('class="thumb" href="data:image/jpeg;base64,') == 2  # frames outside the page's folder: embedded
+    # the frames lie outside the page's folder: embedded
+    assert page.count('class="thumb" href="data:image/jpeg;base64,') == 2
     image = json.loads(paths["geojson"].read_text())["features"][0]["properties"]["image"]
     assert image == str((logs / "ev" / "frame_000004.jpg").resolve())
     with pytest.raises(VismemError, match="no per-frame log"):
@@ -318,7 +325,8 @@ def test_overrides_a_torn_line_and_a_folder_that_is_no_run(tmp_path: Path, capsy
 def test_a_log_that_is_no_run_log_is_one_line(tmp_path: Path, capsys) -> None:
     layout = RunLayout(tmp_path / "old")
     layout.root.mkdir()
-    layout.frames_log.write_text(json.dumps({"frame": 0, "t": 0.0, "score": 0.1, "lat": 40.44, "lon": -79.99}) + "\n")
+    old = {"frame": 0, "t": 0.0, "score": 0.1, "lat": 40.44, "lon": -79.99}  # the days of guessed keys
+    layout.frames_log.write_text(json.dumps(old) + "\n")
     assert cli_main(["report", str(layout.root)]) == 2
     error = capsys.readouterr().err.strip()
     assert error == f"vismem report: error: {layout.frames_log} line 1: not a vismem run log " \
@@ -344,7 +352,8 @@ def test_an_image_outside_the_events_folder_is_neither_linked_nor_embedded(tmp_p
     paths = report.write_report(run, embed_frames=True)
     page = paths["html"].read_text()
     assert page.count('class="thumb"') == 1 and "image not found: frame_000020.jpg" in page
-    embedded = [base64.b64decode(data) for data in re.findall(r"data:image/jpeg;base64,([A-Za-z0-9+/=]+)", page)]
+    uris = re.findall(r"data:image/jpeg;base64,([A-Za-z0-9+/=]+)", page)
+    embedded = [base64.b64decode(data) for data in uris]
     assert len(embedded) == 2 and outside.read_bytes() not in embedded  # event 4: its thumbnail and its frame
     assert "secret" not in page and "1 skipped" in page
 

@@ -24,7 +24,8 @@ def build_parser(prog: str | None = None) -> argparse.ArgumentParser:
     parser.add_argument("--events", type=Path, metavar="DIR",
                         help=f"events folder with {RunLayout.EVENTS_LOG} and the saved frames "
                              f"(default RUN_DIR/{RunLayout.EVENTS_DIR})")
-    parser.add_argument("--out", type=Path, metavar="DIR", help="write the report here instead of into RUN_DIR")
+    parser.add_argument("--out", type=Path, metavar="DIR",
+                        help="write the report here instead of into RUN_DIR")
     parser.add_argument("--embed-frames", action="store_true",
                         help="embed the full-size frames in report.html too (default: thumbnails embedded, "
                              "full-size frames linked relative to the page)")
@@ -40,7 +41,8 @@ def main(argv: list[str] | None = None, prog: str | None = None) -> int:
     if run.empty:
         print("the run is empty: no frames or events logged")
     elif not run.geotagged:
-        print(f"{len(run.frames)} frames, {len(run.events)} events, nothing geotagged (map.png is a placeholder)")
+        print(f"{len(run.frames)} frames, {len(run.events)} events, nothing geotagged "
+              "(map.png is a placeholder)")
     else:
         print(f"{len(run.frames)} frames, {len(run.events)} events, {len(run.geotagged)} geotagged")
     for key in ("html", "map", "timeline", "geojson", "kml"):

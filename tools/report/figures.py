@@ -23,7 +23,8 @@ def _save_figure(figure, path: Path) -> None:
     import matplotlib.pyplot as plt
 
     def draw(temporary: Path) -> None:
-        figure.savefig(temporary, format="png", metadata={"Software": None}, bbox_inches="tight", pad_inches=0.12)
+        figure.savefig(temporary, format="png", metadata={"Software": None}, bbox_inches="tight",
+                       pad_inches=0.12)
 
     try:
         write_atomic(path, draw, what="report figure")
@@ -42,7 +43,7 @@ def _time_axis(run: RunData) -> tuple[list[float] | None, str, float]:
     """x values of the frames for the timeline, the axis label, and the offset subtracted."""
     times = [frame.t_s for frame in run.frames]
     if run.frames and all(t is not None and math.isfinite(t) for t in times):
-        offset = times[0] if times[0] > 1e6 else 0.0  # live sources log wall-clock t_s: show seconds since the start
+        offset = times[0] if times[0] > 1e6 else 0.0  # live sources: wall-clock t_s, shown from the start
         label = "seconds since the first frame" if offset else "t (s)"
         return [t - offset for t in times], label, offset
     if run.frames:
@@ -78,7 +79,8 @@ def _event_marks(axis, run: RunData, xs: list[float] | None, label: str, offset:
     hollow = [i for i, g in enumerate(tagged) if some and not g]
     if filled:
         axis.scatter([event_x[i] for i in filled], [event_y[i] for i in filled], s=42, color="#d62728",
-                     edgecolor="black", linewidth=0.6, zorder=4, label="event (geotagged)" if some else "event")
+                     edgecolor="black", linewidth=0.6, zorder=4,
+                     label="event (geotagged)" if some else "event")
     if hollow:
         axis.scatter([event_x[i] for i in hollow], [event_y[i] for i in hollow], s=42, facecolor="white",
                      edgecolor="#d62728", linewidth=1.4, zorder=4, label="event (not geotagged)")
@@ -144,8 +146,8 @@ class _LocalFrame:
 def _draw_track(axis, run: RunData, local: _LocalFrame) -> None:
     track = run.track
     joined = " (joining the event positions)" if run.track_source == "event positions" else ""
-    axis.plot([local.east(p.lon_deg) for p in track], [local.north(p.lat_deg) for p in track], color="#4c72b0",
-              linewidth=1.8, alpha=0.85, zorder=2, label="track" + joined)
+    axis.plot([local.east(p.lon_deg) for p in track], [local.north(p.lat_deg) for p in track],
+              color="#4c72b0", linewidth=1.8, alpha=0.85, zorder=2, label="track" + joined)
     first, last = track[0], track[-1]
     axis.scatter([local.east(first.lon_deg)], [local.north(first.lat_deg)], marker="^", s=70, color="#2ca02c",
                  edgecolor="black", zorder=3, label="start")
@@ -212,7 +214,8 @@ def _scale_bar(axis, local: _LocalFrame, xs: list[float], ys: list[float], centr
 
     def crowd(left: bool) -> int:  # points in that bottom corner, where the scale bar would cover them
         x_edge = cx - half_x * 0.45 if left else cx + half_x * 0.45
-        return sum(1 for x, y in zip(xs, ys) if (x < x_edge if left else x > x_edge) and y < cy - half_y * 0.3)
+        return sum(1 for x, y in zip(xs, ys)
+                   if (x < x_edge if left else x > x_edge) and y < cy - half_y * 0.3)
 
     corner = "lower left" if crowd(True) <= crowd(False) else "lower right"
     axis.add_artist(AnchoredSizeBar(axis.transData, length, label, loc=corner, pad=0.6, borderpad=0.8,
@@ -249,8 +252,8 @@ def draw_map(plt, run: RunData, path: Path) -> None:
     axis.yaxis.set_major_locator(MaxNLocator(6))
     _degree_axes(axis, local, min(half_x, half_y))
     _scale_bar(axis, local, xs_all, ys_all, (cx, cy), (half_x, half_y))
-    axis.annotate("N", xy=(0.95, 0.96), xytext=(0.95, 0.85), xycoords="axes fraction", textcoords="axes fraction",
-                  ha="center", va="center", fontsize=12, fontweight="bold",
+    axis.annotate("N", xy=(0.95, 0.96), xytext=(0.95, 0.85), xycoords="axes fraction",
+                  textcoords="axes fraction", ha="center", va="center", fontsize=12, fontweight="bold",
                   arrowprops={"arrowstyle": "-|>", "color": "black", "linewidth": 1.5})
     tagged = f"{len(events)} of {len(run.events)} events geotagged"
     axis.set_title(f"Track and interesting events ({tagged})\ncentre {local.lat0:.6f}°, {local.lon0:.6f}°",
@@ -262,7 +265,8 @@ def draw_map(plt, run: RunData, path: Path) -> None:
     _save_figure(figure, path)
 
 
-def _number_markers(axis, xs: Sequence[float], ys: Sequence[float], numbers: Sequence[int], patheffects) -> None:
+def _number_markers(axis, xs: Sequence[float], ys: Sequence[float], numbers: Sequence[int],
+                    patheffects) -> None:
     """Number the event markers; a label that would sit on an earlier one moves round its marker."""
     figure = axis.figure
     figure.canvas.draw()  # final limits and layout, so data -> pixels is what gets saved
@@ -278,6 +282,6 @@ def _number_markers(axis, xs: Sequence[float], ys: Sequence[float], numbers: Seq
                 choice = (dx, dy)
                 break
         placed.append((px + choice[0] / points_per_pixel, py + choice[1] / points_per_pixel))
-        axis.annotate(str(number), (x, y), xytext=choice, textcoords="offset points", ha="center", va="center",
-                      fontsize=9, fontweight="bold", zorder=5,
+        axis.annotate(str(number), (x, y), xytext=choice, textcoords="offset points", ha="center",
+                      va="center", fontsize=9, fontweight="bold", zorder=5,
                       path_effects=[patheffects.withStroke(linewidth=3, foreground="white")])

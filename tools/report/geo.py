@@ -32,15 +32,19 @@ def below(path: Path, base: Path) -> bool:
 
 def _relative(path: Path, base: Path) -> str:
     """``path`` relative to ``base`` (POSIX), or absolute when it is not below it."""
+    if not below(path, base):
+        return str(path.resolve())
     try:
-        return Path(os.path.relpath(path.resolve(), base.resolve())).as_posix() if below(path, base) else str(path.resolve())
+        return Path(os.path.relpath(path.resolve(), base.resolve())).as_posix()
     except ValueError:  # another drive (Windows)
         return str(path.resolve())
 
 
 def iso(when: datetime | None) -> str | None:
     """ISO 8601 UTC with milliseconds and a Z, or None."""
-    return when.astimezone(timezone.utc).isoformat(timespec="milliseconds").replace("+00:00", "Z") if when else None
+    if when is None:
+        return None
+    return when.astimezone(timezone.utc).isoformat(timespec="milliseconds").replace("+00:00", "Z")
 
 
 def fmt(value: float | None, digits: int = 3) -> str:
@@ -98,7 +102,8 @@ def _placemark(document: ET.Element, ns: str, event: Event, base: Path) -> None:
         lines.append(f"time {properties['time']}")
     description = ", ".join(lines)
     if image:
-        description += f'<br/><img src="{html.escape(image)}" width="{THUMB_WIDTH}"/><br/>{html.escape(image)}'
+        description += (f'<br/><img src="{html.escape(image)}" width="{THUMB_WIDTH}"/>'
+                        f"<br/>{html.escape(image)}")
     ET.SubElement(placemark, f"{ns}description").text = description
     if properties["time"]:
         stamp = ET.SubElement(placemark, f"{ns}TimeStamp")
@@ -129,7 +134,8 @@ def events_kml(events: Iterable[Event], base: Path, name: str = "vismem events")
     root = ET.Element(f"{ns}kml")
     document = ET.SubElement(root, f"{ns}Document")
     ET.SubElement(document, f"{ns}name").text = name
-    ET.SubElement(document, f"{ns}description").text = "Interesting frames detected by vismem, numbered like the report's map."
+    ET.SubElement(document, f"{ns}description").text = ("Interesting frames detected by vismem, "
+                                                        "numbered like the report's map.")
     for event in events:
         if event.geotag is not None:
             _placemark(document, ns, event, base)

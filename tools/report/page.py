@@ -26,7 +26,8 @@ AUDIT_NAMES = {"param": "parameter changes", "command": "commands", "link": "MAV
 def folder_name(path: Path) -> str:
     """The run folder's name, with its parent's when the name alone says little ("runs/demo/run")."""
     parts = path.resolve().parts
-    return "/".join(parts[-2:]) if len(parts) >= 3 and parts[-1] in ("run", "runs", "out", "output") else parts[-1]
+    vague = len(parts) >= 3 and parts[-1] in ("run", "runs", "out", "output")
+    return "/".join(parts[-2:]) if vague else parts[-1]
 
 
 def _data_uri(data: bytes, mime: str) -> str:
@@ -74,35 +75,45 @@ def _duration(seconds: float) -> str:
 _CSS = """
 :root{--fg:#1d2330;--muted:#5b6475;--line:#d9dee7;--accent:#1f4e9c;--bg:#f6f7f9}
 *{box-sizing:border-box}
-body{margin:0;font:15px/1.45 system-ui,-apple-system,"Segoe UI",Roboto,"DejaVu Sans",Arial,sans-serif;color:var(--fg);background:var(--bg)}
+body{margin:0;
+  font:15px/1.45 system-ui,-apple-system,"Segoe UI",Roboto,"DejaVu Sans",Arial,sans-serif;
+  color:var(--fg);background:var(--bg)}
 header{background:var(--accent);color:#fff;padding:14px 24px}
 header h1{margin:0;font-size:22px}
 header p{margin:4px 0 0;opacity:.85}
 main{max-width:1240px;margin:0 auto;padding:8px 24px 40px}
-section{background:#fff;border:1px solid var(--line);border-radius:8px;margin:16px 0;padding:12px 18px}
+section{background:#fff;border:1px solid var(--line);border-radius:8px;margin:16px 0;
+  padding:12px 18px}
 h2{font-size:18px;margin:4px 0 10px}
 table.summary{border-collapse:collapse}
-table.summary th{text-align:left;font-weight:600;padding:3px 18px 3px 0;vertical-align:top;color:var(--muted)}
+table.summary th{text-align:left;font-weight:600;padding:3px 18px 3px 0;vertical-align:top;
+  color:var(--muted)}
 table.summary td{padding:3px 0}
 img.figure{display:block;max-width:100%;height:auto;margin:0 auto}
 .note{border-left:4px solid #e0a800;background:#fff8e1;padding:10px 14px;margin:8px 0}
 .grid{display:grid;grid-template-columns:repeat(auto-fill,minmax(250px,1fr));gap:14px}
-figure.event{margin:0;border:1px solid var(--line);border-radius:6px;overflow:hidden;background:#fafbfc}
+figure.event{margin:0;border:1px solid var(--line);border-radius:6px;overflow:hidden;
+  background:#fafbfc}
 figure.event a.thumb{display:block;background:#000;cursor:zoom-in}
 figure.event img{display:block;width:100%;height:auto}
-figure.event .missing{display:flex;align-items:center;justify-content:center;height:140px;color:var(--muted);background:#eceff3}
+figure.event .missing{display:flex;align-items:center;justify-content:center;height:140px;
+  color:var(--muted);background:#eceff3}
 figure.event figcaption{padding:6px 9px;font-size:13px}
 figure.event figcaption b{color:var(--accent)}
 figure.event .pos{color:var(--muted)}
 figure.event.untagged .pos{color:#a15c00}
 table.events{border-collapse:collapse;font-size:13px;margin-top:8px}
-table.events th,table.events td{border-bottom:1px solid var(--line);padding:3px 10px;text-align:right}
+table.events th,table.events td{border-bottom:1px solid var(--line);padding:3px 10px;
+  text-align:right}
 table.events th:last-child,table.events td:last-child{text-align:left}
-#lightbox{position:fixed;inset:0;background:rgba(10,12,16,.92);display:flex;flex-direction:column;align-items:center;justify-content:center;z-index:10;cursor:zoom-out}
+#lightbox{position:fixed;inset:0;background:rgba(10,12,16,.92);display:flex;flex-direction:column;
+  align-items:center;justify-content:center;z-index:10;cursor:zoom-out}
 #lightbox[hidden]{display:none}
 #lightbox img{width:94vw;height:84vh;object-fit:contain}
 #lightbox .caption{color:#eee;margin-top:10px;font-size:15px;text-align:center;max-width:94vw}
-#lightbox button{position:absolute;top:50%;transform:translateY(-50%);font-size:34px;background:rgba(255,255,255,.12);color:#fff;border:0;border-radius:6px;padding:6px 14px;cursor:pointer}
+#lightbox button{position:absolute;top:50%;transform:translateY(-50%);font-size:34px;
+  background:rgba(255,255,255,.12);color:#fff;border:0;border-radius:6px;padding:6px 14px;
+  cursor:pointer}
 #lightbox button.prev{left:12px}#lightbox button.next{right:12px}
 #lightbox button.close{top:28px;right:12px;font-size:26px}
 footer{color:var(--muted);font-size:12px;text-align:center;margin:20px 0}
@@ -171,11 +182,14 @@ def _summary_rows(run: RunData) -> list[tuple[str, str]]:
                               f"max {top[0]:.3f} at frame {top[1]}"))
     totals = [f.latency_ms["total"] for f in run.frames if "total" in f.latency_ms]
     if totals:
-        rows.append(("Time per frame", f"median {statistics.median(totals):.1f} ms, max {max(totals):.1f} ms"))
+        rows.append(("Time per frame",
+                     f"median {statistics.median(totals):.1f} ms, max {max(totals):.1f} ms"))
     if run.track:
-        rows.append(("Track", f"{len(run.track)} positions from the {run.track_source}"
-                     if run.track_source != "event positions"
-                     else f"{len(run.track)} event positions joined in order (the per-frame log has no positions)"))
+        if run.track_source == "event positions":
+            track = f"{len(run.track)} event positions joined in order (the per-frame log has no positions)"
+        else:
+            track = f"{len(run.track)} positions from the {run.track_source}"
+        rows.append(("Track", track))
     logged = [f"{count} {AUDIT_NAMES.get(what, what)}" for what, count in run.audit.items()]
     if run.messages_sent:
         logged.append(f"{run.messages_sent} MAVLink messages sent")
@@ -211,7 +225,8 @@ def _event_figure(event: Event, out_dir: Path, embed_frames: bool) -> str:
         data, width, height = small
         assert event.image is not None
         if not embed_frames and below(event.image, out_dir):
-            href = urllib.parse.quote(Path(os.path.relpath(event.image.resolve(), out_dir.resolve())).as_posix())
+            relative = Path(os.path.relpath(event.image.resolve(), out_dir.resolve()))
+            href = urllib.parse.quote(relative.as_posix())
         else:
             href = _data_uri(event.image.read_bytes(), "image/jpeg")
         lines.append(f'<a class="thumb" href="{html.escape(href)}" data-caption="{html.escape(caption)}" '
@@ -231,18 +246,20 @@ def _events_table(run: RunData) -> str:
     for e in run.events:
         g = e.geotag
         cells = [str(e.number), str(e.frame), fmt(e.t_s, 2), fmt(e.level), fmt(e.score),
-                 fmt(g.lat_deg, 7) if g else "-", fmt(g.lon_deg, 7) if g else "-", fmt(g.alt_m, 1) if g else "-",
+                 fmt(g.lat_deg, 7) if g else "-", fmt(g.lon_deg, 7) if g else "-",
+                 fmt(g.alt_m, 1) if g else "-",
                  e.image.name if e.image is not None else (e.logged_image or "-")]
         rows.append("<tr>" + "".join(f"<td>{html.escape(c)}</td>" for c in cells) + "</tr>")
     return f'<table class="events"><thead><tr>{head}</tr></thead><tbody>{"".join(rows)}</tbody></table>'
 
 
 def _summary_section(run: RunData) -> str:
-    rows = "".join(f"<tr><th>{html.escape(k)}</th><td>{html.escape(v)}</td></tr>" for k, v in _summary_rows(run))
+    rows = "".join(f"<tr><th>{html.escape(k)}</th><td>{html.escape(v)}</td></tr>"
+                   for k, v in _summary_rows(run))
     body = [f'<section id="summary"><h2>Summary</h2><table class="summary">{rows}</table>']
     if run.empty:
-        body.append('<p class="note" id="empty-note">This run is empty: the logs hold no frames and no events, '
-                    "so there is no timeline, no map and no interesting frame to show.</p>")
+        body.append('<p class="note" id="empty-note">This run is empty: the logs hold no frames and no '
+                    "events, so there is no timeline, no map and no interesting frame to show.</p>")
     elif not run.geotagged:
         body.append('<p class="note" id="no-geotag-note">Nothing was geotagged: no event carries a position '
                     "(a video file, or no autopilot position over MAVLink), so there is no map and "
@@ -279,13 +296,15 @@ def _events_section(run: RunData, out_dir: Path, embed_frames: bool) -> str:
         body.append(f'<div class="grid">{figures}</div>')
         body.append(f"<details><summary>Event table</summary>{_events_table(run)}</details>")
     else:
-        body.append('<p class="note" id="no-events-note">No frame of this run was interesting enough for an event.</p>')
+        body.append('<p class="note" id="no-events-note">No frame of this run was interesting enough '
+                    "for an event.</p>")
     return "".join(body) + "</section>"
 
 
 _LIGHTBOX = ('<div id="lightbox" hidden><button class="close" type="button" aria-label="close">×</button>'
              '<button class="prev" type="button" aria-label="previous">‹</button><img alt="">'
-             '<div class="caption"></div><button class="next" type="button" aria-label="next">›</button></div>')
+             '<div class="caption"></div>'
+             '<button class="next" type="button" aria-label="next">›</button></div>')
 
 
 def render_html(run: RunData, out_dir: Path, timeline_png: bytes | None, map_png: bytes | None,

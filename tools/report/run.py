@@ -124,7 +124,8 @@ def _event(number: int, record: EventRecord | FrameRecord, events_dir: Path | No
     )
 
 
-def _locate(run_dir: Path, frames_log: Path | None, events_dir: Path | None) -> tuple[Path | None, Path | None]:
+def _locate(run_dir: Path, frames_log: Path | None,
+            events_dir: Path | None) -> tuple[Path | None, Path | None]:
     """The two logs to read: given ones must exist, the layout's defaults may be missing."""
     layout = RunLayout(run_dir)
     if frames_log is None:
@@ -160,8 +161,9 @@ def load_run(run_dir: Path, frames_log: Path | None = None, events_dir: Path | N
     run.audit = Counter(record.what for record in logged.audits)
     run.messages_sent = sum(len(record.messages) for record in logged.messages)
     indices = _image_indices(logged.messages)
-    sources: list[EventRecord | FrameRecord] = list(logged.events) if events_log is not None else \
-        [frame for frame in run.frames if frame.event]  # no events log: the per-frame log's events, without images
+    sources: list[EventRecord | FrameRecord] = list(logged.events)
+    if events_log is None:  # no events log: the per-frame log's events, without images
+        sources = [frame for frame in run.frames if frame.event]
     run.events = [_event(number, record, folder, indices) for number, record in enumerate(sources, start=1)]
     run.track = [frame.geotag for frame in run.frames if frame.geotag is not None]
     run.track_source = "per-frame log" if run.track else ""

@@ -62,6 +62,7 @@ def write_report_of(run_dir: Path, frames_log: Path | None, events_dir: Path | N
     kml_name = title or f"vismem events: {folder_name(run.run_dir)}"
     write_atomic(paths["kml"], events_kml(run.events, out, name=kml_name), what="report KML")
     page = render_html(run, out, None if run.empty else paths["timeline"].read_bytes(),
-                       paths["map"].read_bytes() if positions else None, embed_frames=embed_frames, title=title)
+                       paths["map"].read_bytes() if positions else None, embed_frames=embed_frames,
+                       title=title)
     write_atomic(paths["html"], page.encode("utf-8"), what="report page")
     return paths, run
