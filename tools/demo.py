@@ -18,6 +18,7 @@ from pathlib import Path
 
 from vismem.core.errors import BundleError, VismemError
 from vismem.runtime.bundle import MANIFEST, load_bundle
+from vismem.runtime.records import RunLayout, read_records
 from vismem.tools import learn, run
 from vismem.tools.samples import sample_video
 
@@ -63,23 +64,31 @@ def main(argv: list[str] | None = None, prog: str | None = None) -> int:
     out_dir.mkdir(parents=True, exist_ok=True)
     bundle = args.bundle or ensure_bundle(out_dir / "bundle")
     source = args.source or str(sample_video("bikes.mp4"))
-    state = out_dir / "state.npz"
-    run_dir = out_dir / "run"
-    if run_dir.exists():
-        shutil.rmtree(run_dir)  # each demo run starts clean
+    state = out_dir / "state.npz"  # beside the run folder: it outlives the run folder's clean start
+    layout = RunLayout(out_dir / "run")
+    if layout.root.exists():
+        shutil.rmtree(layout.root)  # each demo run starts clean
     threads = ["--threads", str(args.threads)] if args.threads else []
     print(f"[2/3] short-term learning: frames {args.learn_frames} of {source} as uninteresting")
     learn.main(["--bundle", str(bundle), "--source", source, "--frames", args.learn_frames, "--state", str(state),
                 "--fresh", *threads])
     print(f"[3/3] online: {source}")
     run_args = run.build_parser().parse_args([
-        "--bundle", str(bundle), "--source", source, "--state", str(state), "--log", str(run_dir / "frames.jsonl"),
-        "--events", str(run_dir / "events"), "--video", str(run_dir / "annotated.mp4"), *threads,
+        "--bundle", str(bundle), "--source", source, "--state", str(state), "--log", str(layout.frames_log),
+        "--events", str(layout.events_dir), "--video", str(layout.video), *threads,
         "--mavlink", DEMO_MAVLINK, "--report",
     ])
     loop = run.run_online(run_args, source)
-    images = sorted((run_dir / "events").glob("*.jpg"))
-    print(f"\ninteresting frames ({len(images)}): {', '.join(str(p.stem.split('_')[-1].lstrip('0') or '0') for p in images)}")
-    print(f"results in {run_dir}/: frames.jsonl (every frame), events/ (events.jsonl + JPEGs with density maps), "
-          f"annotated.mp4, report.html (flight review); memory state {state}")
+    frames = event_frames(layout)
+    print(f"\ninteresting frames ({len(frames)}): {', '.join(str(frame) for frame in frames)}")
+    print(f"results in {layout.root}/: {layout.FRAMES_LOG} (every frame), {layout.EVENTS_DIR}/ "
+          f"({layout.EVENTS_LOG} + JPEGs with density maps), {layout.VIDEO}, {layout.REPORT['html']} "
+          f"(flight review); memory state {state}")
     return 0 if loop.frames else 1
+
+
+def event_frames(layout: RunLayout) -> list[int]:
+    """The frames the run's events log records as interesting, in order (none without a log)."""
+    if not layout.events_log.is_file():
+        return []
+    return [event.frame for event in read_records(layout.events_log).events]
