@@ -15,6 +15,11 @@ and prints one table row per method:
 - the naive baselines, on the same frames: ``frame difference`` (mean absolute difference of
   the BGR frame to the previous one, 0 for the first frame) and ``random`` (seeded uniform).
 
+``vismem eval --run RUN_DIR --labels FILE`` scores a recorded run instead: the ``score`` of every
+FrameRecord in RUN_DIR/frames.jsonl (``--signal level``: the ``level`` the run recorded), beside
+the random baseline. No bundle runs: a flight's own log is evaluated as it was scored on board.
+It writes metrics.json, scores.csv and online_precision.png.
+
 Metrics (``vismem.tools.metrics``): AUC-OP at delta = 1, 2, 3, 4 with a frame tolerance
 (``--tolerance``, default 1), precision at K and AUC-ROC. The signal scored is the raw
 per-frame score (``--signal level`` scores the smoothed level instead, with the same causal
@@ -62,11 +67,13 @@ import cv2
 import numpy as np
 
 from vismem.core.errors import VismemError
+from vismem.core.files import write_atomic
 from vismem.core.sources import open_source
 from vismem.runtime.bundle import Bundle, load_bundle
 from vismem.runtime.engine import MemoryEngine
 from vismem.runtime.learning import encode_frames, short_term_learning
 from vismem.runtime.loop import LoopOptions, OnlineLoop
+from vismem.runtime.records import RunLayout, read_records
 from vismem.runtime.state import MemoryState, load_state
 from vismem.tools import metrics
 from vismem.tools.cli import OneLineParser
@@ -417,6 +424,94 @@ def plot_timeline(plt, run: _BundleRun, series: list[Series], labels: np.ndarray
     return path
 
 
+# ------------------------------------------------------------------------------ recorded runs
+
+RECORDED = "recorded run"  # the table's name for the scores a run logged
+_BUNDLE_ONLY = ("bundle", "source", "name", "no_online", "learn_frames", "state", "no_short_term")
+
+
+def recorded_signal(run_dir: Path, signal: str = "score",
+                    max_frames: int | None = None) -> tuple[np.ndarray, Path]:
+    """The per-frame ``score`` (or the run's own smoothed ``level``) of a recorded run, frame 0 first,
+    from its per-frame log (``RunLayout.frames_log``), and that log's path."""
+    log = RunLayout(Path(run_dir)).frames_log
+    frames = read_records(log).frames[:max_frames]
+    if not frames:
+        raise VismemError(f"{log}: no frame records to evaluate")
+    if [record.frame for record in frames] != list(range(len(frames))):
+        first_gap = next(i for i, record in enumerate(frames) if record.frame != i)
+        raise VismemError(f"{log}: frame {first_gap} is missing (a live run, or a damaged log): the labels "
+                          "need every frame from 0 in order")
+    values = [getattr(record, signal) for record in frames]
+    missing = next((record.frame for record, value in zip(frames, values)
+                    if value is None or not math.isfinite(value)), None)
+    if missing is not None:
+        raise VismemError(f"{log}: frame {missing} has no {signal}")
+    return np.asarray(values, dtype=np.float64), log
+
+
+def evaluate_recorded_run(args: argparse.Namespace, out=print) -> dict:
+    """``--run RUN_DIR``: score what a run logged (no bundle is run) against the labels, beside the
+    seeded random baseline; writes metrics.json, scores.csv and (unless --no-plots) the curves.
+
+    ``--signal level`` takes the level the run recorded (its own smoothing); the random row is
+    smoothed with ``--window`` as in the bundle mode."""
+    labels_all = read_labels(args.labels)
+    signal, log = recorded_signal(args.run, args.signal, args.max_frames)
+    frames = signal.size
+    labels = labels_all[labels_all < frames]
+    if labels.size < labels_all.size:
+        out(f"note: {labels_all.size - labels.size} labelled frame(s) past frame {frames - 1} dropped")
+    if labels.size == 0:
+        raise VismemError(f"{args.labels}: no labelled frame within the {frames} frames of {log}")
+    randoms = np.random.default_rng(args.seed).random(frames)
+    series = [Series(RECORDED, "method", scores=signal.tolist()),
+              Series("random", "baseline", scores=randoms.tolist())]
+    random_signal = trailing_mean(randoms, args.window) if args.signal == "level" else randoms
+    evaluations = [metrics.evaluate_scores(item.name, values, labels, args.delta, tolerance=args.tolerance,
+                                           k_min=args.k_min)
+                   for item, values in zip(series, (signal, random_signal))]
+    table = metrics.format_table(evaluations)
+    per_label = metrics.format_per_label(evaluations, 2.0 if 2.0 in args.delta else float(args.delta[0]))
+    result = {
+        "run": str(args.run), "frames_log": str(log), "labels_file": str(args.labels), "frames": frames,
+        "labels": labels.tolist(), "signal": args.signal,
+        "settings": {"deltas": [float(d) for d in args.delta], "tolerance": args.tolerance,
+                     "k_min": args.k_min, "ties": "pessimistic", "window": args.window, "seed": args.seed},
+        "methods": [{**evaluation.row(), "kind": item.kind,
+                     **{k: v for k, v in evaluation.online.as_dict().items() if k in ("curves", "per_label")}}
+                    for item, evaluation in zip(series, evaluations)],
+        "table": table, "per_label_table": per_label,
+    }
+    args.out.mkdir(parents=True, exist_ok=True)
+    json_path = Path(args.json or args.out / "metrics.json")
+    _write_csv(args.out / "scores.csv", series, labels, frames)
+    outputs = {"json": str(json_path), "scores": str(args.out / "scores.csv")}
+    if not args.no_plots:
+        curves = plot_curves(_pyplot(), evaluations, args.out / "online_precision.png", args.tolerance)
+        outputs["curves"] = str(curves)
+    result["outputs"] = outputs
+    write_atomic(json_path, (json.dumps(result, indent=2) + "\n").encode(), what="evaluation result")
+    out(f"{log}: {frames} frames, {labels.size} labelled, tolerance {args.tolerance}, "
+        f"signal {args.signal} (recorded)")
+    out(table)
+    if labels.size <= 30:
+        out(per_label)
+    out("wrote " + ", ".join(outputs.values()))
+    return result
+
+
+def check_mode(args: argparse.Namespace) -> None:
+    """Either ``--run RUN_DIR`` (a recorded run) or ``--bundle DIR --source VIDEO`` (run the bundles)."""
+    if args.run is not None:
+        given = [name for name in _BUNDLE_ONLY if getattr(args, name) not in (None, False)]
+        if given:
+            flags = ", ".join("--" + name.replace("_", "-") for name in given)
+            raise VismemError(f"--run scores what a run recorded: {flags} run bundles and cannot go with it")
+    elif not args.bundle or not args.source:
+        raise VismemError("give --bundle DIR and --source VIDEO (or --run RUN_DIR for a recorded run)")
+
+
 # ------------------------------------------------------------------------------ command line
 
 
@@ -430,10 +525,13 @@ def build_parser(prog: str | None = None) -> argparse.ArgumentParser:
     parser = OneLineParser(prog=prog, description="Evaluate a labelled video: the paper's AUC-OP, precision and AUC-ROC, "
                      "against naive baselines.",
                      epilog=__doc__.split("\n\n", 1)[1], formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--bundle", required=True, type=Path, action="append", metavar="DIR",
+    parser.add_argument("--bundle", type=Path, action="append", metavar="DIR",
                         help="bundle folder (repeat for several, e.g. the ablation variants)")
     parser.add_argument("--name", action="append", help="table name for each --bundle, in order (default: from its variant)")
-    parser.add_argument("--source", required=True, help="video file or image folder (every frame is scored, in order)")
+    parser.add_argument("--source", help="video file or image folder (every frame is scored, in order)")
+    parser.add_argument("--run", type=Path, metavar="RUN_DIR",
+                        help="instead of --bundle/--source: score the per-frame scores a run recorded "
+                             "(its frames.jsonl)")
     parser.add_argument("--labels", required=True, type=Path, help="label file: frame indices, one per line, '#' comments")
     parser.add_argument("--out", type=Path, default=DEFAULT_OUT, help=f"output folder (default {DEFAULT_OUT})")
     parser.add_argument("--json", type=Path, help="write the JSON result here (default OUT/metrics.json)")
@@ -464,6 +562,7 @@ def build_parser(prog: str | None = None) -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None, prog: str | None = None) -> int:
     """Evaluate one or more bundles on a labelled video and print the table."""
     args = build_parser(prog).parse_args(argv)
+    check_mode(args)
     if args.no_short_term and not (args.learn_frames or args.state):
         raise VismemError("--no-short-term compares against short-term learning: give --learn-frames or --state")
     if args.window < 1 or args.tolerance < 0 or args.k_min < 1:
@@ -475,7 +574,7 @@ def main(argv: list[str] | None = None, prog: str | None = None) -> int:
     if not args.no_plots:
         _pyplot()  # fail before the run, not after it
     try:
-        run_evaluation(args)
+        evaluate_recorded_run(args) if args.run is not None else run_evaluation(args)
     except metrics.MetricError as error:
         raise VismemError(str(error)) from None
     return 0
