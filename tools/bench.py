@@ -30,6 +30,10 @@ the same frames, a naive PyTorch eager pipeline of the same model: ``build_encod
 weights) and ``VisualMemory``, which transforms the whole memory by FFT on every read as the
 reference code does, with ``torch.set_num_threads(--threads)``; it prints each stage's median
 and the ratio to onnxruntime. Without ``--compare`` this module never imports torch.
+
+``vismem bench --run RUN_DIR [--json]`` times nothing: it prints the median, p90 and max per
+stage of the ``latency_ms`` a recorded run logged (RUN_DIR/frames.jsonl), the latency on the
+machine that flew it.
 """
 
 from __future__ import annotations
@@ -54,6 +58,7 @@ from vismem.runtime.engine import EncoderEngine, MemoryEngine  # noqa: E402
 from vismem.runtime.learning import short_term_learning  # noqa: E402
 from vismem.runtime.loop import LoopOptions, OnlineLoop  # noqa: E402
 from vismem.runtime.preprocess import Preprocessor  # noqa: E402
+from vismem.runtime.records import RunLayout, read_records  # noqa: E402
 
 STAGES = ("decode", "preprocess", "encoder", "read", "write", "read+write", "step", "score", "online step",
           "mavlink", "total")
@@ -509,11 +514,49 @@ def print_report(result: dict) -> None:
                   f"{result['stages_ms'][name]['median']:8.2f} {ratio:6.1f}x")
 
 
+# ------------------------------------------------------------------------------ recorded runs
+
+
+def recorded_latency(run_dir: Path) -> dict:
+    """Median, p90, p99, mean and max per stage of a recorded run's ``latency_ms``: the time each
+    stage took on the machine that flew, from its per-frame log (``RunLayout.frames_log``)."""
+    log = RunLayout(Path(run_dir)).frames_log
+    read = read_records(log)
+    samples: dict[str, list[float]] = {}
+    for record in read.frames:
+        for stage, value in record.latency_ms.items():
+            if isinstance(value, bool) or not isinstance(value, (int, float)) or not np.isfinite(value):
+                raise VismemError(f"{log}: frame {record.frame}: latency_ms[{stage!r}] is {value!r}, "
+                                  "not milliseconds")
+            samples.setdefault(stage, []).append(float(value))
+    if not samples:
+        raise VismemError(f"{log}: no frame records with latency_ms to summarise")
+    return {
+        "run": str(run_dir), "frames_log": str(log), "frames": len(read.frames),
+        "skipped_lines": read.skipped,
+        "stages_ms": {stage: {**percentiles(values), "max": float(max(values)), "frames": len(values)}
+                      for stage, values in samples.items()},
+    }
+
+
+def print_recorded(result: dict) -> None:
+    """The recorded run's stages as bench's table: median, p90 and max in ms."""
+    skipped = f", {result['skipped_lines']} unreadable lines skipped" if result["skipped_lines"] else ""
+    print(f"recorded run: {result['frames_log']}, {result['frames']} frames{skipped} "
+          "(latency_ms as the loop measured it where it ran)")
+    print(f"{'stage':12s} {'median':>8s} {'p90':>8s} {'max':>8s}  (ms)")
+    for name, stats in result["stages_ms"].items():
+        print(f"{name:12s} {_fmt(stats, 'median')} {_fmt(stats, 'p90')} {_fmt(stats, 'max')}")
+
+
 def main(argv: list[str] | None = None, prog: str | None = None) -> int:
     """Benchmark a bundle and print the per-stage table."""
     parser = argparse.ArgumentParser(prog=prog, description=__doc__.splitlines()[0],
                                      epilog=__doc__.split("\n\n", 1)[1], formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--bundle", required=True, help="bundle folder written by 'vismem export'")
+    parser.add_argument("--bundle", help="bundle folder written by 'vismem export'")
+    parser.add_argument("--run", type=Path, metavar="RUN_DIR",
+                        help="instead of --bundle: median, p90 and max per stage of a recorded run's "
+                             "latency_ms (its frames.jsonl)")
     parser.add_argument("--threads", type=int, default=2, help="onnxruntime (and torch) intra-op threads (default 2)")
     parser.add_argument("--frames", type=int, default=200, help="frames to time (default 200)")
     parser.add_argument("--warmup", type=int, default=10, help="untimed frames first (default 10)")
@@ -529,6 +572,17 @@ def main(argv: list[str] | None = None, prog: str | None = None) -> int:
                         help="also profile each graph per op type with onnxruntime (traces to DIR, default runs/profile)")
     parser.add_argument("--json", action="store_true", help="print the result as JSON")
     args = parser.parse_args(argv)
+    if args.run is not None:
+        if args.bundle:
+            raise VismemError("--run summarises a recorded run: it takes no --bundle")
+        recorded = recorded_latency(args.run)
+        if args.json:
+            print(json.dumps(recorded, indent=2))
+        else:
+            print_recorded(recorded)
+        return 0
+    if not args.bundle:
+        raise VismemError("give --bundle DIR (or --run RUN_DIR for a recorded run's latencies)")
     if args.frames < 1 or args.warmup < 0 or args.learn_images < 0 or args.learn_epochs < 1:
         raise VismemError("--frames must be >= 1, --warmup and --learn-images >= 0, --learn-epochs >= 1")
     if args.compare:
