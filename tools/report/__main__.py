@@ -4,4 +4,4 @@ import sys
 
 from vismem.tools.report.command import main
 
-sys.exit(main())
+sys.exit(main(prog="python -m vismem.tools.report"))
