@@ -398,7 +398,7 @@ def evaluate_recorded_run(args: argparse.Namespace, out=print) -> dict:
     randoms = np.random.default_rng(args.seed).random(frames)
     series = [Series(RECORDED, "method", scores=signal.tolist()),
               Series("random", "baseline", scores=randoms.tolist())]
-    random_signal = trailing_mean(randoms, args.window) if args.signal == "level" else randoms
+    random_signal = trailing_mean(randoms, args.smooth) if args.signal == "level" else randoms
     evaluations = [metrics.evaluate_scores(item.name, values, labels, args.delta, tolerance=args.tolerance,
                                            k_min=args.k_min)
                    for item, values in zip(series, (signal, random_signal))]
@@ -408,7 +408,7 @@ def evaluate_recorded_run(args: argparse.Namespace, out=print) -> dict:
         "run": str(args.run), "frames_log": str(log), "labels_file": str(args.labels), "frames": frames,
         "labels": labels.tolist(), "signal": args.signal,
         "settings": {"deltas": [float(d) for d in args.delta], "tolerance": args.tolerance,
-                     "k_min": args.k_min, "ties": "pessimistic", "window": args.window, "seed": args.seed},
+                     "k_min": args.k_min, "ties": "pessimistic", "smooth": args.smooth, "seed": args.seed},
         "methods": [{**evaluation.row(), "kind": item.kind,
                      **{k: v for k, v in evaluation.online.as_dict().items() if k in ("curves", "per_label")}}
                     for item, evaluation in zip(series, evaluations)],
