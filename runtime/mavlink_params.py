@@ -69,14 +69,16 @@ class LiveParameters:
     """The tunable parameters of one :class:`~vismem.runtime.loop.OnlineLoop`, by MAVLink name.
 
     The memory rates and the policy's limits live in the loop's objects (read back from there,
-    so a value set directly on them is reported truthfully); the score stream rate and the
-    geotag age limit are kept here for the MAVLink link to read.
+    so a value set directly on them is reported truthfully); the geotag age limit lives in the
+    loop's VehicleState (``loop.vehicle.max_age_s``), and only while the loop has none (no
+    position source, nothing geotagged) is it kept here, to be persisted; the score stream rate
+    is kept here for the MAVLink link to read.
     """
 
     def __init__(self, loop: Any, stream_hz: float = 2.0, geotag_max_age_s: float = 1.0) -> None:
         self.loop = loop
         self.stream_hz = 0.0
-        self.geotag_max_age_s = 1.0
+        self._unattached_max_age_s = 1.0  # INT_GEO_AGE while the loop has no VehicleState
         policy = loop.policy
         table: list[tuple[ParamSpec, Callable[[], float], Callable[[float], None]]] = [
             (ParamSpec("INT_WRITE_RATE", 0.1, 100.0, "memory writing rate gamma_w"),
@@ -95,7 +97,7 @@ class LiveParameters:
             (ParamSpec("INT_STREAM_HZ", 0.0, 5.0, "INT_SCORE stream rate (Hz), 0 = off"),
              lambda: self.stream_hz, lambda v: setattr(self, "stream_hz", float(v))),
             (ParamSpec("INT_GEO_AGE", 0.1, 10.0, "oldest position used for a geotag (s)"),
-             lambda: self.geotag_max_age_s, lambda v: setattr(self, "geotag_max_age_s", float(v))),
+             self._geotag_max_age, self._set_geotag_max_age),
         ]
         for spec, _, _ in table:
             assert len(spec.name) <= PARAM_ID_LENGTH, spec.name
@@ -108,6 +110,17 @@ class LiveParameters:
             if problem:
                 raise ValueError(problem)
             self._setters[name](float(value))
+
+    def _geotag_max_age(self) -> float:
+        vehicle = getattr(self.loop, "vehicle", None)
+        return vehicle.max_age_s if vehicle is not None else self._unattached_max_age_s
+
+    def _set_geotag_max_age(self, value: float) -> None:
+        vehicle = getattr(self.loop, "vehicle", None)
+        if vehicle is not None:
+            vehicle.max_age_s = float(value)
+        else:
+            self._unattached_max_age_s = float(value)
 
     # -- lookup -----------------------------------------------------------------------------
 

@@ -8,7 +8,6 @@ every peer) and stopped in ``finally`` blocks.
 from __future__ import annotations
 
 import importlib.util
-import json
 import math
 import os
 import socket
@@ -46,14 +45,16 @@ from vismem.runtime.mavlink import (  # noqa: E402
     COMPONENT_ID,
     MavlinkLink,
     MavlinkOptions,
-    _DropOldestQueue,
     load_key,
     parse_url,
     statustext_chunks,
 )
+from vismem.runtime.mavlink.transport import DropOldestQueue  # noqa: E402
 from vismem.runtime.mavlink_params import LiveParameters  # noqa: E402
 from vismem.runtime.preprocess import Preprocessor  # noqa: E402
+from vismem.runtime.records import MessageRecord, RecordFile, read_records  # noqa: E402
 from vismem.runtime.state import load_state  # noqa: E402
+from vismem.runtime.vehicle import VehicleState  # noqa: E402
 
 KEY = "vismem-test-passphrase"
 PARAMS = ["INT_WRITE_RATE", "INT_READ_RATE", "INT_THRESHOLD", "INT_MIN_GAP", "INT_BUDGET", "INT_STREAM_HZ", "INT_GEO_AGE"]
@@ -103,16 +104,15 @@ class PacedSource(FrameSource):
 
 
 class Recorder:
-    """A frame listener noting when each frame finished and what the link noted for it."""
+    """A frame listener noting when each frame finished, whether it was an event and geotagged."""
 
     def __init__(self) -> None:
         self.rows: list[dict] = []
 
     def on_frame(self, result) -> None:
         self.rows.append({"frame": result.frame.index, "clock": time.perf_counter(), "wall": time.time(),
-                          "total_ms": result.latency_ms["total_ms"], "event": result.event is not None,
-                          "score": result.score, **{k: v for k, v in result.notes.items() if k != "mavlink"},
-                          "mavlink": result.notes.get("mavlink", [])})
+                          "total_ms": result.latency_ms["total_ms"], "event": result.event,
+                          "score": result.score, "geotagged": result.geotag is not None})
 
 
 def _run_in_thread(loop: OnlineLoop, source: FrameSource) -> threading.Thread:
@@ -127,8 +127,15 @@ def _vismem(*args: str) -> subprocess.Popen:
                             env={**os.environ, "MAVLINK20": "1"})
 
 
-def _jsonl(path: Path) -> list[dict]:
-    return [json.loads(line) for line in path.read_text().splitlines()]
+def _sent_for(log: RecordFile) -> dict[int, MessageRecord]:
+    """The link's MessageRecords by the frame they were sent for (one per frame at most)."""
+    by_frame = {record.frame: record for record in log.messages}
+    assert len(by_frame) == len(log.messages), "one MessageRecord per frame"
+    return by_frame
+
+
+def _of_type(record: MessageRecord, kind: str) -> list[dict]:
+    return [message for message in record.messages if message["msg"] == kind]
 
 
 def _from_us(rows: list[dict], kind: str | None = None) -> list[dict]:
@@ -211,10 +218,15 @@ def test_live_parameters_are_range_checked_real32_and_restorable(small_bundle: P
     applied = fresh.restore({**params.values(), "INT_UNKNOWN": 3.0, "INT_MIN_GAP": 1e9})
     assert applied["INT_WRITE_RATE"] == 2.5 and "INT_UNKNOWN" not in applied and "INT_MIN_GAP" not in applied
     assert fresh.loop.memory.writing_rate == 2.5 and fresh.loop.policy.threshold == pytest.approx(0.4)
+    vehicle = VehicleState(max_age_s=3.0)  # with a position source, INT_GEO_AGE is its limit: one place
+    tagged = LiveParameters(OnlineLoop(small_bundle, vehicle=vehicle), geotag_max_age_s=0.5)
+    assert vehicle.max_age_s == 0.5 and tagged.set("INT_GEO_AGE", 2.0) == 2.0 and vehicle.max_age_s == 2.0
+    vehicle.max_age_s = 4.0
+    assert tagged.values()["INT_GEO_AGE"] == 4.0
 
 
 def test_the_outgoing_queue_drops_the_oldest_and_counts() -> None:
-    queue = _DropOldestQueue(3)
+    queue = DropOldestQueue(3)
     messages = [mavlink.MAVLink_named_value_int_message(0, b"INT_FRAME", i) for i in range(5)]
     for message in messages:
         queue.put(message)
@@ -332,14 +344,23 @@ def test_component_speaks_the_protocols_to_a_ground_station(small_bundle: Path, 
         link.close()
         gcs.close()
         loop.close()
-    records = _jsonl(tmp_path / "events" / "events.jsonl")
-    params_log = [r for r in records if r.get("kind") == "param"]
+    log = read_records(tmp_path / "events" / "events.jsonl")
+    assert log.skipped == 0
+    params_log = [r.details for r in log.audits if r.what == "param"]
     assert [(r["name"], r.get("refused") is None) for r in params_log] == [("INT_WRITE_RATE", True), ("INT_THRESHOLD", False)]
-    commands = {r["name"]: r for r in records if r.get("kind") == "command"}
+    commands = {r.details["name"]: r.details for r in log.audits if r.what == "command"}
     assert commands["mark the current scene uninteresting"]["frames_written"] == 10
     assert commands["reset memory"]["result"] == "MAV_RESULT_ACCEPTED"
-    events = [r for r in records if "kind" not in r]
-    assert events and all({m["msg"] for m in r["mavlink"]} >= {"CAMERA_IMAGE_CAPTURED", "STATUSTEXT", "NAMED_VALUE_INT"} for r in events)
+    resent = [r.details for r in log.audits if r.details.get("result") == "MAV_RESULT_ACCEPTED"
+              and r.details["name"] == "request message"]
+    assert [(r["image_index"], [m["msg"] for m in r["mavlink"]]) for r in resent] == [
+        (0, ["COMMAND_ACK", "CAMERA_IMAGE_CAPTURED"])]  # the ack, then the capture sent again
+    sent = _sent_for(log)
+    assert log.events and all({m["msg"] for m in sent[e.frame].messages} >= {"CAMERA_IMAGE_CAPTURED", "STATUSTEXT",
+                                                                             "NAMED_VALUE_INT"} for e in log.events)
+    assert [sent[e.frame].image_index for e in log.events] == list(range(len(log.events)))
+    assert all(r.image_index is None and {m["msg"] for m in r.messages} == {"NAMED_VALUE_FLOAT"}
+               for frame, r in sent.items() if frame not in {e.frame for e in log.events})  # INT_SCORE alone
 
 
 def test_dead_absent_or_slow_peers_never_slow_the_scoring(small_bundle: Path, clip_frames) -> None:
@@ -402,8 +423,11 @@ def test_link_loss_never_pauses_scoring_and_stale_positions_are_not_used(small_b
     the same per-frame latency, events in the gap are not geotagged, streams are requested again
     and the positions after it are the new autopilot's."""
     port = _udp_port()
-    loop = OnlineLoop(small_bundle, options=LoopOptions(threshold=0.0, min_gap_s=0.25, window=1))
+    events_dir = tmp_path / "events"
+    loop = OnlineLoop(small_bundle, options=LoopOptions(threshold=0.0, min_gap_s=0.25, window=1, events_dir=events_dir),
+                      vehicle=VehicleState())
     params = LiveParameters(loop, stream_hz=2.0, geotag_max_age_s=0.5)
+    assert loop.vehicle.max_age_s == 0.5
     unlinked = Recorder()  # the same paced frames without any MAVLink: the latency to compare with
     loop.listeners.append(unlinked)
     loop.run(PacedSource(clip_frames, fps=20, seconds=2.0))
@@ -416,11 +440,11 @@ def test_link_loss_never_pauses_scoring_and_stale_positions_are_not_used(small_b
     runner = None
     try:
         deadline = time.monotonic() + 10
-        while link._position is None and time.monotonic() < deadline:  # the autopilot heard, its position streaming
+        while loop.vehicle.fix() is None and time.monotonic() < deadline:  # the autopilot heard, its position streaming
             time.sleep(0.05)
-        assert link._position is not None, "no position from the autopilot stand-in"
+        assert loop.vehicle.fix() is not None, "no position from the autopilot stand-in"
+        assert loop.vehicle.system_id == 1
         runner = _run_in_thread(loop, PacedSource(clip_frames, fps=20, seconds=12.0))
-        started = time.time()
         time.sleep(3.0)
         autopilot.kill()  # gone without a word
         autopilot.wait(5)
@@ -452,8 +476,10 @@ def test_link_loss_never_pauses_scoring_and_stale_positions_are_not_used(small_b
     new = {(p["lat"], p["lon"]) for p in read_record(second) if p["event"] == "position"}
     assert old and new and not old & new
 
+    sent = _sent_for(read_records(events_dir / "events.jsonl"))
+
     def positions(rows_):
-        return [(m["lat"], m["lon"]) for r in rows_ for m in r["mavlink"] if m["msg"] == "CAMERA_IMAGE_CAPTURED"]
+        return [(m["lat"], m["lon"]) for r in rows_ for m in _of_type(sent[r["frame"]], "CAMERA_IMAGE_CAPTURED")]
 
     healthy = [r for r in events if r["wall"] < killed]
     stale = [r for r in events if killed + 0.5 + 0.1 < r["wall"] < restarted]
@@ -523,10 +549,10 @@ def test_vismem_run_tags_events_to_mavproxy_through_the_autopilot(small_bundle: 
     heartbeats = [r["data"] for r in ours if r["meta"]["type"] == "HEARTBEAT"]
     assert len(heartbeats) >= 8 and {(h["type"], h["autopilot"]) for h in heartbeats} == {(18, 8)}
 
-    records = _jsonl(tmp_path / "events" / "events.jsonl")
-    events = [r for r in records if "kind" not in r]
-    frames = _jsonl(tmp_path / "frames.jsonl")
-    assert len(frames) == 250 and len(events) >= 4
+    log = read_records(tmp_path / "events" / "events.jsonl")
+    events, sent_for = log.events, _sent_for(log)
+    frames = read_records(tmp_path / "frames.jsonl").frames
+    assert len(frames) == 250 and len(events) >= 4 and log.skipped == 0
     captures = [r["data"] for r in ours if r["meta"]["type"] == "CAMERA_IMAGE_CAPTURED"]
     by_index = {}
     for capture in captures:
@@ -536,29 +562,34 @@ def test_vismem_run_tags_events_to_mavproxy_through_the_autopilot(small_bundle: 
     sent = [p for p in read_record(record) if p["event"] == "position"]
     geotagged = 0
     for event in events:
-        logged = next(m for m in event["mavlink"] if m["msg"] == "CAMERA_IMAGE_CAPTURED")
-        capture = by_index[event["image_index"]][0]
+        (logged,) = _of_type(sent_for[event.frame], "CAMERA_IMAGE_CAPTURED")
+        capture = by_index[sent_for[event.frame].image_index][0]
         for field in ("lat", "lon", "alt", "relative_alt", "time_utc", "time_boot_ms", "image_index", "capture_result", "file_url"):
             assert capture[field] == logged[field], field
-        assert capture["file_url"] == Path(event["image"]).resolve().as_uri()
-        if event["geotagged"]:
+        assert capture["file_url"] == (tmp_path / "events" / event.image).resolve().as_uri()
+        if event.geotag is not None:
             geotagged += 1
             fix = (capture["lat"], capture["lon"], capture["alt"], capture["relative_alt"])
-            earlier = [(p["lat"], p["lon"], p["alt"], p["relative_alt"]) for p in sent if p["wall"] <= event["wall_time"]]
+            earlier = [(p["lat"], p["lon"], p["alt"], p["relative_alt"]) for p in sent if p["wall"] <= event.wall_time_s]
             assert fix in earlier[-2:]  # the latest the autopilot had sent (or one sent while the frame was logged)
-            assert abs(capture["time_utc"] / 1e6 - event["wall_time"]) < 0.5
+            assert abs(capture["time_utc"] / 1e6 - event.wall_time_s) < 0.5
+            assert event.utc_s is not None and abs(event.utc_s - capture["time_utc"] / 1e6) < 0.05
+            geotag = event.geotag  # the loop's record and the capture carry the same position
+            assert (round(geotag.lat_deg * 1e7), round(geotag.lon_deg * 1e7), round(geotag.alt_m * 1e3)) == fix[:3]
+            assert geotag.system_id == 1 and 0 <= geotag.age_s <= 1.0
         else:
             assert (capture["lat"], capture["lon"], capture["alt"]) == (0, 0, 0)
     assert geotagged >= len(events) - 1  # only a frame before the autopilot's first position may lack a fix
     assert LAT0 <= min(c["lat"] for c in captures if c["lat"])
 
     texts = _reassemble([r["data"] for r in ours if r["meta"]["type"] == "STATUSTEXT"])
-    assert texts == [next(m["full_text"] for m in e["mavlink"] if m.get("full_text")) for e in events]
+    assert texts == [text for e in events for text in _reassemble(_of_type(sent_for[e.frame], "STATUSTEXT"))]
+    assert len(texts) == len(events)
     assert all(r["data"]["severity"] == mavlink.MAV_SEVERITY_INFO for r in ours if r["meta"]["type"] == "STATUSTEXT")
     ints = [r["data"] for r in ours if r["meta"]["type"] == "NAMED_VALUE_INT"]
-    assert [(i["name"], i["value"]) for i in ints] == [("INT_FRAME", e["frame"]) for e in events]
+    assert [(i["name"], i["value"]) for i in ints] == [("INT_FRAME", e.frame) for e in events]
     streamed = [r["data"]["value"] for r in ours if r["meta"]["type"] == "NAMED_VALUE_FLOAT" and r["data"]["name"] == "INT_SCORE"]
-    logged = [m["value"] for f in frames for m in f.get("mavlink", []) if m["msg"] == "NAMED_VALUE_FLOAT"]
+    logged = [m["value"] for f in frames if f.frame in sent_for for m in _of_type(sent_for[f.frame], "NAMED_VALUE_FLOAT")]
     assert 30 <= len(logged) <= 45 and streamed == pytest.approx(logged, rel=1e-6)  # 4 Hz over 10 s
 
     values = [r["data"] for r in ours if r["meta"]["type"] == "PARAM_VALUE"]
@@ -572,10 +603,12 @@ def test_vismem_run_tags_events_to_mavproxy_through_the_autopilot(small_bundle: 
 
     # The loop used the new writing rate from the frame the events log names: replaying the clip
     # with the same changes at the same frames gives the same scores, and without them others.
-    changes = [r for r in records if r.get("kind") in ("param", "command") and r.get("result", "MAV_RESULT_ACCEPTED") == "MAV_RESULT_ACCEPTED"
-               and not r.get("refused") and r.get("name") != "request message"]
+    changes = [{**r.details, "after_frame": r.after_frame} for r in log.audits if r.what in ("param", "command")
+               and r.details.get("result", "MAV_RESULT_ACCEPTED") == "MAV_RESULT_ACCEPTED"
+               and not r.details.get("refused") and r.details.get("name") != "request message"]
     assert [r.get("name") for r in changes] in (["INT_WRITE_RATE", "mark the current scene uninteresting"],
                                                 ["mark the current scene uninteresting", "INT_WRITE_RATE"])
+    assert any(r.what == "link" and r.details["note"] == "streams requested (autopilot heard)" for r in log.audits)
     bundle = load_bundle(small_bundle)
     encoder, preprocess = EncoderEngine(bundle), Preprocessor(bundle.input)
     tuned, untouched = MemoryEngine(bundle, bundle.initial_state()), MemoryEngine(bundle, bundle.initial_state())
@@ -592,7 +625,7 @@ def test_vismem_run_tags_events_to_mavproxy_through_the_autopilot(small_bundle: 
                     else:
                         for feature in features[-10:]:
                             tuned.write(feature)
-    logged_scores = np.array([f["score"] for f in frames])
+    logged_scores = np.array([f.score for f in frames])
     np.testing.assert_allclose(scores, logged_scores, atol=1e-4)
     first_change = min(r["after_frame"] for r in changes)
     assert first_change < 240 and np.abs(np.array(plain) - logged_scores)[first_change + 1:].max() > 1e-3
@@ -665,8 +698,7 @@ def test_signed_link_accepts_the_right_key_end_to_end_and_rejects_others(small_b
     assert flags and all(flags), "every message vismem sent is signed"
     values = [r["data"]["param_value"] for r in ours if r["meta"]["type"] == "PARAM_VALUE" and r["data"]["param_id"] == "INT_MIN_GAP"]
     assert values[-1] == 2.0 and 5.0 not in values and 7.0 not in values
-    records = _jsonl(tmp_path / "events" / "events.jsonl")
-    changes = [r for r in records if r.get("kind") in ("param", "command")]
+    changes = [r.details for r in read_records(tmp_path / "events" / "events.jsonl").audits if r.what in ("param", "command")]
     assert [(r["name"], r["value"], r["source"]) for r in changes] == [("INT_MIN_GAP", 2.0, [255, 230])]
     assert load_state(state).extra["params"]["INT_MIN_GAP"] == 2.0
     assert not any(m.get_type() in ("COMMAND_ACK", "PARAM_VALUE") and m.get_srcComponent() == COMPONENT_ID

@@ -1,0 +1,131 @@
+"""The MAVLink component beside the online loop: wires the transport, the protocol and the
+messages together, and is the loop's frame listener."""
+
+from __future__ import annotations
+
+import math
+import time
+from collections import Counter
+from typing import TYPE_CHECKING, Any, Callable
+
+from vismem.runtime.mavlink.messages import describe, event_messages, heartbeat, score_value
+from vismem.runtime.mavlink.protocol import Autopilot, Captures, Protocol
+from vismem.runtime.mavlink.transport import COMPONENT_ID, MavlinkOptions, Transport
+from vismem.runtime.mavlink_params import LiveParameters
+from vismem.runtime.records import MessageRecord
+from vismem.runtime.vehicle import VehicleState
+
+if TYPE_CHECKING:
+    from vismem.runtime.loop import FrameResult
+
+__all__ = ["MavlinkLink"]
+
+
+class MavlinkLink:
+    """One MAVLink 2 component (191) on one link, a frame listener of an
+    :class:`~vismem.runtime.loop.OnlineLoop`.
+
+    ``loop`` needs ``post``, ``audit``, ``publish``, ``reset_memory``, ``mark_uninteresting``,
+    ``listeners`` and ``vehicle`` (a loop built without a VehicleState gets one here: the link is
+    its position source); ``params`` is the loop's :class:`LiveParameters`. ``on_frame`` only
+    queues (loop thread, microseconds) and publishes one MessageRecord per frame it sent something
+    for: an event's messages, an INT_SCORE value. ``start()`` adds the link to the loop's
+    listeners and starts its two threads; ``close()`` stops them (bounded).
+    """
+
+    COUNTERS = ("sent", "dropped", "send_errors", "received", "rejected", "malformed", "unexpected", "errors",
+                "open_failures", "link_errors", "autopilot_lost", "stream_requests", "stream_acks",
+                "param_sets", "param_refused", "commands", "unsupported_commands", "resends")
+
+    def __init__(self, loop: Any, params: LiveParameters, options: MavlinkOptions,
+                 clock: Callable[[], float] = time.monotonic) -> None:
+        self.loop = loop
+        self.params = params
+        self.options = options
+        self.clock = clock
+        if loop.vehicle is None:
+            loop.vehicle = VehicleState(max_age_s=params.get("INT_GEO_AGE"))
+        self.vehicle: VehicleState = loop.vehicle
+        self.stats: Counter[str] = Counter()
+        self.transport = Transport(options, self.stats, heartbeat, clock)
+        self.captures = Captures()
+        self.autopilot = Autopilot(self.transport, self.vehicle, options, self.stats, self._audit, clock)
+        self.protocol = Protocol(self.transport, loop, params, self.autopilot, self.captures, self.stats,
+                                 self._audit)
+        self._boot = clock()
+        self._image_index = 0
+        self._statustext_id = 0
+        self._last_score = -math.inf
+
+    # ------------------------------------------------------------------ lifecycle
+
+    def start(self) -> MavlinkLink:
+        if self not in self.loop.listeners:
+            self.loop.listeners.append(self)
+        self.transport.start(self.protocol.handle, self.autopilot.periodic)
+        return self
+
+    def close(self, timeout: float = 3.0) -> None:
+        """Stop listening, let the sender empty its queue for up to ``flush_s``, end both threads."""
+        if self in self.loop.listeners:
+            self.loop.listeners.remove(self)
+        self.transport.close(timeout)
+
+    def __enter__(self) -> MavlinkLink:
+        return self.start()
+
+    def __exit__(self, *exc_info: object) -> None:
+        self.close()
+
+    def summary(self) -> str:
+        """One line for the end of a run."""
+        s = self.stats
+        system = self.vehicle.system_id
+        autopilot = (f"autopilot {system} ({'lost' if self.autopilot.lost else 'heard'}, "
+                     f"{s['autopilot_lost']} heartbeat gaps, streams requested {s['stream_requests']}x)"
+                     if system is not None else "no autopilot heard")
+        return (f"mavlink   {self.options.url} as {self.transport.sysid}:{COMPONENT_ID} "
+                f"({self.autopilot.sysid_source} system id{', signed' if self.options.key else ''}): "
+                f"sent {s['sent']}, dropped {self.transport.queue.dropped} (queue full), "
+                f"received {s['received']}, rejected {s['rejected']} (signing), malformed {s['malformed']}, "
+                f"unexpected {s['unexpected']}; {autopilot}")
+
+    def counters(self) -> dict[str, int]:
+        """All counters (those of ``COUNTERS`` always present), the queue's drops included: a snapshot."""
+        return {**dict.fromkeys(self.COUNTERS, 0), **self.stats, "dropped": self.transport.queue.dropped}
+
+    # ------------------------------------------------------------------ loop thread
+
+    def on_frame(self, result: FrameResult) -> None:
+        """Queue what this frame sends and publish it as one MessageRecord (loop thread; never blocks).
+
+        The result is only read: an event's geotag is ``result.geotag``, the one the loop records."""
+        now = self.clock()
+        outgoing = []
+        hz = self.params.stream_hz
+        if hz > 0 and now - self._last_score >= 1.0 / hz:
+            self._last_score = now
+            outgoing.append(score_value(self._boot_ms(now), result.score))
+        image_index = None
+        if result.event:
+            image_index = self._image_index
+            self._image_index += 1
+            self._statustext_id = self._statustext_id % 65535 + 1
+            sent = event_messages(result, image_index, self.vehicle.fix(), self._boot_ms(now),
+                                  self.vehicle.utc_us(), self._statustext_id)
+            self.captures.add(image_index, sent[0])
+            outgoing += sent
+        if not outgoing:
+            return
+        described = [describe(message) for message in outgoing]  # before the sender thread has them
+        for message in outgoing:
+            self.transport.send(message)
+        self.loop.publish(MessageRecord(time.time(), described, frame=int(result.frame.index),
+                                        image_index=image_index))
+
+    def _boot_ms(self, now: float) -> int:
+        return int((now - self._boot) * 1e3) & 0xFFFFFFFF
+
+    def _audit(self, what: str, **details: Any) -> None:
+        """An AuditRecord from any thread: written by the loop thread, between frames."""
+        self.loop.post(lambda: self.loop.audit(what, **details))
