@@ -134,9 +134,6 @@ class LiveParameters:
     def __len__(self) -> int:
         return len(self._order)
 
-    def spec(self, name: str) -> ParamSpec:
-        return self._specs[name]
-
     def index(self, name: str) -> int:
         return self._order.index(name)
 

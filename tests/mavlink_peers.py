@@ -61,6 +61,100 @@ class _Link:
             pass
 
 
+class _Autopilot:
+    """The stand-in's state: its links, its signing encoder, the record of what it sent."""
+
+    def __init__(self, args: argparse.Namespace) -> None:
+        self.sysid = args.sysid
+        self.links = [_Link("companion", args.companion, args.sysid)]
+        self.links += [_Link(f"gcs{i}", url, args.sysid) for i, url in enumerate(args.gcs)]
+        self.encoder = mavlink.MAVLink(None, srcSystem=args.sysid, srcComponent=1)
+        if args.key:
+            import hashlib
+
+            self.encoder.signing.secret_key = hashlib.sha256(args.key.encode("ascii")).digest()
+            self.encoder.signing.sign_outgoing = True
+            self.encoder.signing.link_id = 1
+            self.encoder.signing.timestamp = int((time.time() - 1420070400) * 1e5)
+        self.record = open(args.record, "a", buffering=1) if args.record else None
+        self.boot = time.monotonic()
+        self.sent_positions = args.offset
+
+    def note(self, **fields) -> None:
+        if self.record:
+            self.record.write(json.dumps({"wall": time.time(), **fields}) + "\n")
+
+    def send(self, link: _Link, message) -> None:
+        if self.encoder.signing.sign_outgoing:
+            self.encoder.signing.timestamp = max(self.encoder.signing.timestamp,
+                                                 int((time.time() - 1420070400) * 1e5))
+        buffer = message.pack(self.encoder)
+        self.encoder.seq = (self.encoder.seq + 1) % 256
+        link.write(buffer)
+
+    def boot_ms(self) -> int:
+        return int((time.monotonic() - self.boot) * 1e3)
+
+    def heartbeat(self) -> None:
+        for link in self.links:
+            self.send(link, mavlink.MAVLink_heartbeat_message(mavlink.MAV_TYPE_QUADROTOR,
+                                                              mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA,
+                                                              mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, 0,
+                                                              mavlink.MAV_STATE_ACTIVE, 3))
+
+    def stream(self, now: float) -> None:
+        """The requested streams that are due, on the link that asked for each."""
+        for link in self.links:
+            for message_id, interval in list(link.intervals.items()):
+                if now < link.next_due.get(message_id, 0.0):
+                    continue
+                link.next_due[message_id] = now + interval
+                if message_id == mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT:
+                    n = self.sent_positions
+                    self.sent_positions += 1
+                    fix = dict(lat=LAT0 + 3 * n, lon=LON0 + 5 * n, alt=ALT0_MM + 7 * n, relative_alt=REL0_MM + 7 * n)
+                    self.send(link, mavlink.MAVLink_global_position_int_message(
+                        self.boot_ms(), fix["lat"], fix["lon"], fix["alt"], fix["relative_alt"], 10, 20, 0, 9000))
+                    self.note(event="position", link=link.name, **fix)
+                elif message_id == mavlink.MAVLINK_MSG_ID_SYSTEM_TIME:
+                    self.send(link, mavlink.MAVLink_system_time_message(int(time.time() * 1e6), self.boot_ms()))
+
+    def set_interval(self, link: _Link, message) -> None:
+        """MAV_CMD_SET_MESSAGE_INTERVAL: start (or stop) a stream on this link, acknowledged."""
+        message_id, interval_us = int(message.param1), message.param2
+        if interval_us < 0:
+            link.intervals.pop(message_id, None)
+        else:
+            link.intervals[message_id] = interval_us / 1e6 if interval_us > 0 else 1.0
+        link.next_due[message_id] = 0.0
+        self.note(event="interval", link=link.name, message_id=message_id, interval_us=interval_us,
+                  source=[message.get_srcSystem(), message.get_srcComponent()], signed=message.get_signed())
+        self.send(link, mavlink.MAVLink_command_ack_message(message.command, mavlink.MAV_RESULT_ACCEPTED, 0, 0,
+                                                            message.get_srcSystem(), message.get_srcComponent()))
+
+    def serve(self, link: _Link) -> None:
+        """Everything waiting on a link: stream requests answered, the rest routed as ArduPilot does."""
+        while True:
+            try:
+                message = link.conn.recv_msg()
+            except OSError:
+                return
+            if message is None:
+                return
+            if message.get_type() == "BAD_DATA":
+                continue
+            target = (getattr(message, "target_system", 0), getattr(message, "target_component", 0))
+            for_me = target[0] == self.sysid and target[1] in (0, 1)
+            if (message.get_type() == "COMMAND_LONG" and for_me
+                    and message.command == mavlink.MAV_CMD_SET_MESSAGE_INTERVAL):
+                self.set_interval(link, message)
+            if target[0] == self.sysid and target[1] == 1:
+                continue  # for the autopilot itself: not routed
+            for other in self.links:
+                if other is not link:
+                    other.write(bytes(message.get_msgbuf()))
+
+
 def run_autopilot(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description="autopilot stand-in for the vismem MAVLink tests")
     parser.add_argument("--companion", required=True, help="link to the companion computer (vismem)")
@@ -73,93 +167,25 @@ def run_autopilot(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     stop = []
     signal.signal(signal.SIGTERM, lambda *_: stop.append(True))
-    links = [_Link("companion", args.companion, args.sysid)] + [_Link(f"gcs{i}", url, args.sysid) for i, url in enumerate(args.gcs)]
-    encoder = mavlink.MAVLink(None, srcSystem=args.sysid, srcComponent=1)
-    if args.key:
-        import hashlib
-
-        encoder.signing.secret_key = hashlib.sha256(args.key.encode("ascii")).digest()
-        encoder.signing.sign_outgoing = True
-        encoder.signing.link_id = 1
-        encoder.signing.timestamp = int((time.time() - 1420070400) * 1e5)
-    record = open(args.record, "a", buffering=1) if args.record else None
-    boot = time.monotonic()
-    sent_positions = args.offset
-
-    def note(**fields) -> None:
-        if record:
-            record.write(json.dumps({"wall": time.time(), **fields}) + "\n")
-
-    def send(link: _Link, message) -> None:
-        if encoder.signing.sign_outgoing:
-            encoder.signing.timestamp = max(encoder.signing.timestamp, int((time.time() - 1420070400) * 1e5))
-        buffer = message.pack(encoder)
-        encoder.seq = (encoder.seq + 1) % 256
-        link.write(buffer)
-
-    def boot_ms() -> int:
-        return int((time.monotonic() - boot) * 1e3)
-
-    note(event="start", pid=os.getpid())
+    autopilot = _Autopilot(args)
+    autopilot.note(event="start", pid=os.getpid())
     deadline = time.monotonic() + args.lifetime
     next_heartbeat = 0.0
     while not stop and time.monotonic() < deadline:
         now = time.monotonic()
         if now >= next_heartbeat:
             next_heartbeat = now + 1.0
-            for link in links:
-                send(link, mavlink.MAVLink_heartbeat_message(mavlink.MAV_TYPE_QUADROTOR, mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA,
-                                                             mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, 0,
-                                                             mavlink.MAV_STATE_ACTIVE, 3))
-        for link in links:
-            for message_id, interval in list(link.intervals.items()):
-                if now < link.next_due.get(message_id, 0.0):
-                    continue
-                link.next_due[message_id] = now + interval
-                if message_id == mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT:
-                    n = sent_positions
-                    sent_positions += 1
-                    fix = dict(lat=LAT0 + 3 * n, lon=LON0 + 5 * n, alt=ALT0_MM + 7 * n, relative_alt=REL0_MM + 7 * n)
-                    send(link, mavlink.MAVLink_global_position_int_message(boot_ms(), fix["lat"], fix["lon"], fix["alt"],
-                                                                           fix["relative_alt"], 10, 20, 0, 9000))
-                    note(event="position", link=link.name, **fix)
-                elif message_id == mavlink.MAVLINK_MSG_ID_SYSTEM_TIME:
-                    send(link, mavlink.MAVLink_system_time_message(int(time.time() * 1e6), boot_ms()))
-        for link in links:
-            while True:
-                try:
-                    message = link.conn.recv_msg()
-                except OSError:
-                    break
-                if message is None:
-                    break
-                if message.get_type() == "BAD_DATA":
-                    continue
-                target = (getattr(message, "target_system", 0), getattr(message, "target_component", 0))
-                for_me = target[0] == args.sysid and target[1] in (0, 1)
-                if message.get_type() == "COMMAND_LONG" and for_me and message.command == mavlink.MAV_CMD_SET_MESSAGE_INTERVAL:
-                    message_id, interval_us = int(message.param1), message.param2
-                    if interval_us < 0:
-                        link.intervals.pop(message_id, None)
-                    else:
-                        link.intervals[message_id] = interval_us / 1e6 if interval_us > 0 else 1.0
-                    link.next_due[message_id] = 0.0
-                    note(event="interval", link=link.name, message_id=message_id, interval_us=interval_us,
-                         source=[message.get_srcSystem(), message.get_srcComponent()], signed=message.get_signed())
-                    send(link, mavlink.MAVLink_command_ack_message(message.command, mavlink.MAV_RESULT_ACCEPTED, 0, 0,
-                                                                   message.get_srcSystem(), message.get_srcComponent()))
-                if target[0] == args.sysid and target[1] == 1:
-                    continue  # for the autopilot itself: not routed
-                for other in links:
-                    if other is not link:
-                        other.write(bytes(message.get_msgbuf()))
-        fds = [link.conn.fd for link in links if link.conn.fd is not None]
+            autopilot.heartbeat()
+        autopilot.stream(now)
+        for link in autopilot.links:
+            autopilot.serve(link)
+        fds = [link.conn.fd for link in autopilot.links if link.conn.fd is not None]
         timeout = max(0.0, min(0.01, next_heartbeat - time.monotonic()))
         if fds:
             select.select(fds, [], [], timeout)
         else:
             time.sleep(timeout)
-    note(event="stop")
+    autopilot.note(event="stop")
     return 0
 
 

@@ -230,7 +230,7 @@ def test_the_outgoing_queue_drops_the_oldest_and_counts() -> None:
     messages = [mavlink.MAVLink_named_value_int_message(0, b"INT_FRAME", i) for i in range(5)]
     for message in messages:
         queue.put(message)
-    assert queue.dropped == 2 and queue.dropped_types == {"NAMED_VALUE_INT": 2}
+    assert queue.dropped == 2 and len(queue) == 3
     assert [queue.get(0).value for _ in range(3)] == [2, 3, 4] and queue.get(0.01) is None
 
 
@@ -359,6 +359,9 @@ def test_component_speaks_the_protocols_to_a_ground_station(small_bundle: Path, 
     assert log.events and all({m["msg"] for m in sent[e.frame].messages} >= {"CAMERA_IMAGE_CAPTURED", "STATUSTEXT",
                                                                              "NAMED_VALUE_INT"} for e in log.events)
     assert [sent[e.frame].image_index for e in log.events] == list(range(len(log.events)))
+    texts = [text for e in log.events for text in _reassemble(_of_type(sent[e.frame], "STATUSTEXT"))]
+    assert len(texts) == len(log.events) and all(t.endswith("not geotagged (no position)") for t in texts)
+    assert not any(e.geotag for e in log.events)  # no autopilot on this link: nothing to tag with
     assert all(r.image_index is None and {m["msg"] for m in r.messages} == {"NAMED_VALUE_FLOAT"}
                for frame, r in sent.items() if frame not in {e.frame for e in log.events})  # INT_SCORE alone
 
@@ -487,6 +490,10 @@ def test_link_loss_never_pauses_scoring_and_stale_positions_are_not_used(small_b
     assert healthy and all(r["geotagged"] for r in healthy) and set(positions(healthy)) <= old
     assert len(stale) >= 8 and not any(r["geotagged"] for r in stale) and set(positions(stale)) == {(0, 0)}
     assert back and all(r["geotagged"] for r in back) and set(positions(back)) <= new
+    for row in stale:  # the STATUSTEXT says why: the position the vehicle state has is too old
+        (text,) = _reassemble(_of_type(sent[row["frame"]], "STATUSTEXT"))
+        age = float(text.split("not geotagged (position ")[1].split("s old)")[0])
+        assert age >= 0.5, text
     requests = [r for r in read_record(second) if r["event"] == "interval"]
     assert {r["message_id"] for r in requests} == {mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT, mavlink.MAVLINK_MSG_ID_SYSTEM_TIME}
     assert all(r["source"] == [1, COMPONENT_ID] for r in requests)

@@ -71,12 +71,6 @@ class MavlinkLink:
             self.loop.listeners.remove(self)
         self.transport.close(timeout)
 
-    def __enter__(self) -> MavlinkLink:
-        return self.start()
-
-    def __exit__(self, *exc_info: object) -> None:
-        self.close()
-
     def summary(self) -> str:
         """One line for the end of a run."""
         s = self.stats

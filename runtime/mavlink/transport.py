@@ -164,14 +164,12 @@ class DropOldestQueue:
         self._size = size
         self._cond = threading.Condition()
         self.dropped = 0
-        self.dropped_types: Counter[str] = Counter()
 
     def put(self, item: Any) -> None:
         with self._cond:
             if len(self._items) >= self._size:
-                old = self._items.popleft()
+                self._items.popleft()
                 self.dropped += 1
-                self.dropped_types[old.get_type()] += 1
             self._items.append(item)
             self._cond.notify()
 
