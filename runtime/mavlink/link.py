@@ -74,10 +74,9 @@ class MavlinkLink:
     def summary(self) -> str:
         """One line for the end of a run."""
         s = self.stats
-        system = self.vehicle.system_id
-        autopilot = (f"autopilot {system} ({'lost' if self.autopilot.lost else 'heard'}, "
+        autopilot = (f"autopilot {self.vehicle.system_id} ({'lost' if self.autopilot.lost else 'heard'}, "
                      f"{s['autopilot_lost']} heartbeat gaps, streams requested {s['stream_requests']}x)"
-                     if system is not None else "no autopilot heard")
+                     if self.autopilot.heard else "no autopilot heard")
         return (f"mavlink   {self.options.url} as {self.transport.sysid}:{COMPONENT_ID} "
                 f"({self.autopilot.sysid_source} system id{', signed' if self.options.key else ''}): "
                 f"sent {s['sent']}, dropped {self.transport.queue.dropped} (queue full), "

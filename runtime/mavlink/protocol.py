@@ -108,6 +108,11 @@ class Autopilot:
         self._seen: float | None = None
         self._last_stream_request: float | None = None
 
+    @property
+    def heard(self) -> bool:
+        """Whether this link has heard the autopilot at all."""
+        return self._seen is not None
+
     def on_heartbeat(self, message: Any) -> None:
         system, component = message.get_srcSystem(), message.get_srcComponent()
         if (component != mavlink.MAV_COMP_ID_AUTOPILOT1 or message.autopilot == mavlink.MAV_AUTOPILOT_INVALID
@@ -115,7 +120,8 @@ class Autopilot:
             return
         if self.options.sysid is not None and system != self.options.sysid:
             return
-        if self.vehicle.system_id is None:
+        first = self._seen is None
+        if first:  # the first autopilot this link hears is the one it serves
             self.vehicle.system_id = system
             if self.options.sysid is None:
                 self.transport.sysid, self.sysid_source = system, "learned"
@@ -124,7 +130,6 @@ class Autopilot:
         elif system != self.vehicle.system_id:
             return
         now = self.clock()
-        first = self._seen is None
         returned = self.lost
         self._seen = now
         if first or returned:
