@@ -17,6 +17,7 @@ import pytest
 import torch
 from media import free_port
 
+from vismem.models.augment import Augment, resize_frame
 from vismem.models.autoencoder import (
     Autoencoder,
     is_training_checkpoint,
@@ -24,8 +25,11 @@ from vismem.models.autoencoder import (
     normalize,
 )
 from vismem.models.decoder import Decoder, decoder_widths
+from vismem.models.distributed import all_reduce, distributed_job, union
 from vismem.models.encoders import ENCODERS, encoder_info
-from vismem.models.train import DEBUG_ENV, TrainConfig, scan_corpus, state_digest
+from vismem.models.train import TrainConfig
+from vismem.models.train_data import scan_corpus
+from vismem.models.train_outputs import DEBUG_ENV, state_digest
 from vismem.tools.cli import main
 
 SIZE = 64
@@ -168,6 +172,20 @@ def test_undecodable_image_is_skipped_and_counted(tmp_path: Path, capsys) -> Non
     assert config["data"]["skipped"] == [str(data / "broken.jpg")]
 
 
+def test_augmentation_is_drawn_from_the_generator_and_can_be_switched_off() -> None:
+    image = picture(7, width=120, height=90)
+    augment = Augment(crop_scale=0.25, hflip=0.5, vflip=0.5, blur=1.0, brightness=0.3)
+    first = augment(image, np.random.default_rng([1, 2, 3]), 64, 48)
+    again = augment(image, np.random.default_rng([1, 2, 3]), 64, 48)
+    other = augment(image, np.random.default_rng([1, 2, 4]), 64, 48)
+    assert first.shape == (48, 64, 3) and first.dtype == np.uint8
+    assert np.array_equal(first, again) and not np.array_equal(first, other)
+    # no crop, flip, blur or gain: exactly the runtime's resize of the whole frame
+    off = Augment(crop_scale=1.0, hflip=0.0, vflip=0.0, blur=0.0, brightness=0.0)
+    assert np.array_equal(off(image, np.random.default_rng(0), 64, 48), resize_frame(image, 64, 48))
+    assert np.array_equal(resize_frame(image, 120, 90), image)
+
+
 # ------------------------------------------------------------------- checkpoints and resume
 
 
@@ -236,6 +254,17 @@ def test_two_process_gloo_run_ends_with_identical_weights_and_one_checkpoint(tmp
     assert json.loads((out / "last.json").read_text())["training"]["world_size"] == 2
 
 
+def test_a_run_without_torchrun_is_a_job_of_one_process(monkeypatch) -> None:
+    monkeypatch.delenv("RANK", raising=False)
+    monkeypatch.delenv("WORLD_SIZE", raising=False)
+    with distributed_job("cpu") as job:
+        assert (job.rank, job.world_size, job.master, job.initialised) == (0, 1, True, False)
+        assert job.device.type == "cpu"
+        total = torch.tensor([2.0, 3.0])
+        assert all_reduce(total, job) is total and total.tolist() == [2.0, 3.0]
+        assert union({"a.jpg"}, job) == {"a.jpg"}
+
+
 # -------------------------------------------------------------------------------- export
 
 
@@ -269,3 +298,4 @@ def test_export_from_a_training_checkpoint_writes_decoder_onnx(tmp_path: Path, c
     code, _, err = run_cli(["export", "--out", str(tmp_path / "b2"), "--checkpoint", str(run / "best.pt"),
                             "--backbone", "resnet18"], capsys)
     assert code == 2 and "efficientnet_lite0" in err
+
