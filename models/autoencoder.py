@@ -22,8 +22,6 @@ A training checkpoint is two files written side by side by ``vismem train``:
 from __future__ import annotations
 
 import json
-import os
-import tempfile
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
@@ -31,6 +29,7 @@ from typing import Any
 import torch
 from torch import nn
 
+from vismem.core.files import write_atomic
 from vismem.models.decoder import DEFAULT_WIDTH, Decoder
 from vismem.models.encoders import DEFAULT_ENCODER, EncoderInfo, build_encoder, encoder_info
 
@@ -123,27 +122,13 @@ class Autoencoder(nn.Module):
 # ------------------------------------------------------------------------------- checkpoints
 
 
-def _atomic_write(path: Path, write) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    handle, temporary = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
-    os.close(handle)
-    try:
-        write(Path(temporary))
-        umask = os.umask(0)
-        os.umask(umask)
-        os.chmod(temporary, 0o666 & ~umask)  # mkstemp's 0600 would hide checkpoints from the rest of a team
-        os.replace(temporary, path)
-    finally:
-        if os.path.exists(temporary):
-            os.unlink(temporary)
-
-
 def write_checkpoint(path: Path, payload: dict[str, Any], config: dict[str, Any]) -> None:
-    """``path`` (.pt) and its ``.json`` beside it, each replaced atomically."""
+    """``path`` (.pt) and its ``.json`` beside it, each replaced atomically and flushed to the disk
+    (a power cut during a long run leaves the previous checkpoint, never half a file)."""
     text = json.dumps(config, indent=2, sort_keys=True) + "\n"
     record = {"format": CHECKPOINT_FORMAT, "format_version": CHECKPOINT_VERSION, **payload, "config": text}
-    _atomic_write(path, lambda target: torch.save(record, target))
-    _atomic_write(path.with_suffix(".json"), lambda target: target.write_text(text))
+    write_atomic(path, lambda target: torch.save(record, target), what="checkpoint", fsync=True)
+    write_atomic(path.with_suffix(".json"), text.encode(), what="checkpoint config", fsync=True)
 
 
 def _sidecar_config(path: Path) -> dict[str, Any] | None:

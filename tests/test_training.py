@@ -17,12 +17,14 @@ import pytest
 import torch
 from media import free_port
 
+from vismem.core.errors import VismemError
 from vismem.models.augment import Augment, resize_frame
 from vismem.models.autoencoder import (
     Autoencoder,
     is_training_checkpoint,
     load_autoencoder,
     normalize,
+    write_checkpoint,
 )
 from vismem.models.decoder import Decoder, decoder_widths
 from vismem.models.distributed import all_reduce, distributed_job, union
@@ -227,6 +229,23 @@ def test_checkpoints_load_with_weights_only_and_resume_matches_an_uninterrupted_
     assert code == 2 and "decoder_width" in err
     code, _, err = run_cli([*base, "--out", str(tmp_path / "split")], capsys)
     assert code == 2 and "--resume" in err
+
+
+def test_checkpoints_are_written_atomically_and_flushed_to_the_disk(tmp_path: Path, monkeypatch) -> None:
+    flushed = []
+    real_fsync = os.fsync
+    monkeypatch.setattr(os, "fsync", lambda fd: flushed.append(fd) or real_fsync(fd))
+    path = tmp_path / "run" / "last.pt"
+    write_checkpoint(path, {"model": {"w": torch.ones(2)}, "epoch": 1}, {"format": "vismem-train-checkpoint"})
+    assert len(flushed) == 2  # the .pt and its .json
+    assert sorted(p.name for p in path.parent.iterdir()) == ["last.json", "last.pt"]  # no temporary file
+    assert torch.load(path, weights_only=True)["epoch"] == 1
+    assert json.loads(path.with_suffix(".json").read_text()) == {"format": "vismem-train-checkpoint"}
+    blocker = tmp_path / "file"
+    blocker.write_text("not a folder")
+    with pytest.raises(VismemError, match="cannot write checkpoint") as error:
+        write_checkpoint(blocker / "last.pt", {"epoch": 1}, {})
+    assert "\n" not in str(error.value) and str(blocker) in str(error.value)
 
 
 # ------------------------------------------------------------------------------ torchrun
