@@ -3,9 +3,9 @@
 from __future__ import annotations
 
 import argparse
-import re
 from pathlib import Path
 
+from vismem.core import sizes
 from vismem.core.errors import VismemError
 from vismem.export.bundle_writer import DEFAULT_SCORE, ExportOptions, write_bundle
 from vismem.export.onnx_export import DEFAULT_OPSET
@@ -14,12 +14,11 @@ from vismem.models.memory import SCORE_MODES, MemoryConfig
 
 
 def parse_size(text: str) -> tuple[int, int]:
-    """'256' -> (256, 256); '320x256' -> (320, 256) as width x height."""
-    match = re.fullmatch(r"\s*(\d+)\s*(?:[xX]\s*(\d+))?\s*", text)
-    if not match:
-        raise argparse.ArgumentTypeError(f"input size must be PX or WIDTHxHEIGHT, got {text!r}")
-    width = int(match.group(1))
-    return width, int(match.group(2) or width)
+    """'256' -> (256, 256); '320x256' -> (320, 256) as width x height (``vismem.core.sizes``)."""
+    try:
+        return sizes.parse_size(text)
+    except VismemError as error:
+        raise argparse.ArgumentTypeError(str(error)) from None
 
 
 def read_frames(source: str, limit: int) -> list:
