@@ -5,6 +5,7 @@ Everything runs on tiny data made here (generated pictures at 64 px), never a do
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import subprocess
@@ -18,6 +19,7 @@ import torch
 from media import free_port
 
 from vismem.core.errors import VismemError
+from vismem.core.sizes import format_size, parse_size
 from vismem.models.augment import Augment, resize_frame
 from vismem.models.autoencoder import (
     Autoencoder,
@@ -33,6 +35,7 @@ from vismem.models.train import TrainConfig
 from vismem.models.train_data import scan_corpus
 from vismem.models.train_outputs import DEBUG_ENV, state_digest
 from vismem.tools.cli import main
+from vismem.tools.train import DERIVED_FIELDS, FIELDS_WITHOUT_FLAG, build_parser, config_from_args
 
 SIZE = 64
 TINY = ["--input-size", str(SIZE), "--decoder-width", "4", "--batch-size", "2", "--workers", "0", "--quiet"]
@@ -318,3 +321,37 @@ def test_export_from_a_training_checkpoint_writes_decoder_onnx(tmp_path: Path, c
                             "--backbone", "resnet18"], capsys)
     assert code == 2 and "efficientnet_lite0" in err
 
+
+# -------------------------------------------------------------------------- command line
+
+
+def test_flags_take_their_defaults_from_the_config_dataclass() -> None:
+    parser = build_parser()
+    parsed = config_from_args(parser.parse_args(["--data", "d", "--out", "o"]))
+    assert parsed == TrainConfig(data=["d"], out=Path("o"))  # every default is the dataclass's own
+    helps = {action.dest: action.help for action in parser._actions}
+    fields = {spec.name for spec in dataclasses.fields(TrainConfig)}
+    assert fields - helps.keys() == set(DERIVED_FIELDS) - {"resume"} | set(FIELDS_WITHOUT_FLAG)
+    assert helps["val_fraction"].endswith("(default 0.05; 0: none)")
+    assert helps["vflip"].endswith("(default 0)") and helps["input_size"].endswith("(default 256)")
+    assert "(default efficientnet_lite0)" in helps["encoder"]
+
+    flags = ["--data", "a", "b", "--out", "o", "--backbone", "resnet18", "--input-size", "320x256",
+             "--lr", "0.01", "--exclude", "x*", "--exclude", "y", "--train-encoder", "--vflip", "0.2",
+             "--resume", "--quiet"]
+    parsed = config_from_args(parser.parse_args(flags))
+    assert (parsed.data, parsed.encoder, parsed.train_encoder) == (["a", "b"], "resnet18", True)
+    assert (parsed.input_width, parsed.input_height, parsed.lr, parsed.vflip) == (320, 256, 0.01, 0.2)
+    assert (parsed.exclude, parsed.resume, parsed.progress) == (["x*", "y"], Path("o/last.pt"), False)
+    assert parsed.min_lr_ratio == TrainConfig(data=[], out=Path()).min_lr_ratio  # no flag
+    resumed = config_from_args(parser.parse_args(["--data", "a", "--out", "o", "--resume", "ck.pt"]))
+    assert resumed.resume == Path("ck.pt")
+
+
+def test_input_sizes_parse_as_width_by_height() -> None:
+    assert parse_size("256") == (256, 256) and parse_size(" 320 x 256 ") == (320, 256)
+    assert parse_size("96X64") == (96, 64)
+    assert format_size(256, 256) == "256" and format_size(320, 256) == "320x256"
+    for bad in ("", "x256", "256x", "2.5", "-64"):
+        with pytest.raises(VismemError, match="PX or WIDTHxHEIGHT"):
+            parse_size(bad)
