@@ -394,7 +394,7 @@ def _encoder_for(config: TrainConfig) -> EncoderInfo:
 
 
 def _prepare_run_folder(config: TrainConfig, job: Distributed) -> tuple[Path, Path]:
-    """(last.pt, best.pt) in ``--out``; a checkpoint there is continued (--resume) or replaced (--force), never lost."""
+    """(last.pt, best.pt) in ``--out``; a checkpoint there is only continued (--resume) or replaced (--force)."""
     last_path, best_path = config.out / "last.pt", config.out / "best.pt"
     resume = config.resume
     if resume is not None and not resume.is_file():

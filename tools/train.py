@@ -76,7 +76,8 @@ def _add(group: argparse._ArgumentGroup, name: str, help: str, *aliases: str, **
     """
     spec = _FIELDS[name]
     if _value_type(name) is bool:
-        assert config_default(name) is False, f"{name}: a switch must default to False"
+        if config_default(name) is not False:
+            raise TypeError(f"TrainConfig.{name}: a switch must default to False")
         options.setdefault("action", "store_true")
     else:
         options.setdefault("type", _value_type(name))
@@ -249,7 +250,7 @@ def config_from_args(args: argparse.Namespace) -> TrainConfig:
     """The parsed flags as a ``TrainConfig``: fields copied by name, then the few derived ones."""
     _check(args)
     settings = {
-        name: getattr(args, name) for name in _FIELDS if name not in DERIVED_FIELDS and hasattr(args, name)
+        name: getattr(args, name) for name in _FIELDS if name not in DERIVED_FIELDS + FIELDS_WITHOUT_FLAG
     }
     settings["input_width"], settings["input_height"] = args.input_size
     settings["progress"] = not args.quiet
