@@ -5,6 +5,7 @@ Everything runs on tiny data made here (generated pictures at 64 px), never a do
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import subprocess
@@ -17,16 +18,24 @@ import pytest
 import torch
 from media import free_port
 
+from vismem.core.errors import VismemError
+from vismem.core.sizes import format_size, parse_size
+from vismem.models.augment import Augment, resize_frame
 from vismem.models.autoencoder import (
     Autoencoder,
     is_training_checkpoint,
     load_autoencoder,
     normalize,
+    write_checkpoint,
 )
 from vismem.models.decoder import Decoder, decoder_widths
+from vismem.models.distributed import all_reduce, distributed_job, union
 from vismem.models.encoders import ENCODERS, encoder_info
-from vismem.models.train import DEBUG_ENV, TrainConfig, scan_corpus, state_digest
+from vismem.models.train import TrainConfig
+from vismem.models.train_data import scan_corpus
+from vismem.models.train_outputs import DEBUG_ENV, state_digest
 from vismem.tools.cli import main
+from vismem.tools.train import DERIVED_FIELDS, FIELDS_WITHOUT_FLAG, build_parser, config_from_args
 
 SIZE = 64
 TINY = ["--input-size", str(SIZE), "--decoder-width", "4", "--batch-size", "2", "--workers", "0", "--quiet"]
@@ -168,6 +177,20 @@ def test_undecodable_image_is_skipped_and_counted(tmp_path: Path, capsys) -> Non
     assert config["data"]["skipped"] == [str(data / "broken.jpg")]
 
 
+def test_augmentation_is_drawn_from_the_generator_and_can_be_switched_off() -> None:
+    image = picture(7, width=120, height=90)
+    augment = Augment(crop_scale=0.25, hflip=0.5, vflip=0.5, blur=1.0, brightness=0.3)
+    first = augment(image, np.random.default_rng([1, 2, 3]), 64, 48)
+    again = augment(image, np.random.default_rng([1, 2, 3]), 64, 48)
+    other = augment(image, np.random.default_rng([1, 2, 4]), 64, 48)
+    assert first.shape == (48, 64, 3) and first.dtype == np.uint8
+    assert np.array_equal(first, again) and not np.array_equal(first, other)
+    # no crop, flip, blur or gain: exactly the runtime's resize of the whole frame
+    off = Augment(crop_scale=1.0, hflip=0.0, vflip=0.0, blur=0.0, brightness=0.0)
+    assert np.array_equal(off(image, np.random.default_rng(0), 64, 48), resize_frame(image, 64, 48))
+    assert np.array_equal(resize_frame(image, 120, 90), image)
+
+
 # ------------------------------------------------------------------- checkpoints and resume
 
 
@@ -211,6 +234,23 @@ def test_checkpoints_load_with_weights_only_and_resume_matches_an_uninterrupted_
     assert code == 2 and "--resume" in err
 
 
+def test_checkpoints_are_written_atomically_and_flushed_to_the_disk(tmp_path: Path, monkeypatch) -> None:
+    flushed = []
+    real_fsync = os.fsync
+    monkeypatch.setattr(os, "fsync", lambda fd: flushed.append(fd) or real_fsync(fd))
+    path = tmp_path / "run" / "last.pt"
+    write_checkpoint(path, {"model": {"w": torch.ones(2)}, "epoch": 1}, {"format": "vismem-train-checkpoint"})
+    assert len(flushed) == 2  # the .pt and its .json
+    assert sorted(p.name for p in path.parent.iterdir()) == ["last.json", "last.pt"]  # no temporary file
+    assert torch.load(path, weights_only=True)["epoch"] == 1
+    assert json.loads(path.with_suffix(".json").read_text()) == {"format": "vismem-train-checkpoint"}
+    blocker = tmp_path / "file"
+    blocker.write_text("not a folder")
+    with pytest.raises(VismemError, match="cannot write checkpoint") as error:
+        write_checkpoint(blocker / "last.pt", {"epoch": 1}, {})
+    assert "\n" not in str(error.value) and str(blocker) in str(error.value)
+
+
 # ------------------------------------------------------------------------------ torchrun
 
 
@@ -234,6 +274,17 @@ def test_two_process_gloo_run_ends_with_identical_weights_and_one_checkpoint(tmp
     saved, _ = load_autoencoder(out / "last.pt")
     assert state_digest(saved) == ranks[0]["sha256"]
     assert json.loads((out / "last.json").read_text())["training"]["world_size"] == 2
+
+
+def test_a_run_without_torchrun_is_a_job_of_one_process(monkeypatch) -> None:
+    monkeypatch.delenv("RANK", raising=False)
+    monkeypatch.delenv("WORLD_SIZE", raising=False)
+    with distributed_job("cpu") as job:
+        assert (job.rank, job.world_size, job.master, job.initialised) == (0, 1, True, False)
+        assert job.device.type == "cpu"
+        total = torch.tensor([2.0, 3.0])
+        assert all_reduce(total, job) is total and total.tolist() == [2.0, 3.0]
+        assert union({"a.jpg"}, job) == {"a.jpg"}
 
 
 # -------------------------------------------------------------------------------- export
@@ -269,3 +320,38 @@ def test_export_from_a_training_checkpoint_writes_decoder_onnx(tmp_path: Path, c
     code, _, err = run_cli(["export", "--out", str(tmp_path / "b2"), "--checkpoint", str(run / "best.pt"),
                             "--backbone", "resnet18"], capsys)
     assert code == 2 and "efficientnet_lite0" in err
+
+
+# -------------------------------------------------------------------------- command line
+
+
+def test_flags_take_their_defaults_from_the_config_dataclass() -> None:
+    parser = build_parser()
+    parsed = config_from_args(parser.parse_args(["--data", "d", "--out", "o"]))
+    assert parsed == TrainConfig(data=["d"], out=Path("o"))  # every default is the dataclass's own
+    helps = {action.dest: action.help for action in parser._actions}
+    fields = {spec.name for spec in dataclasses.fields(TrainConfig)}
+    assert fields - helps.keys() == set(DERIVED_FIELDS) - {"resume"} | set(FIELDS_WITHOUT_FLAG)
+    assert helps["val_fraction"].endswith("(default 0.05; 0: none)")
+    assert helps["vflip"].endswith("(default 0)") and helps["input_size"].endswith("(default 256)")
+    assert "(default efficientnet_lite0)" in helps["encoder"]
+
+    flags = ["--data", "a", "b", "--out", "o", "--backbone", "resnet18", "--input-size", "320x256",
+             "--lr", "0.01", "--exclude", "x*", "--exclude", "y", "--train-encoder", "--vflip", "0.2",
+             "--resume", "--quiet"]
+    parsed = config_from_args(parser.parse_args(flags))
+    assert (parsed.data, parsed.encoder, parsed.train_encoder) == (["a", "b"], "resnet18", True)
+    assert (parsed.input_width, parsed.input_height, parsed.lr, parsed.vflip) == (320, 256, 0.01, 0.2)
+    assert (parsed.exclude, parsed.resume, parsed.progress) == (["x*", "y"], Path("o/last.pt"), False)
+    assert parsed.min_lr_ratio == TrainConfig(data=[], out=Path()).min_lr_ratio  # no flag
+    resumed = config_from_args(parser.parse_args(["--data", "a", "--out", "o", "--resume", "ck.pt"]))
+    assert resumed.resume == Path("ck.pt")
+
+
+def test_input_sizes_parse_as_width_by_height() -> None:
+    assert parse_size("256") == (256, 256) and parse_size(" 320 x 256 ") == (320, 256)
+    assert parse_size("96X64") == (96, 64)
+    assert format_size(256, 256) == "256" and format_size(320, 256) == "320x256"
+    for bad in ("", "x256", "256x", "2.5", "-64"):
+        with pytest.raises(VismemError, match="PX or WIDTHxHEIGHT"):
+            parse_size(bad)

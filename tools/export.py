@@ -3,9 +3,9 @@
 from __future__ import annotations
 
 import argparse
-import re
 from pathlib import Path
 
+from vismem.core import sizes
 from vismem.core.errors import VismemError
 from vismem.core.memory_config import DEFAULT_SCORE, READ_VARIANTS, SCORE_MODES, WRITE_VARIANTS, MemoryConfig
 from vismem.export.bundle_writer import ExportOptions, write_bundle
@@ -14,12 +14,11 @@ from vismem.models.encoders import DEFAULT_ENCODER, ENCODERS
 
 
 def parse_size(text: str) -> tuple[int, int]:
-    """'256' -> (256, 256); '320x256' -> (320, 256) as width x height."""
-    match = re.fullmatch(r"\s*(\d+)\s*(?:[xX]\s*(\d+))?\s*", text)
-    if not match:
-        raise argparse.ArgumentTypeError(f"input size must be PX or WIDTHxHEIGHT, got {text!r}")
-    width = int(match.group(1))
-    return width, int(match.group(2) or width)
+    """'256' -> (256, 256); '320x256' -> (320, 256) as width x height (``vismem.core.sizes``)."""
+    try:
+        return sizes.parse_size(text)
+    except VismemError as error:
+        raise argparse.ArgumentTypeError(str(error)) from None
 
 
 def read_frames(source: str, limit: int) -> list:
