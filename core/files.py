@@ -27,12 +27,15 @@ def write_atomic(
     ``fsync`` flushes the file to the disk before the rename (checkpoints, memory states: what
     must survive a power cut). The file gets the usual umask permissions, not mkstemp's 0600,
     so a team can read what a run wrote. An OSError becomes one line naming ``what`` and the path.
+    The temporary file, ``.NAME.<random>.tmp-<pid>``, names its writer, so one that a killed
+    process left behind can be told from one being written (the state store clears those).
     """
     path = Path(path)
     temporary: Path | None = None
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
-        handle, name = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+        suffix = f".tmp-{os.getpid()}"
+        handle, name = tempfile.mkstemp(prefix=f".{path.name}.", suffix=suffix, dir=path.parent)
         os.close(handle)
         temporary = Path(name)
         if callable(data):

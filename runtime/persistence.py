@@ -9,7 +9,7 @@ A checkpoint first makes ``FILE.prev`` the current ``FILE`` (a hard link, or a c
 file system has none, put in place with ``os.replace``), then writes the new ``FILE`` through
 ``save_state`` (temporary file, fsync, rename). At every instant both names hold a complete,
 checksummed state, so a crash, a power cut or SIGKILL at any point loses at most the checkpoint
-being written. Temporary files (``.FILE.tmp-<pid>``, ``.FILE.prev.tmp-<pid>``) are never read.
+being written. Temporary files (``.FILE.<random>.tmp-<pid>``, ``.FILE.prev.tmp-<pid>``) are never read.
 
 On start, ``StateStore.resume`` takes ``FILE`` if it verifies (checksum) and fits the bundle
 (N, C, h, w); else ``FILE.prev``; else the bundle's initial memory, and says which in one line.
@@ -157,7 +157,7 @@ class StateStore:
         if os.name != "posix":
             return
         for name in (self.path.name, self.prev_path.name):
-            for leftover in self.path.parent.glob(f".{name}.tmp-*"):
+            for leftover in self.path.parent.glob(f".{name}.*tmp-*"):  # .NAME.tmp-PID, .NAME.XXXX.tmp-PID
                 pid_text = leftover.name.rsplit("-", 1)[-1]
                 if not pid_text.isdigit() or _process_alive(int(pid_text)):
                     continue

@@ -28,7 +28,8 @@ from typing import Any
 
 import numpy as np
 
-from vismem.core.errors import StateError
+from vismem.core.errors import StateError, VismemError
+from vismem.core.files import write_atomic
 
 STATE_FORMAT_VERSION = 2
 READABLE_STATE_VERSIONS = (1, 2)
@@ -144,21 +145,18 @@ def state_bytes(state: MemoryState) -> bytes:
 
 
 def save_state(path: str | os.PathLike, state: MemoryState) -> None:
-    """Write a state file atomically: temporary file, fsync, rename (a crash leaves the old file or the new one)."""
+    """Write a state file atomically and durably (a crash or power cut leaves the old file or the new one).
+
+    Raises StateError for a state with non-finite values or a file the disk refuses (one line).
+    """
     path = Path(path)
     if not state.is_finite():
         raise StateError(f"refusing to save a memory state with non-finite values to {path}")
-    temporary = path.with_name(f".{path.name}.tmp-{os.getpid()}")
     try:
-        with open(temporary, "wb") as handle:
-            handle.write(state_bytes(state))
-            handle.flush()
-            os.fsync(handle.fileno())
-        os.replace(temporary, path)
-    finally:
-        if temporary.exists():
-            temporary.unlink()
-    _fsync_directory(path.parent)
+        write_atomic(path, state_bytes(state), what="memory state", fsync=True)
+    except VismemError as error:  # a full or read-only disk: what the checkpointer counts and logs
+        raise StateError(str(error)) from None
+    _fsync_directory(path.parent)  # the rename itself survives a power cut
 
 
 def _fsync_directory(directory: Path) -> None:

@@ -187,9 +187,14 @@ def test_crash_before_the_rename_leaves_the_state_intact(
     # A writer killed mid-write (SIGKILL: no cleanup) leaves a partial temporary file behind:
     # it is never read, and resume clears it once its process is gone.
     (store.path.parent / ".state.npz.tmp-999999999").write_bytes(store.path.read_bytes()[:50])
+    (store.path.parent / ".state.npz.k3x_9q.tmp-999999999").write_bytes(b"PK")  # write_atomic's name
     state, message = StateStore(store.path, bundle).resume()
     assert state.extra == {"frames": 2} and f"resumed from {store.path}" in message
     assert _names(store.path.parent) == ["state.npz", "state.npz.prev"]
+    alive = store.path.parent / f".state.npz.k3x_9q.tmp-{os.getpid()}"  # its writer still runs: kept
+    alive.write_bytes(b"PK")
+    StateStore(store.path, bundle).resume()
+    assert alive.exists()
 
 
 def test_a_bad_state_found_at_save_time_is_not_kept_as_previous(store: StateStore, bundle: Bundle) -> None:
@@ -269,6 +274,15 @@ def test_checkpointer_reports_failures_and_keeps_going(store: StateStore, caplog
     assert any("non-finite" in r.getMessage() for r in caplog.records if r.levelno == logging.ERROR)
     with pytest.raises(ValueError):
         Checkpointer(store, lambda: _state(1.0), interval_s=-1.0)
+
+
+def test_checkpointer_counts_a_disk_that_refuses_the_file(tmp_path: Path, bundle: Bundle) -> None:
+    blocker = tmp_path / "not-a-folder"
+    blocker.write_text("a file where the run folder should be")
+    store = StateStore(blocker / "state.npz", bundle)
+    checkpointer = Checkpointer(store, lambda: _state(1.0), interval_s=0.0)
+    assert checkpointer.maybe_save() is False  # logged and counted; the loop keeps flying
+    assert checkpointer.failures == 1 and str(blocker / "state.npz") in checkpointer.last_error
 
 
 def _wait_for(flag: SignalHandlers, seconds: float = 5.0) -> None:

@@ -51,6 +51,15 @@ def test_resident_round_trip_is_exact(shape: tuple[int, ...]) -> None:
     np.testing.assert_allclose(resident.sqnorm, np.square(state.memory.astype(np.float64)).sum((1, 2, 3)), rtol=1e-6)
 
 
+def test_a_file_the_disk_refuses_is_one_line_state_error(tmp_path: Path) -> None:
+    blocker = tmp_path / "file"
+    blocker.write_text("not a folder")
+    with pytest.raises(StateError) as info:
+        save_state(blocker / "s.npz", _state())
+    message = str(info.value)
+    assert message.startswith(f"cannot write memory state {blocker / 's.npz'}: ") and "\n" not in message
+
+
 def test_truncated_file_is_reported(tmp_path: Path) -> None:
     path = tmp_path / "s.npz"
     save_state(path, _state())
