@@ -27,6 +27,7 @@ import cv2
 import numpy as np
 
 from vismem.core.errors import VismemError
+from vismem.core.files import write_atomic
 
 __all__ = [
     "JsonlLog",
@@ -125,16 +126,11 @@ class JsonlLog:
 # images
 
 
-def _as_bgr(image: np.ndarray, what: str = "image") -> np.ndarray:
+def _check_bgr(image: np.ndarray, what: str = "image") -> np.ndarray:
+    """``image`` itself if it is BGR uint8 (H, W, 3), what every frame is (``core.sources.to_bgr``)."""
     image = np.asarray(image)
     if image.dtype != np.uint8:
         raise ValueError(f"{what} must be uint8, got {image.dtype}")
-    if image.ndim == 2:
-        return cv2.cvtColor(image, cv2.COLOR_GRAY2BGR)
-    if image.ndim == 3 and image.shape[2] == 1:
-        return cv2.cvtColor(image[:, :, 0], cv2.COLOR_GRAY2BGR)
-    if image.ndim == 3 and image.shape[2] == 4:
-        return cv2.cvtColor(image, cv2.COLOR_BGRA2BGR)
     if image.ndim != 3 or image.shape[2] != 3 or image.shape[0] == 0 or image.shape[1] == 0:
         raise ValueError(f"{what} must be (H, W, 3) BGR, got shape {image.shape}")
     return image
@@ -155,7 +151,7 @@ def density_overlay(
     The map is upsampled to the frame with bicubic interpolation, coloured with COLORMAP_JET and
     blended with weight ``alpha``. Returns a new BGR uint8 image of the frame's size.
     """
-    frame = _as_bgr(image_bgr)
+    frame = _check_bgr(image_bgr)
     d = np.asarray(density, dtype=np.float32)
     if d.ndim == 3 and d.shape[0] == 1:
         d = d[0]
@@ -194,7 +190,7 @@ def draw_level_bar(
     frame is not an event (held back by the gap or budget); green otherwise. A white tick marks
     the threshold, and the level is written as text left of the bar's top.
     """
-    out = _as_bgr(image_bgr).copy()
+    out = _check_bgr(image_bgr).copy()
     height, width = out.shape[:2]
     bar_w = int(min(width, max(6, width // 32)))
     x0 = width - bar_w
@@ -244,34 +240,19 @@ def save_event_jpeg(
         raise VismemError(f"event frame path must end in .jpg or .jpeg: {path}")
     if isinstance(quality, bool) or not isinstance(quality, (int, np.integer)) or not 1 <= int(quality) <= 100:
         raise ValueError(f"JPEG quality must be an integer in [1, 100], got {quality!r}")
-    picture = _as_bgr(image_bgr) if density is None else density_overlay(image_bgr, density, alpha=alpha)
+    picture = _check_bgr(image_bgr) if density is None else density_overlay(image_bgr, density, alpha=alpha)
     ok, encoded = cv2.imencode(".jpg", picture, [cv2.IMWRITE_JPEG_QUALITY, int(quality)])
     if not ok:
         raise VismemError(f"cannot encode event frame {path} as JPEG")
-    write_bytes_atomic(path, encoded.tobytes(), what="event frame")
+    write_atomic(path, encoded.tobytes(), what="event frame")
     return path
-
-
-def write_bytes_atomic(path: Path, data: bytes, what: str = "file") -> None:
-    """Write a file that readers (a ground station, a browser) see whole or not at all."""
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    try:
-        path.parent.mkdir(parents=True, exist_ok=True)
-        tmp.write_bytes(data)
-        os.replace(tmp, path)
-    except OSError as exc:
-        try:
-            tmp.unlink()
-        except OSError:
-            pass
-        raise VismemError(f"cannot write {what} {path}: {exc.strerror or exc}") from None
 
 
 class AnnotatedVideoWriter:
     """An MP4 (mp4v) video of the run with the interest level bar drawn on every frame.
 
-    ``frame_size`` is (width, height). Frames of another size are resized to it (a camera that
-    changes resolution mid-run must not corrupt the file); grey frames are converted to BGR.
+    ``frame_size`` is (width, height). Frames (BGR uint8) of another size are resized to it (a
+    camera that changes resolution mid-run must not corrupt the file).
     """
 
     def __init__(self, path: str | os.PathLike[str], fps: float, frame_size: tuple[int, int]) -> None:
@@ -300,7 +281,7 @@ class AnnotatedVideoWriter:
         """Write one frame as it is (resized to the video size if needed)."""
         if self._writer is None:
             raise VismemError(f"video {self.path} is already closed")
-        frame = _as_bgr(image_bgr)
+        frame = _check_bgr(image_bgr)
         if (frame.shape[1], frame.shape[0]) != self.frame_size:
             frame = cv2.resize(frame, self.frame_size, interpolation=cv2.INTER_AREA)
         self._writer.write(np.ascontiguousarray(frame))

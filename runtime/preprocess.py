@@ -10,7 +10,7 @@ from vismem.runtime.bundle import InputSpec
 
 
 class Preprocessor:
-    """BGR uint8 frame -> (1, 3, H, W) float32: resize, channel order, /255, (x - mean) / std.
+    """BGR uint8 frame (H, W, 3) -> (1, 3, H, W) float32: resize, channel order, /255, (x - mean) / std.
 
     Holds its output buffer, so the per-frame path allocates nothing large.
     """
@@ -28,11 +28,15 @@ class Preprocessor:
         self.output = np.empty((1, 3, spec.height, spec.width), dtype=np.float32)
 
     def __call__(self, frame_bgr: np.ndarray) -> np.ndarray:
-        """The encoder input for one frame (the same buffer each call: copy it to keep it)."""
-        if frame_bgr.ndim == 2:
-            frame_bgr = cv2.cvtColor(frame_bgr, cv2.COLOR_GRAY2BGR)
-        elif frame_bgr.shape[2] == 4:
-            frame_bgr = cv2.cvtColor(frame_bgr, cv2.COLOR_BGRA2BGR)
+        """The encoder input for one frame (the same buffer each call: copy it to keep it).
+
+        The frame is BGR uint8 (H, W, 3), as every source hands it over (``core.sources.to_bgr``
+        converts grey, BGRA and 16-bit images once, where they are decoded).
+        """
+        shape, dtype = frame_bgr.shape, frame_bgr.dtype
+        if dtype != np.uint8 or len(shape) != 3 or shape[2] != 3 or not frame_bgr.size:
+            raise VismemError(f"a frame must be BGR uint8 (H, W, 3), got {dtype} {shape}; "
+                              "convert it with vismem.core.sources.to_bgr")
         resized = cv2.resize(frame_bgr, (self.spec.width, self.spec.height), interpolation=self.interpolation)
         if self.spec.channel_order == "RGB":
             resized = cv2.cvtColor(resized, cv2.COLOR_BGR2RGB)

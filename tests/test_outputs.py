@@ -127,6 +127,14 @@ def test_density_overlay_fixed_scale_and_constant_map() -> None:
         density_overlay(image.astype(np.float32), np.zeros((2, 2)))
 
 
+def test_images_are_bgr_uint8_by_contract() -> None:
+    grey = np.zeros((8, 8), np.uint8)  # the sources convert grey, BGRA and 16-bit frames: nothing here does
+    with pytest.raises(ValueError, match=r"\(H, W, 3\) BGR"):
+        density_overlay(grey, np.zeros((2, 2), np.float32))
+    with pytest.raises(ValueError, match=r"\(H, W, 3\) BGR"):
+        draw_level_bar(np.zeros((8, 8, 4), np.uint8), 0.5)
+
+
 def test_level_bar_colours_height_and_threshold_tick() -> None:
     image = np.zeros((100, 200, 3), np.uint8)
     out = draw_level_bar(image, 0.5, threshold=0.8, event=True)
@@ -168,7 +176,7 @@ def test_save_event_jpeg_is_readable_with_the_right_size(tmp_path) -> None:
     # it is the overlay, not the plain frame (JPEG is lossy: compare loosely)
     want = density_overlay(image, density).astype(np.float32)
     assert np.abs(back.astype(np.float32) - want).mean() < 8
-    assert not list((tmp_path / "events").glob(".*tmp"))  # no temporary left behind
+    assert not list((tmp_path / "events").glob(".*"))  # no temporary left behind
     plain = save_event_jpeg(tmp_path / "plain.jpeg", image, None)
     assert cv2.imread(str(plain)).shape == (72, 120, 3)
 
