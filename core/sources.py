@@ -39,17 +39,32 @@ _FFMPEG_ENV = "OPENCV_FFMPEG_CAPTURE_OPTIONS"
 _env_lock = threading.Lock()
 
 
+#: Frame rate assumed for folders and for video files that report none.
+DEFAULT_FPS = 25.0
+
+
 @dataclass
 class Frame:
     """One frame: ``index`` in the source's own numbering (for files, the frame number in the
-    file), ``image`` BGR uint8 (H, W, 3), ``timestamp`` (time.time() when grabbed), ``pos_ms``
-    (position in a video file, if known) and ``path`` (the image file, for folders)."""
+    file), ``image`` BGR uint8 (H, W, 3) (the only colour format past the sources: see
+    :func:`to_bgr`), ``t`` in seconds (video time for files and folders, wall-clock time for live
+    sources: what the event policy's gaps and budgets count), ``timestamp`` (time.time() when
+    grabbed), ``pos_ms`` (position in a video file, if known) and ``path`` (the image file, for
+    folders)."""
 
     index: int
     image: np.ndarray = field(repr=False)
-    timestamp: float
+    t: float
+    timestamp: float = field(default_factory=time.time)
     pos_ms: float | None = None
     path: str | None = None
+
+
+def video_time(index: int, pos_ms: float | None, fps: float | None) -> float:
+    """A file's frame time in seconds: its position when the file gives one, else index / fps."""
+    if pos_ms is not None and pos_ms > 0:
+        return pos_ms / 1e3
+    return index / (fps or DEFAULT_FPS)
 
 
 def to_bgr(image: np.ndarray) -> np.ndarray:
@@ -169,7 +184,7 @@ class FolderSource(FrameSource):
         image = cv2.imread(str(path), cv2.IMREAD_COLOR)
         if image is None:
             raise SourceError(f"could not decode image {path}: not a readable {path.suffix} image")
-        frame = Frame(self._next, to_bgr(image), time.time(), path=str(path))
+        frame = Frame(self._next, to_bgr(image), video_time(self._next, None, None), path=str(path))
         self._next += 1
         return frame
 
@@ -229,7 +244,8 @@ class VideoFileSource(FrameSource):
         if not ok or image is None:
             return None
         pos = self._cap.get(cv2.CAP_PROP_POS_MSEC)
-        frame = Frame(self._next, to_bgr(image), time.time(), pos_ms=float(pos) if pos >= 0 else None)
+        pos_ms = float(pos) if pos >= 0 else None
+        frame = Frame(self._next, to_bgr(image), video_time(self._next, pos_ms, self._fps), pos_ms=pos_ms)
         self._next += 1
         return frame
 
@@ -368,7 +384,8 @@ class LiveSource(FrameSource):
             if not ok or image is None:
                 break
             got = True
-            frame = Frame(self._grabbed, to_bgr(image), time.time())
+            now = time.time()
+            frame = Frame(self._grabbed, to_bgr(image), now, timestamp=now)
             with self._cond:
                 if self._slot is not None and self._slot.index > self._taken:
                     self._dropped += 1

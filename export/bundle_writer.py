@@ -32,7 +32,6 @@ from vismem.models.memory import MemoryConfig, VisualMemory
 from vismem.runtime import bundle as bundle_format
 from vismem.runtime import golden
 from vismem.runtime.bundle import load_bundle, parse_manifest, sha256_file
-from vismem.runtime.preprocess import Preprocessor
 from vismem.runtime.state import MemoryState, save_state
 
 DECODER_TOLERANCE = 1e-3  # max |onnxruntime - torch| relative to max |torch| of decoder.onnx
@@ -216,8 +215,7 @@ def write_bundle(options: ExportOptions, progress=print) -> tuple[Path, ParityRe
             manifest["graphs"]["encoder_int8"] = {"file": "encoder.int8.onnx", "inputs": ["image"], "outputs": ["feature"]}
         if report.passed:
             progress(f"recording golden outputs for 'vismem check' ({len(features)} frames)")
-            image = Preprocessor(bundle.input)(frames[0]).copy()
-            np.savez(staging / bundle_format.GOLDEN, **golden.record(bundle, image, features))
+            np.savez(staging / bundle_format.GOLDEN, **golden.record(bundle, frames[0], features))
         _seal(staging, manifest)
         if not report.passed:
             raise VismemError("parity check failed, no bundle written: " + "; ".join(report.failures))

@@ -34,8 +34,8 @@ from vismem.models.memory import (
     usage_corrected,
 )
 from vismem.runtime.bundle import Bundle
-from vismem.runtime.engine import EncoderEngine, MemoryEngine
-from vismem.runtime.preprocess import Preprocessor
+from vismem.runtime.engine import MemoryEngine
+from vismem.runtime.inference import FeatureExtractor
 from vismem.runtime.state import MemoryState
 
 SCORE_TOLERANCE = 1e-4
@@ -96,12 +96,14 @@ class ParityReport:
         return {**asdict(self), "passed": self.passed}
 
 
-def check_encoder(encoder: nn.Module, engine: EncoderEngine, images: list[np.ndarray], report: ParityReport) -> None:
+def check_encoder(
+    encoder: nn.Module, extractor: FeatureExtractor, images: list[np.ndarray], report: ParityReport
+) -> None:
     """Compare torch and onnxruntime features on the given preprocessed images (1, 3, H, W)."""
     for image in images:
         with torch.no_grad():
             expected = encoder(torch.from_numpy(image)).numpy()
-        got = engine(image)
+        got = extractor.encode(image)
         difference = float(np.abs(got - expected).max())
         scale = float(np.abs(expected).max()) or 1.0
         cosine = float(np.dot(got.ravel(), expected.ravel()) / (np.linalg.norm(got) * np.linalg.norm(expected) + 1e-30))
@@ -240,15 +242,14 @@ def run_parity(
     records as the golden sequence.
     """
     report = ParityReport()
-    preprocess = Preprocessor(bundle.input)
-    encoder_engine = EncoderEngine(bundle)
+    extractor = FeatureExtractor(bundle)
     rng = np.random.default_rng(seed)
     shape = (1, 3, bundle.input.height, bundle.input.width)
     random_images = [rng.standard_normal(shape).astype(np.float32) for _ in range(2)]
-    real_images = [preprocess(frame).copy() for frame in real_frames_bgr]
-    check_encoder(encoder, encoder_engine, random_images + real_images, report)
+    real_images = [extractor.preprocess(frame).copy() for frame in real_frames_bgr]  # the buffer is reused
+    check_encoder(encoder, extractor, random_images + real_images, report)
     frames = pan_sequence(real_frames_bgr, loop_frames)
-    features = np.stack([encoder_engine(preprocess(frame)) for frame in frames])
+    features = np.stack([extractor.extract(frame) for frame in frames])
     for fused in (False, True):
         check_memory_loop(bundle, config, state, list(features), report, fused=fused)
     return report, features

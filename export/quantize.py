@@ -22,8 +22,8 @@ from onnxruntime.quantization.shape_inference import quant_pre_process
 
 from vismem.core.errors import VismemError
 from vismem.runtime.bundle import Bundle
-from vismem.runtime.engine import open_session, resolve_providers
-from vismem.runtime.preprocess import Preprocessor
+from vismem.runtime.engine import open_session
+from vismem.runtime.inference import FeatureExtractor
 
 
 class _FrameReader(CalibrationDataReader):
@@ -73,8 +73,8 @@ def quantize_encoder(bundle: Bundle, out_path: Path, frames_bgr: list[np.ndarray
     """Write an INT8 copy of the bundle's encoder; returns speed and feature-agreement numbers."""
     if len(frames_bgr) < 2:
         raise VismemError("INT8 calibration needs at least 2 frames")
-    preprocess = Preprocessor(bundle.input)
-    images = [preprocess(frame).copy() for frame in frames_bgr]
+    fp32 = FeatureExtractor(bundle, ["cpu"], threads)
+    images = [fp32.preprocess(frame).copy() for frame in frames_bgr]  # the buffer is reused
     held_out = images[1::4] or images[-1:]
     calibration = [image for index, image in enumerate(images) if index % 4 != 1] or images
     # The quantizer opens onnxruntime sessions of its own, which cannot be created once the
@@ -84,12 +84,10 @@ def quantize_encoder(bundle: Bundle, out_path: Path, frames_bgr: list[np.ndarray
         failure = pool.apply(_quantize_in_child, (str(bundle.graph_path("encoder")), str(out_path), calibration))
     if failure:
         raise VismemError(f"INT8 quantization of {bundle.graph_path('encoder')} failed: {failure}")
-    providers = resolve_providers(["cpu"])
-    fp32 = open_session(bundle.graph_path("encoder"), providers, threads)
-    int8 = open_session(out_path, providers, threads)
+    int8 = open_session(out_path, fp32.providers, threads)
     cosines = []
     for image in held_out:
-        a = fp32.run(None, {"image": image})[0].ravel()
+        a = fp32.encode(image).ravel()
         b = int8.run(None, {"image": image})[0].ravel()
         cosines.append(float(np.dot(a, b) / (np.linalg.norm(a) * np.linalg.norm(b) + 1e-30)))
     return {
@@ -97,7 +95,7 @@ def quantize_encoder(bundle: Bundle, out_path: Path, frames_bgr: list[np.ndarray
         "held_out_frames": len(held_out),
         "feature_cosine_min": min(cosines),
         "feature_cosine_mean": float(np.mean(cosines)),
-        "fp32_median_ms": _median_ms(fp32, images[0]),
+        "fp32_median_ms": _median_ms(fp32.session, images[0]),
         "int8_median_ms": _median_ms(int8, images[0]),
         "threads": threads,
         "note": "not used by default; 'vismem run --int8' picks it",

@@ -1,4 +1,7 @@
-"""onnxruntime sessions for a bundle: the encoder and the memory's read and write steps.
+"""onnxruntime sessions for a bundle's memory: its read, write and fused step graphs.
+
+The encoder session is in ``runtime/inference.py`` (``FeatureExtractor``); this module also
+holds what both share: the execution providers and the session options.
 
 The memory state lives in host arrays that the graphs read through OrtValues bound to them
 (no copy per frame). The write graphs return only the cubes they changed - on video one to a
@@ -255,25 +258,3 @@ class MemoryEngine:
         outputs = self._run("step", self.step_session, feature)
         return self._read_output(outputs), self._apply_write(outputs)
 
-
-class EncoderEngine:
-    """The bundle's encoder graph: preprocessed image (1, 3, H, W) -> feature (1, C, h, w).
-
-    ``int8=True`` runs the bundle's optional INT8 encoder (``vismem export --int8``) instead.
-    """
-
-    def __init__(
-        self, bundle: Bundle, providers: list[str] | None = None, threads: int | None = None, int8: bool = False
-    ) -> None:
-        self.providers = resolve_providers(providers)
-        graph = "encoder_int8" if int8 else "encoder"
-        if not bundle.has_graph(graph):
-            raise BundleError(f"{bundle.path}: has no INT8 encoder; export it with 'vismem export --int8 --calibration SRC'")
-        self.session = open_session(bundle.graph_path(graph), self.providers, threads)
-        expected = (1, *bundle.feature_shape)
-        shape = tuple(self.session.get_outputs()[0].shape)
-        if shape != expected:
-            raise BundleError(f"{bundle.graph_path(graph)}: feature shape {shape}, the manifest says {expected}")
-
-    def __call__(self, image: np.ndarray) -> np.ndarray:
-        return self.session.run(["feature"], {"image": image})[0]

@@ -20,7 +20,8 @@ import onnxruntime as ort
 
 from vismem.core.errors import BundleError
 from vismem.runtime.bundle import GOLDEN, NEGLIGIBLE_WEIGHT, Bundle
-from vismem.runtime.engine import EncoderEngine, MemoryEngine
+from vismem.runtime.engine import MemoryEngine
+from vismem.runtime.inference import FeatureExtractor
 
 #: Relative deviation (max |got - recorded| / max |recorded|) a device may show on a graph's float
 #: outputs for recorded inputs (measured: <= 2e-7 on onnxruntime 1.16-1.32).
@@ -35,9 +36,15 @@ SEQUENCE_TOLERANCE = 1e-4
 UNRECORDED = ("written_spectra", "written_cells")
 
 
-def record(bundle: Bundle, image: np.ndarray, features: np.ndarray) -> dict[str, np.ndarray]:
-    """Run every graph on the golden inputs with this onnxruntime; the arrays ``golden.npz`` holds."""
-    arrays: dict[str, np.ndarray] = {"image": image, "encoder/feature": EncoderEngine(bundle)(image), "features": features}
+def record(bundle: Bundle, frame_bgr: np.ndarray, features: np.ndarray) -> dict[str, np.ndarray]:
+    """Run every graph on the golden inputs with this onnxruntime; the arrays ``golden.npz`` holds.
+
+    The encoder's input is ``frame_bgr`` (BGR uint8 (H, W, 3)) preprocessed; ``features`` (F, 1,
+    C, h, w) are the online sequence the memory graphs run on.
+    """
+    extractor = FeatureExtractor(bundle)
+    image = extractor.preprocess(frame_bgr).copy()
+    arrays = {"image": image, "encoder/feature": extractor.encode(image), "features": features}
     arrays.update(_memory_outputs(bundle, features))
     return arrays
 
@@ -108,9 +115,10 @@ def check(bundle: Bundle, providers: list[str] | None = None, tolerance: float |
             golden = {name: archive[name] for name in archive.files}
     except (OSError, ValueError) as error:
         raise BundleError(f"{path}: unreadable golden records ({error})") from None
-    encoder = EncoderEngine(bundle, providers)
-    got = {"encoder/feature": encoder(golden["image"]), **_memory_outputs(bundle, golden["features"], providers)}
-    report = CheckReport(versions=software_versions(), providers=encoder.providers)
+    extractor = FeatureExtractor(bundle, providers)
+    got = {"encoder/feature": extractor.encode(golden["image"]),
+           **_memory_outputs(bundle, golden["features"], providers)}
+    report = CheckReport(versions=software_versions(), providers=extractor.providers)
     for name, expected in sorted(golden.items()):
         if name in ("image", "features"):
             continue

@@ -53,8 +53,8 @@ import numpy as np
 from vismem.core.errors import SourceError, VismemError
 from vismem.core.sources import open_source, source_kind
 from vismem.runtime.bundle import Bundle
-from vismem.runtime.engine import EncoderEngine, MemoryEngine
-from vismem.runtime.preprocess import Preprocessor
+from vismem.runtime.engine import MemoryEngine
+from vismem.runtime.inference import FeatureExtractor
 from vismem.runtime.state import MemoryState
 
 #: Relative improvement an epoch's error must beat the best by to count as an improvement.
@@ -236,8 +236,7 @@ def encode_frames(
     source_spec: str | int | os.PathLike,
     frame_range: tuple[int, int | None] | None = None,
     every: int = 1,
-    encoder: EncoderEngine | None = None,
-    preprocess: Preprocessor | None = None,
+    extractor: FeatureExtractor | None = None,
     progress: ProgressFactory | None = None,
     *,
     limit: int | None = None,
@@ -249,7 +248,7 @@ def encode_frames(
     anything :func:`~vismem.core.sources.open_source` takes; ``frame_range`` = [start,
     stop) selects frames of a file or folder, and ``every`` counts from its first frame. A live
     source (camera, stream) never ends, so it needs ``limit`` (the number of images to take);
-    ``limit`` caps files too. The encoder and preprocessor are made from the bundle unless given.
+    ``limit`` caps files too. The feature extractor is made from the bundle unless given.
     """
     if every < 1:
         raise VismemError(f"--every must be >= 1, got {every}")
@@ -257,8 +256,7 @@ def encode_frames(
         raise VismemError(f"the image limit must be >= 1, got {limit}")
     if source_kind(source_spec) not in ("folder", "video") and limit is None:
         raise SourceError(f"{source_spec} is a live source and never ends: give the number of images to take")
-    encoder = encoder if encoder is not None else EncoderEngine(bundle)
-    preprocess = preprocess if preprocess is not None else Preprocessor(bundle.input)
+    extractor = extractor if extractor is not None else FeatureExtractor(bundle)
     source = open_source(source_spec, frame_range=frame_range)
     features: list[np.ndarray] = []
     bar = None
@@ -268,7 +266,7 @@ def encode_frames(
         for position, frame in enumerate(source):
             if position % every:
                 continue
-            features.append(np.array(encoder(preprocess(frame.image)), dtype=np.float32, copy=True))
+            features.append(extractor.extract(frame.image))  # a new array per frame: the caller's
             if bar is not None:
                 bar.update()
             if limit is not None and len(features) >= limit:

@@ -29,20 +29,20 @@ import numpy as np
 
 from vismem.core.sources import Frame, FrameSource
 from vismem.runtime.bundle import Bundle, load_bundle
-from vismem.runtime.engine import EncoderEngine, MemoryEngine
+from vismem.runtime.engine import MemoryEngine
 from vismem.runtime.events import (
     EventPolicy,
     LevelSmoother,
     RankPolicy,
     ThresholdPolicy,
 )
+from vismem.runtime.inference import FeatureExtractor
 from vismem.runtime.outputs import (
     AnnotatedVideoWriter,
     JsonlLog,
     LatencyStats,
     save_event_jpeg,
 )
-from vismem.runtime.preprocess import Preprocessor
 
 log = logging.getLogger(__name__)
 
@@ -112,8 +112,7 @@ class OnlineLoop:
         self.options = options or LoopOptions()
         if self.options.threshold is None:
             self.options = replace(self.options, threshold=self.bundle.memory.event_threshold)
-        self.preprocess = Preprocessor(self.bundle.input)
-        self.encoder = EncoderEngine(self.bundle, providers, threads, int8=self.options.int8)
+        self.extractor = FeatureExtractor(self.bundle, providers, threads, int8=self.options.int8)
         self.memory = memory or MemoryEngine(self.bundle, self.bundle.initial_state(), providers, threads)
         self.smoother = LevelSmoother(self.options.window)
         self.policy = build_policy(self.options)
@@ -135,12 +134,12 @@ class OnlineLoop:
 
     # ------------------------------------------------------------------ one frame
 
-    def process(self, frame: Frame, t: float) -> FrameResult:
-        """Score one frame and let the memory learn it."""
+    def process(self, frame: Frame) -> FrameResult:
+        """Score one frame (at its time ``frame.t``) and let the memory learn it."""
         start = time.perf_counter()
-        image = self.preprocess(frame.image)
+        image = self.extractor.preprocess(frame.image)
         prepared = time.perf_counter()
-        feature = self.encoder(image)
+        feature = self.extractor.encode(image)
         encoded = time.perf_counter()
         if self.options.online_writes:
             read, _ = self.memory.observe(feature)
@@ -148,14 +147,14 @@ class OnlineLoop:
             read = self.memory.read(feature)
         stepped = time.perf_counter()
         level = self.smoother.update(read.score)
-        event = self.policy.decide(frame.index, t, level)
+        event = self.policy.decide(frame.index, frame.t, level)
         latency = {
             "preprocess_ms": 1e3 * (prepared - start),
             "encoder_ms": 1e3 * (encoded - prepared),
             "memory_ms": 1e3 * (stepped - encoded),
         }
-        self.recent.append(feature)  # the encoder hands out a new array each frame: no copy needed
-        result = FrameResult(frame, t, read.score, level, event, latency, feature[0], read.score_map)
+        self.recent.append(feature)  # the extractor hands out a new array each frame: no copy needed
+        result = FrameResult(frame, frame.t, read.score, level, event, latency, feature[0], read.score_map)
         if event:
             self.events += 1
             result.image_path = self._save_event(result)
@@ -249,7 +248,6 @@ class OnlineLoop:
         ``on_idle`` runs at least every ``idle_s`` seconds even when a live source is silent
         (checkpoints, heartbeats), and after every frame.
         """
-        fps = source.fps or 25.0
         paced_from: tuple[float, float] | None = None  # (wall clock, t) of the first paced frame
         while not self.stop_requested:
             self.drain_requests()
@@ -263,19 +261,13 @@ class OnlineLoop:
                 if on_idle:
                     on_idle()
                 continue
-            if source.live:
-                t = frame.timestamp
-            elif frame.pos_ms is not None and frame.pos_ms > 0:
-                t = frame.pos_ms / 1e3
-            else:
-                t = frame.index / fps
             if self.options.realtime and not source.live:
                 if paced_from is None:
-                    paced_from = (time.perf_counter(), t)
-                self._wait_until(paced_from[0] + (t - paced_from[1]), on_idle, idle_s)
+                    paced_from = (time.perf_counter(), frame.t)
+                self._wait_until(paced_from[0] + (frame.t - paced_from[1]), on_idle, idle_s)
                 if self.stop_requested:
                     break
-            self.process(frame, t)
+            self.process(frame)
             self.dropped = source.dropped
             if on_idle:
                 on_idle()

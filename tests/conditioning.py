@@ -18,9 +18,9 @@ from platforms import opencv_doc_clip
 
 from vismem.core.sources import VideoFileSource
 from vismem.runtime.bundle import Bundle
-from vismem.runtime.engine import EncoderEngine, MemoryEngine
+from vismem.runtime.engine import MemoryEngine
 from vismem.runtime.events import LevelSmoother
-from vismem.runtime.preprocess import Preprocessor
+from vismem.runtime.inference import FeatureExtractor
 
 CLIPS = ("bikes.mp4", "tree.avi", "vtest.avi")
 PERTURBATION = 1e-5  # relative feature noise: what another CPU's float32 encoder gives
@@ -28,12 +28,12 @@ PERTURBATION = 1e-5  # relative feature noise: what another CPU's float32 encode
 
 def clip_features(bundle: Bundle, clip: str, frames: int | None = None) -> np.ndarray:
     """Encoder features (F, 1, C, h, w) of a sample clip's frames, as the run computes them."""
-    preprocess, encoder = Preprocessor(bundle.input), EncoderEngine(bundle)
+    extractor = FeatureExtractor(bundle)
     features = []
     path = sample_video(clip) if clip == "bikes.mp4" else opencv_doc_clip(clip)
     with VideoFileSource(path, (0, frames)) as source:
         for frame in source:
-            features.append(encoder(preprocess(frame.image)))
+            features.append(extractor(frame.image))
     return np.concatenate(features)[:, None]
 
 

@@ -6,8 +6,11 @@ import json
 import subprocess
 import sys
 
+import numpy as np
 import pytest
 
+from vismem.runtime.bundle import load_bundle
+from vismem.runtime.inference import FeatureExtractor
 from vismem.tools import bench
 from vismem.tools.cli import main
 
@@ -54,6 +57,18 @@ def test_bench_compare(small_bundle, capsys) -> None:
     assert set(compare["ratio"]) == {"preprocess", "encoder", "step", "online step"}
     assert all(ratio > 0 for ratio in compare["ratio"].values())
     assert compare["stages_ms"]["online step"]["median"] > 0
+
+
+def test_profile_runs_each_frame_not_the_last_one_over_and_over(small_bundle) -> None:
+    images, features = bench.profile_inputs(load_bundle(small_bundle), 3, 1, "synthetic")
+    assert len(images) == len(features) == 3
+    for earlier, later in ((images[0], images[1]), (images[1], images[2]), (features[0], features[2])):
+        assert not np.shares_memory(earlier, later) and not np.array_equal(earlier, later)
+    feed = bench.FrameFeed("synthetic", 3)
+    extractor = FeatureExtractor(load_bundle(small_bundle), threads=1)
+    for (frame, _), image, feature in zip(feed, images, features):  # each input is its own frame's
+        np.testing.assert_array_equal(extractor.preprocess(frame), image)
+        np.testing.assert_array_equal(extractor.encode(image), feature)
 
 
 def test_bench_stays_torch_free() -> None:

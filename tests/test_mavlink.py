@@ -38,7 +38,8 @@ from media import free_port, sample_video  # noqa: E402
 from vismem.core.errors import VismemError  # noqa: E402
 from vismem.core.sources import Frame, FrameSource, open_source  # noqa: E402
 from vismem.runtime.bundle import load_bundle  # noqa: E402
-from vismem.runtime.engine import EncoderEngine, MemoryEngine  # noqa: E402
+from vismem.runtime.engine import MemoryEngine  # noqa: E402
+from vismem.runtime.inference import FeatureExtractor  # noqa: E402
 from vismem.runtime.loop import LoopOptions, OnlineLoop  # noqa: E402
 from vismem.runtime.mavlink import (  # noqa: E402
     CMD_MARK_UNINTERESTING,
@@ -52,7 +53,6 @@ from vismem.runtime.mavlink import (  # noqa: E402
     statustext_chunks,
 )
 from vismem.runtime.mavlink_params import LiveParameters  # noqa: E402
-from vismem.runtime.preprocess import Preprocessor  # noqa: E402
 from vismem.runtime.state import load_state  # noqa: E402
 
 KEY = "vismem-test-passphrase"
@@ -97,7 +97,7 @@ class PacedSource(FrameSource):
         delay = self.start + self.index * self.period - time.perf_counter()
         if delay > 0:
             time.sleep(delay)
-        frame = Frame(self.index, self.images[self.index % len(self.images)], time.time())
+        frame = Frame(self.index, self.images[self.index % len(self.images)], self.index * self.period)
         self.index += 1
         return frame
 
@@ -366,7 +366,7 @@ def test_dead_absent_or_slow_peers_never_slow_the_scoring(small_bundle: Path, cl
     medians, counters = {}, {}
     try:
         for frame in frames[:10]:  # warm up onnxruntime
-            loop.process(Frame(0, frame, 0.0), 0.0)
+            loop.process(Frame(0, frame, 0.0))
         for name in [*peers, "none"]:  # no MAVLink first and last: the machine's own drift shows
             link = None
             if peers[name]:
@@ -375,7 +375,7 @@ def test_dead_absent_or_slow_peers_never_slow_the_scoring(small_bundle: Path, cl
             times = []
             for index, frame in enumerate(frames):
                 started = time.perf_counter()
-                result = loop.process(Frame(index, frame, time.time()), index / 25)
+                result = loop.process(Frame(index, frame, index / 25))
                 times.append(time.perf_counter() - started)
                 assert result.event
             if link:
@@ -577,12 +577,12 @@ def test_vismem_run_tags_events_to_mavproxy_through_the_autopilot(small_bundle: 
     assert [r.get("name") for r in changes] in (["INT_WRITE_RATE", "mark the current scene uninteresting"],
                                                 ["mark the current scene uninteresting", "INT_WRITE_RATE"])
     bundle = load_bundle(small_bundle)
-    encoder, preprocess = EncoderEngine(bundle), Preprocessor(bundle.input)
+    extractor = FeatureExtractor(bundle)
     tuned, untouched = MemoryEngine(bundle, bundle.initial_state()), MemoryEngine(bundle, bundle.initial_state())
     features, scores, plain = [], [], []
     with open_source(bikes) as source:
         for frame in source:
-            features.append(encoder(preprocess(frame.image)))
+            features.append(extractor(frame.image))
             scores.append(tuned.observe(features[-1])[0].score)
             plain.append(untouched.observe(features[-1])[0].score)
             for change in changes:

@@ -18,9 +18,9 @@ from vismem.core.sources import open_source
 from vismem.export import parity
 from vismem.models.memory import MemoryConfig
 from vismem.runtime.bundle import load_bundle
-from vismem.runtime.engine import EncoderEngine, MemoryEngine
+from vismem.runtime.engine import MemoryEngine
+from vismem.runtime.inference import FeatureExtractor
 from vismem.runtime.loop import LoopOptions, OnlineLoop
-from vismem.runtime.preprocess import Preprocessor
 from vismem.runtime.state import load_state
 from vismem.tools.cli import main
 
@@ -64,13 +64,13 @@ def test_loop_scores_equal_the_parity_loop(small_bundle: Path) -> None:
     """The loop's scores are the graphs' scores, and the graphs pass export parity on these frames."""
     bundle = load_bundle(small_bundle)
     loop = OnlineLoop(bundle, options=LoopOptions(window=1))
-    encoder, preprocess = EncoderEngine(bundle), Preprocessor(bundle.input)
+    extractor = FeatureExtractor(bundle)
     separate = MemoryEngine(bundle, bundle.initial_state())
     features = []
     with open_source(sample_video("bikes.mp4"), frame_range=(20, 50)) as source:
         for frame in source:
-            result = loop.process(frame, frame.index / 25)
-            feature = encoder(preprocess(frame.image))
+            result = loop.process(frame)
+            feature = extractor(frame.image)
             features.append(feature)
             expected = separate.read(feature)
             separate.write(feature)

@@ -19,7 +19,7 @@ import pytest
 from media import Streamer, free_port, needs_ffmpeg, sample_video  # noqa: E402
 
 from vismem.core.errors import SourceError, VismemError
-from vismem.core.sources import Frame, LiveSource, open_source, source_kind, to_bgr
+from vismem.core.sources import DEFAULT_FPS, Frame, LiveSource, open_source, source_kind, to_bgr, video_time
 
 
 @pytest.fixture(scope="module")
@@ -90,6 +90,18 @@ def test_video_file_every_frame_in_order(bikes: Path) -> None:
     positions = [f[1] for f in frames]
     assert positions[0] == pytest.approx(0.0) and positions[100] == pytest.approx(4000.0)
     assert all(b > a for a, b in zip(positions, positions[1:]))
+
+
+def test_frame_time_is_video_time_for_files(bikes: Path, tmp_path: Path) -> None:
+    with open_source(bikes, frame_range=(0, 120)) as source:
+        times = [(f.index, f.t, f.pos_ms) for f in source]
+    assert times[0][1] == 0.0 and times[100][1] == pytest.approx(4.0)  # the file's position, in seconds
+    assert all(t == pytest.approx(pos_ms / 1e3) for _, t, pos_ms in times[1:])
+    for index, value in enumerate((10, 20, 30)):
+        cv2.imwrite(str(tmp_path / f"f{index}.png"), np.full((8, 8, 3), value, np.uint8))
+    with open_source(tmp_path, frame_range=(1, None)) as source:  # a folder: index / 25 fps
+        assert [(f.index, f.t) for f in source] == [(1, 1 / DEFAULT_FPS), (2, 2 / DEFAULT_FPS)]
+    assert video_time(50, None, 10.0) == 5.0 and video_time(50, 0.0, None) == 2.0  # no position: index / fps
 
 
 def test_video_file_frame_range(bikes: Path) -> None:
@@ -297,6 +309,7 @@ def test_live_stream_newest_frame_policy(tcp_stream: Streamer) -> None:
         assert frame.index - indices[-1] >= 10, (indices[-1], frame.index)
         assert source.dropped - dropped_before >= 9
         assert time.time() - frame.timestamp < 0.5  # it is fresh, not a backlog
+        assert frame.t == frame.timestamp  # live: wall-clock time
         # Iteration runs until close(), which stops the grabber promptly.
         seen: list[int] = []
         consumer = threading.Thread(target=lambda: seen.extend(f.index for f in source), daemon=True)

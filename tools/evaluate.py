@@ -62,7 +62,7 @@ import cv2
 import numpy as np
 
 from vismem.core.errors import VismemError
-from vismem.core.sources import open_source
+from vismem.core.sources import Frame, open_source
 from vismem.runtime.bundle import Bundle, load_bundle
 from vismem.runtime.engine import MemoryEngine
 from vismem.runtime.learning import encode_frames, short_term_learning
@@ -163,8 +163,7 @@ class _BundleRun:
         memory = MemoryEngine(self.bundle, learned or initial, args.provider, args.threads)
         self.loop = OnlineLoop(self.bundle, memory, options, args.provider, args.threads)
         if args.learn_frames:
-            features = encode_frames(self.bundle, source, args.learn_frames, encoder=self.loop.encoder,
-                                     preprocess=self.loop.preprocess)
+            features = encode_frames(self.bundle, source, args.learn_frames, extractor=self.loop.extractor)
             self.learn_report = short_term_learning(self.bundle, memory, features, max_epochs=args.learn_epochs)
             learned = memory.state()
             out(f"{name}: short-term learning on frames {args.learn_frames[0]}:{args.learn_frames[1] or ''}: "
@@ -182,8 +181,8 @@ class _BundleRun:
         self.levels: list[float] = []
         self.events: list[int] = []
 
-    def process(self, frame, t: float) -> None:
-        result = self.loop.process(frame, t)
+    def process(self, frame: Frame) -> None:
+        result = self.loop.process(frame)
         self.main.scores.append(result.score)
         self.main.ms.append(result.latency_ms["total_ms"])
         self.levels.append(result.level)
@@ -245,15 +244,13 @@ def run_evaluation(args: argparse.Namespace, out=print) -> dict:
     frame_indices: list[int] = []
     previous = None
     source = open_source(args.source)
-    fps = source.fps or 25.0
     began = time.perf_counter()
     try:
         for frame in source:
             if args.max_frames is not None and len(frame_indices) >= args.max_frames:
                 break
-            t = frame.pos_ms / 1e3 if frame.pos_ms else frame.index / fps
             for run in runs:
-                run.process(frame, t)
+                run.process(frame)
             started = time.perf_counter()
             difference.scores.append(frame_difference(previous, frame.image))
             difference.ms.append(1e3 * (time.perf_counter() - started))

@@ -24,9 +24,9 @@ from vismem.core.errors import StateError, VismemError
 from vismem.core.progress import ProgressBar
 from vismem.core.sources import source_kind
 from vismem.runtime.bundle import INITIAL_STATE, load_bundle
-from vismem.runtime.engine import PROVIDER_ALIASES, EncoderEngine, MemoryEngine
+from vismem.runtime.engine import PROVIDER_ALIASES, MemoryEngine
+from vismem.runtime.inference import FeatureExtractor
 from vismem.runtime.learning import EpochResult, encode_frames, short_term_learning
-from vismem.runtime.preprocess import Preprocessor
 from vismem.runtime.state import load_state, save_state
 from vismem.tools.cli import OneLineParser
 
@@ -164,7 +164,7 @@ def main(argv: list[str] | None = None, prog: str | None = None) -> int:
         start_note = f"starting from the bundle's initial memory ({bundle.path / INITIAL_STATE}){why}"
     say(start_note)
 
-    encoder = EncoderEngine(bundle, args.provider, args.threads)
+    extractor = FeatureExtractor(bundle, args.provider, args.threads)
     memory = MemoryEngine(bundle, state, args.provider, args.threads)
     encode_start = time.perf_counter()
     features = encode_frames(
@@ -172,8 +172,7 @@ def main(argv: list[str] | None = None, prog: str | None = None) -> int:
         args.source,
         frame_range=frame_range,
         every=args.every,
-        encoder=encoder,
-        preprocess=Preprocessor(bundle.input),
+        extractor=extractor,
         progress=progress,
         limit=args.limit,
     )
@@ -182,7 +181,7 @@ def main(argv: list[str] | None = None, prog: str | None = None) -> int:
     selection += f", every {args.every}" if args.every > 1 else ""
     say(
         f"encoded {len(features)} image{'s' if len(features) != 1 else ''} from {args.source}{selection} "
-        f"in {encode_seconds:.1f} s ({encoder.providers[0]})"
+        f"in {encode_seconds:.1f} s ({extractor.providers[0]})"
     )
 
     def on_epoch(result: EpochResult) -> None:
