@@ -266,7 +266,7 @@ def encode_frames(
         for position, frame in enumerate(source):
             if position % every:
                 continue
-            features.append(extractor.extract(frame.image))  # a new array per frame: the caller's
+            features.append(extractor.extract(frame.image))
             if bar is not None:
                 bar.update()
             if limit is not None and len(features) >= limit:
