@@ -255,7 +255,6 @@ def parse_manifest(
             hint = " (an older bundle: re-export it with 'vismem export --out DIR --force')"
         raise BundleError(f"{where}: bundle format version {version!r}, this vismem reads version {FORMAT_VERSION}{hint}")
     spec = _require(manifest, "input", dict, where)
-    number = (int, float)
     input_spec = InputSpec(
         width=_require(spec, "width", int, f"{where} input"),
         height=_require(spec, "height", int, f"{where} input"),
