@@ -49,10 +49,18 @@ SCORE_MODES: dict[str, ScoreMode] = {
     mode.name: mode
     for mode in (
         ScoreMode("global", "the paper's 1 - mean channel cosine of x and its recall", 0.25, False),
-        ScoreMode("top_k_density", "mean of the k most novel cells of the density map 1 - cos(x, f) per cell",
-                  0.4, True),
-        ScoreMode("nearest_cell", "each cell of x against every memory cell wherever it sits, mean of the k most novel",
-                  0.35, True),
+        ScoreMode(
+            "top_k_density",
+            "mean of the k most novel cells of the density map 1 - cos(x, f) per cell",
+            0.4,
+            True,
+        ),
+        ScoreMode(
+            "nearest_cell",
+            "each cell of x against every memory cell wherever it sits, mean of the k most novel",
+            0.35,
+            True,
+        ),
     )
 }
 #: What ``vismem export`` writes unless told otherwise: top-k density ties the paper's global score
@@ -101,7 +109,9 @@ class MemoryConfig:
             raise ValueError(f"memory size N must be >= 1, got {self.size}")
         score_mode(self.score)
         if self.score_cells < 1 or self.cell_channels < 1:
-            raise ValueError(f"score cells and cell channels must be >= 1, got {self.score_cells} and {self.cell_channels}")
+            raise ValueError(
+                f"score cells and cell channels must be >= 1, got {self.score_cells} and {self.cell_channels}"
+            )
         if not self.reading_rate > 0 or not self.writing_rate > 0:
             raise ValueError(
                 f"reading and writing rates must be > 0, got gamma_r={self.reading_rate}, "

@@ -20,9 +20,9 @@ import os
 import re
 import threading
 import time
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Callable, Iterator
 
 import cv2
 import numpy as np
@@ -147,7 +147,9 @@ def _check_range(frame_range: tuple[int, int | None] | None) -> tuple[int, int |
         return 0, None
     start, stop = frame_range
     if start < 0 or (stop is not None and stop <= start):
-        raise SourceError(f"frame range must be [start, stop) with 0 <= start < stop, got {list(frame_range)}")
+        raise SourceError(
+            f"frame range must be [start, stop) with 0 <= start < stop, got {list(frame_range)}"
+        )
     return int(start), None if stop is None else int(stop)
 
 
@@ -163,7 +165,8 @@ class FolderSource(FrameSource):
     def __init__(self, folder: Path, frame_range: tuple[int, int | None] | None = None) -> None:
         super().__init__(str(folder))
         files = sorted(
-            (p for p in folder.iterdir() if p.is_file() and p.suffix.lower() in IMAGE_EXTENSIONS), key=_natural_key
+            (p for p in folder.iterdir() if p.is_file() and p.suffix.lower() in IMAGE_EXTENSIONS),
+            key=_natural_key,
         )
         if not files:
             raise SourceError(f"no images ({', '.join(sorted(IMAGE_EXTENSIONS))}) in folder {folder}")
@@ -172,7 +175,9 @@ class FolderSource(FrameSource):
         self._next = start
         self._stop = len(files) if stop is None else min(stop, len(files))
         if start >= len(files):
-            raise SourceError(f"frame range starts at {start} but folder {folder} has only {len(files)} images")
+            raise SourceError(
+                f"frame range starts at {start} but folder {folder} has only {len(files)} images"
+            )
 
     def __len__(self) -> int:
         return len(self._files)
@@ -202,12 +207,14 @@ class VideoFileSource(FrameSource):
         if not self._cap.isOpened():
             self._cap.release()
             raise SourceError(
-                f"could not decode video file {path}: OpenCV cannot open it as a video (corrupt or unsupported)"
+                f"could not decode video file {path}: OpenCV cannot open it as a video "
+                "(corrupt or unsupported)"
             )
         self._fps = self._cap.get(cv2.CAP_PROP_FPS) or None
         self._count = int(self._cap.get(cv2.CAP_PROP_FRAME_COUNT) or 0)
         seeked = start == 0 or (
-            self._cap.set(cv2.CAP_PROP_POS_FRAMES, start) and int(self._cap.get(cv2.CAP_PROP_POS_FRAMES)) == start
+            self._cap.set(cv2.CAP_PROP_POS_FRAMES, start)
+            and int(self._cap.get(cv2.CAP_PROP_POS_FRAMES)) == start
         )
         if not seeked:
             # Seeking is not exact for every container: reopen and skip by decoding.
@@ -224,7 +231,8 @@ class VideoFileSource(FrameSource):
             self.close()
             if start > 0:
                 raise SourceError(
-                    f"frame range starts at {start} but video file {path} has no frame there ({self._count} frames)"
+                    f"frame range starts at {start} but video file {path} has no frame there "
+                    f"({self._count} frames)"
                 )
             raise SourceError(f"could not decode video file {path}: it opened but yielded no frame")
 
@@ -522,7 +530,8 @@ def open_source(
     else:
         if not gstreamer_available():
             raise SourceError(
-                f"GStreamer is not available in this OpenCV build (cv2 {cv2.__version__}); cannot open pipeline {text}"
+                f"GStreamer is not available in this OpenCV build (cv2 {cv2.__version__}); "
+                f"cannot open pipeline {text}"
             )
         pipeline = text[4:].strip() if text.startswith("gst:") else text
         opener = lambda: _opened(cv2.VideoCapture(pipeline, cv2.CAP_GSTREAMER))

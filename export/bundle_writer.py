@@ -63,8 +63,13 @@ def default_real_frames() -> list[np.ndarray]:
     try:
         from skimage import data
     except ImportError:
-        raise VismemError("parity needs real frames: pass --frames SRC, or pip install scikit-image") from None
-    return [np.ascontiguousarray(getattr(data, name)()[:, :, ::-1]) for name in ("astronaut", "coffee", "chelsea", "rocket")]
+        raise VismemError(
+            "parity needs real frames: pass --frames SRC, or pip install scikit-image"
+        ) from None
+    return [
+        np.ascontiguousarray(getattr(data, name)()[:, :, ::-1])
+        for name in ("astronaut", "coffee", "chelsea", "rocket")
+    ]
 
 
 def check_output_folder(out: Path, force: bool) -> None:
@@ -74,7 +79,9 @@ def check_output_folder(out: Path, force: bool) -> None:
         raise VismemError(f"--out {out}: exists and is not a folder")
     if out.is_dir() and any(out.iterdir()):
         if not (out / bundle_format.MANIFEST).exists():
-            raise VismemError(f"--out {out}: folder exists, is not empty and is not a bundle; choose another path")
+            raise VismemError(
+                f"--out {out}: folder exists, is not empty and is not a bundle; choose another path"
+            )
         if not force:
             raise VismemError(f"--out {out}: a bundle already exists there; pass --force to replace it")
     if not parent.is_dir():
@@ -87,15 +94,28 @@ def build_manifest(options: ExportOptions, feature_shape: tuple[int, int, int], 
     info = encoder_info(options.backbone)
     config = options.memory
     graphs = {
-        name: {"file": f"{name}.onnx", "inputs": list(inputs), "outputs": list(outputs), "operators": operators.get(name, {})}
+        name: {
+            "file": f"{name}.onnx",
+            "inputs": list(inputs),
+            "outputs": list(outputs),
+            "operators": operators.get(name, {}),
+        }
         for name, (inputs, outputs) in bundle_format.graph_signatures(config.score).items()
     }
-    score = {"mode": config.score, "cells": config.score_cells, "event_threshold": config.mode.event_threshold}
+    score = {
+        "mode": config.score,
+        "cells": config.score_cells,
+        "event_threshold": config.mode.event_threshold,
+    }
     if config.score == "nearest_cell":
         channels = min(config.cell_channels, feature_shape[0])
-        score.update(cell_channels=channels, projection=bundle_format.CELL_PROJECTION,
-                     note=f"cells projected by a fixed random orthonormal map to {channels} channels" if channels < feature_shape[0]
-                     else "cells compared in all channels")
+        score.update(
+            cell_channels=channels,
+            projection=bundle_format.CELL_PROJECTION,
+            note=f"cells projected by a fixed random orthonormal map to {channels} channels"
+            if channels < feature_shape[0]
+            else "cells compared in all channels",
+        )
     return {
         "format": bundle_format.FORMAT,
         "format_version": bundle_format.FORMAT_VERSION,
@@ -132,9 +152,13 @@ def build_manifest(options: ExportOptions, feature_shape: tuple[int, int, int], 
         "portability": {
             "ir_version": bundle_format.IR_VERSION,
             "onnxruntime_tested": list(bundle_format.ONNXRUNTIME_TESTED),
-            "golden": {"file": bundle_format.GOLDEN, "frames": LOOP_FRAMES, "tolerance": golden.TOLERANCE,
-                       "sequence_tolerance": golden.SEQUENCE_TOLERANCE,
-                       "recorded_with": golden.software_versions()},
+            "golden": {
+                "file": bundle_format.GOLDEN,
+                "frames": LOOP_FRAMES,
+                "tolerance": golden.TOLERANCE,
+                "sequence_tolerance": golden.SEQUENCE_TOLERANCE,
+                "recorded_with": golden.software_versions(),
+            },
         },
         "graphs": graphs,
         "files": {},
@@ -148,7 +172,9 @@ def write_bundle(options: ExportOptions, progress=print) -> tuple[Path, ParityRe
     with its hashes and only then moved into place: a failed export leaves nothing behind.
     """
     try:
-        feature_shape = encoder_info(options.backbone).feature_shape(options.input_width, options.input_height)
+        feature_shape = encoder_info(options.backbone).feature_shape(
+            options.input_width, options.input_height
+        )
     except ValueError as error:
         raise VismemError(str(error)) from None
     check_output_folder(options.out, options.force)
@@ -160,10 +186,18 @@ def write_bundle(options: ExportOptions, progress=print) -> tuple[Path, ParityRe
         state = _initial_memory(options, feature_shape, staging)
         manifest = build_manifest(options, feature_shape, operators)
         if decoder is not None:
-            manifest["graphs"]["decoder"] = {"file": "decoder.onnx", "inputs": ["feature"], "outputs": ["image"],
-                                             "operators": operators["decoder"], "output": training["input"]["decoder_output"]}
-            manifest["training"] = {"checkpoint": str(options.training_checkpoint), **training["progress"],
-                                    "input": [training["input"]["width"], training["input"]["height"]]}
+            manifest["graphs"]["decoder"] = {
+                "file": "decoder.onnx",
+                "inputs": ["feature"],
+                "outputs": ["image"],
+                "operators": operators["decoder"],
+                "output": training["input"]["decoder_output"],
+            }
+            manifest["training"] = {
+                "checkpoint": str(options.training_checkpoint),
+                **training["progress"],
+                "input": [training["input"]["width"], training["input"]["height"]],
+            }
         _seal(staging, manifest)
         report = _verify(options, encoder, decoder, state, staging, manifest, progress)
         load_bundle(staging)  # what we publish must load
@@ -183,8 +217,10 @@ def _networks(options: ExportOptions) -> tuple[torch.nn.Module, torch.nn.Module 
 
         autoencoder, training = load_autoencoder(options.training_checkpoint)
         if training["model"]["encoder"] != options.backbone:
-            raise ValueError(f"--checkpoint {options.training_checkpoint}: trained with {training['model']['encoder']}, "
-                             f"not {options.backbone}")
+            raise ValueError(
+                f"--checkpoint {options.training_checkpoint}: trained with {training['model']['encoder']}, "
+                f"not {options.backbone}"
+            )
         return autoencoder.encoder, autoencoder.decoder, training
     except (ValueError, FileNotFoundError, RuntimeError) as error:
         raise VismemError(str(error)) from None
@@ -200,33 +236,68 @@ def _staging_folder(out: Path) -> Path:
     return staging
 
 
-def _export_graphs(options: ExportOptions, encoder: torch.nn.Module, decoder: torch.nn.Module | None,
-                   feature_shape: tuple[int, int, int], staging: Path, progress) -> dict:
+def _export_graphs(
+    options: ExportOptions,
+    encoder: torch.nn.Module,
+    decoder: torch.nn.Module | None,
+    feature_shape: tuple[int, int, int],
+    staging: Path,
+    progress,
+) -> dict:
     """encoder.onnx, the memory graphs and the decoder; returns each graph's operator counts."""
-    progress(f"exporting {options.backbone} encoder at {options.input_width}x{options.input_height} -> feature {feature_shape}")
-    operators = {"encoder": export_encoder(encoder, options.input_width, options.input_height, staging / "encoder.onnx",
-                                           options.opset)}
+    progress(
+        f"exporting {options.backbone} encoder at {options.input_width}x{options.input_height} "
+        f"-> feature {feature_shape}"
+    )
+    operators = {
+        "encoder": export_encoder(
+            encoder, options.input_width, options.input_height, staging / "encoder.onnx", options.opset
+        )
+    }
     progress(f"exporting memory read/write graphs (N={options.memory.size})")
     operators.update(export_memory_graphs(feature_shape, options.memory, staging, options.opset))
     if decoder is not None:
         progress("exporting the decoder (feature -> image)")
-        operators["decoder"] = export_graph(decoder, (torch.zeros(1, *feature_shape),), ("feature",), ("image",),
-                                            staging / "decoder.onnx", options.opset)
+        operators["decoder"] = export_graph(
+            decoder,
+            (torch.zeros(1, *feature_shape),),
+            ("feature",),
+            ("image",),
+            staging / "decoder.onnx",
+            options.opset,
+        )
     return operators
 
 
-def _initial_memory(options: ExportOptions, feature_shape: tuple[int, int, int], staging: Path) -> MemoryState:
+def _initial_memory(
+    options: ExportOptions, feature_shape: tuple[int, int, int], staging: Path
+) -> MemoryState:
     """The seeded initial memory (and the nearest-cell projection), saved into the bundle."""
-    initial = VisualMemory(feature_shape, options.memory, generator=torch.Generator().manual_seed(options.seed))
-    state = MemoryState(initial.memory.numpy(), initial.usage.numpy(), usage_complement=initial.usage_complement.numpy())
+    initial = VisualMemory(
+        feature_shape, options.memory, generator=torch.Generator().manual_seed(options.seed)
+    )
+    state = MemoryState(
+        initial.memory.numpy(), initial.usage.numpy(), usage_complement=initial.usage_complement.numpy()
+    )
     save_state(staging / bundle_format.INITIAL_STATE, state)
     if options.memory.score == "nearest_cell":
-        np.save(staging / bundle_format.CELL_PROJECTION, initial.projection.numpy().astype(np.float32), allow_pickle=False)
+        np.save(
+            staging / bundle_format.CELL_PROJECTION,
+            initial.projection.numpy().astype(np.float32),
+            allow_pickle=False,
+        )
     return state
 
 
-def _verify(options: ExportOptions, encoder: torch.nn.Module, decoder: torch.nn.Module | None, state: MemoryState,
-            staging: Path, manifest: dict, progress) -> ParityReport:
+def _verify(
+    options: ExportOptions,
+    encoder: torch.nn.Module,
+    decoder: torch.nn.Module | None,
+    state: MemoryState,
+    staging: Path,
+    manifest: dict,
+    progress,
+) -> ParityReport:
     """Parity against PyTorch, the INT8 encoder and the golden records; seals the manifest again.
 
     Raises VismemError when parity fails: no bundle without parity.
@@ -237,17 +308,24 @@ def _verify(options: ExportOptions, encoder: torch.nn.Module, decoder: torch.nn.
     report, features = run_parity(bundle, encoder, options.memory, state, frames)
     manifest["parity"] = report.as_dict()
     if decoder is not None:
-        difference = manifest["parity"]["decoder_max_rel_diff"] = _decoder_parity(staging / "decoder.onnx", encoder,
-                                                                                   decoder, bundle)
+        difference = manifest["parity"]["decoder_max_rel_diff"] = _decoder_parity(
+            staging / "decoder.onnx", encoder, decoder, bundle
+        )
         if difference > DECODER_TOLERANCE:
-            raise VismemError(f"parity check failed, no bundle written: decoder differs by {difference:.2e} (relative) "
-                              f"> {DECODER_TOLERANCE:g}")
+            raise VismemError(
+                f"parity check failed, no bundle written: decoder differs by {difference:.2e} (relative) "
+                f"> {DECODER_TOLERANCE:g}"
+            )
     if options.int8_calibration:
         from vismem.export.quantize import quantize_encoder
 
         progress(f"quantizing the encoder to INT8 on {len(options.int8_calibration)} calibration frames")
         manifest["int8"] = quantize_encoder(bundle, staging / "encoder.int8.onnx", options.int8_calibration)
-        manifest["graphs"]["encoder_int8"] = {"file": "encoder.int8.onnx", "inputs": ["image"], "outputs": ["feature"]}
+        manifest["graphs"]["encoder_int8"] = {
+            "file": "encoder.int8.onnx",
+            "inputs": ["image"],
+            "outputs": ["feature"],
+        }
     if report.passed:
         progress(f"recording golden outputs for 'vismem check' ({len(features)} frames)")
         np.savez(staging / bundle_format.GOLDEN, **golden.record(bundle, frames[0], features))
@@ -265,7 +343,9 @@ def _decoder_parity(path: Path, encoder: torch.nn.Module, decoder: torch.nn.Modu
     worst = 0.0
     with torch.no_grad():
         for seed in range(2):
-            image = torch.randn(1, 3, bundle.input.height, bundle.input.width, generator=torch.Generator().manual_seed(seed))
+            image = torch.randn(
+                1, 3, bundle.input.height, bundle.input.width, generator=torch.Generator().manual_seed(seed)
+            )
             feature = encoder.eval()(image)
             expected = decoder.eval()(feature).numpy()
             got = session.run(["image"], {"feature": feature.numpy()})[0]
@@ -277,7 +357,9 @@ def _seal(folder: Path, manifest: dict) -> None:
     """Record every file's sha256 and write the manifest."""
     parse_manifest({**manifest, "files": {}}, str(folder / bundle_format.MANIFEST))
     manifest["files"] = {
-        path.name: sha256_file(path) for path in sorted(folder.iterdir()) if path.name != bundle_format.MANIFEST
+        path.name: sha256_file(path)
+        for path in sorted(folder.iterdir())
+        if path.name != bundle_format.MANIFEST
     }
     (folder / bundle_format.MANIFEST).write_text(json.dumps(manifest, indent=2) + "\n")
 

@@ -70,7 +70,9 @@ def phase_table(height: int, width: int) -> np.ndarray:
     shift_rows, shift_cols = np.divmod(np.arange(height * width), width)
     freq_rows, freq_cols = np.divmod(np.arange(height * half), half)
     # Integer products reduced modulo the size first keep the angles small and exact.
-    turns = (np.outer(shift_rows, freq_rows) % height) / height + (np.outer(shift_cols, freq_cols) % width) / width
+    turns = (np.outer(shift_rows, freq_rows) % height) / height + (
+        np.outer(shift_cols, freq_cols) % width
+    ) / width
     angle = 2.0 * np.pi * turns
     return np.stack((np.cos(angle), np.sin(angle)), axis=-1)
 
@@ -86,7 +88,9 @@ class FourierMemorySteps(nn.Module):
         # Column w - l holds the conjugate of column l of a real signal's spectrum (l > w // 2).
         mirror = [self.width - column for column in range(self.width // 2 + 1, self.width)]
         self.register_buffer("mirror_columns", torch.tensor(mirror, dtype=torch.int64))
-        self.register_buffer("parseval", torch.tensor(parseval_weights(self.height, self.width), dtype=SIMILARITY_DTYPE))
+        self.register_buffer(
+            "parseval", torch.tensor(parseval_weights(self.height, self.width), dtype=SIMILARITY_DTYPE)
+        )
         if config.translation_invariant_read:
             # (K, 2, h*w): gathered by shift into the read-out's (K, 2, k) coefficients with no
             # transpose before the float64 MatMul (onnxruntime < 1.28 fuses that pair into a
@@ -95,7 +99,8 @@ class FourierMemorySteps(nn.Module):
             self.register_buffer("phases", phases.permute(1, 2, 0).contiguous())
 
     def feature_spectrum(self, x: torch.Tensor) -> torch.Tensor:
-        """rfft2 of x (C, h, w), packed like the memory: (K, 2C), real parts then imaginary, in ``SIMILARITY_DTYPE``."""
+        """rfft2 of x (C, h, w), packed like the memory: (K, 2C), real parts then imaginary, in
+        ``SIMILARITY_DTYPE``."""
         spectrum = torch.view_as_real(torch.fft.rfft2(x))  # (C, h, w//2+1, 2)
         spectrum = spectrum.reshape(self.channels, self.frequencies, 2).permute(1, 2, 0)  # (K, 2, C)
         return spectrum.reshape(self.frequencies, 2 * self.channels).to(SIMILARITY_DTYPE)
@@ -110,7 +115,9 @@ class FourierMemorySteps(nn.Module):
         the full inverse over w is then exactly irfft2.
         """
         half = (real.shape[0], self.height, self.width // 2 + 1)
-        rows = torch.view_as_real(torch.fft.ifft(torch.complex(real.reshape(half), imag.reshape(half)), dim=1))
+        rows = torch.view_as_real(
+            torch.fft.ifft(torch.complex(real.reshape(half), imag.reshape(half)), dim=1)
+        )
         mirrored = rows.index_select(2, self.mirror_columns)  # (B, h, w - w//2 - 1, 2)
         full_real = torch.cat((rows[..., 0], mirrored[..., 0]), dim=2)
         full_imag = torch.cat((rows[..., 1], -mirrored[..., 1]), dim=2)
@@ -126,12 +133,28 @@ class FourierMemorySteps(nn.Module):
         x_norm = torch.linalg.vector_norm(x.to(SIMILARITY_DTYPE).flatten(), dim=0).clamp_min(NORM_EPS)
         return x_norm, sqnorm.clamp_min(0.0).sqrt().clamp_min(NORM_EPS)
 
-    def read(self, x: torch.Tensor, memory: torch.Tensor, sqnorm: torch.Tensor, reading_rate=None, cells=None, projection=None):
+    def read(
+        self,
+        x: torch.Tensor,
+        memory: torch.Tensor,
+        sqnorm: torch.Tensor,
+        reading_rate=None,
+        cells=None,
+        projection=None,
+    ):
         """Eqs. (reading), (reading-vector), (cross-correlation), the interest score and its per-cell map."""
         return self._read(x, self.feature_spectrum(x), memory, sqnorm, reading_rate, cells, projection)[:6]
 
-    def _read(self, x: torch.Tensor, spectrum: torch.Tensor, memory: torch.Tensor, sqnorm: torch.Tensor, reading_rate=None,
-              cells=None, projection=None):
+    def _read(
+        self,
+        x: torch.Tensor,
+        spectrum: torch.Tensor,
+        memory: torch.Tensor,
+        sqnorm: torch.Tensor,
+        reading_rate=None,
+        cells=None,
+        projection=None,
+    ):
         """The read, also returning <x, M_i> (N,), which the write of the same frame needs."""
         if reading_rate is None:
             reading_rate = self.config.reading_rate
@@ -143,7 +166,9 @@ class FourierMemorySteps(nn.Module):
             # Columns: Re and Im of sum_c conj(X_c) M_i,c, for all cubes in one batched MatMul.
             conjugate = torch.stack((spectrum, torch.cat((-imag, real), dim=-1)), dim=-1)  # (K, 2C, 2)
             cross = torch.matmul(memory, conjugate)  # (K, N, 2)
-            correlation = self.inverse(cross[..., 0].transpose(0, 1), cross[..., 1].transpose(0, 1))  # (N, h, w)
+            correlation = self.inverse(
+                cross[..., 0].transpose(0, 1), cross[..., 1].transpose(0, 1)
+            )  # (N, h, w)
             flat = correlation.reshape(size, -1)
             inner = flat[:, 0]  # zero shift: <x, M_i>
             best, flat_index = torch.max(flat, dim=1)
@@ -164,26 +189,67 @@ class FourierMemorySteps(nn.Module):
             readout_real, readout_imag = mixed[:, :channels], mixed[:, channels:]
             shifts = torch.zeros(size, 2, dtype=torch.int64)
         # The read-out, score and map need no more than float32 (they feed nothing back).
-        readout = self.inverse(readout_real.transpose(0, 1).to(x.dtype), readout_imag.transpose(0, 1).to(x.dtype))
+        readout = self.inverse(
+            readout_real.transpose(0, 1).to(x.dtype), readout_imag.transpose(0, 1).to(x.dtype)
+        )
         score, score_map = frame_score(x, readout, self.config, cells, projection)
         return readout, similarity.to(x.dtype), shifts, weights.to(x.dtype), score, score_map, inner
 
-    def write(self, x: torch.Tensor, memory: torch.Tensor, sqnorm: torch.Tensor, usage_complement: torch.Tensor,
-              writing_rate=None, cells=None, projection=None):
+    def write(
+        self,
+        x: torch.Tensor,
+        memory: torch.Tensor,
+        sqnorm: torch.Tensor,
+        usage_complement: torch.Tensor,
+        writing_rate=None,
+        cells=None,
+        projection=None,
+    ):
         """Eqs. (writing), (writing-vector), (cosine), (memory-usage), (writing-update)."""
         spectrum = self.feature_spectrum(x)
-        return self._write(x, spectrum, self.inner_products(spectrum, memory), memory, sqnorm, usage_complement,
-                           writing_rate, cells, projection)
+        return self._write(
+            x,
+            spectrum,
+            self.inner_products(spectrum, memory),
+            memory,
+            sqnorm,
+            usage_complement,
+            writing_rate,
+            cells,
+            projection,
+        )
 
-    def step(self, x: torch.Tensor, memory: torch.Tensor, sqnorm: torch.Tensor, usage_complement: torch.Tensor,
-             reading_rate=None, writing_rate=None, cells=None, projection=None):
+    def step(
+        self,
+        x: torch.Tensor,
+        memory: torch.Tensor,
+        sqnorm: torch.Tensor,
+        usage_complement: torch.Tensor,
+        reading_rate=None,
+        writing_rate=None,
+        cells=None,
+        projection=None,
+    ):
         """Online learning in one pass: read and score, then write, sharing the DFT of x and <x, M_i>."""
         spectrum = self.feature_spectrum(x)
         *read, inner = self._read(x, spectrum, memory, sqnorm, reading_rate, cells, projection)
-        written = self._write(x, spectrum, inner, memory, sqnorm, usage_complement, writing_rate, cells, projection)
+        written = self._write(
+            x, spectrum, inner, memory, sqnorm, usage_complement, writing_rate, cells, projection
+        )
         return (*read, *written)
 
-    def _write(self, x, spectrum, inner, memory, sqnorm, usage_complement, writing_rate=None, cells=None, projection=None):
+    def _write(
+        self,
+        x,
+        spectrum,
+        inner,
+        memory,
+        sqnorm,
+        usage_complement,
+        writing_rate=None,
+        cells=None,
+        projection=None,
+    ):
         if writing_rate is None:
             writing_rate = self.config.writing_rate
         x_norm, cube_norms = self.norms(x, sqnorm)
@@ -200,31 +266,46 @@ class FourierMemorySteps(nn.Module):
         # e.g. the initial random ones, that a large feature still moves).
         applied = weights * x_norm > NEGLIGIBLE_WEIGHT * cube_norms
         active = torch.nonzero(applied).squeeze(1)
-        cubes = (memory.index_select(1, active) * complement[active][None, :, None]
-                 + weights[active][None, :, None] * spectrum[:, None, :])
-        rewritten = (complement * complement * sqnorm + 2.0 * weights * complement * inner
-                     + weights * weights * torch.square(x_norm)).clamp_min(0.0)
+        cubes = (
+            memory.index_select(1, active) * complement[active][None, :, None]
+            + weights[active][None, :, None] * spectrum[:, None, :]
+        )
+        rewritten = (
+            complement * complement * sqnorm
+            + 2.0 * weights * complement * inner
+            + weights * weights * torch.square(x_norm)
+        ).clamp_min(0.0)
         new_sqnorm = torch.where(applied, rewritten, sqnorm)
         if self.config.score != "nearest_cell":
             return active, cubes, new_sqnorm, new_usage_complement, weights.to(x.dtype)
         # The projected memory cells of the nearest-cell score take the same (linear) update.
         keep, take = complement[active].to(cells.dtype), weights[active].to(cells.dtype)
-        written_cells = (cells.index_select(0, active) * keep[:, None, None]
-                         + take[:, None, None] * project_cells(x[None], projection))
+        written_cells = cells.index_select(0, active) * keep[:, None, None] + take[
+            :, None, None
+        ] * project_cells(x[None], projection)
         return active, cubes, new_sqnorm, new_usage_complement, weights.to(x.dtype), written_cells
 
 
 class ReadGraph(nn.Module):
-    """read.onnx: (feature (1, C, h, w), memory_spectrum, memory_sqnorm, reading_rate ()) -> readout, S, shifts, r, score."""
+    """read.onnx: (feature (1, C, h, w), memory_spectrum, memory_sqnorm, reading_rate ()) -> readout,
+    S, shifts, r, score."""
 
     def __init__(self, steps: FourierMemorySteps) -> None:
         super().__init__()
         self.steps = steps
 
-    def forward(self, feature: torch.Tensor, memory_spectrum: torch.Tensor, memory_sqnorm: torch.Tensor,
-                reading_rate: torch.Tensor | None = None, memory_cells: torch.Tensor | None = None,
-                cell_projection: torch.Tensor | None = None):
-        readout, *rest = self.steps.read(feature[0], memory_spectrum, memory_sqnorm, reading_rate, memory_cells, cell_projection)
+    def forward(
+        self,
+        feature: torch.Tensor,
+        memory_spectrum: torch.Tensor,
+        memory_sqnorm: torch.Tensor,
+        reading_rate: torch.Tensor | None = None,
+        memory_cells: torch.Tensor | None = None,
+        cell_projection: torch.Tensor | None = None,
+    ):
+        readout, *rest = self.steps.read(
+            feature[0], memory_spectrum, memory_sqnorm, reading_rate, memory_cells, cell_projection
+        )
         return (readout.unsqueeze(0), *rest)
 
 
@@ -236,32 +317,61 @@ class StepGraph(nn.Module):
         self.steps = steps
 
     def forward(
-        self, feature: torch.Tensor, memory_spectrum: torch.Tensor, memory_sqnorm: torch.Tensor,
-        usage_complement: torch.Tensor, reading_rate: torch.Tensor | None = None, writing_rate: torch.Tensor | None = None,
-        memory_cells: torch.Tensor | None = None, cell_projection: torch.Tensor | None = None,
+        self,
+        feature: torch.Tensor,
+        memory_spectrum: torch.Tensor,
+        memory_sqnorm: torch.Tensor,
+        usage_complement: torch.Tensor,
+        reading_rate: torch.Tensor | None = None,
+        writing_rate: torch.Tensor | None = None,
+        memory_cells: torch.Tensor | None = None,
+        cell_projection: torch.Tensor | None = None,
     ):
-        readout, *rest = self.steps.step(feature[0], memory_spectrum, memory_sqnorm, usage_complement, reading_rate, writing_rate,
-                                         memory_cells, cell_projection)
+        readout, *rest = self.steps.step(
+            feature[0],
+            memory_spectrum,
+            memory_sqnorm,
+            usage_complement,
+            reading_rate,
+            writing_rate,
+            memory_cells,
+            cell_projection,
+        )
         return (readout.unsqueeze(0), *rest)
 
 
 class WriteGraph(nn.Module):
-    """write.onnx: (feature, memory_spectrum, memory_sqnorm, usage_complement, writing_rate ()) -> new state, writing vector."""
+    """write.onnx: (feature, memory_spectrum, memory_sqnorm, usage_complement, writing_rate ()) -> new
+    state, writing vector."""
 
     def __init__(self, steps: FourierMemorySteps) -> None:
         super().__init__()
         self.steps = steps
 
     def forward(
-        self, feature: torch.Tensor, memory_spectrum: torch.Tensor, memory_sqnorm: torch.Tensor,
-        usage_complement: torch.Tensor, writing_rate: torch.Tensor | None = None, memory_cells: torch.Tensor | None = None,
+        self,
+        feature: torch.Tensor,
+        memory_spectrum: torch.Tensor,
+        memory_sqnorm: torch.Tensor,
+        usage_complement: torch.Tensor,
+        writing_rate: torch.Tensor | None = None,
+        memory_cells: torch.Tensor | None = None,
         cell_projection: torch.Tensor | None = None,
     ):
-        return self.steps.write(feature[0], memory_spectrum, memory_sqnorm, usage_complement, writing_rate, memory_cells,
-                                cell_projection)
+        return self.steps.write(
+            feature[0],
+            memory_spectrum,
+            memory_sqnorm,
+            usage_complement,
+            writing_rate,
+            memory_cells,
+            cell_projection,
+        )
 
 
-def example_inputs(feature_shape: tuple[int, int, int], config: MemoryConfig, seed: int = 0) -> dict[str, torch.Tensor]:
+def example_inputs(
+    feature_shape: tuple[int, int, int], config: MemoryConfig, seed: int = 0
+) -> dict[str, torch.Tensor]:
     """Representative inputs for tracing the graphs (values matter only for the exporter's checks)."""
     generator = torch.Generator().manual_seed(seed)
     channels, height, width = feature_shape
@@ -272,7 +382,9 @@ def example_inputs(feature_shape: tuple[int, int, int], config: MemoryConfig, se
         "memory_cells": torch.randn(size, height * width, projection.shape[1], generator=generator),
         "cell_projection": projection,
         "feature": torch.randn(1, channels, height, width, generator=generator),
-        "memory_spectrum": torch.randn(frequencies, size, 2 * channels, generator=generator, dtype=SIMILARITY_DTYPE),
+        "memory_spectrum": torch.randn(
+            frequencies, size, 2 * channels, generator=generator, dtype=SIMILARITY_DTYPE
+        ),
         "memory_sqnorm": torch.rand(size, generator=generator, dtype=torch.float64) + 1.0,
         "usage_complement": 1.0 - torch.rand(size, generator=generator) * 0.5,
         "reading_rate": torch.tensor(float(reading_rate), dtype=torch.float32),

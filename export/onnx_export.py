@@ -94,7 +94,10 @@ def check_graph(path: Path, input_names: tuple[str, ...], output_names: tuple[st
     inputs = tuple(value.name for value in model.graph.input)
     outputs = tuple(value.name for value in model.graph.output)
     if inputs != tuple(input_names) or outputs != tuple(output_names):
-        raise ExportError(f"{path.name}: graph has inputs {inputs} and outputs {outputs}, expected {input_names} and {output_names}")
+        raise ExportError(
+            f"{path.name}: graph has inputs {inputs} and outputs {outputs}, "
+            f"expected {input_names} and {output_names}"
+        )
     return dict(Counter(node.op_type for node in _all_nodes(model.graph)))
 
 
@@ -106,7 +109,9 @@ def _all_nodes(graph: onnx.GraphProto):
                 yield from _all_nodes(attribute.g)
 
 
-def export_encoder(encoder: nn.Module, width: int, height: int, path: Path, opset: int = DEFAULT_OPSET) -> dict[str, int]:
+def export_encoder(
+    encoder: nn.Module, width: int, height: int, path: Path, opset: int = DEFAULT_OPSET
+) -> dict[str, int]:
     """encoder.onnx: image (1, 3, H, W) float32, preprocessed -> feature (1, C, h, w)."""
     image = torch.zeros(1, 3, height, width)
     return export_graph(encoder, (image,), ("image",), ("feature",), path, opset)
@@ -123,7 +128,11 @@ def export_memory_graphs(
     steps = FourierMemorySteps(feature_shape, config)
     example = example_inputs(feature_shape, config)
     operators = {}
-    for name, module in (("read", ReadGraph(steps)), ("write", WriteGraph(steps)), ("step", StepGraph(steps))):
+    for name, module in (
+        ("read", ReadGraph(steps)),
+        ("write", WriteGraph(steps)),
+        ("step", StepGraph(steps)),
+    ):
         inputs, outputs = graph_signatures(config.score)[name]
         arguments = tuple(example[input_name] for input_name in inputs)
         operators[name] = export_graph(module, arguments, inputs, outputs, directory / f"{name}.onnx", opset)

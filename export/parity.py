@@ -2,9 +2,10 @@
 
 - Encoder: onnxruntime vs the torch encoder on random inputs and on real frames.
 - Memory: a 50-frame online loop (read, score, write) through the runtime's ``MemoryEngine``
-  on the exported graphs (read + write, and the fused step) vs ``vismem.models.memory.VisualMemory``, fed the same features, the
-  reference stepping from the graphs' state at every frame: |score difference|, memory and
-  usage relative error, argmax shifts. The free-running divergence is reported beside them.
+  on the exported graphs (read + write, and the fused step) vs ``vismem.models.memory.VisualMemory``,
+  fed the same features, the reference stepping from the graphs' state at every frame: |score
+  difference|, memory and usage relative error, argmax shifts. The free-running divergence is
+  reported beside them.
 
 Argmax shifts are compared exactly, except where the reference's two candidate correlation
 values are closer than float32 can tell apart (a genuine near-tie; both choices are correct).
@@ -79,7 +80,9 @@ class ParityReport:
     def failures(self) -> list[str]:
         problems = []
         if self.encoder_max_rel_diff > ENCODER_TOLERANCE:
-            problems.append(f"encoder differs by {self.encoder_max_rel_diff:.2e} (relative) > {ENCODER_TOLERANCE:g}")
+            problems.append(
+                f"encoder differs by {self.encoder_max_rel_diff:.2e} (relative) > {ENCODER_TOLERANCE:g}"
+            )
         if self.score_max_abs_diff > SCORE_TOLERANCE:
             problems.append(f"score differs by {self.score_max_abs_diff:.2e} > {SCORE_TOLERANCE:g}")
         if self.memory_max_rel_error > MEMORY_TOLERANCE:
@@ -106,7 +109,9 @@ def check_encoder(
         got = extractor.encode(image)
         difference = float(np.abs(got - expected).max())
         scale = float(np.abs(expected).max()) or 1.0
-        cosine = float(np.dot(got.ravel(), expected.ravel()) / (np.linalg.norm(got) * np.linalg.norm(expected) + 1e-30))
+        cosine = float(
+            np.dot(got.ravel(), expected.ravel()) / (np.linalg.norm(got) * np.linalg.norm(expected) + 1e-30)
+        )
         report.encoder_max_abs_diff = max(report.encoder_max_abs_diff, difference)
         report.encoder_max_rel_diff = max(report.encoder_max_rel_diff, difference / scale)
         report.encoder_min_cosine = min(report.encoder_min_cosine, cosine)
@@ -128,7 +133,10 @@ def _assign(memory: VisualMemory, state: MemoryState) -> None:
 
 
 def _write_with_flipped_branch(
-    reference: VisualMemory, x: torch.Tensor, plain: tuple[torch.Tensor, torch.Tensor], ambiguous: torch.Tensor
+    reference: VisualMemory,
+    x: torch.Tensor,
+    plain: tuple[torch.Tensor, torch.Tensor],
+    ambiguous: torch.Tensor,
 ) -> tuple[np.ndarray, np.ndarray]:
     """The reference's write of x had the ambiguous w_i < u_i comparisons gone the other way."""
     unused = reference.usage_complement
@@ -159,8 +167,12 @@ def check_memory_loop(
     for feature in features:
         x = torch.from_numpy(feature[0])
         _assign(reference, engine.state())
-        correlation = cross_correlation(x, reference.memory).flatten(1)  # what the read sees, before the write
-        plain = addressing_weights(cube_cosine(x, reference.memory), config.writing_rate, config.tangent_write)
+        correlation = cross_correlation(x, reference.memory).flatten(
+            1
+        )  # what the read sees, before the write
+        plain = addressing_weights(
+            cube_cosine(x, reference.memory), config.writing_rate, config.tangent_write
+        )
         plain = (plain[0].float(), plain[1].float())
         # Only a branch whose two outcomes differ (w_i u_i not negligible) can flip the write.
         unused = reference.usage_complement
@@ -201,7 +213,9 @@ def check_memory_loop(
             usage_error = min(usage_error, float(np.abs(current.usage - other_usage).max()))
         report.memory_max_rel_error = max(report.memory_max_rel_error, memory_error)
         report.usage_max_abs_error = max(report.usage_max_abs_error, usage_error)
-        report.free_running_score_max_abs_diff = max(report.free_running_score_max_abs_diff, abs(got.score - float(free_score)))
+        report.free_running_score_max_abs_diff = max(
+            report.free_running_score_max_abs_diff, abs(got.score - float(free_score))
+        )
         report.free_running_memory_rel_error = max(
             report.free_running_memory_rel_error, _relative_error(current.memory, free_running.memory.numpy())
         )

@@ -69,7 +69,9 @@ def _median_ms(session, image: np.ndarray, runs: int = 30) -> float:
     return float(np.median(samples))
 
 
-def quantize_encoder(bundle: Bundle, out_path: Path, frames_bgr: list[np.ndarray], threads: int | None = 2) -> dict:
+def quantize_encoder(
+    bundle: Bundle, out_path: Path, frames_bgr: list[np.ndarray], threads: int | None = 2
+) -> dict:
     """Write an INT8 copy of the bundle's encoder; returns speed and feature-agreement numbers."""
     if len(frames_bgr) < 2:
         raise VismemError("INT8 calibration needs at least 2 frames")
@@ -81,7 +83,9 @@ def quantize_encoder(bundle: Bundle, out_path: Path, frames_bgr: list[np.ndarray
     # process uses onnxruntime's global thread pool (vismem.runtime.engine): a fresh interpreter.
     context = multiprocessing.get_context("spawn")
     with context.Pool(1) as pool:
-        failure = pool.apply(_quantize_in_child, (str(bundle.graph_path("encoder")), str(out_path), calibration))
+        failure = pool.apply(
+            _quantize_in_child, (str(bundle.graph_path("encoder")), str(out_path), calibration)
+        )
     if failure:
         raise VismemError(f"INT8 quantization of {bundle.graph_path('encoder')} failed: {failure}")
     int8 = open_session(out_path, fp32.providers, threads)

@@ -154,7 +154,9 @@ def is_training_checkpoint(path: str | Path) -> bool:
     return isinstance(record, Mapping) and record.get("format") == CHECKPOINT_FORMAT
 
 
-def read_checkpoint(path: str | Path, map_location: str | torch.device = "cpu") -> tuple[dict[str, Any], dict[str, Any]]:
+def read_checkpoint(
+    path: str | Path, map_location: str | torch.device = "cpu"
+) -> tuple[dict[str, Any], dict[str, Any]]:
     """(record, config) of a training checkpoint; ValueError naming the file if it is not one."""
     path = Path(path)
     try:
@@ -165,7 +167,10 @@ def read_checkpoint(path: str | Path, map_location: str | torch.device = "cpu") 
     if not isinstance(record, Mapping) or record.get("format") != CHECKPOINT_FORMAT:
         raise ValueError(f"{path} is not a vismem training checkpoint")
     if record.get("format_version") != CHECKPOINT_VERSION:
-        raise ValueError(f"{path}: checkpoint format version {record.get('format_version')!r}, this vismem reads {CHECKPOINT_VERSION}")
+        raise ValueError(
+            f"{path}: checkpoint format version {record.get('format_version')!r}, "
+            f"this vismem reads {CHECKPOINT_VERSION}"
+        )
     config = json.loads(record["config"])
     return dict(record), config
 
@@ -174,7 +179,9 @@ def load_autoencoder(path: str | Path) -> tuple[Autoencoder, dict[str, Any]]:
     """The autoencoder of a training checkpoint (CPU, eval mode) and the checkpoint's config."""
     record, config = read_checkpoint(path)
     model_config = config["model"]
-    model = Autoencoder(model_config["encoder"], None, model_config["decoder_width"], model_config["train_encoder"])
+    model = Autoencoder(
+        model_config["encoder"], None, model_config["decoder_width"], model_config["train_encoder"]
+    )
     try:
         model.load_state_dict(record["model"], strict=True)
     except RuntimeError as error:

@@ -48,7 +48,9 @@ class ReadResult:
     score: torch.Tensor | None = None  # the frame's interest, from the read before the write
 
 
-def addressing_logits(similarity: torch.Tensor, rate: float | torch.Tensor, tangent: bool = True) -> torch.Tensor:
+def addressing_logits(
+    similarity: torch.Tensor, rate: float | torch.Tensor, tangent: bool = True
+) -> torch.Tensor:
     """rate * tan(pi/2 * s) (eqs. writing-vector, reading-vector); rate * s without the tangent.
 
     The tangent is taken as cot(pi/2 (1 - s)), which stays finite and exact as s approaches 1 (a
@@ -59,7 +61,9 @@ def addressing_logits(similarity: torch.Tensor, rate: float | torch.Tensor, tang
     return rate * half_pi_cotangent((1.0 - similarity).clamp(SIMILARITY_CLIP, 2.0 - SIMILARITY_CLIP))
 
 
-def sharpened_softmax(similarity: torch.Tensor, rate: float | torch.Tensor, tangent: bool = True) -> torch.Tensor:
+def sharpened_softmax(
+    similarity: torch.Tensor, rate: float | torch.Tensor, tangent: bool = True
+) -> torch.Tensor:
     """softmax(rate * tan(pi/2 * s)) - the paper's sparse addressing (the reading vector)."""
     logits = addressing_logits(similarity, rate, tangent)
     exponent = torch.exp(logits - logits.amax(dim=0))
@@ -69,7 +73,8 @@ def sharpened_softmax(similarity: torch.Tensor, rate: float | torch.Tensor, tang
 def addressing_weights(
     similarity: torch.Tensor, rate: float | torch.Tensor, tangent: bool = True
 ) -> tuple[torch.Tensor, torch.Tensor]:
-    """The sharpened softmax and its complement 1 - softmax, each to its own relative precision (the writing vector)."""
+    """The sharpened softmax and its complement 1 - softmax, each to its own relative precision (the
+    writing vector)."""
     logits = addressing_logits(similarity, rate, tangent)
     return normalised_with_complement(torch.exp(logits - logits.amax(dim=0)))
 
@@ -90,7 +95,8 @@ def half_pi_cotangent(dissimilarity: torch.Tensor) -> torch.Tensor:
     """
     x = dissimilarity * (math.pi / 2 ** (_TAN_HALVINGS + 1))
     square = x * x
-    # tan x = x + x^3/3 + 2x^5/15 + 17x^7/315 + 62x^9/2835 + 1382x^11/155925 (next term < 1e-17 for x <= pi/64)
+    # tan x = x + x^3/3 + 2x^5/15 + 17x^7/315 + 62x^9/2835 + 1382x^11/155925
+    # (next term < 1e-17 for x <= pi/64)
     series = 1382.0 / 155925.0
     for coefficient in (62.0 / 2835.0, 17.0 / 315.0, 2.0 / 15.0, 1.0 / 3.0, 1.0):
         series = series * square + coefficient
@@ -115,7 +121,10 @@ def normalised_with_complement(values: torch.Tensor) -> tuple[torch.Tensor, torc
 
 
 def usage_corrected(
-    weights: torch.Tensor, complement: torch.Tensor, usage_complement: torch.Tensor, flipped: torch.Tensor | None = None
+    weights: torch.Tensor,
+    complement: torch.Tensor,
+    usage_complement: torch.Tensor,
+    flipped: torch.Tensor | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """Eq. (writing-update) in complements: where w_i < u_i, w_i <- w_i (1 - u_i), renormalised.
 
@@ -134,7 +143,8 @@ def usage_corrected(
 
 
 def cube_cosine(x: torch.Tensor, memory: torch.Tensor) -> torch.Tensor:
-    """D_i = cos(x, M_i) over all C*h*w values (eq. cosine), for every cube at once, in ``SIMILARITY_DTYPE``."""
+    """D_i = cos(x, M_i) over all C*h*w values (eq. cosine), for every cube at once, in
+    ``SIMILARITY_DTYPE``."""
     x, memory = x.to(SIMILARITY_DTYPE), memory.to(SIMILARITY_DTYPE)
     inner = torch.einsum("chw,nchw->n", x, memory)
     return inner / (_norm(x.flatten()) * _norm(memory.flatten(1), dim=1))
@@ -210,7 +220,10 @@ def nearest_cell_novelty(cells: torch.Tensor, memory_cells: torch.Tensor) -> tor
 
 
 def frame_score(
-    x: torch.Tensor, readout: torch.Tensor, config: MemoryConfig, memory_cells: torch.Tensor | None = None,
+    x: torch.Tensor,
+    readout: torch.Tensor,
+    config: MemoryConfig,
+    memory_cells: torch.Tensor | None = None,
     projection: torch.Tensor | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """The frame's interest score in the config's mode, and its per-cell map (h, w) for the saved frames.
@@ -230,7 +243,11 @@ def frame_score(
 
 def _norm(tensor: torch.Tensor, dim: int | None = None) -> torch.Tensor:
     # Every reduction names its axis: onnxruntime 1.16-1.17 fail on reductions without axes.
-    norm = torch.linalg.vector_norm(tensor.flatten(), dim=0) if dim is None else torch.linalg.vector_norm(tensor, dim=dim)
+    norm = (
+        torch.linalg.vector_norm(tensor.flatten(), dim=0)
+        if dim is None
+        else torch.linalg.vector_norm(tensor, dim=dim)
+    )
     return norm.clamp_min(NORM_EPS)
 
 
@@ -268,7 +285,8 @@ class VisualMemory(nn.Module):
 
     @torch.no_grad()
     def reset(self, generator: torch.Generator | None = None) -> None:
-        """Random memory (Kaiming-uniform over each cube's C*h*w fan-in, as the reference code) and zero usage."""
+        """Random memory (Kaiming-uniform over each cube's C*h*w fan-in, as the reference code) and zero
+        usage."""
         fan_in = self.memory[0].numel()
         bound = math.sqrt(6.0 / fan_in)
         self.memory.uniform_(-bound, bound, generator=generator)
@@ -294,7 +312,9 @@ class VisualMemory(nn.Module):
             best, flat_index = correlation.flatten(1).max(dim=1)
             width = correlation.shape[-1]
             shifts = torch.stack((flat_index // width, flat_index % width), dim=1)
-            norms = _norm(x.flatten().to(SIMILARITY_DTYPE)) * _norm(memory.flatten(1).to(SIMILARITY_DTYPE), dim=1)
+            norms = _norm(x.flatten().to(SIMILARITY_DTYPE)) * _norm(
+                memory.flatten(1).to(SIMILARITY_DTYPE), dim=1
+            )
             similarity = best / norms
             aligned = align_cubes(memory, shifts)
         else:
@@ -307,22 +327,31 @@ class VisualMemory(nn.Module):
         return ReadResult(readout=readout, similarity=similarity, shifts=shifts, weights=weights)
 
     @torch.no_grad()
-    def assign(self, memory: torch.Tensor, usage: torch.Tensor | None = None,
-               usage_complement: torch.Tensor | None = None) -> None:
-        """Set the state from the usage's complement, or from a usage alone (its complement taken as 1 - it)."""
+    def assign(
+        self,
+        memory: torch.Tensor,
+        usage: torch.Tensor | None = None,
+        usage_complement: torch.Tensor | None = None,
+    ) -> None:
+        """Set the state from the usage's complement, or from a usage alone (its complement taken as
+        1 - it)."""
         self.memory.copy_(memory)
-        self.usage_complement.copy_(1.0 - usage.to(self.usage_complement.dtype) if usage_complement is None
-                                    else usage_complement)
+        self.usage_complement.copy_(
+            1.0 - usage.to(self.usage_complement.dtype) if usage_complement is None else usage_complement
+        )
 
     @torch.no_grad()
     def writing_vectors(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """The writing vector w (eqs. writing-vector, writing-update) and its complement 1 - w, each to
         its own relative precision, without writing."""
         x = self._check(x)
-        weights, complement = addressing_weights(cube_cosine(x, self.memory), self.config.writing_rate,
-                                                 self.config.tangent_write)
+        weights, complement = addressing_weights(
+            cube_cosine(x, self.memory), self.config.writing_rate, self.config.tangent_write
+        )
         if self.config.use_usage:
-            weights, complement = usage_corrected(weights, complement, self.usage_complement.to(SIMILARITY_DTYPE))
+            weights, complement = usage_corrected(
+                weights, complement, self.usage_complement.to(SIMILARITY_DTYPE)
+            )
         return weights.to(self.memory.dtype), complement.to(self.memory.dtype)
 
     @torch.no_grad()
@@ -336,7 +365,8 @@ class VisualMemory(nn.Module):
 
     @torch.no_grad()
     def score(self, x: torch.Tensor, readout: torch.Tensor) -> torch.Tensor:
-        """Interest of a frame in the config's score mode (the paper's: 1 - mean over channels of cos(x_c, f_c))."""
+        """Interest of a frame in the config's score mode (the paper's: 1 - mean over channels of
+        cos(x_c, f_c))."""
         return self.score_and_map(x, readout)[0]
 
     @torch.no_grad()
@@ -344,7 +374,9 @@ class VisualMemory(nn.Module):
         """The score and its per-cell map (h, w), against the memory as it is now."""
         x = self._check(x)
         if self.config.score == "nearest_cell":
-            return frame_score(x, readout, self.config, project_cells(self.memory, self.projection), self.projection)
+            return frame_score(
+                x, readout, self.config, project_cells(self.memory, self.projection), self.projection
+            )
         return frame_score(x, readout, self.config)
 
     @torch.no_grad()

@@ -84,7 +84,24 @@ MOBILENET_V3_BN_MOMENTUM = 0.01
 # =================================================================================
 # Configuration "D" of Simonyan & Zisserman: conv widths, "M" = 2x2 max pool.
 _VGG16_CFG: tuple[int | str, ...] = (
-    64, 64, "M", 128, 128, "M", 256, 256, 256, "M", 512, 512, 512, "M", 512, 512, 512, "M",
+    64,
+    64,
+    "M",
+    128,
+    128,
+    "M",
+    256,
+    256,
+    256,
+    "M",
+    512,
+    512,
+    512,
+    "M",
+    512,
+    512,
+    512,
+    "M",
 )
 
 
@@ -250,8 +267,13 @@ class _ConvBNAct(nn.Sequential):
     ) -> None:
         layers: list[nn.Module] = [
             nn.Conv2d(
-                in_channels, out_channels, kernel_size, stride,
-                padding=(kernel_size - 1) // 2, groups=groups, bias=False,
+                in_channels,
+                out_channels,
+                kernel_size,
+                stride,
+                padding=(kernel_size - 1) // 2,
+                groups=groups,
+                bias=False,
             ),
             _mbv3_bn(out_channels),
         ]
@@ -320,7 +342,9 @@ class InvertedResidual(nn.Module):
         layers: list[nn.Module] = []
         if mid != cin:
             layers.append(_ConvBNAct(cin, mid, kernel_size=1, activation=act))
-        layers.append(_ConvBNAct(mid, mid, kernel_size=cfg.kernel, stride=cfg.stride, groups=mid, activation=act))
+        layers.append(
+            _ConvBNAct(mid, mid, kernel_size=cfg.kernel, stride=cfg.stride, groups=mid, activation=act)
+        )
         if cfg.use_se:
             layers.append(SqueezeExcitation(mid, _make_divisible(mid // 4)))
         layers.append(_ConvBNAct(mid, cout, kernel_size=1, activation=None))
@@ -378,9 +402,7 @@ class MobileNetV3(nn.Module):
 
 def mobilenet_v3_small(num_classes: int = NUM_CLASSES) -> MobileNetV3:
     """MobileNetV3-Small (width 1.0), randomly initialised like torchvision's."""
-    return MobileNetV3(
-        _MBV3_SMALL_BNECKS, _make_divisible(_MBV3_SMALL_LAST_CHANNEL), num_classes=num_classes
-    )
+    return MobileNetV3(_MBV3_SMALL_BNECKS, _make_divisible(_MBV3_SMALL_LAST_CHANNEL), num_classes=num_classes)
 
 
 # =================================================================================
@@ -422,7 +444,10 @@ def resnet18_features(model: ResNet) -> BackboneFeatures:
 def mobilenet_v3_small_features(model: MobileNetV3) -> BackboneFeatures:
     """MobileNetV3-Small ``features`` (up to the 576-channel 1x1 conv): stride 32."""
     return BackboneFeatures(
-        "mobilenet_v3_small", {"features": model.features}, FEATURE_CHANNELS["mobilenet_v3_small"], FEATURE_STRIDE
+        "mobilenet_v3_small",
+        {"features": model.features},
+        FEATURE_CHANNELS["mobilenet_v3_small"],
+        FEATURE_STRIDE,
     )
 
 
@@ -442,7 +467,11 @@ BACKBONES: dict[str, BackboneSpec] = {
     "vgg16": BackboneSpec(vgg16, vgg16_features, 512, FEATURE_STRIDE, "vgg16-397923af.pth"),
     "resnet18": BackboneSpec(resnet18, resnet18_features, 512, FEATURE_STRIDE, "resnet18-f37072fd.pth"),
     "mobilenet_v3_small": BackboneSpec(
-        mobilenet_v3_small, mobilenet_v3_small_features, 576, FEATURE_STRIDE, "mobilenet_v3_small-047dcff4.pth"
+        mobilenet_v3_small,
+        mobilenet_v3_small_features,
+        576,
+        FEATURE_STRIDE,
+        "mobilenet_v3_small-047dcff4.pth",
     ),
 }
 

@@ -26,9 +26,10 @@ from __future__ import annotations
 
 import math
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 import torch
 import torch.nn.functional as F
@@ -351,7 +352,8 @@ def _log_epoch(
     if len(progress.skipped) > reported:
         example = sorted(progress.skipped)[0]
         log(
-            f"skipped {len(progress.skipped)} image(s) that failed to decode (counted, not fatal), e.g. {example}"
+            f"skipped {len(progress.skipped)} image(s) that failed to decode (counted, not fatal), "
+            f"e.g. {example}"
         )
     return max(reported, len(progress.skipped))
 
@@ -394,14 +396,16 @@ def _encoder_for(config: TrainConfig) -> EncoderInfo:
 
 
 def _prepare_run_folder(config: TrainConfig, job: Distributed) -> tuple[Path, Path]:
-    """(last.pt, best.pt) in ``--out``; a checkpoint there is only continued (--resume) or replaced (--force)."""
+    """(last.pt, best.pt) in ``--out``; a checkpoint there is only continued (--resume) or replaced
+    (--force)."""
     last_path, best_path = config.out / "last.pt", config.out / "best.pt"
     resume = config.resume
     if resume is not None and not resume.is_file():
         raise VismemError(f"--resume {resume}: no checkpoint there")
     if resume is None and last_path.exists() and not config.force:
         raise VismemError(
-            f"--out {config.out}: holds a checkpoint already; pass --resume to continue or --force to start over"
+            f"--out {config.out}: holds a checkpoint already; pass --resume to continue "
+            "or --force to start over"
         )
     if resume is None and config.force and job.master:  # start over: no stale best.pt from an older run
         for stale in (last_path, best_path, last_path.with_suffix(".json"), best_path.with_suffix(".json")):
@@ -421,7 +425,8 @@ def _autoencoder(config: TrainConfig) -> Autoencoder:
 def _resume(
     config: TrainConfig, model: Autoencoder, progress: Progress, log: Callable[[str], None]
 ) -> dict[str, Any]:
-    """Load ``--resume``'s weights and progress into ``model`` and ``progress``; its record, for the optimiser."""
+    """Load ``--resume``'s weights and progress into ``model`` and ``progress``; its record, for the
+    optimiser."""
     resume = config.resume
     try:
         record, saved = read_checkpoint(resume)
@@ -486,7 +491,8 @@ def _log_plan(
         f"{trainable / 1e6:.2f}M trainable parameters; input {config.input_width}x{config.input_height}"
     )
     log(
-        f"training: {len(data.train_set)} images, {len(data.train_loader)} steps/epoch x {config.epochs} epochs, "
+        f"training: {len(data.train_set)} images, {len(data.train_loader)} steps/epoch "
+        f"x {config.epochs} epochs, "
         f"batch {config.batch_size} x {job.world_size} process(es) on {job.device.type}"
         + (" with SyncBatchNorm" if sync_bn else "")
     )

@@ -200,7 +200,8 @@ def _hold_out(items: list[Item], config: TrainConfig, parts: list[str]) -> tuple
     """(train, val): ``val_fraction`` of the items, chosen by the seed, at least one each."""
     if len(items) < 2:
         raise VismemError(
-            f"--data {config.data[0]}: only {len(items)} image; need 2 or more (one is held out for validation)"
+            f"--data {config.data[0]}: only {len(items)} image; need 2 or more "
+            "(one is held out for validation)"
         )
     order = np.random.default_rng(config.seed).permutation(len(items))
     held = max(1, int(round(len(items) * config.val_fraction)))

@@ -86,7 +86,8 @@ def checkpoint_metadata(
 def save_preview(
     model: Autoencoder, datasets: list[FrameDataset], info: EncoderInfo, path: Path, count: int = 8
 ) -> Path:
-    """A PNG: for each dataset, a row of ``count`` of its images (spread evenly over it) above their reconstructions."""
+    """A PNG: for each dataset, a row of ``count`` of its images (spread evenly over it) above their
+    reconstructions."""
     device = next(model.parameters()).device
     was_training = model.training
     model.eval()
@@ -110,7 +111,8 @@ def save_preview(
 
 
 def _tile_row(batch: torch.Tensor, count: int) -> np.ndarray:
-    """(B, 3, H, W) 0..1 pixels -> one row of ``count`` tiles with a white 2 px border (blank tiles pad it)."""
+    """(B, 3, H, W) 0..1 pixels -> one row of ``count`` tiles with a white 2 px border (blank tiles
+    pad it)."""
     tiles = [
         np.pad(tile.permute(1, 2, 0).numpy(), ((2, 2), (2, 2), (0, 0)), constant_values=1.0) for tile in batch
     ]
@@ -131,7 +133,8 @@ def state_digest(model: nn.Module) -> str:
 
 
 def write_debug_record(model: nn.Module, job: Distributed, epoch: int, step: int, checkpoints: int) -> None:
-    """With ``DEBUG_ENV`` set: this rank's progress and weight digest as ``rankN.json`` (tests compare ranks)."""
+    """With ``DEBUG_ENV`` set: this rank's progress and weight digest as ``rankN.json`` (tests compare
+    ranks)."""
     folder = os.environ.get(DEBUG_ENV)
     if not folder:
         return

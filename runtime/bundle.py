@@ -27,10 +27,11 @@ FORMAT = "vismem-bundle"
 FORMAT_VERSION = 4
 """Version 4: graphs every onnxruntime from 1.16 loads (IR 8, no one-sided inverse DFT); the write
 carries the usage as its complement 1 - u (``usage_complement``), exact where u rounds to 1; golden
-records for ``vismem check``. Version 3: the write graphs return only the cubes they change (``written_cubes``,
-``written_spectra``), which the runtime puts back in place; the read returns ``score_map``; the
-score mode (global, top-k density, nearest cell) is in the manifest. Version 2 made the reading and
-writing rates scalar graph inputs (live tuning). Older bundles must be re-exported."""
+records for ``vismem check``. Version 3: the write graphs return only the cubes they change
+(``written_cubes``, ``written_spectra``), which the runtime puts back in place; the read returns
+``score_map``; the score mode (global, top-k density, nearest cell) is in the manifest. Version 2
+made the reading and writing rates scalar graph inputs (live tuning). Older bundles must be
+re-exported."""
 MANIFEST = "manifest.json"
 INITIAL_STATE = "memory.npz"
 
@@ -64,11 +65,28 @@ def graph_signatures(score: str = "global") -> dict[str, tuple[tuple[str, ...], 
     )
     write = (
         ("feature", "memory_spectrum", "memory_sqnorm", "usage_complement", "writing_rate", *extra_inputs),
-        ("written_cubes", "written_spectra", "new_memory_sqnorm", "new_usage_complement", "write_weights",
-         *(("written_cells",) if cells else ())),
+        (
+            "written_cubes",
+            "written_spectra",
+            "new_memory_sqnorm",
+            "new_usage_complement",
+            "write_weights",
+            *(("written_cells",) if cells else ()),
+        ),
     )
     # The online loop's fused read-score-write: the state, both rates; the read's and write's outputs.
-    step = (("feature", "memory_spectrum", "memory_sqnorm", "usage_complement", "reading_rate", "writing_rate", *extra_inputs), read[1] + write[1])
+    step = (
+        (
+            "feature",
+            "memory_spectrum",
+            "memory_sqnorm",
+            "usage_complement",
+            "reading_rate",
+            "writing_rate",
+            *extra_inputs,
+        ),
+        read[1] + write[1],
+    )
     return {"encoder": (("image",), ("feature",)), "read": read, "write": write, "step": step}
 
 
@@ -147,7 +165,10 @@ class Bundle:
             raise BundleError(f"{path}: unreadable cell projection ({error})") from None
         expected = (self.feature_shape[0], self.memory.cell_channels)
         if projection.dtype != np.float32 or projection.shape != expected:
-            raise BundleError(f"{path}: cell projection must be float32 {expected}, got {projection.dtype} {projection.shape}")
+            raise BundleError(
+                f"{path}: cell projection must be float32 {expected}, "
+                f"got {projection.dtype} {projection.shape}"
+            )
         return projection
 
     def graph_path(self, name: str) -> Path:
@@ -194,7 +215,10 @@ def _score_spec(score: dict[str, Any], where: str) -> tuple[dict[str, Any], floa
     if mode == "nearest_cell":
         fields["cell_channels"] = _require(score, "cell_channels", int, where)
     if cells < 1 or fields.get("cell_channels", 1) < 1:
-        raise BundleError(f"{where}: score cells and cell_channels must be >= 1, got {cells} and {fields.get('cell_channels')}")
+        raise BundleError(
+            f"{where}: score cells and cell_channels must be >= 1, "
+            f"got {cells} and {fields.get('cell_channels')}"
+        )
     threshold = float(_require(score, "event_threshold", (int, float), where))
     if not 0.0 < threshold <= 2.0:
         raise BundleError(f"{where}: event_threshold must be in (0, 2], got {threshold}")
@@ -232,9 +256,14 @@ def _portability_spec(manifest: dict[str, Any], where: str) -> Portability:
     where = f"{where} portability"
     tested = _require(portability, "onnxruntime_tested", list, where)
     if len(tested) != 2 or not all(isinstance(v, str) and len(release(v)) >= 2 for v in tested):
-        raise BundleError(f"{where}: onnxruntime_tested must be [oldest, newest] release strings, got {tested!r}")
+        raise BundleError(
+            f"{where}: onnxruntime_tested must be [oldest, newest] release strings, got {tested!r}"
+        )
     golden = _require(portability, "golden", dict, where)
-    tolerances = [float(_require(golden, key, (int, float), f"{where} golden")) for key in ("tolerance", "sequence_tolerance")]
+    tolerances = [
+        float(_require(golden, key, (int, float), f"{where} golden"))
+        for key in ("tolerance", "sequence_tolerance")
+    ]
     if not all(0.0 < value < 1.0 for value in tolerances):
         raise BundleError(f"{where} golden: tolerances must be in (0, 1), got {tolerances}")
     if _require(golden, "file", str, f"{where} golden") != GOLDEN:
@@ -253,7 +282,9 @@ def parse_manifest(
         hint = ""
         if isinstance(version, int) and not isinstance(version, bool) and version < FORMAT_VERSION:
             hint = " (an older bundle: re-export it with 'vismem export --out DIR --force')"
-        raise BundleError(f"{where}: bundle format version {version!r}, this vismem reads version {FORMAT_VERSION}{hint}")
+        raise BundleError(
+            f"{where}: bundle format version {version!r}, this vismem reads version {FORMAT_VERSION}{hint}"
+        )
     spec = _require(manifest, "input", dict, where)
     input_spec = InputSpec(
         width=_require(spec, "width", int, f"{where} input"),
@@ -266,14 +297,20 @@ def parse_manifest(
     if input_spec.width < 1 or input_spec.height < 1:
         raise BundleError(f"{where}: input size must be positive, got {input_spec.width}x{input_spec.height}")
     if input_spec.channel_order not in ("RGB", "BGR"):
-        raise BundleError(f"{where}: input channel_order must be RGB or BGR, got {input_spec.channel_order!r}")
+        raise BundleError(
+            f"{where}: input channel_order must be RGB or BGR, got {input_spec.channel_order!r}"
+        )
     if len(input_spec.mean) != 3 or len(input_spec.std) != 3 or min(input_spec.std) <= 0:
         raise BundleError(f"{where}: input mean and std must be 3 values each, std > 0")
     feature = _require(manifest, "feature", dict, where)
-    feature_shape = tuple(_require(feature, key, int, f"{where} feature") for key in ("channels", "height", "width"))
+    feature_shape = tuple(
+        _require(feature, key, int, f"{where} feature") for key in ("channels", "height", "width")
+    )
     if min(feature_shape) < 1:
         raise BundleError(f"{where}: feature shape must be positive, got {feature_shape}")
-    memory_config, event_threshold = _memory_config(_require(manifest, "memory", dict, where), f"{where} memory")
+    memory_config, event_threshold = _memory_config(
+        _require(manifest, "memory", dict, where), f"{where} memory"
+    )
     graphs = _require(manifest, "graphs", dict, where)
     for name in REQUIRED_GRAPHS:
         if name not in graphs:
@@ -286,7 +323,8 @@ def parse_manifest(
         _require(graph, "file", str, f"{where} graph {name}")
         if tuple(graph.get("inputs", ())) != inputs or tuple(graph.get("outputs", ())) != outputs:
             raise BundleError(
-                f"{where}: graph '{name}' has inputs {graph.get('inputs')} and outputs {graph.get('outputs')}, "
+                f"{where}: graph '{name}' has inputs {graph.get('inputs')} "
+                f"and outputs {graph.get('outputs')}, "
                 f"expected {list(inputs)} and {list(outputs)}"
             )
     _require(manifest, "files", dict, where)
@@ -310,10 +348,15 @@ def load_bundle(path: str | Path, golden: bool = True) -> Bundle:
         raise BundleError(f"{manifest_path}: unreadable manifest ({error})") from None
     if not isinstance(manifest, dict):
         raise BundleError(f"{manifest_path}: manifest must be a JSON object")
-    input_spec, feature_shape, memory_config, event_threshold, portability = parse_manifest(manifest, str(manifest_path))
+    input_spec, feature_shape, memory_config, event_threshold, portability = parse_manifest(
+        manifest, str(manifest_path)
+    )
     _check_onnxruntime(path, portability)
     listed = manifest["files"]
-    needed = {graph["file"] for graph in manifest["graphs"].values()} | {INITIAL_STATE, *((GOLDEN,) if golden else ())}
+    needed = {graph["file"] for graph in manifest["graphs"].values()} | {
+        INITIAL_STATE,
+        *((GOLDEN,) if golden else ()),
+    }
     if memory_config.score == "nearest_cell":
         needed.add(CELL_PROJECTION)
     for name in sorted(needed - set(listed)):
@@ -326,8 +369,15 @@ def load_bundle(path: str | Path, golden: bool = True) -> Bundle:
             raise BundleError(f"{file_path}: missing from the bundle")
         if sha256_file(file_path) != expected:
             raise BundleError(f"{file_path}: sha256 does not match the manifest (truncated or modified)")
-    return Bundle(path=path, manifest=manifest, input=input_spec, feature_shape=feature_shape, memory=memory_config,
-                  event_threshold=event_threshold, portability=portability)
+    return Bundle(
+        path=path,
+        manifest=manifest,
+        input=input_spec,
+        feature_shape=feature_shape,
+        memory=memory_config,
+        event_threshold=event_threshold,
+        portability=portability,
+    )
 
 
 def _check_onnxruntime(path: Path, portability: Portability) -> None:
@@ -341,5 +391,11 @@ def _check_onnxruntime(path: Path, portability: Portability) -> None:
             f"this is {onnxruntime.__version__}: pip install 'onnxruntime>={oldest}'"
         )
     if release(onnxruntime.__version__)[:2] > release(newest)[:2]:
-        log.info("onnxruntime %s is newer than the releases %s was tested on (%s to %s); "
-                 "'vismem check' tells whether it reproduces the export", onnxruntime.__version__, path, oldest, newest)
+        log.info(
+            "onnxruntime %s is newer than the releases %s was tested on (%s to %s); "
+            "'vismem check' tells whether it reproduces the export",
+            onnxruntime.__version__,
+            path,
+            oldest,
+            newest,
+        )

@@ -48,9 +48,15 @@ def resolve_providers(requested: list[str] | None) -> list[str]:
     for name in requested or ["cpu"]:
         provider = PROVIDER_ALIASES.get(name.lower(), name)
         if provider not in PROVIDER_ALIASES.values():
-            raise VismemError(f"unknown execution provider {name!r}; choose from {', '.join(PROVIDER_ALIASES)}")
+            raise VismemError(
+                f"unknown execution provider {name!r}; choose from {', '.join(PROVIDER_ALIASES)}"
+            )
         if provider not in available:
-            log.warning("execution provider %s is not available in this onnxruntime (has %s); skipped", provider, available)
+            log.warning(
+                "execution provider %s is not available in this onnxruntime (has %s); skipped",
+                provider,
+                available,
+            )
             continue
         if provider not in chosen:
             chosen.append(provider)
@@ -86,7 +92,11 @@ def _use_global_pool(threads: int | None) -> bool:
         ort.set_global_thread_pool_sizes(wanted, 1)
         _global_threads = wanted
     elif wanted != _global_threads:
-        log.warning("onnxruntime thread pool already has %s threads; ignoring --threads %s", _global_threads or "default", wanted)
+        log.warning(
+            "onnxruntime thread pool already has %s threads; ignoring --threads %s",
+            _global_threads or "default",
+            wanted,
+        )
     return True
 
 
@@ -133,15 +143,22 @@ class ReadResult:
 
 
 class MemoryEngine:
-    """The bundle's read, write and step graphs over a memory state held in host arrays onnxruntime reads in place."""
+    """The bundle's read, write and step graphs over a memory state held in host arrays onnxruntime
+    reads in place."""
 
     def __init__(
-        self, bundle: Bundle, state: MemoryState, providers: list[str] | None = None, threads: int | None = None
+        self,
+        bundle: Bundle,
+        state: MemoryState,
+        providers: list[str] | None = None,
+        threads: int | None = None,
     ) -> None:
         self.bundle = bundle
         self.providers = resolve_providers(providers)
         self._signatures = bundle.signatures  # built once: _run looks them up every frame
-        self.device = "cuda" if self.providers[0] in ("CUDAExecutionProvider", "TensorrtExecutionProvider") else "cpu"
+        self.device = (
+            "cuda" if self.providers[0] in ("CUDAExecutionProvider", "TensorrtExecutionProvider") else "cpu"
+        )
         self.read_session = open_session(bundle.graph_path("read"), self.providers, threads)
         self.write_session = open_session(bundle.graph_path("write"), self.providers, threads)
         self.step_session = open_session(bundle.graph_path("step"), self.providers, threads)
@@ -188,7 +205,10 @@ class MemoryEngine:
         inputs, outputs = self._signatures[name]
         have = (tuple(i.name for i in session.get_inputs()), tuple(o.name for o in session.get_outputs()))
         if have != (inputs, outputs):
-            raise BundleError(f"{self.bundle.graph_path(name)}: graph signature {have} is not the manifest's {(inputs, outputs)}")
+            raise BundleError(
+                f"{self.bundle.graph_path(name)}: graph signature {have} "
+                f"is not the manifest's {(inputs, outputs)}"
+            )
 
     def _ortvalue(self, array: np.ndarray, device: str | None = None) -> ort.OrtValue:
         return ort.OrtValue.ortvalue_from_numpy(np.ascontiguousarray(array), device or self.device, 0)
@@ -199,8 +219,11 @@ class MemoryEngine:
         if not state.is_finite():
             raise VismemError("refusing to load a memory state with non-finite values")
         resident = to_resident(state, self._projection)
-        arrays = {"memory_spectrum": resident.spectrum, "memory_sqnorm": resident.sqnorm,
-                  "usage_complement": resident.usage_complement}
+        arrays = {
+            "memory_spectrum": resident.spectrum,
+            "memory_sqnorm": resident.sqnorm,
+            "usage_complement": resident.usage_complement,
+        }
         if resident.cells is not None:
             arrays.update(memory_cells=resident.cells, cell_projection=self._projection)
         # Host OrtValues share the arrays' memory, so the in-place writes are what the next run sees.
@@ -216,7 +239,9 @@ class MemoryEngine:
             return feature
         return self._ortvalue(np.asarray(feature, dtype=np.float32))
 
-    def _run(self, graph: str, session: ort.InferenceSession, feature: np.ndarray | ort.OrtValue) -> dict[str, np.ndarray]:
+    def _run(
+        self, graph: str, session: ort.InferenceSession, feature: np.ndarray | ort.OrtValue
+    ) -> dict[str, np.ndarray]:
         """One graph run with the state and rates bound by name; its outputs on the host, by name."""
         inputs, outputs = self._signatures[graph]
         binding = session.io_binding()
@@ -230,13 +255,24 @@ class MemoryEngine:
 
     @staticmethod
     def _read_output(outputs: dict[str, np.ndarray]) -> ReadResult:
-        return ReadResult(outputs["readout"], outputs["similarity"], outputs["shifts"], outputs["read_weights"],
-                          float(outputs["score"]), outputs["score_map"])
+        return ReadResult(
+            outputs["readout"],
+            outputs["similarity"],
+            outputs["shifts"],
+            outputs["read_weights"],
+            float(outputs["score"]),
+            outputs["score_map"],
+        )
 
     def _apply_write(self, outputs: dict[str, np.ndarray]) -> np.ndarray:
         """Put a write's changed cubes, norms and usage in place; returns the writing vector."""
-        self._resident.apply_write(outputs["written_cubes"], outputs["written_spectra"], outputs["new_memory_sqnorm"],
-                                   outputs["new_usage_complement"], outputs.get("written_cells"))
+        self._resident.apply_write(
+            outputs["written_cubes"],
+            outputs["written_spectra"],
+            outputs["new_memory_sqnorm"],
+            outputs["new_usage_complement"],
+            outputs.get("written_cells"),
+        )
         return outputs["write_weights"]
 
     def run_graph(self, graph: str, feature: np.ndarray | ort.OrtValue) -> dict[str, np.ndarray]:
@@ -261,4 +297,3 @@ class MemoryEngine:
         read = self._read_output(outputs)
         read.written = self._apply_write(outputs)
         return read
-

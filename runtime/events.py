@@ -284,7 +284,9 @@ class ThresholdPolicy:
     def threshold(self, value: float) -> None:
         self._threshold = _finite_float("threshold", value)
 
-    min_gap_s = property(lambda self: self._gate.min_gap_s, lambda self, v: setattr(self._gate, "min_gap_s", v))
+    min_gap_s = property(
+        lambda self: self._gate.min_gap_s, lambda self, v: setattr(self._gate, "min_gap_s", v)
+    )
     min_gap_frames = property(
         lambda self: self._gate.min_gap_frames, lambda self, v: setattr(self._gate, "min_gap_frames", v)
     )
@@ -309,7 +311,9 @@ class ThresholdPolicy:
     def set_param(self, name: str, value: float) -> None:
         """Set one parameter by name (validated; an unknown name is a ValueError)."""
         if name not in self.params():
-            raise ValueError(f"unknown parameter {name!r} for ThresholdPolicy; known: {', '.join(self.params())}")
+            raise ValueError(
+                f"unknown parameter {name!r} for ThresholdPolicy; known: {', '.join(self.params())}"
+            )
         setattr(self, name, value)
 
     def reset(self) -> None:
@@ -395,7 +399,9 @@ class RankPolicy:
     def min_history(self, value: int) -> None:
         self._min_history = _int("min_history", value, 1)
 
-    min_gap_s = property(lambda self: self._gate.min_gap_s, lambda self, v: setattr(self._gate, "min_gap_s", v))
+    min_gap_s = property(
+        lambda self: self._gate.min_gap_s, lambda self, v: setattr(self._gate, "min_gap_s", v)
+    )
     min_gap_frames = property(
         lambda self: self._gate.min_gap_frames, lambda self, v: setattr(self._gate, "min_gap_frames", v)
     )

@@ -49,7 +49,9 @@ def record(bundle: Bundle, frame_bgr: np.ndarray, features: np.ndarray) -> dict[
     return arrays
 
 
-def _memory_outputs(bundle: Bundle, features: np.ndarray, providers: list[str] | None = None) -> dict[str, np.ndarray]:
+def _memory_outputs(
+    bundle: Bundle, features: np.ndarray, providers: list[str] | None = None
+) -> dict[str, np.ndarray]:
     """Single read and write shots from the initial memory, then the free-running online sequence.
 
     Over the sequence only what the loop reports is kept (scores, score maps, the shifts of the
@@ -85,8 +87,11 @@ class CheckReport:
 
     @property
     def failures(self) -> list[str]:
-        over = [f"{name}: {value:.1e} > {self.limits[name]:g}" for name, value in self.deviations.items()
-                if not value <= self.limits[name]]
+        over = [
+            f"{name}: {value:.1e} > {self.limits[name]:g}"
+            for name, value in self.deviations.items()
+            if not value <= self.limits[name]
+        ]
         return over + self.mismatches
 
     @property
@@ -100,15 +105,25 @@ class CheckReport:
 
 def software_versions() -> dict[str, str]:
     """The onnxruntime, numpy and Python that compute here, and the CPU architecture."""
-    return {"onnxruntime": ort.__version__, "numpy": np.__version__, "python": platform.python_version(),
-            "machine": platform.machine()}
+    return {
+        "onnxruntime": ort.__version__,
+        "numpy": np.__version__,
+        "python": platform.python_version(),
+        "machine": platform.machine(),
+    }
 
 
-def check(bundle: Bundle, providers: list[str] | None = None, tolerance: float | None = None,
-          sequence_tolerance: float | None = None) -> CheckReport:
+def check(
+    bundle: Bundle,
+    providers: list[str] | None = None,
+    tolerance: float | None = None,
+    sequence_tolerance: float | None = None,
+) -> CheckReport:
     """Reproduce the bundle's golden records here, to the tolerances its manifest records unless given."""
     tolerance = bundle.portability.tolerance if tolerance is None else tolerance
-    sequence_tolerance = bundle.portability.sequence_tolerance if sequence_tolerance is None else sequence_tolerance
+    sequence_tolerance = (
+        bundle.portability.sequence_tolerance if sequence_tolerance is None else sequence_tolerance
+    )
     path = bundle.path / GOLDEN
     try:
         with np.load(path, allow_pickle=False) as archive:
@@ -116,20 +131,28 @@ def check(bundle: Bundle, providers: list[str] | None = None, tolerance: float |
     except (OSError, ValueError) as error:
         raise BundleError(f"{path}: unreadable golden records ({error})") from None
     extractor = FeatureExtractor(bundle, providers)
-    got = {"encoder/feature": extractor.encode(golden["image"]),
-           **_memory_outputs(bundle, golden["features"], providers)}
+    got = {
+        "encoder/feature": extractor.encode(golden["image"]),
+        **_memory_outputs(bundle, golden["features"], providers),
+    }
     report = CheckReport(versions=software_versions(), providers=extractor.providers)
     for name, expected in sorted(golden.items()):
         if name in ("image", "features"):
             continue
         actual = got.get(name)
         if actual is None or actual.shape != expected.shape:
-            report.mismatches.append(f"{name}: shape {None if actual is None else actual.shape}, recorded {expected.shape}")
+            report.mismatches.append(
+                f"{name}: shape {None if actual is None else actual.shape}, recorded {expected.shape}"
+            )
         elif expected.dtype.kind in "biu":
             if not np.array_equal(actual, expected):
-                report.mismatches.append(f"{name}: {int(np.sum(actual != expected))} of {expected.size} values differ")
+                report.mismatches.append(
+                    f"{name}: {int(np.sum(actual != expected))} of {expected.size} values differ"
+                )
         else:
             scale = max(float(np.abs(expected).max(initial=0.0)), 1e-12)
-            report.deviations[name] = float(np.abs(actual.astype(np.float64) - expected).max(initial=0.0) / scale)
+            report.deviations[name] = float(
+                np.abs(actual.astype(np.float64) - expected).max(initial=0.0) / scale
+            )
             report.limits[name] = sequence_tolerance if name.startswith("step/") else tolerance
     return report

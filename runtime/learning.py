@@ -45,8 +45,9 @@ from __future__ import annotations
 import math
 import os
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Callable, Protocol
+from typing import Protocol
 
 import numpy as np
 
@@ -189,7 +190,9 @@ def short_term_learning(
         error = squared / len(batch) / energy
         score = score_sum / len(batch)
         if not math.isfinite(error):
-            raise VismemError(f"epoch {epoch}: the read-back error is not finite ({error}); the memory diverged")
+            raise VismemError(
+                f"epoch {epoch}: the read-back error is not finite ({error}); the memory diverged"
+            )
         is_best = improved(error, best_error, tolerance, floor)
         if is_best:
             best_error, best_epoch, stale = error, epoch, 0
@@ -220,7 +223,9 @@ def short_term_learning(
     )
 
 
-def _expected_count(source, frame_range: tuple[int, int | None] | None, every: int, limit: int | None) -> int | None:
+def _expected_count(
+    source, frame_range: tuple[int, int | None] | None, every: int, limit: int | None
+) -> int | None:
     """How many images the source will give (for the progress bar), if it can be known."""
     total = len(source) if hasattr(source, "__len__") else getattr(source, "frame_count", 0)
     if not total:

@@ -22,9 +22,10 @@ import logging
 import queue
 import time
 from collections import deque
+from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import Any, Callable, Protocol
+from typing import Any, Protocol
 
 import numpy as np
 
@@ -103,9 +104,15 @@ class LoopOptions:
 
 def build_policy(options: LoopOptions) -> EventPolicy:
     if options.policy == "rank":
-        return RankPolicy(options.rank_top_k, options.rank_window, min_gap_s=options.min_gap_s,
-                          budget_per_minute=options.budget_per_minute)
-    return ThresholdPolicy(options.threshold, min_gap_s=options.min_gap_s, budget_per_minute=options.budget_per_minute)
+        return RankPolicy(
+            options.rank_top_k,
+            options.rank_window,
+            min_gap_s=options.min_gap_s,
+            budget_per_minute=options.budget_per_minute,
+        )
+    return ThresholdPolicy(
+        options.threshold, min_gap_s=options.min_gap_s, budget_per_minute=options.budget_per_minute
+    )
 
 
 class OnlineLoop:
@@ -167,7 +174,9 @@ class OnlineLoop:
         }
         self.recent_features.append(feature)  # the extractor hands out a new array each frame: no copy needed
         geotag = self.vehicle.geotag() if self.vehicle is not None else None
-        result = FrameResult(frame, frame.t, read.score, level, event, latency, feature[0], read.score_map, geotag=geotag)
+        result = FrameResult(
+            frame, frame.t, read.score, level, event, latency, feature[0], read.score_map, geotag=geotag
+        )
         if event:
             self.events += 1
             result.image_path = self._save_event(result)
@@ -204,7 +213,8 @@ class OnlineLoop:
                 log.exception("request %r from another thread failed", request)
 
     def reset_memory(self) -> None:
-        """Forget everything: the bundle's initial memory, a fresh level and no recent frames (loop thread)."""
+        """Forget everything: the bundle's initial memory, a fresh level and no recent frames (loop
+        thread)."""
         self.memory.load(self.bundle.initial_state())
         self.smoother.reset()
         self.recent_features.clear()
@@ -214,7 +224,7 @@ class OnlineLoop:
         current scene reads as familiar; returns how many were written (loop thread)."""
         recent = list(self.recent_features)
         if frames is not None and frames > 0:
-            recent = recent[-int(frames):]
+            recent = recent[-int(frames) :]
         for feature in recent:
             self.memory.write(feature)
         return len(recent)
@@ -238,14 +248,32 @@ class OnlineLoop:
     def _record(self, result: FrameResult) -> None:
         latency = {key.removesuffix("_ms"): round(value, 3) for key, value in result.latency_ms.items()}
         if self._frames_log:
-            self._frames_log.write(FrameRecord(result.frame.index, result.t, result.score, result.level, result.event,
-                                               latency, result.geotag))
+            self._frames_log.write(
+                FrameRecord(
+                    result.frame.index,
+                    result.t,
+                    result.score,
+                    result.level,
+                    result.event,
+                    latency,
+                    result.geotag,
+                )
+            )
         if result.reason is not None and self._events_log:
             utc_us = self.vehicle.utc_us() if self.vehicle is not None else 0
-            self._events_log.write(EventRecord(
-                result.frame.index, result.t, result.score, result.level, result.reason, time.time(),
-                image=result.image_path.name if result.image_path else None,
-                utc_s=utc_us / 1e6 if utc_us else None, geotag=result.geotag))
+            self._events_log.write(
+                EventRecord(
+                    result.frame.index,
+                    result.t,
+                    result.score,
+                    result.level,
+                    result.reason,
+                    time.time(),
+                    image=result.image_path.name if result.image_path else None,
+                    utc_s=utc_us / 1e6 if utc_us else None,
+                    geotag=result.geotag,
+                )
+            )
         if self.options.video_path:
             if self._video is None:
                 height, width = result.frame.image.shape[:2]
@@ -255,7 +283,9 @@ class OnlineLoop:
 
     # ------------------------------------------------------------------ a whole source
 
-    def run(self, source: FrameSource, on_idle: Callable[[], None] | None = None, idle_s: float = 0.5) -> None:
+    def run(
+        self, source: FrameSource, on_idle: Callable[[], None] | None = None, idle_s: float = 0.5
+    ) -> None:
         """Process frames until the source ends, ``max_frames`` or ``stop_requested``.
 
         ``on_idle`` runs at least every ``idle_s`` seconds even when a live source is silent

@@ -27,8 +27,9 @@ from __future__ import annotations
 
 import logging
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any, Callable
+from typing import Any
 
 __all__ = ["ParamSpec", "LiveParameters", "PARAM_ID_LENGTH", "EXTRA_KEY"]
 
@@ -81,23 +82,46 @@ class LiveParameters:
         self._unattached_max_age_s = 1.0  # INT_GEO_AGE while the loop has no VehicleState
         policy = loop.policy
         table: list[tuple[ParamSpec, Callable[[], float], Callable[[float], None]]] = [
-            (ParamSpec("INT_WRITE_RATE", 0.1, 100.0, "memory writing rate gamma_w"),
-             lambda: loop.memory.writing_rate, lambda v: setattr(loop.memory, "writing_rate", v)),
-            (ParamSpec("INT_READ_RATE", 0.1, 100.0, "memory reading rate gamma_r"),
-             lambda: loop.memory.reading_rate, lambda v: setattr(loop.memory, "reading_rate", v)),
+            (
+                ParamSpec("INT_WRITE_RATE", 0.1, 100.0, "memory writing rate gamma_w"),
+                lambda: loop.memory.writing_rate,
+                lambda v: setattr(loop.memory, "writing_rate", v),
+            ),
+            (
+                ParamSpec("INT_READ_RATE", 0.1, 100.0, "memory reading rate gamma_r"),
+                lambda: loop.memory.reading_rate,
+                lambda v: setattr(loop.memory, "reading_rate", v),
+            ),
         ]
         if hasattr(policy, "threshold"):
-            table.append((ParamSpec("INT_THRESHOLD", 0.0, 2.0, "event level threshold"),
-                          lambda: policy.threshold, lambda v: setattr(policy, "threshold", v)))
+            table.append(
+                (
+                    ParamSpec("INT_THRESHOLD", 0.0, 2.0, "event level threshold"),
+                    lambda: policy.threshold,
+                    lambda v: setattr(policy, "threshold", v),
+                )
+            )
         table += [
-            (ParamSpec("INT_MIN_GAP", 0.0, 3600.0, "minimum seconds between events"),
-             lambda: policy.min_gap_s, lambda v: setattr(policy, "min_gap_s", v)),
-            (ParamSpec("INT_BUDGET", 0.0, 1000.0, "events per minute, 0 = no budget", integral=True),
-             lambda: float(policy.budget_per_minute or 0), lambda v: setattr(policy, "budget_per_minute", int(v))),
-            (ParamSpec("INT_STREAM_HZ", 0.0, 5.0, "INT_SCORE stream rate (Hz), 0 = off"),
-             lambda: self.stream_hz, lambda v: setattr(self, "stream_hz", float(v))),
-            (ParamSpec("INT_GEO_AGE", 0.1, 10.0, "oldest position used for a geotag (s)"),
-             self._geotag_max_age, self._set_geotag_max_age),
+            (
+                ParamSpec("INT_MIN_GAP", 0.0, 3600.0, "minimum seconds between events"),
+                lambda: policy.min_gap_s,
+                lambda v: setattr(policy, "min_gap_s", v),
+            ),
+            (
+                ParamSpec("INT_BUDGET", 0.0, 1000.0, "events per minute, 0 = no budget", integral=True),
+                lambda: float(policy.budget_per_minute or 0),
+                lambda v: setattr(policy, "budget_per_minute", int(v)),
+            ),
+            (
+                ParamSpec("INT_STREAM_HZ", 0.0, 5.0, "INT_SCORE stream rate (Hz), 0 = off"),
+                lambda: self.stream_hz,
+                lambda v: setattr(self, "stream_hz", float(v)),
+            ),
+            (
+                ParamSpec("INT_GEO_AGE", 0.1, 10.0, "oldest position used for a geotag (s)"),
+                self._geotag_max_age,
+                self._set_geotag_max_age,
+            ),
         ]
         for spec, _, _ in table:
             assert len(spec.name) <= PARAM_ID_LENGTH, spec.name

@@ -169,7 +169,9 @@ def density_overlay(
             raise ValueError(f"vmax must be a positive finite number, got {vmax!r}")
         unit = d / np.float32(vmax)
     height, width = frame.shape[:2]
-    up = cv2.resize(np.clip(unit, 0.0, 1.0).astype(np.float32), (width, height), interpolation=cv2.INTER_CUBIC)
+    up = cv2.resize(
+        np.clip(unit, 0.0, 1.0).astype(np.float32), (width, height), interpolation=cv2.INTER_CUBIC
+    )
     heat = cv2.applyColorMap(np.round(np.clip(up, 0.0, 1.0) * 255.0).astype(np.uint8), cv2.COLORMAP_JET)
     return cv2.addWeighted(frame, 1.0 - float(alpha), heat, float(alpha), 0.0)
 
@@ -216,7 +218,9 @@ def draw_level_bar(
     (tw, th), base = cv2.getTextSize(text, cv2.FONT_HERSHEY_SIMPLEX, scale, thickness)
     org = (max(0, x0 - tw - 4), th + 4)
     cv2.putText(out, text, org, cv2.FONT_HERSHEY_SIMPLEX, scale, (0, 0, 0), thickness + 2, cv2.LINE_AA)
-    cv2.putText(out, text, org, cv2.FONT_HERSHEY_SIMPLEX, scale, colour if event else _WHITE, thickness, cv2.LINE_AA)
+    cv2.putText(
+        out, text, org, cv2.FONT_HERSHEY_SIMPLEX, scale, colour if event else _WHITE, thickness, cv2.LINE_AA
+    )
     return out
 
 
@@ -238,7 +242,11 @@ def save_event_jpeg(
     path = Path(path)
     if path.suffix.lower() not in (".jpg", ".jpeg"):
         raise VismemError(f"event frame path must end in .jpg or .jpeg: {path}")
-    if isinstance(quality, bool) or not isinstance(quality, (int, np.integer)) or not 1 <= int(quality) <= 100:
+    if (
+        isinstance(quality, bool)
+        or not isinstance(quality, (int, np.integer))
+        or not 1 <= int(quality) <= 100
+    ):
         raise ValueError(f"JPEG quality must be an integer in [1, 100], got {quality!r}")
     picture = _check_bgr(image_bgr) if density is None else density_overlay(image_bgr, density, alpha=alpha)
     ok, encoded = cv2.imencode(".jpg", picture, [cv2.IMWRITE_JPEG_QUALITY, int(quality)])
@@ -271,11 +279,15 @@ class AnnotatedVideoWriter:
         try:
             self.path.parent.mkdir(parents=True, exist_ok=True)
         except OSError as exc:
-            raise VismemError(f"cannot create the folder for video {self.path}: {exc.strerror or exc}") from None
+            raise VismemError(
+                f"cannot create the folder for video {self.path}: {exc.strerror or exc}"
+            ) from None
         self._writer = cv2.VideoWriter(str(self.path), cv2.VideoWriter_fourcc(*"mp4v"), fps, (width, height))
         if not self._writer.isOpened():
             self._writer.release()
-            raise VismemError(f"cannot open video {self.path} for writing (mp4v, {width}x{height} at {fps:g} fps)")
+            raise VismemError(
+                f"cannot open video {self.path} for writing (mp4v, {width}x{height} at {fps:g} fps)"
+            )
 
     def write_raw(self, image_bgr: np.ndarray) -> None:
         """Write one frame as it is (resized to the video size if needed)."""
@@ -287,7 +299,9 @@ class AnnotatedVideoWriter:
         self._writer.write(np.ascontiguousarray(frame))
         self.frames_written += 1
 
-    def write(self, image_bgr: np.ndarray, level: float, threshold: float | None = None, event: bool = False) -> None:
+    def write(
+        self, image_bgr: np.ndarray, level: float, threshold: float | None = None, event: bool = False
+    ) -> None:
         """Draw the level bar (see :func:`draw_level_bar`) and write the frame."""
         self.write_raw(draw_level_bar(image_bgr, level, threshold, event))
 
@@ -423,7 +437,9 @@ def format_summary(
         counts = stats.counts()
         name_w = max(5, *(len(name) for name in table))
         lines.append("  latency (ms)")
-        header = f"    {'stage':<{name_w}}" + "".join(f"{col:>10}" for col in ("p50", "p90", "p99", "max", "mean", "n"))
+        header = f"    {'stage':<{name_w}}" + "".join(
+            f"{col:>10}" for col in ("p50", "p90", "p99", "max", "mean", "n")
+        )
         lines.append(header)
         for name, row in table.items():
             cells = "".join(f"{row[col]:>10.2f}" for col in ("p50", "p90", "p99", "max", "mean"))

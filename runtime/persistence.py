@@ -31,10 +31,11 @@ import shutil
 import signal
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from types import FrameType
-from typing import Any, Callable
+from typing import Any
 
 from vismem.core.errors import StateError
 from vismem.runtime.state import MemoryState, _fsync_directory, load_state, save_state
@@ -62,7 +63,7 @@ class _FileIdentity:
     mtime_ns: int
 
     @classmethod
-    def of(cls, path: Path) -> "_FileIdentity | None":
+    def of(cls, path: Path) -> _FileIdentity | None:
         try:
             info = path.stat()
         except OSError:
@@ -108,7 +109,9 @@ class StateStore:
             if state is not None:
                 if candidate == self.path:
                     self._known_good = _FileIdentity.of(candidate)
-                where = f"resumed from {candidate} (checkpoint of {_mtime_text(candidate)}{_frames_text(state)})"
+                where = (
+                    f"resumed from {candidate} (checkpoint of {_mtime_text(candidate)}{_frames_text(state)})"
+                )
                 return self._report(state, "; ".join([*notes, where]))
             notes.append(problem)
         state = self.bundle.initial_state()
@@ -285,14 +288,16 @@ class SignalHandlers:
     as every write is atomic). Use as a context manager or call ``uninstall()``.
     """
 
-    def __init__(self, on_stop: Callable[[], None] | None = None, signals: tuple[int, ...] | None = None) -> None:
+    def __init__(
+        self, on_stop: Callable[[], None] | None = None, signals: tuple[int, ...] | None = None
+    ) -> None:
         self.on_stop = on_stop
         self.signals = signals if signals is not None else (signal.SIGINT, signal.SIGTERM)
         self.stop_requested = threading.Event()
         self.signal_name: str | None = None
         self._previous: dict[int, Any] = {}
 
-    def install(self) -> "SignalHandlers":
+    def install(self) -> SignalHandlers:
         if threading.current_thread() is not threading.main_thread():
             raise RuntimeError("signal handlers can only be installed from the main thread")
         for number in self.signals:
@@ -316,7 +321,7 @@ class SignalHandlers:
     def __bool__(self) -> bool:
         return self.stop_requested.is_set()
 
-    def __enter__(self) -> "SignalHandlers":
+    def __enter__(self) -> SignalHandlers:
         return self
 
     def __exit__(self, *exc_info: object) -> None:
@@ -350,4 +355,3 @@ def _mtime_text(path: Path) -> str:
 def _frames_text(state: MemoryState) -> str:
     frames = state.extra.get("frames")
     return f", {frames} frames" if isinstance(frames, int) and not isinstance(frames, bool) else ""
-

@@ -20,7 +20,9 @@ class Preprocessor:
         try:
             self.interpolation = int(getattr(cv2, spec.resize))
         except AttributeError:
-            raise VismemError(f"unknown resize method {spec.resize!r} in the bundle manifest (an OpenCV INTER_* name)") from None
+            raise VismemError(
+                f"unknown resize method {spec.resize!r} in the bundle manifest (an OpenCV INTER_* name)"
+            ) from None
         # (x / 255 - mean) / std == x * scale + offset, per channel.
         std = np.asarray(spec.std, dtype=np.float32)
         self.scale = (1.0 / (255.0 * std)).astype(np.float32)
@@ -35,12 +37,16 @@ class Preprocessor:
         """
         shape, dtype = frame_bgr.shape, frame_bgr.dtype
         if dtype != np.uint8 or len(shape) != 3 or shape[2] != 3 or not frame_bgr.size:
-            raise VismemError(f"a frame must be BGR uint8 (H, W, 3), got {dtype} {shape}; "
-                              "convert it with vismem.core.sources.to_bgr")
+            raise VismemError(
+                f"a frame must be BGR uint8 (H, W, 3), got {dtype} {shape}; "
+                "convert it with vismem.core.sources.to_bgr"
+            )
         resized = cv2.resize(frame_bgr, (self.spec.width, self.spec.height), interpolation=self.interpolation)
         if self.spec.channel_order == "RGB":
             resized = cv2.cvtColor(resized, cv2.COLOR_BGR2RGB)
         for channel in range(3):
-            np.multiply(resized[:, :, channel], self.scale[channel], out=self.output[0, channel], casting="unsafe")
+            np.multiply(
+                resized[:, :, channel], self.scale[channel], out=self.output[0, channel], casting="unsafe"
+            )
             self.output[0, channel] += self.offset[channel]
         return self.output

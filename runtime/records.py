@@ -21,7 +21,7 @@ import os
 import threading
 from dataclasses import dataclass, field, fields
 from pathlib import Path
-from typing import Any, ClassVar, Union
+from typing import Any, ClassVar
 
 from vismem.core.errors import VismemError
 from vismem.runtime.outputs import JsonlLog
@@ -95,7 +95,7 @@ class MessageRecord:
     image_index: int | None = None  # the CAMERA_IMAGE_CAPTURED index, for an event's messages
 
 
-Record = Union[FrameRecord, EventRecord, AuditRecord, MessageRecord]
+Record = FrameRecord | EventRecord | AuditRecord | MessageRecord
 _TYPES: dict[str, type] = {cls.kind: cls for cls in (FrameRecord, EventRecord, AuditRecord, MessageRecord)}
 
 
@@ -243,11 +243,15 @@ def read_records(path: str | os.PathLike[str]) -> RecordFile:
                 continue
             schema = line.get("schema")
             if isinstance(schema, int) and not isinstance(schema, bool) and schema > SCHEMA_VERSION:
-                raise VismemError(f"{path} line {number}: run-record schema {schema} is newer than this vismem reads "
-                                  f"({SCHEMA_VERSION}): upgrade vismem")
+                raise VismemError(
+                    f"{path} line {number}: run-record schema {schema} is newer than this vismem reads "
+                    f"({SCHEMA_VERSION}): upgrade vismem"
+                )
             if schema != SCHEMA_VERSION:
-                raise VismemError(f"{path} line {number}: not a vismem run log (expected \"schema\": {SCHEMA_VERSION} "
-                                  "on every line)")
+                raise VismemError(
+                    f'{path} line {number}: not a vismem run log (expected "schema": {SCHEMA_VERSION} '
+                    "on every line)"
+                )
             try:
                 records.append(from_line(line))
             except (TypeError, ValueError):
@@ -267,8 +271,13 @@ class RunLayout:
     EVENTS_LOG: ClassVar[str] = "events.jsonl"
     VIDEO: ClassVar[str] = "annotated.mp4"
     STATE: ClassVar[str] = "memory.npz"
-    REPORT: ClassVar[dict[str, str]] = {"html": "report.html", "map": "map.png", "timeline": "timeline.png",
-                                         "geojson": "events.geojson", "kml": "events.kml"}
+    REPORT: ClassVar[dict[str, str]] = {
+        "html": "report.html",
+        "map": "map.png",
+        "timeline": "timeline.png",
+        "geojson": "events.geojson",
+        "kml": "events.kml",
+    }
 
     @property
     def frames_log(self) -> Path:

@@ -47,7 +47,9 @@ def _json_default(value: Any) -> Any:
 def extra_json(extra: dict[str, Any]) -> str:
     """The canonical JSON text of a state's metadata (sorted keys, no spaces, ASCII, no NaN)."""
     try:
-        return json.dumps(extra, sort_keys=True, separators=(",", ":"), allow_nan=False, default=_json_default)
+        return json.dumps(
+            extra, sort_keys=True, separators=(",", ":"), allow_nan=False, default=_json_default
+        )
     except (TypeError, ValueError) as error:
         raise StateError(f"memory state metadata (extra) must be JSON-serialisable: {error}") from None
 
@@ -87,7 +89,8 @@ class MemoryState:
         self.usage = (1.0 - self.usage_complement.astype(np.float64)).astype(np.float32)
         if self.memory.ndim != 4 or self.usage.shape != (self.memory.shape[0],):
             raise StateError(
-                f"memory state must be memory (N, C, h, w) and usage (N,), got {self.memory.shape} and {self.usage.shape}"
+                "memory state must be memory (N, C, h, w) and usage (N,), "
+                f"got {self.memory.shape} and {self.usage.shape}"
             )
         self.extra = _normalise_extra(self.extra)
 
@@ -105,16 +108,24 @@ class MemoryState:
 
     def is_finite(self) -> bool:
         return bool(
-            np.isfinite(self.memory).all() and np.isfinite(self.usage).all() and np.isfinite(self.usage_complement).all()
+            np.isfinite(self.memory).all()
+            and np.isfinite(self.usage).all()
+            and np.isfinite(self.usage_complement).all()
         )
 
-    def copy(self) -> "MemoryState":
+    def copy(self) -> MemoryState:
         # extra is deep-copied on init
-        return MemoryState(self.memory.copy(), extra=self.extra, usage_complement=self.usage_complement.copy())
+        return MemoryState(
+            self.memory.copy(), extra=self.extra, usage_complement=self.usage_complement.copy()
+        )
 
 
 def _checksum(
-    memory: np.ndarray, usage: np.ndarray, complement: np.ndarray | None, extra: dict[str, Any], version: int = STATE_FORMAT_VERSION
+    memory: np.ndarray,
+    usage: np.ndarray,
+    complement: np.ndarray | None,
+    extra: dict[str, Any],
+    version: int = STATE_FORMAT_VERSION,
 ) -> str:
     """The state checksum; version 1 (files from before the complement) has none of it."""
     digest = hashlib.sha256()
@@ -183,9 +194,13 @@ def load_state(path: str | os.PathLike) -> MemoryState:
             version = int(archive["format_version"])
             if version not in READABLE_STATE_VERSIONS:
                 readable = " and ".join(map(str, READABLE_STATE_VERSIONS))
-                raise StateError(f"{path}: state format version {version}, this vismem reads versions {readable}")
+                raise StateError(
+                    f"{path}: state format version {version}, this vismem reads versions {readable}"
+                )
             if version >= 2 and "usage_complement" not in archive.files:
-                raise StateError(f"{path}: not a vismem memory state (version {version} without usage_complement)")
+                raise StateError(
+                    f"{path}: not a vismem memory state (version {version} without usage_complement)"
+                )
             memory, usage, stored = archive["memory"], archive["usage"], str(archive["checksum"])
             complement = archive["usage_complement"] if version >= 2 else None
             extra = _read_extra(archive["extra"], path) if "extra" in archive.files else {}
@@ -195,7 +210,11 @@ def load_state(path: str | os.PathLike) -> MemoryState:
         raise StateError(f"{path}: memory state file not found") from None
     except (OSError, ValueError, EOFError, zipfile.BadZipFile, KeyError) as error:
         raise StateError(f"{path}: unreadable memory state (truncated or corrupted: {error})") from None
-    arrays = {"memory": memory, "usage": usage, **({} if complement is None else {"usage_complement": complement})}
+    arrays = {
+        "memory": memory,
+        "usage": usage,
+        **({} if complement is None else {"usage_complement": complement}),
+    }
     wrong = {name: str(array.dtype) for name, array in arrays.items() if array.dtype != np.float32}
     if wrong:
         raise StateError(f"{path}: memory, usage and usage_complement must be float32, got {wrong}")
@@ -212,13 +231,17 @@ def load_state(path: str | os.PathLike) -> MemoryState:
 def _read_extra(raw: np.ndarray, path: Path) -> dict[str, Any]:
     """The metadata entry of a state file: a 0-d unicode array holding a JSON object."""
     if raw.ndim != 0 or raw.dtype.kind != "U":
-        raise StateError(f"{path}: memory state metadata (extra) must be a JSON string, got {raw.dtype} {raw.shape}")
+        raise StateError(
+            f"{path}: memory state metadata (extra) must be a JSON string, got {raw.dtype} {raw.shape}"
+        )
     try:
         extra = json.loads(str(raw[()]))
     except ValueError as error:
         raise StateError(f"{path}: unreadable memory state metadata (extra: {error})") from None
     if not isinstance(extra, dict):
-        raise StateError(f"{path}: memory state metadata (extra) must be a JSON object, got {type(extra).__name__}")
+        raise StateError(
+            f"{path}: memory state metadata (extra) must be a JSON object, got {type(extra).__name__}"
+        )
     return extra
 
 
@@ -245,7 +268,11 @@ class ResidentMemory:
     cells: np.ndarray | None = None
 
     def apply_write(
-        self, cubes: np.ndarray, spectra: np.ndarray, sqnorm: np.ndarray, usage_complement: np.ndarray,
+        self,
+        cubes: np.ndarray,
+        spectra: np.ndarray,
+        sqnorm: np.ndarray,
+        usage_complement: np.ndarray,
         cells: np.ndarray | None = None,
     ) -> None:
         """Put a write graph's result in place: the rewritten cubes' spectra, then all norms and usage.
@@ -267,8 +294,8 @@ class ResidentMemory:
             or (cells is not None and cells.shape != (len(cubes), *self.cells.shape[1:]))
         ):
             raise StateError(
-                f"write result does not fit the memory {self.spectrum.shape}: cubes {cubes.shape}, spectra {spectra.shape}, "
-                f"sqnorm {sqnorm.shape}, usage_complement {usage_complement.shape}, "
+                f"write result does not fit the memory {self.spectrum.shape}: cubes {cubes.shape}, "
+                f"spectra {spectra.shape}, sqnorm {sqnorm.shape}, usage_complement {usage_complement.shape}, "
                 f"cells {None if cells is None else cells.shape}"
             )
         self.spectrum[:, cubes, :] = spectra
@@ -290,7 +317,9 @@ def to_resident(state: MemoryState, projection: np.ndarray | None = None) -> Res
     sqnorm = np.square(memory).reshape(size, -1).sum(axis=1)
     cells = None
     if projection is not None:
-        cells = np.ascontiguousarray(memory.reshape(size, channels, -1).transpose(0, 2, 1) @ projection, dtype=np.float32)
+        cells = np.ascontiguousarray(
+            memory.reshape(size, channels, -1).transpose(0, 2, 1) @ projection, dtype=np.float32
+        )
     return ResidentMemory(
         spectrum=np.ascontiguousarray(packed),
         sqnorm=sqnorm,
@@ -305,7 +334,9 @@ def from_resident(resident: ResidentMemory, feature_shape: tuple[int, int, int])
     packed = np.asarray(resident.spectrum, dtype=np.float64)
     frequencies, size, doubled = packed.shape
     if doubled != 2 * channels or frequencies != height * (width // 2 + 1):
-        raise StateError(f"resident memory of shape {packed.shape} does not fit feature shape {feature_shape}")
+        raise StateError(
+            f"resident memory of shape {packed.shape} does not fit feature shape {feature_shape}"
+        )
     spectrum = (packed[..., :channels] + 1j * packed[..., channels:]).transpose(1, 2, 0)
     spectrum = spectrum.reshape(size, channels, height, width // 2 + 1)
     memory = np.fft.irfft2(spectrum, s=(height, width))

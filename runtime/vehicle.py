@@ -12,8 +12,8 @@ from __future__ import annotations
 
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Callable
 
 __all__ = ["Geotag", "PositionFix", "VehicleState"]
 
@@ -42,8 +42,14 @@ class Geotag:
 
     @staticmethod
     def from_fix(fix: PositionFix, age_s: float, system_id: int | None) -> Geotag:
-        return Geotag(fix.lat_e7 / 1e7, fix.lon_e7 / 1e7, fix.alt_mm / 1e3, fix.relative_alt_mm / 1e3,
-                      max(0.0, age_s), system_id)
+        return Geotag(
+            fix.lat_e7 / 1e7,
+            fix.lon_e7 / 1e7,
+            fix.alt_mm / 1e3,
+            fix.relative_alt_mm / 1e3,
+            max(0.0, age_s),
+            system_id,
+        )
 
 
 class VehicleState:
@@ -59,13 +65,15 @@ class VehicleState:
 
     # ------------------------------------------------------------------ fed by the receiver
 
-    def update_position(self, lat_e7: int, lon_e7: int, alt_mm: int, relative_alt_mm: int,
-                        at: float | None = None) -> None:
+    def update_position(
+        self, lat_e7: int, lon_e7: int, alt_mm: int, relative_alt_mm: int, at: float | None = None
+    ) -> None:
         """A GLOBAL_POSITION_INT from the autopilot. (0, 0) means "no fix" in MAVLink: ignored."""
         if lat_e7 == 0 and lon_e7 == 0:
             return
-        fix = PositionFix(int(lat_e7), int(lon_e7), int(alt_mm), int(relative_alt_mm),
-                          self.clock() if at is None else at)
+        fix = PositionFix(
+            int(lat_e7), int(lon_e7), int(alt_mm), int(relative_alt_mm), self.clock() if at is None else at
+        )
         with self._lock:
             self._fix = fix
 

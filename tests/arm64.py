@@ -87,8 +87,14 @@ def _pins() -> list[str]:
 
 def recipe() -> dict:
     """Everything that decides the contents of the cache folder; its hash names the folder."""
-    return {"format": BUILD_FORMAT, "suite": SUITE, "debian": list(DEBIAN_PACKAGES), "wheels": _pins(),
-            "platforms": list(PLATFORMS), "cpuinfo": CPUINFO}
+    return {
+        "format": BUILD_FORMAT,
+        "suite": SUITE,
+        "debian": list(DEBIAN_PACKAGES),
+        "wheels": _pins(),
+        "platforms": list(PLATFORMS),
+        "cpuinfo": CPUINFO,
+    }
 
 
 @dataclass(frozen=True)
@@ -121,23 +127,48 @@ class Arm64Python:
 
     def run(self, *args: str, timeout: float, cwd: Path | None = None) -> subprocess.CompletedProcess:
         """Run ``python3 ARGS`` emulated, capturing its output."""
-        return subprocess.run(self.command(*args), capture_output=True, text=True, timeout=timeout,
-                              cwd=cwd, env=self.env())
+        return subprocess.run(
+            self.command(*args), capture_output=True, text=True, timeout=timeout, cwd=cwd, env=self.env()
+        )
 
-    def compile(self, folder: Path, timeout: float = COMPILE_TIMEOUT, *, strip: Path | None = None,
-                final: Path | None = None) -> None:
+    def compile(
+        self,
+        folder: Path,
+        timeout: float = COMPILE_TIMEOUT,
+        *,
+        strip: Path | None = None,
+        final: Path | None = None,
+    ) -> None:
         """Byte-compile a folder with the arm64 python: the host python's bytecode does not serve the tree's,
         and with PYTHONDONTWRITEBYTECODE (set on some machines) every start-up would compile every import
         again (6-9 s a run). One process (-j 1): workers would be subprocesses, which need binfmt."""
         rename = ["-s", str(strip), "-p", str(final)] if strip and final else []
         # pymavlink's MAVLink 1 dialects (tens of MB of generated source) are never imported: MAVLink 2 only.
-        run_setup_step(self.command("-m", "compileall", "-q", "-j", "1", *rename, "-x", r"pymavlink/dialects/v10/",
-                          str(folder)), timeout, env=self.env())
+        run_setup_step(
+            self.command(
+                "-m", "compileall", "-q", "-j", "1", *rename, "-x", r"pymavlink/dialects/v10/", str(folder)
+            ),
+            timeout,
+            env=self.env(),
+        )
 
     def with_wheel(self, wheel: Path, target: Path) -> Arm64Python:
         """This interpreter with a pure-python wheel (no dependencies) installed into ``target`` too."""
-        run_setup_step([sys.executable, "-m", "pip", "install", "--quiet", "--no-deps", "--no-compile", "--target",
-              str(target), str(wheel)], PIP_TIMEOUT)
+        run_setup_step(
+            [
+                sys.executable,
+                "-m",
+                "pip",
+                "install",
+                "--quiet",
+                "--no-deps",
+                "--no-compile",
+                "--target",
+                str(target),
+                str(wheel),
+            ],
+            PIP_TIMEOUT,
+        )
         self.compile(target)
         return replace(self, path=(target, *self.path))
 
@@ -157,13 +188,34 @@ def _build(folder: Path, final: Path, qemu: str) -> None:
     (root / "proc").mkdir(exist_ok=True)
     (root / "proc" / "cpuinfo").write_text(CPUINFO)
     platform = [option for name in PLATFORMS for option in ("--platform", name)]
-    target = [*platform, "--python-version", _python_version(root), "--implementation", "cp",
-              "--only-binary=:all:"]
+    target = [
+        *platform,
+        "--python-version",
+        _python_version(root),
+        "--implementation",
+        "cp",
+        "--only-binary=:all:",
+    ]
     pip = [sys.executable, "-m", "pip"]
-    run_setup_step([*pip, "download", "--quiet", *target, "--dest", str(wheels), *_pins()], PIP_TIMEOUT, network=True)
+    run_setup_step(
+        [*pip, "download", "--quiet", *target, "--dest", str(wheels), *_pins()], PIP_TIMEOUT, network=True
+    )
     # The platform flags make pip accept aarch64 wheels; --ignore-requires-python, their cp313 metadata.
-    run_setup_step([*pip, "install", "--quiet", "--no-deps", "--no-compile", "--ignore-requires-python", *target,
-          "--target", str(site), *map(str, sorted(wheels.glob("*.whl")))], PIP_TIMEOUT)
+    run_setup_step(
+        [
+            *pip,
+            "install",
+            "--quiet",
+            "--no-deps",
+            "--no-compile",
+            "--ignore-requires-python",
+            *target,
+            "--target",
+            str(site),
+            *map(str, sorted(wheels.glob("*.whl"))),
+        ],
+        PIP_TIMEOUT,
+    )
     shutil.rmtree(wheels)
     arm = Arm64Python(folder, qemu)
     arm.compile(root / "usr/lib", strip=folder, final=final)

@@ -46,14 +46,21 @@ def graph_scores(bundle: Bundle, features: np.ndarray) -> np.ndarray:
 def oracle_scores(bundle: Bundle, features: np.ndarray) -> np.ndarray:
     """Per-frame scores of the float64 oracle in the bundle's score mode (global or top-k density)."""
     spec, state = bundle.memory, bundle.initial_state()
-    oracle = FourierOracleMemory(state.memory, state.usage, spec.reading_rate, spec.writing_rate,
-                                 spec.translation_invariant_read, spec.tangent_write, spec.use_usage)
+    oracle = FourierOracleMemory(
+        state.memory,
+        state.usage,
+        spec.reading_rate,
+        spec.writing_rate,
+        spec.translation_invariant_read,
+        spec.tangent_write,
+        spec.use_usage,
+    )
     scores = []
     for feature in features:
         x = feature[0].astype(np.float64)
         readout = oracle.read(x)["f"]
         if spec.score == "top_k_density":
-            scores.append(float(np.sort(density(x, readout).ravel())[-spec.score_cells:].mean()))
+            scores.append(float(np.sort(density(x, readout).ravel())[-spec.score_cells :].mean()))
         elif spec.score == "global":
             scores.append(oracle.score(x, readout))
         else:
@@ -80,9 +87,11 @@ class Deviation:
     perturbed_event_frames_differ: int  # the same, graphs on perturbed features vs unperturbed
 
     def line(self) -> str:
-        return (f"{self.clip}: {self.frames} frames, {100 * self.within_1e3:.1f}% within 1e-3, max |d score| "
-                f"{self.max_abs:.2e}, event frames differing: {self.event_frames_differ} (oracle), "
-                f"{self.perturbed_event_frames_differ} (1e-5 perturbed features)")
+        return (
+            f"{self.clip}: {self.frames} frames, {100 * self.within_1e3:.1f}% within 1e-3, max |d score| "
+            f"{self.max_abs:.2e}, event frames differing: {self.event_frames_differ} (oracle), "
+            f"{self.perturbed_event_frames_differ} (1e-5 perturbed features)"
+        )
 
 
 def deviation(bundle: Bundle, clip: str, frames: int | None = None, seed: int = 0) -> Deviation:
@@ -94,5 +103,11 @@ def deviation(bundle: Bundle, clip: str, frames: int | None = None, seed: int = 
     threshold = bundle.event_threshold
     above, oracle_above, perturbed_above = (levels(s) >= threshold for s in (got, want, perturbed))
     difference = np.abs(got - want)
-    return Deviation(clip, len(features), float(np.mean(difference <= 1e-3)), float(difference.max()),
-                     int(np.sum(above != oracle_above)), int(np.sum(above != perturbed_above)))
+    return Deviation(
+        clip,
+        len(features),
+        float(np.mean(difference <= 1e-3)),
+        float(difference.max()),
+        int(np.sum(above != oracle_above)),
+        int(np.sum(above != perturbed_above)),
+    )

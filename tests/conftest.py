@@ -22,9 +22,23 @@ def _run(command: list[str], **kwargs) -> subprocess.CompletedProcess:
 def built_wheel(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """A regular (non-editable) wheel of this checkout, built from a clean copy of the sources."""
     source = tmp_path_factory.mktemp("source") / "vismem"
-    shutil.copytree(REPO, source, ignore=shutil.ignore_patterns(".git", "build", "*.egg-info", "__pycache__", ".venv*"))
+    shutil.copytree(
+        REPO, source, ignore=shutil.ignore_patterns(".git", "build", "*.egg-info", "__pycache__", ".venv*")
+    )
     out = tmp_path_factory.mktemp("wheel")
-    _run([sys.executable, "-m", "pip", "wheel", "--no-deps", "--no-build-isolation", "-w", str(out), str(source)])
+    _run(
+        [
+            sys.executable,
+            "-m",
+            "pip",
+            "wheel",
+            "--no-deps",
+            "--no-build-isolation",
+            "-w",
+            str(out),
+            str(source),
+        ]
+    )
     (wheel,) = out.glob("vismem-*.whl")
     return wheel
 
@@ -53,7 +67,8 @@ def default_bundle(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 @pytest.fixture(scope="session")
 def small_bundle(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    """A quick bundle for runtime tests: EfficientNet-Lite0 at 128 px (4x4 features), N = 20, default score mode."""
+    """A quick bundle for runtime tests: EfficientNet-Lite0 at 128 px (4x4 features), N = 20, default
+    score mode."""
     from vismem.tools.cli import main
 
     out = tmp_path_factory.mktemp("bundles") / "small"
@@ -69,5 +84,8 @@ def small_score_bundles(small_bundle: Path, tmp_path_factory: pytest.TempPathFac
     bundles = {"top_k_density": small_bundle}
     for mode in ("global", "nearest_cell"):
         out = bundles[mode] = tmp_path_factory.mktemp("bundles") / mode
-        assert main(["export", "--out", str(out), "--input-size", "128", "--memory-size", "20", "--score", mode]) == 0
+        assert (
+            main(["export", "--out", str(out), "--input-size", "128", "--memory-size", "20", "--score", mode])
+            == 0
+        )
     return bundles

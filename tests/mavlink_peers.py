@@ -86,8 +86,9 @@ class _Autopilot:
 
     def send(self, link: _Link, message) -> None:
         if self.encoder.signing.sign_outgoing:
-            self.encoder.signing.timestamp = max(self.encoder.signing.timestamp,
-                                                 int((time.time() - 1420070400) * 1e5))
+            self.encoder.signing.timestamp = max(
+                self.encoder.signing.timestamp, int((time.time() - 1420070400) * 1e5)
+            )
         buffer = message.pack(self.encoder)
         self.encoder.seq = (self.encoder.seq + 1) % 256
         link.write(buffer)
@@ -97,10 +98,17 @@ class _Autopilot:
 
     def heartbeat(self) -> None:
         for link in self.links:
-            self.send(link, mavlink.MAVLink_heartbeat_message(mavlink.MAV_TYPE_QUADROTOR,
-                                                              mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA,
-                                                              mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, 0,
-                                                              mavlink.MAV_STATE_ACTIVE, 3))
+            self.send(
+                link,
+                mavlink.MAVLink_heartbeat_message(
+                    mavlink.MAV_TYPE_QUADROTOR,
+                    mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA,
+                    mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED,
+                    0,
+                    mavlink.MAV_STATE_ACTIVE,
+                    3,
+                ),
+            )
 
     def stream(self, now: float) -> None:
         """The requested streams that are due, on the link that asked for each."""
@@ -112,12 +120,28 @@ class _Autopilot:
                 if message_id == mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT:
                     n = self.sent_positions
                     self.sent_positions += 1
-                    fix = dict(lat=LAT0 + 3 * n, lon=LON0 + 5 * n, alt=ALT0_MM + 7 * n, relative_alt=REL0_MM + 7 * n)
-                    self.send(link, mavlink.MAVLink_global_position_int_message(
-                        self.boot_ms(), fix["lat"], fix["lon"], fix["alt"], fix["relative_alt"], 10, 20, 0, 9000))
+                    fix = dict(
+                        lat=LAT0 + 3 * n, lon=LON0 + 5 * n, alt=ALT0_MM + 7 * n, relative_alt=REL0_MM + 7 * n
+                    )
+                    self.send(
+                        link,
+                        mavlink.MAVLink_global_position_int_message(
+                            self.boot_ms(),
+                            fix["lat"],
+                            fix["lon"],
+                            fix["alt"],
+                            fix["relative_alt"],
+                            10,
+                            20,
+                            0,
+                            9000,
+                        ),
+                    )
                     self.note(event="position", link=link.name, **fix)
                 elif message_id == mavlink.MAVLINK_MSG_ID_SYSTEM_TIME:
-                    self.send(link, mavlink.MAVLink_system_time_message(int(time.time() * 1e6), self.boot_ms()))
+                    self.send(
+                        link, mavlink.MAVLink_system_time_message(int(time.time() * 1e6), self.boot_ms())
+                    )
 
     def set_interval(self, link: _Link, message) -> None:
         """MAV_CMD_SET_MESSAGE_INTERVAL: start (or stop) a stream on this link, acknowledged."""
@@ -127,10 +151,25 @@ class _Autopilot:
         else:
             link.intervals[message_id] = interval_us / 1e6 if interval_us > 0 else 1.0
         link.next_due[message_id] = 0.0
-        self.note(event="interval", link=link.name, message_id=message_id, interval_us=interval_us,
-                  source=[message.get_srcSystem(), message.get_srcComponent()], signed=message.get_signed())
-        self.send(link, mavlink.MAVLink_command_ack_message(message.command, mavlink.MAV_RESULT_ACCEPTED, 0, 0,
-                                                            message.get_srcSystem(), message.get_srcComponent()))
+        self.note(
+            event="interval",
+            link=link.name,
+            message_id=message_id,
+            interval_us=interval_us,
+            source=[message.get_srcSystem(), message.get_srcComponent()],
+            signed=message.get_signed(),
+        )
+        self.send(
+            link,
+            mavlink.MAVLink_command_ack_message(
+                message.command,
+                mavlink.MAV_RESULT_ACCEPTED,
+                0,
+                0,
+                message.get_srcSystem(),
+                message.get_srcComponent(),
+            ),
+        )
 
     def serve(self, link: _Link) -> None:
         """Everything waiting on a link: stream requests answered, the rest routed as ArduPilot does."""
@@ -145,8 +184,11 @@ class _Autopilot:
                 continue
             target = (getattr(message, "target_system", 0), getattr(message, "target_component", 0))
             for_me = target[0] == self.sysid and target[1] in (0, 1)
-            if (message.get_type() == "COMMAND_LONG" and for_me
-                    and message.command == mavlink.MAV_CMD_SET_MESSAGE_INTERVAL):
+            if (
+                message.get_type() == "COMMAND_LONG"
+                and for_me
+                and message.command == mavlink.MAV_CMD_SET_MESSAGE_INTERVAL
+            ):
                 self.set_interval(link, message)
             if target[0] == self.sysid and target[1] == 1:
                 continue  # for the autopilot itself: not routed
@@ -189,11 +231,27 @@ def run_autopilot(argv: list[str] | None = None) -> int:
     return 0
 
 
-def start_autopilot(companion: str, gcs: list[str], record: Path, key: str | None = None, lifetime: float = 60.0,
-                    offset: int = 0) -> subprocess.Popen:
+def start_autopilot(
+    companion: str,
+    gcs: list[str],
+    record: Path,
+    key: str | None = None,
+    lifetime: float = 60.0,
+    offset: int = 0,
+) -> subprocess.Popen:
     """The stand-in as a child process (killed by the caller; it also ends by itself after ``lifetime``)."""
-    command = [sys.executable, str(HERE), "--companion", companion, "--record", str(record), "--lifetime", str(lifetime),
-               "--offset", str(offset)]
+    command = [
+        sys.executable,
+        str(HERE),
+        "--companion",
+        companion,
+        "--record",
+        str(record),
+        "--lifetime",
+        str(lifetime),
+        "--offset",
+        str(offset),
+    ]
     for url in gcs:
         command += ["--gcs", url]
     if key:
@@ -236,14 +294,29 @@ class MavProxy:
         self.master = master
         self.process: subprocess.Popen | None = None
 
-    def start(self, *commands: str) -> "MavProxy":
-        command = [sys.executable, "-m", "MAVProxy.mavproxy", f"--master={self.master}", f"--logfile={self.tlog}",
-                   f"--state-basedir={self.workdir}", f"--default-modules={self.MODULES}", "--mav20",
-                   "--cmd=" + ";".join(("set flushlogs 1", *commands))]
+    def start(self, *commands: str) -> MavProxy:
+        command = [
+            sys.executable,
+            "-m",
+            "MAVProxy.mavproxy",
+            f"--master={self.master}",
+            f"--logfile={self.tlog}",
+            f"--state-basedir={self.workdir}",
+            f"--default-modules={self.MODULES}",
+            "--mav20",
+            "--cmd=" + ";".join(("set flushlogs 1", *commands)),
+        ]
         self._out = open(self.console, "w")
         env = {**PEER_ENV, "HOME": str(self.workdir)}  # its ~/.mavproxy goes into the test's folder
-        self.process = subprocess.Popen(command, cwd=self.workdir, env=env, stdin=subprocess.PIPE,
-                                        stdout=self._out, stderr=subprocess.STDOUT, text=True)
+        self.process = subprocess.Popen(
+            command,
+            cwd=self.workdir,
+            env=env,
+            stdin=subprocess.PIPE,
+            stdout=self._out,
+            stderr=subprocess.STDOUT,
+            text=True,
+        )
         return self
 
     def send(self, *lines: str) -> None:
@@ -281,8 +354,17 @@ class MavProxy:
 
 
 def read_tlog(path: Path) -> list[dict]:
-    """A tlog as mavlogdump.py prints it: [{"meta": {type, timestamp, srcSystem, srcComponent}, "data": {...}}]."""
-    command = [sys.executable, "-m", "pymavlink.tools.mavlogdump", "--format", "json", "--show-source", str(path)]
+    """A tlog as mavlogdump.py prints it:
+    [{"meta": {type, timestamp, srcSystem, srcComponent}, "data": {...}}]."""
+    command = [
+        sys.executable,
+        "-m",
+        "pymavlink.tools.mavlogdump",
+        "--format",
+        "json",
+        "--show-source",
+        str(path),
+    ]
     result = subprocess.run(command, capture_output=True, text=True, timeout=60, env=PEER_ENV)
     assert result.returncode == 0, result.stderr
     return [json.loads(line) for line in result.stdout.splitlines() if line.startswith("{")]

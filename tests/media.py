@@ -13,7 +13,9 @@ from vismem.core.errors import VismemError
 from vismem.tools.samples import sample_video as _sample_video
 
 FFMPEG = shutil.which("ffmpeg")
-needs_ffmpeg = pytest.mark.skipif(FFMPEG is None, reason="the ffmpeg binary is absent (apt-get install -y ffmpeg)")
+needs_ffmpeg = pytest.mark.skipif(
+    FFMPEG is None, reason="the ffmpeg binary is absent (apt-get install -y ffmpeg)"
+)
 
 
 def sample_video(name: str = "bikes.mp4") -> Path:
@@ -32,7 +34,9 @@ def free_port(kind: int = socket.SOCK_STREAM) -> int:
 
 
 def _video_codec() -> list[str]:
-    encoders = subprocess.run([FFMPEG, "-hide_banner", "-encoders"], capture_output=True, text=True, timeout=20).stdout
+    encoders = subprocess.run(
+        [FFMPEG, "-hide_banner", "-encoders"], capture_output=True, text=True, timeout=20
+    ).stdout
     if " libx264 " in encoders:
         return ["-c:v", "libx264", "-preset", "ultrafast", "-tune", "zerolatency", "-g", "10"]
     return ["-c:v", "mpeg4", "-q:v", "5", "-g", "10"]
@@ -47,8 +51,23 @@ class Streamer:
 
     def start(self) -> None:
         assert self.process is None
-        command = [FFMPEG, "-hide_banner", "-loglevel", "error", "-nostdin", "-re", "-stream_loop", "-1",
-                   "-i", str(self.clip), "-an", *_video_codec(), "-f", "mpegts", self.output]
+        command = [
+            FFMPEG,
+            "-hide_banner",
+            "-loglevel",
+            "error",
+            "-nostdin",
+            "-re",
+            "-stream_loop",
+            "-1",
+            "-i",
+            str(self.clip),
+            "-an",
+            *_video_codec(),
+            "-f",
+            "mpegts",
+            self.output,
+        ]
         self.process = subprocess.Popen(command, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
 
     def stop(self) -> None:

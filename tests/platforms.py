@@ -78,12 +78,16 @@ def opencv_doc_clip(name: str) -> Path:
         cached.parent.mkdir(parents=True, exist_ok=True)
         with tempfile.TemporaryDirectory(dir=cached.parent) as scratch:
             try:
-                run_setup_step(["apt-get", "download", "-qq", "opencv-doc"], APT_TIMEOUT, network=True, cwd=scratch)
+                run_setup_step(
+                    ["apt-get", "download", "-qq", "opencv-doc"], APT_TIMEOUT, network=True, cwd=scratch
+                )
             except SetupUnavailable:  # no package lists yet
                 if os.geteuid() != 0:
                     raise
                 run_setup_step(["apt-get", "update", "-qq"], APT_TIMEOUT, network=True)
-                run_setup_step(["apt-get", "download", "-qq", "opencv-doc"], APT_TIMEOUT, network=True, cwd=scratch)
+                run_setup_step(
+                    ["apt-get", "download", "-qq", "opencv-doc"], APT_TIMEOUT, network=True, cwd=scratch
+                )
             (deb,) = Path(scratch).glob("opencv-doc_*.deb")
             member = f"./{OPENCV_DOC_DATA / name}"
             tar = subprocess.Popen(["dpkg-deb", "--fsys-tarfile", str(deb)], stdout=subprocess.PIPE)

@@ -24,9 +24,19 @@ PYENV_ROOT = Path(os.environ.get("PYENV_ROOT") or Path.home() / ".pyenv")
 PIP_TIMEOUT = 600
 #: Text in pip's output that says the index could not be reached, as opposed to a resolution failure.
 NETWORK_ERRORS = (
-    "NewConnectionError", "Max retries exceeded", "ConnectTimeoutError", "Read timed out", "ProxyError",
-    "SSLError", "Temporary failure in name resolution", "Name or service not known", "Network is unreachable",
-    "No route to host", "Connection refused", "Connection reset", "connection broken",
+    "NewConnectionError",
+    "Max retries exceeded",
+    "ConnectTimeoutError",
+    "Read timed out",
+    "ProxyError",
+    "SSLError",
+    "Temporary failure in name resolution",
+    "Name or service not known",
+    "Network is unreachable",
+    "No route to host",
+    "Connection refused",
+    "Connection reset",
+    "connection broken",
 )
 #: Run inside a stack's venv: what is installed there, as JSON.
 VERSIONS_PROBE = """
@@ -60,9 +70,9 @@ class Stack:
     def wanted(self) -> str:
         """The interpreter asked for, in words."""
         if self.series:
-            return "Python %d.%d" % self.series
+            return "Python {}.{}".format(*self.series)
         if self.at_least:
-            return "Python >= %d.%d (the newest)" % self.at_least
+            return "Python >= {}.{} (the newest)".format(*self.at_least)
         return "the interpreter running the tests"
 
     def interpreter(self) -> Path | None:
@@ -72,13 +82,13 @@ class Stack:
             matching = [version for version in pythons if version[:2] == self.series]
             if matching:
                 return pythons[max(matching)]
-            return _which("python%d.%d" % self.series)
+            return _which("python{}.{}".format(*self.series))
         assert self.at_least, "the tests' own interpreter has no lookup"
         newer = [version for version in pythons if version[:2] >= self.at_least]
         if newer:
             return pythons[max(newer)]
         for minor in range(self.at_least[1] + 10, self.at_least[1] - 1, -1):
-            found = _which("python%d.%d" % (self.at_least[0], minor))
+            found = _which(f"python{self.at_least[0]}.{minor}")
             if found:
                 return found
         return None
@@ -106,8 +116,14 @@ def clean_env() -> dict[str, str]:
 
 def run(command: list[str | Path], timeout: float, cwd: Path | None = None) -> subprocess.CompletedProcess:
     """Run a command with a bound, capturing its output as text."""
-    return subprocess.run([str(part) for part in command], capture_output=True, text=True, timeout=timeout,
-                          cwd=cwd, env=clean_env())
+    return subprocess.run(
+        [str(part) for part in command],
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+        cwd=cwd,
+        env=clean_env(),
+    )
 
 
 def _tail(result: subprocess.CompletedProcess, lines: int = 25) -> str:

@@ -10,7 +10,6 @@ import pytest
 from vismem.tools import memory_ablation
 
 
-
 @pytest.fixture(scope="module")
 def curves() -> dict:
     return memory_ablation.run_experiments(seed=0)

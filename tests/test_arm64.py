@@ -54,9 +54,26 @@ def tree_frames(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 def _run_args(bundle: Path, source: Path, out: Path) -> list[str]:
     # --min-gap 0: the folder plays at 25 fps, so the default 1 s gap would allow only frame 0's event.
-    return ["-m", "vismem.tools.cli", "run", "--bundle", str(bundle), "--source", str(source),
-            "--log", str(out / "frames.jsonl"), "--events", str(out / "events"),
-            "--max-frames", str(len(FRAMES)), "--min-gap", "0", "--threads", str(THREADS), "--quiet"]
+    return [
+        "-m",
+        "vismem.tools.cli",
+        "run",
+        "--bundle",
+        str(bundle),
+        "--source",
+        str(source),
+        "--log",
+        str(out / "frames.jsonl"),
+        "--events",
+        str(out / "events"),
+        "--max-frames",
+        str(len(FRAMES)),
+        "--min-gap",
+        "0",
+        "--threads",
+        str(THREADS),
+        "--quiet",
+    ]
 
 
 def _results(out: Path) -> tuple[list[dict], list[int]]:
@@ -66,18 +83,29 @@ def _results(out: Path) -> tuple[list[dict], list[int]]:
     return frames, events
 
 
-def test_arm64_scores_match_x86(arm64: Arm64Python, default_bundle: Path, tree_frames: Path,
-                                tmp_path: Path) -> None:
-    probe = arm64.run("-c", "import platform, onnxruntime, vismem; print(platform.machine(), "
-                      "onnxruntime.__version__, vismem.__file__)", timeout=120, cwd=tmp_path)
+def test_arm64_scores_match_x86(
+    arm64: Arm64Python, default_bundle: Path, tree_frames: Path, tmp_path: Path
+) -> None:
+    probe = arm64.run(
+        "-c",
+        "import platform, onnxruntime, vismem; print(platform.machine(), "
+        "onnxruntime.__version__, vismem.__file__)",
+        timeout=120,
+        cwd=tmp_path,
+    )
     assert probe.returncode == 0, probe.stderr
     machine, ort_version, vismem_file = probe.stdout.split()
     assert machine == "aarch64"
     assert Path(vismem_file).is_relative_to(arm64.path[0]), vismem_file  # the wheel, not the checkout
 
     x86, arm = tmp_path / "x86", tmp_path / "arm64"
-    x86_run = subprocess.run([sys.executable, *_run_args(default_bundle, tree_frames, x86)],
-                             capture_output=True, text=True, timeout=RUN_TIMEOUT, cwd=tmp_path)
+    x86_run = subprocess.run(
+        [sys.executable, *_run_args(default_bundle, tree_frames, x86)],
+        capture_output=True,
+        text=True,
+        timeout=RUN_TIMEOUT,
+        cwd=tmp_path,
+    )
     assert x86_run.returncode == 0, x86_run.stderr
     started = time.monotonic()
     arm_run = arm64.run(*_run_args(default_bundle, tree_frames, arm), timeout=RUN_TIMEOUT, cwd=tmp_path)
@@ -88,9 +116,11 @@ def test_arm64_scores_match_x86(arm64: Arm64Python, default_bundle: Path, tree_f
     indices = list(range(len(FRAMES)))
     assert [row["frame"] for row in arm_frames] == [row["frame"] for row in x86_frames] == indices
     differences = [abs(a["score"] - b["score"]) for a, b in zip(arm_frames, x86_frames)]
-    print(f"\narm64 ({machine}, onnxruntime {ort_version}, {THREADS} threads): max |score diff| "
-          f"{max(differences):.2e}, {seconds / len(FRAMES):.2f} s/frame ({seconds:.0f} s with start-up), "
-          f"events at {arm_events}")
+    print(
+        f"\narm64 ({machine}, onnxruntime {ort_version}, {THREADS} threads): max |score diff| "
+        f"{max(differences):.2e}, {seconds / len(FRAMES):.2f} s/frame ({seconds:.0f} s with start-up), "
+        f"events at {arm_events}"
+    )
     worst = max(range(len(FRAMES)), key=differences.__getitem__)
     assert differences[worst] <= TOLERANCE, f"frame {worst}: {arm_frames[worst]} vs x86 {x86_frames[worst]}"
     assert [row["event"] for row in arm_frames] == [row["event"] for row in x86_frames]

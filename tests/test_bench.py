@@ -14,8 +14,19 @@ from vismem.runtime.inference import FeatureExtractor
 from vismem.tools import bench
 from vismem.tools.cli import main
 
-EXPECTED_STAGES = {"decode", "preprocess", "encoder", "read", "write", "read+write", "step", "score", "online step",
-                   "mavlink", "total"}
+EXPECTED_STAGES = {
+    "decode",
+    "preprocess",
+    "encoder",
+    "read",
+    "write",
+    "read+write",
+    "step",
+    "score",
+    "online step",
+    "mavlink",
+    "total",
+}
 
 
 def _bench_json(capsys, *args: str) -> dict:
@@ -24,8 +35,21 @@ def _bench_json(capsys, *args: str) -> dict:
 
 
 def test_bench_json_has_every_stage(small_bundle, capsys) -> None:
-    result = _bench_json(capsys, "--bundle", str(small_bundle), "--frames", "4", "--warmup", "1",
-                         "--learn-images", "3", "--learn-epochs", "1", "--threads", "1")
+    result = _bench_json(
+        capsys,
+        "--bundle",
+        str(small_bundle),
+        "--frames",
+        "4",
+        "--warmup",
+        "1",
+        "--learn-images",
+        "3",
+        "--learn-epochs",
+        "1",
+        "--threads",
+        "1",
+    )
     assert set(result["stages_ms"]) == EXPECTED_STAGES
     for name, stats in result["stages_ms"].items():
         assert stats is not None, f"{name}: {result['mavlink_note']}"
@@ -40,8 +64,24 @@ def test_bench_json_has_every_stage(small_bundle, capsys) -> None:
 
 
 def test_bench_table_on_synthetic_frames(small_bundle, capsys) -> None:
-    assert main(["bench", "--bundle", str(small_bundle), "--frames", "3", "--warmup", "0", "--source", "synthetic",
-                 "--learn-images", "0"]) == 0
+    assert (
+        main(
+            [
+                "bench",
+                "--bundle",
+                str(small_bundle),
+                "--frames",
+                "3",
+                "--warmup",
+                "0",
+                "--source",
+                "synthetic",
+                "--learn-images",
+                "0",
+            ]
+        )
+        == 0
+    )
     out = capsys.readouterr().out
     for name in EXPECTED_STAGES:
         assert any(line.startswith(name + " ") for line in out.splitlines()), name
@@ -51,8 +91,20 @@ def test_bench_table_on_synthetic_frames(small_bundle, capsys) -> None:
 
 def test_bench_compare(small_bundle, capsys) -> None:
     pytest.importorskip("torch")
-    result = _bench_json(capsys, "--bundle", str(small_bundle), "--frames", "3", "--warmup", "1",
-                         "--source", "synthetic", "--learn-images", "0", "--compare")
+    result = _bench_json(
+        capsys,
+        "--bundle",
+        str(small_bundle),
+        "--frames",
+        "3",
+        "--warmup",
+        "1",
+        "--source",
+        "synthetic",
+        "--learn-images",
+        "0",
+        "--compare",
+    )
     compare = result["compare"]
     assert set(compare["ratio"]) == {"preprocess", "encoder", "step", "online step"}
     assert all(ratio > 0 for ratio in compare["ratio"].values())
@@ -72,8 +124,10 @@ def test_profile_runs_each_frame_not_the_last_one_over_and_over(small_bundle) ->
 
 
 def test_bench_stays_torch_free() -> None:
-    code = ("import sys, vismem.tools.bench; "
-            "assert not any(m == 'torch' or m.startswith('torch.') for m in sys.modules), 'bench imported torch'")
+    code = (
+        "import sys, vismem.tools.bench; "
+        "assert not any(m == 'torch' or m.startswith('torch.') for m in sys.modules), 'bench imported torch'"
+    )
     subprocess.run([sys.executable, "-c", code], check=True)
 
 

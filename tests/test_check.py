@@ -17,8 +17,12 @@ from vismem.runtime.bundle import GOLDEN, load_bundle, sha256_file
 
 
 def _check(bundle: Path, *flags: str) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "vismem.tools.cli", "check", "--bundle", str(bundle), *flags],
-                          capture_output=True, text=True, timeout=300)
+    return subprocess.run(
+        [sys.executable, "-m", "vismem.tools.cli", "check", "--bundle", str(bundle), *flags],
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
 
 
 def _reseal(folder: Path) -> None:
@@ -30,10 +34,18 @@ def _reseal(folder: Path) -> None:
 def test_the_exporting_machine_passes_with_the_versions_printed(small_bundle: Path) -> None:
     done = _check(small_bundle)
     assert done.returncode == 0, done.stdout + done.stderr
-    assert "PASS" in done.stdout and f"onnxruntime {ort.__version__}" in done.stdout and "numpy" in done.stdout
+    assert (
+        "PASS" in done.stdout and f"onnxruntime {ort.__version__}" in done.stdout and "numpy" in done.stdout
+    )
     report = json.loads(_check(small_bundle, "--json").stdout)
-    assert report["passed"] and report["max_deviation"] <= 1e-5 and report["providers"] == ["CPUExecutionProvider"]
-    assert {"encoder/feature", "read/readout", "write/new_memory_sqnorm", "step/score"} <= set(report["deviations"])
+    assert (
+        report["passed"]
+        and report["max_deviation"] <= 1e-5
+        and report["providers"] == ["CPUExecutionProvider"]
+    )
+    assert {"encoder/feature", "read/readout", "write/new_memory_sqnorm", "step/score"} <= set(
+        report["deviations"]
+    )
 
 
 def test_a_device_that_computes_otherwise_fails(small_bundle: Path, tmp_path: Path) -> None:

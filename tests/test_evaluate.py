@@ -1,4 +1,5 @@
-"""``vismem eval`` end to end on bikes.mp4 with the small bundles (global and local score modes), the label format and sequences."""
+"""``vismem eval`` end to end on bikes.mp4 with the small bundles (global and local score modes), the
+label format and sequences."""
 
 from __future__ import annotations
 
@@ -33,15 +34,34 @@ def _valid_png(path: Path, min_width: int) -> None:
 
 
 @pytest.fixture(scope="module")
-def bikes_eval(small_score_bundles: dict[str, Path], tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, dict, str]:
+def bikes_eval(
+    small_score_bundles: dict[str, Path], tmp_path_factory: pytest.TempPathFactory
+) -> tuple[Path, dict, str]:
     out = tmp_path_factory.mktemp("eval")
     labels = _labels(out)
     printed: list[str] = []
-    args = evaluate.build_parser().parse_args([
-        "--bundle", str(small_score_bundles["global"]), "--bundle", str(small_score_bundles["top_k_density"]),
-        "--bundle", str(small_score_bundles["nearest_cell"]), "--source", str(sample_video()), "--labels", str(labels),
-        "--out", str(out / "run"), "--no-online", "--learn-frames", ":30", "--learn-epochs", "4", "--no-short-term",
-    ])
+    args = evaluate.build_parser().parse_args(
+        [
+            "--bundle",
+            str(small_score_bundles["global"]),
+            "--bundle",
+            str(small_score_bundles["top_k_density"]),
+            "--bundle",
+            str(small_score_bundles["nearest_cell"]),
+            "--source",
+            str(sample_video()),
+            "--labels",
+            str(labels),
+            "--out",
+            str(out / "run"),
+            "--no-online",
+            "--learn-frames",
+            ":30",
+            "--learn-epochs",
+            "4",
+            "--no-short-term",
+        ]
+    )
     result = evaluate.run_evaluation(args, out=printed.append)
     return out / "run", result, "\n".join(printed)
 
@@ -50,9 +70,19 @@ def test_table_has_our_method_ablations_local_modes_and_both_baselines(bikes_eva
     out, result, printed = bikes_eval
     names = [row["method"] for row in result["methods"]]
     nearest = "nearest cell top-2 (64 ch)"
-    assert names == ["ours", "ours w/o online", "ours w/o short-term",
-                     "top-2 density", "top-2 density w/o online", "top-2 density w/o short-term",
-                     nearest, f"{nearest} w/o online", f"{nearest} w/o short-term", "frame difference", "random"]
+    assert names == [
+        "ours",
+        "ours w/o online",
+        "ours w/o short-term",
+        "top-2 density",
+        "top-2 density w/o online",
+        "top-2 density w/o short-term",
+        nearest,
+        f"{nearest} w/o online",
+        f"{nearest} w/o short-term",
+        "frame difference",
+        "random",
+    ]
     for name in names:
         assert name in printed
     assert result["frames"] == 250 and result["labels"] == BIKES_CUTS
@@ -92,9 +122,25 @@ def test_pngs_and_scores_csv_are_written(bikes_eval) -> None:
 
 def test_vismem_eval_command_no_online_without_plots(small_bundle: Path, tmp_path: Path, capsys) -> None:
     labels = _labels(tmp_path)
-    code = cli(["eval", "--bundle", str(small_bundle), "--source", str(sample_video()), "--labels", str(labels),
-                "--out", str(tmp_path / "out"), "--no-online", "--no-plots", "--max-frames", "100",
-                "--signal", "level"])
+    code = cli(
+        [
+            "eval",
+            "--bundle",
+            str(small_bundle),
+            "--source",
+            str(sample_video()),
+            "--labels",
+            str(labels),
+            "--out",
+            str(tmp_path / "out"),
+            "--no-online",
+            "--no-plots",
+            "--max-frames",
+            "100",
+            "--signal",
+            "level",
+        ]
+    )
     assert code == 0
     printed = capsys.readouterr().out
     assert "top-2 density w/o online" in printed and "frame difference" in printed and "random" in printed
@@ -106,13 +152,34 @@ def test_vismem_eval_command_no_online_without_plots(small_bundle: Path, tmp_pat
 
 def test_usage_errors_are_one_line(small_bundle: Path, tmp_path: Path, capsys) -> None:
     labels = _labels(tmp_path)
-    code = cli(["eval", "--bundle", str(small_bundle), "--source", str(sample_video()), "--labels", str(labels),
-                "--no-short-term", "--no-plots"])
+    code = cli(
+        [
+            "eval",
+            "--bundle",
+            str(small_bundle),
+            "--source",
+            str(sample_video()),
+            "--labels",
+            str(labels),
+            "--no-short-term",
+            "--no-plots",
+        ]
+    )
     assert code == 2 and "--learn-frames or --state" in capsys.readouterr().err
     bad = tmp_path / "bad.txt"
     bad.write_text("30\nthirty\n")
-    code = cli(["eval", "--bundle", str(small_bundle), "--source", str(sample_video()), "--labels", str(bad),
-                "--no-plots"])
+    code = cli(
+        [
+            "eval",
+            "--bundle",
+            str(small_bundle),
+            "--source",
+            str(sample_video()),
+            "--labels",
+            str(bad),
+            "--no-plots",
+        ]
+    )
     assert code == 2 and "line 2" in capsys.readouterr().err
 
 
@@ -181,13 +248,27 @@ def test_aerial_survey_is_labelled_by_construction(tmp_path: Path) -> None:
     assert images[120].mean() > 1.2 * images[119].mean()
 
 
-def test_base_install_evaluates_without_matplotlib(torch_free_python: Path, small_bundle: Path, tmp_path: Path) -> None:
+def test_base_install_evaluates_without_matplotlib(
+    torch_free_python: Path, small_bundle: Path, tmp_path: Path
+) -> None:
     import subprocess
 
     script = torch_free_python.parent / "vismem"
     labels = _labels(tmp_path)
-    common = [str(script), "eval", "--bundle", str(small_bundle), "--source", str(sample_video()),
-              "--labels", str(labels), "--out", str(tmp_path / "out"), "--max-frames", "80"]
+    common = [
+        str(script),
+        "eval",
+        "--bundle",
+        str(small_bundle),
+        "--source",
+        str(sample_video()),
+        "--labels",
+        str(labels),
+        "--out",
+        str(tmp_path / "out"),
+        "--max-frames",
+        "80",
+    ]
     missing = subprocess.run(common, capture_output=True, text=True)
     assert missing.returncode == 2 and missing.stderr.strip().count("\n") == 0
     assert "matplotlib" in missing.stderr and "--no-plots" in missing.stderr

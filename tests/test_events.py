@@ -139,7 +139,12 @@ def test_budget_window_is_sliding_not_calendar_minutes() -> None:
 
 def test_threshold_live_tuning_by_name_and_attribute() -> None:
     policy = ThresholdPolicy(0.8, min_gap_s=0.0)
-    assert policy.params() == {"threshold": 0.8, "min_gap_s": 0.0, "min_gap_frames": 0.0, "budget_per_minute": 0.0}
+    assert policy.params() == {
+        "threshold": 0.8,
+        "min_gap_s": 0.0,
+        "min_gap_frames": 0.0,
+        "budget_per_minute": 0.0,
+    }
     assert policy.decide(0, 0.0, 0.6) is None
     policy.set_param("threshold", 0.5)  # as a MAVLink PARAM_SET would
     assert policy.decide(1, 0.1, 0.6) == "threshold"

@@ -44,7 +44,9 @@ def test_registry_states_cut_and_feature_shape(name: str) -> None:
 def test_registry_rejects_bad_names_and_sizes() -> None:
     with pytest.raises(ValueError, match="unknown backbone 'vgg19'.*efficientnet_lite0"):
         encoder_info("vgg19")
-    with pytest.raises(ValueError, match="width 250 is not a positive multiple of the efficientnet_lite0 stride 32"):
+    with pytest.raises(
+        ValueError, match="width 250 is not a positive multiple of the efficientnet_lite0 stride 32"
+    ):
         encoder_info("efficientnet_lite0").feature_shape(250, 256)
 
 
@@ -54,10 +56,22 @@ def test_registry_rejects_bad_names_and_sizes() -> None:
 def test_default_bundle_contents(default_bundle: Path) -> None:
     manifest = json.loads((default_bundle / "manifest.json").read_text())
     assert sorted(p.name for p in default_bundle.iterdir()) == [
-        "encoder.onnx", "golden.npz", "manifest.json", "memory.npz", "read.onnx", "step.onnx", "write.onnx"]
+        "encoder.onnx",
+        "golden.npz",
+        "manifest.json",
+        "memory.npz",
+        "read.onnx",
+        "step.onnx",
+        "write.onnx",
+    ]
     assert manifest["backbone"]["name"] == "efficientnet_lite0"
-    assert manifest["input"] == {**manifest["input"], "width": 256, "height": 256, "channel_order": "RGB",
-                                 "resize": "INTER_AREA"}
+    assert manifest["input"] == {
+        **manifest["input"],
+        "width": 256,
+        "height": 256,
+        "channel_order": "RGB",
+        "resize": "INTER_AREA",
+    }
     assert manifest["feature"] == {"channels": 320, "height": 8, "width": 8}
     assert manifest["memory"]["size"] == 100 and manifest["memory"]["read"] == "translation_invariant"
     for name, digest in manifest["files"].items():
@@ -71,25 +85,37 @@ def test_default_bundle_contents(default_bundle: Path) -> None:
     assert manifest["portability"]["onnxruntime_tested"][0] == "1.16.3"
     for name in ("encoder", "read", "write", "step"):
         graph = onnx.load(str(default_bundle / f"{name}.onnx"))
-        assert graph.ir_version == 8 and [(o.domain, o.version) for o in graph.opset_import] == [("", 18)], name
+        assert graph.ir_version == 8 and [(o.domain, o.version) for o in graph.opset_import] == [("", 18)], (
+            name
+        )
         for node in graph.graph.node:
             flags = {a.name: onnx.helper.get_attribute_value(a) for a in node.attribute}
-            assert not (node.op_type == "DFT" and flags.get("onesided") and flags.get("inverse")), (name, node.name)
+            assert not (node.op_type == "DFT" and flags.get("onesided") and flags.get("inverse")), (
+                name,
+                node.name,
+            )
     bundle = load_bundle(default_bundle)
     assert bundle.feature_shape == (320, 8, 8)
     assert manifest["memory"]["score"] == {"mode": "top_k_density", "cells": 2, "event_threshold": 0.4}
 
 
-def test_nearest_cell_bundle_carries_its_projection(small_score_bundles: dict[str, Path], tmp_path: Path) -> None:
+def test_nearest_cell_bundle_carries_its_projection(
+    small_score_bundles: dict[str, Path], tmp_path: Path
+) -> None:
     """The nearest-cell bundle: the projection file (checksummed) the graphs and the runtime share."""
     folder = small_score_bundles["nearest_cell"]
     manifest = json.loads((folder / "manifest.json").read_text())
-    assert manifest["memory"]["score"]["mode"] == "nearest_cell" and manifest["memory"]["score"]["cell_channels"] == 64
+    assert (
+        manifest["memory"]["score"]["mode"] == "nearest_cell"
+        and manifest["memory"]["score"]["cell_channels"] == 64
+    )
     assert manifest["graphs"]["step"]["inputs"][-2:] == ["memory_cells", "cell_projection"]
     assert manifest["graphs"]["step"]["outputs"][-1] == "written_cells" and manifest["parity"]["passed"]
     bundle = load_bundle(folder)
     projection = bundle.cell_projection()
-    assert projection.shape == (320, 64) and manifest["files"]["cell_projection.npy"] == sha256_file(folder / "cell_projection.npy")
+    assert projection.shape == (320, 64) and manifest["files"]["cell_projection.npy"] == sha256_file(
+        folder / "cell_projection.npy"
+    )
     np.testing.assert_allclose(projection.T @ projection, np.eye(64), atol=1e-5)
     copy = tmp_path / "copy"
     shutil.copytree(folder, copy)
@@ -118,8 +144,12 @@ def test_canonical_state_round_trip_through_the_runtime(default_bundle: Path) ->
 
 
 def test_loading_catches_missing_truncated_and_tampered_files(default_bundle: Path, tmp_path: Path) -> None:
-    for damage, message in [("missing", "write.onnx: missing"), ("truncated", "read.onnx: sha256"),
-                            ("tampered", "memory.npz: sha256"), ("manifest", "manifest.json: unreadable")]:
+    for damage, message in [
+        ("missing", "write.onnx: missing"),
+        ("truncated", "read.onnx: sha256"),
+        ("tampered", "memory.npz: sha256"),
+        ("manifest", "manifest.json: unreadable"),
+    ]:
         copy = tmp_path / damage
         shutil.copytree(default_bundle, copy)
         if damage == "missing":
@@ -143,25 +173,76 @@ def test_loading_catches_missing_truncated_and_tampered_files(default_bundle: Pa
 
 def test_ablation_variants_export_with_parity(tmp_path: Path) -> None:
     out = tmp_path / "ablation"
-    args = ["export", "--out", str(out), "--input-size", "128", "--memory-size", "12",
-            "--read", "cosine", "--write", "softmax", "--no-usage", "--reading-rate", "3", "--writing-rate", "0.5"]
+    args = [
+        "export",
+        "--out",
+        str(out),
+        "--input-size",
+        "128",
+        "--memory-size",
+        "12",
+        "--read",
+        "cosine",
+        "--write",
+        "softmax",
+        "--no-usage",
+        "--reading-rate",
+        "3",
+        "--writing-rate",
+        "0.5",
+    ]
     assert main(args) == 0
     manifest = json.loads((out / "manifest.json").read_text())
-    assert manifest["memory"] == {**manifest["memory"], "size": 12, "read": "cosine", "write": "softmax",
-                                  "usage": False, "reading_rate": 3.0, "writing_rate": 0.5}
+    assert manifest["memory"] == {
+        **manifest["memory"],
+        "size": 12,
+        "read": "cosine",
+        "write": "softmax",
+        "usage": False,
+        "reading_rate": 3.0,
+        "writing_rate": 0.5,
+    }
     assert manifest["parity"]["passed"] and manifest["feature"]["height"] == 4
 
 
 def test_export_from_checkpoint_and_other_backbone(tmp_path: Path) -> None:
     checkpoint = tmp_path / "effnet.pt"
     torch.save({"state_dict": load_pretrained_efficientnet_lite0().state_dict()}, checkpoint)
-    assert main(["export", "--out", str(tmp_path / "ckpt"), "--checkpoint", str(checkpoint),
-                 "--input-size", "96x64", "--memory-size", "8"]) == 0
+    assert (
+        main(
+            [
+                "export",
+                "--out",
+                str(tmp_path / "ckpt"),
+                "--checkpoint",
+                str(checkpoint),
+                "--input-size",
+                "96x64",
+                "--memory-size",
+                "8",
+            ]
+        )
+        == 0
+    )
     manifest = json.loads((tmp_path / "ckpt" / "manifest.json").read_text())
     assert manifest["backbone"]["weights"] == str(checkpoint)
     assert manifest["feature"] == {"channels": 320, "height": 2, "width": 3}
-    assert main(["export", "--out", str(tmp_path / "mnv3"), "--backbone", "mobilenet_v3_small",
-                 "--input-size", "128", "--memory-size", "8"]) == 0
+    assert (
+        main(
+            [
+                "export",
+                "--out",
+                str(tmp_path / "mnv3"),
+                "--backbone",
+                "mobilenet_v3_small",
+                "--input-size",
+                "128",
+                "--memory-size",
+                "8",
+            ]
+        )
+        == 0
+    )
     assert json.loads((tmp_path / "mnv3" / "manifest.json").read_text())["feature"]["channels"] == 576
 
 
@@ -170,15 +251,40 @@ def test_int8_encoder_is_optional_and_measured(tmp_path: Path) -> None:
     frames.mkdir()
     photo = skimage.data.astronaut()[:, :, ::-1]
     for index in range(8):
-        cv2.imwrite(str(frames / f"frame{index:02d}.jpg"), np.ascontiguousarray(photo[index * 20 : index * 20 + 300, index * 25 : index * 25 + 300]))
+        cv2.imwrite(
+            str(frames / f"frame{index:02d}.jpg"),
+            np.ascontiguousarray(photo[index * 20 : index * 20 + 300, index * 25 : index * 25 + 300]),
+        )
     out = tmp_path / "int8"
-    assert main(["export", "--out", str(out), "--input-size", "128", "--memory-size", "8",
-                 "--int8", "--calibration", str(frames)]) == 0
+    assert (
+        main(
+            [
+                "export",
+                "--out",
+                str(out),
+                "--input-size",
+                "128",
+                "--memory-size",
+                "8",
+                "--int8",
+                "--calibration",
+                str(frames),
+            ]
+        )
+        == 0
+    )
     manifest = json.loads((out / "manifest.json").read_text())
     report = manifest["int8"]
-    assert (out / "encoder.int8.onnx").is_file() and manifest["graphs"]["encoder_int8"]["file"] == "encoder.int8.onnx"
-    assert report["feature_cosine_min"] > 0.9 and report["fp32_median_ms"] > 0 and report["int8_median_ms"] > 0
-    assert {node.op_type for node in onnx.load(str(out / "encoder.int8.onnx")).graph.node} >= {"QuantizeLinear", "DequantizeLinear"}
+    assert (out / "encoder.int8.onnx").is_file() and manifest["graphs"]["encoder_int8"][
+        "file"
+    ] == "encoder.int8.onnx"
+    assert (
+        report["feature_cosine_min"] > 0.9 and report["fp32_median_ms"] > 0 and report["int8_median_ms"] > 0
+    )
+    assert {node.op_type for node in onnx.load(str(out / "encoder.int8.onnx")).graph.node} >= {
+        "QuantizeLinear",
+        "DequantizeLinear",
+    }
     load_bundle(out)
 
 
@@ -198,10 +304,15 @@ def test_int8_encoder_is_optional_and_measured(tmp_path: Path) -> None:
         (["--score-cells", "0"], "score cells and cell channels must be >= 1"),
     ],
 )
-def test_bad_input_is_one_line_and_leaves_nothing(tmp_path: Path, capsys, extra: list[str], message: str) -> None:
+def test_bad_input_is_one_line_and_leaves_nothing(
+    tmp_path: Path, capsys, extra: list[str], message: str
+) -> None:
     wrong = tmp_path / "wrong.pt"
     torch.save({"conv1.weight": torch.zeros(64, 3, 7, 7), "fc.weight": torch.zeros(1000, 512)}, wrong)
-    extra = [str(wrong) if arg == "WRONG" else str(tmp_path / "missing.pt") if arg == "MISSING" else arg for arg in extra]
+    extra = [
+        str(wrong) if arg == "WRONG" else str(tmp_path / "missing.pt") if arg == "MISSING" else arg
+        for arg in extra
+    ]
     out = tmp_path / "bundle"
     assert main(["export", "--out", str(out), "--input-size", "64", "--memory-size", "4", *extra]) == 2
     error = capsys.readouterr().err.strip()

@@ -46,8 +46,15 @@ def test_extract_gives_each_frame_a_feature_of_its_own(extractor: FeatureExtract
     assert not np.shares_memory(features[0], features[1])
 
 
-@pytest.mark.parametrize("image", [np.zeros((40, 50), np.uint8), np.zeros((40, 50, 4), np.uint8),
-                                   np.zeros((40, 50, 3), np.float32), np.zeros((0, 50, 3), np.uint8)])
+@pytest.mark.parametrize(
+    "image",
+    [
+        np.zeros((40, 50), np.uint8),
+        np.zeros((40, 50, 4), np.uint8),
+        np.zeros((40, 50, 3), np.float32),
+        np.zeros((0, 50, 3), np.uint8),
+    ],
+)
 def test_frames_are_bgr_uint8_by_contract(extractor: FeatureExtractor, image: np.ndarray) -> None:
     with pytest.raises(VismemError) as info:
         extractor.extract(image)

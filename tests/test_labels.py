@@ -31,7 +31,9 @@ def test_label_file_parses_with_a_header(name: str) -> None:
     frames = read_labels(path)
     assert frames.size >= 1 and frames.min() >= 0
     header = [line for line in path.read_text().splitlines() if line.startswith("#")]
-    assert any("Labelled by watching" in line for line in header), "the header must say how the frames were labelled"
+    assert any("Labelled by watching" in line for line in header), (
+        "the header must say how the frames were labelled"
+    )
 
 
 @pytest.mark.parametrize("name", sorted(CLIPS))

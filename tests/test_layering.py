@@ -15,7 +15,15 @@ import pytest
 REPO = Path(__file__).resolve().parents[1]
 #: onnx and onnxscript come with the train extra only; the drone's install has neither.
 FORBIDDEN = {
-    "core": ("torch", "onnx", "onnxscript", "vismem.runtime", "vismem.models", "vismem.export", "vismem.tools"),
+    "core": (
+        "torch",
+        "onnx",
+        "onnxscript",
+        "vismem.runtime",
+        "vismem.models",
+        "vismem.export",
+        "vismem.tools",
+    ),
     "runtime": ("torch", "onnx", "onnxscript", "vismem.models", "vismem.export", "vismem.tools"),
     "models": ("vismem.runtime", "vismem.export", "vismem.tools"),
     "export": ("vismem.tools",),
@@ -45,8 +53,12 @@ def test_folders_import_only_what_their_layer_may(folder: str) -> None:
 
 
 def test_command_lines_live_in_tools() -> None:
-    offenders = [str(path.relative_to(REPO)) for folder in FORBIDDEN for path in (REPO / folder).rglob("*.py")
-                 if any(module == "argparse" for _, module in imported_modules(path))]
+    offenders = [
+        str(path.relative_to(REPO))
+        for folder in FORBIDDEN
+        for path in (REPO / folder).rglob("*.py")
+        if any(module == "argparse" for _, module in imported_modules(path))
+    ]
     assert not offenders, offenders
 
 
@@ -58,12 +70,18 @@ def test_every_vismem_import_resolves() -> None:
     for folder in ("core", "runtime", "models", "export", "tools"):
         for path in sorted((REPO / folder).rglob("*.py")):
             for node in ast.walk(ast.parse(path.read_text(), str(path))):
-                if isinstance(node, ast.ImportFrom) and node.level == 0 and (node.module or "").startswith("vismem"):
+                if (
+                    isinstance(node, ast.ImportFrom)
+                    and node.level == 0
+                    and (node.module or "").startswith("vismem")
+                ):
                     module = importlib.import_module(node.module)
                     for alias in node.names:
                         if not hasattr(module, alias.name):
                             try:
                                 importlib.import_module(f"{node.module}.{alias.name}")
                             except ImportError:
-                                missing.append(f"{path.relative_to(REPO)}:{node.lineno}: {node.module}.{alias.name}")
+                                missing.append(
+                                    f"{path.relative_to(REPO)}:{node.lineno}: {node.module}.{alias.name}"
+                                )
     assert not missing, "\n".join(missing)

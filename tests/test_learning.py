@@ -79,7 +79,9 @@ def learn(bundle, features, **kwargs) -> tuple[LearnReport, MemoryEngine]:
 
 def test_encode_frames_encodes_each_selected_frame_once(bundle, video, segment) -> None:
     assert len(segment) == 20
-    assert all(feature.shape == (1, *bundle.feature_shape) and feature.dtype == np.float32 for feature in segment)
+    assert all(
+        feature.shape == (1, *bundle.feature_shape) and feature.dtype == np.float32 for feature in segment
+    )
     assert not np.shares_memory(segment[0], segment[1])  # copies, not the encoder's buffer
     progress = RecordingProgress()
     tail = encode_frames(bundle, video, frame_range=(30, 36), every=3, progress=progress)
@@ -91,7 +93,9 @@ def test_encode_frames_encodes_each_selected_frame_once(bundle, video, segment) 
 def test_error_falls_and_early_stopping_keeps_the_best_epoch(bundle, segment) -> None:
     progress = RecordingProgress()
     epochs: list[EpochResult] = []
-    report, memory = learn(bundle, segment, max_epochs=20, patience=3, progress=progress, on_epoch=epochs.append)
+    report, memory = learn(
+        bundle, segment, max_epochs=20, patience=3, progress=progress, on_epoch=epochs.append
+    )
     print("errors per epoch:", [f"{e:.3g}" for e in report.errors], "best", report.best_epoch)
     assert report.images == 20 and report.max_epochs == 20 and report.patience == 3
     assert report.stopped_early and report.epochs < 20
@@ -110,7 +114,9 @@ def test_error_falls_and_early_stopping_keeps_the_best_epoch(bundle, segment) ->
     if report.best_epoch != report.epochs:
         _, rerun = learn(bundle, segment, max_epochs=report.best_epoch, patience=report.epochs)
         learned, expected = memory.state(), rerun.state()
-        np.testing.assert_allclose(learned.memory, expected.memory, rtol=0, atol=1e-5 * np.abs(expected.memory).max())
+        np.testing.assert_allclose(
+            learned.memory, expected.memory, rtol=0, atol=1e-5 * np.abs(expected.memory).max()
+        )
         np.testing.assert_allclose(learned.usage, expected.usage, atol=1e-6)
 
 
@@ -183,7 +189,11 @@ def test_cli_learns_a_video_range(small_bundle, video, tmp_path, capsys) -> None
     assert "starting from the bundle's initial memory" in stdout
     assert "encoded 10 images" in stdout
     epoch_lines = [line for line in stdout.splitlines() if line.startswith("epoch ")]
-    assert epoch_lines and epoch_lines[0].startswith("epoch 1/6: read-back error ") and "(best)" in epoch_lines[0]
+    assert (
+        epoch_lines
+        and epoch_lines[0].startswith("epoch 1/6: read-back error ")
+        and "(best)" in epoch_lines[0]
+    )
     assert all("mean score" in line for line in epoch_lines) and len(epoch_lines) <= 6
     assert "learned 10 images in" in stdout and "best epoch" in stdout
     assert ("early stop" in stdout) != ("epoch limit" in stdout)
@@ -209,8 +219,20 @@ def test_cli_learns_a_folder_and_replaces_an_unusable_state(small_bundle, video,
         cv2.imwrite(str(folder / f"frame{index}.png"), image)
     capture.release()
     out = tmp_path / "learned.npz"
-    save_state(out, MemoryState(np.zeros((3, 2, 2, 2), np.float32), np.zeros(3, np.float32)))  # another bundle's
-    argv = ["learn", "--bundle", str(small_bundle), "--source", str(folder), "--state", str(out), "--epochs", "2"]
+    save_state(
+        out, MemoryState(np.zeros((3, 2, 2, 2), np.float32), np.zeros(3, np.float32))
+    )  # another bundle's
+    argv = [
+        "learn",
+        "--bundle",
+        str(small_bundle),
+        "--source",
+        str(folder),
+        "--state",
+        str(out),
+        "--epochs",
+        "2",
+    ]
     assert cli_main(argv) == 0
     captured = capsys.readouterr()
     assert "is not usable" in captured.err and "starting from the bundle's initial memory" in captured.out
@@ -244,12 +266,17 @@ def test_cli_bad_input_is_one_line_and_exit_2(small_bundle, video, tmp_path, cap
     argv = ["learn"]
     for flag, value in options.items():
         if value is not None:
-            path_like = flag in ("--bundle", "--source", "--state") and value not in (str(small_bundle), str(video))
+            path_like = flag in ("--bundle", "--source", "--state") and value not in (
+                str(small_bundle),
+                str(video),
+            )
             argv += [flag, str(tmp_path / value) if path_like else value]
     assert cli_main(argv) == 2
     captured = capsys.readouterr()
     lines = captured.err.strip().splitlines()
-    assert len(lines) == 1 and lines[0].startswith("vismem learn: error: ") and message in lines[0], captured.err
+    assert len(lines) == 1 and lines[0].startswith("vismem learn: error: ") and message in lines[0], (
+        captured.err
+    )
     assert not (tmp_path / "out.npz").exists()
 
 

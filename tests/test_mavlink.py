@@ -57,7 +57,15 @@ from vismem.runtime.state import load_state  # noqa: E402
 from vismem.runtime.vehicle import VehicleState  # noqa: E402
 
 KEY = "vismem-test-passphrase"
-PARAMS = ["INT_WRITE_RATE", "INT_READ_RATE", "INT_THRESHOLD", "INT_MIN_GAP", "INT_BUDGET", "INT_STREAM_HZ", "INT_GEO_AGE"]
+PARAMS = [
+    "INT_WRITE_RATE",
+    "INT_READ_RATE",
+    "INT_THRESHOLD",
+    "INT_MIN_GAP",
+    "INT_BUDGET",
+    "INT_STREAM_HZ",
+    "INT_GEO_AGE",
+]
 
 
 def _udp_port() -> int:
@@ -73,7 +81,10 @@ def clip_frames() -> list[np.ndarray]:
 @pytest.fixture(scope="module")
 def mavproxy_installed() -> None:
     if importlib.util.find_spec("MAVProxy") is None:
-        pytest.fail("MAVProxy is missing: pip install pymavlink pyserial && pip install --no-deps MAVProxy", pytrace=False)
+        pytest.fail(
+            "MAVProxy is missing: pip install pymavlink pyserial && pip install --no-deps MAVProxy",
+            pytrace=False,
+        )
 
 
 class PacedSource(FrameSource):
@@ -110,9 +121,17 @@ class Recorder:
         self.rows: list[dict] = []
 
     def on_frame(self, result) -> None:
-        self.rows.append({"frame": result.frame.index, "clock": time.perf_counter(), "wall": time.time(),
-                          "total_ms": result.latency_ms["total_ms"], "event": result.event,
-                          "score": result.score, "geotagged": result.geotag is not None})
+        self.rows.append(
+            {
+                "frame": result.frame.index,
+                "clock": time.perf_counter(),
+                "wall": time.time(),
+                "total_ms": result.latency_ms["total_ms"],
+                "event": result.event,
+                "score": result.score,
+                "geotagged": result.geotag is not None,
+            }
+        )
 
 
 def _run_in_thread(loop: OnlineLoop, source: FrameSource) -> threading.Thread:
@@ -123,8 +142,13 @@ def _run_in_thread(loop: OnlineLoop, source: FrameSource) -> threading.Thread:
 
 def _vismem(*args: str) -> subprocess.Popen:
     command = [sys.executable, "-c", "from vismem.tools.cli import entry; raise SystemExit(entry())", *args]
-    return subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                            env={**os.environ, "MAVLINK20": "1"})
+    return subprocess.Popen(
+        command,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        env={**os.environ, "MAVLINK20": "1"},
+    )
 
 
 def _sent_for(log: RecordFile) -> dict[int, MessageRecord]:
@@ -139,8 +163,13 @@ def _of_type(record: MessageRecord, kind: str) -> list[dict]:
 
 
 def _from_us(rows: list[dict], kind: str | None = None) -> list[dict]:
-    return [row for row in rows if row["meta"]["srcSystem"] == 1 and row["meta"]["srcComponent"] == COMPONENT_ID
-            and (kind is None or row["meta"]["type"] == kind)]
+    return [
+        row
+        for row in rows
+        if row["meta"]["srcSystem"] == 1
+        and row["meta"]["srcComponent"] == COMPONENT_ID
+        and (kind is None or row["meta"]["type"] == kind)
+    ]
 
 
 def _reassemble(statustexts: list[dict]) -> list[str]:
@@ -192,7 +221,14 @@ def test_link_urls_are_checked_before_anything_opens() -> None:
     assert parse_url("tcp:localhost:5760") == ("tcp:localhost:5760", None)
     assert parse_url("/dev/ttyACM0") == ("/dev/ttyACM0", 57600)
     assert parse_url("/dev/ttyAMA0,921600") == ("/dev/ttyAMA0", 921600)
-    for bad in ("udpout:127.0.0.1", "udpin::x", "http://drone:80", "rtsp://x/y", "/dev/ttyS0,fast", "host:1234"):
+    for bad in (
+        "udpout:127.0.0.1",
+        "udpin::x",
+        "http://drone:80",
+        "rtsp://x/y",
+        "/dev/ttyS0,fast",
+        "host:1234",
+    ):
         with pytest.raises(VismemError, match="--mavlink"):
             parse_url(bad)
     with pytest.raises(VismemError, match="sysid"):
@@ -204,15 +240,32 @@ def test_live_parameters_are_range_checked_real32_and_restorable(small_bundle: P
     params = LiveParameters(loop, stream_hz=4.0, geotag_max_age_s=0.5)
     assert params.names() == PARAMS and all(len(name) <= 16 for name in PARAMS)
     bundle = load_bundle(small_bundle)
-    assert params.values() == pytest.approx({"INT_WRITE_RATE": bundle.memory.writing_rate, "INT_READ_RATE": bundle.memory.reading_rate,
-                                             "INT_THRESHOLD": 0.3, "INT_MIN_GAP": 2.0, "INT_BUDGET": 0.0,
-                                             "INT_STREAM_HZ": 4.0, "INT_GEO_AGE": 0.5})
-    for name, value in (("INT_WRITE_RATE", 0.0), ("INT_WRITE_RATE", math.nan), ("INT_THRESHOLD", 2.5),
-                        ("INT_STREAM_HZ", 50.0), ("INT_BUDGET", 2.5), ("INT_MIN_GAP", -1.0), ("NOPE", 1.0)):
+    assert params.values() == pytest.approx(
+        {
+            "INT_WRITE_RATE": bundle.memory.writing_rate,
+            "INT_READ_RATE": bundle.memory.reading_rate,
+            "INT_THRESHOLD": 0.3,
+            "INT_MIN_GAP": 2.0,
+            "INT_BUDGET": 0.0,
+            "INT_STREAM_HZ": 4.0,
+            "INT_GEO_AGE": 0.5,
+        }
+    )
+    for name, value in (
+        ("INT_WRITE_RATE", 0.0),
+        ("INT_WRITE_RATE", math.nan),
+        ("INT_THRESHOLD", 2.5),
+        ("INT_STREAM_HZ", 50.0),
+        ("INT_BUDGET", 2.5),
+        ("INT_MIN_GAP", -1.0),
+        ("NOPE", 1.0),
+    ):
         with pytest.raises(ValueError):
             params.set(name, value)
     assert params.set("INT_WRITE_RATE", 2.5) == 2.5 and loop.memory.writing_rate == 2.5
-    assert params.set("INT_THRESHOLD", 0.4) == pytest.approx(0.4) and loop.policy.threshold == pytest.approx(0.4)
+    assert params.set("INT_THRESHOLD", 0.4) == pytest.approx(0.4) and loop.policy.threshold == pytest.approx(
+        0.4
+    )
     assert params.set("INT_BUDGET", 6) == 6 and loop.policy.budget_per_minute == 6
     fresh = LiveParameters(OnlineLoop(small_bundle))
     applied = fresh.restore({**params.values(), "INT_UNKNOWN": 3.0, "INT_MIN_GAP": 1e9})
@@ -235,7 +288,10 @@ def test_the_outgoing_queue_drops_the_oldest_and_counts() -> None:
 
 
 def test_the_runtime_link_imports_no_torch() -> None:
-    code = "import sys, vismem.runtime.mavlink, vismem.tools.run; assert 'torch' not in sys.modules, 'torch imported'"
+    code = (
+        "import sys, vismem.runtime.mavlink, vismem.tools.run; "
+        "assert 'torch' not in sys.modules, 'torch imported'"
+    )
     result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
     assert result.returncode == 0, result.stderr
 
@@ -245,15 +301,21 @@ def test_demo_sends_to_the_local_ground_station_port(small_bundle: Path, tmp_pat
 
     seen = {}
     monkeypatch.setattr(learn, "main", lambda argv: 0)
-    monkeypatch.setattr(run, "run_online", lambda args, source: seen.setdefault("args", args) and type("L", (), {"frames": 1})())
+    monkeypatch.setattr(
+        run,
+        "run_online",
+        lambda args, source: seen.setdefault("args", args) and type("L", (), {"frames": 1})(),
+    )
     assert demo.main(["--bundle", str(small_bundle), "--out", str(tmp_path)]) == 0
     assert seen["args"].mavlink == "udpout:127.0.0.1:14550"
 
 
-# ---------------------------------------------------------------------------------------------- in-process peers
+# ------------------------------------------------------------------------------------------- in-process peers
 
 
-def test_component_speaks_the_protocols_to_a_ground_station(small_bundle: Path, tmp_path: Path, clip_frames) -> None:
+def test_component_speaks_the_protocols_to_a_ground_station(
+    small_bundle: Path, tmp_path: Path, clip_frames
+) -> None:
     """Heartbeat, PARAM list/read/set (range-checked, applied between frames), commands and their
     ACKs, the re-send of a capture; garbage, bad CRCs, unknown ids and other targets ignored and counted."""
     port = _udp_port()
@@ -262,7 +324,9 @@ def test_component_speaks_the_protocols_to_a_ground_station(small_bundle: Path, 
     link = MavlinkLink(loop, params, MavlinkOptions(f"udpin:127.0.0.1:{port}", sysid=7)).start()
     gcs = Peer(f"udpout:127.0.0.1:{port}")
     runner = _run_in_thread(loop, PacedSource(clip_frames, fps=25, seconds=30))
-    ours = lambda m, kind: m.get_type() == kind and (m.get_srcSystem(), m.get_srcComponent()) == (7, COMPONENT_ID)  # noqa: E731
+    ours = lambda m, kind: (
+        m.get_type() == kind and (m.get_srcSystem(), m.get_srcComponent()) == (7, COMPONENT_ID)
+    )  # noqa: E731
     try:
         heartbeat = gcs.wait(lambda m: ours(m, "HEARTBEAT"), 5)
         assert heartbeat is not None and (heartbeat.type, heartbeat.autopilot) == (18, 8)
@@ -276,7 +340,9 @@ def test_component_speaks_the_protocols_to_a_ground_station(small_bundle: Path, 
                 if ours(m, "PARAM_VALUE"):
                     listed[m.param_id] = m
         assert sorted(listed) == sorted(PARAMS)
-        assert {(m.param_type, m.param_count) for m in listed.values()} == {(mavlink.MAV_PARAM_TYPE_REAL32, len(PARAMS))}
+        assert {(m.param_type, m.param_count) for m in listed.values()} == {
+            (mavlink.MAV_PARAM_TYPE_REAL32, len(PARAMS))
+        }
         assert sorted(m.param_index for m in listed.values()) == list(range(len(PARAMS)))
 
         gcs.mav.param_request_read_send(7, COMPONENT_ID, b"INT_MIN_GAP", -1)
@@ -289,11 +355,19 @@ def test_component_speaks_the_protocols_to_a_ground_station(small_bundle: Path, 
         gcs.mav.param_set_send(7, COMPONENT_ID, b"INT_WRITE_RATE", 2.5, mavlink.MAV_PARAM_TYPE_REAL32)
         echo = gcs.wait(lambda m: ours(m, "PARAM_VALUE") and m.param_id == "INT_WRITE_RATE", 3)
         assert echo is not None and echo.param_value == 2.5 and loop.memory.writing_rate == 2.5
-        gcs.mav.param_set_send(7, COMPONENT_ID, b"INT_THRESHOLD", 7.0, mavlink.MAV_PARAM_TYPE_REAL32)  # out of range
+        gcs.mav.param_set_send(
+            7, COMPONENT_ID, b"INT_THRESHOLD", 7.0, mavlink.MAV_PARAM_TYPE_REAL32
+        )  # out of range
         echo = gcs.wait(lambda m: ours(m, "PARAM_VALUE") and m.param_id == "INT_THRESHOLD", 3)
         threshold = load_bundle(small_bundle).event_threshold  # unchanged: the bundle's default
-        assert echo is not None and echo.param_value == pytest.approx(threshold) and loop.policy.threshold == threshold
-        gcs.mav.param_set_send(7, 1, b"INT_MIN_GAP", 9.0, mavlink.MAV_PARAM_TYPE_REAL32)  # for the autopilot, not us
+        assert (
+            echo is not None
+            and echo.param_value == pytest.approx(threshold)
+            and loop.policy.threshold == threshold
+        )
+        gcs.mav.param_set_send(
+            7, 1, b"INT_MIN_GAP", 9.0, mavlink.MAV_PARAM_TYPE_REAL32
+        )  # for the autopilot, not us
         gcs.mav.param_set_send(7, COMPONENT_ID, b"INT_NOPE", 1.0, mavlink.MAV_PARAM_TYPE_REAL32)  # not ours
 
         def command(number, *values, component=COMPONENT_ID, timeout=3.0):
@@ -314,22 +388,35 @@ def test_component_speaks_the_protocols_to_a_ground_station(small_bundle: Path, 
         used = usage_on_the_loop()
         ack = command(CMD_RESET_MEMORY)
         assert ack is not None and ack.result == mavlink.MAV_RESULT_ACCEPTED
-        assert used > 3 and usage_on_the_loop() < used - 2  # the initial memory again, a frame or two written since
+        assert (
+            used > 3 and usage_on_the_loop() < used - 2
+        )  # the initial memory again, a frame or two written since
         assert command(mavlink.MAV_CMD_DO_SET_SERVO, 1, 1500).result == mavlink.MAV_RESULT_UNSUPPORTED
-        assert command(mavlink.MAV_CMD_USER_3, component=1, timeout=1.0) is None  # for the autopilot: not ours to answer
+        assert (
+            command(mavlink.MAV_CMD_USER_3, component=1, timeout=1.0) is None
+        )  # for the autopilot: not ours to answer
 
         ack = command(mavlink.MAV_CMD_REQUEST_MESSAGE, mavlink.MAVLINK_MSG_ID_CAMERA_IMAGE_CAPTURED, 0)
         assert ack is not None and ack.result == mavlink.MAV_RESULT_ACCEPTED
         again = gcs.wait(lambda m: ours(m, "CAMERA_IMAGE_CAPTURED") and m.image_index == 0, 3)
         assert again is not None and again.capture_result == 1 and again.file_url.endswith("frame_000000.jpg")
-        assert command(mavlink.MAV_CMD_REQUEST_MESSAGE, mavlink.MAVLINK_MSG_ID_CAMERA_IMAGE_CAPTURED, 999).result == mavlink.MAV_RESULT_DENIED
+        assert (
+            command(mavlink.MAV_CMD_REQUEST_MESSAGE, mavlink.MAVLINK_MSG_ID_CAMERA_IMAGE_CAPTURED, 999).result
+            == mavlink.MAV_RESULT_DENIED
+        )
 
         before = link.counters()
         raw = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        good = mavlink.MAVLink_param_request_list_message(7, COMPONENT_ID).pack(mavlink.MAVLink(None, 255, 190))
+        good = mavlink.MAVLink_param_request_list_message(7, COMPONENT_ID).pack(
+            mavlink.MAVLink(None, 255, 190)
+        )
         bad_crc = good[:-1] + bytes([good[-1] ^ 0xFF])
-        unknown = bytearray(mavlink.MAVLink_named_value_int_message(0, b"X", 1).pack(mavlink.MAVLink(None, 255, 190)))
-        unknown[7:10] = (60000).to_bytes(3, "little")  # a message id no dialect has (its CRC is then unknowable)
+        unknown = bytearray(
+            mavlink.MAVLink_named_value_int_message(0, b"X", 1).pack(mavlink.MAVLink(None, 255, 190))
+        )
+        unknown[7:10] = (60000).to_bytes(
+            3, "little"
+        )  # a message id no dialect has (its CRC is then unknowable)
         for packet in (b"\x00garbage\xff" * 5, bad_crc, good[:7], bytes(unknown)):
             raw.sendto(packet, ("127.0.0.1", port))
         raw.close()
@@ -347,23 +434,36 @@ def test_component_speaks_the_protocols_to_a_ground_station(small_bundle: Path, 
     log = read_records(tmp_path / "events" / "events.jsonl")
     assert log.skipped == 0
     params_log = [r.details for r in log.audits if r.what == "param"]
-    assert [(r["name"], r.get("refused") is None) for r in params_log] == [("INT_WRITE_RATE", True), ("INT_THRESHOLD", False)]
+    assert [(r["name"], r.get("refused") is None) for r in params_log] == [
+        ("INT_WRITE_RATE", True),
+        ("INT_THRESHOLD", False),
+    ]
     commands = {r.details["name"]: r.details for r in log.audits if r.what == "command"}
     assert commands["mark the current scene uninteresting"]["frames_written"] == 10
     assert commands["reset memory"]["result"] == "MAV_RESULT_ACCEPTED"
-    resent = [r.details for r in log.audits if r.details.get("result") == "MAV_RESULT_ACCEPTED"
-              and r.details["name"] == "request message"]
+    resent = [
+        r.details
+        for r in log.audits
+        if r.details.get("result") == "MAV_RESULT_ACCEPTED" and r.details["name"] == "request message"
+    ]
     assert [(r["image_index"], [m["msg"] for m in r["mavlink"]]) for r in resent] == [
-        (0, ["COMMAND_ACK", "CAMERA_IMAGE_CAPTURED"])]  # the ack, then the capture sent again
+        (0, ["COMMAND_ACK", "CAMERA_IMAGE_CAPTURED"])
+    ]  # the ack, then the capture sent again
     sent = _sent_for(log)
-    assert log.events and all({m["msg"] for m in sent[e.frame].messages} >= {"CAMERA_IMAGE_CAPTURED", "STATUSTEXT",
-                                                                             "NAMED_VALUE_INT"} for e in log.events)
+    assert log.events and all(
+        {m["msg"] for m in sent[e.frame].messages}
+        >= {"CAMERA_IMAGE_CAPTURED", "STATUSTEXT", "NAMED_VALUE_INT"}
+        for e in log.events
+    )
     assert [sent[e.frame].image_index for e in log.events] == list(range(len(log.events)))
     texts = [text for e in log.events for text in _reassemble(_of_type(sent[e.frame], "STATUSTEXT"))]
     assert len(texts) == len(log.events) and all(t.endswith("not geotagged (no position)") for t in texts)
     assert not any(e.geotag for e in log.events)  # no autopilot on this link: nothing to tag with
-    assert all(r.image_index is None and {m["msg"] for m in r.messages} == {"NAMED_VALUE_FLOAT"}
-               for frame, r in sent.items() if frame not in {e.frame for e in log.events})  # INT_SCORE alone
+    assert all(
+        r.image_index is None and {m["msg"] for m in r.messages} == {"NAMED_VALUE_FLOAT"}
+        for frame, r in sent.items()
+        if frame not in {e.frame for e in log.events}
+    )  # INT_SCORE alone
 
 
 def test_dead_absent_or_slow_peers_never_slow_the_scoring(small_bundle: Path, clip_frames) -> None:
@@ -394,8 +494,12 @@ def test_dead_absent_or_slow_peers_never_slow_the_scoring(small_bundle: Path, cl
         for name in [*peers, "none"]:  # no MAVLink first and last: the machine's own drift shows
             link = None
             if peers[name]:
-                size = 32 if name.startswith("absent") else 256  # a small backlog shows the drops within 60 frames
-                link = MavlinkLink(loop, params, MavlinkOptions(peers[name], sysid=1, queue_size=size, reconnect_s=0.2)).start()
+                size = (
+                    32 if name.startswith("absent") else 256
+                )  # a small backlog shows the drops within 60 frames
+                link = MavlinkLink(
+                    loop, params, MavlinkOptions(peers[name], sysid=1, queue_size=size, reconnect_s=0.2)
+                ).start()
             times = []
             for index, frame in enumerate(frames):
                 started = time.perf_counter()
@@ -421,14 +525,19 @@ def test_dead_absent_or_slow_peers_never_slow_the_scoring(small_bundle: Path, cl
     print("per-frame median ms:", {name: [round(v, 2) for v in values] for name, values in medians.items()})
 
 
-def test_link_loss_never_pauses_scoring_and_stale_positions_are_not_used(small_bundle: Path, tmp_path: Path, clip_frames) -> None:
+def test_link_loss_never_pauses_scoring_and_stale_positions_are_not_used(
+    small_bundle: Path, tmp_path: Path, clip_frames
+) -> None:
     """The autopilot disappears for several seconds and returns (a fresh process): scoring goes on at
     the same per-frame latency, events in the gap are not geotagged, streams are requested again
     and the positions after it are the new autopilot's."""
     port = _udp_port()
     events_dir = tmp_path / "events"
-    loop = OnlineLoop(small_bundle, options=LoopOptions(threshold=0.0, min_gap_s=0.25, smoothing_frames=1,
-                                                        events_dir=events_dir), vehicle=VehicleState())
+    loop = OnlineLoop(
+        small_bundle,
+        options=LoopOptions(threshold=0.0, min_gap_s=0.25, smoothing_frames=1, events_dir=events_dir),
+        vehicle=VehicleState(),
+    )
     params = LiveParameters(loop, stream_hz=2.0, geotag_max_age_s=0.5)
     assert loop.vehicle.max_age_s == 0.5
     unlinked = Recorder()  # the same paced frames without any MAVLink: the latency to compare with
@@ -443,7 +552,9 @@ def test_link_loss_never_pauses_scoring_and_stale_positions_are_not_used(small_b
     runner = None
     try:
         deadline = time.monotonic() + 10
-        while loop.vehicle.fix() is None and time.monotonic() < deadline:  # the autopilot heard, its position streaming
+        while (
+            loop.vehicle.fix() is None and time.monotonic() < deadline
+        ):  # the autopilot heard, its position streaming
             time.sleep(0.05)
         assert loop.vehicle.fix() is not None, "no position from the autopilot stand-in"
         assert loop.vehicle.system_id == 1
@@ -470,8 +581,10 @@ def test_link_loss_never_pauses_scoring_and_stale_positions_are_not_used(small_b
     assert gaps.max() < 0.25, f"scoring paused for {gaps.max():.3f} s"  # frames come every 0.05 s
     # An idle machine may clock down between frames, so compare with the latency of the same paced
     # frames without MAVLink as well as with the link's healthy phase, whichever is higher.
-    reference = max(np.median([r["total_ms"] for r in unlinked.rows[5:]]),
-                    np.median([r["total_ms"] for r in rows if r["wall"] < killed]))
+    reference = max(
+        np.median([r["total_ms"] for r in unlinked.rows[5:]]),
+        np.median([r["total_ms"] for r in rows if r["wall"] < killed]),
+    )
     during = [r["total_ms"] for r in rows if killed + 0.5 < r["wall"] < restarted]
     assert len(during) > 40 and np.median(during) <= 1.3 * reference + 2.0, (reference, np.median(during))
     events = [r for r in rows if r["event"]]
@@ -482,7 +595,9 @@ def test_link_loss_never_pauses_scoring_and_stale_positions_are_not_used(small_b
     sent = _sent_for(read_records(events_dir / "events.jsonl"))
 
     def positions(rows_):
-        return [(m["lat"], m["lon"]) for r in rows_ for m in _of_type(sent[r["frame"]], "CAMERA_IMAGE_CAPTURED")]
+        return [
+            (m["lat"], m["lon"]) for r in rows_ for m in _of_type(sent[r["frame"]], "CAMERA_IMAGE_CAPTURED")
+        ]
 
     healthy = [r for r in events if r["wall"] < killed]
     stale = [r for r in events if killed + 0.5 + 0.1 < r["wall"] < restarted]
@@ -495,13 +610,18 @@ def test_link_loss_never_pauses_scoring_and_stale_positions_are_not_used(small_b
         age = float(text.split("not geotagged (position ")[1].split("s old)")[0])
         assert age >= 0.5, text
     requests = [r for r in read_record(second) if r["event"] == "interval"]
-    assert {r["message_id"] for r in requests} == {mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT, mavlink.MAVLINK_MSG_ID_SYSTEM_TIME}
+    assert {r["message_id"] for r in requests} == {
+        mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT,
+        mavlink.MAVLINK_MSG_ID_SYSTEM_TIME,
+    }
     assert all(r["source"] == [1, COMPONENT_ID] for r in requests)
     counters = link.counters()
-    assert counters["autopilot_lost"] >= 1 and counters["stream_requests"] >= 2 and counters["stream_acks"] >= 4
+    assert (
+        counters["autopilot_lost"] >= 1 and counters["stream_requests"] >= 2 and counters["stream_acks"] >= 4
+    )
 
 
-# ---------------------------------------------------------------------------------------------- vismem run + MAVProxy
+# -------------------------------------------------------------------------------------- vismem run + MAVProxy
 
 
 def _wait_output(process: subprocess.Popen, seconds: float) -> tuple[str, str]:
@@ -513,7 +633,9 @@ def _wait_output(process: subprocess.Popen, seconds: float) -> tuple[str, str]:
         pytest.fail(f"vismem run did not end in {seconds} s:\n{out}\n{err}")
 
 
-def test_vismem_run_tags_events_to_mavproxy_through_the_autopilot(small_bundle: Path, tmp_path: Path, mavproxy_installed) -> None:
+def test_vismem_run_tags_events_to_mavproxy_through_the_autopilot(
+    small_bundle: Path, tmp_path: Path, mavproxy_installed
+) -> None:
     """`vismem run` on the sample clip, beside an autopilot that routes to a headless MAVProxy:
     the tlog holds our heartbeats, one geotagged capture per event at exactly the position the
     autopilot sent, the STATUSTEXTs and INT_SCORE values of the logs; MAVProxy lists, reads and
@@ -522,7 +644,9 @@ def test_vismem_run_tags_events_to_mavproxy_through_the_autopilot(small_bundle: 
     companion, ground = _udp_port(), _udp_port()
     record = tmp_path / "autopilot.jsonl"
     gcs = MavProxy(tmp_path, f"udpin:127.0.0.1:{ground}").start()
-    autopilot = start_autopilot(f"udpin:127.0.0.1:{companion}", [f"udpout:127.0.0.1:{ground}"], record, lifetime=60)
+    autopilot = start_autopilot(
+        f"udpin:127.0.0.1:{companion}", [f"udpout:127.0.0.1:{ground}"], record, lifetime=60
+    )
     bikes = sample_video("bikes.mp4")
     state = tmp_path / "state.npz"
     run = None
@@ -532,17 +656,38 @@ def test_vismem_run_tags_events_to_mavproxy_through_the_autopilot(small_bundle: 
         gcs.stop()
         stop_process(autopilot)
         raise
-    run = _vismem("run", "--bundle", str(small_bundle), "--source", str(bikes), "--realtime", "--state", str(state),
-                  "--events", str(tmp_path / "events"), "--log", str(tmp_path / "frames.jsonl"), "--score-rate", "4",
-                  "--window", "1",  # raw scores: the small memory recalls a cut's scene one frame later (test_run)
-                  "--mavlink", f"udpout:127.0.0.1:{companion}")
+    run = _vismem(
+        "run",
+        "--bundle",
+        str(small_bundle),
+        "--source",
+        str(bikes),
+        "--realtime",
+        "--state",
+        str(state),
+        "--events",
+        str(tmp_path / "events"),
+        "--log",
+        str(tmp_path / "frames.jsonl"),
+        "--score-rate",
+        "4",
+        "--smooth",
+        "1",  # raw scores: the small memory recalls a cut's scene one frame later (test_run)
+        "--mavlink",
+        f"udpout:127.0.0.1:{companion}",
+    )
     try:
         assert gcs.wait_for("Detected vehicle 1:191", 30), gcs.output()
         gcs.send("vehicle 1:191", "param fetch")
         assert gcs.wait_for(f"Received {len(PARAMS)} parameters", 10), gcs.output()
-        gcs.send("param set INT_WRITE_RATE 2.5", "param set INT_THRESHOLD 9", "param fetch INT_MIN_GAP",
-                 "long MAV_CMD_USER_2 10", "long MAV_CMD_DO_SET_SERVO 1 1500",
-                 "long REQUEST_MESSAGE CAMERA_IMAGE_CAPTURED 0")
+        gcs.send(
+            "param set INT_WRITE_RATE 2.5",
+            "param set INT_THRESHOLD 9",
+            "param fetch INT_MIN_GAP",
+            "long MAV_CMD_USER_2 10",
+            "long MAV_CMD_DO_SET_SERVO 1 1500",
+            "long REQUEST_MESSAGE CAMERA_IMAGE_CAPTURED 0",
+        )
         assert gcs.wait_for("INT_MIN_GAP = 1.0", 5), gcs.output()
         out, err = _wait_output(run, 40)
         assert run.returncode == 0, err
@@ -565,24 +710,46 @@ def test_vismem_run_tags_events_to_mavproxy_through_the_autopilot(small_bundle: 
     for capture in captures:
         by_index.setdefault(capture["image_index"], []).append(capture)
     assert sorted(by_index) == list(range(len(events)))  # one per event, counted from 0 ...
-    assert len(by_index[0]) == 2 and all(len(v) == 1 for k, v in by_index.items() if k)  # ... and the re-sent one
+    assert len(by_index[0]) == 2 and all(
+        len(v) == 1 for k, v in by_index.items() if k
+    )  # ... and the re-sent one
     sent = [p for p in read_record(record) if p["event"] == "position"]
     geotagged = 0
     for event in events:
         (logged,) = _of_type(sent_for[event.frame], "CAMERA_IMAGE_CAPTURED")
         capture = by_index[sent_for[event.frame].image_index][0]
-        for field in ("lat", "lon", "alt", "relative_alt", "time_utc", "time_boot_ms", "image_index", "capture_result", "file_url"):
+        for field in (
+            "lat",
+            "lon",
+            "alt",
+            "relative_alt",
+            "time_utc",
+            "time_boot_ms",
+            "image_index",
+            "capture_result",
+            "file_url",
+        ):
             assert capture[field] == logged[field], field
         assert capture["file_url"] == (tmp_path / "events" / event.image).resolve().as_uri()
         if event.geotag is not None:
             geotagged += 1
             fix = (capture["lat"], capture["lon"], capture["alt"], capture["relative_alt"])
-            earlier = [(p["lat"], p["lon"], p["alt"], p["relative_alt"]) for p in sent if p["wall"] <= event.wall_time_s]
-            assert fix in earlier[-2:]  # the latest the autopilot had sent (or one sent while the frame was logged)
+            earlier = [
+                (p["lat"], p["lon"], p["alt"], p["relative_alt"])
+                for p in sent
+                if p["wall"] <= event.wall_time_s
+            ]
+            assert (
+                fix in earlier[-2:]
+            )  # the latest the autopilot had sent (or one sent while the frame was logged)
             assert abs(capture["time_utc"] / 1e6 - event.wall_time_s) < 0.5
             assert event.utc_s is not None and abs(event.utc_s - capture["time_utc"] / 1e6) < 0.05
             geotag = event.geotag  # the loop's record and the capture carry the same position
-            assert (round(geotag.lat_deg * 1e7), round(geotag.lon_deg * 1e7), round(geotag.alt_m * 1e3)) == fix[:3]
+            assert (
+                round(geotag.lat_deg * 1e7),
+                round(geotag.lon_deg * 1e7),
+                round(geotag.alt_m * 1e3),
+            ) == fix[:3]
             assert geotag.system_id == 1 and 0 <= geotag.age_s <= 1.0
         else:
             assert (capture["lat"], capture["lon"], capture["alt"]) == (0, 0, 0)
@@ -592,11 +759,22 @@ def test_vismem_run_tags_events_to_mavproxy_through_the_autopilot(small_bundle: 
     texts = _reassemble([r["data"] for r in ours if r["meta"]["type"] == "STATUSTEXT"])
     assert texts == [text for e in events for text in _reassemble(_of_type(sent_for[e.frame], "STATUSTEXT"))]
     assert len(texts) == len(events)
-    assert all(r["data"]["severity"] == mavlink.MAV_SEVERITY_INFO for r in ours if r["meta"]["type"] == "STATUSTEXT")
+    assert all(
+        r["data"]["severity"] == mavlink.MAV_SEVERITY_INFO for r in ours if r["meta"]["type"] == "STATUSTEXT"
+    )
     ints = [r["data"] for r in ours if r["meta"]["type"] == "NAMED_VALUE_INT"]
     assert [(i["name"], i["value"]) for i in ints] == [("INT_FRAME", e.frame) for e in events]
-    streamed = [r["data"]["value"] for r in ours if r["meta"]["type"] == "NAMED_VALUE_FLOAT" and r["data"]["name"] == "INT_SCORE"]
-    logged = [m["value"] for f in frames if f.frame in sent_for for m in _of_type(sent_for[f.frame], "NAMED_VALUE_FLOAT")]
+    streamed = [
+        r["data"]["value"]
+        for r in ours
+        if r["meta"]["type"] == "NAMED_VALUE_FLOAT" and r["data"]["name"] == "INT_SCORE"
+    ]
+    logged = [
+        m["value"]
+        for f in frames
+        if f.frame in sent_for
+        for m in _of_type(sent_for[f.frame], "NAMED_VALUE_FLOAT")
+    ]
     assert 30 <= len(logged) <= 45 and streamed == pytest.approx(logged, rel=1e-6)  # 4 Hz over 10 s
 
     values = [r["data"] for r in ours if r["meta"]["type"] == "PARAM_VALUE"]
@@ -604,21 +782,39 @@ def test_vismem_run_tags_events_to_mavproxy_through_the_autopilot(small_bundle: 
     writes = [v["param_value"] for v in values if v["param_id"] == "INT_WRITE_RATE"]
     assert writes[-1] == 2.5
     default = load_bundle(small_bundle).event_threshold
-    assert [v["param_value"] for v in values if v["param_id"] == "INT_THRESHOLD"][-1] == pytest.approx(default)  # 9 refused
+    assert [v["param_value"] for v in values if v["param_id"] == "INT_THRESHOLD"][-1] == pytest.approx(
+        default
+    )  # 9 refused
     acks = {(a["data"]["command"], a["data"]["result"]) for a in ours if a["meta"]["type"] == "COMMAND_ACK"}
-    assert acks >= {(CMD_MARK_UNINTERESTING, 0), (mavlink.MAV_CMD_DO_SET_SERVO, 3), (mavlink.MAV_CMD_REQUEST_MESSAGE, 0)}
+    assert acks >= {
+        (CMD_MARK_UNINTERESTING, 0),
+        (mavlink.MAV_CMD_DO_SET_SERVO, 3),
+        (mavlink.MAV_CMD_REQUEST_MESSAGE, 0),
+    }
 
     # The loop used the new writing rate from the frame the events log names: replaying the clip
     # with the same changes at the same frames gives the same scores, and without them others.
-    changes = [{**r.details, "after_frame": r.after_frame} for r in log.audits if r.what in ("param", "command")
-               and r.details.get("result", "MAV_RESULT_ACCEPTED") == "MAV_RESULT_ACCEPTED"
-               and not r.details.get("refused") and r.details.get("name") != "request message"]
-    assert [r.get("name") for r in changes] in (["INT_WRITE_RATE", "mark the current scene uninteresting"],
-                                                ["mark the current scene uninteresting", "INT_WRITE_RATE"])
-    assert any(r.what == "link" and r.details["note"] == "streams requested (autopilot heard)" for r in log.audits)
+    changes = [
+        {**r.details, "after_frame": r.after_frame}
+        for r in log.audits
+        if r.what in ("param", "command")
+        and r.details.get("result", "MAV_RESULT_ACCEPTED") == "MAV_RESULT_ACCEPTED"
+        and not r.details.get("refused")
+        and r.details.get("name") != "request message"
+    ]
+    assert [r.get("name") for r in changes] in (
+        ["INT_WRITE_RATE", "mark the current scene uninteresting"],
+        ["mark the current scene uninteresting", "INT_WRITE_RATE"],
+    )
+    assert any(
+        r.what == "link" and r.details["note"] == "streams requested (autopilot heard)" for r in log.audits
+    )
     bundle = load_bundle(small_bundle)
     extractor = FeatureExtractor(bundle)
-    tuned, untouched = MemoryEngine(bundle, bundle.initial_state()), MemoryEngine(bundle, bundle.initial_state())
+    tuned, untouched = (
+        MemoryEngine(bundle, bundle.initial_state()),
+        MemoryEngine(bundle, bundle.initial_state()),
+    )
     features, scores, plain = [], [], []
     with open_source(bikes) as source:
         for frame in source:
@@ -635,19 +831,34 @@ def test_vismem_run_tags_events_to_mavproxy_through_the_autopilot(small_bundle: 
     logged_scores = np.array([f.score for f in frames])
     np.testing.assert_allclose(scores, logged_scores, atol=1e-4)
     first_change = min(r["after_frame"] for r in changes)
-    assert first_change < 240 and np.abs(np.array(plain) - logged_scores)[first_change + 1:].max() > 1e-3
+    assert first_change < 240 and np.abs(np.array(plain) - logged_scores)[first_change + 1 :].max() > 1e-3
 
     saved = load_state(state).extra
     assert saved["frames"] == 250 and saved["params"]["INT_WRITE_RATE"] == 2.5
     assert "mavlink   udpout" in out and "dropped 0" in out
-    resumed = _vismem("run", "--bundle", str(small_bundle), "--source", str(bikes), "--state", str(state), "--max-frames", "2")
+    resumed = _vismem(
+        "run",
+        "--bundle",
+        str(small_bundle),
+        "--source",
+        str(bikes),
+        "--state",
+        str(state),
+        "--max-frames",
+        "2",
+    )
     out, err = _wait_output(resumed, 60)
-    restored = next(line for line in out.splitlines() if line.startswith("parameters: restored from the state"))
-    assert resumed.returncode == 0 and "INT_WRITE_RATE=2.5" in restored and "INT_STREAM_HZ=4" in restored, out + err
+    restored = next(
+        line for line in out.splitlines() if line.startswith("parameters: restored from the state")
+    )
+    assert resumed.returncode == 0 and "INT_WRITE_RATE=2.5" in restored and "INT_STREAM_HZ=4" in restored, (
+        out + err
+    )
 
 
-def test_signed_link_accepts_the_right_key_end_to_end_and_rejects_others(small_bundle: Path, tmp_path: Path,
-                                                                       mavproxy_installed) -> None:
+def test_signed_link_accepts_the_right_key_end_to_end_and_rejects_others(
+    small_bundle: Path, tmp_path: Path, mavproxy_installed
+) -> None:
     """Everything signed: vismem (key file), the autopilot and MAVProxy share one passphrase; MAVProxy's
     PARAM_SET is applied. A peer with the wrong key and an unsigned one, routed in by the same
     autopilot, are rejected: their PARAM_SETs and commands change nothing and get no answer."""
@@ -656,8 +867,13 @@ def test_signed_link_accepts_the_right_key_end_to_end_and_rejects_others(small_b
     key_file = tmp_path / "mavlink.key"
     key_file.write_text(KEY + "\n")
     gcs = MavProxy(tmp_path, f"udpin:127.0.0.1:{ground}").start(f"signing key {KEY}")
-    autopilot = start_autopilot(f"udpin:127.0.0.1:{companion}", [f"udpout:127.0.0.1:{ground}", f"udpin:127.0.0.1:{extra}"],
-                                record, key=KEY, lifetime=60)
+    autopilot = start_autopilot(
+        f"udpin:127.0.0.1:{companion}",
+        [f"udpout:127.0.0.1:{ground}", f"udpin:127.0.0.1:{extra}"],
+        record,
+        key=KEY,
+        lifetime=60,
+    )
     state = tmp_path / "state.npz"
     try:
         assert gcs.wait_for("Detected vehicle 1:1 ", 30), gcs.output()  # the ground station is up and logging
@@ -665,9 +881,24 @@ def test_signed_link_accepts_the_right_key_end_to_end_and_rejects_others(small_b
         gcs.stop()
         stop_process(autopilot)
         raise
-    run = _vismem("run", "--bundle", str(small_bundle), "--source", str(sample_video("bikes.mp4")), "--realtime",
-                  "--max-frames", "150", "--state", str(state), "--events", str(tmp_path / "events"),
-                  "--mavlink", f"udpout:127.0.0.1:{companion}", "--mavlink-key", str(key_file))
+    run = _vismem(
+        "run",
+        "--bundle",
+        str(small_bundle),
+        "--source",
+        str(sample_video("bikes.mp4")),
+        "--realtime",
+        "--max-frames",
+        "150",
+        "--state",
+        str(state),
+        "--events",
+        str(tmp_path / "events"),
+        "--mavlink",
+        f"udpout:127.0.0.1:{companion}",
+        "--mavlink-key",
+        str(key_file),
+    )
     rogue = Peer(f"udpout:127.0.0.1:{extra}", sysid=254, key=load_key("not the key"))
     stranger = Peer(f"udpout:127.0.0.1:{extra}", sysid=253)
     try:
@@ -703,16 +934,30 @@ def test_signed_link_accepts_the_right_key_end_to_end_and_rejects_others(small_b
         if (message.get_srcSystem(), message.get_srcComponent()) == (1, COMPONENT_ID):
             flags.append(message._header.incompat_flags & mavlink.MAVLINK_IFLAG_SIGNED)
     assert flags and all(flags), "every message vismem sent is signed"
-    values = [r["data"]["param_value"] for r in ours if r["meta"]["type"] == "PARAM_VALUE" and r["data"]["param_id"] == "INT_MIN_GAP"]
+    values = [
+        r["data"]["param_value"]
+        for r in ours
+        if r["meta"]["type"] == "PARAM_VALUE" and r["data"]["param_id"] == "INT_MIN_GAP"
+    ]
     assert values[-1] == 2.0 and 5.0 not in values and 7.0 not in values
-    changes = [r.details for r in read_records(tmp_path / "events" / "events.jsonl").audits if r.what in ("param", "command")]
+    changes = [
+        r.details
+        for r in read_records(tmp_path / "events" / "events.jsonl").audits
+        if r.what in ("param", "command")
+    ]
     assert [(r["name"], r["value"], r["source"]) for r in changes] == [("INT_MIN_GAP", 2.0, [255, 230])]
     assert load_state(state).extra["params"]["INT_MIN_GAP"] == 2.0
-    assert not any(m.get_type() in ("COMMAND_ACK", "PARAM_VALUE") and m.get_srcComponent() == COMPONENT_ID
-                   and getattr(m, "target_system", 0) in (253, 254) for m in heard)
+    assert not any(
+        m.get_type() in ("COMMAND_ACK", "PARAM_VALUE")
+        and m.get_srcComponent() == COMPONENT_ID
+        and getattr(m, "target_system", 0) in (253, 254)
+        for m in heard
+    )
     assert not any(m.get_type() == "PARAM_VALUE" and m.param_value in (5.0, 7.0) for m in heard)
     rejected = int(out.split("rejected ")[1].split()[0])
-    assert rejected >= 6, out  # 2 PARAM_SET, 2 COMMAND_LONG, 2 PARAM_REQUEST_READ; their HEARTBEATs are let through
+    assert rejected >= 6, (
+        out
+    )  # 2 PARAM_SET, 2 COMMAND_LONG, 2 PARAM_REQUEST_READ; their HEARTBEATs are let through
     assert "signed" in out
 
 
@@ -725,11 +970,15 @@ def test_a_threshold_tuned_for_another_score_mode_is_not_restored(small_bundle: 
     bundle = load_bundle(small_bundle)
     assert bundle.memory.score == "top_k_density"
     tuned = {"INT_THRESHOLD": 0.3, "INT_WRITE_RATE": 2.5}
-    for saved, threshold in (({"params": tuned}, bundle.event_threshold),
-                             ({"score": "global", "params": tuned}, bundle.event_threshold),
-                             ({"score": "top_k_density", "params": tuned}, 0.3)):
+    for saved, threshold in (
+        ({"params": tuned}, bundle.event_threshold),
+        ({"score": "global", "params": tuned}, bundle.event_threshold),
+        ({"score": "top_k_density", "params": tuned}, 0.3),
+    ):
         printed: list[str] = []
         loop = OnlineLoop(bundle, options=loop_options(args))
         live_parameters(loop, args, saved, out=printed.append)
         assert loop.policy.threshold == pytest.approx(threshold) and loop.memory.writing_rate == 2.5, saved
-        assert any("INT_THRESHOLD was tuned for the global score" in line for line in printed) == (threshold != 0.3)
+        assert any("INT_THRESHOLD was tuned for the global score" in line for line in printed) == (
+            threshold != 0.3
+        )

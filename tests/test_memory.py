@@ -33,6 +33,7 @@ def _load_oracle():
 oracle_lib = _load_oracle()
 OracleMemory = oracle_lib.OracleMemory
 
+
 @pytest.fixture(autouse=True, scope="module")
 def _one_torch_thread():
     # the tensors here are tiny; intra-op threads only add contention on small CI machines
@@ -184,9 +185,13 @@ def test_matches_oracle(shape, size, flags, precision):
         assert got.similarity.shape == (size,) and got.shifts.shape == (size, 2)
         assert got.weights.shape == (size,) and got.readout.shape == shape
         assert got.readout.dtype == dtype
-        np.testing.assert_allclose(as_np(got.similarity), want["S"], rtol=0, atol=tol["S"], err_msg=f"S, step {step}")
+        np.testing.assert_allclose(
+            as_np(got.similarity), want["S"], rtol=0, atol=tol["S"], err_msg=f"S, step {step}"
+        )
         np.testing.assert_array_equal(got.shifts.numpy(), want["shifts"], err_msg=f"shifts, step {step}")
-        np.testing.assert_allclose(as_np(got.weights), want["r"], rtol=0, atol=tol["r"], err_msg=f"r, step {step}")
+        np.testing.assert_allclose(
+            as_np(got.weights), want["r"], rtol=0, atol=tol["r"], err_msg=f"r, step {step}"
+        )
         assert rel_err(as_np(got.readout), want["f"]) <= tol["f"], f"f, step {step}"
 
         score = float(module.score(xt, got.readout))
@@ -197,7 +202,9 @@ def test_matches_oracle(shape, size, flags, precision):
         w_got = as_np(module.write(xt))
         w_want = oracle.write(x64)
         np.testing.assert_allclose(w_got, w_want, rtol=0, atol=tol["w"], err_msg=f"w, step {step}")
-        np.testing.assert_allclose(as_np(module.usage), oracle.usage, rtol=0, atol=tol["usage"], err_msg=f"usage, step {step}")
+        np.testing.assert_allclose(
+            as_np(module.usage), oracle.usage, rtol=0, atol=tol["usage"], err_msg=f"usage, step {step}"
+        )
         assert rel_err(as_np(module.memory), oracle.memory) <= tol["memory"], f"memory, step {step}"
 
 
@@ -412,7 +419,8 @@ def test_black_and_constant_frames_stay_finite(flags):
             want["S"][i], abs=1e-5
         )
     f_same_shifts = sum(
-        want["r"][i] * oracle_lib.shifted(memory_before[i], a, b) for i, (a, b) in enumerate(result.shifts.tolist())
+        want["r"][i] * oracle_lib.shifted(memory_before[i], a, b)
+        for i, (a, b) in enumerate(result.shifts.tolist())
     )
     assert rel_err(as_np(result.readout), f_same_shifts) <= 1e-4
     assert math.isfinite(float(score))
@@ -482,7 +490,8 @@ def test_wrong_feature_shape_raises():
 
 
 @pytest.mark.parametrize(
-    "kwargs", [{"size": 0}, {"size": -2}, {"reading_rate": 0.0}, {"writing_rate": -1.0}],
+    "kwargs",
+    [{"size": 0}, {"size": -2}, {"reading_rate": 0.0}, {"writing_rate": -1.0}],
     ids=["size0", "size-2", "gamma_r0", "gamma_w-1"],
 )
 def test_invalid_config_raises(kwargs):
@@ -513,7 +522,9 @@ def test_top_k_mean_and_the_local_modes_on_a_hand_made_case() -> None:
     recall[:, 1, 2] = -x[:, 1, 2]  # one cell recalled exactly wrong: density 2 there, 0 elsewhere
     for mode, expected in (("top_k_density", 1.0), ("global", None)):
         score, score_map = frame_score(x, recall, MemoryConfig(score=mode, score_cells=2))
-        assert float(score_map[1, 2]) == pytest.approx(2.0) and float(score_map.abs().sum()) == pytest.approx(2.0)
+        assert float(score_map[1, 2]) == pytest.approx(2.0) and float(score_map.abs().sum()) == pytest.approx(
+            2.0
+        )
         if expected is not None:
             assert float(score) == pytest.approx(expected)  # mean of the two most novel cells: (2 + 0) / 2
         else:
@@ -538,8 +549,12 @@ def test_nearest_cell_finds_known_cells_wherever_they_sit() -> None:
     novel = known.clone()
     novel[:, 0, 0] = torch.from_numpy(rng.standard_normal(16).astype(np.float32))
     novelty = nearest_cell_novelty(project_cells(novel[None], identity)[0], cells).reshape(4, 4)
-    brute = max(float(torch.nn.functional.cosine_similarity(novel[:, 0, 0], memory[i, :, a, b], dim=0))
-                for i in range(3) for a in range(4) for b in range(4))
+    brute = max(
+        float(torch.nn.functional.cosine_similarity(novel[:, 0, 0], memory[i, :, a, b], dim=0))
+        for i in range(3)
+        for a in range(4)
+        for b in range(4)
+    )
     assert float(novelty[0, 0]) == pytest.approx(1.0 - brute, abs=1e-5)
     assert float(novelty.flatten()[1:].abs().max()) < 1e-5
     module = VisualMemory((16, 4, 4), MemoryConfig(size=3, score="nearest_cell", score_cells=1))

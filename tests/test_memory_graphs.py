@@ -37,26 +37,47 @@ VARIANTS = {
 class OrtMemory:
     """Just enough of a runtime to drive the read and write graphs with numpy state, by input name."""
 
-    def __init__(self, folder: Path, state: MemoryState, shape: tuple[int, int, int], config: MemoryConfig) -> None:
-        self.read_session = ort.InferenceSession(str(folder / "read.onnx"), providers=["CPUExecutionProvider"])
-        self.write_session = ort.InferenceSession(str(folder / "write.onnx"), providers=["CPUExecutionProvider"])
+    def __init__(
+        self, folder: Path, state: MemoryState, shape: tuple[int, int, int], config: MemoryConfig
+    ) -> None:
+        self.read_session = ort.InferenceSession(
+            str(folder / "read.onnx"), providers=["CPUExecutionProvider"]
+        )
+        self.write_session = ort.InferenceSession(
+            str(folder / "write.onnx"), providers=["CPUExecutionProvider"]
+        )
         self.signatures = graph_signatures(config.score)
-        self.projection = cell_projection(shape[0], config.cell_channels).numpy() if config.score == "nearest_cell" else None
+        self.projection = (
+            cell_projection(shape[0], config.cell_channels).numpy()
+            if config.score == "nearest_cell"
+            else None
+        )
         self.resident = to_resident(state, self.projection)
         self.shape = shape
         self.rates = _rates(config)
 
     def inputs(self, graph: str, x: np.ndarray) -> dict[str, np.ndarray]:
-        available = {"feature": x[None].astype(np.float32), "memory_spectrum": self.resident.spectrum,
-                     "memory_sqnorm": self.resident.sqnorm, "usage_complement": self.resident.usage_complement,
-                     "memory_cells": self.resident.cells, "cell_projection": self.projection, **self.rates}
+        available = {
+            "feature": x[None].astype(np.float32),
+            "memory_spectrum": self.resident.spectrum,
+            "memory_sqnorm": self.resident.sqnorm,
+            "usage_complement": self.resident.usage_complement,
+            "memory_cells": self.resident.cells,
+            "cell_projection": self.projection,
+            **self.rates,
+        }
         return {name: available[name] for name in self.signatures[graph][0]}
 
     def observe(self, x: np.ndarray) -> dict:
         read = dict(zip(self.signatures["read"][1], self.read_session.run(None, self.inputs("read", x))))
-        written = dict(zip(self.signatures["write"][1], self.write_session.run(None, self.inputs("write", x))))
+        written = dict(
+            zip(self.signatures["write"][1], self.write_session.run(None, self.inputs("write", x)))
+        )
         self.resident.apply_write(
-            written["written_cubes"], written["written_spectra"], written["new_memory_sqnorm"], written["new_usage_complement"],
+            written["written_cubes"],
+            written["written_spectra"],
+            written["new_memory_sqnorm"],
+            written["new_usage_complement"],
             written.get("written_cells"),
         )
         return {**read, **written}
@@ -67,8 +88,10 @@ class OrtMemory:
 
 def _rates(config: MemoryConfig) -> dict[str, np.ndarray]:
     """The graphs' scalar rate inputs (bundle format 2) for a config."""
-    return {"reading_rate": np.array(config.reading_rate, dtype=np.float32),
-            "writing_rate": np.array(config.writing_rate, dtype=np.float32)}
+    return {
+        "reading_rate": np.array(config.reading_rate, dtype=np.float32),
+        "writing_rate": np.array(config.writing_rate, dtype=np.float32),
+    }
 
 
 def _rel(a: np.ndarray, b: np.ndarray) -> float:
@@ -93,15 +116,22 @@ def test_graphs_follow_the_module_over_an_online_loop(tmp_path: Path, shape, var
     initial = MemoryState(reference.memory.numpy(), reference.usage.numpy())
     graphs = OrtMemory(tmp_path, initial, shape, config)
     oracle = OracleMemory(
-        initial.memory.astype(np.float64), initial.usage.astype(np.float64), config.reading_rate, config.writing_rate,
-        config.translation_invariant_read, config.tangent_write, config.use_usage,
+        initial.memory.astype(np.float64),
+        initial.usage.astype(np.float64),
+        config.reading_rate,
+        config.writing_rate,
+        config.translation_invariant_read,
+        config.tangent_write,
+        config.use_usage,
     )
     rng = np.random.default_rng(2)
     base = rng.standard_normal(shape)
     for frame in range(30):
         if frame == 18:
             base = rng.standard_normal(shape)  # a new scene
-        x = np.roll(base, (frame % shape[1], (3 * frame) % shape[2]), axis=(1, 2)) + 0.2 * rng.standard_normal(shape)
+        x = np.roll(
+            base, (frame % shape[1], (3 * frame) % shape[2]), axis=(1, 2)
+        ) + 0.2 * rng.standard_normal(shape)
         x = x.astype(np.float32)
         expected = reference.observe(torch.from_numpy(x))
         score = expected.score
@@ -109,7 +139,9 @@ def test_graphs_follow_the_module_over_an_online_loop(tmp_path: Path, shape, var
         got = graphs.observe(x)
         np.testing.assert_array_equal(got["shifts"], expected.shifts.numpy(), err_msg=f"frame {frame}")
         if config.score == "global":  # the oracle scores the paper's way
-            assert abs(float(got["score"]) - true_score) <= max(1e-5, 3 * abs(float(score) - true_score)), f"frame {frame}"
+            assert abs(float(got["score"]) - true_score) <= max(1e-5, 3 * abs(float(score) - true_score)), (
+                f"frame {frame}"
+            )
         else:  # free-running (memory may drift by 1e-3): a local score follows the few cells it picks
             assert abs(float(got["score"]) - float(score)) <= 1e-3, f"frame {frame}"
         state = graphs.state()
@@ -117,7 +149,9 @@ def test_graphs_follow_the_module_over_an_online_loop(tmp_path: Path, shape, var
         assert _rel(state.memory, oracle.memory) <= max(1e-5, 3 * module_error), f"frame {frame}"
         assert _rel(state.memory, reference.memory.numpy()) <= 1e-3, f"frame {frame}"
         np.testing.assert_allclose(state.usage, oracle.usage, atol=1e-3)
-        np.testing.assert_allclose(got["new_memory_sqnorm"], np.square(state.memory).sum((1, 2, 3)), rtol=1e-4)
+        np.testing.assert_allclose(
+            got["new_memory_sqnorm"], np.square(state.memory).sum((1, 2, 3)), rtol=1e-4
+        )
 
 
 def test_shifted_copy_is_recalled_only_with_translation_invariant_read(tmp_path: Path) -> None:
@@ -131,7 +165,9 @@ def test_shifted_copy_is_recalled_only_with_translation_invariant_read(tmp_path:
         folder.mkdir()
         export_memory_graphs(shape, VARIANTS[name], folder)
         reference = VisualMemory(shape, VARIANTS[name], generator=torch.Generator().manual_seed(0))
-        graphs = OrtMemory(folder, MemoryState(reference.memory.numpy(), reference.usage.numpy()), shape, VARIANTS[name])
+        graphs = OrtMemory(
+            folder, MemoryState(reference.memory.numpy(), reference.usage.numpy()), shape, VARIANTS[name]
+        )
         for _ in range(4):
             graphs.observe(x)
         got = graphs.observe(shifted)
@@ -151,7 +187,9 @@ def test_graphs_use_only_standard_operators(tmp_path: Path) -> None:
     for name in ("read.onnx", "write.onnx"):
         model = onnx.load(str(tmp_path / name))
         assert {node.domain for node in model.graph.node} <= {"", "ai.onnx"}
-        assert not any(initializer.data_location == onnx.TensorProto.EXTERNAL for initializer in model.graph.initializer)
+        assert not any(
+            initializer.data_location == onnx.TensorProto.EXTERNAL for initializer in model.graph.initializer
+        )
 
 
 def test_parseval_weights_give_inner_products() -> None:
@@ -168,19 +206,37 @@ def test_fused_step_equals_read_then_write(tmp_path: Path) -> None:
     config = VARIANTS["paper"]
     export_memory_graphs(shape, config, tmp_path)
     reference = VisualMemory(shape, config, generator=torch.Generator().manual_seed(5))
-    graphs = OrtMemory(tmp_path, MemoryState(reference.memory.numpy(), reference.usage.numpy()), shape, config)
+    graphs = OrtMemory(
+        tmp_path, MemoryState(reference.memory.numpy(), reference.usage.numpy()), shape, config
+    )
     step = ort.InferenceSession(str(tmp_path / "step.onnx"), providers=["CPUExecutionProvider"])
     rng = np.random.default_rng(6)
     base = rng.standard_normal(shape)
     for frame in range(10):
-        x = (np.roll(base, (frame, 2 * frame), axis=(1, 2)) + 0.1 * rng.standard_normal(shape)).astype(np.float32)
+        x = (np.roll(base, (frame, 2 * frame), axis=(1, 2)) + 0.1 * rng.standard_normal(shape)).astype(
+            np.float32
+        )
         before = graphs.resident  # read before graphs.observe updates it in place
-        fused = dict(zip(graph_signatures()["step"][1], step.run(None, {
-            "feature": x[None], "memory_spectrum": before.spectrum, "memory_sqnorm": before.sqnorm, "usage_complement": before.usage_complement,
-            **_rates(config)})))
+        fused = dict(
+            zip(
+                graph_signatures()["step"][1],
+                step.run(
+                    None,
+                    {
+                        "feature": x[None],
+                        "memory_spectrum": before.spectrum,
+                        "memory_sqnorm": before.sqnorm,
+                        "usage_complement": before.usage_complement,
+                        **_rates(config),
+                    },
+                ),
+            )
+        )
         separate = graphs.observe(x)
         for name, value in separate.items():
-            np.testing.assert_allclose(fused[name], value, rtol=1e-5, atol=1e-5, err_msg=f"{name}, frame {frame}")
+            np.testing.assert_allclose(
+                fused[name], value, rtol=1e-5, atol=1e-5, err_msg=f"{name}, frame {frame}"
+            )
 
 
 def test_rates_are_graph_inputs_that_match_the_module_at_any_value(tmp_path: Path) -> None:
@@ -199,13 +255,27 @@ def test_rates_are_graph_inputs_that_match_the_module_at_any_value(tmp_path: Pat
         tuned = MemoryConfig(size=config.size, reading_rate=rates[0], writing_rate=rates[1])
         reference = VisualMemory(shape, tuned, generator=torch.Generator().manual_seed(8))
         resident = to_resident(MemoryState(reference.memory.numpy(), reference.usage.numpy()))
-        got = dict(zip(graph_signatures()["step"][1], step.run(None, {
-            "feature": x[None], "memory_spectrum": resident.spectrum, "memory_sqnorm": resident.sqnorm,
-            "usage_complement": resident.usage_complement, **_rates(tuned)})))
+        got = dict(
+            zip(
+                graph_signatures()["step"][1],
+                step.run(
+                    None,
+                    {
+                        "feature": x[None],
+                        "memory_spectrum": resident.spectrum,
+                        "memory_sqnorm": resident.sqnorm,
+                        "usage_complement": resident.usage_complement,
+                        **_rates(tuned),
+                    },
+                ),
+            )
+        )
         read = reference.read(torch.from_numpy(x))
         np.testing.assert_allclose(got["read_weights"], read.weights.numpy(), rtol=1e-4, atol=1e-6)
         reference.write(torch.from_numpy(x))
-        np.testing.assert_allclose(1.0 - got["new_usage_complement"], reference.usage.numpy(), rtol=1e-4, atol=1e-6)
+        np.testing.assert_allclose(
+            1.0 - got["new_usage_complement"], reference.usage.numpy(), rtol=1e-4, atol=1e-6
+        )
         writes[rates] = got["write_weights"]
     assert np.abs(writes[(0.5, 20.0)] - writes[(12.0, 1.0)]).max() > 1e-3  # the rate really changes the write
 
@@ -220,7 +290,9 @@ def test_write_returns_only_the_cubes_it_changes(tmp_path: Path) -> None:
     rng = np.random.default_rng(10)
     x = rng.standard_normal(shape).astype(np.float32)
     reference.memory[3] = torch.from_numpy(x + 0.01 * rng.standard_normal(shape).astype(np.float32))
-    graphs = OrtMemory(tmp_path, MemoryState(reference.memory.numpy(), reference.usage.numpy()), shape, config)
+    graphs = OrtMemory(
+        tmp_path, MemoryState(reference.memory.numpy(), reference.usage.numpy()), shape, config
+    )
     before = graphs.resident.spectrum.copy()
     got = graphs.observe(x)
     expected = reference.write(torch.from_numpy(x)).numpy()
@@ -229,7 +301,9 @@ def test_write_returns_only_the_cubes_it_changes(tmp_path: Path) -> None:
     untouched = [cube for cube in range(8) if cube != 3]
     np.testing.assert_array_equal(graphs.resident.spectrum[:, untouched], before[:, untouched])
     assert _rel(graphs.state().memory, reference.memory.numpy()) <= 1e-5
-    np.testing.assert_allclose(got["new_memory_sqnorm"], np.square(graphs.state().memory).sum((1, 2, 3)), rtol=1e-4)
+    np.testing.assert_allclose(
+        got["new_memory_sqnorm"], np.square(graphs.state().memory).sum((1, 2, 3)), rtol=1e-4
+    )
 
 
 def test_a_write_result_that_does_not_fit_changes_nothing() -> None:
@@ -253,7 +327,9 @@ def test_nearest_cell_graphs_track_the_memory_cells_and_learn_a_new_object(tmp_p
     config = MemoryConfig(size=4, score="nearest_cell", score_cells=1, cell_channels=8)
     export_memory_graphs(shape, config, tmp_path)
     reference = VisualMemory(shape, config, generator=torch.Generator().manual_seed(12))
-    graphs = OrtMemory(tmp_path, MemoryState(reference.memory.numpy(), reference.usage.numpy()), shape, config)
+    graphs = OrtMemory(
+        tmp_path, MemoryState(reference.memory.numpy(), reference.usage.numpy()), shape, config
+    )
     rng = np.random.default_rng(13)
     scene = rng.standard_normal(shape).astype(np.float32)
     for _ in range(8):
@@ -266,5 +342,7 @@ def test_nearest_cell_graphs_track_the_memory_cells_and_learn_a_new_object(tmp_p
     for _ in range(8):
         got = graphs.observe(with_object)
     assert float(got["score"]) < 0.05
-    derived = project_cells(torch.from_numpy(graphs.state().memory), torch.from_numpy(graphs.projection)).numpy()
+    derived = project_cells(
+        torch.from_numpy(graphs.state().memory), torch.from_numpy(graphs.projection)
+    ).numpy()
     np.testing.assert_allclose(graphs.resident.cells, derived, rtol=1e-4, atol=1e-5)

@@ -108,7 +108,8 @@ def test_k_in_window_counts_labels_and_delta_widens_it() -> None:
     assert hits[1, 0].tolist() == [True, True, True, True, True]
     # Label 2 always ranks first.
     assert hits[0, 0].all()
-    # Now frame 1 (unlabelled) beats label 3: n = 3 window [1, 3] has K = 2, rank 3 > 2 at delta 1, <= 4 at delta 2.
+    # Now frame 1 (unlabelled) beats label 3: n = 3 window [1, 3] has K = 2, rank 3 > 2 at delta 1,
+    # <= 4 at delta 2.
     scores[1] = 0.85
     hits = online_hits(scores, [2, 3], deltas=[1, 2], tolerance=0)
     assert hits[1, 0].tolist() == [True, True, False, False, False]
@@ -241,7 +242,9 @@ def test_per_label_areas_average_to_auc_and_random_auc_roc_is_half() -> None:
     scores, labels = rng.random(400), np.sort(rng.choice(400, size=10, replace=False))
     result = online_precision(scores, labels)
     np.testing.assert_allclose(result.per_label.mean(axis=0), [result.auc[d] for d in result.deltas])
-    assert result.as_dict()["per_label"][str(labels[0])]["2"] == pytest.approx(result.per_label[0, 1], abs=1e-4)
+    assert result.as_dict()["per_label"][str(labels[0])]["2"] == pytest.approx(
+        result.per_label[0, 1], abs=1e-4
+    )
     assert "per label, d=2" in metrics.format_per_label([metrics.evaluate_scores("x", scores, labels)])
     # Tolerance pools both sides of AUC-ROC equally: random scores stay at 0.5.
     many = rng.random(20000)

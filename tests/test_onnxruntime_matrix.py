@@ -20,8 +20,20 @@ from platforms import cache_folder, unavailable
 
 from vismem.runtime.bundle import ONNXRUNTIME_TESTED
 
-RELEASES = ("1.16.3", "1.17.3", "1.18.1", "1.20.1", "1.22.1", "1.24.4", "1.26.0", "1.28.0", ONNXRUNTIME_TESTED[1])
+RELEASES = (
+    "1.16.3",
+    "1.17.3",
+    "1.18.1",
+    "1.20.1",
+    "1.22.1",
+    "1.24.4",
+    "1.26.0",
+    "1.28.0",
+    ONNXRUNTIME_TESTED[1],
+)
 NUMPY_1 = ("1.16", "1.17", "1.18")  # built against numpy 1.x
+
+
 def onnxruntime_folder(release: str) -> Path:
     """A folder holding onnxruntime ``release`` (and numpy 1.x where it needs it), installed once."""
     folder = cache_folder() / f"onnxruntime-{release}"
@@ -29,8 +41,19 @@ def onnxruntime_folder(release: str) -> Path:
         return folder
     staging = folder.with_name(folder.name + f".partial-{os.getpid()}")
     numpy = ["numpy<2"] if release.startswith(NUMPY_1) else []
-    command = [sys.executable, "-m", "pip", "install", "--quiet", "--disable-pip-version-check", "--no-deps",
-               "--target", str(staging), f"onnxruntime=={release}", *numpy]
+    command = [
+        sys.executable,
+        "-m",
+        "pip",
+        "install",
+        "--quiet",
+        "--disable-pip-version-check",
+        "--no-deps",
+        "--target",
+        str(staging),
+        f"onnxruntime=={release}",
+        *numpy,
+    ]
     try:
         done = subprocess.run(command, capture_output=True, text=True, timeout=600)
     except subprocess.TimeoutExpired:
@@ -47,17 +70,28 @@ def onnxruntime_folder(release: str) -> Path:
 def check_with(release: str, bundle: Path) -> dict:
     """``vismem check --json`` on ``bundle`` with onnxruntime ``release`` first on the path."""
     environment = {**os.environ, "PYTHONPATH": str(onnxruntime_folder(release))}
-    done = subprocess.run([sys.executable, "-m", "vismem.tools.cli", "check", "--bundle", str(bundle), "--json"],
-                          capture_output=True, text=True, timeout=600, env=environment)
-    assert done.stdout.strip(), f"onnxruntime {release}: no report (rc {done.returncode}): {done.stderr.strip()[-500:]}"
+    done = subprocess.run(
+        [sys.executable, "-m", "vismem.tools.cli", "check", "--bundle", str(bundle), "--json"],
+        capture_output=True,
+        text=True,
+        timeout=600,
+        env=environment,
+    )
+    assert done.stdout.strip(), (
+        f"onnxruntime {release}: no report (rc {done.returncode}): {done.stderr.strip()[-500:]}"
+    )
     return json.loads(done.stdout.strip().splitlines()[-1])
 
 
 @pytest.mark.parametrize("release", RELEASES)
-def test_every_release_reproduces_the_export(release: str, default_bundle: Path, small_score_bundles: dict) -> None:
+def test_every_release_reproduces_the_export(
+    release: str, default_bundle: Path, small_score_bundles: dict
+) -> None:
     for name, bundle in {"default": default_bundle, **small_score_bundles}.items():
         report = check_with(release, bundle)
         assert report["versions"]["onnxruntime"] == release, report["versions"]
-        print(f"onnxruntime {release} numpy {report['versions']['numpy']} {name}: "
-              f"max deviation {report['max_deviation']:.1e}, failures {report['failures']}")
+        print(
+            f"onnxruntime {release} numpy {report['versions']['numpy']} {name}: "
+            f"max deviation {report['max_deviation']:.1e}, failures {report['failures']}"
+        )
         assert report["passed"], f"onnxruntime {release}, {name} bundle: {report}"

@@ -27,7 +27,13 @@ from vismem.runtime.outputs import (
 def test_jsonl_round_trip_with_numpy_values(tmp_path) -> None:
     path = tmp_path / "logs" / "run.jsonl"  # parent folder is created
     records = [
-        {"frame": np.int64(0), "t": np.float32(0.5), "score": np.float64(0.125), "level": 0.125, "event": False},
+        {
+            "frame": np.int64(0),
+            "t": np.float32(0.5),
+            "score": np.float64(0.125),
+            "level": 0.125,
+            "event": False,
+        },
         {
             "frame": 1,
             "t": 1.0,
@@ -249,7 +255,13 @@ def test_latency_percentiles_equal_numpy() -> None:
         stats.add("read", ms)
     table = stats.percentiles()
     assert list(table) == ["encoder", "read"]
-    assert table["encoder"] == {"p50": 50.5, "p90": pytest.approx(90.1), "p99": pytest.approx(99.01), "max": 100.0, "mean": 50.5}
+    assert table["encoder"] == {
+        "p50": 50.5,
+        "p90": pytest.approx(90.1),
+        "p99": pytest.approx(99.01),
+        "max": 100.0,
+        "mean": 50.5,
+    }
     for name, data in (("encoder", encoder), ("read", read)):
         row = table[name]
         p50, p90, p99 = np.percentile(data, [50, 90, 99])

@@ -25,12 +25,16 @@ def test_wheel_metadata_declares_runtime_base_and_extras(built_wheel: Path) -> N
         (metadata_name,) = [n for n in archive.namelist() if n.endswith(".dist-info/METADATA")]
         metadata = archive.read(metadata_name).decode()
         entry_points = archive.read(metadata_name.replace("METADATA", "entry_points.txt")).decode()
-    requires = [line.split(":", 1)[1].strip() for line in metadata.splitlines() if line.startswith("Requires-Dist:")]
-    base = {r.split(">")[0].split("=")[0].split("<")[0].strip().lower() for r in requires if "extra ==" not in r}
+    requires = [
+        line.split(":", 1)[1].strip() for line in metadata.splitlines() if line.startswith("Requires-Dist:")
+    ]
+    base = {
+        r.split(">")[0].split("=")[0].split("<")[0].strip().lower() for r in requires if "extra ==" not in r
+    }
     assert base == {"numpy", "onnxruntime", "opencv-python-headless", "pymavlink", "pyserial"}
-    train = [r for r in requires if "extra == \"train\"" in r]
+    train = [r for r in requires if 'extra == "train"' in r]
     assert any(r.startswith("torch") for r in train) and any(r.startswith("onnx") for r in train)
-    assert any("extra == \"dev\"" in r and r.startswith("pytest") for r in requires)
+    assert any('extra == "dev"' in r and r.startswith("pytest") for r in requires)
     assert "vismem = vismem.tools.cli:entry" in entry_points
 
 
@@ -46,16 +50,29 @@ def test_base_install_runs_without_torch(torch_free_python: Path, tmp_path: Path
     assert missing.stderr.strip().count("\n") == 0
     assert "pip install 'vismem[train]'" in missing.stderr
     # The runtime package imports in the drone's environment.
-    for cwd in (tmp_path, Path(__file__).resolve().parents[1]):  # also from the checkout: nothing may shadow the install
+    for cwd in (
+        tmp_path,
+        Path(__file__).resolve().parents[1],
+    ):  # also from the checkout: nothing may shadow the install
         subprocess.run(
-            [str(torch_free_python), "-c", "import vismem.runtime.loop, vismem.runtime.mavlink, onnxruntime, cv2, pymavlink, serial"], check=True, cwd=cwd
+            [
+                str(torch_free_python),
+                "-c",
+                "import vismem.runtime.loop, vismem.runtime.mavlink, onnxruntime, cv2, pymavlink, serial",
+            ],
+            check=True,
+            cwd=cwd,
         )
 
 
 def test_no_generic_top_level_names_importable_from_editable_install() -> None:
     for generic in ("models", "runtime", "export", "tools"):
         probe = subprocess.run(
-            [sys.executable, "-c", f"import importlib.util,sys; sys.exit(importlib.util.find_spec('{generic}') is not None)"],
+            [
+                sys.executable,
+                "-c",
+                f"import importlib.util,sys; sys.exit(importlib.util.find_spec('{generic}') is not None)",
+            ],
             cwd="/",
             capture_output=True,
         )

@@ -36,7 +36,10 @@ REPO = Path(__file__).resolve().parents[1]
 def _bundle(folder: Path, size: int = SIZE, feature: tuple[int, int, int] = FEATURE) -> Bundle:
     """A real Bundle object over a folder holding only the initial memory (no graphs needed here)."""
     folder.mkdir(parents=True, exist_ok=True)
-    save_state(folder / INITIAL_STATE, MemoryState(np.zeros((size, *feature), np.float32), np.zeros(size, np.float32)))
+    save_state(
+        folder / INITIAL_STATE,
+        MemoryState(np.zeros((size, *feature), np.float32), np.zeros(size, np.float32)),
+    )
     return Bundle(
         path=folder,
         manifest={},
@@ -55,7 +58,9 @@ def _state(value: float, size: int = SIZE, feature: tuple[int, int, int] = FEATU
 
 
 def _same(a: MemoryState, b: MemoryState) -> bool:
-    return bool(np.array_equal(a.memory, b.memory) and np.array_equal(a.usage, b.usage) and a.extra == b.extra)
+    return bool(
+        np.array_equal(a.memory, b.memory) and np.array_equal(a.usage, b.usage) and a.extra == b.extra
+    )
 
 
 @pytest.fixture
@@ -103,7 +108,9 @@ def test_two_saves_keep_the_previous_good_copy(store: StateStore) -> None:
     np.testing.assert_array_equal(load_state(store.prev_path).memory, _state(1.0).memory)
     np.testing.assert_array_equal(load_state(store.path).memory, _state(2.0).memory)
     store.save(_state(3.0), {"frames": 3})
-    assert load_state(store.prev_path).extra == {"frames": 2} and load_state(store.path).extra == {"frames": 3}
+    assert load_state(store.prev_path).extra == {"frames": 2} and load_state(store.path).extra == {
+        "frames": 3
+    }
 
 
 def test_truncated_state_falls_back_to_the_previous_copy(
@@ -149,7 +156,9 @@ def test_flipped_byte_is_caught_and_both_bad_means_initial_memory(
     assert len([r for r in caplog.records if r.levelno == logging.WARNING]) >= 2
 
 
-def test_state_of_another_bundle_falls_back_and_says_why(tmp_path: Path, store: StateStore, bundle: Bundle) -> None:
+def test_state_of_another_bundle_falls_back_and_says_why(
+    tmp_path: Path, store: StateStore, bundle: Bundle
+) -> None:
     other = StateStore(store.path, _bundle(tmp_path / "other", size=SIZE + 2))
     other.save(_state(1.0, size=SIZE + 2), {"frames": 5})
     state, message = store.resume()
@@ -164,7 +173,9 @@ def test_missing_state_with_a_previous_copy_resumes_from_it(store: StateStore, b
     store.save(_state(2.0), {"frames": 2})
     store.path.unlink()
     state, message = StateStore(store.path, bundle).resume()
-    assert state.extra == {"frames": 1} and "missing" in message and f"resumed from {store.prev_path}" in message
+    assert (
+        state.extra == {"frames": 1} and "missing" in message and f"resumed from {store.prev_path}" in message
+    )
 
 
 def test_crash_before_the_rename_leaves_the_state_intact(
@@ -245,7 +256,11 @@ class _FakeClock:
 def test_checkpointer_saves_only_when_due(store: StateStore) -> None:
     clock, frames = _FakeClock(), [0]
     checkpointer = Checkpointer(
-        store, lambda: _state(float(frames[0])), interval_s=5.0, get_extra=lambda: {"frames": frames[0]}, clock=clock
+        store,
+        lambda: _state(float(frames[0])),
+        interval_s=5.0,
+        get_extra=lambda: {"frames": frames[0]},
+        clock=clock,
     )
     done = []
     for step in range(1, 23):  # 22 frames, 0.5 s apart: 11 s
@@ -255,12 +270,16 @@ def test_checkpointer_saves_only_when_due(store: StateStore) -> None:
     assert [i + 1 for i, saved in enumerate(done) if saved] == [10, 20]  # at 105 s and 110 s
     assert checkpointer.saves == 2 and checkpointer.last_save_time == 110.0
     assert checkpointer.last_save_duration_s is not None and checkpointer.last_save_duration_s >= 0
-    assert load_state(store.path).extra == {"frames": 20} and load_state(store.prev_path).extra == {"frames": 10}
+    assert load_state(store.path).extra == {"frames": 20} and load_state(store.prev_path).extra == {
+        "frames": 10
+    }
     assert checkpointer.final_save()  # on exit, due or not
     assert checkpointer.saves == 3 and load_state(store.path).extra == {"frames": 22}
 
 
-def test_checkpointer_reports_failures_and_keeps_going(store: StateStore, caplog: pytest.LogCaptureFixture) -> None:
+def test_checkpointer_reports_failures_and_keeps_going(
+    store: StateStore, caplog: pytest.LogCaptureFixture
+) -> None:
     clock = _FakeClock()
     poisoned = MemoryState(np.full((SIZE, *FEATURE), np.nan, np.float32), np.zeros(SIZE))
     states = iter([_state(1.0), poisoned, _state(3.0)])
@@ -360,18 +379,25 @@ def test_sigkill_never_corrupts_the_state(tmp_path: Path, bundle: Bundle, interv
     script = tmp_path / "writer.py"
     script.write_text(
         WRITER.format(
-            tests=str(REPO / "tests"), bundle=str(tmp_path / "writer-bundle"), state=str(state_path), interval=interval
+            tests=str(REPO / "tests"),
+            bundle=str(tmp_path / "writer-bundle"),
+            state=str(state_path),
+            interval=interval,
         )
     )
     log = tmp_path / "saved.txt"
     with open(log, "w") as out:
-        process = subprocess.Popen([sys.executable, str(script)], stdout=out, stderr=subprocess.PIPE, cwd=tmp_path)
+        process = subprocess.Popen(
+            [sys.executable, str(script)], stdout=out, stderr=subprocess.PIPE, cwd=tmp_path
+        )
     try:
         deadline = time.monotonic() + 30
         while not log.read_text().strip() and time.monotonic() < deadline and process.poll() is None:
             time.sleep(0.01)
         if not log.read_text().strip():
-            pytest.fail(process.stderr.read().decode() if process.poll() is not None else "no checkpoint in 30 s")
+            pytest.fail(
+                process.stderr.read().decode() if process.poll() is not None else "no checkpoint in 30 s"
+            )
         time.sleep(1.0)
         assert process.poll() is None, process.stderr.read().decode()
         process.send_signal(signal.SIGKILL)
@@ -393,5 +419,9 @@ def test_sigkill_never_corrupts_the_state(tmp_path: Path, bundle: Bundle, interv
     np.testing.assert_array_equal(state.memory, expected.memory)  # the arrays of that very frame
     assert state.extra["value"] == float(frames % 50)
     previous = load_state(state_path.with_name("state.npz.prev"))
-    assert 0 < previous.extra["frames"] <= frames  # equal if killed after keeping .prev, before the new rename
-    assert not [p for p in state_path.parent.iterdir() if ".tmp-" in p.name]  # the killed writer's leftovers are gone
+    assert (
+        0 < previous.extra["frames"] <= frames
+    )  # equal if killed after keeping .prev, before the new rename
+    assert not [
+        p for p in state_path.parent.iterdir() if ".tmp-" in p.name
+    ]  # the killed writer's leftovers are gone

@@ -31,8 +31,13 @@ SCORE_TOLERANCE = 1e-4
 RUN_TIMEOUT = 300  # the whole clip (250 frames) takes ~5 s at ~50 FPS
 
 STACKS = (
-    Stack("py310-numpy126", series=(3, 10), constraints=("numpy==1.26.*",), numpy_series="1.26",
-          onnxruntime_at_most=(1, 23)),
+    Stack(
+        "py310-numpy126",
+        series=(3, 10),
+        constraints=("numpy==1.26.*",),
+        numpy_series="1.26",
+        onnxruntime_at_most=(1, 23),
+    ),
     Stack("newest", at_least=(3, 13), newest=True),
     Stack("tests-python"),
 )
@@ -58,8 +63,23 @@ class Installed:
 def vismem_run(vismem: list[str | Path], bundle: Path, out: Path) -> ClipRun:
     """`vismem run` over the whole of bikes.mp4 with `vismem` (a command prefix), from `out`."""
     out.mkdir(parents=True, exist_ok=True)
-    result = run([*vismem, "run", "--bundle", bundle, "--source", sample_video("bikes.mp4"), "--log",
-                  out / "frames.jsonl", "--events", out / "events", "--quiet"], timeout=RUN_TIMEOUT, cwd=out)
+    result = run(
+        [
+            *vismem,
+            "run",
+            "--bundle",
+            bundle,
+            "--source",
+            sample_video("bikes.mp4"),
+            "--log",
+            out / "frames.jsonl",
+            "--events",
+            out / "events",
+            "--quiet",
+        ],
+        timeout=RUN_TIMEOUT,
+        cwd=out,
+    )
     assert result.returncode == 0, f"{vismem[0]} run failed:\n{result.stderr[-3000:]}"
     assert "Traceback" not in result.stderr, result.stderr
     rows = [json.loads(line) for line in (out / "frames.jsonl").read_text().splitlines()]
@@ -82,8 +102,9 @@ def reference(small_bundle: Path, tmp_path_factory: pytest.TempPathFactory) -> C
 
 
 @pytest.fixture(scope="session", params=STACKS, ids=[stack.name for stack in STACKS])
-def installed(request: pytest.FixtureRequest, built_wheel: Path,
-              tmp_path_factory: pytest.TempPathFactory) -> Iterator[Installed]:
+def installed(
+    request: pytest.FixtureRequest, built_wheel: Path, tmp_path_factory: pytest.TempPathFactory
+) -> Iterator[Installed]:
     """A fresh venv of the stack's interpreter holding the lean install of this checkout's wheel.
 
     Session-scoped only so that it comes before the bundle export: a missing interpreter skips at once.
@@ -117,7 +138,9 @@ def _expect_versions(stack: Stack, versions: dict) -> None:
         assert release(versions["numpy"])[:2] == release(stack.numpy_series), versions
     if stack.onnxruntime_at_most:
         assert release(versions["onnxruntime"])[:2] <= stack.onnxruntime_at_most, versions
-    assert release(versions["onnxruntime"]) >= release(ONNXRUNTIME_TESTED[0]), versions  # pyproject.toml's floor
+    assert release(versions["onnxruntime"]) >= release(ONNXRUNTIME_TESTED[0]), (
+        versions
+    )  # pyproject.toml's floor
 
 
 def _max_difference(reference: ClipRun, clip: ClipRun, key: str) -> float:
@@ -125,7 +148,10 @@ def _max_difference(reference: ClipRun, clip: ClipRun, key: str) -> float:
 
 
 def test_lean_install_runs_the_clip_like_the_reference(
-    installed: Installed, small_bundle: Path, reference: ClipRun, tmp_path: Path,
+    installed: Installed,
+    small_bundle: Path,
+    reference: ClipRun,
+    tmp_path: Path,
     record_property: Callable[[str, object], None],
 ) -> None:
     """Same events and scores as the reference, from the versions the stack stands for, without torch."""
@@ -142,10 +168,23 @@ def test_lean_install_runs_the_clip_like_the_reference(
     assert [row["frame"] for row in clip.rows] == [row["frame"] for row in reference.rows]
     score, level = _max_difference(reference, clip, "score"), _max_difference(reference, clip, "level")
     summary = {key: versions[key] for key in ("python", "numpy", "onnxruntime", "opencv", "pymavlink")}
-    record_property("stack", json.dumps({"name": stack.name, **summary, "events": clip.events,
-                                         "max_score_diff": score, "max_level_diff": level}))
-    print(f"\n[{stack.name}] " + ", ".join(f"{key} {value}" for key, value in summary.items())
-          + f": events at {clip.events}; max |score diff| {score:.1e}, max |level diff| {level:.1e}")
+    record_property(
+        "stack",
+        json.dumps(
+            {
+                "name": stack.name,
+                **summary,
+                "events": clip.events,
+                "max_score_diff": score,
+                "max_level_diff": level,
+            }
+        ),
+    )
+    print(
+        f"\n[{stack.name}] "
+        + ", ".join(f"{key} {value}" for key, value in summary.items())
+        + f": events at {clip.events}; max |score diff| {score:.1e}, max |level diff| {level:.1e}"
+    )
     warnings = [line for line in clip.stderr.splitlines() if "Warning" in line]
     if warnings:
         print(f"[{stack.name}] stderr warnings: " + " | ".join(warnings))

@@ -29,16 +29,24 @@ def _scores(frames: int = 40) -> tuple[np.ndarray, np.ndarray]:
     return score, level
 
 
-def _write_run(root: Path, frames: int = 40, skip: int | None = None,
-               latency: dict | None = None) -> RunLayout:
+def _write_run(
+    root: Path, frames: int = 40, skip: int | None = None, latency: dict | None = None
+) -> RunLayout:
     layout = RunLayout(root)
     score, level = _scores(frames)
     with RecordLog(layout.frames_log) as log:
         for i in range(frames):
             if i != skip:
-                log.write(FrameRecord(i, i / 25, float(score[i]), float(level[i]), bool(i in LABELS),
-                                      latency if latency is not None else {"preprocess": float(i),
-                                                                           "total": 10.0 + i}))
+                log.write(
+                    FrameRecord(
+                        i,
+                        i / 25,
+                        float(score[i]),
+                        float(level[i]),
+                        bool(i in LABELS),
+                        latency if latency is not None else {"preprocess": float(i), "total": 10.0 + i},
+                    )
+                )
     return layout
 
 
@@ -76,8 +84,25 @@ def test_eval_run_scores_the_recorded_scores(tmp_path: Path, capsys) -> None:
 def test_eval_run_level_is_the_recorded_level(tmp_path: Path, capsys) -> None:
     layout = _write_run(tmp_path / "run")
     out = tmp_path / "eval"
-    assert cli(["eval", "--run", str(layout.root), "--labels", str(_labels(tmp_path)), "--out", str(out),
-                "--signal", "level", "--tolerance", "0", "--no-plots"]) == 0
+    assert (
+        cli(
+            [
+                "eval",
+                "--run",
+                str(layout.root),
+                "--labels",
+                str(_labels(tmp_path)),
+                "--out",
+                str(out),
+                "--signal",
+                "level",
+                "--tolerance",
+                "0",
+                "--no-plots",
+            ]
+        )
+        == 0
+    )
     recorded = json.loads((out / "metrics.json").read_text())["methods"][0]
     expected = metrics.evaluate_scores("x", _scores()[1], np.array(LABELS), tolerance=0)
     # three frames late, no tolerance: no hit in the top 2

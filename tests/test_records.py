@@ -32,9 +32,13 @@ def test_every_kind_round_trips_through_the_writer_and_reader(tmp_path):
     geotag = Geotag(47.3977419, 8.5455938, 488.1, 12.5, 0.2, 1)
     written = [
         FrameRecord(0, 0.04, 0.31, 0.31, False, {"encoder": 2.5, "total": 3.1}, geotag),
-        EventRecord(1, 0.08, 0.62, 0.55, "level 0.55 >= 0.40", 1.7e9, "frame_000001.jpg", 1.7e9 - 0.5, geotag),
+        EventRecord(
+            1, 0.08, 0.62, 0.55, "level 0.55 >= 0.40", 1.7e9, "frame_000001.jpg", 1.7e9 - 0.5, geotag
+        ),
         AuditRecord("param", 1, 1.7e9, {"name": "INT_THRESHOLD", "value": 0.5, "previous": 0.4}),
-        MessageRecord(1.7e9, [{"msg": "NAMED_VALUE_INT", "name": "INT_FRAME", "value": 1}], frame=1, image_index=0),
+        MessageRecord(
+            1.7e9, [{"msg": "NAMED_VALUE_INT", "name": "INT_FRAME", "value": 1}], frame=1, image_index=0
+        ),
     ]
     with RecordLog(tmp_path / "run.jsonl") as log:
         for record in written:
@@ -54,8 +58,17 @@ def test_a_torn_line_and_a_bad_record_are_skipped_and_counted(tmp_path):
     with RecordLog(path) as log:
         log.write(FrameRecord(0, 0.0, 0.1, 0.1, False))
     good = path.read_text()
-    escape = {"schema": SCHEMA_VERSION, "kind": "event", "frame": 3, "t_s": 0.1, "score": 1.0, "level": 1.0,
-              "reason": "x", "wall_time_s": 1.0, "image": "../../etc/passwd"}
+    escape = {
+        "schema": SCHEMA_VERSION,
+        "kind": "event",
+        "frame": 3,
+        "t_s": 0.1,
+        "score": 1.0,
+        "level": 1.0,
+        "reason": "x",
+        "wall_time_s": 1.0,
+        "image": "../../etc/passwd",
+    }
     text = good + json.dumps(escape) + "\n" + json.dumps({"schema": 1, "kind": "frame", "frame": "7"}) + "\n"
     path.write_text(text + good.strip()[:20])
     read = read_records(path)
@@ -66,7 +79,9 @@ def test_a_torn_line_and_a_bad_record_are_skipped_and_counted(tmp_path):
 def test_newer_and_foreign_logs_are_refused_in_one_line(tmp_path):
     newer = tmp_path / "newer.jsonl"
     newer.write_text(json.dumps({"schema": SCHEMA_VERSION + 1, "kind": "frame"}) + "\n")
-    with pytest.raises(VismemError, match=rf"newer.jsonl line 1: run-record schema {SCHEMA_VERSION + 1} is newer"):
+    with pytest.raises(
+        VismemError, match=rf"newer.jsonl line 1: run-record schema {SCHEMA_VERSION + 1} is newer"
+    ):
         read_records(newer)
     foreign = tmp_path / "foreign.jsonl"
     foreign.write_text(json.dumps({"frame": 1, "t": 0.0}) + "\n")

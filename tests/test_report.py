@@ -74,8 +74,13 @@ def _frame_image(index: int, size: tuple[int, int] = (480, 270)) -> np.ndarray:
     y, x = np.mgrid[0:height, 0:width]
     image = np.stack([(x * 255 // width), (y * 255 // height), np.full_like(x, (index * 37) % 255)], axis=-1)
     image = image.astype(np.uint8)
-    cv2.circle(image, (int(width * (0.2 + 0.6 * ((index * 0.13) % 1))), height // 2), height // 6,
-               (255, 255, 255), -1)
+    cv2.circle(
+        image,
+        (int(width * (0.2 + 0.6 * ((index * 0.13) % 1))), height // 2),
+        height // 6,
+        (255, 255, 255),
+        -1,
+    )
     cv2.putText(image, f"frame {index}", (12, 30), cv2.FONT_HERSHEY_SIMPLEX, 0.8, (0, 0, 0), 2)
     return image
 
@@ -83,11 +88,23 @@ def _frame_image(index: int, size: tuple[int, int] = (480, 270)) -> np.ndarray:
 def _capture(index: int, image_index: int, geotag: Geotag | None) -> MessageRecord:
     """What the MAVLink link records sending for an event: CAMERA_IMAGE_CAPTURED and INT_FRAME."""
     lat, lon = (round(geotag.lat_deg * 1e7), round(geotag.lon_deg * 1e7)) if geotag else (0, 0)
-    return MessageRecord(EPOCH + index / FPS, [
-        {"msg": "CAMERA_IMAGE_CAPTURED", "time_utc": int((EPOCH + index / FPS) * 1e6), "lat": lat, "lon": lon,
-         "image_index": image_index, "capture_result": 1, "file_url": event_image_name(index)},
-        {"msg": "NAMED_VALUE_INT", "name": "INT_FRAME", "value": index}],
-        frame=index, image_index=image_index)
+    return MessageRecord(
+        EPOCH + index / FPS,
+        [
+            {
+                "msg": "CAMERA_IMAGE_CAPTURED",
+                "time_utc": int((EPOCH + index / FPS) * 1e6),
+                "lat": lat,
+                "lon": lon,
+                "image_index": image_index,
+                "capture_result": 1,
+                "file_url": event_image_name(index),
+            },
+            {"msg": "NAMED_VALUE_INT", "name": "INT_FRAME", "value": index},
+        ],
+        frame=index,
+        image_index=image_index,
+    )
 
 
 def _level(index: int, events: tuple[int, ...]) -> tuple[float, float]:
@@ -96,9 +113,14 @@ def _level(index: int, events: tuple[int, ...]) -> tuple[float, float]:
     return score, level
 
 
-def make_run(root: Path, frames: int = 120, events: tuple[int, ...] = (5, 22, 40, 63, 85, 104),
-             geotag: bool = True, untagged: tuple[int, ...] = (22,),
-             track: bool = True) -> tuple[Path, list[int]]:
+def make_run(
+    root: Path,
+    frames: int = 120,
+    events: tuple[int, ...] = (5, 22, 40, 63, 85, 104),
+    geotag: bool = True,
+    untagged: tuple[int, ...] = (22,),
+    track: bool = True,
+) -> tuple[Path, list[int]]:
     """A run folder: frames.jsonl, events/events.jsonl and a density-overlay JPEG per event.
 
     ``geotag``: the events carry geotags (those in ``untagged`` do not: no fresh position), the
@@ -116,21 +138,43 @@ def make_run(root: Path, frames: int = 120, events: tuple[int, ...] = (5, 22, 40
             score, level = _level(index, events)
             tagged = geotag and index not in untagged
             latency = {"preprocess": 1.1, "encoder": 9.5, "memory": 3.2, "total": 14.0 + index % 5}
-            frames_log.write(FrameRecord(index, round(t, 4), score, level, index in events, latency,
-                                         _position(index) if tagged and track else None))
+            frames_log.write(
+                FrameRecord(
+                    index,
+                    round(t, 4),
+                    score,
+                    level,
+                    index in events,
+                    latency,
+                    _position(index) if tagged and track else None,
+                )
+            )
             if index in events:
                 name = event_image_name(index)
                 density = np.random.default_rng(index).random((4, 4)).astype(np.float32)
                 save_event_jpeg(layout.events_dir / name, _frame_image(index), density)
-                events_log.write(EventRecord(index, round(t, 4), score, level, "threshold", EPOCH + t, name,
-                                             utc_s=EPOCH + t - 0.25 if geotag else None,
-                                             geotag=_position(index) if tagged else None))
+                events_log.write(
+                    EventRecord(
+                        index,
+                        round(t, 4),
+                        score,
+                        level,
+                        "threshold",
+                        EPOCH + t,
+                        name,
+                        utc_s=EPOCH + t - 0.25 if geotag else None,
+                        geotag=_position(index) if tagged else None,
+                    )
+                )
                 if geotag:
                     events_log.write(_capture(index, image_index, _position(index) if tagged else None))
                     image_index += 1
             if geotag and index == 50:
-                events_log.write(AuditRecord("param", index, EPOCH + t,
-                                             {"name": "INT_THRESHOLD", "value": 0.3, "previous": 0.25}))
+                events_log.write(
+                    AuditRecord(
+                        "param", index, EPOCH + t, {"name": "INT_THRESHOLD", "value": 0.3, "previous": 0.25}
+                    )
+                )
     return layout.root, list(events)
 
 
@@ -329,8 +373,10 @@ def test_a_log_that_is_no_run_log_is_one_line(tmp_path: Path, capsys) -> None:
     layout.frames_log.write_text(json.dumps(old) + "\n")
     assert cli_main(["report", str(layout.root)]) == 2
     error = capsys.readouterr().err.strip()
-    assert error == f"vismem report: error: {layout.frames_log} line 1: not a vismem run log " \
-                    '(expected "schema": 1 on every line)'
+    assert (
+        error == f"vismem report: error: {layout.frames_log} line 1: not a vismem run log "
+        '(expected "schema": 1 on every line)'
+    )
     assert not layout.report_file("html").exists()
 
 
@@ -378,8 +424,12 @@ class DevTools:
         assert parts.hostname == "127.0.0.1", url
         self.sock = socket.create_connection((parts.hostname, parts.port), timeout=timeout)
         key = base64.b64encode(os.urandom(16)).decode()
-        self.sock.sendall((f"GET {parts.path} HTTP/1.1\r\nHost: 127.0.0.1:{parts.port}\r\nUpgrade: websocket\r\n"
-                           f"Connection: Upgrade\r\nSec-WebSocket-Key: {key}\r\nSec-WebSocket-Version: 13\r\n\r\n").encode())
+        self.sock.sendall(
+            (
+                f"GET {parts.path} HTTP/1.1\r\nHost: 127.0.0.1:{parts.port}\r\nUpgrade: websocket\r\n"
+                f"Connection: Upgrade\r\nSec-WebSocket-Key: {key}\r\nSec-WebSocket-Version: 13\r\n\r\n"
+            ).encode()
+        )
         head = b""
         while b"\r\n\r\n" not in head:
             chunk = self.sock.recv(4096)
@@ -456,7 +506,9 @@ class DevTools:
         raise TimeoutError(method)
 
     def evaluate(self, expression: str, await_promise: bool = False):
-        result = self.call("Runtime.evaluate", expression=expression, returnByValue=True, awaitPromise=await_promise)
+        result = self.call(
+            "Runtime.evaluate", expression=expression, returnByValue=True, awaitPromise=await_promise
+        )
         assert "exceptionDetails" not in result, result["exceptionDetails"]
         return result["result"].get("value")
 
@@ -471,18 +523,35 @@ def chromium(tmp_path: Path):
         pytest.skip("no chromium binary (Debian: apt-get install -y chromium): the browser test needs one")
     profile = tmp_path / "profile"
     profile.mkdir()
-    command = [CHROMIUM, "--headless", "--no-sandbox", "--disable-gpu", "--disable-background-networking",
-               "--disable-component-update", "--disable-sync", "--no-first-run", "--no-default-browser-check",
-               f"--user-data-dir={profile}", "--remote-debugging-address=127.0.0.1", "--remote-debugging-port=0",
-               "--window-size=1280,2000", "--hide-scrollbars", "about:blank"]
-    process = subprocess.Popen(command, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, start_new_session=True)
+    command = [
+        CHROMIUM,
+        "--headless",
+        "--no-sandbox",
+        "--disable-gpu",
+        "--disable-background-networking",
+        "--disable-component-update",
+        "--disable-sync",
+        "--no-first-run",
+        "--no-default-browser-check",
+        f"--user-data-dir={profile}",
+        "--remote-debugging-address=127.0.0.1",
+        "--remote-debugging-port=0",
+        "--window-size=1280,2000",
+        "--hide-scrollbars",
+        "about:blank",
+    ]
+    process = subprocess.Popen(
+        command, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, start_new_session=True
+    )
     client = None
     try:
         active = profile / "DevToolsActivePort"
         deadline = time.monotonic() + 30.0
         while not (active.exists() and len(active.read_text().splitlines()) >= 2):
             if process.poll() is not None or time.monotonic() > deadline:
-                raise AssertionError(f"chromium did not start: {process.stderr.read().decode(errors='replace')[-2000:]}")
+                raise AssertionError(
+                    f"chromium did not start: {process.stderr.read().decode(errors='replace')[-2000:]}"
+                )
             time.sleep(0.05)
         port = int(active.read_text().splitlines()[0])
         browser = DevTools(f"ws://127.0.0.1:{port}{active.read_text().splitlines()[1]}")
@@ -532,47 +601,66 @@ def _screenshot(client: DevTools, path: Path) -> np.ndarray:
     shot = client.call("Page.captureScreenshot", format="png")
     path.write_bytes(base64.b64decode(shot["data"]))
     image = cv2.imread(str(path), cv2.IMREAD_COLOR)
-    assert image is not None and image.shape[1] == 1280 and image.shape[0] >= 1500, None if image is None else image.shape
+    assert image is not None and image.shape[1] == 1280 and image.shape[0] >= 1500, (
+        None if image is None else image.shape
+    )
     return image
 
 
 def test_page_in_a_headless_browser(geotagged_run, plain_run, chromium: DevTools, tmp_path: Path) -> None:
-    for name, (run_dir, events, paths) in (("geotagged", geotagged_run), ("plain", plain_run)):
+    for name, (_run_dir, events, paths) in (("geotagged", geotagged_run), ("plain", plain_run)):
         chromium.events.clear()
         chromium.call("Page.navigate", url=paths["html"].resolve().as_uri())
         chromium.wait_for("Page.loadEventFired")
-        state = chromium.evaluate("""JSON.stringify({
+        state = chromium.evaluate(
+            """JSON.stringify({
             thumbs: document.querySelectorAll('figure.event a.thumb img').length,
-            broken: Array.from(document.images).filter(i => i.getAttribute('src') && !(i.complete && i.naturalWidth > 0)).length,
+            broken: Array.from(document.images).filter(i => i.getAttribute('src') """
+            """&& !(i.complete && i.naturalWidth > 0)).length,
             figures: Array.from(document.querySelectorAll('img.figure')).map(i => i.naturalWidth),
             lightbox: document.getElementById('lightbox').hidden,
             note: !!document.getElementById('no-geotag-note'),
-            external: Array.from(document.querySelectorAll('[src],[href]')).map(e => e.getAttribute('src') || e.getAttribute('href'))
-                           .filter(u => /^(https?:)?\\/\\//.test(u)).length})""")
+            external: Array.from(document.querySelectorAll('[src],[href]'))"""
+            """.map(e => e.getAttribute('src') || e.getAttribute('href'))
+                           .filter(u => /^(https?:)?\\/\\//.test(u)).length})"""
+        )
         state = json.loads(state)
         assert state["thumbs"] == len(events), (name, state)  # one thumbnail per event
         assert state["broken"] == 0 and state["external"] == 0 and state["lightbox"] is True, (name, state)
-        assert len(state["figures"]) == (2 if name == "geotagged" else 1) and min(state["figures"]) > 500, state
+        assert len(state["figures"]) == (2 if name == "geotagged" else 1) and min(state["figures"]) > 500, (
+            state
+        )
         assert state["note"] is (name == "plain")
         page = _screenshot(chromium, tmp_path / f"{name}.png")
         assert page.std() > 25 and len(np.unique(page.reshape(-1, 3)[::97], axis=0)) > 200  # not a blank page
         size = chromium.call("Page.getLayoutMetrics")["cssContentSize"]
-        whole = chromium.call("Page.captureScreenshot", format="png", captureBeyondViewport=True,
-                              clip={"x": 0, "y": 0, "width": size["width"], "height": size["height"], "scale": 1})
+        whole = chromium.call(
+            "Page.captureScreenshot",
+            format="png",
+            captureBeyondViewport=True,
+            clip={"x": 0, "y": 0, "width": size["width"], "height": size["height"], "scale": 1},
+        )
         (tmp_path / f"{name}-full.png").write_bytes(base64.b64decode(whole["data"]))
         assert cv2.imread(str(tmp_path / f"{name}-full.png")).shape[0] >= page.shape[0]
         # clicking a thumbnail shows that frame large (its full-size JPEG, loaded from beside the page)
         chromium.evaluate("document.querySelectorAll('a.thumb')[1].click()")
-        big = chromium.evaluate("""new Promise(done => {
+        big = chromium.evaluate(
+            """new Promise(done => {
             const box = document.getElementById('lightbox'), img = box.querySelector('img');
-            const report = () => done(JSON.stringify({hidden: box.hidden, width: img.naturalWidth, src: img.getAttribute('src'),
+            const report = () => done(JSON.stringify({hidden: box.hidden, width: img.naturalWidth, """
+            """src: img.getAttribute('src'),
                                                      shown: img.getBoundingClientRect().width,
                                                      caption: box.querySelector('.caption').textContent}));
-            if (img.complete && img.naturalWidth) { report(); } else { img.onload = report; img.onerror = report; }
-        })""", await_promise=True)
+            if (img.complete && img.naturalWidth) { report(); } """
+            """else { img.onload = report; img.onerror = report; }
+        })""",
+            await_promise=True,
+        )
         big = json.loads(big)
         assert big["hidden"] is False and big["width"] == 480 and big["shown"] > 400, big
-        assert big["src"] == f"events/frame_{events[1]:06d}.jpg" and f"frame {events[1]}" in big["caption"], big
+        assert big["src"] == f"events/frame_{events[1]:06d}.jpg" and f"frame {events[1]}" in big["caption"], (
+            big
+        )
         if name == "geotagged":
             _screenshot(chromium, tmp_path / "lightbox.png")
         chromium.evaluate("document.dispatchEvent(new KeyboardEvent('keydown', {key: 'Escape'}))")

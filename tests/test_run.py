@@ -39,17 +39,35 @@ def _frames(log: Path) -> list[FrameRecord]:
 
 def test_run_finds_the_scene_cuts_and_writes_every_output(small_bundle: Path, tmp_path: Path) -> None:
     bikes = sample_video("bikes.mp4")
-    result = _vismem("run", "--bundle", str(small_bundle), "--source", str(bikes), "--log", str(tmp_path / "frames.jsonl"),
-                     "--events", str(tmp_path / "events"), "--video", str(tmp_path / "annotated.mp4"), "--state",
-                     str(tmp_path / "state.npz"), "--max-frames", "160", "--smooth", "1")
-    # --window 1: this small memory (N = 20, 4 x 4 cells) recalls a new scene after one write - the
+    result = _vismem(
+        "run",
+        "--bundle",
+        str(small_bundle),
+        "--source",
+        str(bikes),
+        "--log",
+        str(tmp_path / "frames.jsonl"),
+        "--events",
+        str(tmp_path / "events"),
+        "--video",
+        str(tmp_path / "annotated.mp4"),
+        "--state",
+        str(tmp_path / "state.npz"),
+        "--max-frames",
+        "160",
+        "--smooth",
+        "1",
+    )
+    # --smooth 1: this small memory (N = 20, 4 x 4 cells) recalls a new scene after one write - the
     # float64 equations agree (score 0.83 at the cut, 0.05 a frame later) - so a 3-frame mean
     # dilutes the cut at 137 below the threshold; the raw score is what shows the cuts here.
     assert result.returncode == 0, result.stderr
     frames = _frames(tmp_path / "frames.jsonl")
     assert [row.frame for row in frames] == list(range(160))  # a file gives every frame, in order
     assert {"preprocess", "encoder", "memory", "total"} <= set(frames[0].latency_ms)
-    assert frames[40].t_s == pytest.approx(40 / 25, abs=1e-3)  # bikes.mp4 is 25 FPS: video time, not wall time
+    assert frames[40].t_s == pytest.approx(
+        40 / 25, abs=1e-3
+    )  # bikes.mp4 is 25 FPS: video time, not wall time
     events = read_records(tmp_path / "events" / "events.jsonl").events
     event_frames = [event.frame for event in events]
     assert event_frames == [row.frame for row in frames if row.event]
@@ -78,7 +96,9 @@ def test_loop_scores_equal_the_parity_loop(small_bundle: Path) -> None:
             features.append(feature)
             expected = separate.read(feature)
             separate.write(feature)
-            assert result.score == pytest.approx(expected.score, abs=1e-4)  # fused step vs read + write graphs
+            assert result.score == pytest.approx(
+                expected.score, abs=1e-4
+            )  # fused step vs read + write graphs
             assert result.level == result.score  # window 1
     report = parity.ParityReport()
     parity.check_memory_loop(bundle, bundle.memory, bundle.initial_state(), features, report, fused=True)
@@ -92,35 +112,101 @@ def test_score_map_is_one_minus_cosine_per_cell_of_the_feature_and_its_recall(sm
     x = np.random.default_rng(0).standard_normal((1, *bundle.feature_shape)).astype(np.float32)
     read = engine.read(x)
     feature, recall = x[0].astype(np.float64), read.readout[0].astype(np.float64)
-    expected = 1.0 - (feature * recall).sum(0) / (np.linalg.norm(feature, axis=0) * np.linalg.norm(recall, axis=0))
+    expected = 1.0 - (feature * recall).sum(0) / (
+        np.linalg.norm(feature, axis=0) * np.linalg.norm(recall, axis=0)
+    )
     assert read.score_map.shape == bundle.feature_shape[1:]
     np.testing.assert_allclose(read.score_map, expected, atol=1e-5)
 
 
 def test_rank_policy_and_no_online_ablation(small_bundle: Path, tmp_path: Path) -> None:
     bikes = sample_video("bikes.mp4")
-    assert main(["run", "--bundle", str(small_bundle), "--source", str(bikes), "--policy", "rank", "--rank-k", "1",
-                 "--rank-window", "40", "--min-gap", "0", "--max-frames", "80", "--log", str(tmp_path / "rank.jsonl"),
-                 "--quiet"]) == 0
+    assert (
+        main(
+            [
+                "run",
+                "--bundle",
+                str(small_bundle),
+                "--source",
+                str(bikes),
+                "--policy",
+                "rank",
+                "--rank-k",
+                "1",
+                "--rank-window",
+                "40",
+                "--min-gap",
+                "0",
+                "--max-frames",
+                "80",
+                "--log",
+                str(tmp_path / "rank.jsonl"),
+                "--quiet",
+            ]
+        )
+        == 0
+    )
     rows = _frames(tmp_path / "rank.jsonl")
     levels = np.array([row.level for row in rows])
     for index, row in enumerate(rows):  # an event iff no frame of the window so far is at least as high
         window = levels[max(0, index - 39) : index + 1]
         assert row.event == bool((window >= levels[index]).sum() <= 1)
-    assert main(["run", "--bundle", str(small_bundle), "--source", str(bikes), "--no-online", "--max-frames", "40",
-                 "--log", str(tmp_path / "frozen.jsonl"), "--state", str(tmp_path / "frozen.npz"), "--quiet"]) == 0
+    assert (
+        main(
+            [
+                "run",
+                "--bundle",
+                str(small_bundle),
+                "--source",
+                str(bikes),
+                "--no-online",
+                "--max-frames",
+                "40",
+                "--log",
+                str(tmp_path / "frozen.jsonl"),
+                "--state",
+                str(tmp_path / "frozen.npz"),
+                "--quiet",
+            ]
+        )
+        == 0
+    )
     online = [row.score for row in rows[:40]]
     frozen = [row.score for row in _frames(tmp_path / "frozen.jsonl")]
-    assert np.mean(frozen[5:29]) > 2 * np.mean(online[5:29])  # without writes the scene never becomes familiar
+    assert np.mean(frozen[5:29]) > 2 * np.mean(
+        online[5:29]
+    )  # without writes the scene never becomes familiar
 
 
 def test_resume_continues_the_memory(small_bundle: Path, tmp_path: Path) -> None:
     bikes, state = str(sample_video("bikes.mp4")), str(tmp_path / "state.npz")
-    first = _vismem("run", "--bundle", str(small_bundle), "--source", bikes, "--state", state, "--max-frames", "25",
-                    "--log", str(tmp_path / "first.jsonl"))
+    first = _vismem(
+        "run",
+        "--bundle",
+        str(small_bundle),
+        "--source",
+        bikes,
+        "--state",
+        state,
+        "--max-frames",
+        "25",
+        "--log",
+        str(tmp_path / "first.jsonl"),
+    )
     assert first.returncode == 0 and "no state file yet" in first.stdout
-    second = _vismem("run", "--bundle", str(small_bundle), "--source", bikes, "--state", state, "--max-frames", "25",
-                     "--log", str(tmp_path / "second.jsonl"))
+    second = _vismem(
+        "run",
+        "--bundle",
+        str(small_bundle),
+        "--source",
+        bikes,
+        "--state",
+        state,
+        "--max-frames",
+        "25",
+        "--log",
+        str(tmp_path / "second.jsonl"),
+    )
     assert second.returncode == 0 and "25 frames" in second.stdout and "resumed" in second.stdout.lower()
     # The same 25 frames again: the memory remembers them, so the first frame is no longer new.
     assert _frames(tmp_path / "second.jsonl")[0].score < 0.5 * _frames(tmp_path / "first.jsonl")[0].score
@@ -128,9 +214,25 @@ def test_resume_continues_the_memory(small_bundle: Path, tmp_path: Path) -> None
 
 def _start_run(bundle: Path, tmp_path: Path, *extra: str) -> subprocess.Popen:
     bikes = str(sample_video("bikes.mp4"))
-    command = [sys.executable, "-c", "from vismem.tools.cli import entry; raise SystemExit(entry())", "run", "--bundle",
-               str(bundle), "--source", bikes, "--state", str(tmp_path / "state.npz"), "--checkpoint-every", "0.2",
-               "--log", str(tmp_path / "frames.jsonl"), "--threads", "1", *extra]
+    command = [
+        sys.executable,
+        "-c",
+        "from vismem.tools.cli import entry; raise SystemExit(entry())",
+        "run",
+        "--bundle",
+        str(bundle),
+        "--source",
+        bikes,
+        "--state",
+        str(tmp_path / "state.npz"),
+        "--checkpoint-every",
+        "0.2",
+        "--log",
+        str(tmp_path / "frames.jsonl"),
+        "--threads",
+        "1",
+        *extra,
+    ]
     return subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
 
 
@@ -151,8 +253,17 @@ def test_sigkill_mid_run_resumes_from_the_last_checkpoint(small_bundle: Path, tm
     process.wait(timeout=10)
     saved = load_state(tmp_path / "state.npz")  # complete and verified despite the kill
     assert saved.extra["frames"] > 0
-    resumed = _vismem("run", "--bundle", str(small_bundle), "--source", str(sample_video("bikes.mp4")), "--state",
-                      str(tmp_path / "state.npz"), "--max-frames", "5")
+    resumed = _vismem(
+        "run",
+        "--bundle",
+        str(small_bundle),
+        "--source",
+        str(sample_video("bikes.mp4")),
+        "--state",
+        str(tmp_path / "state.npz"),
+        "--max-frames",
+        "5",
+    )
     assert resumed.returncode == 0, resumed.stderr
     assert f"{saved.extra['frames']} frames" in resumed.stdout
 
@@ -170,14 +281,25 @@ def test_sigterm_saves_and_summarises(small_bundle: Path, tmp_path: Path) -> Non
     assert process.returncode == 0, stderr
     assert "stopping on SIGTERM" in stdout and "summary" in stdout
     frames_logged = len((tmp_path / "frames.jsonl").read_text().splitlines())
-    assert load_state(tmp_path / "state.npz").extra["frames"] == frames_logged  # the exit checkpoint is current
+    assert (
+        load_state(tmp_path / "state.npz").extra["frames"] == frames_logged
+    )  # the exit checkpoint is current
 
 
 def test_corrupted_state_falls_back_and_says_so(small_bundle: Path, tmp_path: Path) -> None:
     state = tmp_path / "state.npz"
     state.write_bytes(b"PK\x03\x04 this is not a memory state")
-    result = _vismem("run", "--bundle", str(small_bundle), "--source", str(sample_video("bikes.mp4")), "--state",
-                     str(state), "--max-frames", "3")
+    result = _vismem(
+        "run",
+        "--bundle",
+        str(small_bundle),
+        "--source",
+        str(sample_video("bikes.mp4")),
+        "--state",
+        str(state),
+        "--max-frames",
+        "3",
+    )
     assert result.returncode == 0, result.stderr
     assert "initial memory" in result.stdout
     assert list(tmp_path.glob("state.npz.corrupt-*")), "the damaged file is kept aside for inspection"
@@ -189,22 +311,48 @@ def test_bad_bundle_and_source_are_one_line_errors(small_bundle: Path, tmp_path:
     shutil.copytree(small_bundle, broken)
     (broken / "step.onnx").write_bytes(b"garbage")
     for args, needle in [
-        (["--bundle", str(broken), "--source", str(sample_video("bikes.mp4"))], "step.onnx: sha256 does not match"),
+        (
+            ["--bundle", str(broken), "--source", str(sample_video("bikes.mp4"))],
+            "step.onnx: sha256 does not match",
+        ),
         (["--bundle", str(tmp_path / "absent"), "--source", "0"], "bundle folder not found"),
         (["--bundle", str(small_bundle), "--source", str(tmp_path / "nothing.mp4")], "no such file"),
-        (["--bundle", str(small_bundle), "--source", str(sample_video("bikes.mp4")), "--smooth", "0"], "--smooth must be"),
+        (
+            ["--bundle", str(small_bundle), "--source", str(sample_video("bikes.mp4")), "--smooth", "0"],
+            "--smooth must be",
+        ),
     ]:
         result = _vismem("run", *args)
         assert result.returncode == 2, result.stderr
-        assert needle in result.stderr and result.stderr.strip().count("\n") == 0 and "Traceback" not in result.stderr
+        assert (
+            needle in result.stderr
+            and result.stderr.strip().count("\n") == 0
+            and "Traceback" not in result.stderr
+        )
 
 
 def test_run_without_torch(torch_free_python: Path, small_bundle: Path, tmp_path: Path) -> None:
     """The drone's environment: base install only, no torch anywhere."""
     script = torch_free_python.parent / "vismem"
-    result = subprocess.run([str(script), "run", "--bundle", str(small_bundle), "--source", str(sample_video("bikes.mp4")),
-                             "--max-frames", "40", "--log", str(tmp_path / "frames.jsonl"), "--state",
-                             str(tmp_path / "state.npz")], capture_output=True, text=True, timeout=240)
+    result = subprocess.run(
+        [
+            str(script),
+            "run",
+            "--bundle",
+            str(small_bundle),
+            "--source",
+            str(sample_video("bikes.mp4")),
+            "--max-frames",
+            "40",
+            "--log",
+            str(tmp_path / "frames.jsonl"),
+            "--state",
+            str(tmp_path / "state.npz"),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=240,
+    )
     assert result.returncode == 0, result.stderr
     assert len(_frames(tmp_path / "frames.jsonl")) == 40
     probe = subprocess.run([str(torch_free_python), "-c", "import torch"], capture_output=True)
@@ -216,15 +364,27 @@ def test_live_stream_drop_out_keeps_the_memory(small_bundle: Path, tmp_path: Pat
     port = free_port()
     streamer = Streamer(sample_video("bikes.mp4"), f"tcp://127.0.0.1:{port}?listen=1")
     streamer.start()
-    command = [sys.executable, "-c", "from vismem.tools.cli import entry; raise SystemExit(entry())", "run", "--bundle",
-               str(small_bundle), "--source", f"tcp://127.0.0.1:{port}", "--max-frames", "60", "--log",
-               str(tmp_path / "frames.jsonl")]
+    command = [
+        sys.executable,
+        "-c",
+        "from vismem.tools.cli import entry; raise SystemExit(entry())",
+        "run",
+        "--bundle",
+        str(small_bundle),
+        "--source",
+        f"tcp://127.0.0.1:{port}",
+        "--max-frames",
+        "60",
+        "--log",
+        str(tmp_path / "frames.jsonl"),
+    ]
     time.sleep(1.0)  # ffmpeg listening
     process = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
         deadline = time.monotonic() + 60
         while time.monotonic() < deadline and not (
-            (tmp_path / "frames.jsonl").exists() and len((tmp_path / "frames.jsonl").read_text().splitlines()) >= 20
+            (tmp_path / "frames.jsonl").exists()
+            and len((tmp_path / "frames.jsonl").read_text().splitlines()) >= 20
         ):
             time.sleep(0.1)
         streamer.stop()  # the stream drops out

@@ -247,7 +247,8 @@ def test_gstreamer_unavailable_is_clear() -> None:
 @pytest.mark.skipif(not _opencv_has_gstreamer(), reason="this OpenCV build has no GStreamer")
 def test_gstreamer_test_pipeline() -> None:
     pipeline = (
-        "videotestsrc is-live=true ! video/x-raw,width=64,height=48 ! videoconvert ! appsink drop=true max-buffers=1"
+        "videotestsrc is-live=true ! video/x-raw,width=64,height=48 ! videoconvert ! "
+        "appsink drop=true max-buffers=1"
     )
     with open_source(pipeline, open_timeout=10.0) as source:
         frame = source.read(timeout=10.0)
@@ -255,6 +256,7 @@ def test_gstreamer_test_pipeline() -> None:
 
 
 # ------------------------------------------------------------------------------- live stream
+
 
 @pytest.fixture
 def tcp_stream(bikes: Path):
@@ -270,7 +272,13 @@ def tcp_stream(bikes: Path):
 
 def _open_live(url: str, **options) -> LiveSource:
     # wait_for_stream: ffmpeg may not be listening yet; the first open is retried like a drop-out.
-    options = {"backoff_initial": 0.1, "backoff_max": 0.4, "wait_for_stream": True, "io_timeout": 3.0, **options}
+    options = {
+        "backoff_initial": 0.1,
+        "backoff_max": 0.4,
+        "wait_for_stream": True,
+        "io_timeout": 3.0,
+        **options,
+    }
     source = open_source(url, **options)
     assert isinstance(source, LiveSource) and source.live and source.kind == "stream"
     return source
@@ -290,7 +298,9 @@ def test_live_stream_newest_frame_policy(tcp_stream: Streamer) -> None:
     source = _open_live(tcp_stream.url)
     try:
         first = source.read(timeout=15.0)
-        assert isinstance(first, Frame) and first.image.shape == (272, 640, 3) and first.image.dtype == np.uint8
+        assert (
+            isinstance(first, Frame) and first.image.shape == (272, 640, 3) and first.image.dtype == np.uint8
+        )
         assert source.fps == pytest.approx(25.0)
         indices = [first.index]
         for _ in range(5):

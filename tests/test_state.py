@@ -19,7 +19,9 @@ from vismem.runtime.state import (
 
 def _state(seed: int = 0, shape: tuple[int, ...] = (7, 5, 8, 6)) -> MemoryState:
     rng = np.random.default_rng(seed)
-    return MemoryState(rng.standard_normal(shape).astype(np.float32), rng.uniform(0, 1, shape[0]).astype(np.float32))
+    return MemoryState(
+        rng.standard_normal(shape).astype(np.float32), rng.uniform(0, 1, shape[0]).astype(np.float32)
+    )
 
 
 def test_save_load_round_trip_is_bit_exact(tmp_path: Path) -> None:
@@ -48,7 +50,9 @@ def test_resident_round_trip_is_exact(shape: tuple[int, ...]) -> None:
     row, col = divmod(k, width // 2 + 1)
     np.testing.assert_allclose(resident.spectrum[k, :, :channels], spectrum[:, :, row, col].real, atol=1e-4)
     np.testing.assert_allclose(resident.spectrum[k, :, channels:], spectrum[:, :, row, col].imag, atol=1e-4)
-    np.testing.assert_allclose(resident.sqnorm, np.square(state.memory.astype(np.float64)).sum((1, 2, 3)), rtol=1e-6)
+    np.testing.assert_allclose(
+        resident.sqnorm, np.square(state.memory.astype(np.float64)).sum((1, 2, 3)), rtol=1e-6
+    )
 
 
 def test_a_file_the_disk_refuses_is_one_line_state_error(tmp_path: Path) -> None:
@@ -74,7 +78,9 @@ def test_flipped_byte_is_caught_by_the_checksum(tmp_path: Path) -> None:
     # Write an archive whose arrays are intact but whose memory differs from its checksum.
     good = state.checksum()
     state.memory[0, 0, 0, 0] += 1.0
-    np.savez(path, memory=state.memory, usage=state.usage, checksum=np.array(good), format_version=np.array(1))
+    np.savez(
+        path, memory=state.memory, usage=state.usage, checksum=np.array(good), format_version=np.array(1)
+    )
     with pytest.raises(StateError, match="checksum mismatch"):
         load_state(path)
 
@@ -106,7 +112,9 @@ def test_shapes_are_checked() -> None:
 
 def test_extra_metadata_round_trips_and_is_checksummed(tmp_path: Path) -> None:
     plain = _state()
-    state = MemoryState(plain.memory, plain.usage, {"frames": 42, "tuned": {"threshold": np.float32(0.5)}, "seq": (1, 2)})
+    state = MemoryState(
+        plain.memory, plain.usage, {"frames": 42, "tuned": {"threshold": np.float32(0.5)}, "seq": (1, 2)}
+    )
     assert state.extra == {"frames": 42, "tuned": {"threshold": 0.5}, "seq": [1, 2]}  # plain JSON values
     assert state.checksum() != plain.checksum()
     save_state(tmp_path / "s.npz", state)
@@ -140,17 +148,28 @@ def test_version_1_files_still_load_with_the_complement_taken_from_usage(tmp_pat
     digest.update(f"vismem-state-v1:{state.memory.shape}:{state.usage.shape}".encode())
     digest.update(state.memory.tobytes())
     digest.update(state.usage.tobytes())
-    np.savez(tmp_path / "old.npz", memory=state.memory, usage=state.usage, checksum=np.array(digest.hexdigest()), format_version=np.array(1))
+    np.savez(
+        tmp_path / "old.npz",
+        memory=state.memory,
+        usage=state.usage,
+        checksum=np.array(digest.hexdigest()),
+        format_version=np.array(1),
+    )
     old = load_state(tmp_path / "old.npz")
     assert old.extra == {}
-    np.testing.assert_array_equal(old.usage_complement, (1.0 - state.usage.astype(np.float64)).astype(np.float32))
+    np.testing.assert_array_equal(
+        old.usage_complement, (1.0 - state.usage.astype(np.float64)).astype(np.float32)
+    )
 
 
 def test_the_complement_keeps_what_usage_rounds_away(tmp_path: Path) -> None:
     """u = 1 - 1e-9 is 1.0 in float32; its complement survives a save and load exactly."""
     state = _state()
     complement = np.full(state.size, 1e-9, np.float32)
-    save_state(tmp_path / "s.npz", MemoryState(state.memory, np.ones(state.size, np.float32), usage_complement=complement))
+    save_state(
+        tmp_path / "s.npz",
+        MemoryState(state.memory, np.ones(state.size, np.float32), usage_complement=complement),
+    )
     loaded = load_state(tmp_path / "s.npz")
     np.testing.assert_array_equal(loaded.usage, np.ones(state.size, np.float32))
     np.testing.assert_array_equal(loaded.usage_complement, complement)

@@ -153,7 +153,9 @@ def test_state_dict_round_trips_through_file(
 
 def test_file_without_num_batches_tracked_loads(models: dict[str, nn.Module], tmp_path: Path) -> None:
     """Old torchvision checkpoints lack the BN counters; PyTorch fills them in."""
-    state = {k: v for k, v in models["resnet18"].state_dict().items() if not k.endswith("num_batches_tracked")}
+    state = {
+        k: v for k, v in models["resnet18"].state_dict().items() if not k.endswith("num_batches_tracked")
+    }
     path = tmp_path / "resnet18-old.pth"
     torch.save(state, path)
     backbone = build_backbone("resnet18", path)

@@ -45,8 +45,14 @@ def picture(seed: int, width: int = 96, height: int = 80) -> np.ndarray:
     """A BGR test picture: a colour gradient with a few filled shapes."""
     rng = np.random.default_rng(seed)
     y, x = np.mgrid[0:height, 0:width].astype(np.float32)
-    image = np.stack([(x / width) * rng.uniform(80, 255), (y / height) * rng.uniform(80, 255),
-                      np.full_like(x, rng.uniform(0, 255))], axis=-1).astype(np.uint8)
+    image = np.stack(
+        [
+            (x / width) * rng.uniform(80, 255),
+            (y / height) * rng.uniform(80, 255),
+            np.full_like(x, rng.uniform(0, 255)),
+        ],
+        axis=-1,
+    ).astype(np.uint8)
     for _ in range(3):
         colour = tuple(int(c) for c in rng.integers(0, 256, 3))
         centre = (int(rng.integers(10, width - 10)), int(rng.integers(10, height - 10)))
@@ -109,7 +115,12 @@ def test_a_few_steps_lower_the_reconstruction_loss() -> None:
     torch.manual_seed(0)
     model = Autoencoder(decoder_width=4)
     info = encoder_info("efficientnet_lite0")
-    images = torch.stack([torch.from_numpy(cv2.resize(picture(i), (SIZE, SIZE))[:, :, ::-1].transpose(2, 0, 1).copy()) for i in range(4)])
+    images = torch.stack(
+        [
+            torch.from_numpy(cv2.resize(picture(i), (SIZE, SIZE))[:, :, ::-1].transpose(2, 0, 1).copy())
+            for i in range(4)
+        ]
+    )
     x = normalize(images, info)
     optimizer = torch.optim.AdamW(model.decoder.parameters(), lr=1e-2)
     losses = []
@@ -169,8 +180,21 @@ def test_empty_or_unreadable_dataset_is_one_line_naming_the_path(tmp_path: Path,
 
 def test_undecodable_image_is_skipped_and_counted(tmp_path: Path, capsys) -> None:
     data = image_folder(tmp_path / "data", count=5, broken=True)
-    code, out, _ = run_cli(["train", "--data", str(data), "--out", str(tmp_path / "run"), "--epochs", "1",
-                            "--val-fraction", "0", *TINY], capsys)
+    code, out, _ = run_cli(
+        [
+            "train",
+            "--data",
+            str(data),
+            "--out",
+            str(tmp_path / "run"),
+            "--epochs",
+            "1",
+            "--val-fraction",
+            "0",
+            *TINY,
+        ],
+        capsys,
+    )
     assert code == 0
     assert "skipped 1 image(s) that failed to decode" in out and "broken.jpg" in out
     config = json.loads((tmp_path / "run" / "last.json").read_text())
@@ -194,7 +218,9 @@ def test_augmentation_is_drawn_from_the_generator_and_can_be_switched_off() -> N
 # ------------------------------------------------------------------- checkpoints and resume
 
 
-def test_checkpoints_load_with_weights_only_and_resume_matches_an_uninterrupted_run(tmp_path: Path, capsys) -> None:
+def test_checkpoints_load_with_weights_only_and_resume_matches_an_uninterrupted_run(
+    tmp_path: Path, capsys
+) -> None:
     data = str(image_folder(tmp_path / "data", count=7))
     base = ["train", "--data", data, "--epochs", "2", "--seed", "3", *TINY]
 
@@ -215,7 +241,9 @@ def test_checkpoints_load_with_weights_only_and_resume_matches_an_uninterrupted_
 
     for name in ("last", "best"):
         record = torch.load(tmp_path / "straight" / f"{name}.pt", weights_only=True)
-        assert record["format"] == "vismem-train-checkpoint" and all(isinstance(v, torch.Tensor) for v in record["model"].values())
+        assert record["format"] == "vismem-train-checkpoint" and all(
+            isinstance(v, torch.Tensor) for v in record["model"].values()
+        )
         config = json.loads((tmp_path / "straight" / f"{name}.json").read_text())
         assert config["model"]["encoder"] == "efficientnet_lite0" and config["input"]["width"] == SIZE
         assert is_training_checkpoint(tmp_path / "straight" / f"{name}.pt")
@@ -227,8 +255,21 @@ def test_checkpoints_load_with_weights_only_and_resume_matches_an_uninterrupted_
 
     # a finished run resumed again trains nothing; a different architecture is refused
     assert run_cli([*base, "--out", str(tmp_path / "split"), "--resume"], capsys)[0] == 0
-    code, _, err = run_cli(["train", "--data", data, "--out", str(tmp_path / "split"), "--resume",
-                            *TINY[:2], "--decoder-width", "8", *TINY[4:]], capsys)
+    code, _, err = run_cli(
+        [
+            "train",
+            "--data",
+            data,
+            "--out",
+            str(tmp_path / "split"),
+            "--resume",
+            *TINY[:2],
+            "--decoder-width",
+            "8",
+            *TINY[4:],
+        ],
+        capsys,
+    )
     assert code == 2 and "decoder_width" in err
     code, _, err = run_cli([*base, "--out", str(tmp_path / "split")], capsys)
     assert code == 2 and "--resume" in err
@@ -257,10 +298,30 @@ def test_checkpoints_are_written_atomically_and_flushed_to_the_disk(tmp_path: Pa
 def test_two_process_gloo_run_ends_with_identical_weights_and_one_checkpoint(tmp_path: Path) -> None:
     data = image_folder(tmp_path / "data", count=9)
     debug, out = tmp_path / "ranks", tmp_path / "run"
-    command = [sys.executable, "-m", "torch.distributed.run", "--nnodes", "1", "--nproc-per-node", "2",
-               "--master-addr", "127.0.0.1", "--master-port", str(free_port()),
-               "-m", "vismem.tools.train", "--data", str(data), "--out", str(out), "--epochs", "2",
-               "--device", "cpu", *TINY]
+    command = [
+        sys.executable,
+        "-m",
+        "torch.distributed.run",
+        "--nnodes",
+        "1",
+        "--nproc-per-node",
+        "2",
+        "--master-addr",
+        "127.0.0.1",
+        "--master-port",
+        str(free_port()),
+        "-m",
+        "vismem.tools.train",
+        "--data",
+        str(data),
+        "--out",
+        str(out),
+        "--epochs",
+        "2",
+        "--device",
+        "cpu",
+        *TINY,
+    ]
     env = {**os.environ, DEBUG_ENV: str(debug), "OMP_NUM_THREADS": "1"}
     result = subprocess.run(command, env=env, capture_output=True, text=True, timeout=240)
     assert result.returncode == 0, result.stdout[-2000:] + result.stderr[-4000:]
@@ -297,28 +358,63 @@ def test_export_from_a_training_checkpoint_writes_decoder_onnx(tmp_path: Path, c
 
     data = image_folder(tmp_path / "data", count=4)
     run = tmp_path / "run"
-    assert run_cli(["train", "--data", str(data), "--out", str(run), "--epochs", "1", "--preview",
-                    str(tmp_path / "preview.png"), *TINY], capsys)[0] == 0
+    assert (
+        run_cli(
+            [
+                "train",
+                "--data",
+                str(data),
+                "--out",
+                str(run),
+                "--epochs",
+                "1",
+                "--preview",
+                str(tmp_path / "preview.png"),
+                *TINY,
+            ],
+            capsys,
+        )[0]
+        == 0
+    )
     preview = cv2.imread(str(tmp_path / "preview.png"))
     # held-out then training images, each row of inputs above its reconstructions
     assert preview is not None and preview.shape[:2] == (4 * (SIZE + 4), 8 * (SIZE + 4))
 
     bundle_dir = tmp_path / "bundle"
-    code, out, err = run_cli(["export", "--out", str(bundle_dir), "--checkpoint", str(run / "best.pt"),
-                              "--memory-size", "4"], capsys)
+    code, out, err = run_cli(
+        ["export", "--out", str(bundle_dir), "--checkpoint", str(run / "best.pt"), "--memory-size", "4"],
+        capsys,
+    )
     assert code == 0, err
     bundle = load_bundle(bundle_dir)
     assert (bundle.input.width, bundle.input.height) == (SIZE, SIZE)  # the size it was trained at
     graph = bundle.manifest["graphs"]["decoder"]
-    assert graph["file"] == "decoder.onnx" and graph["inputs"] == ["feature"] and graph["outputs"] == ["image"]
-    assert "decoder.onnx" in bundle.manifest["files"] and bundle.manifest["parity"]["decoder_max_rel_diff"] < 1e-3
+    assert (
+        graph["file"] == "decoder.onnx" and graph["inputs"] == ["feature"] and graph["outputs"] == ["image"]
+    )
+    assert (
+        "decoder.onnx" in bundle.manifest["files"]
+        and bundle.manifest["parity"]["decoder_max_rel_diff"] < 1e-3
+    )
     assert bundle.manifest["backbone"]["weights"] == str(run / "best.pt")
-    session = onnxruntime.InferenceSession(str(bundle_dir / "decoder.onnx"), providers=["CPUExecutionProvider"])
+    session = onnxruntime.InferenceSession(
+        str(bundle_dir / "decoder.onnx"), providers=["CPUExecutionProvider"]
+    )
     image = session.run(["image"], {"feature": np.zeros((1, *bundle.feature_shape), np.float32)})[0]
     assert image.shape == (1, 3, SIZE, SIZE)
 
-    code, _, err = run_cli(["export", "--out", str(tmp_path / "b2"), "--checkpoint", str(run / "best.pt"),
-                            "--backbone", "resnet18"], capsys)
+    code, _, err = run_cli(
+        [
+            "export",
+            "--out",
+            str(tmp_path / "b2"),
+            "--checkpoint",
+            str(run / "best.pt"),
+            "--backbone",
+            "resnet18",
+        ],
+        capsys,
+    )
     assert code == 2 and "efficientnet_lite0" in err
 
 
@@ -336,9 +432,28 @@ def test_flags_take_their_defaults_from_the_config_dataclass() -> None:
     assert helps["vflip"].endswith("(default 0)") and helps["input_size"].endswith("(default 256)")
     assert "(default efficientnet_lite0)" in helps["encoder"]
 
-    flags = ["--data", "a", "b", "--out", "o", "--backbone", "resnet18", "--input-size", "320x256",
-             "--lr", "0.01", "--exclude", "x*", "--exclude", "y", "--train-encoder", "--vflip", "0.2",
-             "--resume", "--quiet"]
+    flags = [
+        "--data",
+        "a",
+        "b",
+        "--out",
+        "o",
+        "--backbone",
+        "resnet18",
+        "--input-size",
+        "320x256",
+        "--lr",
+        "0.01",
+        "--exclude",
+        "x*",
+        "--exclude",
+        "y",
+        "--train-encoder",
+        "--vflip",
+        "0.2",
+        "--resume",
+        "--quiet",
+    ]
     parsed = config_from_args(parser.parse_args(flags))
     assert (parsed.data, parsed.encoder, parsed.train_encoder) == (["a", "b"], "resnet18", True)
     assert (parsed.input_width, parsed.input_height, parsed.lr, parsed.vflip) == (320, 256, 0.01, 0.2)

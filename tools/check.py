@@ -21,14 +21,24 @@ from vismem.tools.cli import OneLineParser
 def build_parser(prog: str | None = None) -> argparse.ArgumentParser:
     parser = OneLineParser(prog=prog, description=__doc__.splitlines()[0])
     parser.add_argument("--bundle", required=True, help="bundle folder written by 'vismem export'")
-    parser.add_argument("--provider", action="append", metavar="EP",
-                        help="execution provider: cpu (default), cuda, tensorrt; repeat to list fallbacks")
-    parser.add_argument("--tolerance", type=float,
-                        help="largest relative deviation of a graph's float output on recorded inputs "
-                             "(default: the bundle's, 1e-5)")
-    parser.add_argument("--sequence-tolerance", type=float,
-                        help="the same for the scores of the free-running 50-frame sequence, where kernel rounding "
-                             "grows where two cubes compete (default: the bundle's, 1e-4)")
+    parser.add_argument(
+        "--provider",
+        action="append",
+        metavar="EP",
+        help="execution provider: cpu (default), cuda, tensorrt; repeat to list fallbacks",
+    )
+    parser.add_argument(
+        "--tolerance",
+        type=float,
+        help="largest relative deviation of a graph's float output on recorded inputs "
+        "(default: the bundle's, 1e-5)",
+    )
+    parser.add_argument(
+        "--sequence-tolerance",
+        type=float,
+        help="the same for the scores of the free-running 50-frame sequence, where kernel rounding "
+        "grows where two cubes compete (default: the bundle's, 1e-4)",
+    )
     parser.add_argument("--json", action="store_true", help="print the report as one JSON object")
     return parser
 
@@ -41,9 +51,19 @@ def main(argv: list[str] | None = None, prog: str | None = None) -> int:
     bundle = load_bundle(args.bundle)
     report = check(bundle, args.provider, args.tolerance, args.sequence_tolerance)
     if args.json:
-        print(json.dumps({"passed": report.passed, "max_deviation": report.max_deviation, "deviations": report.deviations,
-                          "limits": report.limits, "failures": report.failures, "versions": report.versions,
-                          "providers": report.providers}))
+        print(
+            json.dumps(
+                {
+                    "passed": report.passed,
+                    "max_deviation": report.max_deviation,
+                    "deviations": report.deviations,
+                    "limits": report.limits,
+                    "failures": report.failures,
+                    "versions": report.versions,
+                    "providers": report.providers,
+                }
+            )
+        )
         return 0 if report.passed else 1
     versions = ", ".join(f"{name} {value}" for name, value in report.versions.items())
     print(f"{bundle.path}: {versions}; providers {', '.join(report.providers)}")
@@ -53,8 +73,11 @@ def main(argv: list[str] | None = None, prog: str | None = None) -> int:
         print(f"fails: {failure}")
     verdict = "PASS" if report.passed else "FAIL"
     tolerances = sorted(set(report.limits.values()))
-    print(f"{verdict}: max deviation {report.max_deviation:.1e} (tolerances {', '.join(f'{t:g}' for t in tolerances)}), "
-          f"{len(report.mismatches)} integer outputs differ")
+    print(
+        f"{verdict}: max deviation {report.max_deviation:.1e} "
+        f"(tolerances {', '.join(f'{t:g}' for t in tolerances)}), "
+        f"{len(report.mismatches)} integer outputs differ"
+    )
     return 0 if report.passed else 1
 
 

@@ -1,8 +1,9 @@
 """The ``vismem`` command line: one entry point, one subcommand per job.
 
 Each subcommand lives in its own module, which exposes ``main(argv, prog) -> int`` with its
-own argparse parser (so ``python -m`` on the module works the same); modules are imported only when their subcommand runs, so the base
-(runtime-only) install never imports torch just to print ``--help`` or ``--version``.
+own argparse parser (so ``python -m`` on the module works the same); modules are imported only
+when their subcommand runs, so the base (runtime-only) install never imports torch just to print
+``--help`` or ``--version``.
 """
 
 from __future__ import annotations
@@ -26,19 +27,41 @@ class Subcommand:
 
 
 SUBCOMMANDS: dict[str, Subcommand] = {
-    "demo": Subcommand("tools.demo", "the main job on the bundled defaults: build, learn the first scene, run bikes.mp4"),
-    "train": Subcommand("tools.train", "long-term learning: train the autoencoder on images, videos or COCO (torchrun-able)", "train"),
-    "export": Subcommand(
-        "tools.export", "export encoder + memory read/write to ONNX, verified against PyTorch, as a bundle", "train"
+    "demo": Subcommand(
+        "tools.demo", "the main job on the bundled defaults: build, learn the first scene, run bikes.mp4"
     ),
-    "check": Subcommand("tools.check", "on the device: verify a bundle and reproduce its golden outputs with this onnxruntime"),
-    "learn": Subcommand("tools.learn", "short-term learning: write uninteresting images or a video into the memory"),
-    "run": Subcommand("tools.run", "the online loop on a camera, file, folder or stream; persistent memory, events"),
-    "report": Subcommand("tools.report", "a run folder -> map.png, events.geojson/.kml and one self-contained report.html"),
-    "eval": Subcommand("tools.evaluate", "labelled video -> AUC-OP, precision, AUC-ROC against naive baselines; plots"),
-    "bench": Subcommand("tools.bench", "per-stage latency of a bundle in onnxruntime (preprocess, encoder, read, write)"),
+    "train": Subcommand(
+        "tools.train",
+        "long-term learning: train the autoencoder on images, videos or COCO (torchrun-able)",
+        "train",
+    ),
+    "export": Subcommand(
+        "tools.export",
+        "export encoder + memory read/write to ONNX, verified against PyTorch, as a bundle",
+        "train",
+    ),
+    "check": Subcommand(
+        "tools.check", "on the device: verify a bundle and reproduce its golden outputs with this onnxruntime"
+    ),
+    "learn": Subcommand(
+        "tools.learn", "short-term learning: write uninteresting images or a video into the memory"
+    ),
+    "run": Subcommand(
+        "tools.run", "the online loop on a camera, file, folder or stream; persistent memory, events"
+    ),
+    "report": Subcommand(
+        "tools.report", "a run folder -> map.png, events.geojson/.kml and one self-contained report.html"
+    ),
+    "eval": Subcommand(
+        "tools.evaluate", "labelled video -> AUC-OP, precision, AUC-ROC against naive baselines; plots"
+    ),
+    "bench": Subcommand(
+        "tools.bench", "per-stage latency of a bundle in onnxruntime (preprocess, encoder, read, write)"
+    ),
     "ablation": Subcommand(
-        "tools.memory_ablation", "reproduce the paper's memory ablations (section VII-A to VII-C) as plots", "train"
+        "tools.memory_ablation",
+        "reproduce the paper's memory ablations (section VII-A to VII-C) as plots",
+        "train",
     ),
 }
 
@@ -57,7 +80,8 @@ class UsageError(Exception):
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="vismem",
-        description="Visual memory for robotic interestingness: train, export to ONNX, run onboard with MAVLink.",
+        description="Visual memory for robotic interestingness: train, export to ONNX, "
+        "run onboard with MAVLink.",
     )
     parser.add_argument("--version", action="version", version=f"vismem {__version__}")
     subparsers = parser.add_subparsers(dest="command", metavar="SUBCOMMAND")

@@ -30,11 +30,20 @@ DEMO_MAVLINK = "udpout:127.0.0.1:14550"
 
 def build_parser(prog: str | None = None) -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog=prog, description=__doc__.splitlines()[0])
-    parser.add_argument("--out", type=Path, default=Path("runs/demo"), help="folder for everything the demo writes (default runs/demo)")
+    parser.add_argument(
+        "--out",
+        type=Path,
+        default=Path("runs/demo"),
+        help="folder for everything the demo writes (default runs/demo)",
+    )
     parser.add_argument("--bundle", type=Path, help="use this bundle instead of building runs/demo/bundle")
     parser.add_argument("--source", help="video to run on (default: the bundled sample bikes.mp4)")
-    parser.add_argument("--learn-frames", default=LEARN_FRAMES, metavar="START:STOP",
-                        help=f"frames of the source learnt as uninteresting first (default {LEARN_FRAMES})")
+    parser.add_argument(
+        "--learn-frames",
+        default=LEARN_FRAMES,
+        metavar="START:STOP",
+        help=f"frames of the source learnt as uninteresting first (default {LEARN_FRAMES})",
+    )
     parser.add_argument("--threads", type=int, default=None, help="onnxruntime threads (default: all cores)")
     return parser
 
@@ -49,7 +58,9 @@ def ensure_bundle(path: Path, out=print) -> Path:
         except BundleError as error:
             out(f"[1/3] bundle at {path} is unusable ({error}); rebuilding it")
     if importlib.util.find_spec("torch") is None:
-        raise VismemError("the demo builds its bundle with PyTorch: pip install 'vismem[train]', or pass --bundle DIR")
+        raise VismemError(
+            "the demo builds its bundle with PyTorch: pip install 'vismem[train]', or pass --bundle DIR"
+        )
     from vismem.tools import export as export_cli
 
     out(f"[1/3] bundle: exporting the default bundle to {path}")
@@ -70,20 +81,49 @@ def main(argv: list[str] | None = None, prog: str | None = None) -> int:
         shutil.rmtree(layout.root)  # each demo run starts clean
     threads = ["--threads", str(args.threads)] if args.threads else []
     print(f"[2/3] short-term learning: frames {args.learn_frames} of {source} as uninteresting")
-    learn.main(["--bundle", str(bundle), "--source", source, "--frames", args.learn_frames, "--state", str(state),
-                "--fresh", *threads])
+    learn.main(
+        [
+            "--bundle",
+            str(bundle),
+            "--source",
+            source,
+            "--frames",
+            args.learn_frames,
+            "--state",
+            str(state),
+            "--fresh",
+            *threads,
+        ]
+    )
     print(f"[3/3] online: {source}")
-    run_args = run.build_parser().parse_args([
-        "--bundle", str(bundle), "--source", source, "--state", str(state), "--log", str(layout.frames_log),
-        "--events", str(layout.events_dir), "--video", str(layout.video), *threads,
-        "--mavlink", DEMO_MAVLINK, "--report",
-    ])
+    run_args = run.build_parser().parse_args(
+        [
+            "--bundle",
+            str(bundle),
+            "--source",
+            source,
+            "--state",
+            str(state),
+            "--log",
+            str(layout.frames_log),
+            "--events",
+            str(layout.events_dir),
+            "--video",
+            str(layout.video),
+            *threads,
+            "--mavlink",
+            DEMO_MAVLINK,
+            "--report",
+        ]
+    )
     loop = run.run_online(run_args, source)
     frames = event_frames(layout)
     print(f"\ninteresting frames ({len(frames)}): {', '.join(str(frame) for frame in frames)}")
-    print(f"results in {layout.root}/: {layout.FRAMES_LOG} (every frame), {layout.EVENTS_DIR}/ "
-          f"({layout.EVENTS_LOG} + JPEGs with density maps), {layout.VIDEO}, {layout.REPORT['html']} "
-          f"(flight review); memory state {state}")
+    print(
+        f"results in {layout.root}/: {layout.FRAMES_LOG} (every frame), {layout.EVENTS_DIR}/ "
+        f"({layout.EVENTS_LOG} + JPEGs with density maps), {layout.VIDEO}, {layout.REPORT['html']} "
+        f"(flight review); memory state {state}"
+    )
     return 0 if loop.frames else 1
 
 

@@ -34,7 +34,8 @@ AUC in brackets) and ``timeline.png`` (the level over the video with the labelle
 the events of the threshold policy). The PNGs need matplotlib (in the dev and train extras);
 ``--no-plots`` skips them.
 
-The label file format is in ``vismem.tools.labels``. Labels past the last frame evaluated (``--max-frames``) are dropped with a note.
+The label file format is in ``vismem.tools.labels``. Labels past the last frame evaluated
+(``--max-frames``) are dropped with a note.
 """
 
 from __future__ import annotations
@@ -47,9 +48,9 @@ import os
 import platform
 import sys
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Sequence
 
 import cv2
 import numpy as np
@@ -102,20 +103,34 @@ class _BundleRun:
         self.loop = OnlineLoop(self.bundle, memory, options, args.provider, args.threads)
         if args.learn_frames:
             features = encode_frames(self.bundle, source, args.learn_frames, extractor=self.loop.extractor)
-            self.learn_report = short_term_learning(self.bundle, memory, features, max_epochs=args.learn_epochs)
+            self.learn_report = short_term_learning(
+                self.bundle, memory, features, max_epochs=args.learn_epochs
+            )
             learned = memory.state()
-            out(f"{name}: short-term learning on frames {args.learn_frames[0]}:{args.learn_frames[1] or ''}: "
+            out(
+                f"{name}: short-term learning on frames {args.learn_frames[0]}:{args.learn_frames[1] or ''}: "
                 f"{self.learn_report.images} images, {self.learn_report.epochs} epochs "
-                f"({self.learn_report.reason}), {self.learn_report.seconds:.1f} s")
+                f"({self.learn_report.reason}), {self.learn_report.seconds:.1f} s"
+            )
         start = learned or initial
         self.main = Series(name, "method", str(bundle_dir))
         self.variants: list[tuple[Series, MemoryEngine, bool]] = []
         if args.no_online:
-            self.variants.append((Series(f"{name} w/o online", "ablation", str(bundle_dir)),
-                                  MemoryEngine(self.bundle, start, args.provider, args.threads), False))
+            self.variants.append(
+                (
+                    Series(f"{name} w/o online", "ablation", str(bundle_dir)),
+                    MemoryEngine(self.bundle, start, args.provider, args.threads),
+                    False,
+                )
+            )
         if args.no_short_term:
-            self.variants.append((Series(f"{name} w/o short-term", "ablation", str(bundle_dir)),
-                                  MemoryEngine(self.bundle, initial, args.provider, args.threads), True))
+            self.variants.append(
+                (
+                    Series(f"{name} w/o short-term", "ablation", str(bundle_dir)),
+                    MemoryEngine(self.bundle, initial, args.provider, args.threads),
+                    True,
+                )
+            )
         self.levels: list[float] = []
         self.events: list[int] = []
 
@@ -217,8 +232,11 @@ def run_evaluation(args: argparse.Namespace, out=print) -> dict:
         signal = np.asarray(item.scores, dtype=np.float64)
         if args.signal == "level":
             signal = trailing_mean(signal, args.smooth)
-        evaluations.append(metrics.evaluate_scores(item.name, signal, labels, args.delta, tolerance=args.tolerance,
-                                                   k_min=args.k_min))
+        evaluations.append(
+            metrics.evaluate_scores(
+                item.name, signal, labels, args.delta, tolerance=args.tolerance, k_min=args.k_min
+            )
+        )
     table = metrics.format_table(evaluations)
     per_label = metrics.format_per_label(evaluations, 2.0 if 2.0 in args.delta else float(args.delta[0]))
     main = runs[0]
@@ -229,24 +247,42 @@ def run_evaluation(args: argparse.Namespace, out=print) -> dict:
         "labels": labels.tolist(),
         "signal": args.signal,
         "settings": {
-            "deltas": [float(d) for d in args.delta], "tolerance": args.tolerance, "k_min": args.k_min,
-            "ties": "pessimistic", "smooth": args.smooth, "seed": args.seed, "learn_frames": args.learn_frames,
+            "deltas": [float(d) for d in args.delta],
+            "tolerance": args.tolerance,
+            "k_min": args.k_min,
+            "ties": "pessimistic",
+            "smooth": args.smooth,
+            "seed": args.seed,
+            "learn_frames": args.learn_frames,
             "state": str(args.state) if args.state else None,
             "thresholds": {run.name: run.loop.options.threshold for run in runs},
         },
         "machine": f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores",
         "seconds": round(seconds, 2),
         "methods": [
-            {**evaluation.row(), "kind": item.kind, "bundle": item.bundle,
-             "ms_per_frame_median": round(float(np.median(item.ms)), 3) if item.ms else None,
-             **{key: value for key, value in evaluation.online.as_dict().items() if key in ("curves", "per_label")}}
+            {
+                **evaluation.row(),
+                "kind": item.kind,
+                "bundle": item.bundle,
+                "ms_per_frame_median": round(float(np.median(item.ms)), 3) if item.ms else None,
+                **{
+                    key: value
+                    for key, value in evaluation.online.as_dict().items()
+                    if key in ("curves", "per_label")
+                },
+            }
             for item, evaluation in zip(series, evaluations)
         ],
         "events": {run.name: run.events for run in runs},
         "short_term": {
-            run.name: {"images": run.learn_report.images, "epochs": run.learn_report.epochs,
-                       "best_error": run.learn_report.best_error, "seconds": round(run.learn_report.seconds, 2)}
-            for run in runs if run.learn_report is not None
+            run.name: {
+                "images": run.learn_report.images,
+                "epochs": run.learn_report.epochs,
+                "best_error": run.learn_report.best_error,
+                "seconds": round(run.learn_report.seconds, 2),
+            }
+            for run in runs
+            if run.learn_report is not None
         },
         "table": table,
         "per_label_table": per_label,
@@ -258,12 +294,19 @@ def run_evaluation(args: argparse.Namespace, out=print) -> dict:
     outputs = {"json": str(json_path), "scores": str(args.out / "scores.csv")}
     if not args.no_plots:
         plt = _pyplot()
-        outputs["curves"] = str(plot_curves(plt, evaluations, args.out / "online_precision.png", args.tolerance))
-        outputs["timeline"] = str(plot_timeline(plt, main, series, labels, args.out / "timeline.png", args.source,
-                                                main.loop.options.threshold))
+        outputs["curves"] = str(
+            plot_curves(plt, evaluations, args.out / "online_precision.png", args.tolerance)
+        )
+        outputs["timeline"] = str(
+            plot_timeline(
+                plt, main, series, labels, args.out / "timeline.png", args.source, main.loop.options.threshold
+            )
+        )
     result["outputs"] = outputs
-    out(f"{Path(args.source).name}: {frames} frames, {labels.size} labelled, tolerance {args.tolerance}, "
-        f"signal {args.signal}, {seconds:.1f} s")
+    out(
+        f"{Path(args.source).name}: {frames} frames, {labels.size} labelled, tolerance {args.tolerance}, "
+        f"signal {args.signal}, {seconds:.1f} s"
+    )
     out(table)
     if labels.size <= 30:
         out(per_label)
@@ -295,7 +338,7 @@ def plot_curves(plt, evaluations: Sequence[metrics.Evaluation], path: Path, tole
     columns = min(3, len(evaluations))
     rows = math.ceil(len(evaluations) / columns)
     figure, axes = plt.subplots(rows, columns, figsize=(3.6 * columns, 3.8 * rows), squeeze=False)
-    for axis in axes.ravel()[len(evaluations):]:
+    for axis in axes.ravel()[len(evaluations) :]:
         axis.set_visible(False)
     for axis, evaluation in zip(axes.ravel(), evaluations):
         online = evaluation.online
@@ -316,20 +359,35 @@ def plot_curves(plt, evaluations: Sequence[metrics.Evaluation], path: Path, tole
     return path
 
 
-def plot_timeline(plt, run: _BundleRun, series: list[Series], labels: np.ndarray, path: Path, source: str,
-                  threshold: float) -> Path:
+def plot_timeline(
+    plt, run: _BundleRun, series: list[Series], labels: np.ndarray, path: Path, source: str, threshold: float
+) -> Path:
     """The main method's score and level with labels and events; the other rows normalised below."""
-    figure, (top, bottom) = plt.subplots(2, 1, figsize=(12, 6), sharex=True, gridspec_kw={"height_ratios": [3, 2]})
+    figure, (top, bottom) = plt.subplots(
+        2, 1, figsize=(12, 6), sharex=True, gridspec_kw={"height_ratios": [3, 2]}
+    )
     frames = np.arange(len(run.levels))
     for axis in (top, bottom):
         for label in labels:
             axis.axvline(label, color="tab:green", alpha=0.35, linewidth=1.2)
     top.plot(frames, run.main.scores, color="0.6", linewidth=0.8, label="score")
-    top.plot(frames, run.levels, color="tab:blue", linewidth=1.4, label=f"level (mean of {run.loop.options.smoothing_frames} frames)")
+    top.plot(
+        frames,
+        run.levels,
+        color="tab:blue",
+        linewidth=1.4,
+        label=f"level (mean of {run.loop.options.smoothing_frames} frames)",
+    )
     top.axhline(threshold, color="tab:red", linestyle="--", linewidth=0.8, label=f"threshold {threshold:g}")
     if run.events:
-        top.scatter(run.events, np.asarray(run.levels)[run.events], color="tab:red", marker="v", zorder=3,
-                    label=f"events ({len(run.events)})")
+        top.scatter(
+            run.events,
+            np.asarray(run.levels)[run.events],
+            color="tab:red",
+            marker="v",
+            zorder=3,
+            label=f"events ({len(run.events)})",
+        )
     top.plot([], [], color="tab:green", alpha=0.6, label=f"labelled frames ({labels.size})")
     top.set_ylabel("interest")
     top.set_title(f"{Path(source).name}: {run.main.name}")
@@ -358,8 +416,9 @@ RECORDED = "recorded run"  # the table's name for the scores a run logged
 _BUNDLE_ONLY = ("bundle", "source", "name", "no_online", "learn_frames", "state", "no_short_term")
 
 
-def recorded_signal(run_dir: Path, signal: str = "score",
-                    max_frames: int | None = None) -> tuple[np.ndarray, Path]:
+def recorded_signal(
+    run_dir: Path, signal: str = "score", max_frames: int | None = None
+) -> tuple[np.ndarray, Path]:
     """The per-frame ``score`` (or the run's own smoothed ``level``) of a recorded run, frame 0 first,
     from its per-frame log (``RunLayout.frames_log``), and that log's path."""
     log = RunLayout(Path(run_dir)).frames_log
@@ -368,11 +427,15 @@ def recorded_signal(run_dir: Path, signal: str = "score",
         raise VismemError(f"{log}: no frame records to evaluate")
     if [record.frame for record in frames] != list(range(len(frames))):
         first_gap = next(i for i, record in enumerate(frames) if record.frame != i)
-        raise VismemError(f"{log}: frame {first_gap} is missing (a live run, or a damaged log): the labels "
-                          "need every frame from 0 in order")
+        raise VismemError(
+            f"{log}: frame {first_gap} is missing (a live run, or a damaged log): the labels "
+            "need every frame from 0 in order"
+        )
     values = [getattr(record, signal) for record in frames]
-    missing = next((record.frame for record, value in zip(frames, values)
-                    if value is None or not math.isfinite(value)), None)
+    missing = next(
+        (record.frame for record, value in zip(frames, values) if value is None or not math.isfinite(value)),
+        None,
+    )
     if missing is not None:
         raise VismemError(f"{log}: frame {missing} has no {signal}")
     return np.asarray(values, dtype=np.float64), log
@@ -383,7 +446,7 @@ def evaluate_recorded_run(args: argparse.Namespace, out=print) -> dict:
     seeded random baseline; writes metrics.json, scores.csv and (unless --no-plots) the curves.
 
     ``--signal level`` takes the level the run recorded (its own smoothing); the random row is
-    smoothed with ``--window`` as in the bundle mode."""
+    smoothed with ``--smooth`` as in the bundle mode."""
     labels_all = read_labels(args.labels)
     signal, log = recorded_signal(args.run, args.signal, args.max_frames)
     frames = signal.size
@@ -393,23 +456,44 @@ def evaluate_recorded_run(args: argparse.Namespace, out=print) -> dict:
     if labels.size == 0:
         raise VismemError(f"{args.labels}: no labelled frame within the {frames} frames of {log}")
     randoms = np.random.default_rng(args.seed).random(frames)
-    series = [Series(RECORDED, "method", scores=signal.tolist()),
-              Series("random", "baseline", scores=randoms.tolist())]
+    series = [
+        Series(RECORDED, "method", scores=signal.tolist()),
+        Series("random", "baseline", scores=randoms.tolist()),
+    ]
     random_signal = trailing_mean(randoms, args.smooth) if args.signal == "level" else randoms
-    evaluations = [metrics.evaluate_scores(item.name, values, labels, args.delta, tolerance=args.tolerance,
-                                           k_min=args.k_min)
-                   for item, values in zip(series, (signal, random_signal))]
+    evaluations = [
+        metrics.evaluate_scores(
+            item.name, values, labels, args.delta, tolerance=args.tolerance, k_min=args.k_min
+        )
+        for item, values in zip(series, (signal, random_signal))
+    ]
     table = metrics.format_table(evaluations)
     per_label = metrics.format_per_label(evaluations, 2.0 if 2.0 in args.delta else float(args.delta[0]))
     result = {
-        "run": str(args.run), "frames_log": str(log), "labels_file": str(args.labels), "frames": frames,
-        "labels": labels.tolist(), "signal": args.signal,
-        "settings": {"deltas": [float(d) for d in args.delta], "tolerance": args.tolerance,
-                     "k_min": args.k_min, "ties": "pessimistic", "smooth": args.smooth, "seed": args.seed},
-        "methods": [{**evaluation.row(), "kind": item.kind,
-                     **{k: v for k, v in evaluation.online.as_dict().items() if k in ("curves", "per_label")}}
-                    for item, evaluation in zip(series, evaluations)],
-        "table": table, "per_label_table": per_label,
+        "run": str(args.run),
+        "frames_log": str(log),
+        "labels_file": str(args.labels),
+        "frames": frames,
+        "labels": labels.tolist(),
+        "signal": args.signal,
+        "settings": {
+            "deltas": [float(d) for d in args.delta],
+            "tolerance": args.tolerance,
+            "k_min": args.k_min,
+            "ties": "pessimistic",
+            "smooth": args.smooth,
+            "seed": args.seed,
+        },
+        "methods": [
+            {
+                **evaluation.row(),
+                "kind": item.kind,
+                **{k: v for k, v in evaluation.online.as_dict().items() if k in ("curves", "per_label")},
+            }
+            for item, evaluation in zip(series, evaluations)
+        ],
+        "table": table,
+        "per_label_table": per_label,
     }
     args.out.mkdir(parents=True, exist_ok=True)
     json_path = Path(args.json or args.out / "metrics.json")
@@ -420,8 +504,10 @@ def evaluate_recorded_run(args: argparse.Namespace, out=print) -> dict:
         outputs["curves"] = str(curves)
     result["outputs"] = outputs
     write_atomic(json_path, (json.dumps(result, indent=2) + "\n").encode(), what="evaluation result")
-    out(f"{log}: {frames} frames, {labels.size} labelled, tolerance {args.tolerance}, "
-        f"signal {args.signal} (recorded)")
+    out(
+        f"{log}: {frames} frames, {labels.size} labelled, tolerance {args.tolerance}, "
+        f"signal {args.signal} (recorded)"
+    )
     out(table)
     if labels.size <= 30:
         out(per_label)
@@ -450,41 +536,98 @@ def _frame_range(text: str) -> tuple[int, int | None]:
 
 
 def build_parser(prog: str | None = None) -> argparse.ArgumentParser:
-    parser = OneLineParser(prog=prog, description="Evaluate a labelled video: the paper's AUC-OP, precision and AUC-ROC, "
-                     "against naive baselines.",
-                     epilog=__doc__.split("\n\n", 1)[1], formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--bundle", type=Path, action="append", metavar="DIR",
-                        help="bundle folder (repeat for several, e.g. the ablation variants)")
-    parser.add_argument("--name", action="append", help="table name for each --bundle, in order (default: from its variant)")
+    parser = OneLineParser(
+        prog=prog,
+        description="Evaluate a labelled video: the paper's AUC-OP, precision and AUC-ROC, "
+        "against naive baselines.",
+        epilog=__doc__.split("\n\n", 1)[1],
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    parser.add_argument(
+        "--bundle",
+        type=Path,
+        action="append",
+        metavar="DIR",
+        help="bundle folder (repeat for several, e.g. the ablation variants)",
+    )
+    parser.add_argument(
+        "--name", action="append", help="table name for each --bundle, in order (default: from its variant)"
+    )
     parser.add_argument("--source", help="video file or image folder (every frame is scored, in order)")
-    parser.add_argument("--run", type=Path, metavar="RUN_DIR",
-                        help="instead of --bundle/--source: score the per-frame scores a run recorded "
-                             "(its frames.jsonl)")
-    parser.add_argument("--labels", required=True, type=Path, help="label file: frame indices, one per line, '#' comments")
-    parser.add_argument("--out", type=Path, default=DEFAULT_OUT, help=f"output folder (default {DEFAULT_OUT})")
+    parser.add_argument(
+        "--run",
+        type=Path,
+        metavar="RUN_DIR",
+        help="instead of --bundle/--source: score the per-frame scores a run recorded (its frames.jsonl)",
+    )
+    parser.add_argument(
+        "--labels", required=True, type=Path, help="label file: frame indices, one per line, '#' comments"
+    )
+    parser.add_argument(
+        "--out", type=Path, default=DEFAULT_OUT, help=f"output folder (default {DEFAULT_OUT})"
+    )
     parser.add_argument("--json", type=Path, help="write the JSON result here (default OUT/metrics.json)")
-    parser.add_argument("--no-online", action="store_true", help="add the ablation without online learning (no writes)")
-    parser.add_argument("--learn-frames", type=_frame_range, metavar="START:STOP",
-                        help="short-term learning on these frames of --source before the run")
-    parser.add_argument("--learn-epochs", type=int, default=20, help="short-term learning epoch limit (default 20)")
-    parser.add_argument("--state", type=Path, help="start from this learned memory state (from 'vismem learn')")
-    parser.add_argument("--no-short-term", action="store_true",
-                        help="add the ablation without short-term learning (needs --learn-frames or --state)")
-    parser.add_argument("--delta", type=float, nargs="+", default=list(metrics.DEFAULT_DELTAS), help="deltas (default 1 2 3 4)")
-    parser.add_argument("--tolerance", type=int, default=metrics.DEFAULT_TOLERANCE, help="frame tolerance (default 1)")
+    parser.add_argument(
+        "--no-online", action="store_true", help="add the ablation without online learning (no writes)"
+    )
+    parser.add_argument(
+        "--learn-frames",
+        type=_frame_range,
+        metavar="START:STOP",
+        help="short-term learning on these frames of --source before the run",
+    )
+    parser.add_argument(
+        "--learn-epochs", type=int, default=20, help="short-term learning epoch limit (default 20)"
+    )
+    parser.add_argument(
+        "--state", type=Path, help="start from this learned memory state (from 'vismem learn')"
+    )
+    parser.add_argument(
+        "--no-short-term",
+        action="store_true",
+        help="add the ablation without short-term learning (needs --learn-frames or --state)",
+    )
+    parser.add_argument(
+        "--delta",
+        type=float,
+        nargs="+",
+        default=list(metrics.DEFAULT_DELTAS),
+        help="deltas (default 1 2 3 4)",
+    )
+    parser.add_argument(
+        "--tolerance", type=int, default=metrics.DEFAULT_TOLERANCE, help="frame tolerance (default 1)"
+    )
     parser.add_argument("--k-min", type=int, default=1, help="K_min of the online ranking (default 1)")
-    parser.add_argument("--signal", choices=("score", "level"), default="score",
-                        help="evaluate the raw score (default) or the smoothed level")
-    parser.add_argument("--smooth", "--window", dest="smooth", type=int, default=LoopOptions.smoothing_frames, metavar="K",
-                        help=f"the level is the mean score of the last K frames, as in 'vismem run' (default "
-                        f"{LoopOptions.smoothing_frames})")
-    parser.add_argument("--threshold", type=float,
-                        help="event threshold on the level (events and timeline; default: each bundle's for its score mode)")
-    parser.add_argument("--min-gap", type=float, default=1.0, help="minimum seconds between events (default 1)")
+    parser.add_argument(
+        "--signal",
+        choices=("score", "level"),
+        default="score",
+        help="evaluate the raw score (default) or the smoothed level",
+    )
+    parser.add_argument(
+        "--smooth",
+        "--window",
+        dest="smooth",
+        type=int,
+        default=LoopOptions.smoothing_frames,
+        metavar="K",
+        help=f"the level is the mean score of the last K frames, as in 'vismem run' (default "
+        f"{LoopOptions.smoothing_frames})",
+    )
+    parser.add_argument(
+        "--threshold",
+        type=float,
+        help="event threshold on the level (events and timeline; default: each bundle's for its score mode)",
+    )
+    parser.add_argument(
+        "--min-gap", type=float, default=1.0, help="minimum seconds between events (default 1)"
+    )
     parser.add_argument("--seed", type=int, default=0, help="seed of the random baseline (default 0)")
     parser.add_argument("--max-frames", type=int, help="evaluate only the first N frames")
     parser.add_argument("--no-plots", action="store_true", help="skip the PNGs (no matplotlib needed)")
-    parser.add_argument("--provider", action="append", metavar="EP", help="execution provider: cpu (default), cuda, tensorrt")
+    parser.add_argument(
+        "--provider", action="append", metavar="EP", help="execution provider: cpu (default), cuda, tensorrt"
+    )
     parser.add_argument("--threads", type=int, help="onnxruntime threads (default: all cores)")
     return parser
 
@@ -494,7 +637,9 @@ def main(argv: list[str] | None = None, prog: str | None = None) -> int:
     args = build_parser(prog).parse_args(argv)
     check_mode(args)
     if args.no_short_term and not (args.learn_frames or args.state):
-        raise VismemError("--no-short-term compares against short-term learning: give --learn-frames or --state")
+        raise VismemError(
+            "--no-short-term compares against short-term learning: give --learn-frames or --state"
+        )
     if args.smooth < 1 or args.tolerance < 0 or args.k_min < 1:
         raise VismemError("--smooth and --k-min must be >= 1 and --tolerance >= 0")
     if args.threshold is not None and not math.isfinite(args.threshold):

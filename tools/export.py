@@ -1,4 +1,5 @@
-"""``vismem export``: a backbone (packaged pretrained, local weights, or a ``vismem train`` checkpoint) -> a verified bundle."""
+"""``vismem export``: a backbone (packaged pretrained, local weights, or a ``vismem train`` checkpoint)
+-> a verified bundle."""
 
 from __future__ import annotations
 
@@ -39,43 +40,106 @@ def build_parser(prog: str | None = None) -> argparse.ArgumentParser:
         description="Export the encoder and the memory read/write steps to ONNX, check them against PyTorch, "
         "and write a bundle for 'vismem run'.",
     )
-    parser.add_argument("--out", type=Path, required=True, help="bundle folder to write (must not exist, or --force)")
-    parser.add_argument("--backbone", help=f"encoder: {', '.join(ENCODERS)} (default {DEFAULT_ENCODER}, or the one a training checkpoint was trained with)")
+    parser.add_argument(
+        "--out", type=Path, required=True, help="bundle folder to write (must not exist, or --force)"
+    )
+    parser.add_argument(
+        "--backbone",
+        help=f"encoder: {', '.join(ENCODERS)} (default {DEFAULT_ENCODER}, "
+        "or the one a training checkpoint was trained with)",
+    )
     parser.add_argument(
         "--checkpoint",
         type=Path,
-        help="a 'vismem train' checkpoint (last.pt/best.pt: its encoder, plus its decoder as decoder.onnx), or local "
-        "weights for the backbone (a state dict of its full classifier, torchvision naming); "
+        help="a 'vismem train' checkpoint (last.pt/best.pt: its encoder, plus its decoder as decoder.onnx), "
+        "or local weights for the backbone (a state dict of its full classifier, torchvision naming); "
         "default: packaged ImageNet weights for efficientnet_lite0, random initialisation for the others",
     )
-    parser.add_argument("--input-size", type=parse_size, metavar="PX|WxH",
-                        help="encoder input size, a multiple of the backbone stride (default 256: an 8x8 feature map; "
-                        "for a training checkpoint, the size it was trained at)")
+    parser.add_argument(
+        "--input-size",
+        type=parse_size,
+        metavar="PX|WxH",
+        help="encoder input size, a multiple of the backbone stride (default 256: an 8x8 feature map; "
+        "for a training checkpoint, the size it was trained at)",
+    )
     memory = MemoryConfig(score=DEFAULT_SCORE)  # the defaults, written once: in the dataclass
-    parser.add_argument("--memory-size", type=int, default=memory.size, metavar="N",
-                        help=f"number of memory cubes N (default {memory.size})")
-    parser.add_argument("--reading-rate", type=float, default=memory.reading_rate, help=f"gamma_r (default {memory.reading_rate:g})")
-    parser.add_argument("--writing-rate", type=float, default=memory.writing_rate, help=f"gamma_w (default {memory.writing_rate:g})")
-    parser.add_argument("--read", choices=tuple(READ_VARIANTS), default=memory.read_variant,
-                        help="memory read: FFT cross-correlation (paper) or the plain cosine ablation")
-    parser.add_argument("--write", choices=tuple(WRITE_VARIANTS), default=memory.write_variant,
-                        help="writing vector: softmax(gamma tan(pi/2 D)) (paper) or softmax(gamma D) ablation")
+    parser.add_argument(
+        "--memory-size",
+        type=int,
+        default=memory.size,
+        metavar="N",
+        help=f"number of memory cubes N (default {memory.size})",
+    )
+    parser.add_argument(
+        "--reading-rate",
+        type=float,
+        default=memory.reading_rate,
+        help=f"gamma_r (default {memory.reading_rate:g})",
+    )
+    parser.add_argument(
+        "--writing-rate",
+        type=float,
+        default=memory.writing_rate,
+        help=f"gamma_w (default {memory.writing_rate:g})",
+    )
+    parser.add_argument(
+        "--read",
+        choices=tuple(READ_VARIANTS),
+        default=memory.read_variant,
+        help="memory read: FFT cross-correlation (paper) or the plain cosine ablation",
+    )
+    parser.add_argument(
+        "--write",
+        choices=tuple(WRITE_VARIANTS),
+        default=memory.write_variant,
+        help="writing vector: softmax(gamma tan(pi/2 D)) (paper) or softmax(gamma D) ablation",
+    )
     parser.add_argument("--no-usage", action="store_true", help="ablation: write without the usage vector")
     modes = "; ".join(f"{mode.name} = {mode.summary}" for mode in SCORE_MODES.values())
-    parser.add_argument("--score", choices=tuple(SCORE_MODES), default=DEFAULT_SCORE,
-                        help=f"how a frame is scored (default {DEFAULT_SCORE}): {modes}. Measured on labelled clips in "
-                        "docs/results.md")
-    parser.add_argument("--score-cells", type=int, default=memory.score_cells, metavar="K",
-                        help=f"cells the local scores average: a small object covers one or two (default {memory.score_cells})")
-    parser.add_argument("--cell-channels", type=int, default=memory.cell_channels, metavar="C",
-                        help=f"nearest_cell: project cells to this many channels to keep it fast (default "
-                        f"{memory.cell_channels}; the backbone's channel count or more = no projection)")
-    parser.add_argument("--opset", type=int, default=DEFAULT_OPSET, help=f"ONNX opset: {DEFAULT_OPSET}, the one the compatibility matrix tests")
+    parser.add_argument(
+        "--score",
+        choices=tuple(SCORE_MODES),
+        default=DEFAULT_SCORE,
+        help=f"how a frame is scored (default {DEFAULT_SCORE}): {modes}. Measured on labelled clips in "
+        "docs/results.md",
+    )
+    parser.add_argument(
+        "--score-cells",
+        type=int,
+        default=memory.score_cells,
+        metavar="K",
+        help="cells the local scores average: a small object covers one or two "
+        f"(default {memory.score_cells})",
+    )
+    parser.add_argument(
+        "--cell-channels",
+        type=int,
+        default=memory.cell_channels,
+        metavar="C",
+        help=f"nearest_cell: project cells to this many channels to keep it fast (default "
+        f"{memory.cell_channels}; the backbone's channel count or more = no projection)",
+    )
+    parser.add_argument(
+        "--opset",
+        type=int,
+        default=DEFAULT_OPSET,
+        help=f"ONNX opset: {DEFAULT_OPSET}, the one the compatibility matrix tests",
+    )
     parser.add_argument("--seed", type=int, default=0, help="seed of the random initial memory (default 0)")
-    parser.add_argument("--frames", metavar="SRC", help="real frames (image folder or video) for the parity check; "
-                        "default: scikit-image's sample photos")
-    parser.add_argument("--int8", action="store_true", help="also write encoder.int8.onnx (static quantization)")
-    parser.add_argument("--calibration", metavar="SRC", help="frames for INT8 calibration (image folder or video; needed with --int8)")
+    parser.add_argument(
+        "--frames",
+        metavar="SRC",
+        help="real frames (image folder or video) for the parity check; "
+        "default: scikit-image's sample photos",
+    )
+    parser.add_argument(
+        "--int8", action="store_true", help="also write encoder.int8.onnx (static quantization)"
+    )
+    parser.add_argument(
+        "--calibration",
+        metavar="SRC",
+        help="frames for INT8 calibration (image folder or video; needed with --int8)",
+    )
     parser.add_argument("--force", action="store_true", help="replace an existing bundle at --out")
     return parser
 
@@ -88,10 +152,14 @@ def main(argv: list[str] | None = None, prog: str | None = None) -> int:
     training_checkpoint = _training_checkpoint(args)
     args.backbone = args.backbone or DEFAULT_ENCODER
     if args.backbone not in ENCODERS:
-        raise VismemError(f"--backbone: unknown backbone {args.backbone!r}; choose one of {', '.join(ENCODERS)}")
+        raise VismemError(
+            f"--backbone: unknown backbone {args.backbone!r}; choose one of {', '.join(ENCODERS)}"
+        )
     if args.opset != DEFAULT_OPSET:
-        raise VismemError(f"--opset {args.opset}: bundles are exported at opset {DEFAULT_OPSET} (IR 8), which every "
-                          f"onnxruntime from 1.16 runs and the compatibility matrix tests")
+        raise VismemError(
+            f"--opset {args.opset}: bundles are exported at opset {DEFAULT_OPSET} (IR 8), which every "
+            f"onnxruntime from 1.16 runs and the compatibility matrix tests"
+        )
     if args.int8 and not args.calibration:
         raise VismemError("--int8 needs --calibration SRC: frames that look like the mission's")
     if args.checkpoint is not None and not args.checkpoint.is_file():
@@ -114,7 +182,8 @@ def main(argv: list[str] | None = None, prog: str | None = None) -> int:
     )
     out, report = write_bundle(options)
     print(
-        f"parity: encoder max rel diff {report.encoder_max_rel_diff:.1e}, score max diff {report.score_max_abs_diff:.1e}, "
+        f"parity: encoder max rel diff {report.encoder_max_rel_diff:.1e}, "
+        f"score max diff {report.score_max_abs_diff:.1e}, "
         f"memory rel error {report.memory_max_rel_error:.1e}, shifts identical"
         + (f" ({report.shift_near_ties} float32 near-ties)" if report.shift_near_ties else "")
     )
@@ -123,7 +192,8 @@ def main(argv: list[str] | None = None, prog: str | None = None) -> int:
 
 
 def _training_checkpoint(args: argparse.Namespace) -> Path | None:
-    """The --checkpoint if it is a training checkpoint (vismem train): it then sets the backbone and input size."""
+    """The --checkpoint if it is a training checkpoint (vismem train): it then sets the backbone and
+    input size."""
     if args.checkpoint is None or not args.checkpoint.is_file():
         return None
     from vismem.models.autoencoder import is_training_checkpoint, read_checkpoint
@@ -137,7 +207,9 @@ def _training_checkpoint(args: argparse.Namespace) -> Path | None:
     trained_with = trained["model"]["encoder"]
     args.input_size = args.input_size or (trained["input"]["width"], trained["input"]["height"])
     if args.backbone not in (None, trained_with):
-        raise VismemError(f"--checkpoint {args.checkpoint}: trained with backbone {trained_with}, not {args.backbone}")
+        raise VismemError(
+            f"--checkpoint {args.checkpoint}: trained with backbone {trained_with}, not {args.backbone}"
+        )
     args.backbone = trained_with
     return args.checkpoint
 

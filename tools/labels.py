@@ -16,8 +16,8 @@ from __future__ import annotations
 
 import os
 import re
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Sequence
 
 import numpy as np
 
@@ -39,7 +39,9 @@ def parse_labels(text: str, origin: str = "labels") -> np.ndarray:
         elif re.fullmatch(r"[+-]?\d+", line):
             frames.append(int(line))
         else:
-            raise VismemError(f"{origin} line {number}: expected a frame index or A-B range, got {raw.strip()!r}")
+            raise VismemError(
+                f"{origin} line {number}: expected a frame index or A-B range, got {raw.strip()!r}"
+            )
         if frames and min(frames) < 0:
             raise VismemError(f"{origin} line {number}: frame indices start at 0, got {raw.strip()!r}")
     if not frames:

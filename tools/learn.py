@@ -35,7 +35,9 @@ def parse_frames(text: str) -> tuple[int, int | None]:
     """``START:STOP`` -> (start, stop), either side optional (``:150``, ``30:``, ``30:76``)."""
     start_text, colon, stop_text = text.partition(":")
     if not colon:
-        raise VismemError(f"--frames must be START:STOP (either side optional, e.g. :150 or 30:76), got {text!r}")
+        raise VismemError(
+            f"--frames must be START:STOP (either side optional, e.g. :150 or 30:76), got {text!r}"
+        )
     try:
         start = int(start_text) if start_text.strip() else 0
         stop = int(stop_text) if stop_text.strip() else None
@@ -50,22 +52,27 @@ def build_parser(prog: str | None = None) -> argparse.ArgumentParser:
     parser = OneLineParser(
         prog=prog,
         description="Short-term learning (paper section V-B), torch-free: write known-uninteresting images\n"
-        "into the visual memory, so that 'vismem run --state FILE' starts from a memory that finds them familiar.",
+        "into the visual memory, so that 'vismem run --state FILE' starts from a memory "
+        "that finds them familiar.",
         epilog=__doc__.split("\n\n", 1)[1],
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
-    parser.add_argument("--bundle", required=True, metavar="DIR", help="bundle folder written by 'vismem export'")
+    parser.add_argument(
+        "--bundle", required=True, metavar="DIR", help="bundle folder written by 'vismem export'"
+    )
     parser.add_argument(
         "--source",
         required=True,
         metavar="SRC",
-        help="the uninteresting images: a folder of images, a video file (or a camera index / stream URL with --limit)",
+        help="the uninteresting images: a folder of images, a video file "
+        "(or a camera index / stream URL with --limit)",
     )
     parser.add_argument(
         "--state",
         required=True,
         metavar="FILE",
-        help="output memory state file (.npz); if it already holds a state of this bundle, learning starts from it",
+        help="output memory state file (.npz); if it already holds a state of this bundle, "
+        "learning starts from it",
     )
     parser.add_argument(
         "--fresh", action="store_true", help="start from the bundle's initial memory even if FILE exists"
@@ -75,8 +82,12 @@ def build_parser(prog: str | None = None) -> argparse.ArgumentParser:
         metavar="START:STOP",
         help="frames [START, STOP) of the video or folder, either side optional (e.g. :150, 30:76)",
     )
-    parser.add_argument("--every", type=int, default=1, metavar="K", help="take every K-th frame (default 1: all)")
-    parser.add_argument("--limit", type=int, metavar="N", help="take at most N images (needed for a live source)")
+    parser.add_argument(
+        "--every", type=int, default=1, metavar="K", help="take every K-th frame (default 1: all)"
+    )
+    parser.add_argument(
+        "--limit", type=int, metavar="N", help="take at most N images (needed for a live source)"
+    )
     parser.add_argument("--epochs", type=int, default=20, metavar="E", help="epoch limit (default 20)")
     parser.add_argument(
         "--patience",
@@ -96,7 +107,9 @@ def build_parser(prog: str | None = None) -> argparse.ArgumentParser:
         help=f"execution provider ({', '.join(sorted(PROVIDER_ALIASES))}), repeatable, in priority order "
         "(default cpu; CPU is always the fallback)",
     )
-    parser.add_argument("--quiet", action="store_true", help="no progress bars or per-epoch lines: only the summary")
+    parser.add_argument(
+        "--quiet", action="store_true", help="no progress bars or per-epoch lines: only the summary"
+    )
     return parser
 
 
@@ -132,7 +145,9 @@ def main(argv: list[str] | None = None, prog: str | None = None) -> int:
     bundle = load_bundle(args.bundle)
     # A missing file or folder fails here, before the graphs load.
     if source_kind(args.source) not in ("folder", "video") and args.limit is None:
-        raise VismemError(f"--source {args.source} is live and never ends: give --limit N (the images to take)")
+        raise VismemError(
+            f"--source {args.source} is live and never ends: give --limit N (the images to take)"
+        )
 
     verbose = not args.quiet
 
@@ -148,7 +163,8 @@ def main(argv: list[str] | None = None, prog: str | None = None) -> int:
             state = load_state(state_path)
             bundle.check_state(state, state_path)
             start_note = (
-                f"starting from the existing state {state_path} (--fresh starts from the bundle's initial memory)"
+                f"starting from the existing state {state_path} "
+                "(--fresh starts from the bundle's initial memory)"
             )
         except StateError as error:
             state = bundle.initial_state()
@@ -192,7 +208,13 @@ def main(argv: list[str] | None = None, prog: str | None = None) -> int:
         )
 
     report = short_term_learning(
-        bundle, memory, features, max_epochs=args.epochs, patience=args.patience, progress=progress, on_epoch=on_epoch
+        bundle,
+        memory,
+        features,
+        max_epochs=args.epochs,
+        patience=args.patience,
+        progress=progress,
+        on_epoch=on_epoch,
     )
     report.encode_seconds = encode_seconds
     save_state(state_path, memory.state())

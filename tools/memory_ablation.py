@@ -48,7 +48,10 @@ def run_schedule(
     """Write f1 then f2 ``writes_each`` times each (repeated ``rounds`` times); accuracy after each write."""
     generator = torch.Generator().manual_seed(seed)
     memory = VisualMemory(feature_shape, config, generator=generator)
-    tensors = {"f1": torch.randn(feature_shape, generator=generator), "f2": torch.randn(feature_shape, generator=generator)}
+    tensors = {
+        "f1": torch.randn(feature_shape, generator=generator),
+        "f2": torch.randn(feature_shape, generator=generator),
+    }
     curves: dict[str, list[float]] = {"f1": [], "f2": [], "written": []}
     for _ in range(rounds):
         for name in ("f1", "f2"):
@@ -65,7 +68,9 @@ def experiments(small: int = 2, large: int = 20, size: int = 10) -> dict[str, li
     return {
         "writing_protocol": [
             Variant(f"tangent write (N={size})", MemoryConfig(size=size, use_usage=False)),
-            Variant(f"softmax write (N={size})", MemoryConfig(size=size, tangent_write=False, use_usage=False)),
+            Variant(
+                f"softmax write (N={size})", MemoryConfig(size=size, tangent_write=False, use_usage=False)
+            ),
         ],
         "memory_capacity": [
             Variant(f"small capacity (N={small})", MemoryConfig(size=small, use_usage=False)),
@@ -78,7 +83,9 @@ def experiments(small: int = 2, large: int = 20, size: int = 10) -> dict[str, li
     }
 
 
-def run_experiments(seed: int = 0, rounds: int = 1, **sizes: int) -> dict[str, dict[str, dict[str, list[float]]]]:
+def run_experiments(
+    seed: int = 0, rounds: int = 1, **sizes: int
+) -> dict[str, dict[str, dict[str, list[float]]]]:
     """Curves for every variant of every experiment, same seed (so the same f1, f2) throughout."""
     return {
         name: {variant.label: run_schedule(variant.config, rounds=rounds, seed=seed) for variant in variants}
@@ -116,14 +123,20 @@ def plot_experiment(name: str, curves: dict[str, dict[str, list[float]]], path: 
 def main(argv: list[str] | None = None, prog: str | None = None) -> int:
     """Run the three experiments, write the PNGs and curves, print the final accuracies."""
     parser = argparse.ArgumentParser(prog=prog, description=__doc__.splitlines()[0])
-    parser.add_argument("--out", type=Path, default=Path("ablation"), help="output folder for PNGs and ablation.json")
+    parser.add_argument(
+        "--out", type=Path, default=Path("ablation"), help="output folder for PNGs and ablation.json"
+    )
     parser.add_argument("--seed", type=int, default=0, help="seed for f1, f2 and the initial memory")
-    parser.add_argument("--rounds", type=int, default=1, help="repeat the f1x5, f2x5 schedule this many times")
+    parser.add_argument(
+        "--rounds", type=int, default=1, help="repeat the f1x5, f2x5 schedule this many times"
+    )
     parser.add_argument("--small", type=int, default=2, help="small capacity N")
     parser.add_argument("--large", type=int, default=20, help="large capacity N")
     parser.add_argument("--size", type=int, default=10, help="capacity N for the writing-protocol experiment")
     args = parser.parse_args(argv)
-    results = run_experiments(seed=args.seed, rounds=args.rounds, small=args.small, large=args.large, size=args.size)
+    results = run_experiments(
+        seed=args.seed, rounds=args.rounds, small=args.small, large=args.large, size=args.size
+    )
     args.out.mkdir(parents=True, exist_ok=True)
     for name, curves in results.items():
         plot_experiment(name, curves, args.out / f"{name}.png")

@@ -38,7 +38,8 @@ maxima over equally many frames: random scores give 0.5 whatever the tolerance).
 with a tolerance gives random scores about ``(2 tol + 1) K / N``, as AUC-OP's tolerance does.
 
 Cost: O(labels x N), one label at a time over contiguous rows (rank rows are shared by
-neighbouring labels); 30,000 frames with 3,000 labels take about a second (``python -m vismem.tools.metrics --bench``).
+neighbouring labels); 30,000 frames with 3,000 labels take about a second
+(``python -m vismem.tools.metrics --bench``).
 """
 
 from __future__ import annotations
@@ -46,8 +47,8 @@ from __future__ import annotations
 import argparse
 import math
 import time
+from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
-from typing import Iterable, Sequence
 
 import numpy as np
 
@@ -78,7 +79,9 @@ def as_labels(labels: Iterable[int] | np.ndarray, frames: int) -> np.ndarray:
     array = np.asarray(labels if not isinstance(labels, (set, frozenset)) else sorted(labels))
     if array.dtype == bool:
         if array.shape != (frames,):
-            raise MetricError(f"a label mask must have one entry per frame ({frames}), got shape {array.shape}")
+            raise MetricError(
+                f"a label mask must have one entry per frame ({frames}), got shape {array.shape}"
+            )
         return np.flatnonzero(array).astype(np.int64)
     if array.size == 0:
         raise MetricError("there are no labelled frames")
@@ -123,7 +126,9 @@ def _check(deltas: Sequence[float], tolerance: int, k_min: int, ties: str) -> np
     return deltas_array
 
 
-def _rank_row(reversed_scores: np.ndarray, frames: int, candidate: int, span: int, pessimistic: bool) -> np.ndarray:
+def _rank_row(
+    reversed_scores: np.ndarray, frames: int, candidate: int, span: int, pessimistic: bool
+) -> np.ndarray:
     """rank_n(c) for n = 1..span, int32: 1 + the frames in [c-n+1, c-1] that beat (or tie) frame c.
 
     Only frames before c are read: ``reversed_scores[frames - c:]`` is s[c-1], s[c-2], ..., s[0],
@@ -153,7 +158,9 @@ def online_hits(
     scores = as_scores(scores)
     label_frames = as_labels(labels, scores.size)
     lengths_array = _lengths(lengths, scores.size)
-    rows = _hit_rows(scores, label_frames, _check(deltas, tolerance, k_min, ties), tolerance, k_min, lengths_array, ties)
+    rows = _hit_rows(
+        scores, label_frames, _check(deltas, tolerance, k_min, ties), tolerance, k_min, lengths_array, ties
+    )
     return np.stack(list(rows), axis=0)
 
 
@@ -225,11 +232,16 @@ class OnlinePrecision:
             "tolerance": self.tolerance,
             "k_min": self.k_min,
             "ties": self.ties,
-            "per_label": {str(int(frame)): {_delta_key(d): round(float(v), 4) for d, v in zip(self.deltas, row)}
-                          for frame, row in zip(self.label_frames, self.per_label)},
+            "per_label": {
+                str(int(frame)): {_delta_key(d): round(float(v), 4) for d, v in zip(self.deltas, row)}
+                for frame, row in zip(self.label_frames, self.per_label)
+            },
             "curves": {
                 "x": [round(float(v), 6) for v in self.x[keep]],
-                **{_delta_key(d): [round(float(v), 6) for v in self.curves[i, keep]] for i, d in enumerate(self.deltas)},
+                **{
+                    _delta_key(d): [round(float(v), 6) for v in self.curves[i, keep]]
+                    for i, d in enumerate(self.deltas)
+                },
             },
         }
 
@@ -257,13 +269,27 @@ def online_precision(
     x = lengths_array / scores.size
     widths = np.diff(np.concatenate([[0.0], x]))
     per_label = np.empty((label_frames.size, deltas_array.size))
-    for row, hits in enumerate(_hit_rows(scores, label_frames, deltas_array, tolerance, k_min, lengths_array, ties)):
+    for row, hits in enumerate(
+        _hit_rows(scores, label_frames, deltas_array, tolerance, k_min, lengths_array, ties)
+    ):
         totals += hits
         per_label[row] = hits @ widths
     curves = totals / label_frames.size
     auc = {float(d): float(curves[i] @ widths) for i, d in enumerate(deltas_array)}
-    return OnlinePrecision([float(d) for d in deltas_array], x, lengths_array, curves, auc, per_label,
-                           int(label_frames.size), int(scores.size), tolerance, k_min, ties, label_frames)
+    return OnlinePrecision(
+        [float(d) for d in deltas_array],
+        x,
+        lengths_array,
+        curves,
+        auc,
+        per_label,
+        int(label_frames.size),
+        int(scores.size),
+        tolerance,
+        k_min,
+        ties,
+        label_frames,
+    )
 
 
 def auc_op(scores, labels, deltas: Sequence[float] = DEFAULT_DELTAS, **options) -> dict[float, float]:
@@ -280,7 +306,8 @@ def _near_label(label_frames: np.ndarray, frames: int, tolerance: int) -> np.nda
 
 
 def precision_at_k(scores, labels, *, tolerance: int = DEFAULT_TOLERANCE, k: int | None = None) -> float:
-    """Precision of the top ``k`` frames (default k = number of labels), labels matched one-to-one within ``tolerance``."""
+    """Precision of the top ``k`` frames (default k = number of labels), labels matched one-to-one
+    within ``tolerance``."""
     scores = as_scores(scores)
     label_frames = as_labels(labels, scores.size)
     k = label_frames.size if k is None else int(k)
@@ -339,17 +366,35 @@ class Evaluation:
     extra: dict = field(default_factory=dict)
 
     def row(self) -> dict:
-        return {"method": self.name, **{f"auc_op@{_delta_key(d)}": v for d, v in self.online.auc.items()},
-                "precision": self.precision, "auc_roc": self.auc_roc}
+        return {
+            "method": self.name,
+            **{f"auc_op@{_delta_key(d)}": v for d, v in self.online.auc.items()},
+            "precision": self.precision,
+            "auc_roc": self.auc_roc,
+        }
 
 
-def evaluate_scores(name: str, scores, labels, deltas: Sequence[float] = DEFAULT_DELTAS, *,
-                    tolerance: int = DEFAULT_TOLERANCE, k_min: int = 1, lengths=None,
-                    ties: str = "pessimistic") -> Evaluation:
+def evaluate_scores(
+    name: str,
+    scores,
+    labels,
+    deltas: Sequence[float] = DEFAULT_DELTAS,
+    *,
+    tolerance: int = DEFAULT_TOLERANCE,
+    k_min: int = 1,
+    lengths=None,
+    ties: str = "pessimistic",
+) -> Evaluation:
     """AUC-OP per delta, precision at K and AUC-ROC of one method."""
-    online = online_precision(scores, labels, deltas, tolerance=tolerance, k_min=k_min, lengths=lengths, ties=ties)
-    return Evaluation(name, online, precision_at_k(scores, labels, tolerance=tolerance),
-                      auc_roc(scores, labels, tolerance=tolerance))
+    online = online_precision(
+        scores, labels, deltas, tolerance=tolerance, k_min=k_min, lengths=lengths, ties=ties
+    )
+    return Evaluation(
+        name,
+        online,
+        precision_at_k(scores, labels, tolerance=tolerance),
+        auc_roc(scores, labels, tolerance=tolerance),
+    )
 
 
 def format_table(evaluations: Sequence[Evaluation]) -> str:
@@ -363,7 +408,9 @@ def format_table(evaluations: Sequence[Evaluation]) -> str:
     lines = [header, "-" * len(header)]
     for evaluation in evaluations:
         cells = " ".join(f"{evaluation.online.auc[d]:12.3f}" for d in deltas)
-        lines.append(f"{evaluation.name:<{width}} {cells} {evaluation.precision:10.3f} {evaluation.auc_roc:8.3f}")
+        lines.append(
+            f"{evaluation.name:<{width}} {cells} {evaluation.precision:10.3f} {evaluation.auc_roc:8.3f}"
+        )
     return "\n".join(lines)
 
 
@@ -376,12 +423,16 @@ def format_per_label(evaluations: Sequence[Evaluation], delta: float = 2.0) -> s
     width = max(12, *(len(e.name) for e in evaluations))
     lines = [f"{'per label, d=' + _delta_key(delta):<{width}} " + " ".join(f"{int(f):>6d}" for f in frames)]
     for evaluation in evaluations:
-        lines.append(f"{evaluation.name:<{width}} " + " ".join(f"{v:6.2f}" for v in evaluation.online.per_label[:, column]))
+        lines.append(
+            f"{evaluation.name:<{width}} "
+            + " ".join(f"{v:6.2f}" for v in evaluation.online.per_label[:, column])
+        )
     return "\n".join(lines)
 
 
-def benchmark(frames: int = 30_000, label_fraction: float = 0.1, tolerance: int = DEFAULT_TOLERANCE,
-              seed: int = 0) -> dict:
+def benchmark(
+    frames: int = 30_000, label_fraction: float = 0.1, tolerance: int = DEFAULT_TOLERANCE, seed: int = 0
+) -> dict:
     """Time AUC-OP (all window lengths, delta 1-4) on random scores and runs of labels."""
     rng = np.random.default_rng(seed)
     scores = rng.random(frames)
@@ -390,28 +441,45 @@ def benchmark(frames: int = 30_000, label_fraction: float = 0.1, tolerance: int 
     began = time.perf_counter()
     result = online_precision(scores, labels, tolerance=tolerance)
     seconds = time.perf_counter() - began
-    return {"frames": frames, "labels": int(labels.size), "tolerance": tolerance, "seconds": round(seconds, 3),
-            "auc_op": {_delta_key(d): round(v, 4) for d, v in result.auc.items()}}
+    return {
+        "frames": frames,
+        "labels": int(labels.size),
+        "tolerance": tolerance,
+        "seconds": round(seconds, 3),
+        "auc_op": {_delta_key(d): round(v, 4) for d, v in result.auc.items()},
+    }
 
 
 def main(argv: list[str] | None = None, prog: str | None = None) -> int:
     """``python -m vismem.tools.metrics`` scores a file, or ``--bench`` times the metric."""
-    parser = argparse.ArgumentParser(prog=prog, description="AUC-OP, precision and AUC-ROC of a score file against a label file.")
+    parser = argparse.ArgumentParser(
+        prog=prog, description="AUC-OP, precision and AUC-ROC of a score file against a label file."
+    )
     parser.add_argument("--scores", help="text file: one score per line (frame 0 first)")
-    parser.add_argument("--labels", help="label file (see vismem.tools.labels: frame indices, one per line, '#' comments)")
-    parser.add_argument("--tolerance", type=int, default=DEFAULT_TOLERANCE, help="frame tolerance (default 1)")
-    parser.add_argument("--bench", action="store_true", help="time the metric on 30,000 random frames instead")
+    parser.add_argument(
+        "--labels", help="label file (see vismem.tools.labels: frame indices, one per line, '#' comments)"
+    )
+    parser.add_argument(
+        "--tolerance", type=int, default=DEFAULT_TOLERANCE, help="frame tolerance (default 1)"
+    )
+    parser.add_argument(
+        "--bench", action="store_true", help="time the metric on 30,000 random frames instead"
+    )
     parser.add_argument("--frames", type=int, default=30_000, help="--bench: sequence length (default 30000)")
     args = parser.parse_args(argv)
     if args.bench:
         result = benchmark(args.frames, tolerance=args.tolerance)
-        print(f"AUC-OP over all {result['frames']} window lengths, {result['labels']} labels, delta 1-4, "
-              f"tolerance {result['tolerance']}: {result['seconds']:.2f} s  {result['auc_op']}")
+        print(
+            f"AUC-OP over all {result['frames']} window lengths, {result['labels']} labels, delta 1-4, "
+            f"tolerance {result['tolerance']}: {result['seconds']:.2f} s  {result['auc_op']}"
+        )
         return 0
     if not args.scores or not args.labels:
         parser.error("give --scores and --labels, or --bench")
     scores = np.loadtxt(args.scores, dtype=np.float64, ndmin=1)
-    print(format_table([evaluate_scores("scores", scores, read_labels(args.labels), tolerance=args.tolerance)]))
+    print(
+        format_table([evaluate_scores("scores", scores, read_labels(args.labels), tolerance=args.tolerance)])
+    )
     return 0
 
 

@@ -26,54 +26,136 @@ log = logging.getLogger("vismem.run")
 
 def add_run_arguments(parser: argparse.ArgumentParser) -> None:
     """The flags of the online loop (shared with ``vismem demo``)."""
-    parser.add_argument("--state", type=Path, help="memory state file: resumed if present, checkpointed while running and at exit")
-    parser.add_argument("--checkpoint-every", type=float, default=30.0, metavar="SECONDS",
-                        help="checkpoint the state every this many seconds (default 30; 0 = every frame)")
+    parser.add_argument(
+        "--state",
+        type=Path,
+        help="memory state file: resumed if present, checkpointed while running and at exit",
+    )
+    parser.add_argument(
+        "--checkpoint-every",
+        type=float,
+        default=30.0,
+        metavar="SECONDS",
+        help="checkpoint the state every this many seconds (default 30; 0 = every frame)",
+    )
     parser.add_argument("--log", type=Path, metavar="FILE.jsonl", help="per-frame JSON Lines log")
-    parser.add_argument("--events", type=Path, metavar="DIR", help="folder for events.jsonl and a JPEG per interesting frame")
-    parser.add_argument("--video", type=Path, metavar="FILE.mp4", help="annotated video with the interest level bar")
-    parser.add_argument("--smooth", "--window", dest="smooth", type=int, default=LoopOptions.smoothing_frames, metavar="K",
-                        help=f"the level is the mean score of the last K frames (1 = the raw score; default "
-                        f"{LoopOptions.smoothing_frames})")
-    parser.add_argument("--policy", choices=("threshold", "rank"), default="threshold",
-                        help="event policy: level >= --threshold, or top --rank-k of the last --rank-window frames")
+    parser.add_argument(
+        "--events", type=Path, metavar="DIR", help="folder for events.jsonl and a JPEG per interesting frame"
+    )
+    parser.add_argument(
+        "--video", type=Path, metavar="FILE.mp4", help="annotated video with the interest level bar"
+    )
+    parser.add_argument(
+        "--smooth",
+        "--window",
+        dest="smooth",
+        type=int,
+        default=LoopOptions.smoothing_frames,
+        metavar="K",
+        help=f"the level is the mean score of the last K frames (1 = the raw score; default "
+        f"{LoopOptions.smoothing_frames})",
+    )
+    parser.add_argument(
+        "--policy",
+        choices=("threshold", "rank"),
+        default="threshold",
+        help="event policy: level >= --threshold, or top --rank-k of the last --rank-window frames",
+    )
     suggested = ", ".join(f"{mode.event_threshold:g} for {mode.name}" for mode in SCORE_MODES.values())
-    parser.add_argument("--threshold", type=float,
-                        help=f"level threshold for an event (default: the bundle's for its score mode: {suggested})")
-    parser.add_argument("--min-gap", type=float, default=1.0, metavar="SECONDS", help="minimum time between events (default 1)")
+    parser.add_argument(
+        "--threshold",
+        type=float,
+        help=f"level threshold for an event (default: the bundle's for its score mode: {suggested})",
+    )
+    parser.add_argument(
+        "--min-gap",
+        type=float,
+        default=1.0,
+        metavar="SECONDS",
+        help="minimum time between events (default 1)",
+    )
     parser.add_argument("--budget", type=int, metavar="N", help="at most N events in any 60 s")
     parser.add_argument("--rank-k", type=int, default=1, metavar="K", help="rank policy: top K (default 1)")
-    parser.add_argument("--rank-window", type=int, default=100, metavar="N", help="rank policy: of the last N frames (default 100)")
-    parser.add_argument("--no-online", action="store_true", help="ablation: read only, never write frames into the memory")
+    parser.add_argument(
+        "--rank-window",
+        type=int,
+        default=100,
+        metavar="N",
+        help="rank policy: of the last N frames (default 100)",
+    )
+    parser.add_argument(
+        "--no-online", action="store_true", help="ablation: read only, never write frames into the memory"
+    )
     parser.add_argument("--max-frames", type=int, metavar="N", help="stop after N frames")
-    parser.add_argument("--provider", action="append", metavar="EP", help="execution provider: cpu (default), cuda, tensorrt; repeat to list fallbacks")
+    parser.add_argument(
+        "--provider",
+        action="append",
+        metavar="EP",
+        help="execution provider: cpu (default), cuda, tensorrt; repeat to list fallbacks",
+    )
     parser.add_argument("--threads", type=int, default=None, help="onnxruntime threads (default: all cores)")
-    parser.add_argument("--int8", action="store_true", help="use the bundle's INT8 encoder (exported with --int8)")
-    parser.add_argument("--realtime", action="store_true",
-                        help="pace a video file or folder at its frame rate, as a camera would deliver it")
-    parser.add_argument("--report", action="store_true",
-                        help="when the run ends, write the flight review (report.html, map.png, events.geojson/.kml) "
-                        "next to --log / --events (needs matplotlib)")
+    parser.add_argument(
+        "--int8", action="store_true", help="use the bundle's INT8 encoder (exported with --int8)"
+    )
+    parser.add_argument(
+        "--realtime",
+        action="store_true",
+        help="pace a video file or folder at its frame rate, as a camera would deliver it",
+    )
+    parser.add_argument(
+        "--report",
+        action="store_true",
+        help="when the run ends, write the flight review (report.html, map.png, events.geojson/.kml) "
+        "next to --log / --events (needs matplotlib)",
+    )
     parser.add_argument("--quiet", action="store_true", help="print only the summary")
-    mav = parser.add_argument_group("MAVLink (tags events to the autopilot and ground station; docs/design.md section 6)")
-    mav.add_argument("--mavlink", metavar="URL",
-                     help="pymavlink link: udpout:HOST:PORT, udpin:HOST:PORT, tcp:HOST:PORT or a serial device "
-                          "/dev/ttyACM0[,BAUD] (default baud 57600)")
-    mav.add_argument("--mavlink-key", metavar="KEY",
-                     help="MAVLink 2 signing: a passphrase, or a file holding it (sha256 as MAVProxy's 'signing key'); "
-                          "everything sent is signed, unsigned input other than HEARTBEAT/RADIO_STATUS is rejected")
-    mav.add_argument("--mavlink-sysid", type=int, metavar="ID",
-                     help="system id to use (default: learned from the autopilot's HEARTBEAT; 1 until then)")
-    mav.add_argument("--geotag-max-age", type=float, default=1.0, metavar="SECONDS",
-                     help="geotag an event only with a position at most this old (default 1; INT_GEO_AGE)")
-    mav.add_argument("--score-rate", type=float, default=2.0, metavar="HZ",
-                     help="NAMED_VALUE_FLOAT INT_SCORE stream rate, 0 = off (default 2, at most 5; INT_STREAM_HZ)")
+    mav = parser.add_argument_group(
+        "MAVLink (tags events to the autopilot and ground station; docs/design.md section 6)"
+    )
+    mav.add_argument(
+        "--mavlink",
+        metavar="URL",
+        help="pymavlink link: udpout:HOST:PORT, udpin:HOST:PORT, tcp:HOST:PORT or a serial device "
+        "/dev/ttyACM0[,BAUD] (default baud 57600)",
+    )
+    mav.add_argument(
+        "--mavlink-key",
+        metavar="KEY",
+        help="MAVLink 2 signing: a passphrase, or a file holding it (sha256 as MAVProxy's 'signing key'); "
+        "everything sent is signed, unsigned input other than HEARTBEAT/RADIO_STATUS is rejected",
+    )
+    mav.add_argument(
+        "--mavlink-sysid",
+        type=int,
+        metavar="ID",
+        help="system id to use (default: learned from the autopilot's HEARTBEAT; 1 until then)",
+    )
+    mav.add_argument(
+        "--geotag-max-age",
+        type=float,
+        default=1.0,
+        metavar="SECONDS",
+        help="geotag an event only with a position at most this old (default 1; INT_GEO_AGE)",
+    )
+    mav.add_argument(
+        "--score-rate",
+        type=float,
+        default=2.0,
+        metavar="HZ",
+        help="NAMED_VALUE_FLOAT INT_SCORE stream rate, 0 = off (default 2, at most 5; INT_STREAM_HZ)",
+    )
 
 
 def build_parser(prog: str | None = None) -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog=prog, description="Score every frame's interest online and learn as it goes.")
+    parser = argparse.ArgumentParser(
+        prog=prog, description="Score every frame's interest online and learn as it goes."
+    )
     parser.add_argument("--bundle", required=True, type=Path, help="bundle folder written by 'vismem export'")
-    parser.add_argument("--source", required=True, help="camera index, video file, image folder, or RTSP/HTTP/UDP/TCP/GStreamer URL")
+    parser.add_argument(
+        "--source",
+        required=True,
+        help="camera index, video file, image folder, or RTSP/HTTP/UDP/TCP/GStreamer URL",
+    )
     add_run_arguments(parser)
     return parser
 
@@ -84,28 +166,48 @@ def loop_options(args: argparse.Namespace) -> LoopOptions:
     if args.smooth < 1:
         raise VismemError(f"--smooth must be >= 1, got {args.smooth}")
     if args.policy == "rank" and not 1 <= args.rank_k <= args.rank_window:
-        raise VismemError(f"--rank-k must be between 1 and --rank-window ({args.rank_window}), got {args.rank_k}")
+        raise VismemError(
+            f"--rank-k must be between 1 and --rank-window ({args.rank_window}), got {args.rank_k}"
+        )
     if (args.threshold is not None and not math.isfinite(args.threshold)) or args.min_gap < 0:
         raise VismemError("--threshold must be finite and --min-gap >= 0")
     return LoopOptions(
-        smoothing_frames=args.smooth, policy=args.policy, threshold=args.threshold, min_gap_s=args.min_gap,
-        budget_per_minute=args.budget, rank_top_k=args.rank_k, rank_window=args.rank_window,
-        log_path=args.log, events_dir=args.events, video_path=args.video, max_frames=args.max_frames,
-        online_writes=not args.no_online, int8=args.int8, realtime=getattr(args, "realtime", False),
+        smoothing_frames=args.smooth,
+        policy=args.policy,
+        threshold=args.threshold,
+        min_gap_s=args.min_gap,
+        budget_per_minute=args.budget,
+        rank_top_k=args.rank_k,
+        rank_window=args.rank_window,
+        log_path=args.log,
+        events_dir=args.events,
+        video_path=args.video,
+        max_frames=args.max_frames,
+        online_writes=not args.no_online,
+        int8=args.int8,
+        realtime=getattr(args, "realtime", False),
     )
 
 
 #: Persisted parameters and the flag that sets each; a flag given with a non-default value wins.
-_PARAM_FLAGS = {"INT_THRESHOLD": "threshold", "INT_MIN_GAP": "min_gap", "INT_BUDGET": "budget",
-                "INT_STREAM_HZ": "score_rate", "INT_GEO_AGE": "geotag_max_age"}
+_PARAM_FLAGS = {
+    "INT_THRESHOLD": "threshold",
+    "INT_MIN_GAP": "min_gap",
+    "INT_BUDGET": "budget",
+    "INT_STREAM_HZ": "score_rate",
+    "INT_GEO_AGE": "geotag_max_age",
+}
 
 
 def live_parameters(loop: OnlineLoop, args: argparse.Namespace, saved: dict, out=print) -> LiveParameters:
     """The loop's tunable parameters: from the flags, then the values tuned live in an earlier run
     (persisted in the state's extra) unless a flag overrides them."""
     try:
-        params = LiveParameters(loop, stream_hz=getattr(args, "score_rate", 2.0),
-                                geotag_max_age_s=getattr(args, "geotag_max_age", 1.0))
+        params = LiveParameters(
+            loop,
+            stream_hz=getattr(args, "score_rate", 2.0),
+            geotag_max_age_s=getattr(args, "geotag_max_age", 1.0),
+        )
     except ValueError as error:
         raise VismemError(f"--score-rate / --geotag-max-age: {error}") from None
     stored = saved.get(EXTRA_KEY) if isinstance(saved, dict) else None
@@ -114,17 +216,28 @@ def live_parameters(loop: OnlineLoop, args: argparse.Namespace, saved: dict, out
     saved_mode = saved.get("score", PAPER_SCORE) if isinstance(saved, dict) else PAPER_SCORE
     if isinstance(stored, dict) and "INT_THRESHOLD" in stored and saved_mode != loop.bundle.memory.score:
         stored = {name: value for name, value in stored.items() if name != "INT_THRESHOLD"}
-        out(f"parameters: the state's INT_THRESHOLD was tuned for the {saved_mode} score, this bundle scores "
-            f"{loop.bundle.memory.score}: not restored")
+        out(
+            f"parameters: the state's INT_THRESHOLD was tuned for the {saved_mode} score, this bundle scores "
+            f"{loop.bundle.memory.score}: not restored"
+        )
     if isinstance(stored, dict):
         defaults = argparse.ArgumentParser()
         add_run_arguments(defaults)
-        kept = {name: value for name, value in stored.items()
-                if not (name in _PARAM_FLAGS and getattr(args, _PARAM_FLAGS[name], None) != defaults.get_default(_PARAM_FLAGS[name]))}
+        kept = {
+            name: value
+            for name, value in stored.items()
+            if not (
+                name in _PARAM_FLAGS
+                and getattr(args, _PARAM_FLAGS[name], None) != defaults.get_default(_PARAM_FLAGS[name])
+            )
+        }
         current = params.values()
         restored = {name: value for name, value in params.restore(kept).items() if value != current.get(name)}
         if restored:
-            out("parameters: restored from the state " + ", ".join(f"{name}={value:g}" for name, value in restored.items()))
+            out(
+                "parameters: restored from the state "
+                + ", ".join(f"{name}={value:g}" for name, value in restored.items())
+            )
     return params
 
 
@@ -142,9 +255,18 @@ def run_online(args: argparse.Namespace, source_spec: str, out=print) -> OnlineL
     params = live_parameters(loop, args, state.extra, out)
     link = start_mavlink(loop, params, link_options, out)
     checkpointer = (
-        Checkpointer(store, memory.state, args.checkpoint_every,
-                     get_extra=lambda: {"frames": loop.frames, "score": bundle.memory.score, EXTRA_KEY: params.values()})
-        if store else None
+        Checkpointer(
+            store,
+            memory.state,
+            args.checkpoint_every,
+            get_extra=lambda: {
+                "frames": loop.frames,
+                "score": bundle.memory.score,
+                EXTRA_KEY: params.values(),
+            },
+        )
+        if store
+        else None
     )
     started = time.perf_counter()
     last_print = [started]
@@ -187,8 +309,16 @@ def _resume(bundle, state_path: Path | None, out=print) -> tuple[StateStore | No
 
 def _summarise(loop: OnlineLoop, link, args: argparse.Namespace, elapsed: float, out=print) -> None:
     """The end-of-run summary, and the flight review with ``--report``."""
-    outputs = {name: str(path) for name, path in (("log", args.log), ("events", args.events), ("video", args.video),
-                                                   ("state", args.state)) if path}
+    outputs = {
+        name: str(path)
+        for name, path in (
+            ("log", args.log),
+            ("events", args.events),
+            ("video", args.video),
+            ("state", args.state),
+        )
+        if path
+    }
     out(format_summary(loop.frames, elapsed, loop.latency, loop.dropped, loop.events, outputs))
     if link:
         out("  " + link.summary())
@@ -221,14 +351,18 @@ def start_mavlink(loop: OnlineLoop, params: LiveParameters, options, out=print):
 
     link = MavlinkLink(loop, params, options).start()
     who = f"system {options.sysid}" if options.sysid is not None else "the autopilot's system id"
-    out(f"mavlink: {options.url} as component 191 of {who}{', signed' if options.key else ''}; "
-        f"parameters {', '.join(params.names())}")
+    out(
+        f"mavlink: {options.url} as component 191 of {who}{', signed' if options.key else ''}; "
+        f"parameters {', '.join(params.names())}"
+    )
     return link
 
 
 def main(argv: list[str] | None = None, prog: str | None = None) -> int:
     """Parse the flags and run the online loop until the source ends or a signal stops it."""
     args = build_parser(prog).parse_args(argv)
-    logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s", stream=sys.stderr)
+    logging.basicConfig(
+        level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s", stream=sys.stderr
+    )
     run_online(args, args.source)
     return 0

@@ -87,8 +87,10 @@ def _skimage_image(name: str) -> np.ndarray:
     try:
         from skimage import data
     except ModuleNotFoundError:
-        raise VismemError("the texture ground and the objects need scikit-image (pip install scikit-image, "
-                          "in the dev extra)") from None
+        raise VismemError(
+            "the texture ground and the objects need scikit-image (pip install scikit-image, "
+            "in the dev extra)"
+        ) from None
     image = getattr(data, name)()
     if image.ndim == 2:
         image = np.stack([image] * 3, axis=2)
@@ -99,8 +101,10 @@ def ground_map(ground: str = "auto", images: str | os.PathLike | None = None) ->
     """The map the camera flies over (BGR, 720 rows) and what it was made of."""
     aero = find_aero(images) if ground in ("auto", "aero") else None
     if ground == "aero" and aero is None:
-        raise VismemError("aero1.jpg/aero3.jpg not found: apt-get download opencv-doc && dpkg-deb -x "
-                          "opencv-doc_*.deb ~/.cache/vismem/opencv-doc (or --images DIR, or --ground textures)")
+        raise VismemError(
+            "aero1.jpg/aero3.jpg not found: apt-get download opencv-doc && dpkg-deb -x "
+            "opencv-doc_*.deb ~/.cache/vismem/opencv-doc (or --images DIR, or --ground textures)"
+        )
     if aero is not None:
         tiles = [cv2.imread(str(path)) for path in aero]
         source = "opencv-doc " + " + ".join(path.name for path in aero)
@@ -108,8 +112,12 @@ def ground_map(ground: str = "auto", images: str | os.PathLike | None = None) ->
         tiles = [_skimage_image(name) for name in ("grass", "gravel", "coffee", "brick", "rocket", "chelsea")]
         source = "scikit-image grass, gravel, coffee, brick, rocket, chelsea"
     height = 480
-    tiles = [cv2.resize(tile, (round(tile.shape[1] * height / tile.shape[0]), height), interpolation=cv2.INTER_AREA)
-             for tile in tiles]
+    tiles = [
+        cv2.resize(
+            tile, (round(tile.shape[1] * height / tile.shape[0]), height), interpolation=cv2.INTER_AREA
+        )
+        for tile in tiles
+    ]
     strip = np.concatenate(tiles, axis=1)
     strip = cv2.resize(strip, (round(strip.shape[1] * 1.5), 720), interpolation=cv2.INTER_CUBIC)
     if strip.shape[1] < 1920:
@@ -129,8 +137,12 @@ def _objects(rng: np.random.Generator) -> list[tuple[str, np.ndarray]]:
         y0, y1, x0, x1 = box
         return image[y0:y1, x0:x1]
 
-    for label, name, box in (("cat", "chelsea", (20, 250, 80, 330)), ("cup", "coffee", (20, 330, 160, 470)),
-                             ("face", "astronaut", (30, 230, 150, 330)), ("rocket", "rocket", (100, 400, 260, 420))):
+    for label, name, box in (
+        ("cat", "chelsea", (20, 250, 80, 330)),
+        ("cup", "coffee", (20, 330, 160, 470)),
+        ("face", "astronaut", (30, 230, 150, 330)),
+        ("rocket", "rocket", (100, 400, 260, 420)),
+    ):
         image = crop(name, box)
         if image is not None:
             patches.append((label, image))
@@ -148,8 +160,11 @@ def _objects(rng: np.random.Generator) -> list[tuple[str, np.ndarray]]:
 def _paste(target: np.ndarray, patch: np.ndarray, cx: int, cy: int, size: int) -> None:
     """Paste ``patch`` scaled to ``size`` px (longest side) centred at (cx, cy), with feathered edges."""
     scale = size / max(patch.shape[:2])
-    patch = cv2.resize(patch, (max(2, round(patch.shape[1] * scale)), max(2, round(patch.shape[0] * scale))),
-                       interpolation=cv2.INTER_AREA)
+    patch = cv2.resize(
+        patch,
+        (max(2, round(patch.shape[1] * scale)), max(2, round(patch.shape[0] * scale))),
+        interpolation=cv2.INTER_AREA,
+    )
     h, w = patch.shape[:2]
     alpha = np.zeros((h, w), np.float32)
     cv2.ellipse(alpha, (w // 2, h // 2), (max(1, w // 2 - 1), max(1, h // 2 - 1)), 0, 0, 360, 1.0, -1)
@@ -197,8 +212,13 @@ def camera_path(frames: int) -> np.ndarray:
     return centres
 
 
-def aerial_survey(frames: int = FRAMES, ground: str = "auto", images: str | os.PathLike | None = None,
-                  seed: int = 0, objects: bool = True):
+def aerial_survey(
+    frames: int = FRAMES,
+    ground: str = "auto",
+    images: str | os.PathLike | None = None,
+    seed: int = 0,
+    objects: bool = True,
+):
     """Frames (BGR uint8, 320x240), labels (frame indices), the event list and the ground's source.
 
     ``objects=False`` leaves the objects out and changes nothing else (the same shake and noise).
@@ -253,8 +273,14 @@ def aerial_survey(frames: int = FRAMES, ground: str = "auto", images: str | os.P
     return out, labels, events, source
 
 
-def write_sequence(out_dir: str | os.PathLike, frames: int = FRAMES, ground: str = "auto",
-                   images: str | os.PathLike | None = None, seed: int = 0, name: str = "aerial_survey") -> dict:
+def write_sequence(
+    out_dir: str | os.PathLike,
+    frames: int = FRAMES,
+    ground: str = "auto",
+    images: str | os.PathLike | None = None,
+    seed: int = 0,
+    name: str = "aerial_survey",
+) -> dict:
     """Write NAME.mp4, NAME.labels.txt and NAME.json into ``out_dir``; returns their paths and the events."""
     from vismem.tools.labels import write_labels
 
@@ -269,31 +295,59 @@ def write_sequence(out_dir: str | os.PathLike, frames: int = FRAMES, ground: str
         writer.write(image)
     writer.release()
     labels_path = folder / f"{name}.labels.txt"
-    write_labels(labels_path, labels, comment=(
-        f"{name}.mp4 ({len(images_out)} frames, {VIEW[0]}x{VIEW[1]}, {FPS:g} fps), labelled by construction:\n"
-        "the frame each small object first appears, and the cut to an unseen region.\n"
-        f"ground: {source}; seed {seed}; made by python -m vismem.tools.sequences\n"
-        "frames 0-49 hover over the start ground (for --learn-frames :40)"))
-    meta = {"video": str(video), "labels": str(labels_path), "frames": len(images_out), "fps": FPS,
-            "size": list(VIEW), "ground": source, "seed": seed, "label_frames": labels,
-            "events": [asdict(event) for event in events]}
+    write_labels(
+        labels_path,
+        labels,
+        comment=(
+            f"{name}.mp4 ({len(images_out)} frames, {VIEW[0]}x{VIEW[1]}, {FPS:g} fps), "
+            "labelled by construction:\n"
+            "the frame each small object first appears, and the cut to an unseen region.\n"
+            f"ground: {source}; seed {seed}; made by python -m vismem.tools.sequences\n"
+            "frames 0-49 hover over the start ground (for --learn-frames :40)"
+        ),
+    )
+    meta = {
+        "video": str(video),
+        "labels": str(labels_path),
+        "frames": len(images_out),
+        "fps": FPS,
+        "size": list(VIEW),
+        "ground": source,
+        "seed": seed,
+        "label_frames": labels,
+        "events": [asdict(event) for event in events],
+    }
     (folder / f"{name}.json").write_text(json.dumps(meta, indent=2) + "\n")
     return meta
 
 
 def main(argv: list[str] | None = None, prog: str | None = None) -> int:
-    parser = argparse.ArgumentParser(prog=prog, description="Write a hard labelled test sequence (aerial survey).",
-                                     epilog=__doc__.split("\n\n", 1)[1], formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--out", type=Path, default=Path("runs/sequences"), help="output folder (default runs/sequences)")
-    parser.add_argument("--frames", type=int, default=FRAMES, help=f"sequence length, 60..{FRAMES} (default {FRAMES})")
-    parser.add_argument("--ground", choices=("auto", "aero", "textures"), default="auto",
-                        help="aerial photos of opencv-doc (aero), scikit-image textures, or aero if found (auto)")
+    parser = argparse.ArgumentParser(
+        prog=prog,
+        description="Write a hard labelled test sequence (aerial survey).",
+        epilog=__doc__.split("\n\n", 1)[1],
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    parser.add_argument(
+        "--out", type=Path, default=Path("runs/sequences"), help="output folder (default runs/sequences)"
+    )
+    parser.add_argument(
+        "--frames", type=int, default=FRAMES, help=f"sequence length, 60..{FRAMES} (default {FRAMES})"
+    )
+    parser.add_argument(
+        "--ground",
+        choices=("auto", "aero", "textures"),
+        default="auto",
+        help="aerial photos of opencv-doc (aero), scikit-image textures, or aero if found (auto)",
+    )
     parser.add_argument("--images", help="folder holding aero1.jpg and aero3.jpg")
     parser.add_argument("--seed", type=int, default=0)
     args = parser.parse_args(argv)
     meta = write_sequence(args.out, args.frames, args.ground, args.images, args.seed)
-    print(f"wrote {meta['video']} ({meta['frames']} frames, ground: {meta['ground']}) and {meta['labels']} "
-          f"(labels {meta['label_frames']})")
+    print(
+        f"wrote {meta['video']} ({meta['frames']} frames, ground: {meta['ground']}) and {meta['labels']} "
+        f"(labels {meta['label_frames']})"
+    )
     return 0
 
 

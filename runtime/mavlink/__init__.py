@@ -33,5 +33,14 @@ from vismem.runtime.mavlink.messages import statustext_chunks
 from vismem.runtime.mavlink.protocol import CMD_MARK_UNINTERESTING, CMD_RESET_MEMORY
 from vismem.runtime.mavlink.transport import COMPONENT_ID, MavlinkOptions, load_key, parse_url, passphrase_key
 
-__all__ = ["MavlinkLink", "MavlinkOptions", "parse_url", "load_key", "passphrase_key", "statustext_chunks",
-           "COMPONENT_ID", "CMD_RESET_MEMORY", "CMD_MARK_UNINTERESTING"]
+__all__ = [
+    "MavlinkLink",
+    "MavlinkOptions",
+    "parse_url",
+    "load_key",
+    "passphrase_key",
+    "statustext_chunks",
+    "COMPONENT_ID",
+    "CMD_RESET_MEMORY",
+    "CMD_MARK_UNINTERESTING",
+]

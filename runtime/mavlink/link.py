@@ -6,7 +6,8 @@ from __future__ import annotations
 import math
 import time
 from collections import Counter
-from typing import TYPE_CHECKING, Any, Callable
+from collections.abc import Callable
+from typing import TYPE_CHECKING, Any
 
 from vismem.runtime.mavlink.messages import describe, event_messages, heartbeat, score_value
 from vismem.runtime.mavlink.protocol import Autopilot, Captures, Protocol
@@ -33,12 +34,34 @@ class MavlinkLink:
     listeners and starts its two threads; ``close()`` stops them (bounded).
     """
 
-    COUNTERS = ("sent", "dropped", "send_errors", "received", "rejected", "malformed", "unexpected", "errors",
-                "open_failures", "link_errors", "autopilot_lost", "stream_requests", "stream_acks",
-                "param_sets", "param_refused", "commands", "unsupported_commands", "resends")
+    COUNTERS = (
+        "sent",
+        "dropped",
+        "send_errors",
+        "received",
+        "rejected",
+        "malformed",
+        "unexpected",
+        "errors",
+        "open_failures",
+        "link_errors",
+        "autopilot_lost",
+        "stream_requests",
+        "stream_acks",
+        "param_sets",
+        "param_refused",
+        "commands",
+        "unsupported_commands",
+        "resends",
+    )
 
-    def __init__(self, loop: Any, params: LiveParameters, options: MavlinkOptions,
-                 clock: Callable[[], float] = time.monotonic) -> None:
+    def __init__(
+        self,
+        loop: Any,
+        params: LiveParameters,
+        options: MavlinkOptions,
+        clock: Callable[[], float] = time.monotonic,
+    ) -> None:
         self.loop = loop
         self.params = params
         self.options = options
@@ -50,8 +73,9 @@ class MavlinkLink:
         self.transport = Transport(options, self.stats, heartbeat, clock)
         self.captures = Captures()
         self.autopilot = Autopilot(self.transport, self.vehicle, options, self.stats, self._audit, clock)
-        self.protocol = Protocol(self.transport, loop, params, self.autopilot, self.captures, self.stats,
-                                 self._audit)
+        self.protocol = Protocol(
+            self.transport, loop, params, self.autopilot, self.captures, self.stats, self._audit
+        )
         self._boot = clock()
         self._image_index = 0
         self._statustext_id = 0
@@ -74,14 +98,19 @@ class MavlinkLink:
     def summary(self) -> str:
         """One line for the end of a run."""
         s = self.stats
-        autopilot = (f"autopilot {self.vehicle.system_id} ({'lost' if self.autopilot.lost else 'heard'}, "
-                     f"{s['autopilot_lost']} heartbeat gaps, streams requested {s['stream_requests']}x)"
-                     if self.autopilot.heard else "no autopilot heard")
-        return (f"mavlink   {self.options.url} as {self.transport.sysid}:{COMPONENT_ID} "
-                f"({self.autopilot.sysid_source} system id{', signed' if self.options.key else ''}): "
-                f"sent {s['sent']}, dropped {self.transport.queue.dropped} (queue full), "
-                f"received {s['received']}, rejected {s['rejected']} (signing), malformed {s['malformed']}, "
-                f"unexpected {s['unexpected']}; {autopilot}")
+        autopilot = (
+            f"autopilot {self.vehicle.system_id} ({'lost' if self.autopilot.lost else 'heard'}, "
+            f"{s['autopilot_lost']} heartbeat gaps, streams requested {s['stream_requests']}x)"
+            if self.autopilot.heard
+            else "no autopilot heard"
+        )
+        return (
+            f"mavlink   {self.options.url} as {self.transport.sysid}:{COMPONENT_ID} "
+            f"({self.autopilot.sysid_source} system id{', signed' if self.options.key else ''}): "
+            f"sent {s['sent']}, dropped {self.transport.queue.dropped} (queue full), "
+            f"received {s['received']}, rejected {s['rejected']} (signing), malformed {s['malformed']}, "
+            f"unexpected {s['unexpected']}; {autopilot}"
+        )
 
     def counters(self) -> dict[str, int]:
         """All counters (those of ``COUNTERS`` always present), the queue's drops included: a snapshot."""
@@ -104,8 +133,14 @@ class MavlinkLink:
             image_index = self._image_index
             self._image_index += 1
             self._statustext_id = self._statustext_id % 65535 + 1
-            sent = event_messages(result, image_index, self.vehicle.fix(), self._boot_ms(now),
-                                  self.vehicle.utc_us(), self._statustext_id)
+            sent = event_messages(
+                result,
+                image_index,
+                self.vehicle.fix(),
+                self._boot_ms(now),
+                self.vehicle.utc_us(),
+                self._statustext_id,
+            )
             self.captures.add(image_index, sent[0])
             outgoing += sent
         if not outgoing:
@@ -113,8 +148,9 @@ class MavlinkLink:
         described = [describe(message) for message in outgoing]  # before the sender thread has them
         for message in outgoing:
             self.transport.send(message)
-        self.loop.publish(MessageRecord(time.time(), described, frame=int(result.frame.index),
-                                        image_index=image_index))
+        self.loop.publish(
+            MessageRecord(time.time(), described, frame=int(result.frame.index), image_index=image_index)
+        )
 
     def _boot_ms(self, now: float) -> int:
         return int((now - self._boot) * 1e3) & 0xFFFFFFFF

@@ -22,8 +22,18 @@ if TYPE_CHECKING:
     from vismem.runtime.loop import FrameResult
     from vismem.runtime.mavlink_params import LiveParameters
 
-__all__ = ["statustext_chunks", "describe", "heartbeat", "score_value", "event_text", "event_messages",
-           "camera_image_captured", "param_value", "command_ack", "message_interval"]
+__all__ = [
+    "statustext_chunks",
+    "describe",
+    "heartbeat",
+    "score_value",
+    "event_text",
+    "event_messages",
+    "camera_image_captured",
+    "param_value",
+    "command_ack",
+    "message_interval",
+]
 
 STATUSTEXT_LENGTH = 50
 FILE_URL_LENGTH = 205
@@ -36,11 +46,12 @@ def statustext_chunks(text: str, severity: int = mavlink.MAV_SEVERITY_INFO, chun
     data = text.encode("ascii", errors="replace")
     if len(data) <= STATUSTEXT_LENGTH:
         return [mavlink.MAVLink_statustext_message(severity, data, 0, 0)]
-    pieces = [data[i:i + STATUSTEXT_LENGTH] for i in range(0, len(data), STATUSTEXT_LENGTH)]
+    pieces = [data[i : i + STATUSTEXT_LENGTH] for i in range(0, len(data), STATUSTEXT_LENGTH)]
     if len(pieces[-1]) == STATUSTEXT_LENGTH:
         pieces.append(b"")
-    return [mavlink.MAVLink_statustext_message(severity, piece, chunk_id, seq)
-            for seq, piece in enumerate(pieces)]
+    return [
+        mavlink.MAVLink_statustext_message(severity, piece, chunk_id, seq) for seq, piece in enumerate(pieces)
+    ]
 
 
 def describe(message: Any) -> dict[str, Any]:
@@ -58,8 +69,9 @@ def describe(message: Any) -> dict[str, Any]:
 
 def heartbeat() -> Any:
     """This component's HEARTBEAT: an onboard controller, no autopilot, active."""
-    return mavlink.MAVLink_heartbeat_message(mavlink.MAV_TYPE_ONBOARD_CONTROLLER,
-                                             mavlink.MAV_AUTOPILOT_INVALID, 0, 0, mavlink.MAV_STATE_ACTIVE, 3)
+    return mavlink.MAVLink_heartbeat_message(
+        mavlink.MAV_TYPE_ONBOARD_CONTROLLER, mavlink.MAV_AUTOPILOT_INVALID, 0, 0, mavlink.MAV_STATE_ACTIVE, 3
+    )
 
 
 def score_value(boot_ms: int, score: float) -> Any:
@@ -71,8 +83,9 @@ def score_value(boot_ms: int, score: float) -> Any:
 # an interesting frame
 
 
-def event_text(frame: int, score: float, image_index: int, geotag: Geotag | None,
-               fix: tuple[PositionFix, float] | None) -> str:
+def event_text(
+    frame: int, score: float, image_index: int, geotag: Geotag | None, fix: tuple[PositionFix, float] | None
+) -> str:
     """The STATUSTEXT of an event: where it was taken, or why it is not geotagged."""
     if geotag is not None:
         where = f"at {geotag.lat_deg:.7f},{geotag.lon_deg:.7f} {geotag.relative_alt_m:.1f}m"
@@ -83,8 +96,9 @@ def event_text(frame: int, score: float, image_index: int, geotag: Geotag | None
     return f"vismem: interesting frame {frame} (score {score:.2f}) image {image_index} {where}"
 
 
-def camera_image_captured(boot_ms: int, utc_us: int, geotag: Geotag | None, image_index: int,
-                          image_path: Any) -> Any:
+def camera_image_captured(
+    boot_ms: int, utc_us: int, geotag: Geotag | None, image_index: int, image_path: Any
+) -> Any:
     """The CAMERA_IMAGE_CAPTURED of an event; lat/lon/alt 0 when the frame has no geotag."""
     if geotag is None:
         lat = lon = alt = relative_alt = 0
@@ -92,19 +106,29 @@ def camera_image_captured(boot_ms: int, utc_us: int, geotag: Geotag | None, imag
         lat, lon = round(geotag.lat_deg * 1e7), round(geotag.lon_deg * 1e7)
         alt, relative_alt = round(geotag.alt_m * 1e3), round(geotag.relative_alt_m * 1e3)
     url = _file_url(image_path)
-    return mavlink.MAVLink_camera_image_captured_message(boot_ms, utc_us, 0, lat, lon, alt, relative_alt,
-                                                         [math.nan] * 4, image_index, 1, url.encode("ascii"))
+    return mavlink.MAVLink_camera_image_captured_message(
+        boot_ms, utc_us, 0, lat, lon, alt, relative_alt, [math.nan] * 4, image_index, 1, url.encode("ascii")
+    )
 
 
-def event_messages(result: FrameResult, image_index: int, fix: tuple[PositionFix, float] | None, boot_ms: int,
-                   utc_us: int, chunk_id: int) -> list:
+def event_messages(
+    result: FrameResult,
+    image_index: int,
+    fix: tuple[PositionFix, float] | None,
+    boot_ms: int,
+    utc_us: int,
+    chunk_id: int,
+) -> list:
     """CAMERA_IMAGE_CAPTURED, the STATUSTEXT chunk(s) and NAMED_VALUE_INT ``INT_FRAME`` of an event,
     in that order. ``fix`` is the vehicle's latest position and its age (for the text)."""
     frame = int(result.frame.index)
     capture = camera_image_captured(boot_ms, utc_us, result.geotag, image_index, result.image_path)
     text = event_text(frame, result.score, image_index, result.geotag, fix)
-    return [capture, *statustext_chunks(text, chunk_id=chunk_id),
-            mavlink.MAVLink_named_value_int_message(boot_ms, b"INT_FRAME", frame)]
+    return [
+        capture,
+        *statustext_chunks(text, chunk_id=chunk_id),
+        mavlink.MAVLink_named_value_int_message(boot_ms, b"INT_FRAME", frame),
+    ]
 
 
 def _file_url(path: Any) -> str:
@@ -123,18 +147,30 @@ def _file_url(path: Any) -> str:
 
 def param_value(params: LiveParameters, name: str) -> Any:
     """PARAM_VALUE of one live parameter (every one REAL32)."""
-    return mavlink.MAVLink_param_value_message(name.encode("ascii"), params.get(name),
-                                               mavlink.MAV_PARAM_TYPE_REAL32, len(params), params.index(name))
+    return mavlink.MAVLink_param_value_message(
+        name.encode("ascii"), params.get(name), mavlink.MAV_PARAM_TYPE_REAL32, len(params), params.index(name)
+    )
 
 
 def command_ack(command: Any, result: int) -> Any:
     """COMMAND_ACK of a COMMAND_LONG/COMMAND_INT, addressed to its sender."""
-    return mavlink.MAVLink_command_ack_message(command.command, result, 0, 0, command.get_srcSystem(),
-                                               command.get_srcComponent())
+    return mavlink.MAVLink_command_ack_message(
+        command.command, result, 0, 0, command.get_srcSystem(), command.get_srcComponent()
+    )
 
 
 def message_interval(target_system: int, message_id: int, interval_s: float) -> Any:
     """MAV_CMD_SET_MESSAGE_INTERVAL to the autopilot: stream ``message_id`` every ``interval_s``."""
     return mavlink.MAVLink_command_long_message(
-        target_system, mavlink.MAV_COMP_ID_AUTOPILOT1, mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, 0,
-        float(message_id), float(int(interval_s * 1e6)), 0, 0, 0, 0, 0)
+        target_system,
+        mavlink.MAV_COMP_ID_AUTOPILOT1,
+        mavlink.MAV_CMD_SET_MESSAGE_INTERVAL,
+        0,
+        float(message_id),
+        float(int(interval_s * 1e6)),
+        0,
+        0,
+        0,
+        0,
+        0,
+    )

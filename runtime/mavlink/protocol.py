@@ -28,7 +28,8 @@ import logging
 import math
 import threading
 from collections import Counter, OrderedDict
-from typing import Any, Callable
+from collections.abc import Callable
+from typing import Any
 
 from vismem.runtime.mavlink.messages import command_ack, describe, heartbeat, message_interval, param_value
 from vismem.runtime.mavlink.transport import COMPONENT_ID, MavlinkOptions, Transport, mavlink
@@ -43,12 +44,21 @@ CMD_RESET_MEMORY = mavlink.MAV_CMD_USER_1  # 31010
 CMD_MARK_UNINTERESTING = mavlink.MAV_CMD_USER_2  # 31011
 STREAM_RETRY_S = 5.0
 KEPT_IMAGES = 1000  # captures kept for MAV_CMD_REQUEST_MESSAGE re-sends
-_NOT_AUTOPILOTS = frozenset({mavlink.MAV_TYPE_GCS, mavlink.MAV_TYPE_ONBOARD_CONTROLLER,
-                             mavlink.MAV_TYPE_GIMBAL, mavlink.MAV_TYPE_ADSB, mavlink.MAV_TYPE_CAMERA})
+_NOT_AUTOPILOTS = frozenset(
+    {
+        mavlink.MAV_TYPE_GCS,
+        mavlink.MAV_TYPE_ONBOARD_CONTROLLER,
+        mavlink.MAV_TYPE_GIMBAL,
+        mavlink.MAV_TYPE_ADSB,
+        mavlink.MAV_TYPE_CAMERA,
+    }
+)
 _UNKNOWN = getattr(mavlink, "MAVLink_unknown", ())  # a message id this dialect does not know
-_RESULT_NAMES = {value: name for name, value in vars(mavlink).items()
-                 if name.startswith("MAV_RESULT_") and isinstance(value, int)
-                 and name != "MAV_RESULT_ENUM_END"}
+_RESULT_NAMES = {
+    value: name
+    for name, value in vars(mavlink).items()
+    if name.startswith("MAV_RESULT_") and isinstance(value, int) and name != "MAV_RESULT_ENUM_END"
+}
 
 #: ``audit(what, **details)``: an AuditRecord, written on the loop thread (callable from any thread).
 Audit = Callable[..., None]
@@ -95,8 +105,15 @@ class Autopilot:
     """The autopilot this component serves: heard by its HEARTBEAT, its streams requested, its
     system id, position and clock fed into the vehicle state (``vehicle.system_id`` is its id)."""
 
-    def __init__(self, transport: Transport, vehicle: VehicleState, options: MavlinkOptions,
-                 stats: Counter[str], audit: Audit, clock: Callable[[], float]) -> None:
+    def __init__(
+        self,
+        transport: Transport,
+        vehicle: VehicleState,
+        options: MavlinkOptions,
+        stats: Counter[str],
+        audit: Audit,
+        clock: Callable[[], float],
+    ) -> None:
         self.transport = transport
         self.vehicle = vehicle
         self.options = options
@@ -115,8 +132,11 @@ class Autopilot:
 
     def on_heartbeat(self, message: Any) -> None:
         system, component = message.get_srcSystem(), message.get_srcComponent()
-        if (component != mavlink.MAV_COMP_ID_AUTOPILOT1 or message.autopilot == mavlink.MAV_AUTOPILOT_INVALID
-                or message.type in _NOT_AUTOPILOTS):
+        if (
+            component != mavlink.MAV_COMP_ID_AUTOPILOT1
+            or message.autopilot == mavlink.MAV_AUTOPILOT_INVALID
+            or message.type in _NOT_AUTOPILOTS
+        ):
             return
         if self.options.sysid is not None and system != self.options.sysid:
             return
@@ -125,8 +145,12 @@ class Autopilot:
             self.vehicle.system_id = system
             if self.options.sysid is None:
                 self.transport.sysid, self.sysid_source = system, "learned"
-            _LOG.info("MAVLink: autopilot %s heard; this component is %s:%s", system, self.transport.sysid,
-                      COMPONENT_ID)
+            _LOG.info(
+                "MAVLink: autopilot %s heard; this component is %s:%s",
+                system,
+                self.transport.sysid,
+                COMPONENT_ID,
+            )
         elif system != self.vehicle.system_id:
             return
         now = self.clock()
@@ -149,15 +173,20 @@ class Autopilot:
 
     def on_command_ack(self, message: Any) -> None:
         """The autopilot's answer to a stream request."""
-        if (addressed(message, self.transport.sysid, broadcast=True)
-                and message.command == mavlink.MAV_CMD_SET_MESSAGE_INTERVAL):
+        if (
+            addressed(message, self.transport.sysid, broadcast=True)
+            and message.command == mavlink.MAV_CMD_SET_MESSAGE_INTERVAL
+        ):
             accepted = message.result == mavlink.MAV_RESULT_ACCEPTED
             self.stats["stream_acks" if accepted else "stream_refusals"] += 1
 
     def sent_it(self, message: Any) -> bool:
         """Whether the autopilot (component 1 of its system) sent ``message``."""
-        return (self.vehicle.system_id is not None and message.get_srcSystem() == self.vehicle.system_id
-                and message.get_srcComponent() == mavlink.MAV_COMP_ID_AUTOPILOT1)
+        return (
+            self.vehicle.system_id is not None
+            and message.get_srcSystem() == self.vehicle.system_id
+            and message.get_srcComponent() == mavlink.MAV_COMP_ID_AUTOPILOT1
+        )
 
     def periodic(self, now: float) -> None:
         """Notice a lost heartbeat; request the streams again while no position comes."""
@@ -167,8 +196,9 @@ class Autopilot:
         if not self.lost and now - seen > self.options.heartbeat_gap_s:
             self.lost = True
             self.stats["autopilot_lost"] += 1
-            _LOG.warning("MAVLink: no heartbeat from autopilot %s for %.1f s", self.vehicle.system_id,
-                         now - seen)
+            _LOG.warning(
+                "MAVLink: no heartbeat from autopilot %s for %.1f s", self.vehicle.system_id, now - seen
+            )
             self.audit("link", note="autopilot heartbeat lost", silent_s=round(now - seen, 2))
             return
         if self.lost or self._last_stream_request is None:
@@ -184,8 +214,10 @@ class Autopilot:
         self.stats["stream_requests"] += 1
         target = self.vehicle.system_id or self.transport.sysid
         sent = []
-        streams = ((mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT, self.options.position_interval_s),
-                   (mavlink.MAVLINK_MSG_ID_SYSTEM_TIME, self.options.time_interval_s))
+        streams = (
+            (mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT, self.options.position_interval_s),
+            (mavlink.MAVLINK_MSG_ID_SYSTEM_TIME, self.options.time_interval_s),
+        )
         for message_id, interval in streams:
             command = message_interval(target, message_id, interval)
             self.transport.send(command)
@@ -197,8 +229,16 @@ class Protocol:
     """Everything received: counted, filtered (our own echoes, other targets) and dispatched to the
     autopilot tracking, the PARAM protocol and the commands."""
 
-    def __init__(self, transport: Transport, loop: Any, params: LiveParameters, autopilot: Autopilot,
-                 captures: Captures, stats: Counter[str], audit: Audit) -> None:
+    def __init__(
+        self,
+        transport: Transport,
+        loop: Any,
+        params: LiveParameters,
+        autopilot: Autopilot,
+        captures: Captures,
+        stats: Counter[str],
+        audit: Audit,
+    ) -> None:
         self.transport = transport
         self.loop = loop
         self.params = params
@@ -286,8 +326,14 @@ class Protocol:
                 self._refuse(name, value, str(error), source)
                 return
             self.stats["param_sets"] += 1
-            self.loop.audit("param", name=name, value=now, previous=previous, source=source,
-                            mavlink=[self._send_value(name)])
+            self.loop.audit(
+                "param",
+                name=name,
+                value=now,
+                previous=previous,
+                source=source,
+                mavlink=[self._send_value(name)],
+            )
 
         self.loop.post(apply)
 
@@ -295,8 +341,15 @@ class Protocol:
         self.stats["param_refused"] += 1
         _LOG.warning("MAVLink PARAM_SET refused: %s", problem)
         reply = self._send_value(name)
-        self.audit("param", name=name, requested=value, refused=problem, value=self.params.get(name),
-                   source=source, mavlink=[reply])
+        self.audit(
+            "param",
+            name=name,
+            requested=value,
+            refused=problem,
+            value=self.params.get(name),
+            source=source,
+            mavlink=[reply],
+        )
 
     # ------------------------------------------------------------------ commands
 
@@ -310,15 +363,21 @@ class Protocol:
             return
         command = message.command
         known = mavlink.enums.get("MAV_CMD", {}).get(command)
-        details: dict[str, Any] = {"command": command, "name": known.name if known else str(command),
-                                   "source": _source(message)}
+        details: dict[str, Any] = {
+            "command": command,
+            "name": known.name if known else str(command),
+            "source": _source(message),
+        }
         if command == CMD_RESET_MEMORY:
             self._on_loop(message, lambda: self.loop.reset_memory(), {**details, "name": "reset memory"})
         elif command == CMD_MARK_UNINTERESTING:
             count = message.param1
             frames = int(count) if math.isfinite(count) and count >= 1 else None
-            self._on_loop(message, lambda: self.loop.mark_uninteresting(frames),
-                          {**details, "name": "mark the current scene uninteresting"})
+            self._on_loop(
+                message,
+                lambda: self.loop.mark_uninteresting(frames),
+                {**details, "name": "mark the current scene uninteresting"},
+            )
         elif command == mavlink.MAV_CMD_REQUEST_MESSAGE:
             self._on_request_message(message, {**details, "name": "request message"})
         else:
@@ -340,8 +399,9 @@ class Protocol:
                 extra = {"frames_written": outcome} if outcome is not None else {}
             self.stats["commands"] += 1
             ack = self._ack(message, result)
-            self.loop.audit("command", **details, **extra, result=_RESULT_NAMES.get(result, result),
-                            mavlink=[ack])
+            self.loop.audit(
+                "command", **details, **extra, result=_RESULT_NAMES.get(result, result), mavlink=[ack]
+            )
 
         self.loop.post(run)
 
@@ -356,8 +416,13 @@ class Protocol:
             ack = self._ack(message, mavlink.MAV_RESULT_ACCEPTED)
             self.transport.send(capture)
             self.stats["resends"] += 1
-            self.audit("command", **details, image_index=index, result="MAV_RESULT_ACCEPTED",
-                       mavlink=[ack, describe(capture)])
+            self.audit(
+                "command",
+                **details,
+                image_index=index,
+                result="MAV_RESULT_ACCEPTED",
+                mavlink=[ack, describe(capture)],
+            )
         elif wanted == mavlink.MAVLINK_MSG_ID_HEARTBEAT:
             ack = self._ack(message, mavlink.MAV_RESULT_ACCEPTED)
             self.transport.send(heartbeat())
@@ -365,5 +430,6 @@ class Protocol:
         else:
             self.stats["unsupported_commands"] += 1
             ack = self._ack(message, mavlink.MAV_RESULT_UNSUPPORTED)
-            self.audit("command", **details, message_id=wanted, result="MAV_RESULT_UNSUPPORTED",
-                       mavlink=[ack])
+            self.audit(
+                "command", **details, message_id=wanted, result="MAV_RESULT_UNSUPPORTED", mavlink=[ack]
+            )

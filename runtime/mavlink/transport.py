@@ -18,9 +18,10 @@ import re
 import threading
 import time
 from collections import Counter, deque
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 os.environ["MAVLINK20"] = "1"  # before pymavlink is imported: MAVLink 2 (signing, chunked STATUSTEXT)
 
@@ -32,8 +33,17 @@ if mavutil.mavlink.WIRE_PROTOCOL_VERSION != "2.0":  # pymavlink was imported bef
     mavutil.set_dialect(mavutil.current_dialect)
 mavlink = mavutil.mavlink
 
-__all__ = ["mavlink", "COMPONENT_ID", "DEFAULT_SYSID", "MavlinkOptions", "parse_url", "passphrase_key",
-           "load_key", "DropOldestQueue", "Transport"]
+__all__ = [
+    "mavlink",
+    "COMPONENT_ID",
+    "DEFAULT_SYSID",
+    "MavlinkOptions",
+    "parse_url",
+    "passphrase_key",
+    "load_key",
+    "DropOldestQueue",
+    "Transport",
+]
 
 _LOG = logging.getLogger("vismem.mavlink")
 
@@ -60,8 +70,10 @@ def parse_url(url: str) -> tuple[str, int | None]:
             raise VismemError(f"--mavlink {url}: expected {scheme}:HOST:PORT, e.g. udpout:127.0.0.1:14550")
         return text, None
     if re.match(r"^[a-z]+://", text) or (":" in text and not text.startswith(("/", "COM"))):
-        raise VismemError(f"--mavlink {url}: not a pymavlink link; use udpout:HOST:PORT, udpin:HOST:PORT, "
-                          "tcp:HOST:PORT or a serial device (/dev/ttyACM0 or /dev/ttyACM0,BAUD)")
+        raise VismemError(
+            f"--mavlink {url}: not a pymavlink link; use udpout:HOST:PORT, udpin:HOST:PORT, "
+            "tcp:HOST:PORT or a serial device (/dev/ttyACM0 or /dev/ttyACM0,BAUD)"
+        )
     device, baud = text, 57600
     if "," in text:
         device, _, rate = text.rpartition(",")
@@ -199,8 +211,13 @@ class Transport:
     link_errors, errors). ``heartbeat()`` builds the HEARTBEAT the sender sends every second.
     """
 
-    def __init__(self, options: MavlinkOptions, stats: Counter[str], heartbeat: Callable[[], Any],
-                 clock: Callable[[], float] = time.monotonic) -> None:
+    def __init__(
+        self,
+        options: MavlinkOptions,
+        stats: Counter[str],
+        heartbeat: Callable[[], Any],
+        clock: Callable[[], float] = time.monotonic,
+    ) -> None:
         self.options = options
         self.device, self.baud = parse_url(options.url)
         self.sysid = int(options.sysid) if options.sysid is not None else DEFAULT_SYSID
@@ -219,8 +236,10 @@ class Transport:
     def start(self, on_message: Callable[[Any], None], on_idle: Callable[[float], None]) -> None:
         """Start both threads; the receiver calls ``on_message(message)`` for each message and
         ``on_idle(now)`` after each and whenever the link is quiet."""
-        for name, target, args in (("mavlink-receive", self._receive_loop, (on_message, on_idle)),
-                                   ("mavlink-send", self._send_loop, ())):
+        for name, target, args in (
+            ("mavlink-receive", self._receive_loop, (on_message, on_idle)),
+            ("mavlink-send", self._send_loop, ()),
+        ):
             thread = threading.Thread(target=target, args=args, name=name, daemon=True)
             thread.start()
             self._threads.append(thread)
@@ -314,8 +333,12 @@ class Transport:
         except Exception as error:
             message = f"{type(error).__name__}: {error}"
             if message != self._open_error:
-                _LOG.warning("MAVLink link %s cannot be opened (%s); retrying every %.0f s",
-                             self.options.url, message, self.options.reconnect_s)
+                _LOG.warning(
+                    "MAVLink link %s cannot be opened (%s); retrying every %.0f s",
+                    self.options.url,
+                    message,
+                    self.options.reconnect_s,
+                )
                 self._open_error = message
             self.stats["open_failures"] += 1
             return now + self.options.reconnect_s

@@ -5,8 +5,8 @@ Each is written with the one atomic-write helper, so a browser never opens half 
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Sequence
 
 from vismem.core.files import write_atomic
 from vismem.runtime.vehicle import Geotag
@@ -23,8 +23,9 @@ def _save_figure(figure, path: Path) -> None:
     import matplotlib.pyplot as plt
 
     def draw(temporary: Path) -> None:
-        figure.savefig(temporary, format="png", metadata={"Software": None}, bbox_inches="tight",
-                       pad_inches=0.12)
+        figure.savefig(
+            temporary, format="png", metadata={"Software": None}, bbox_inches="tight", pad_inches=0.12
+        )
 
     try:
         write_atomic(path, draw, what="report figure")
@@ -78,18 +79,42 @@ def _event_marks(axis, run: RunData, xs: list[float] | None, label: str, offset:
     filled = [i for i, g in enumerate(tagged) if g or not some]
     hollow = [i for i, g in enumerate(tagged) if some and not g]
     if filled:
-        axis.scatter([event_x[i] for i in filled], [event_y[i] for i in filled], s=42, color="#d62728",
-                     edgecolor="black", linewidth=0.6, zorder=4,
-                     label="event (geotagged)" if some else "event")
+        axis.scatter(
+            [event_x[i] for i in filled],
+            [event_y[i] for i in filled],
+            s=42,
+            color="#d62728",
+            edgecolor="black",
+            linewidth=0.6,
+            zorder=4,
+            label="event (geotagged)" if some else "event",
+        )
     if hollow:
-        axis.scatter([event_x[i] for i in hollow], [event_y[i] for i in hollow], s=42, facecolor="white",
-                     edgecolor="#d62728", linewidth=1.4, zorder=4, label="event (not geotagged)")
+        axis.scatter(
+            [event_x[i] for i in hollow],
+            [event_y[i] for i in hollow],
+            s=42,
+            facecolor="white",
+            edgecolor="#d62728",
+            linewidth=1.4,
+            zorder=4,
+            label="event (not geotagged)",
+        )
     every = max(1, math.ceil(len(event_x) / 30))  # at most ~30 numbers: the thumbnails list them all
     for i, (x, y, number) in enumerate(zip(event_x, event_y, numbers)):
         if i % every == 0:
-            axis.annotate(str(number), (x, y), xytext=(0, 7), textcoords="offset points", ha="center",
-                          fontsize=8, fontweight="bold", color="#8b0000", zorder=5,
-                          path_effects=[patheffects.withStroke(linewidth=2.5, foreground="white")])
+            axis.annotate(
+                str(number),
+                (x, y),
+                xytext=(0, 7),
+                textcoords="offset points",
+                ha="center",
+                fontsize=8,
+                fontweight="bold",
+                color="#8b0000",
+                zorder=5,
+                path_effects=[patheffects.withStroke(linewidth=2.5, foreground="white")],
+            )
     return event_y
 
 
@@ -146,13 +171,36 @@ class _LocalFrame:
 def _draw_track(axis, run: RunData, local: _LocalFrame) -> None:
     track = run.track
     joined = " (joining the event positions)" if run.track_source == "event positions" else ""
-    axis.plot([local.east(p.lon_deg) for p in track], [local.north(p.lat_deg) for p in track],
-              color="#4c72b0", linewidth=1.8, alpha=0.85, zorder=2, label="track" + joined)
+    axis.plot(
+        [local.east(p.lon_deg) for p in track],
+        [local.north(p.lat_deg) for p in track],
+        color="#4c72b0",
+        linewidth=1.8,
+        alpha=0.85,
+        zorder=2,
+        label="track" + joined,
+    )
     first, last = track[0], track[-1]
-    axis.scatter([local.east(first.lon_deg)], [local.north(first.lat_deg)], marker="^", s=70, color="#2ca02c",
-                 edgecolor="black", zorder=3, label="start")
-    axis.scatter([local.east(last.lon_deg)], [local.north(last.lat_deg)], marker="s", s=55, color="#555555",
-                 edgecolor="black", zorder=3, label="end")
+    axis.scatter(
+        [local.east(first.lon_deg)],
+        [local.north(first.lat_deg)],
+        marker="^",
+        s=70,
+        color="#2ca02c",
+        edgecolor="black",
+        zorder=3,
+        label="start",
+    )
+    axis.scatter(
+        [local.east(last.lon_deg)],
+        [local.north(last.lat_deg)],
+        marker="s",
+        s=55,
+        color="#555555",
+        edgecolor="black",
+        zorder=3,
+        label="end",
+    )
 
 
 def _draw_events(figure, axis, run: RunData, local: _LocalFrame) -> tuple[list[float], list[float], list]:
@@ -170,17 +218,44 @@ def _draw_events(figure, axis, run: RunData, local: _LocalFrame) -> tuple[list[f
     ys = [local.north(e.geotag.lat_deg) for e in events]  # type: ignore[union-attr]
     if high - low > 1e-9:
         sizes = [smallest + (biggest - smallest) * (v - low) / (high - low) for v in levels]
-        cloud = axis.scatter(xs, ys, s=sizes, c=levels, cmap="plasma", vmin=low, vmax=high,
-                             edgecolor="black", linewidth=0.8, alpha=0.85, zorder=4)
+        cloud = axis.scatter(
+            xs,
+            ys,
+            s=sizes,
+            c=levels,
+            cmap="plasma",
+            vmin=low,
+            vmax=high,
+            edgecolor="black",
+            linewidth=0.8,
+            alpha=0.85,
+            zorder=4,
+        )
         bar = figure.colorbar(cloud, ax=axis, shrink=0.7, pad=0.01)
         bar.set_label("level at the event")
         what = "event, numbered (size, colour: level)"
     else:  # one level for all: nothing to scale by
-        axis.scatter(xs, ys, s=(smallest + biggest) / 2.0, color="#cc4778", edgecolor="black", linewidth=0.8,
-                     alpha=0.85, zorder=4)
+        axis.scatter(
+            xs,
+            ys,
+            s=(smallest + biggest) / 2.0,
+            color="#cc4778",
+            edgecolor="black",
+            linewidth=0.8,
+            alpha=0.85,
+            zorder=4,
+        )
         what = f"event, numbered (level {low:.3f})"
-    handle = Line2D([], [], linestyle="", marker="o", markersize=10, markerfacecolor="#cc4778",
-                    markeredgecolor="black", label=what)
+    handle = Line2D(
+        [],
+        [],
+        linestyle="",
+        marker="o",
+        markersize=10,
+        markerfacecolor="#cc4778",
+        markeredgecolor="black",
+        label=what,
+    )
     return xs, ys, [handle]
 
 
@@ -191,20 +266,28 @@ def _degree_axes(axis, local: _LocalFrame, half: float) -> None:
     scale, k_east, k_north, lat0, lon0 = local.scale, local.k_east, local.k_north, local.lat0, local.lon0
     digits = max(4, min(7, 2 - int(math.floor(math.log10(max(2 * half * scale / k_north, 1e-7))))))
     degrees = FuncFormatter(lambda value, _pos: f"{value:.{digits}f}°")
-    top = axis.secondary_xaxis("top", functions=(lambda x: lon0 + x * scale / k_east,
-                                                 lambda lon: (lon - lon0) * k_east / scale))
+    top = axis.secondary_xaxis(
+        "top", functions=(lambda x: lon0 + x * scale / k_east, lambda lon: (lon - lon0) * k_east / scale)
+    )
     top.set_xlabel("longitude (°, east +)")
     top.xaxis.set_major_locator(MaxNLocator(4))
     top.xaxis.set_major_formatter(degrees)
-    right = axis.secondary_yaxis("right", functions=(lambda y: lat0 + y * scale / k_north,
-                                                     lambda lat: (lat - lat0) * k_north / scale))
+    right = axis.secondary_yaxis(
+        "right", functions=(lambda y: lat0 + y * scale / k_north, lambda lat: (lat - lat0) * k_north / scale)
+    )
     right.set_ylabel("latitude (°, north +)")
     right.yaxis.set_major_locator(MaxNLocator(5))
     right.yaxis.set_major_formatter(degrees)
 
 
-def _scale_bar(axis, local: _LocalFrame, xs: list[float], ys: list[float], centre: tuple[float, float],
-               half: tuple[float, float]) -> None:
+def _scale_bar(
+    axis,
+    local: _LocalFrame,
+    xs: list[float],
+    ys: list[float],
+    centre: tuple[float, float],
+    half: tuple[float, float],
+) -> None:
     """A scale bar in the bottom corner with fewer points under it."""
     from mpl_toolkits.axes_grid1.anchored_artists import AnchoredSizeBar
 
@@ -214,12 +297,25 @@ def _scale_bar(axis, local: _LocalFrame, xs: list[float], ys: list[float], centr
 
     def crowd(left: bool) -> int:  # points in that bottom corner, where the scale bar would cover them
         x_edge = cx - half_x * 0.45 if left else cx + half_x * 0.45
-        return sum(1 for x, y in zip(xs, ys)
-                   if (x < x_edge if left else x > x_edge) and y < cy - half_y * 0.3)
+        return sum(
+            1 for x, y in zip(xs, ys) if (x < x_edge if left else x > x_edge) and y < cy - half_y * 0.3
+        )
 
     corner = "lower left" if crowd(True) <= crowd(False) else "lower right"
-    axis.add_artist(AnchoredSizeBar(axis.transData, length, label, loc=corner, pad=0.6, borderpad=0.8,
-                                    sep=4, frameon=True, size_vertical=half_y / 100.0, color="black"))
+    axis.add_artist(
+        AnchoredSizeBar(
+            axis.transData,
+            length,
+            label,
+            loc=corner,
+            pad=0.6,
+            borderpad=0.8,
+            sep=4,
+            frameon=True,
+            size_vertical=half_y / 100.0,
+            color="black",
+        )
+    )
 
 
 def draw_map(plt, run: RunData, path: Path) -> None:
@@ -252,21 +348,37 @@ def draw_map(plt, run: RunData, path: Path) -> None:
     axis.yaxis.set_major_locator(MaxNLocator(6))
     _degree_axes(axis, local, min(half_x, half_y))
     _scale_bar(axis, local, xs_all, ys_all, (cx, cy), (half_x, half_y))
-    axis.annotate("N", xy=(0.95, 0.96), xytext=(0.95, 0.85), xycoords="axes fraction",
-                  textcoords="axes fraction", ha="center", va="center", fontsize=12, fontweight="bold",
-                  arrowprops={"arrowstyle": "-|>", "color": "black", "linewidth": 1.5})
+    axis.annotate(
+        "N",
+        xy=(0.95, 0.96),
+        xytext=(0.95, 0.85),
+        xycoords="axes fraction",
+        textcoords="axes fraction",
+        ha="center",
+        va="center",
+        fontsize=12,
+        fontweight="bold",
+        arrowprops={"arrowstyle": "-|>", "color": "black", "linewidth": 1.5},
+    )
     tagged = f"{len(events)} of {len(run.events)} events geotagged"
-    axis.set_title(f"Track and interesting events ({tagged})\ncentre {local.lat0:.6f}°, {local.lon0:.6f}°",
-                   fontsize=11)
-    figure.legend(handles=axis.get_legend_handles_labels()[0] + handles, loc="outside lower center", ncol=4,
-                  fontsize=8, frameon=False)
+    axis.set_title(
+        f"Track and interesting events ({tagged})\ncentre {local.lat0:.6f}°, {local.lon0:.6f}°", fontsize=11
+    )
+    figure.legend(
+        handles=axis.get_legend_handles_labels()[0] + handles,
+        loc="outside lower center",
+        ncol=4,
+        fontsize=8,
+        frameon=False,
+    )
     if events:
         _number_markers(axis, xs, ys, [e.number for e in events], patheffects)
     _save_figure(figure, path)
 
 
-def _number_markers(axis, xs: Sequence[float], ys: Sequence[float], numbers: Sequence[int],
-                    patheffects) -> None:
+def _number_markers(
+    axis, xs: Sequence[float], ys: Sequence[float], numbers: Sequence[int], patheffects
+) -> None:
     """Number the event markers; a label that would sit on an earlier one moves round its marker."""
     figure = axis.figure
     figure.canvas.draw()  # final limits and layout, so data -> pixels is what gets saved
@@ -282,6 +394,15 @@ def _number_markers(axis, xs: Sequence[float], ys: Sequence[float], numbers: Seq
                 choice = (dx, dy)
                 break
         placed.append((px + choice[0] / points_per_pixel, py + choice[1] / points_per_pixel))
-        axis.annotate(str(number), (x, y), xytext=choice, textcoords="offset points", ha="center",
-                      va="center", fontsize=9, fontweight="bold", zorder=5,
-                      path_effects=[patheffects.withStroke(linewidth=3, foreground="white")])
+        axis.annotate(
+            str(number),
+            (x, y),
+            xytext=choice,
+            textcoords="offset points",
+            ha="center",
+            va="center",
+            fontsize=9,
+            fontweight="bold",
+            zorder=5,
+            path_effects=[patheffects.withStroke(linewidth=3, foreground="white")],
+        )

@@ -8,14 +8,23 @@ import html
 import math
 import os
 import xml.etree.ElementTree as ET
+from collections.abc import Iterable
 from datetime import datetime, timezone
 from pathlib import Path
-from typing import Any, Iterable
+from typing import Any
 
 from vismem.tools.report.run import Event
 
-__all__ = ["KML_NAMESPACE", "THUMB_WIDTH", "event_properties", "events_geojson", "events_kml", "below", "iso",
-           "fmt"]
+__all__ = [
+    "KML_NAMESPACE",
+    "THUMB_WIDTH",
+    "event_properties",
+    "events_geojson",
+    "events_kml",
+    "below",
+    "iso",
+    "fmt",
+]
 
 KML_NAMESPACE = "http://www.opengis.net/kml/2.2"
 THUMB_WIDTH = 320  # px: the thumbnails of the page and the KML balloons
@@ -84,9 +93,14 @@ def events_geojson(events: Iterable[Event], base: Path) -> dict[str, Any]:
         coordinates = [round(geotag.lon_deg, 7), round(geotag.lat_deg, 7)]
         if _altitude(geotag.alt_m) is not None:
             coordinates.append(round(geotag.alt_m, 3))
-        features.append({"type": "Feature", "id": event.number,
-                         "geometry": {"type": "Point", "coordinates": coordinates},
-                         "properties": event_properties(event, base)})
+        features.append(
+            {
+                "type": "Feature",
+                "id": event.number,
+                "geometry": {"type": "Point", "coordinates": coordinates},
+                "properties": event_properties(event, base),
+            }
+        )
     return {"type": "FeatureCollection", "features": features}
 
 
@@ -102,8 +116,9 @@ def _placemark(document: ET.Element, ns: str, event: Event, base: Path) -> None:
         lines.append(f"time {properties['time']}")
     description = ", ".join(lines)
     if image:
-        description += (f'<br/><img src="{html.escape(image)}" width="{THUMB_WIDTH}"/>'
-                        f"<br/>{html.escape(image)}")
+        description += (
+            f'<br/><img src="{html.escape(image)}" width="{THUMB_WIDTH}"/><br/>{html.escape(image)}'
+        )
     ET.SubElement(placemark, f"{ns}description").text = description
     if properties["time"]:
         stamp = ET.SubElement(placemark, f"{ns}TimeStamp")
@@ -134,8 +149,9 @@ def events_kml(events: Iterable[Event], base: Path, name: str = "vismem events")
     root = ET.Element(f"{ns}kml")
     document = ET.SubElement(root, f"{ns}Document")
     ET.SubElement(document, f"{ns}name").text = name
-    ET.SubElement(document, f"{ns}description").text = ("Interesting frames detected by vismem, "
-                                                        "numbered like the report's map.")
+    ET.SubElement(
+        document, f"{ns}description"
+    ).text = "Interesting frames detected by vismem, numbered like the report's map."
     for event in events:
         if event.geotag is not None:
             _placemark(document, ns, event, base)

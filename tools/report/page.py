@@ -57,8 +57,10 @@ def _thumbnail(path: Path, width: int = THUMB_WIDTH) -> tuple[bytes, int, int] |
 def _where(geotag: Geotag | None) -> str:
     if geotag is None:
         return "not geotagged"
-    text = (f"{abs(geotag.lat_deg):.6f}° {'N' if geotag.lat_deg >= 0 else 'S'}, "
-            f"{abs(geotag.lon_deg):.6f}° {'E' if geotag.lon_deg >= 0 else 'W'}")
+    text = (
+        f"{abs(geotag.lat_deg):.6f}° {'N' if geotag.lat_deg >= 0 else 'S'}, "
+        f"{abs(geotag.lon_deg):.6f}° {'E' if geotag.lon_deg >= 0 else 'W'}"
+    )
     text += f", {geotag.alt_m:.1f} m AMSL ({geotag.relative_alt_m:.1f} m above home)"
     return text
 
@@ -178,12 +180,17 @@ def _summary_rows(run: RunData) -> list[tuple[str, str]]:
     levels = [(f.level, f.frame) for f in run.frames if f.level is not None]
     if levels:
         top = max(levels, key=lambda item: item[0])
-        rows.append(("Level", f"mean {statistics.fmean(v for v, _ in levels):.3f}, "
-                              f"max {top[0]:.3f} at frame {top[1]}"))
+        rows.append(
+            (
+                "Level",
+                f"mean {statistics.fmean(v for v, _ in levels):.3f}, max {top[0]:.3f} at frame {top[1]}",
+            )
+        )
     totals = [f.latency_ms["total"] for f in run.frames if "total" in f.latency_ms]
     if totals:
-        rows.append(("Time per frame",
-                     f"median {statistics.median(totals):.1f} ms, max {max(totals):.1f} ms"))
+        rows.append(
+            ("Time per frame", f"median {statistics.median(totals):.1f} ms, max {max(totals):.1f} ms")
+        )
     if run.track:
         if run.track_source == "event positions":
             track = f"{len(run.track)} event positions joined in order (the per-frame log has no positions)"
@@ -204,9 +211,12 @@ def _summary_rows(run: RunData) -> list[tuple[str, str]]:
 
 def _caption(event: Event) -> tuple[str, str, str | None]:
     """The event's heading, its full caption (with position and time) and its ISO time."""
-    parts = [f"#{event.number}", f"frame {event.frame}",
-             f"t {event.t_s:.2f} s" if event.t_s is not None else None,
-             f"level {event.level:.3f}" if event.level is not None else None]
+    parts = [
+        f"#{event.number}",
+        f"frame {event.frame}",
+        f"t {event.t_s:.2f} s" if event.t_s is not None else None,
+        f"level {event.level:.3f}" if event.level is not None else None,
+    ]
     head = " · ".join(p for p in parts if p)
     when = iso(event.time_utc)
     return head, f"{head} · {_where(event.geotag)}" + (f" · {when}" if when else ""), when
@@ -219,8 +229,10 @@ def _event_figure(event: Event, out_dir: Path, embed_frames: bool) -> str:
     lines = [f'<figure class="{classes}" id="event-{event.number}">']
     if small is None:
         why = "image not found" if event.image is None else "image unreadable"
-        lines.append(f'<div class="missing">{html.escape(why)}: '
-                     f'{html.escape(event.logged_image or "no image logged")}</div>')
+        lines.append(
+            f'<div class="missing">{html.escape(why)}: '
+            f"{html.escape(event.logged_image or 'no image logged')}</div>"
+        )
     else:
         data, width, height = small
         assert event.image is not None
@@ -229,13 +241,18 @@ def _event_figure(event: Event, out_dir: Path, embed_frames: bool) -> str:
             href = urllib.parse.quote(relative.as_posix())
         else:
             href = _data_uri(event.image.read_bytes(), "image/jpeg")
-        lines.append(f'<a class="thumb" href="{html.escape(href)}" data-caption="{html.escape(caption)}" '
-                     f'title="show event {event.number} large">'
-                     f'<img src="{_data_uri(data, "image/jpeg")}" width="{width}" height="{height}" '
-                     f'alt="event {event.number}"></a>')
-    lines.append(f"<figcaption><b>{html.escape(head)}</b><br>"
-                 f'<span class="pos">{html.escape(_where(event.geotag))}</span>'
-                 + (f"<br>{html.escape(when)}" if when else "") + "</figcaption></figure>")
+        lines.append(
+            f'<a class="thumb" href="{html.escape(href)}" data-caption="{html.escape(caption)}" '
+            f'title="show event {event.number} large">'
+            f'<img src="{_data_uri(data, "image/jpeg")}" width="{width}" height="{height}" '
+            f'alt="event {event.number}"></a>'
+        )
+    lines.append(
+        f"<figcaption><b>{html.escape(head)}</b><br>"
+        f'<span class="pos">{html.escape(_where(event.geotag))}</span>'
+        + (f"<br>{html.escape(when)}" if when else "")
+        + "</figcaption></figure>"
+    )
     return "".join(lines)
 
 
@@ -245,42 +262,60 @@ def _events_table(run: RunData) -> str:
     rows = []
     for e in run.events:
         g = e.geotag
-        cells = [str(e.number), str(e.frame), fmt(e.t_s, 2), fmt(e.level), fmt(e.score),
-                 fmt(g.lat_deg, 7) if g else "-", fmt(g.lon_deg, 7) if g else "-",
-                 fmt(g.alt_m, 1) if g else "-",
-                 e.image.name if e.image is not None else (e.logged_image or "-")]
+        cells = [
+            str(e.number),
+            str(e.frame),
+            fmt(e.t_s, 2),
+            fmt(e.level),
+            fmt(e.score),
+            fmt(g.lat_deg, 7) if g else "-",
+            fmt(g.lon_deg, 7) if g else "-",
+            fmt(g.alt_m, 1) if g else "-",
+            e.image.name if e.image is not None else (e.logged_image or "-"),
+        ]
         rows.append("<tr>" + "".join(f"<td>{html.escape(c)}</td>" for c in cells) + "</tr>")
     return f'<table class="events"><thead><tr>{head}</tr></thead><tbody>{"".join(rows)}</tbody></table>'
 
 
 def _summary_section(run: RunData) -> str:
-    rows = "".join(f"<tr><th>{html.escape(k)}</th><td>{html.escape(v)}</td></tr>"
-                   for k, v in _summary_rows(run))
+    rows = "".join(
+        f"<tr><th>{html.escape(k)}</th><td>{html.escape(v)}</td></tr>" for k, v in _summary_rows(run)
+    )
     body = [f'<section id="summary"><h2>Summary</h2><table class="summary">{rows}</table>']
     if run.empty:
-        body.append('<p class="note" id="empty-note">This run is empty: the logs hold no frames and no '
-                    "events, so there is no timeline, no map and no interesting frame to show.</p>")
+        body.append(
+            '<p class="note" id="empty-note">This run is empty: the logs hold no frames and no '
+            "events, so there is no timeline, no map and no interesting frame to show.</p>"
+        )
     elif not run.geotagged:
-        body.append('<p class="note" id="no-geotag-note">Nothing was geotagged: no event carries a position '
-                    "(a video file, or no autopilot position over MAVLink), so there is no map and "
-                    "events.geojson / events.kml are empty.</p>")
+        body.append(
+            '<p class="note" id="no-geotag-note">Nothing was geotagged: no event carries a position '
+            "(a video file, or no autopilot position over MAVLink), so there is no map and "
+            "events.geojson / events.kml are empty.</p>"
+        )
     return "".join(body) + "</section>"
 
 
 def _figure_sections(run: RunData, timeline_png: bytes | None, map_png: bytes | None) -> str:
     body = ['<section id="timeline"><h2>Level timeline</h2>']
     if timeline_png:
-        body.append(f'<img class="figure" src="{_data_uri(timeline_png, "image/png")}" '
-                    'alt="interest level over the run, events marked and numbered">')
+        body.append(
+            f'<img class="figure" src="{_data_uri(timeline_png, "image/png")}" '
+            'alt="interest level over the run, events marked and numbered">'
+        )
     body.append("</section>")
     body.append('<section id="map"><h2>Map</h2>')
     if run.geotagged and map_png:
-        body.append(f'<img class="figure" src="{_data_uri(map_png, "image/png")}" '
-                    'alt="track and geotagged events, north up">')
+        body.append(
+            f'<img class="figure" src="{_data_uri(map_png, "image/png")}" '
+            'alt="track and geotagged events, north up">'
+        )
         untagged = len(run.events) - len(run.geotagged)
         if untagged:
-            body.append(f'<p class="note">{untagged} of {len(run.events)} events were not geotagged '
-                        "(no position, or one too old) and are not on the map.</p>")
+            body.append(
+                f'<p class="note">{untagged} of {len(run.events)} events were not geotagged '
+                "(no position, or one too old) and are not on the map.</p>"
+            )
     else:
         body.append('<p class="note">No map: nothing was geotagged in this run.</p>')
     body.append("</section>")
@@ -290,25 +325,37 @@ def _figure_sections(run: RunData, timeline_png: bytes | None, map_png: bytes | 
 def _events_section(run: RunData, out_dir: Path, embed_frames: bool) -> str:
     body = [f'<section id="events"><h2>Interesting frames ({len(run.events)})</h2>']
     if run.events:
-        body.append("<p>Each frame with its density map (red: what the memory did not recall). "
-                    "Click a frame to see it large; arrow keys step through them, Esc closes.</p>")
+        body.append(
+            "<p>Each frame with its density map (red: what the memory did not recall). "
+            "Click a frame to see it large; arrow keys step through them, Esc closes.</p>"
+        )
         figures = "".join(_event_figure(e, out_dir, embed_frames) for e in run.events)
         body.append(f'<div class="grid">{figures}</div>')
         body.append(f"<details><summary>Event table</summary>{_events_table(run)}</details>")
     else:
-        body.append('<p class="note" id="no-events-note">No frame of this run was interesting enough '
-                    "for an event.</p>")
+        body.append(
+            '<p class="note" id="no-events-note">No frame of this run was interesting enough '
+            "for an event.</p>"
+        )
     return "".join(body) + "</section>"
 
 
-_LIGHTBOX = ('<div id="lightbox" hidden><button class="close" type="button" aria-label="close">×</button>'
-             '<button class="prev" type="button" aria-label="previous">‹</button><img alt="">'
-             '<div class="caption"></div>'
-             '<button class="next" type="button" aria-label="next">›</button></div>')
+_LIGHTBOX = (
+    '<div id="lightbox" hidden><button class="close" type="button" aria-label="close">×</button>'
+    '<button class="prev" type="button" aria-label="previous">‹</button><img alt="">'
+    '<div class="caption"></div>'
+    '<button class="next" type="button" aria-label="next">›</button></div>'
+)
 
 
-def render_html(run: RunData, out_dir: Path, timeline_png: bytes | None, map_png: bytes | None,
-                embed_frames: bool = False, title: str | None = None) -> str:
+def render_html(
+    run: RunData,
+    out_dir: Path,
+    timeline_png: bytes | None,
+    map_png: bytes | None,
+    embed_frames: bool = False,
+    title: str | None = None,
+) -> str:
     """The report page as one string (everything inline; nothing fetched from anywhere)."""
     from vismem import __version__
 
@@ -318,7 +365,7 @@ def render_html(run: RunData, out_dir: Path, timeline_png: bytes | None, map_png
     if not run.empty:
         body += _figure_sections(run, timeline_png, map_png) + _events_section(run, out_dir, embed_frames)
     return (
-        "<!DOCTYPE html>\n<html lang=\"en\"><head><meta charset=\"utf-8\">"
+        '<!DOCTYPE html>\n<html lang="en"><head><meta charset="utf-8">'
         '<meta name="viewport" content="width=device-width, initial-scale=1">'
         f"<title>{html.escape(name)}</title><style>{_CSS}</style></head><body>"
         f"<header><h1>{html.escape(name)}</h1><p>{len(run.frames)} frames · {len(run.events)} events · "

@@ -109,23 +109,32 @@ def _image_indices(messages: list[MessageRecord]) -> dict[int, int]:
     return {m.frame: m.image_index for m in messages if m.frame is not None and m.image_index is not None}
 
 
-def _event(number: int, record: EventRecord | FrameRecord, events_dir: Path | None,
-           image_indices: dict[int, int]) -> Event:
+def _event(
+    number: int, record: EventRecord | FrameRecord, events_dir: Path | None, image_indices: dict[int, int]
+) -> Event:
     """The report's event from an EventRecord, or from a FrameRecord flagged ``event`` (no events log)."""
     logged = record.image if isinstance(record, EventRecord) else None
     when = None
     if isinstance(record, EventRecord):
         when = _utc(record.utc_s) or _utc(record.wall_time_s)
     return Event(
-        number=number, frame=record.frame, t_s=finite(record.t_s), level=finite(record.level),
-        score=finite(record.score), reason=record.reason if isinstance(record, EventRecord) else None,
-        image=image_in(events_dir, logged) if events_dir is not None else None, logged_image=logged,
-        geotag=record.geotag, time_utc=when, image_index=image_indices.get(record.frame),
+        number=number,
+        frame=record.frame,
+        t_s=finite(record.t_s),
+        level=finite(record.level),
+        score=finite(record.score),
+        reason=record.reason if isinstance(record, EventRecord) else None,
+        image=image_in(events_dir, logged) if events_dir is not None else None,
+        logged_image=logged,
+        geotag=record.geotag,
+        time_utc=when,
+        image_index=image_indices.get(record.frame),
     )
 
 
-def _locate(run_dir: Path, frames_log: Path | None,
-            events_dir: Path | None) -> tuple[Path | None, Path | None]:
+def _locate(
+    run_dir: Path, frames_log: Path | None, events_dir: Path | None
+) -> tuple[Path | None, Path | None]:
     """The two logs to read: given ones must exist, the layout's defaults may be missing."""
     layout = RunLayout(run_dir)
     if frames_log is None:
@@ -136,9 +145,11 @@ def _locate(run_dir: Path, frames_log: Path | None,
         raise VismemError(f"--events {events_dir}: no such folder")
     events_log = events_log_in(events_dir if events_dir is not None else layout.events_dir)
     if frames_log is None and not events_log.is_file():
-        raise VismemError(f"{run_dir} holds no per-frame log ({RunLayout.FRAMES_LOG}) and no "
-                          f"{RunLayout.EVENTS_DIR}/{RunLayout.EVENTS_LOG}: not a run folder? "
-                          "(--frames-log FILE and --events DIR name other layouts)")
+        raise VismemError(
+            f"{run_dir} holds no per-frame log ({RunLayout.FRAMES_LOG}) and no "
+            f"{RunLayout.EVENTS_DIR}/{RunLayout.EVENTS_LOG}: not a run folder? "
+            "(--frames-log FILE and --events DIR name other layouts)"
+        )
     return frames_log, events_log if events_log.is_file() else None
 
 
@@ -147,8 +158,9 @@ def load_run(run_dir: Path, frames_log: Path | None = None, events_dir: Path | N
     run_dir = Path(run_dir)
     if not run_dir.is_dir():
         raise VismemError(f"no run folder {run_dir}")
-    frames_log, events_log = _locate(run_dir, Path(frames_log) if frames_log else None,
-                                     Path(events_dir) if events_dir else None)
+    frames_log, events_log = _locate(
+        run_dir, Path(frames_log) if frames_log else None, Path(events_dir) if events_dir else None
+    )
     folder = events_log.parent if events_log is not None else None
     run = RunData(run_dir, frames_log, events_log, folder)
     logged = RecordFile(Path(), [])

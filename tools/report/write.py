@@ -19,9 +19,14 @@ __all__ = ["write_report", "write_report_of"]
 MAP_SIZE = (8.6, 7.6)  # inches: the placeholder map
 
 
-def write_report(run_dir: Path, frames_log: Path | None = None, events_dir: Path | None = None,
-                 out_dir: Path | None = None, embed_frames: bool = False,
-                 title: str | None = None) -> dict[str, Path]:
+def write_report(
+    run_dir: Path,
+    frames_log: Path | None = None,
+    events_dir: Path | None = None,
+    out_dir: Path | None = None,
+    embed_frames: bool = False,
+    title: str | None = None,
+) -> dict[str, Path]:
     """Read the run folder and write map.png, timeline.png, events.geojson, events.kml and report.html.
 
     ``frames_log`` / ``events_dir`` override the layout's ``RUN_DIR/frames.jsonl`` and
@@ -34,8 +39,14 @@ def write_report(run_dir: Path, frames_log: Path | None = None, events_dir: Path
     return write_report_of(run_dir, frames_log, events_dir, out_dir, embed_frames, title)[0]
 
 
-def write_report_of(run_dir: Path, frames_log: Path | None, events_dir: Path | None, out_dir: Path | None,
-                    embed_frames: bool, title: str | None) -> tuple[dict[str, Path], RunData]:
+def write_report_of(
+    run_dir: Path,
+    frames_log: Path | None,
+    events_dir: Path | None,
+    out_dir: Path | None,
+    embed_frames: bool,
+    title: str | None,
+) -> tuple[dict[str, Path], RunData]:
     """:func:`write_report`, also returning the run it read (for the command line's summary)."""
     plt = pyplot()  # fail before anything is written
     run = load_run(Path(run_dir), frames_log, events_dir)
@@ -55,14 +66,23 @@ def write_report_of(run_dir: Path, frames_log: Path | None, events_dir: Path | N
         if positions:
             draw_map(plt, run, paths["map"])
         else:
-            placeholder(plt, paths["map"], "Nothing was geotagged in this run:\n"
-                                           "no event and no frame carries a position.", MAP_SIZE)
+            placeholder(
+                plt,
+                paths["map"],
+                "Nothing was geotagged in this run:\nno event and no frame carries a position.",
+                MAP_SIZE,
+            )
     geojson = json.dumps(events_geojson(run.events, out), indent=1, allow_nan=False) + "\n"
     write_atomic(paths["geojson"], geojson.encode(), what="report GeoJSON")
     kml_name = title or f"vismem events: {folder_name(run.run_dir)}"
     write_atomic(paths["kml"], events_kml(run.events, out, name=kml_name), what="report KML")
-    page = render_html(run, out, None if run.empty else paths["timeline"].read_bytes(),
-                       paths["map"].read_bytes() if positions else None, embed_frames=embed_frames,
-                       title=title)
+    page = render_html(
+        run,
+        out,
+        None if run.empty else paths["timeline"].read_bytes(),
+        paths["map"].read_bytes() if positions else None,
+        embed_frames=embed_frames,
+        title=title,
+    )
     write_atomic(paths["html"], page.encode("utf-8"), what="report page")
     return paths, run
