@@ -163,26 +163,13 @@ def check_memory_loop(
     reference = _reference(bundle, config, state)
     free_running = _reference(bundle, config, state)
     engine = MemoryEngine(bundle, state)
-    width = bundle.feature_shape[2]
     for feature in features:
         x = torch.from_numpy(feature[0])
         _assign(reference, engine.state())
-        correlation = cross_correlation(x, reference.memory).flatten(
-            1
-        )  # what the read sees, before the write
-        plain = addressing_weights(
-            cube_cosine(x, reference.memory), config.writing_rate, config.tangent_write
-        )
-        plain = (plain[0].float(), plain[1].float())
-        # Only a branch whose two outcomes differ (w_i u_i not negligible) can flip the write.
-        unused = reference.usage_complement
-        gap = (plain[1] - unused).abs() / torch.maximum(plain[1], unused).clamp_min(1e-30)
-        ambiguous = (gap <= USAGE_TIE_TOLERANCE) & (plain[0] * (1.0 - unused) > 1e-3)
-        alternative = None
-        if config.use_usage and bool(ambiguous.any()):
-            alternative = _write_with_flipped_branch(reference, x, plain, ambiguous)
+        # What the read sees, before the write.
+        correlation = cross_correlation(x, reference.memory).flatten(1)
+        alternative = _flipped_usage_write(reference, config, x)
         expected = reference.observe(x)
-        expected_score = expected.score
         free_score = free_running.observe(x).score
         if fused:
             got = engine.observe(feature)
@@ -190,35 +177,65 @@ def check_memory_loop(
             got = engine.read(feature)
             engine.write(feature)
         report.loop_frames += 1
-        mismatch = np.flatnonzero((got.shifts != expected.shifts.numpy()).any(axis=1))
-        tied = True
-        for cube in mismatch:
-            mine = int(got.shifts[cube, 0]) * width + int(got.shifts[cube, 1])
-            peak = correlation[cube].abs().max().clamp_min(1e-30)
-            gap = float((correlation[cube].max() - correlation[cube, mine]) / peak)
-            tied = tied and gap <= TIE_TOLERANCE
-        if len(mismatch) and tied:
-            report.shift_near_ties += 1
-        elif len(mismatch):
-            report.shift_mismatches += 1
-        else:
-            report.score_max_abs_diff = max(report.score_max_abs_diff, abs(got.score - float(expected_score)))
-        current = engine.state()
-        memory_error = _relative_error(current.memory, reference.memory.numpy())
-        usage_error = float(np.abs(current.usage - reference.usage.numpy()).max())
-        if alternative is not None:
-            report.usage_near_ties += 1
-            other_memory, other_usage = alternative
-            memory_error = min(memory_error, _relative_error(current.memory, other_memory))
-            usage_error = min(usage_error, float(np.abs(current.usage - other_usage).max()))
-        report.memory_max_rel_error = max(report.memory_max_rel_error, memory_error)
-        report.usage_max_abs_error = max(report.usage_max_abs_error, usage_error)
+        _compare_reads(report, got, expected, correlation, bundle.feature_shape[2])
+        _compare_states(report, engine.state(), reference, free_running, alternative)
         report.free_running_score_max_abs_diff = max(
             report.free_running_score_max_abs_diff, abs(got.score - float(free_score))
         )
-        report.free_running_memory_rel_error = max(
-            report.free_running_memory_rel_error, _relative_error(current.memory, free_running.memory.numpy())
-        )
+
+
+def _flipped_usage_write(
+    reference: VisualMemory, config: MemoryConfig, x: torch.Tensor
+) -> tuple[np.ndarray, np.ndarray] | None:
+    """The write with its near-tied w_i < u_i comparisons flipped, if any can flip (else None)."""
+    plain = addressing_weights(cube_cosine(x, reference.memory), config.writing_rate, config.tangent_write)
+    plain = (plain[0].float(), plain[1].float())
+    # Only a branch whose two outcomes differ (w_i u_i not negligible) can flip the write.
+    unused = reference.usage_complement
+    gap = (plain[1] - unused).abs() / torch.maximum(plain[1], unused).clamp_min(1e-30)
+    ambiguous = (gap <= USAGE_TIE_TOLERANCE) & (plain[0] * (1.0 - unused) > 1e-3)
+    if config.use_usage and bool(ambiguous.any()):
+        return _write_with_flipped_branch(reference, x, plain, ambiguous)
+    return None
+
+
+def _compare_reads(report: ParityReport, got, expected, correlation: torch.Tensor, width: int) -> None:
+    """Shifts must agree, unless the two maximisers are tied to float32 rounding; then the scores."""
+    mismatch = np.flatnonzero((got.shifts != expected.shifts.numpy()).any(axis=1))
+    tied = True
+    for cube in mismatch:
+        mine = int(got.shifts[cube, 0]) * width + int(got.shifts[cube, 1])
+        peak = correlation[cube].abs().max().clamp_min(1e-30)
+        gap = float((correlation[cube].max() - correlation[cube, mine]) / peak)
+        tied = tied and gap <= TIE_TOLERANCE
+    if len(mismatch) and tied:
+        report.shift_near_ties += 1
+    elif len(mismatch):
+        report.shift_mismatches += 1
+    else:
+        report.score_max_abs_diff = max(report.score_max_abs_diff, abs(got.score - float(expected.score)))
+
+
+def _compare_states(
+    report: ParityReport,
+    current: MemoryState,
+    reference: VisualMemory,
+    free_running: VisualMemory,
+    alternative: tuple[np.ndarray, np.ndarray] | None,
+) -> None:
+    """The graphs' memory and usage after the write against the reference's (or its flipped write)."""
+    memory_error = _relative_error(current.memory, reference.memory.numpy())
+    usage_error = float(np.abs(current.usage - reference.usage.numpy()).max())
+    if alternative is not None:
+        report.usage_near_ties += 1
+        other_memory, other_usage = alternative
+        memory_error = min(memory_error, _relative_error(current.memory, other_memory))
+        usage_error = min(usage_error, float(np.abs(current.usage - other_usage).max()))
+    report.memory_max_rel_error = max(report.memory_max_rel_error, memory_error)
+    report.usage_max_abs_error = max(report.usage_max_abs_error, usage_error)
+    report.free_running_memory_rel_error = max(
+        report.free_running_memory_rel_error, _relative_error(current.memory, free_running.memory.numpy())
+    )
 
 
 def pan_sequence(images_bgr: list[np.ndarray], frames: int) -> list[np.ndarray]:

@@ -163,64 +163,65 @@ def short_term_learning(
     energy = max(energy, 1e-30)
 
     start = time.perf_counter()
-    errors: list[float] = []
-    scores: list[float] = []
-    epoch_seconds: list[float] = []
+    report = LearnReport(
+        epochs=0,
+        errors=[],
+        scores=[],
+        best_epoch=0,
+        stopped_early=False,
+        images=len(batch),
+        seconds=0.0,
+        max_epochs=max_epochs,
+        patience=patience,
+    )
     best_error = math.inf
-    best_epoch = 0
     best_state: MemoryState | None = None
     stale = 0
-    stopped_early = False
     for epoch in range(1, max_epochs + 1):
         epoch_start = time.perf_counter()
         bar = progress(len(batch), f"epoch {epoch}/{max_epochs}") if progress is not None else None
-        squared = 0.0
-        score_sum = 0.0
-        try:
-            for done, x in enumerate(batch, 1):
-                memory.write(x)
-                recalled = memory.read(x)
-                squared += float(np.mean(np.square(x - recalled.readout, dtype=np.float64)))
-                score_sum += recalled.score
-                if bar is not None:
-                    bar.update(error=squared / done / energy)
-        finally:
-            if bar is not None:
-                bar.close()
-        error = squared / len(batch) / energy
-        score = score_sum / len(batch)
+        error, score = _epoch(memory, batch, energy, bar)
         if not math.isfinite(error):
             raise VismemError(
                 f"epoch {epoch}: the read-back error is not finite ({error}); the memory diverged"
             )
         is_best = improved(error, best_error, tolerance, floor)
         if is_best:
-            best_error, best_epoch, stale = error, epoch, 0
+            best_error, report.best_epoch, stale = error, epoch, 0
             best_state = memory.state()
         else:
             stale += 1
-        errors.append(error)
-        scores.append(score)
-        epoch_seconds.append(time.perf_counter() - epoch_start)
+        report.errors.append(error)
+        report.scores.append(score)
+        report.epoch_seconds.append(time.perf_counter() - epoch_start)
         if on_epoch is not None:
-            on_epoch(EpochResult(epoch, error, score, is_best, epoch_seconds[-1]))
+            on_epoch(EpochResult(epoch, error, score, is_best, report.epoch_seconds[-1]))
         if stale >= patience:
-            stopped_early = True
+            report.stopped_early = True
             break
-    if best_state is not None and best_epoch != len(errors):
+    report.epochs = len(report.errors)
+    if best_state is not None and report.best_epoch != report.epochs:
         memory.load(best_state)  # the memory at the end of the best epoch, not the last one
-    return LearnReport(
-        epochs=len(errors),
-        errors=errors,
-        scores=scores,
-        best_epoch=best_epoch,
-        stopped_early=stopped_early,
-        images=len(batch),
-        seconds=time.perf_counter() - start,
-        max_epochs=max_epochs,
-        patience=patience,
-        epoch_seconds=epoch_seconds,
-    )
+    report.seconds = time.perf_counter() - start
+    return report
+
+
+def _epoch(memory: MemoryEngine, batch: list[np.ndarray], energy: float, bar) -> tuple[float, float]:
+    """One pass: write then read each feature; the relative read-back error and the mean score."""
+    squared = 0.0
+    score_sum = 0.0
+    try:
+        for done, x in enumerate(batch, 1):
+            memory.write(x)
+            recalled = memory.read(x)
+            squared += float(np.mean(np.square(x - recalled.readout, dtype=np.float64)))
+            score_sum += recalled.score
+            if bar is not None:
+                bar.update(error=squared / done / energy)
+    finally:
+        if bar is not None:
+            bar.close()
+    return squared / len(batch) / energy, score_sum / len(batch)
 
 
 def _expected_count(
