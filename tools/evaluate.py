@@ -193,6 +193,70 @@ def run_evaluation(args: argparse.Namespace, out=print) -> dict:
     labels_all = read_labels(args.labels)
     names = _names(args.bundle, args.name)
     runs = [_BundleRun(path, name, args, args.source, out) for path, name in zip(args.bundle, names)]
+    difference, frames, seconds = _score_video(args, runs)
+    labels = _labels_within(labels_all, frames, f"the {frames} frames evaluated", args.labels, out)
+    randoms = Series("random", "baseline", scores=list(np.random.default_rng(args.seed).random(frames)))
+    series = [s for run in runs for s in run.series()] + [difference, randoms]
+    signals = [np.asarray(item.scores, dtype=np.float64) for item in series]
+    if args.signal == "level":
+        signals = [trailing_mean(signal, args.smooth) for signal in signals]
+    evaluations = _evaluate(series, signals, labels, args)
+    main = runs[0]
+    result = {
+        "source": str(args.source),
+        "labels_file": str(args.labels),
+        "frames": frames,
+        "labels": labels.tolist(),
+        "signal": args.signal,
+        "settings": {
+            **_settings(args),
+            "learn_frames": args.learn_frames,
+            "state": str(args.state) if args.state else None,
+            "thresholds": {run.name: run.loop.options.threshold for run in runs},
+        },
+        "machine": f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores",
+        "seconds": round(seconds, 2),
+        "methods": _method_rows(series, evaluations),
+        "events": {run.name: run.events for run in runs},
+        "short_term": {
+            run.name: {
+                "images": run.learn_report.images,
+                "epochs": run.learn_report.epochs,
+                "best_error": run.learn_report.best_error,
+                "seconds": round(run.learn_report.seconds, 2),
+            }
+            for run in runs
+            if run.learn_report is not None
+        },
+        **_tables(evaluations, args),
+    }
+    args.out.mkdir(parents=True, exist_ok=True)
+    json_path = args.json or args.out / "metrics.json"
+    Path(json_path).write_text(json.dumps(result, indent=2) + "\n")
+    _write_csv(args.out / "scores.csv", series, labels, frames)
+    outputs = {"json": str(json_path), "scores": str(args.out / "scores.csv")}
+    if not args.no_plots:
+        plt = _pyplot()
+        outputs["curves"] = str(
+            plot_curves(plt, evaluations, args.out / "online_precision.png", args.tolerance)
+        )
+        threshold = main.loop.options.threshold
+        timeline = plot_timeline(plt, main, series, labels, args.out / "timeline.png", args.source, threshold)
+        outputs["timeline"] = str(timeline)
+    result["outputs"] = outputs
+    out(
+        f"{Path(args.source).name}: {frames} frames, {labels.size} labelled, tolerance {args.tolerance}, "
+        f"signal {args.signal}, {seconds:.1f} s"
+    )
+    _print_tables(result, labels, out)
+    timing = ", ".join(f"{item.name} {np.median(item.ms):.2f}" for item in series if item.ms)
+    out(f"ms/frame (median): {timing}")
+    out("wrote " + ", ".join(outputs.values()))
+    return result
+
+
+def _score_video(args: argparse.Namespace, runs: list[_BundleRun]) -> tuple[Series, int, float]:
+    """Decode the video once, in order, and score every frame with every run and the frame difference."""
     difference = Series("frame difference", "baseline")
     frame_indices: list[int] = []
     previous = None
@@ -213,107 +277,75 @@ def run_evaluation(args: argparse.Namespace, out=print) -> dict:
         source.close()
         for run in runs:
             run.close()
-    seconds = time.perf_counter() - began
     frames = len(frame_indices)
     if frames == 0:
         raise VismemError(f"{args.source}: no frames decoded")
     if frame_indices != list(range(frames)):
         raise VismemError(f"{args.source}: frames did not decode in order from 0; cannot align the labels")
+    return difference, frames, time.perf_counter() - began
+
+
+def _labels_within(labels_all: np.ndarray, frames: int, where: str, labels_path, out=print) -> np.ndarray:
+    """The labels of the frames evaluated; the others are dropped with a note (none left: an error)."""
     labels = labels_all[labels_all < frames]
     if labels.size < labels_all.size:
         out(f"note: {labels_all.size - labels.size} labelled frame(s) past frame {frames - 1} dropped")
     if labels.size == 0:
-        raise VismemError(f"{args.labels}: no labelled frame within the {frames} frames evaluated")
-    randoms = Series("random", "baseline", scores=list(np.random.default_rng(args.seed).random(frames)))
-    series = [s for run in runs for s in run.series()] + [difference, randoms]
+        raise VismemError(f"{labels_path}: no labelled frame within {where}")
+    return labels
 
-    evaluations = []
-    for item in series:
-        signal = np.asarray(item.scores, dtype=np.float64)
-        if args.signal == "level":
-            signal = trailing_mean(signal, args.smooth)
-        evaluations.append(
-            metrics.evaluate_scores(
-                item.name, signal, labels, args.delta, tolerance=args.tolerance, k_min=args.k_min
-            )
+
+def _evaluate(
+    series: list[Series], signals: list[np.ndarray], labels: np.ndarray, args: argparse.Namespace
+) -> list[metrics.Evaluation]:
+    return [
+        metrics.evaluate_scores(
+            item.name, signal, labels, args.delta, tolerance=args.tolerance, k_min=args.k_min
         )
-    table = metrics.format_table(evaluations)
-    per_label = metrics.format_per_label(evaluations, 2.0 if 2.0 in args.delta else float(args.delta[0]))
-    main = runs[0]
-    result = {
-        "source": str(args.source),
-        "labels_file": str(args.labels),
-        "frames": frames,
-        "labels": labels.tolist(),
-        "signal": args.signal,
-        "settings": {
-            "deltas": [float(d) for d in args.delta],
-            "tolerance": args.tolerance,
-            "k_min": args.k_min,
-            "ties": "pessimistic",
-            "smooth": args.smooth,
-            "seed": args.seed,
-            "learn_frames": args.learn_frames,
-            "state": str(args.state) if args.state else None,
-            "thresholds": {run.name: run.loop.options.threshold for run in runs},
-        },
-        "machine": f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores",
-        "seconds": round(seconds, 2),
-        "methods": [
-            {
-                **evaluation.row(),
-                "kind": item.kind,
-                "bundle": item.bundle,
-                "ms_per_frame_median": round(float(np.median(item.ms)), 3) if item.ms else None,
-                **{
-                    key: value
-                    for key, value in evaluation.online.as_dict().items()
-                    if key in ("curves", "per_label")
-                },
-            }
-            for item, evaluation in zip(series, evaluations)
-        ],
-        "events": {run.name: run.events for run in runs},
-        "short_term": {
-            run.name: {
-                "images": run.learn_report.images,
-                "epochs": run.learn_report.epochs,
-                "best_error": run.learn_report.best_error,
-                "seconds": round(run.learn_report.seconds, 2),
-            }
-            for run in runs
-            if run.learn_report is not None
-        },
-        "table": table,
-        "per_label_table": per_label,
+        for item, signal in zip(series, signals)
+    ]
+
+
+def _settings(args: argparse.Namespace) -> dict:
+    return {
+        "deltas": [float(d) for d in args.delta],
+        "tolerance": args.tolerance,
+        "k_min": args.k_min,
+        "ties": "pessimistic",
+        "smooth": args.smooth,
+        "seed": args.seed,
     }
-    args.out.mkdir(parents=True, exist_ok=True)
-    json_path = args.json or args.out / "metrics.json"
-    Path(json_path).write_text(json.dumps(result, indent=2) + "\n")
-    _write_csv(args.out / "scores.csv", series, labels, frames)
-    outputs = {"json": str(json_path), "scores": str(args.out / "scores.csv")}
-    if not args.no_plots:
-        plt = _pyplot()
-        outputs["curves"] = str(
-            plot_curves(plt, evaluations, args.out / "online_precision.png", args.tolerance)
-        )
-        outputs["timeline"] = str(
-            plot_timeline(
-                plt, main, series, labels, args.out / "timeline.png", args.source, main.loop.options.threshold
-            )
-        )
-    result["outputs"] = outputs
-    out(
-        f"{Path(args.source).name}: {frames} frames, {labels.size} labelled, tolerance {args.tolerance}, "
-        f"signal {args.signal}, {seconds:.1f} s"
-    )
-    out(table)
+
+
+def _method_rows(
+    series: list[Series], evaluations: list[metrics.Evaluation], timed: bool = True
+) -> list[dict]:
+    """One JSON row per method: the table's numbers, its curves and each label's share (and with
+    ``timed``, its bundle and median time per frame)."""
+    rows = []
+    for item, evaluation in zip(series, evaluations):
+        row = {**evaluation.row(), "kind": item.kind}
+        if timed:
+            row["bundle"] = item.bundle
+            row["ms_per_frame_median"] = round(float(np.median(item.ms)), 3) if item.ms else None
+        online = evaluation.online.as_dict()
+        row.update({key: online[key] for key in ("curves", "per_label") if key in online})
+        rows.append(row)
+    return rows
+
+
+def _tables(evaluations: list[metrics.Evaluation], args: argparse.Namespace) -> dict:
+    per_label_delta = 2.0 if 2.0 in args.delta else float(args.delta[0])
+    return {
+        "table": metrics.format_table(evaluations),
+        "per_label_table": metrics.format_per_label(evaluations, per_label_delta),
+    }
+
+
+def _print_tables(result: dict, labels: np.ndarray, out=print) -> None:
+    out(result["table"])
     if labels.size <= 30:
-        out(per_label)
-    timing = ", ".join(f"{item.name} {np.median(item.ms):.2f}" for item in series if item.ms)
-    out(f"ms/frame (median): {timing}")
-    out("wrote " + ", ".join(outputs.values()))
-    return result
+        out(result["per_label_table"])
 
 
 def _write_csv(path: Path, series: list[Series], labels: np.ndarray, frames: int) -> None:
@@ -450,25 +482,14 @@ def evaluate_recorded_run(args: argparse.Namespace, out=print) -> dict:
     labels_all = read_labels(args.labels)
     signal, log = recorded_signal(args.run, args.signal, args.max_frames)
     frames = signal.size
-    labels = labels_all[labels_all < frames]
-    if labels.size < labels_all.size:
-        out(f"note: {labels_all.size - labels.size} labelled frame(s) past frame {frames - 1} dropped")
-    if labels.size == 0:
-        raise VismemError(f"{args.labels}: no labelled frame within the {frames} frames of {log}")
+    labels = _labels_within(labels_all, frames, f"the {frames} frames of {log}", args.labels, out)
     randoms = np.random.default_rng(args.seed).random(frames)
     series = [
         Series(RECORDED, "method", scores=signal.tolist()),
         Series("random", "baseline", scores=randoms.tolist()),
     ]
     random_signal = trailing_mean(randoms, args.smooth) if args.signal == "level" else randoms
-    evaluations = [
-        metrics.evaluate_scores(
-            item.name, values, labels, args.delta, tolerance=args.tolerance, k_min=args.k_min
-        )
-        for item, values in zip(series, (signal, random_signal))
-    ]
-    table = metrics.format_table(evaluations)
-    per_label = metrics.format_per_label(evaluations, 2.0 if 2.0 in args.delta else float(args.delta[0]))
+    evaluations = _evaluate(series, [signal, random_signal], labels, args)
     result = {
         "run": str(args.run),
         "frames_log": str(log),
@@ -476,24 +497,9 @@ def evaluate_recorded_run(args: argparse.Namespace, out=print) -> dict:
         "frames": frames,
         "labels": labels.tolist(),
         "signal": args.signal,
-        "settings": {
-            "deltas": [float(d) for d in args.delta],
-            "tolerance": args.tolerance,
-            "k_min": args.k_min,
-            "ties": "pessimistic",
-            "smooth": args.smooth,
-            "seed": args.seed,
-        },
-        "methods": [
-            {
-                **evaluation.row(),
-                "kind": item.kind,
-                **{k: v for k, v in evaluation.online.as_dict().items() if k in ("curves", "per_label")},
-            }
-            for item, evaluation in zip(series, evaluations)
-        ],
-        "table": table,
-        "per_label_table": per_label,
+        "settings": _settings(args),
+        "methods": _method_rows(series, evaluations, timed=False),
+        **_tables(evaluations, args),
     }
     args.out.mkdir(parents=True, exist_ok=True)
     json_path = Path(args.json or args.out / "metrics.json")
@@ -508,9 +514,7 @@ def evaluate_recorded_run(args: argparse.Namespace, out=print) -> dict:
         f"{log}: {frames} frames, {labels.size} labelled, tolerance {args.tolerance}, "
         f"signal {args.signal} (recorded)"
     )
-    out(table)
-    if labels.size <= 30:
-        out(per_label)
+    _print_tables(result, labels, out)
     out("wrote " + ", ".join(outputs.values()))
     return result
 
