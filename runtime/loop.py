@@ -13,7 +13,9 @@ silent), so a live parameter change or a command is never concurrent with a fram
 The loop writes the run records (``vismem.runtime.records``): a FrameRecord per frame, an
 EventRecord per interesting frame, geotagged from the ``VehicleState`` the MAVLink receiver
 feeds. Listeners only read a result; what they do they publish as their own records
-(``publish``), and live changes become AuditRecords (``audit``, on the loop thread).
+(``publish``), and live changes become AuditRecords (``audit``, on the loop thread). A full or
+failing disk never stops the scoring: each output counts what it could not write and tries again
+with backoff (``output_health``); the logs are appended to, so a restart keeps every line.
 """
 
 from __future__ import annotations
@@ -29,6 +31,7 @@ from typing import Any, Protocol
 
 import numpy as np
 
+from vismem.core.errors import VismemError
 from vismem.core.sources import Frame, FrameSource
 from vismem.runtime.bundle import Bundle, load_bundle
 from vismem.runtime.engine import MemoryEngine
@@ -39,7 +42,13 @@ from vismem.runtime.events import (
     ThresholdPolicy,
 )
 from vismem.runtime.inference import FeatureExtractor
-from vismem.runtime.outputs import AnnotatedVideoWriter, LatencyStats, save_event_jpeg
+from vismem.runtime.outputs import (
+    AnnotatedVideoWriter,
+    LatencyStats,
+    OutputHealth,
+    save_event_jpeg,
+    video_is_readable,
+)
 from vismem.runtime.records import (
     AuditRecord,
     EventRecord,
@@ -48,6 +57,8 @@ from vismem.runtime.records import (
     RecordLog,
     event_image_name,
     events_log_in,
+    next_image_index,
+    unused_path,
 )
 from vismem.runtime.vehicle import Geotag, VehicleState
 
@@ -144,12 +155,43 @@ class OnlineLoop:
         self.vehicle = vehicle  # geotags for the records; None: no position source
         self.recent_features: deque[np.ndarray] = deque(maxlen=max(1, int(self.options.recent_frames)))
         self._requests: queue.SimpleQueue[Callable[[], None]] = queue.SimpleQueue()
-        self._frames_log = RecordLog(self.options.log_path) if self.options.log_path else None
-        self._events_log = None
-        if self.options.events_dir:
-            self.options.events_dir.mkdir(parents=True, exist_ok=True)
-            self._events_log = RecordLog(events_log_in(self.options.events_dir))
+        self._open_outputs()
+
+    def _open_outputs(self) -> None:
+        """Open the logs for appending (a restart keeps the last run's lines) and continue the
+        events' image numbering; the video, which cannot be appended to, goes to a free name."""
+        options = self.options
+        self.first_image_index = 0  # the first CAMERA_IMAGE_CAPTURED index this run sends
+        self._events_log: RecordLog | None = None
+        self._frames_log: RecordLog | None = None
+        if options.events_dir:
+            events_log = events_log_in(options.events_dir)
+            self.first_image_index = next_image_index(events_log)
+            try:
+                options.events_dir.mkdir(parents=True, exist_ok=True)
+            except OSError as error:
+                raise VismemError(
+                    f"cannot create the events folder {options.events_dir}: {error.strerror or error}"
+                ) from None
+            self._events_log = RecordLog(events_log, append=True, what="events log")
+        if options.log_path:
+            self._frames_log = RecordLog(options.log_path, append=True, what="frame log")
+        self._images = OutputHealth("event images", options.events_dir or Path(), "images")
+        self.video_path = unused_path(options.video_path) if options.video_path else None
+        self._video_health = OutputHealth("video", self.video_path or Path(), "frames")
         self._video: AnnotatedVideoWriter | None = None
+
+    def output_health(self) -> dict[str, OutputHealth]:
+        """How each output asked for fared, by the summary's names ("log", "events", "images", "video")."""
+        health = {}
+        if self._frames_log:
+            health["log"] = self._frames_log.health
+        if self._events_log:
+            health["events"] = self._events_log.health
+            health["images"] = self._images
+        if self.video_path:
+            health["video"] = self._video_health
+        return health
 
     # ------------------------------------------------------------------ one frame
 
@@ -234,15 +276,26 @@ class OnlineLoop:
         self.publish(AuditRecord(what, self.frames - 1, time.time(), details))
 
     def publish(self, record: Record) -> None:
-        """Add a record to the events log (any thread: the log is thread-safe); no events log, no-op."""
+        """Add a record to the events log (any thread: the log is thread-safe); no events log, no-op.
+        Never raises for a full disk: the log keeps the record and retries."""
         if self._events_log:
             self._events_log.write(record)
 
     def _save_event(self, result: FrameResult) -> Path | None:
+        """The event's JPEG, or None if it could not be written: then the event is logged and
+        announced without a picture, counted as lost, and later events try again after a backoff."""
         if not self.options.events_dir:
             return None
+        if not self._images.due():
+            self._images.lost += 1
+            return None
         path = self.options.events_dir / event_image_name(result.frame.index)
-        save_event_jpeg(path, result.frame.image, result.score_map)
+        try:
+            save_event_jpeg(path, result.frame.image, result.score_map)
+        except VismemError as error:  # write_atomic's one line: full disk, read-only folder
+            self._images.failed(str(error), lost=1)
+            return None
+        self._images.succeeded()
         return path
 
     def _record(self, result: FrameResult) -> None:
@@ -274,12 +327,26 @@ class OnlineLoop:
                     geotag=result.geotag,
                 )
             )
-        if self.options.video_path:
-            if self._video is None:
-                height, width = result.frame.image.shape[:2]
-                self._video = AnnotatedVideoWriter(self.options.video_path, 25.0, (width, height))
-            threshold = getattr(self.policy, "threshold", None)
-            self._video.write(result.frame.image, result.level, threshold, result.event)
+        if self.video_path:
+            self._write_video(result)
+
+    def _write_video(self, result: FrameResult) -> None:
+        """One frame into the annotated video, opened at the first frame (its size); a video that
+        cannot be opened is tried again after a backoff, its frames meanwhile counted as lost."""
+        health = self._video_health
+        if self._video is None:
+            if not health.due():
+                health.lost += 1
+                return
+            height, width = result.frame.image.shape[:2]
+            try:
+                self._video = AnnotatedVideoWriter(self.video_path, 25.0, (width, height))
+            except VismemError as error:
+                health.failed(str(error), lost=1)
+                return
+        threshold = getattr(self.policy, "threshold", None)
+        self._video.write(result.frame.image, result.level, threshold, result.event)
+        health.succeeded()
 
     # ------------------------------------------------------------------ a whole source
 
@@ -329,6 +396,13 @@ class OnlineLoop:
                 last_idle = time.perf_counter()
 
     def close(self) -> None:
-        for output in (self._frames_log, self._events_log, self._video):
-            if output is not None:
-                output.close()
+        """Close every output: the logs make a last try at what waits unwritten, and the video is
+        checked (OpenCV's writer does not report a full disk, an unreadable file does)."""
+        for log_file in (self._frames_log, self._events_log):
+            if log_file is not None:
+                log_file.close()
+        if self._video is not None:
+            self._video.close()
+            self._video = None
+            if not video_is_readable(self.video_path):
+                self._video_health.all_lost(f"video {self.video_path} is unreadable (was the disk full?)")

@@ -1,8 +1,12 @@
 """What a run leaves behind: JSON Lines logs, event JPEGs with density overlays, an annotated
 video, and per-stage latency statistics with the final summary.
 
+- :class:`OutputHealth`: what each output wrote, failed to write and lost. A full or read-only
+  disk is counted and retried with backoff, never raised into the loop: outputs are records of
+  the flight, not the flight.
 - :class:`JsonlLog`: one JSON object per line, flushed line by line, so a crash or power cut
-  loses at most the line being written (used for the per-frame log and the events log).
+  loses at most the line being written (used for the per-frame log and the events log); lines
+  that cannot be written wait in a bounded buffer for the next try.
 - :func:`density_overlay` / :func:`save_event_jpeg`: the paper's density-map figures (VI-F):
   per-cell difference between the feature and its recollection, upsampled to the frame,
   colour-mapped and blended over it.
@@ -14,12 +18,16 @@ video, and per-stage latency statistics with the final summary.
 
 from __future__ import annotations
 
+import errno
 import json
+import logging
 import math
 import os
 import time
-from collections.abc import Iterator, Mapping
+from collections import deque
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from contextlib import contextmanager
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -30,6 +38,7 @@ from vismem.core.errors import VismemError
 from vismem.core.files import write_atomic
 
 __all__ = [
+    "OutputHealth",
     "JsonlLog",
     "density_overlay",
     "draw_level_bar",
@@ -38,7 +47,87 @@ __all__ = [
     "LatencyStats",
     "format_summary",
     "to_jsonable",
+    "video_is_readable",
 ]
+
+_LOG = logging.getLogger(__name__)
+
+
+# ----------------------------------------------------------------------------------------------
+# write failures
+
+
+@dataclass
+class OutputHealth:
+    """How one output of a run fared: what was written, what failed, and what was given up on.
+
+    Writers count here instead of raising, so a full or read-only disk never stops the scoring
+    (the memory checkpoints do the same, ``runtime.persistence.Checkpointer``). After a failure
+    the output waits ``retry_first_s`` before it is tried again, the wait doubling up to
+    ``retry_max_s`` while it keeps failing (``due``); a success resets it. One warning is logged
+    when an output starts failing and one when it recovers, never one per frame.
+    """
+
+    what: str  # "frame log", "events log", "event images", "video"
+    path: Path
+    unit: str = "lines"  # what ``written`` and ``lost`` count
+    written: int = 0
+    failures: int = 0  # write attempts that failed
+    lost: int = 0  # items given up on
+    last_error: str | None = None
+    retry_first_s: float = 1.0
+    retry_max_s: float = 16.0
+    clock: Callable[[], float] = field(default=time.monotonic, repr=False)
+    _wait_s: float = field(default=0.0, init=False, repr=False)
+    _retry_at: float = field(default=-math.inf, init=False, repr=False)
+
+    def due(self) -> bool:
+        """Whether the output may be tried now (never failed, or its backoff has passed)."""
+        return self.clock() >= self._retry_at
+
+    def succeeded(self, count: int = 1) -> None:
+        if self._wait_s:
+            _LOG.warning("%s %s is writable again", self.what, self.path)
+        self.written += count
+        self._wait_s, self._retry_at = 0.0, -math.inf
+
+    def failed(self, error: str, lost: int = 0, retrying: bool = True) -> None:
+        """One failed attempt (``error``: the one-line reason), giving up on ``lost`` items."""
+        if not retrying:
+            _LOG.warning("%s", error)
+        elif not self._wait_s:
+            _LOG.warning("%s (scoring goes on; retrying with backoff)", error)
+        self.failures += 1
+        self.lost += lost
+        self.last_error = error
+        self._wait_s = min(self.retry_max_s, 2 * self._wait_s if self._wait_s else self.retry_first_s)
+        self._retry_at = self.clock() + self._wait_s
+
+    def all_lost(self, error: str) -> None:
+        """The whole output turned out unreadable: everything counted as written is lost."""
+        self.failed(error, lost=self.written, retrying=False)
+        self.written = 0
+
+    @property
+    def saved(self) -> bool:
+        """Whether the output is on disk: something was written, or nothing had to be and nothing failed."""
+        return self.written > 0 or (self.failures == 0 and self.path.exists())
+
+    def problem(self) -> str | None:
+        """What of this output was not saved, in a few words; None if nothing was lost."""
+        if not self.lost:
+            return None
+        if not self.written:
+            return f"{self.what} never written"
+        return f"{self.what} lost {self.lost} {self.unit}"
+
+    def report(self) -> str | None:
+        """Every failure, recovered or not, for the summary; None if there was none."""
+        if not self.failures:
+            return None
+        outcome = f"{self.lost} {self.unit} lost" if self.lost else f"all {self.unit} written on a later try"
+        attempts = f"{self.failures} failed write{'s' if self.failures != 1 else ''}"
+        return f"{self.what}: {attempts}, {outcome} (last: {self.last_error})"
 
 
 # ----------------------------------------------------------------------------------------------
@@ -74,42 +163,97 @@ def to_jsonable(value: Any) -> Any:
 
 
 class JsonlLog:
-    """Append-only JSON Lines log: one object per line, written in one call and flushed at once.
+    """JSON Lines log: one object per line, each line written whole or not at all.
 
-    The file is opened in write mode by default (each run starts a fresh log; pass
-    ``append=True`` to continue an existing one). Parent folders are created. Each record is
-    serialised completely before anything is written, so a record that cannot be encoded raises
-    without leaving a partial line. ``fsync=True`` additionally forces every line to the disk
-    (survives power loss, costs a disk sync per line).
+    ``append=False`` starts a fresh file; ``append=True`` continues an existing one on a fresh
+    line (a torn last line, left by a crash mid-write, stays a line of its own that readers skip).
+    Parent folders are created. A record that cannot be encoded raises TypeError without writing
+    anything. A line that cannot be written (full disk, file size limit, I/O error) never raises:
+    the file is cut back to its last whole line and the line waits, with any after it, in a
+    bounded buffer (``max_unwritten`` lines; beyond that the oldest are lost, and counted); they
+    are written in order by the first ``write`` after the backoff (:class:`OutputHealth`), and
+    ``close`` makes a last try. ``health`` counts it all. Each line is flushed to the operating
+    system at once, so a crash loses at most the line being written; ``fsync=True`` also forces
+    it to the disk (survives power loss, costs a disk sync per line).
     """
 
-    def __init__(self, path: str | os.PathLike[str], append: bool = False, fsync: bool = False) -> None:
+    def __init__(
+        self,
+        path: str | os.PathLike[str],
+        append: bool = False,
+        fsync: bool = False,
+        max_unwritten: int = 10_000,
+        what: str = "log",
+        clock: Callable[[], float] = time.monotonic,
+    ) -> None:
         self.path = Path(path)
         self._fsync = fsync
-        self.lines = 0
+        self._max_unwritten = max(1, int(max_unwritten))
+        self._unwritten: deque[bytes] = deque()
+        self.health = OutputHealth(what, self.path, "lines", clock=clock)
         try:
             self.path.parent.mkdir(parents=True, exist_ok=True)
-            self._file = open(self.path, "a" if append else "w", encoding="utf-8", newline="\n")
+            self._file = open(self.path, "ab" if append else "wb", buffering=0)
+            self._torn = append and _ends_mid_line(self.path)  # the next line starts with a newline
         except OSError as exc:
             raise VismemError(f"cannot open log {self.path} for writing: {exc.strerror or exc}") from None
 
-    def write(self, record: Mapping[str, Any]) -> None:
-        """Write one record as one line and flush it."""
+    @property
+    def lines(self) -> int:
+        """Lines this log has written to the file."""
+        return self.health.written
+
+    @property
+    def unwritten(self) -> int:
+        """Lines waiting in the buffer for the next try."""
+        return len(self._unwritten)
+
+    def write(self, record: Mapping[str, Any]) -> bool:
+        """Add one record as one line and write what is due; True if nothing is left unwritten."""
         if self._file.closed:
             raise VismemError(f"log {self.path} is already closed")
         line = json.dumps(to_jsonable(record), ensure_ascii=False, separators=(",", ":"), allow_nan=False)
-        try:
-            self._file.write(line + "\n")
-            self._file.flush()
-            if self._fsync:
-                os.fsync(self._file.fileno())
-        except OSError as exc:
-            raise VismemError(f"cannot write to log {self.path}: {exc.strerror or exc}") from None
-        self.lines += 1
+        if len(self._unwritten) >= self._max_unwritten:
+            self._unwritten.popleft()
+            self.health.lost += 1
+        self._unwritten.append(line.encode("utf-8") + b"\n")
+        if self.health.due():
+            self._write_unwritten()
+        return not self._unwritten
+
+    def _write_unwritten(self) -> None:
+        """Write the buffered lines in order until one fails; a failed line is cut back off the file."""
+        descriptor = self._file.fileno()
+        while self._unwritten:
+            data = b"\n" + self._unwritten[0] if self._torn else self._unwritten[0]
+            end = None
+            try:
+                end = os.fstat(descriptor).st_size
+                _write_all(descriptor, data)
+                if self._fsync:
+                    os.fsync(descriptor)
+            except OSError as exc:
+                self._torn = self._torn or not _cut_back(descriptor, end)
+                self.health.failed(f"cannot write to log {self.path}: {exc.strerror or exc}")
+                return
+            self._torn = False
+            self._unwritten.popleft()
+            self.health.succeeded()
 
     def close(self) -> None:
-        if not self._file.closed:
+        """Make a last try at the unwritten lines (due or not), count what is left as lost, close."""
+        if self._file.closed:
+            return
+        if self._unwritten:
+            self._write_unwritten()
+        if self._unwritten:
+            self.health.lost += len(self._unwritten)
+            _LOG.warning("%s %s: %d lines could not be written", self.health.what, self.path, self.unwritten)
+            self._unwritten.clear()
+        try:
             self._file.close()
+        except OSError as exc:
+            self.health.failed(f"cannot close log {self.path}: {exc.strerror or exc}")
 
     @property
     def closed(self) -> bool:
@@ -120,6 +264,37 @@ class JsonlLog:
 
     def __exit__(self, *exc: object) -> None:
         self.close()
+
+
+def _ends_mid_line(path: Path) -> bool:
+    """Whether a file's last byte is something other than a newline (an empty file does not)."""
+    with open(path, "rb") as handle:
+        if handle.seek(0, os.SEEK_END) == 0:
+            return False
+        handle.seek(-1, os.SEEK_END)
+        return handle.read(1) != b"\n"
+
+
+def _write_all(descriptor: int, data: bytes) -> None:
+    """Write all of ``data``; a short write is continued, and one that writes nothing is an OSError."""
+    view = memoryview(data)
+    while view:
+        count = os.write(descriptor, view)
+        if count <= 0:
+            raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+        view = view[count:]
+
+
+def _cut_back(descriptor: int, end: int | None) -> bool:
+    """Truncate the file to ``end`` bytes (where the failed line began); False if that failed too."""
+    if end is None:
+        return False
+    try:
+        os.ftruncate(descriptor, end)
+        os.lseek(descriptor, end, os.SEEK_SET)
+    except OSError:
+        return False
+    return True
 
 
 # ----------------------------------------------------------------------------------------------
@@ -317,6 +492,19 @@ class AnnotatedVideoWriter:
         self.close()
 
 
+def video_is_readable(path: str | os.PathLike[str]) -> bool:
+    """Whether a closed video opens and has frames. OpenCV's writer reports no write errors: a
+    disk that fills up mid-run leaves an MP4 without its index, which this finds."""
+    path = Path(path)
+    if not path.is_file() or path.stat().st_size == 0:
+        return False
+    capture = cv2.VideoCapture(str(path))
+    try:
+        return bool(capture.isOpened()) and capture.get(cv2.CAP_PROP_FRAME_COUNT) > 0
+    finally:
+        capture.release()
+
+
 # ----------------------------------------------------------------------------------------------
 # latency statistics and the final summary
 
@@ -414,12 +602,14 @@ def format_summary(
     dropped: int,
     events: int,
     outputs: Mapping[str, str | os.PathLike[str]],
+    failures: Sequence[str] = (),
 ) -> str:
     """The readable multi-line summary printed at the end of a run.
 
     Frames and FPS (processed frames over wall time), a per-stage latency table (p50, p90, p99,
     max, mean in ms, and the sample count), dropped frames (live sources skip to the newest
-    frame; given also as a share of all frames captured), events, and where every output went.
+    frame; given also as a share of all frames captured), events, where every output went (only
+    those on disk), and every write failure (``OutputHealth.report``).
     """
     frames, dropped, events = int(frames), int(dropped), int(events)
     elapsed = float(elapsed_s)
@@ -453,4 +643,7 @@ def format_summary(
             lines.append(f"    {str(key):<{key_w}}  {os.fspath(where)}")
     else:
         lines.append("  outputs   none written")
+    if failures:
+        lines.append("  write failures")
+        lines.extend(f"    {failure}" for failure in failures)
     return "\n".join(lines)

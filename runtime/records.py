@@ -24,7 +24,7 @@ from pathlib import Path
 from typing import Any, ClassVar
 
 from vismem.core.errors import VismemError
-from vismem.runtime.outputs import JsonlLog
+from vismem.runtime.outputs import JsonlLog, OutputHealth
 from vismem.runtime.vehicle import Geotag
 
 __all__ = [
@@ -37,7 +37,9 @@ __all__ = [
     "RecordLog",
     "RecordFile",
     "read_records",
+    "next_image_index",
     "RunLayout",
+    "unused_path",
 ]
 
 SCHEMA_VERSION = 1
@@ -162,11 +164,21 @@ class RecordLog:
     """The one writer of run records: a JSON Lines file, one record per line, flushed per line.
 
     Thread-safe, so the MAVLink link can publish its own records from its threads while the
-    loop writes frames.
+    loop writes frames. A write never raises for a full or failing disk: the records wait and
+    are retried with backoff (:class:`vismem.runtime.outputs.JsonlLog`), counted in ``health``.
+    ``append=True`` continues an existing log on a fresh line (what ``vismem run`` does, so a
+    restart keeps every line of the run before it).
     """
 
-    def __init__(self, path: str | os.PathLike[str], append: bool = False, fsync: bool = False) -> None:
-        self._log = JsonlLog(path, append=append, fsync=fsync)
+    def __init__(
+        self,
+        path: str | os.PathLike[str],
+        append: bool = False,
+        fsync: bool = False,
+        what: str = "run log",
+        max_unwritten: int = 10_000,
+    ) -> None:
+        self._log = JsonlLog(path, append=append, fsync=fsync, max_unwritten=max_unwritten, what=what)
         self._lock = threading.Lock()
 
     @property
@@ -177,9 +189,14 @@ class RecordLog:
     def lines(self) -> int:
         return self._log.lines
 
-    def write(self, record: Record) -> None:
+    @property
+    def health(self) -> OutputHealth:
+        return self._log.health
+
+    def write(self, record: Record) -> bool:
+        """Write one record; True if it (and every record before it) is in the file."""
         with self._lock:
-            self._log.write(to_line(record))
+            return self._log.write(to_line(record))
 
     def close(self) -> None:
         with self._lock:
@@ -259,6 +276,17 @@ def read_records(path: str | os.PathLike[str]) -> RecordFile:
     return RecordFile(path, records, skipped)
 
 
+def next_image_index(events_log: str | os.PathLike[str]) -> int:
+    """One more than the highest CAMERA_IMAGE_CAPTURED ``image_index`` an events log records (0 for
+    none, or no log): where a restarted run goes on counting, as MAVLink's camera protocol wants
+    image indices that only grow."""
+    events_log = Path(events_log)
+    if not events_log.exists():
+        return 0
+    indices = [m.image_index for m in read_records(events_log).messages if m.image_index is not None]
+    return max(indices) + 1 if indices else 0
+
+
 @dataclass(frozen=True)
 class RunLayout:
     """Where each output of a run lives under its folder (what ``vismem demo`` writes and
@@ -311,3 +339,15 @@ def events_log_in(events_dir: Path) -> Path:
 def event_image_name(frame: int) -> str:
     """The saved JPEG of an interesting frame, inside the events folder."""
     return f"frame_{int(frame):06d}.jpg"
+
+
+def unused_path(path: str | os.PathLike[str]) -> Path:
+    """``path`` if nothing is there, else the first free ``NAME.1.SUFFIX``, ``NAME.2.SUFFIX``...: for
+    outputs that cannot be appended to (a video), so a restart never overwrites the last run's."""
+    path = Path(path)
+    number = 0
+    candidate = path
+    while candidate.exists():
+        number += 1
+        candidate = path.with_name(f"{path.stem}.{number}{path.suffix}")
+    return candidate

@@ -2,8 +2,10 @@
 
 from __future__ import annotations
 
+import errno
 import json
 import math
+import os
 
 import cv2
 import numpy as np
@@ -14,10 +16,12 @@ from vismem.runtime.outputs import (
     AnnotatedVideoWriter,
     JsonlLog,
     LatencyStats,
+    OutputHealth,
     density_overlay,
     draw_level_bar,
     format_summary,
     save_event_jpeg,
+    video_is_readable,
 )
 
 # ---------------------------------------------------------------------------------------------
@@ -99,6 +103,121 @@ def test_jsonl_unwritable_path_is_one_line_error(tmp_path) -> None:
     with pytest.raises(VismemError) as info:
         JsonlLog(blocker / "run.jsonl")
     assert str(blocker / "run.jsonl") in str(info.value) and "\n" not in str(info.value)
+
+
+class Clock:
+    def __init__(self) -> None:
+        self.now = 1000.0
+
+    def __call__(self) -> float:
+        return self.now
+
+
+class FullDisk:
+    """``os.write`` for one file that fails with ENOSPC while ``full`` (after ``room`` more bytes)."""
+
+    def __init__(self, monkeypatch, path) -> None:
+        self.path, self.full, self.room = path, False, 0
+        self._write = os.write
+        monkeypatch.setattr(os, "write", self)
+
+    def __call__(self, descriptor: int, data) -> int:
+        if not self.full or os.fstat(descriptor).st_ino != self.path.stat().st_ino:
+            return self._write(descriptor, data)
+        if self.room <= 0:
+            raise OSError(errno.ENOSPC, "No space left on device")
+        written = self._write(descriptor, bytes(data[: self.room]))  # a short write, then nothing
+        self.room -= written
+        return written
+
+
+def _frames_in(path) -> list[int]:
+    return [json.loads(line)["frame"] for line in path.read_text().splitlines()]
+
+
+def test_jsonl_full_disk_keeps_the_lines_and_writes_them_in_order_once_there_is_room(
+    tmp_path, monkeypatch
+) -> None:
+    path, clock = tmp_path / "run.jsonl", Clock()
+    log = JsonlLog(path, max_unwritten=3, what="frame log", clock=clock)
+    disk = FullDisk(monkeypatch, path)
+    assert log.write({"frame": 0})
+    disk.full, disk.room = True, 5  # the next line gets 5 bytes in, then the disk is full
+    assert not log.write({"frame": 1})  # never raises: the line waits
+    assert path.read_text() == '{"frame":0}\n'  # the 5 bytes were cut back off: no torn line
+    assert log.unwritten == 1 and log.health.failures == 1
+    assert not log.write({"frame": 2}) and log.health.failures == 1  # backing off: not even tried
+    clock.now += 1.0
+    assert not log.write({"frame": 3}) and log.health.failures == 2  # tried again, still full
+    clock.now += 1.0  # the wait doubled to 2 s: not due yet
+    assert not log.write({"frame": 4}) and log.health.failures == 2
+    assert log.unwritten == 3 and log.health.lost == 1  # the buffer holds 3: frame 1 is given up
+    disk.full = False
+    clock.now += 1.0
+    assert log.write({"frame": 5})  # due again: everything waiting goes out, in order
+    assert _frames_in(path) == [0, 3, 4, 5]
+    assert (log.lines, log.health.lost, log.unwritten) == (4, 2, 0)
+    assert log.health.problem() == "frame log lost 2 lines"
+    assert "2 failed writes, 2 lines lost" in log.health.report()
+    log.close()
+
+
+def test_jsonl_close_makes_a_last_try_and_counts_what_is_left(tmp_path, monkeypatch) -> None:
+    path, clock = tmp_path / "run.jsonl", Clock()
+    log = JsonlLog(path, clock=clock)
+    disk = FullDisk(monkeypatch, path)
+    disk.full = True
+    for frame in range(3):
+        log.write({"frame": frame})
+    disk.full = False
+    log.close()  # the backoff has not passed, but closing tries anyway
+    assert _frames_in(path) == [0, 1, 2] and log.health.lost == 0
+    assert log.health.problem() is None and "all lines written on a later try" in log.health.report()
+    still_full = JsonlLog(tmp_path / "full.jsonl", clock=clock)
+    FullDisk(monkeypatch, tmp_path / "full.jsonl").full = True
+    still_full.write({"frame": 0})
+    still_full.close()
+    assert still_full.health.lost == 1 and still_full.health.problem() == "log never written"
+
+
+def test_jsonl_append_after_a_torn_line_starts_on_a_fresh_line(tmp_path) -> None:
+    path = tmp_path / "run.jsonl"
+    path.write_text('{"frame":0}\n{"frame":1,"t":0.0')  # a crash mid-line
+    with JsonlLog(path, append=True) as log:
+        log.write({"frame": 2})
+        log.write({"frame": 3})
+    assert path.read_text().splitlines() == [
+        '{"frame":0}',
+        '{"frame":1,"t":0.0',
+        '{"frame":2}',
+        '{"frame":3}',
+    ]
+    with JsonlLog(path, append=True) as log:  # ends on a newline: nothing added
+        log.write({"frame": 4})
+    assert path.read_text().endswith('{"frame":3}\n{"frame":4}\n')
+
+
+def test_output_health_backs_off_doubling_and_resets_on_success(tmp_path) -> None:
+    clock = Clock()
+    health = OutputHealth("event images", tmp_path, "images", retry_first_s=1.0, retry_max_s=4.0, clock=clock)
+    waits = []
+    for _ in range(4):
+        health.failed("cannot write event frame x.jpg: No space left on device", lost=1)
+        start = clock.now
+        while not health.due():
+            clock.now += 0.5
+        waits.append(clock.now - start)
+    assert waits == [1.0, 2.0, 4.0, 4.0]  # doubling, capped
+    health.succeeded()
+    assert health.due() and (health.written, health.lost, health.failures) == (1, 4, 4)
+    health.failed("again")
+    clock.now += 1.0
+    assert health.due()  # the wait started over from 1 s
+    assert health.problem() == "event images lost 4 images" and health.saved
+    never = OutputHealth("video", tmp_path / "none.mp4", "frames")
+    assert not never.saved and never.problem() is None
+    never.failed("cannot open video", lost=3)
+    assert not never.saved and never.problem() == "video never written"
 
 
 # ---------------------------------------------------------------------------------------------
@@ -229,6 +348,17 @@ def test_annotated_video_has_every_frame_with_the_bar(tmp_path) -> None:
     assert r > 150 and b < 100 and g < 100
 
 
+def test_a_video_cut_short_is_found_unreadable(tmp_path) -> None:
+    path = tmp_path / "run.mp4"
+    with AnnotatedVideoWriter(path, fps=10, frame_size=(64, 48)) as video:
+        for level in (0.1, 0.5, 0.9):
+            video.write(np.full((48, 64, 3), 90, np.uint8), level)
+    assert video_is_readable(path)
+    cut = tmp_path / "cut.mp4"
+    cut.write_bytes(path.read_bytes()[: path.stat().st_size // 2])  # what a full disk leaves
+    assert not video_is_readable(cut) and not video_is_readable(tmp_path / "absent.mp4")
+
+
 def test_annotated_video_errors(tmp_path) -> None:
     blocker = tmp_path / "file"
     blocker.write_text("not a folder")
@@ -310,3 +440,11 @@ def test_summary_mentions_fps_stages_drops_events_and_outputs() -> None:
     assert encoder_line.split()[1:] == ["5.00", "5.80", "5.98", "6.00", "5.00", "3"]
     empty = format_summary(0, 0.0, LatencyStats(), 0, 0, {})
     assert "FPS n/a" in empty and "no stages recorded" in empty and not math.isnan(len(empty))
+
+
+def test_summary_lists_write_failures() -> None:
+    failures = ["frame log: 2 failed writes, 85 lines lost (last: cannot write to log x: File too large)"]
+    text = format_summary(10, 1.0, LatencyStats(), 0, 0, {"log": "/tmp/run.jsonl"}, failures)
+    lines = text.splitlines()
+    assert lines[-2:] == ["  write failures", f"    {failures[0]}"]
+    assert "write failures" not in format_summary(10, 1.0, LatencyStats(), 0, 0, {})

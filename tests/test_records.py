@@ -15,7 +15,9 @@ from vismem.runtime.records import (
     MessageRecord,
     RecordLog,
     RunLayout,
+    next_image_index,
     read_records,
+    unused_path,
 )
 from vismem.runtime.vehicle import Geotag, VehicleState
 
@@ -74,6 +76,45 @@ def test_a_torn_line_and_a_bad_record_are_skipped_and_counted(tmp_path):
     read = read_records(path)
     assert read.records == [FrameRecord(0, 0.0, 0.1, 0.1, False)]
     assert read.skipped == 3  # the image outside the events folder, the string frame, the torn line
+
+
+def test_a_restart_appends_after_a_torn_line_and_loses_no_record(tmp_path):
+    path = tmp_path / "events.jsonl"
+    first = [FrameRecord(0, 0.0, 0.1, 0.1, False), FrameRecord(1, 0.04, 0.2, 0.2, False)]
+    with RecordLog(path, append=True) as log:
+        for record in first:
+            log.write(record)
+    with open(path, "a") as crashed:
+        crashed.write('{"schema":1,"kind":"frame","fra')  # power lost mid-line
+    second = [FrameRecord(0, 10.0, 0.3, 0.3, True)]
+    with RecordLog(path, append=True) as log:
+        for record in second:
+            log.write(record)
+    read = read_records(path)
+    assert read.records == first + second and read.skipped == 1  # the torn line, and only it
+
+
+def test_image_numbering_continues_after_the_highest_index_logged(tmp_path):
+    path = tmp_path / "events.jsonl"
+    assert next_image_index(path) == 0  # no log yet
+    with RecordLog(path) as log:
+        log.write(AuditRecord("link", -1, 1.0, {"state": "up"}))
+        log.write(MessageRecord(1.0, [], frame=3))  # a frame's messages without a capture
+        assert next_image_index(path) == 0
+        for frame, index in ((5, 0), (9, 2), (12, 1)):  # a re-sent capture comes later
+            log.write(MessageRecord(2.0, [{"msg": "CAMERA_IMAGE_CAPTURED"}], frame=frame, image_index=index))
+    with open(path, "a") as crashed:
+        crashed.write('{"schema":1,"kind":"mavlink","image_index":7')  # a torn line does not count
+    assert next_image_index(path) == 3
+
+
+def test_a_video_that_cannot_be_appended_to_gets_the_next_free_name(tmp_path):
+    video = tmp_path / "annotated.mp4"
+    assert unused_path(video) == video
+    video.write_bytes(b"run 1")
+    assert unused_path(video) == tmp_path / "annotated.1.mp4"
+    (tmp_path / "annotated.1.mp4").write_bytes(b"run 2")
+    assert unused_path(video) == tmp_path / "annotated.2.mp4"
 
 
 def test_newer_and_foreign_logs_are_refused_in_one_line(tmp_path):

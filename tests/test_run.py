@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import errno
+import os
 import shutil
 import signal
 import subprocess
@@ -13,13 +15,17 @@ import numpy as np
 import pytest
 from media import Streamer, free_port, needs_ffmpeg, sample_video
 
+from vismem.core.errors import VismemError
 from vismem.core.sources import open_source
 from vismem.export import parity
+from vismem.runtime import loop as loop_module
 from vismem.runtime.bundle import load_bundle
 from vismem.runtime.engine import MemoryEngine
 from vismem.runtime.inference import FeatureExtractor
 from vismem.runtime.loop import LoopOptions, OnlineLoop
-from vismem.runtime.records import FrameRecord, read_records
+from vismem.runtime.outputs import video_is_readable
+from vismem.runtime.persistence import StateStore
+from vismem.runtime.records import FrameRecord, MessageRecord, RecordLog, read_records
 from vismem.runtime.state import load_state
 from vismem.tools.cli import main
 
@@ -210,6 +216,190 @@ def test_resume_continues_the_memory(small_bundle: Path, tmp_path: Path) -> None
     assert second.returncode == 0 and "25 frames" in second.stdout and "resumed" in second.stdout.lower()
     # The same 25 frames again: the memory remembers them, so the first frame is no longer new.
     assert _frames(tmp_path / "second.jsonl")[0].score < 0.5 * _frames(tmp_path / "first.jsonl")[0].score
+
+
+def _file_size_limit(limit_bytes: int):
+    """A full disk without root: the child may not grow any file past ``limit_bytes`` (EFBIG)."""
+    resource = pytest.importorskip("resource")
+
+    def apply() -> None:
+        signal.signal(signal.SIGXFSZ, signal.SIG_IGN)  # the write fails instead of killing the process
+        resource.setrlimit(resource.RLIMIT_FSIZE, (limit_bytes, limit_bytes))
+
+    return apply
+
+
+def _listed_outputs(stdout: str) -> list[str]:
+    lines = stdout.splitlines()
+    start = lines.index("  outputs") + 1
+    names = []
+    for line in lines[start:]:
+        if not line.startswith("    "):
+            break
+        names.append(line.split()[0])
+    return names
+
+
+def test_a_full_disk_never_stops_the_run_and_the_last_line_says_what_was_not_saved(
+    small_bundle: Path, tmp_path: Path
+) -> None:
+    events_dir = tmp_path / "events"
+    result = _vismem(
+        "run",
+        "--bundle",
+        str(small_bundle),
+        "--source",
+        str(sample_video("bikes.mp4")),
+        "--log",
+        str(tmp_path / "frames.jsonl"),
+        "--events",
+        str(events_dir),
+        "--video",
+        str(tmp_path / "annotated.mp4"),
+        "--state",
+        str(tmp_path / "state.npz"),
+        "--max-frames",
+        "160",
+        "--smooth",
+        "1",
+        "--threads",
+        "1",
+        preexec_fn=_file_size_limit(16_000),  # room for half the frame log; no JPEG, video or state fits
+        env={**os.environ, "PYTHONDONTWRITEBYTECODE": "1"},
+    )
+    assert result.returncode == 1, result.stderr  # scored to the end, but not everything was saved
+    assert "Traceback" not in result.stderr and "160 in" in result.stdout
+    logged = read_records(tmp_path / "frames.jsonl")
+    assert logged.skipped == 0  # every failed line was cut back off: no torn line
+    assert 40 < len(logged.frames) < 160 and [row.frame for row in logged.frames] == list(
+        range(len(logged.frames))
+    )
+    events = read_records(events_dir / "events.jsonl").events
+    assert any(137 <= event.frame <= 139 for event in events)  # events after the disk filled are still found
+    assert all(event.image is None for event in events) and not list(events_dir.glob("*.jpg"))
+    assert not list(events_dir.glob(".*")) and not list(tmp_path.glob(".*"))  # no temporaries left
+    assert not (tmp_path / "state.npz").exists()
+    assert _listed_outputs(result.stdout) == ["log", "events"]  # never "state", nor the unreadable video
+    assert "write failures" in result.stdout and "File too large" in result.stdout
+    last = result.stdout.strip().splitlines()[-1]
+    assert last.startswith("vismem run: NOT EVERYTHING SAVED, exit status 1: frame log lost ")
+    assert "event images never written" in last and "video never written" in last
+    assert last.endswith(f"memory state never saved to {tmp_path / 'state.npz'}")
+
+
+def test_a_failed_exit_checkpoint_is_a_nonzero_exit_that_says_how_old_the_state_is(
+    small_bundle: Path, tmp_path: Path, monkeypatch, capsys
+) -> None:
+    saves = []
+    real_save = StateStore.save
+
+    def save(store, state, extra=None):  # the disk fills after the third checkpoint
+        saves.append(extra["frames"])
+        if len(saves) > 3:
+            raise OSError(errno.ENOSPC, "No space left on device")
+        real_save(store, state, extra)
+
+    monkeypatch.setattr(StateStore, "save", save)
+    state = tmp_path / "state.npz"
+    args = ["run", "--bundle", str(small_bundle), "--source", str(sample_video("bikes.mp4")), "--quiet"]
+    assert main([*args, "--state", str(state), "--checkpoint-every", "0", "--max-frames", "10"]) == 1
+    out = capsys.readouterr().out
+    assert load_state(state).extra["frames"] == saves[2] < 10
+    assert _listed_outputs(out) == ["state"]  # on disk, if stale
+    assert "memory state: 8 of 11 checkpoints failed (last: [Errno 28] No space left on device)" in out
+    assert out.strip().splitlines()[-1] == (
+        f"vismem run: NOT EVERYTHING SAVED, exit status 1: memory state {state} learned {saves[2]} of 10 "
+        "frames (the exit checkpoint failed)"
+    )
+
+
+def test_a_disk_that_fills_and_frees_mid_run_loses_no_log_line(
+    small_bundle: Path, tmp_path: Path, monkeypatch
+) -> None:
+    """Frames 10-19 meet a full disk: scoring goes on, their events have no picture, and every
+    log line waiting in the buffer is written once there is room again."""
+    events_dir, log = tmp_path / "events", tmp_path / "frames.jsonl"
+    full = {"now": False}
+    real_write, real_save = os.write, loop_module.save_event_jpeg
+
+    def write(descriptor, data):
+        if full["now"] and os.fstat(descriptor).st_ino in {
+            log.stat().st_ino,
+            (events_dir / "events.jsonl").stat().st_ino,
+        }:
+            raise OSError(errno.ENOSPC, "No space left on device")
+        return real_write(descriptor, data)
+
+    def save(path, *args, **kwargs):
+        if full["now"]:
+            raise VismemError(f"cannot write event frame {path}: No space left on device")
+        return real_save(path, *args, **kwargs)
+
+    monkeypatch.setattr(os, "write", write)
+    monkeypatch.setattr(loop_module, "save_event_jpeg", save)
+    options = LoopOptions(
+        threshold=0.0, min_gap_s=0.0, smoothing_frames=1, log_path=log, events_dir=events_dir
+    )
+    loop = OnlineLoop(small_bundle, options=options)
+    with open_source(sample_video("bikes.mp4"), frame_range=(0, 40)) as source:
+        for frame in source:
+            full["now"] = 10 <= frame.index < 20
+            if frame.index == 20:
+                time.sleep(1.1)  # past the first backoff: the next event's picture is tried again
+            assert loop.process(frame).event  # threshold 0: every frame is an event
+    loop.close()
+    assert loop.frames == 40
+    assert [row.frame for row in _frames(log)] == list(range(40))
+    events = read_records(events_dir / "events.jsonl").events
+    assert [event.frame for event in events] == list(range(40))
+    pictured = {event.frame for event in events if event.image}
+    assert pictured >= set(range(10)) | set(range(20, 40)) and not pictured & set(range(10, 20))
+    assert {path.name for path in events_dir.glob("*.jpg")} == {f"frame_{i:06d}.jpg" for i in pictured}
+    health = loop.output_health()
+    assert health["log"].lost == 0 and health["log"].failures >= 1 and health["log"].written == 40
+    assert health["images"].lost == 10 and health["images"].written == 30
+    assert health["images"].problem() == "event images lost 10 images"
+
+
+def test_a_restart_keeps_every_line_and_continues_the_image_numbering(
+    small_bundle: Path, tmp_path: Path
+) -> None:
+    log, events_dir, video = tmp_path / "frames.jsonl", tmp_path / "events", tmp_path / "annotated.mp4"
+    args = [
+        "run",
+        "--bundle",
+        str(small_bundle),
+        "--source",
+        str(sample_video("bikes.mp4")),
+        "--log",
+        str(log),
+        "--events",
+        str(events_dir),
+        "--video",
+        str(video),
+        "--max-frames",
+        "30",
+        "--quiet",
+    ]
+    assert main(args) == 0
+    first = read_records(log).records
+    first_events = read_records(events_dir / "events.jsonl").records
+    assert len(first) == 30 and first_events
+    with RecordLog(events_dir / "events.jsonl", append=True) as events:  # what the MAVLink link sent
+        for index in range(5):
+            events.write(
+                MessageRecord(1.0, [{"msg": "CAMERA_IMAGE_CAPTURED"}], frame=index, image_index=index)
+            )
+    with open(log, "a") as crashed:
+        crashed.write('{"schema":1,"kind":"frame","frame":30,"t_')  # killed mid-line
+    restarted = OnlineLoop(small_bundle, options=LoopOptions(events_dir=events_dir))
+    assert restarted.first_image_index == 5  # the camera protocol's image indices only grow
+    restarted.close()
+    assert main(args) == 0
+    again = read_records(log)
+    assert again.records[:30] == first and len(again.frames) == 60 and again.skipped == 1
+    assert read_records(events_dir / "events.jsonl").records[: len(first_events)] == first_events
+    assert video_is_readable(video) and video_is_readable(tmp_path / "annotated.1.mp4")
 
 
 def _start_run(bundle: Path, tmp_path: Path, *extra: str) -> subprocess.Popen:

@@ -7,6 +7,7 @@ import logging
 import math
 import sys
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 from vismem.core.errors import VismemError
@@ -241,8 +242,28 @@ def live_parameters(loop: OnlineLoop, args: argparse.Namespace, saved: dict, out
     return params
 
 
+@dataclass
+class RunOutcome:
+    """What a run left behind: the loop, the outputs on disk, and what could not be saved."""
+
+    loop: OnlineLoop
+    saved: dict[str, str]  # the summary's name -> path, for outputs that are on disk
+    failures: list[str]  # every write failure, recovered or not, in words
+    not_saved: list[str]  # what was lost, in a few words each: non-empty means exit status 1
+
+    @property
+    def exit_status(self) -> int:
+        return 1 if self.not_saved else 0
+
+
 def run_online(args: argparse.Namespace, source_spec: str, out=print) -> OnlineLoop:
     """Resume the memory, run the loop over the source, checkpoint, and print the summary."""
+    return run_session(args, source_spec, out).loop
+
+
+def run_session(args: argparse.Namespace, source_spec: str, out=print) -> RunOutcome:
+    """Run as ``run_online`` does, and say which outputs were saved and what was lost (the exit
+    status of ``vismem run``). A failing output never ends the run: the loop counts and retries."""
     bundle = load_bundle(args.bundle)
     options = loop_options(args)
     link_options = mavlink_options(args)  # a bad URL or key fails here, before the camera opens
@@ -270,10 +291,11 @@ def run_online(args: argparse.Namespace, source_spec: str, out=print) -> OnlineL
     )
     started = time.perf_counter()
     last_print = [started]
+    saved_frames: list[int] = []  # loop.frames at each successful checkpoint
 
     def on_idle() -> None:
-        if checkpointer:
-            checkpointer.maybe_save()
+        if checkpointer and checkpointer.maybe_save():
+            saved_frames.append(loop.frames)
         now = time.perf_counter()
         if not args.quiet and now - last_print[0] >= 5.0 and loop.frames:
             last_print[0] = now
@@ -290,10 +312,11 @@ def run_online(args: argparse.Namespace, source_spec: str, out=print) -> OnlineL
             link.close()
         loop.drain_requests()  # what the link posted last (audit records) still reaches the events log
         loop.close()
-        if checkpointer:
-            checkpointer.final_save()
-    _summarise(loop, link, args, time.perf_counter() - started, out)
-    return loop
+        if checkpointer and checkpointer.final_save():
+            saved_frames.append(loop.frames)
+    outcome = _outcome(loop, args, checkpointer, saved_frames[-1] if saved_frames else None)
+    _summarise(outcome, link, args, time.perf_counter() - started, out)
+    return outcome
 
 
 def _resume(bundle, state_path: Path | None, out=print) -> tuple[StateStore | None, MemoryState]:
@@ -307,27 +330,64 @@ def _resume(bundle, state_path: Path | None, out=print) -> tuple[StateStore | No
     return store, state
 
 
-def _summarise(loop: OnlineLoop, link, args: argparse.Namespace, elapsed: float, out=print) -> None:
-    """The end-of-run summary, and the flight review with ``--report``."""
-    outputs = {
-        name: str(path)
-        for name, path in (
-            ("log", args.log),
-            ("events", args.events),
-            ("video", args.video),
-            ("state", args.state),
+def _outcome(
+    loop: OnlineLoop, args: argparse.Namespace, checkpointer: Checkpointer | None, saved_frames: int | None
+) -> RunOutcome:
+    """Which outputs are on disk and what was lost, from the loop's outputs and the checkpoints."""
+    outcome = RunOutcome(loop, {}, [], [])
+    health = loop.output_health()
+    paths = {"log": args.log, "events": args.events, "video": loop.video_path}
+    for name, path in paths.items():
+        if name in health and health[name].saved:
+            outcome.saved[name] = str(path)
+    for output in health.values():
+        if output.report():
+            outcome.failures.append(output.report())
+        if output.problem():
+            outcome.not_saved.append(output.problem())
+    if checkpointer is not None:
+        if checkpointer.saves:
+            outcome.saved["state"] = str(args.state)
+        if checkpointer.failures:
+            tried = checkpointer.failures + checkpointer.saves
+            last = f"last: {checkpointer.last_error}" if checkpointer.last_error else "the last one succeeded"
+            outcome.failures.append(
+                f"memory state: {checkpointer.failures} of {tried} checkpoints failed ({last})"
+            )
+        if saved_frames is None:
+            outcome.not_saved.append(f"memory state never saved to {args.state}")
+        elif checkpointer.last_error is not None:  # the exit checkpoint failed
+            outcome.not_saved.append(
+                f"memory state {args.state} learned {saved_frames} of {loop.frames} frames (the exit "
+                "checkpoint failed)"
+            )
+    return outcome
+
+
+def _summarise(outcome: RunOutcome, link, args: argparse.Namespace, elapsed: float, out=print) -> None:
+    """The end-of-run summary, the flight review with ``--report``, and, when something was not
+    saved, a last line that says what (and the exit status)."""
+    loop = outcome.loop
+    out(
+        format_summary(
+            loop.frames, elapsed, loop.latency, loop.dropped, loop.events, outcome.saved, outcome.failures
         )
-        if path
-    }
-    out(format_summary(loop.frames, elapsed, loop.latency, loop.dropped, loop.events, outputs))
+    )
     if link:
         out("  " + link.summary())
     if args.report:
         from vismem.tools.report import write_report
 
         folder = args.log.parent if args.log else args.events.parent
-        files = write_report(folder, frames_log=args.log, events_dir=args.events, out_dir=folder)
-        out(f"  report  {files['html']} (map, timeline, events.geojson, events.kml beside it)")
+        try:
+            files = write_report(folder, frames_log=args.log, events_dir=args.events, out_dir=folder)
+        except VismemError as error:
+            outcome.not_saved.append(f"report not written ({error})")
+        else:
+            out(f"  report  {files['html']} (map, timeline, events.geojson, events.kml beside it)")
+    if outcome.not_saved:
+        verdict = "NOTHING SAVED" if not outcome.saved else "NOT EVERYTHING SAVED"
+        out(f"vismem run: {verdict}, exit status {outcome.exit_status}: " + "; ".join(outcome.not_saved))
 
 
 def mavlink_options(args: argparse.Namespace):
@@ -359,10 +419,13 @@ def start_mavlink(loop: OnlineLoop, params: LiveParameters, options, out=print):
 
 
 def main(argv: list[str] | None = None, prog: str | None = None) -> int:
-    """Parse the flags and run the online loop until the source ends or a signal stops it."""
+    """Parse the flags and run the online loop until the source ends or a signal stops it.
+
+    Exit status 0: every output asked for was saved; 1: the run scored to its end, but something
+    was not saved (the last line says what: a memory state never checkpointed, lost log lines or
+    event images, an unreadable video); 2: bad input, nothing run."""
     args = build_parser(prog).parse_args(argv)
     logging.basicConfig(
         level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s", stream=sys.stderr
     )
-    run_online(args, args.source)
-    return 0
+    return run_session(args, args.source).exit_status
