@@ -14,8 +14,9 @@ being written. Temporary files (``.FILE.<random>.tmp-<pid>``, ``.FILE.prev.tmp-<
 On start, ``StateStore.resume`` takes ``FILE`` if it verifies (checksum) and fits the bundle
 (N, C, h, w); else ``FILE.prev``; else the bundle's initial memory, and says which in one line.
 A bad ``FILE`` is never continued from and never overwritten: it is renamed aside for inspection,
-to ``FILE.corrupt-<timestamp>`` (unreadable, truncated, checksum mismatch) or
-``FILE.mismatch-<timestamp>`` (a sound state whose shape belongs to another bundle).
+to ``FILE.corrupt-<timestamp>`` (anything ``load_state`` refuses: a container zipfile or numpy
+cannot read, members of the wrong type, dtype or shape, a checksum mismatch, non-finite values)
+or ``FILE.mismatch-<timestamp>`` (a sound state whose shape belongs to another bundle).
 
 ``Checkpointer`` saves every T seconds from the loop itself (no thread), and ``SignalHandlers``
 turns SIGINT and SIGTERM into a stop request so the loop ends its frame and makes its final
@@ -71,6 +72,16 @@ class _FileIdentity:
         return cls(info.st_ino, info.st_dev, info.st_size, info.st_mtime_ns)
 
 
+@dataclass(frozen=True)
+class Resumed:
+    """What ``StateStore.resume_record`` found: the state to start from and where it came from."""
+
+    state: MemoryState
+    origin: Path | None  # the state file resumed from; None: the bundle's initial memory
+    problems: tuple[str, ...]  # why each state file before it was unusable (and where it was kept)
+    message: str  # one line saying all of it
+
+
 class StateStore:
     """One state file ``path`` and its previous good copy ``path.prev``, for one bundle.
 
@@ -89,18 +100,25 @@ class StateStore:
     # -- resume ---------------------------------------------------------------------------
 
     def resume(self) -> tuple[MemoryState, str]:
-        """The state to start from and a one-line message saying where it came from.
+        """The state to start from and a one-line message saying where it came from (``resume_record``)."""
+        resumed = self.resume_record()
+        return resumed.state, resumed.message
 
-        Order: ``path``, then ``path.prev``, then the bundle's initial memory. A bad state file is
-        logged as a WARNING, set aside and skipped, never raised; only a bad bundle raises.
+    def resume_record(self) -> Resumed:
+        """The state to start from, the file it came from and why the files before it were skipped.
+
+        Order: ``path``, then ``path.prev``, then the bundle's initial memory. A bad state file
+        (whatever ``load_state`` refuses, or a state of another shape) is logged as a WARNING, set
+        aside and skipped, never raised; only a bad bundle raises.
         """
         self._remove_stale_temporaries()
         notes: list[str] = []
+        problems: list[str] = []
         if not self.path.exists():
             if not self.prev_path.exists():
                 state = self.bundle.initial_state()
                 message = f"no state file yet at {self.path}: starting from the bundle's initial memory"
-                return self._report(state, message)
+                return self._report(Resumed(state, None, (), message))
             notes.append(f"{self.path} is missing")
         for candidate in (self.path, self.prev_path):
             if not candidate.exists():
@@ -112,10 +130,12 @@ class StateStore:
                 where = (
                     f"resumed from {candidate} (checkpoint of {_mtime_text(candidate)}{_frames_text(state)})"
                 )
-                return self._report(state, "; ".join([*notes, where]))
+                return self._report(Resumed(state, candidate, tuple(problems), "; ".join([*notes, where])))
             notes.append(problem)
+            problems.append(problem)
         state = self.bundle.initial_state()
-        return self._report(state, "; ".join([*notes, "starting from the bundle's initial memory"]))
+        message = "; ".join([*notes, "starting from the bundle's initial memory"])
+        return self._report(Resumed(state, None, tuple(problems), message))
 
     def _try_load(self, candidate: Path) -> tuple[MemoryState | None, str]:
         """Load and check one state file; on failure warn, set it aside and say why."""
@@ -151,9 +171,9 @@ class StateStore:
         self.log.warning("moved the unusable memory state %s aside to %s", candidate, target)
         return target
 
-    def _report(self, state: MemoryState, message: str) -> tuple[MemoryState, str]:
-        self.log.info("%s", message)
-        return state, message
+    def _report(self, resumed: Resumed) -> Resumed:
+        self.log.info("%s", resumed.message)
+        return resumed
 
     def _remove_stale_temporaries(self) -> None:
         """Delete temporary files a killed writer left behind (only those whose process is gone)."""

@@ -50,7 +50,7 @@ def extra_json(extra: dict[str, Any]) -> str:
         return json.dumps(
             extra, sort_keys=True, separators=(",", ":"), allow_nan=False, default=_json_default
         )
-    except (TypeError, ValueError) as error:
+    except (TypeError, ValueError, RecursionError) as error:  # RecursionError: nested too deep
         raise StateError(f"memory state metadata (extra) must be JSON-serialisable: {error}") from None
 
 
@@ -183,42 +183,35 @@ def _fsync_directory(directory: Path) -> None:
         os.close(descriptor)
 
 
+#: The members a state archive may hold (``NAME.npy`` inside the zip); others are ignored.
+STATE_MEMBERS = ("memory", "usage", "usage_complement", "checksum", "format_version", "extra")
+
+
 def load_state(path: str | os.PathLike) -> MemoryState:
-    """Read and verify a state file; any damage raises StateError naming the file."""
+    """Read and verify a state file; any damage raises StateError naming the file (one line).
+
+    Damage means anything: a container zipfile or numpy cannot read, a member of the wrong type,
+    dtype or shape, a checksum mismatch, non-finite values. Callers fall back on StateError alone
+    (``StateStore.resume``): no other exception leaves this function for a file's content.
+    """
     path = Path(path)
+    arrays = _read_members(path)
+    missing = {"memory", "usage", "checksum", "format_version"} - set(arrays)
+    if missing:
+        raise StateError(f"{path}: not a vismem memory state (missing {', '.join(sorted(missing))})")
+    version = _format_version(arrays["format_version"], path)
+    if version >= 2 and "usage_complement" not in arrays:
+        raise StateError(f"{path}: not a vismem memory state (version {version} without usage_complement)")
+    memory, usage = arrays["memory"], arrays["usage"]
+    complement = arrays["usage_complement"] if version >= 2 else None
+    _check_arrays(memory, usage, complement, path)
+    stored = _text_member(arrays["checksum"], "checksum", path)
+    extra = _read_extra(arrays["extra"], path) if "extra" in arrays else {}
     try:
-        with np.load(path, allow_pickle=False) as archive:
-            missing = {"memory", "usage", "checksum", "format_version"} - set(archive.files)
-            if missing:
-                raise StateError(f"{path}: not a vismem memory state (missing {', '.join(sorted(missing))})")
-            version = int(archive["format_version"])
-            if version not in READABLE_STATE_VERSIONS:
-                readable = " and ".join(map(str, READABLE_STATE_VERSIONS))
-                raise StateError(
-                    f"{path}: state format version {version}, this vismem reads versions {readable}"
-                )
-            if version >= 2 and "usage_complement" not in archive.files:
-                raise StateError(
-                    f"{path}: not a vismem memory state (version {version} without usage_complement)"
-                )
-            memory, usage, stored = archive["memory"], archive["usage"], str(archive["checksum"])
-            complement = archive["usage_complement"] if version >= 2 else None
-            extra = _read_extra(archive["extra"], path) if "extra" in archive.files else {}
-    except StateError:
-        raise
-    except FileNotFoundError:
-        raise StateError(f"{path}: memory state file not found") from None
-    except (OSError, ValueError, EOFError, zipfile.BadZipFile, KeyError) as error:
-        raise StateError(f"{path}: unreadable memory state (truncated or corrupted: {error})") from None
-    arrays = {
-        "memory": memory,
-        "usage": usage,
-        **({} if complement is None else {"usage_complement": complement}),
-    }
-    wrong = {name: str(array.dtype) for name, array in arrays.items() if array.dtype != np.float32}
-    if wrong:
-        raise StateError(f"{path}: memory, usage and usage_complement must be float32, got {wrong}")
-    if _checksum(memory, usage, complement, extra, version) != stored:
+        computed = _checksum(memory, usage, complement, extra, version)
+    except StateError as error:  # metadata no canonical JSON can be made of (NaN, ...)
+        raise StateError(f"{path}: {error}") from None
+    if computed != stored:
         raise StateError(f"{path}: checksum mismatch (the memory state is corrupted)")
     state = MemoryState(memory, usage, extra, complement)
     if complement is not None and not np.array_equal(state.usage, usage):
@@ -228,16 +221,71 @@ def load_state(path: str | os.PathLike) -> MemoryState:
     return state
 
 
+def _read_members(path: Path) -> dict[str, np.ndarray]:
+    """The state members of the zip archive at ``path``, read whole (no pickles)."""
+    try:
+        with zipfile.ZipFile(path) as archive:
+            arrays = {}
+            for info in archive.infolist():
+                name = info.filename.removesuffix(".npy")
+                if name in STATE_MEMBERS and info.filename.endswith(".npy"):
+                    with archive.open(info) as member:
+                        arrays[name] = np.lib.format.read_array(member, allow_pickle=False)
+            return arrays
+    except FileNotFoundError:
+        raise StateError(f"{path}: memory state file not found") from None
+    except Exception as error:  # noqa: BLE001 - zipfile, zlib and numpy raise many types for damage
+        # (BadZipFile, NotImplementedError for an unknown compression method, zlib.error, ValueError,
+        # EOFError, OSError, RuntimeError for encryption, MemoryError for a shape flipped huge...)
+        detail = " ".join(str(error).split())[:200] or type(error).__name__
+        raise StateError(f"{path}: unreadable memory state (truncated or corrupted: {detail})") from None
+
+
+def _format_version(raw: np.ndarray, path: Path) -> int:
+    """The format version member: a 0-d integer array of a version this vismem reads."""
+    if raw.ndim != 0 or raw.dtype.kind not in "iu":
+        raise StateError(f"{path}: format_version must be an integer, got {raw.dtype} {raw.shape}")
+    version = int(raw)
+    if version not in READABLE_STATE_VERSIONS:
+        readable = " and ".join(map(str, READABLE_STATE_VERSIONS))
+        raise StateError(f"{path}: state format version {version}, this vismem reads versions {readable}")
+    return version
+
+
+def _check_arrays(memory: np.ndarray, usage: np.ndarray, complement: np.ndarray | None, path: Path) -> None:
+    """memory (N, C, h, w), usage (N,) and its complement (N,), all float32."""
+    arrays = {
+        "memory": memory,
+        "usage": usage,
+        **({} if complement is None else {"usage_complement": complement}),
+    }
+    wrong = {name: str(array.dtype) for name, array in arrays.items() if array.dtype != np.float32}
+    if wrong:
+        raise StateError(f"{path}: memory, usage and usage_complement must be float32, got {wrong}")
+    size = memory.shape[0] if memory.ndim else -1
+    if memory.ndim != 4 or usage.shape != (size,) or (complement is not None and complement.shape != (size,)):
+        shapes = ", ".join(f"{name} {array.shape}" for name, array in arrays.items())
+        raise StateError(
+            f"{path}: memory state must be memory (N, C, h, w), usage (N,) and usage_complement (N,), "
+            f"got {shapes}"
+        )
+
+
+def _text_member(raw: np.ndarray, name: str, path: Path) -> str:
+    """A 0-d unicode member (the checksum, the metadata's JSON)."""
+    if raw.ndim != 0 or raw.dtype.kind != "U":
+        raise StateError(f"{path}: memory state {name} must be a string, got {raw.dtype} {raw.shape}")
+    return str(raw[()])
+
+
 def _read_extra(raw: np.ndarray, path: Path) -> dict[str, Any]:
     """The metadata entry of a state file: a 0-d unicode array holding a JSON object."""
-    if raw.ndim != 0 or raw.dtype.kind != "U":
-        raise StateError(
-            f"{path}: memory state metadata (extra) must be a JSON string, got {raw.dtype} {raw.shape}"
-        )
+    text = _text_member(raw, "metadata (extra)", path)
     try:
-        extra = json.loads(str(raw[()]))
-    except ValueError as error:
-        raise StateError(f"{path}: unreadable memory state metadata (extra: {error})") from None
+        extra = json.loads(text)
+    except (ValueError, RecursionError) as error:  # RecursionError: brackets nested too deep
+        detail = " ".join(str(error).split())[:200]
+        raise StateError(f"{path}: unreadable memory state metadata (extra: {detail})") from None
     if not isinstance(extra, dict):
         raise StateError(
             f"{path}: memory state metadata (extra) must be a JSON object, got {type(extra).__name__}"

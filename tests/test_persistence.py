@@ -20,12 +20,14 @@ from vismem.runtime.bundle import (
     Bundle,
     InputSpec,
     Portability,
+    load_bundle,
 )
 from vismem.runtime.persistence import (
     Checkpointer,
     SignalHandlers,
     StateStore,
     install_signal_handlers,
+    previous_path,
 )
 from vismem.runtime.state import MemoryState, load_state, save_state
 
@@ -425,3 +427,59 @@ def test_sigkill_never_corrupts_the_state(tmp_path: Path, bundle: Bundle, interv
     assert not [
         p for p in state_path.parent.iterdir() if ".tmp-" in p.name
     ]  # the killed writer's leftovers are gone
+
+
+def test_an_unknown_compression_method_falls_back_like_a_checksum_failure(
+    store: StateStore, bundle: Bundle
+) -> None:
+    """The state file is set aside and STATE.prev is resumed from, with one line saying why."""
+    from state_damage import rewrite, set_compression
+
+    store.save(_state(1.0), {"frames": 1})
+    store.save(_state(2.0), {"frames": 2})
+    store.path.write_bytes(set_compression(store.path.read_bytes(), 99))
+    state, message = StateStore(store.path, bundle).resume()
+    assert state.extra == {"frames": 1} and f"resumed from {store.prev_path}" in message
+    assert "compression" in message and "\n" not in message
+    (aside,) = store.path.parent.glob("state.npz.corrupt-*")
+    assert str(aside) in message and not store.path.exists()
+    # A format_version that is an array, under a matching checksum: the same fallback.
+    store.save(_state(3.0), {"frames": 3})
+    store.path.write_bytes(rewrite(store.path.read_bytes(), reseal=True, format_version=np.array([2, 2])))
+    state, message = StateStore(store.path, bundle).resume()
+    assert state.extra == {"frames": 1} and "format_version must be an integer" in message
+
+
+def test_run_and_learn_fall_back_from_a_state_with_an_unknown_compression_method(
+    small_bundle: Path, tmp_path: Path, capsys: pytest.CaptureFixture
+) -> None:
+    """The reported crash: `vismem run` and `vismem learn` set the file aside and resume from STATE.prev."""
+    from media import sample_video
+    from state_damage import set_compression
+
+    from vismem.tools.cli import main
+
+    state = tmp_path / "run" / "flight.npz"
+    run = ["run", "--bundle", str(small_bundle), "--source", str(sample_video("bikes.mp4"))]
+    run += ["--state", str(state), "--max-frames", "3", "--checkpoint-every", "0", "--quiet"]
+    assert main(run) == 0
+    assert state.exists() and previous_path(state).exists()
+    capsys.readouterr()
+    state.write_bytes(set_compression(state.read_bytes(), 99))
+    assert main(run) == 0
+    captured = capsys.readouterr()
+    assert f"resumed from {previous_path(state)}" in captured.out and "compression" in captured.out
+    assert "Traceback" not in captured.err and len(list(state.parent.glob("flight.npz.corrupt-*"))) == 1
+    assert load_state(state).extra["frames"] == 3  # and checkpointed again
+
+    state.write_bytes(set_compression(state.read_bytes(), 99))
+    learn = ["learn", "--bundle", str(small_bundle), "--source", str(sample_video("bikes.mp4"))]
+    assert main([*learn, "--frames", ":4", "--state", str(state), "--epochs", "1", "--quiet"]) == 0
+    captured = capsys.readouterr()
+    (warning,) = captured.err.strip().splitlines()
+    assert (
+        warning.startswith("vismem learn: warning: an existing state is not usable: ")
+        and "compression" in warning
+    )
+    assert len(list(state.parent.glob("flight.npz.corrupt-*"))) == 2
+    load_bundle(small_bundle).check_state(load_state(state), state)

@@ -188,3 +188,54 @@ def test_bad_extra_metadata_is_refused() -> None:
         MemoryState(plain.memory, plain.usage, ["frames", 1])  # type: ignore[arg-type]
     with pytest.raises(StateError, match="JSON-serialisable"):
         MemoryState(plain.memory, plain.usage, {"value": float("nan")})
+
+
+def test_an_unknown_compression_method_is_a_state_error(tmp_path: Path) -> None:
+    """zipfile raises NotImplementedError for a method it does not know: one flipped bit in a header."""
+    from state_damage import set_compression
+
+    path = tmp_path / "s.npz"
+    save_state(path, _state())
+    path.write_bytes(set_compression(path.read_bytes(), 99))
+    with pytest.raises(StateError, match=r"s\.npz: unreadable memory state .*compression") as info:
+        load_state(path)
+    assert "\n" not in str(info.value)
+
+
+@pytest.mark.parametrize(
+    ("member", "value", "message"),
+    [
+        ("format_version", np.array([2, 2]), "format_version must be an integer"),
+        ("format_version", np.array("2"), "format_version must be an integer"),
+        ("format_version", np.array(2.0), "format_version must be an integer"),
+        ("format_version", np.array(True), "format_version must be an integer"),
+        ("format_version", np.array(2**40), "format version 1099511627776"),
+        ("checksum", np.array([1, 2, 3]), "checksum must be a string"),
+        ("memory", np.zeros((7, 5, 8, 6), np.float64), "must be float32"),
+        ("memory", np.zeros((7, 5, 8), np.float32), r"memory \(N, C, h, w\)"),
+        ("memory", np.array("memory"), "must be float32"),
+        ("usage", np.zeros((7, 1), np.float32), r"usage \(N,\)"),
+        ("usage_complement", np.zeros(6, np.float32), "usage_complement"),
+        ("extra", np.array(["{}", "{}"]), "extra"),
+        ("extra", np.array("[" * 100000), "extra"),
+    ],
+)
+def test_wrong_types_and_shapes_are_state_errors(tmp_path: Path, member: str, value, message: str) -> None:
+    """A member of the wrong type, dtype or shape, even under a matching checksum, is one StateError line."""
+    from state_damage import rewrite
+
+    path = tmp_path / "s.npz"
+    save_state(path, MemoryState(_state().memory, _state().usage, {"frames": 3}))
+    path.write_bytes(rewrite(path.read_bytes(), reseal=member != "checksum", **{member: value}))
+    with pytest.raises(StateError, match=message) as info:
+        load_state(path)
+    assert str(info.value).startswith(f"{path}: ") and "\n" not in str(info.value)
+
+
+def test_an_archive_that_is_not_a_zip_of_arrays_is_a_state_error(tmp_path: Path) -> None:
+    np.save(tmp_path / "plain.npy", np.zeros(3, np.float32))  # np.load would hand back an array
+    with pytest.raises(StateError, match="unreadable memory state"):
+        load_state(tmp_path / "plain.npy")
+    (tmp_path / "folder.npz").mkdir()
+    with pytest.raises(StateError, match="unreadable memory state"):
+        load_state(tmp_path / "folder.npz")

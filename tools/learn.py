@@ -15,19 +15,21 @@ See vismem.runtime.learning for the error measure and the early-stopping rule.
 from __future__ import annotations
 
 import argparse
+import logging
 import os
 import sys
 import time
 from pathlib import Path
 
-from vismem.core.errors import StateError, VismemError
+from vismem.core.errors import VismemError
 from vismem.core.progress import ProgressBar
 from vismem.core.sources import source_kind
-from vismem.runtime.bundle import INITIAL_STATE, load_bundle
+from vismem.runtime.bundle import INITIAL_STATE, Bundle, load_bundle
 from vismem.runtime.engine import PROVIDER_ALIASES, MemoryEngine
 from vismem.runtime.inference import FeatureExtractor
 from vismem.runtime.learning import EpochResult, encode_frames, short_term_learning
-from vismem.runtime.state import load_state, save_state
+from vismem.runtime.persistence import StateStore
+from vismem.runtime.state import MemoryState, save_state
 from vismem.tools.cli import OneLineParser
 
 
@@ -126,6 +128,32 @@ def _check_output(path: Path) -> None:
         raise VismemError(f"cannot write --state {path}: folder {parent} is not writable")
 
 
+def _starting_state(bundle: Bundle, state_path: Path, fresh: bool) -> tuple[MemoryState, str]:
+    """The memory learning starts from, and a line saying which.
+
+    Unless ``fresh``: the state at ``state_path``, else its previous copy, else the bundle's initial
+    memory, as ``vismem run`` resumes (``StateStore``): an unusable file (damaged, or another
+    bundle's) is set aside, never overwritten, with one warning line on stderr.
+    """
+    initial = f"starting from the bundle's initial memory ({bundle.path / INITIAL_STATE})"
+    if fresh:
+        return bundle.initial_state(), initial + (" (--fresh)" if state_path.exists() else "")
+    quiet = logging.getLogger("vismem.learn.state")  # learn says what happened itself, in one line each
+    quiet.propagate = False
+    if not quiet.handlers:
+        quiet.addHandler(logging.NullHandler())
+    resumed = StateStore(state_path, bundle, log=quiet).resume_record()
+    for problem in resumed.problems:
+        print(f"vismem learn: warning: an existing state is not usable: {problem}", file=sys.stderr)
+    if resumed.origin is None:
+        return resumed.state, initial
+    if resumed.origin == state_path:
+        note = f"starting from the existing state {state_path}"
+    else:
+        note = f"starting from {resumed.origin}, the previous copy of {state_path}"
+    return resumed.state, note + " (--fresh starts from the bundle's initial memory)"
+
+
 def main(argv: list[str] | None = None, prog: str | None = None) -> int:
     """Run short-term learning and save the learned memory state."""
     args = build_parser(prog).parse_args(argv)
@@ -158,26 +186,7 @@ def main(argv: list[str] | None = None, prog: str | None = None) -> int:
     def progress(total: int | None, label: str) -> ProgressBar:
         return ProgressBar(total, label, enabled=verbose)
 
-    if state_path.exists() and not args.fresh:
-        try:
-            state = load_state(state_path)
-            bundle.check_state(state, state_path)
-            start_note = (
-                f"starting from the existing state {state_path} "
-                "(--fresh starts from the bundle's initial memory)"
-            )
-        except StateError as error:
-            state = bundle.initial_state()
-            start_note = f"starting from the bundle's initial memory ({bundle.path / INITIAL_STATE})"
-            print(
-                f"vismem learn: warning: existing {state_path} is not usable ({error}); "
-                "starting from the bundle's initial memory and overwriting it",
-                file=sys.stderr,
-            )
-    else:
-        state = bundle.initial_state()
-        why = " (--fresh)" if args.fresh and state_path.exists() else ""
-        start_note = f"starting from the bundle's initial memory ({bundle.path / INITIAL_STATE}){why}"
+    state, start_note = _starting_state(bundle, state_path, args.fresh)
     say(start_note)
 
     extractor = FeatureExtractor(bundle, args.provider, args.threads)
