@@ -2,8 +2,10 @@
 
 ``manifest.json`` says how to preprocess frames, the feature and memory shapes and settings,
 the graphs with their input and output names, and the sha256 of every other file. Loading
-checks all of it before anything runs, so a missing, truncated or tampered file is reported
-as one line naming it instead of failing somewhere inside onnxruntime.
+checks all of it before anything runs (every field's type, range or enum, and every file's
+hash), and the graphs' tensors are checked against ``tensor_specs`` when their sessions open
+(``vismem.runtime.engine.check_graph``), so a bad value or a missing, truncated, tampered or
+swapped file is reported as one line naming it instead of failing somewhere inside onnxruntime.
 """
 
 from __future__ import annotations
@@ -11,6 +13,8 @@ from __future__ import annotations
 import hashlib
 import json
 import logging
+import math
+import re
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -91,6 +95,73 @@ def graph_signatures(score: str = "global") -> dict[str, tuple[tuple[str, ...], 
 
 
 REQUIRED_GRAPHS = ("encoder", "read", "write", "step")
+
+
+@dataclass(frozen=True)
+class TensorSpec:
+    """A graph input or output as the runtime binds it: name, onnxruntime element type and shape."""
+
+    name: str
+    element_type: str  # as onnxruntime's NodeArg.type says it: "tensor(float)", "tensor(double)", ...
+    shape: tuple[int | None, ...]  # None: any size (how many cubes a write rewrites)
+
+    def fits(self, element_type: str, shape: list[int | str | None] | None) -> bool:
+        """Whether a graph's declared tensor is this one: same element type and rank, every fixed size
+        equal; a size the graph leaves symbolic (a name or None) fits any."""
+        if element_type != self.element_type or shape is None or len(shape) != len(self.shape):
+            return False
+        return all(
+            want is None or not isinstance(have, int) or have == want for want, have in zip(self.shape, shape)
+        )
+
+    def __str__(self) -> str:
+        return f"{self.element_type} {shape_text(self.shape)}"
+
+
+def shape_text(shape: tuple | list | None) -> str:
+    """[1, 320, 4, 4], with '?' for a size left open."""
+    if shape is None:
+        return "[unknown rank]"
+    return "[" + ", ".join(str(size) if isinstance(size, int) else "?" for size in shape) + "]"
+
+
+def tensor_specs(
+    input_size: tuple[int, int], feature_shape: tuple[int, int, int], size: int, cell_channels: int
+) -> dict[str, TensorSpec]:
+    """Every tensor a bundle's graphs exchange with the runtime, by name (one name, one meaning).
+
+    ``input_size`` is (height, width); the memory's spectrum is (K, N, 2C) with K = h (w // 2 + 1)
+    (``ResidentMemory``); the nearest-cell cells are (N, h w, c) with c = ``cell_channels``.
+    """
+    (height, width), (channels, rows, cols) = input_size, feature_shape
+    frequencies, cells = rows * (cols // 2 + 1), rows * cols
+    single, double, integer = "tensor(float)", "tensor(double)", "tensor(int64)"
+    shapes = {
+        "image": (single, (1, 3, height, width)),
+        "feature": (single, (1, channels, rows, cols)),
+        "memory_spectrum": (double, (frequencies, size, 2 * channels)),
+        "memory_sqnorm": (double, (size,)),
+        "usage_complement": (single, (size,)),
+        "reading_rate": (single, ()),
+        "writing_rate": (single, ()),
+        "memory_cells": (single, (size, cells, cell_channels)),
+        "cell_projection": (single, (channels, cell_channels)),
+        "readout": (single, (1, channels, rows, cols)),
+        "similarity": (single, (size,)),
+        "shifts": (integer, (size, 2)),
+        "read_weights": (single, (size,)),
+        "score": (single, ()),
+        "score_map": (single, (rows, cols)),
+        "written_cubes": (integer, (None,)),
+        "written_spectra": (double, (frequencies, None, 2 * channels)),
+        "new_memory_sqnorm": (double, (size,)),
+        "new_usage_complement": (single, (size,)),
+        "write_weights": (single, (size,)),
+        "written_cells": (single, (None, cells, cell_channels)),
+    }
+    return {name: TensorSpec(name, kind, shape) for name, (kind, shape) in shapes.items()}
+
+
 REPRESENTATION = "rfft2-frequency-major"  # see vismem.runtime.state.ResidentMemory
 
 
@@ -171,6 +242,17 @@ class Bundle:
             )
         return projection
 
+    def graph_tensors(self, name: str) -> tuple[tuple[TensorSpec, ...], tuple[TensorSpec, ...]]:
+        """The inputs and outputs graph ``name`` must have for this bundle, in order."""
+        inputs, outputs = self.signatures[SAME_SIGNATURE.get(name, name)]
+        specs = tensor_specs(
+            (self.input.height, self.input.width),
+            self.feature_shape,
+            self.memory.size,
+            self.memory.cell_channels,
+        )
+        return tuple(specs[n] for n in inputs), tuple(specs[n] for n in outputs)
+
     def graph_path(self, name: str) -> Path:
         return self.path / self.manifest["graphs"][name]["file"]
 
@@ -196,139 +278,322 @@ class Bundle:
             )
 
 
-def _require(mapping: dict[str, Any], key: str, kind: type | tuple[type, ...], where: str) -> Any:
-    if not isinstance(mapping, dict) or key not in mapping:
-        raise BundleError(f"{where}: missing '{key}'")
-    value = mapping[key]
-    if not isinstance(value, kind) or isinstance(value, bool) and kind in (int, float, (int, float)):
-        raise BundleError(f"{where}: '{key}' must be {getattr(kind, '__name__', kind)}, got {value!r}")
-    return value
+#: What a manifest may say, written once: beyond these a value is damage or a mistake (a rate of
+#: 1e300 is inf in float32; a 10^9-pixel-wide input is no camera's), refused at load in one line.
+MAX_INPUT_SIDE = 4096  # encoder input width and height in pixels (a 4096 x 4096 input is 200 MB)
+MAX_FEATURE_CHANNELS = 16384
+MAX_MEMORY_SIZE = 65536  # N, the memory's cubes
+RATE_RANGE = (0.1, 100.0)  # gamma_r, gamma_w: the range a ground station may tune them in too
+MEAN_RANGE = (0.0, 1.0)  # per channel, on the 0..1 pixel scale
+STD_RANGE = (1e-3, 10.0)
+MAX_IR_VERSION = 99
+#: OpenCV's interpolation names (``cv2.INTER_*``) the preprocessing may resize with.
+RESIZE_METHODS = (
+    "INTER_NEAREST",
+    "INTER_LINEAR",
+    "INTER_CUBIC",
+    "INTER_AREA",
+    "INTER_LANCZOS4",
+    "INTER_LINEAR_EXACT",
+    "INTER_NEAREST_EXACT",
+)
+#: Graphs the runtime may run besides REQUIRED_GRAPHS, and whose signature they share.
+SAME_SIGNATURE = {"encoder_int8": "encoder"}
+_SHA256 = re.compile(r"[0-9a-f]{64}")
 
 
-def _score_spec(score: dict[str, Any], where: str) -> tuple[dict[str, Any], float]:
-    """The score section: the MemoryConfig fields it sets, and the suggested event threshold."""
-    mode = _require(score, "mode", str, where)
-    if mode not in SCORE_MODES:
-        raise BundleError(f"{where}: unknown score mode {mode!r}; this vismem knows {', '.join(SCORE_MODES)}")
-    cells = _require(score, "cells", int, where)
-    fields: dict[str, Any] = {"score": mode, "score_cells": cells}
-    if mode == "nearest_cell":
-        fields["cell_channels"] = _require(score, "cell_channels", int, where)
-    if cells < 1 or fields.get("cell_channels", 1) < 1:
-        raise BundleError(
-            f"{where}: score cells and cell_channels must be >= 1, "
-            f"got {cells} and {fields.get('cell_channels')}"
+def _shown(value: Any) -> str:
+    text = repr(value)
+    return text if len(text) <= 60 else text[:57] + "..."
+
+
+class _Section:
+    """One JSON object of a manifest under check: typed, range-checked reads naming ``where`` and the key.
+
+    ``strict`` refuses keys beyond ``required`` and ``optional`` (in the sections the runtime
+    interprets, an unknown key is a typo or another format, not something to ignore).
+    """
+
+    def __init__(
+        self,
+        value: Any,
+        where: str,
+        required: tuple[str, ...] = (),
+        optional: tuple[str, ...] = (),
+        strict: bool = True,
+    ) -> None:
+        if not isinstance(value, dict):
+            raise BundleError(f"{where} must be a JSON object, got {_shown(value)}")
+        missing = [key for key in required if key not in value]
+        if missing:
+            raise BundleError(f"{where}: missing {', '.join(repr(key) for key in missing)}")
+        unknown = sorted(set(value) - set(required) - set(optional)) if strict else []
+        if unknown:
+            raise BundleError(
+                f"{where}: unknown field {', '.join(repr(key) for key in unknown)} "
+                f"(this vismem knows {', '.join(repr(key) for key in (*required, *optional))})"
+            )
+        self.value = value
+        self.where = where
+
+    def __contains__(self, key: str) -> bool:
+        return key in self.value
+
+    def _refuse(self, key: str, expected: str) -> BundleError:
+        return BundleError(f"{self.where}: {key!r} must be {expected}, got {_shown(self.value.get(key))}")
+
+    def integer(self, key: str, low: int, high: int) -> int:
+        value = self.value.get(key)
+        if not isinstance(value, int) or isinstance(value, bool) or not low <= value <= high:
+            raise self._refuse(key, f"an integer in [{low}, {high}]")
+        return value
+
+    def number(
+        self, key: str, low: float, high: float, low_open: bool = False, high_open: bool = False
+    ) -> float:
+        """A finite number in the interval (open at either end as asked)."""
+        return _number(
+            self.value.get(key), low, high, low_open, high_open, lambda expected: self._refuse(key, expected)
         )
-    threshold = float(_require(score, "event_threshold", (int, float), where))
-    if not 0.0 < threshold <= 2.0:
-        raise BundleError(f"{where}: event_threshold must be in (0, 2], got {threshold}")
+
+    def numbers(self, key: str, count: int, low: float, high: float) -> tuple[float, ...]:
+        values = self.value.get(key)
+        expected = f"{count} finite numbers in [{low:g}, {high:g}]"
+        if not isinstance(values, list) or len(values) != count:
+            raise self._refuse(key, expected)
+        return tuple(
+            _number(value, low, high, False, False, lambda _: self._refuse(key, expected)) for value in values
+        )
+
+    def string(self, key: str, choices: tuple[str, ...] | None = None) -> str:
+        value = self.value.get(key)
+        if choices is not None and value not in choices:
+            raise self._refuse(key, f"one of {', '.join(choices)}")
+        if not isinstance(value, str) or not value:
+            raise self._refuse(key, "a non-empty string")
+        return value
+
+    def strings(self, key: str) -> tuple[str, ...]:
+        values = self.value.get(key)
+        if not isinstance(values, list) or not all(isinstance(value, str) for value in values):
+            raise self._refuse(key, "a list of strings")
+        return tuple(values)
+
+    def boolean(self, key: str) -> bool:
+        value = self.value.get(key)
+        if not isinstance(value, bool):
+            raise self._refuse(key, "true or false")
+        return value
+
+    def section(
+        self, key: str, required: tuple[str, ...] = (), optional: tuple[str, ...] = (), strict: bool = True
+    ) -> _Section:
+        return _Section(self.value.get(key), f"{self.where} {key}", required, optional, strict)
+
+    def typed(self, key: str, kind: type, name: str) -> None:
+        """An informational field the runtime carries along: only its JSON type is checked, if present."""
+        if key in self.value and (
+            not isinstance(self.value[key], kind) or isinstance(self.value[key], bool) and kind is int
+        ):
+            raise self._refuse(key, name)
+
+
+def _number(value: Any, low: float, high: float, low_open: bool, high_open: bool, refuse) -> float:
+    interval = f"{'(' if low_open else '['}{low:g}, {high:g}{')' if high_open else ']'}"
+    if not isinstance(value, (int, float)) or isinstance(value, bool):
+        raise refuse(f"a finite number in {interval}")
+    number = float(value) if abs(value) < 1e308 or isinstance(value, float) else math.inf
+    above = number > low if low_open else number >= low
+    below = number < high if high_open else number <= high
+    if not (math.isfinite(number) and above and below):
+        raise refuse(f"a finite number in {interval}")
+    return number
+
+
+def _input_spec(spec: _Section) -> InputSpec:
+    """The input section: how a camera frame becomes the encoder's input."""
+    spec.typed("layout", str, "a string")
+    return InputSpec(
+        width=spec.integer("width", 1, MAX_INPUT_SIDE),
+        height=spec.integer("height", 1, MAX_INPUT_SIDE),
+        channel_order=spec.string("channel_order", ("RGB", "BGR")),
+        mean=spec.numbers("mean", 3, *MEAN_RANGE),  # type: ignore[arg-type]
+        std=spec.numbers("std", 3, *STD_RANGE),  # type: ignore[arg-type]
+        resize=spec.string("resize", RESIZE_METHODS),
+    )
+
+
+def _feature_shape(feature: _Section, input_spec: InputSpec) -> tuple[int, int, int]:
+    """(C, h, w): the encoder's output, no larger than its input."""
+    return (
+        feature.integer("channels", 1, MAX_FEATURE_CHANNELS),
+        feature.integer("height", 1, input_spec.height),
+        feature.integer("width", 1, input_spec.width),
+    )
+
+
+_SCORE_FIELDS = ("mode", "cells", "event_threshold")
+
+
+def _score_spec(score: _Section, feature_shape: tuple[int, int, int]) -> tuple[dict[str, Any], float]:
+    """The score section: the MemoryConfig fields it sets, and the suggested event threshold."""
+    mode = score.string("mode", tuple(SCORE_MODES))
+    channels, height, width = feature_shape
+    fields: dict[str, Any] = {"score": mode, "score_cells": score.integer("cells", 1, height * width)}
+    if mode == "nearest_cell":
+        score = _Section(score.value, score.where, (*_SCORE_FIELDS, "cell_channels"), ("projection", "note"))
+        fields["cell_channels"] = score.integer("cell_channels", 1, channels)
+        if "projection" in score:
+            score.string("projection", (CELL_PROJECTION,))
+        score.typed("note", str, "a string")
+    threshold = score.number("event_threshold", 0.0, 2.0, low_open=True)
     return fields, threshold
 
 
-def _memory_config(memory: dict[str, Any], where: str) -> tuple[MemoryConfig, float]:
+def _memory_config(memory: _Section, feature_shape: tuple[int, int, int]) -> tuple[MemoryConfig, float]:
     """The manifest's memory section as the MemoryConfig it was exported from, and its event threshold."""
-    number = (int, float)
-    read = _require(memory, "read", str, where)
-    write = _require(memory, "write", str, where)
-    if read not in READ_VARIANTS or write not in WRITE_VARIANTS:
-        raise BundleError(f"{where}: unknown memory variant read={read!r} write={write!r}")
-    representation = _require(memory, "representation", str, where)
-    if representation != REPRESENTATION:
-        raise BundleError(f"{where}: memory representation {representation!r}, expected {REPRESENTATION!r}")
-    score, threshold = _score_spec(_require(memory, "score", dict, where), f"{where} score")
+    read = memory.string("read", tuple(READ_VARIANTS))
+    write = memory.string("write", tuple(WRITE_VARIANTS))
+    memory.string("representation", (REPRESENTATION,))
+    memory.typed("initialisation", str, "a string")
+    score = memory.section("score", _SCORE_FIELDS, ("cell_channels", "projection", "note"))
+    fields, threshold = _score_spec(score, feature_shape)
     try:
         config = MemoryConfig(
-            size=_require(memory, "size", int, where),
-            reading_rate=float(_require(memory, "reading_rate", number, where)),
-            writing_rate=float(_require(memory, "writing_rate", number, where)),
+            size=memory.integer("size", 1, MAX_MEMORY_SIZE),
+            reading_rate=memory.number("reading_rate", *RATE_RANGE),
+            writing_rate=memory.number("writing_rate", *RATE_RANGE),
             translation_invariant_read=READ_VARIANTS[read],
             tangent_write=WRITE_VARIANTS[write],
-            use_usage=_require(memory, "usage", bool, where),
-            **score,
+            use_usage=memory.boolean("usage"),
+            **fields,
         )
     except ValueError as error:
-        raise BundleError(f"{where}: {error}") from None
+        raise BundleError(f"{memory.where}: {error}") from None
     return config, threshold
 
 
-def _portability_spec(manifest: dict[str, Any], where: str) -> Portability:
-    portability = _require(manifest, "portability", dict, where)
-    where = f"{where} portability"
-    tested = _require(portability, "onnxruntime_tested", list, where)
-    if len(tested) != 2 or not all(isinstance(v, str) and len(release(v)) >= 2 for v in tested):
+def _portability_spec(portability: _Section) -> Portability:
+    tested = portability.value.get("onnxruntime_tested")
+    if (
+        not isinstance(tested, list)
+        or len(tested) != 2
+        or not all(isinstance(v, str) and len(release(v)) >= 2 for v in tested)
+    ):
         raise BundleError(
-            f"{where}: onnxruntime_tested must be [oldest, newest] release strings, got {tested!r}"
+            f"{portability.where}: onnxruntime_tested must be [oldest, newest] release strings, "
+            f"got {_shown(tested)}"
         )
-    golden = _require(portability, "golden", dict, where)
+    golden = portability.section(
+        "golden", ("file", "tolerance", "sequence_tolerance"), ("frames", "recorded_with")
+    )
+    golden.string("file", (GOLDEN,))
+    golden.typed("frames", int, "an integer")
+    golden.typed("recorded_with", dict, "a JSON object")
     tolerances = [
-        float(_require(golden, key, (int, float), f"{where} golden"))
+        golden.number(key, 0.0, 1.0, low_open=True, high_open=True)
         for key in ("tolerance", "sequence_tolerance")
     ]
-    if not all(0.0 < value < 1.0 for value in tolerances):
-        raise BundleError(f"{where} golden: tolerances must be in (0, 1), got {tolerances}")
-    if _require(golden, "file", str, f"{where} golden") != GOLDEN:
-        raise BundleError(f"{where} golden: file must be {GOLDEN!r}")
-    return Portability(_require(portability, "ir_version", int, where), *tested, *tolerances)
+    return Portability(portability.integer("ir_version", 1, MAX_IR_VERSION), *tested, *tolerances)
+
+
+def _check_graphs(graphs: _Section, score: str, where: str) -> None:
+    """Every graph entry names a file; those the runtime runs have the inputs and outputs it binds."""
+    for name in REQUIRED_GRAPHS:
+        if name not in graphs:
+            raise BundleError(f"{where}: no '{name}' graph listed")
+    signatures = graph_signatures(score)
+    for name in graphs.value:
+        graph = f"{where} graph '{name}'"
+        entry = _Section(graphs.value[name], graph, ("file",), strict=False)
+        _check_file_name(entry.string("file"), graph)
+        expected = signatures.get(SAME_SIGNATURE.get(name, name))
+        if expected is None:  # graphs this version does not run (e.g. a decoder) are carried along
+            for key in ("inputs", "outputs"):
+                if key in entry:
+                    entry.strings(key)
+            continue
+        entry = _Section(graphs.value[name], graph, ("file", "inputs", "outputs"), ("operators",))
+        entry.typed("operators", dict, "a JSON object")
+        if (entry.strings("inputs"), entry.strings("outputs")) != expected:
+            raise BundleError(
+                f"{graph}: has inputs {entry.value['inputs']} and outputs {entry.value['outputs']}, "
+                f"expected {list(expected[0])} and {list(expected[1])}"
+            )
+
+
+def _check_file_name(name: str, where: str) -> None:
+    if Path(name).is_absolute() or ".." in Path(name).parts:
+        raise BundleError(f"{where}: file name {name!r} points outside the bundle")
+
+
+def _check_files(files: _Section) -> None:
+    """The sha256 of every file, by its name inside the bundle."""
+    for name, digest in files.value.items():
+        _check_file_name(name, files.where)
+        if not isinstance(digest, str) or not _SHA256.fullmatch(digest):
+            raise BundleError(
+                f"{files.where}: the sha256 of {name!r} must be 64 hex digits, got {_shown(digest)}"
+            )
+
+
+#: The manifest's top level: what the runtime reads, and what it carries along (type-checked only).
+_TOP_REQUIRED = ("format", "format_version", "input", "feature", "memory", "portability", "graphs", "files")
+_TOP_INFORMATIONAL = {
+    "vismem_version": (str, "a string"),
+    "created": (str, "a string"),
+    "backbone": (dict, "a JSON object"),
+    "opset": (int, "an integer"),
+    "parity": (dict, "a JSON object"),
+    "int8": (dict, "a JSON object"),
+    "training": (dict, "a JSON object"),
+}
 
 
 def parse_manifest(
     manifest: dict[str, Any], where: str
 ) -> tuple[InputSpec, tuple[int, int, int], MemoryConfig, float, Portability]:
-    """Validate the manifest's structure and values; returns its typed parts."""
+    """Validate every field of the manifest (types, finite numbers, ranges, enums); returns its typed parts.
+
+    Unknown fields inside the sections the runtime interprets are refused; unknown top-level
+    fields and graphs are carried along (``Bundle.manifest``).
+    """
+    if not isinstance(manifest, dict):
+        raise BundleError(f"{where}: manifest must be a JSON object")
     if manifest.get("format") != FORMAT:
-        raise BundleError(f"{where}: not a vismem bundle manifest (format {manifest.get('format')!r})")
+        raise BundleError(f"{where}: not a vismem bundle manifest (format {_shown(manifest.get('format'))})")
     version = manifest.get("format_version")
-    if version != FORMAT_VERSION:
+    if not isinstance(version, int) or isinstance(version, bool) or version != FORMAT_VERSION:
         hint = ""
         if isinstance(version, int) and not isinstance(version, bool) and version < FORMAT_VERSION:
             hint = " (an older bundle: re-export it with 'vismem export --out DIR --force')"
         raise BundleError(
-            f"{where}: bundle format version {version!r}, this vismem reads version {FORMAT_VERSION}{hint}"
+            f"{where}: bundle format version {_shown(version)}, "
+            f"this vismem reads version {FORMAT_VERSION}{hint}"
         )
-    spec = _require(manifest, "input", dict, where)
-    input_spec = InputSpec(
-        width=_require(spec, "width", int, f"{where} input"),
-        height=_require(spec, "height", int, f"{where} input"),
-        channel_order=_require(spec, "channel_order", str, f"{where} input"),
-        mean=tuple(float(v) for v in _require(spec, "mean", list, f"{where} input")),  # type: ignore[arg-type]
-        std=tuple(float(v) for v in _require(spec, "std", list, f"{where} input")),  # type: ignore[arg-type]
-        resize=_require(spec, "resize", str, f"{where} input"),
+    top = _Section(manifest, where, _TOP_REQUIRED, strict=False)
+    for key, (kind, name) in _TOP_INFORMATIONAL.items():
+        top.typed(key, kind, name)
+    if "backbone" in top:
+        top.section("backbone", ("name",), strict=False).string("name")
+    input_spec = _input_spec(
+        top.section("input", ("width", "height", "channel_order", "mean", "std", "resize"), ("layout",))
     )
-    if input_spec.width < 1 or input_spec.height < 1:
-        raise BundleError(f"{where}: input size must be positive, got {input_spec.width}x{input_spec.height}")
-    if input_spec.channel_order not in ("RGB", "BGR"):
-        raise BundleError(
-            f"{where}: input channel_order must be RGB or BGR, got {input_spec.channel_order!r}"
-        )
-    if len(input_spec.mean) != 3 or len(input_spec.std) != 3 or min(input_spec.std) <= 0:
-        raise BundleError(f"{where}: input mean and std must be 3 values each, std > 0")
-    feature = _require(manifest, "feature", dict, where)
-    feature_shape = tuple(
-        _require(feature, key, int, f"{where} feature") for key in ("channels", "height", "width")
-    )
-    if min(feature_shape) < 1:
-        raise BundleError(f"{where}: feature shape must be positive, got {feature_shape}")
+    feature_shape = _feature_shape(top.section("feature", ("channels", "height", "width")), input_spec)
     memory_config, event_threshold = _memory_config(
-        _require(manifest, "memory", dict, where), f"{where} memory"
+        top.section(
+            "memory",
+            ("size", "reading_rate", "writing_rate", "read", "write", "usage", "representation", "score"),
+            ("initialisation",),
+        ),
+        feature_shape,
     )
-    graphs = _require(manifest, "graphs", dict, where)
-    for name in REQUIRED_GRAPHS:
-        if name not in graphs:
-            raise BundleError(f"{where}: no '{name}' graph listed")
-    signatures = graph_signatures(memory_config.score)
-    for name, graph in graphs.items():
-        if name not in signatures:
-            continue  # graphs this version does not use (e.g. a decoder) are carried along
-        inputs, outputs = signatures[name]
-        _require(graph, "file", str, f"{where} graph {name}")
-        if tuple(graph.get("inputs", ())) != inputs or tuple(graph.get("outputs", ())) != outputs:
-            raise BundleError(
-                f"{where}: graph '{name}' has inputs {graph.get('inputs')} "
-                f"and outputs {graph.get('outputs')}, "
-                f"expected {list(inputs)} and {list(outputs)}"
-            )
-    _require(manifest, "files", dict, where)
-    return input_spec, feature_shape, memory_config, event_threshold, _portability_spec(manifest, where)  # type: ignore[return-value]
+    _check_graphs(top.section("graphs", strict=False), memory_config.score, where)
+    _check_files(top.section("files", strict=False))
+    portability = _portability_spec(
+        top.section("portability", ("ir_version", "onnxruntime_tested", "golden"))
+    )
+    return input_spec, feature_shape, memory_config, event_threshold, portability
 
 
 def load_bundle(path: str | Path, golden: bool = True) -> Bundle:
@@ -346,8 +611,6 @@ def load_bundle(path: str | Path, golden: bool = True) -> Bundle:
         raise BundleError(f"{manifest_path}: missing (not a vismem bundle?)") from None
     except (OSError, UnicodeDecodeError, json.JSONDecodeError) as error:
         raise BundleError(f"{manifest_path}: unreadable manifest ({error})") from None
-    if not isinstance(manifest, dict):
-        raise BundleError(f"{manifest_path}: manifest must be a JSON object")
     input_spec, feature_shape, memory_config, event_threshold, portability = parse_manifest(
         manifest, str(manifest_path)
     )
@@ -361,10 +624,8 @@ def load_bundle(path: str | Path, golden: bool = True) -> Bundle:
         needed.add(CELL_PROJECTION)
     for name in sorted(needed - set(listed)):
         raise BundleError(f"{manifest_path}: no checksum listed for {name}")
-    for name, expected in sorted(listed.items()):
+    for name, expected in sorted(listed.items()):  # names and digests checked by parse_manifest
         file_path = path / name
-        if Path(name).is_absolute() or ".." in Path(name).parts:
-            raise BundleError(f"{manifest_path}: file name {name!r} points outside the bundle")
         if not file_path.is_file():
             raise BundleError(f"{file_path}: missing from the bundle")
         if sha256_file(file_path) != expected:

@@ -24,7 +24,7 @@ import numpy as np
 import onnxruntime as ort
 
 from vismem.core.errors import BundleError, VismemError
-from vismem.runtime.bundle import Bundle
+from vismem.runtime.bundle import Bundle, shape_text
 from vismem.runtime.state import MemoryState, ResidentMemory, from_resident, to_resident
 
 log = logging.getLogger(__name__)
@@ -129,6 +129,32 @@ def open_session(path, providers: list[str], threads: int | None) -> ort.Inferen
         raise BundleError(f"{path}: onnxruntime cannot load this graph ({detail})") from None
 
 
+def check_graph(bundle: Bundle, name: str, session: ort.InferenceSession) -> None:
+    """Refuse, in one line, a graph whose inputs or outputs are not the ones the runtime binds.
+
+    Names first (the manifest's signature), then each tensor's element type and shape from the
+    session: a graph swapped for another, or another bundle's graph with its hashes resealed, is
+    stopped here, before the first frame, instead of failing inside onnxruntime.
+    """
+    path = bundle.graph_path(name)
+    inputs, outputs = bundle.graph_tensors(name)
+    declared = (session.get_inputs(), session.get_outputs())
+    have = tuple([arg.name for arg in args] for args in declared)
+    want = tuple([spec.name for spec in specs] for specs in (inputs, outputs))
+    if have != want:
+        raise BundleError(
+            f"{path}: graph '{name}' has inputs {have[0]} and outputs {have[1]}, the manifest says "
+            f"{want[0]} and {want[1]} (a graph swapped for another?)"
+        )
+    for kind, specs, args in (("input", inputs, declared[0]), ("output", outputs, declared[1])):
+        for spec, arg in zip(specs, args):
+            if not spec.fits(arg.type, arg.shape):
+                raise BundleError(
+                    f"{path}: graph '{name}' {kind} '{spec.name}' is {arg.type} {shape_text(arg.shape)}, "
+                    f"this bundle binds {spec} (a graph from another bundle?)"
+                )
+
+
 @dataclass
 class ReadResult:
     """One memory read: the recalled feature, per-cube similarities, shifts, weights and the score."""
@@ -202,13 +228,7 @@ class MemoryEngine:
         return float(rate32)
 
     def _check_signature(self, name: str, session: ort.InferenceSession) -> None:
-        inputs, outputs = self._signatures[name]
-        have = (tuple(i.name for i in session.get_inputs()), tuple(o.name for o in session.get_outputs()))
-        if have != (inputs, outputs):
-            raise BundleError(
-                f"{self.bundle.graph_path(name)}: graph signature {have} "
-                f"is not the manifest's {(inputs, outputs)}"
-            )
+        check_graph(self.bundle, name, session)
 
     def _ortvalue(self, array: np.ndarray, device: str | None = None) -> ort.OrtValue:
         return ort.OrtValue.ortvalue_from_numpy(np.ascontiguousarray(array), device or self.device, 0)

@@ -12,7 +12,7 @@ import numpy as np
 
 from vismem.core.errors import BundleError
 from vismem.runtime.bundle import Bundle
-from vismem.runtime.engine import open_session, resolve_providers
+from vismem.runtime.engine import check_graph, open_session, resolve_providers
 from vismem.runtime.preprocess import Preprocessor
 
 
@@ -40,11 +40,7 @@ class FeatureExtractor:
                 f"{bundle.path}: has no INT8 encoder; export it with 'vismem export --int8 --calibration SRC'"
             )
         self.session = open_session(bundle.graph_path(graph), self.providers, threads)
-        expected = (1, *bundle.feature_shape)
-        shape = tuple(self.session.get_outputs()[0].shape)
-        if shape != expected:
-            path = bundle.graph_path(graph)
-            raise BundleError(f"{path}: feature shape {shape}, the manifest says {expected}")
+        check_graph(bundle, graph, self.session)  # image (1, 3, H, W) -> feature (1, C, h, w), float32
 
     def preprocess(self, image_bgr: np.ndarray) -> np.ndarray:
         """The encoder input (1, 3, H, W) float32 of one frame, in a buffer the next call overwrites.

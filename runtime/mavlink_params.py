@@ -31,6 +31,8 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
+from vismem.runtime.bundle import RATE_RANGE  # the rates a bundle may carry are the rates one may tune
+
 __all__ = ["ParamSpec", "LiveParameters", "PARAM_ID_LENGTH", "EXTRA_KEY"]
 
 PARAM_ID_LENGTH = 16
@@ -83,12 +85,12 @@ class LiveParameters:
         policy = loop.policy
         table: list[tuple[ParamSpec, Callable[[], float], Callable[[float], None]]] = [
             (
-                ParamSpec("INT_WRITE_RATE", 0.1, 100.0, "memory writing rate gamma_w"),
+                ParamSpec("INT_WRITE_RATE", *RATE_RANGE, "memory writing rate gamma_w"),
                 lambda: loop.memory.writing_rate,
                 lambda v: setattr(loop.memory, "writing_rate", v),
             ),
             (
-                ParamSpec("INT_READ_RATE", 0.1, 100.0, "memory reading rate gamma_r"),
+                ParamSpec("INT_READ_RATE", *RATE_RANGE, "memory reading rate gamma_r"),
                 lambda: loop.memory.reading_rate,
                 lambda v: setattr(loop.memory, "reading_rate", v),
             ),
