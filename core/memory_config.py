@@ -18,6 +18,7 @@ __all__ = [
     "READ_VARIANTS",
     "WRITE_VARIANTS",
     "MemoryConfig",
+    "RATE_RANGE",
     "score_mode",
 ]
 
@@ -68,6 +69,9 @@ SCORE_MODES: dict[str, ScoreMode] = {
 DEFAULT_SCORE = "top_k_density"
 #: The paper's score, the reference module's default.
 PAPER_SCORE = "global"
+#: gamma_r and gamma_w: what an export, a bundle and a ground station (INT_READ_RATE, INT_WRITE_RATE)
+#: may set. Above 100 the tangent-sharpened softmax is a hard argmax in float32; below 0.1 it is flat.
+RATE_RANGE = (0.1, 100.0)
 #: Manifest names of the read and write variants -> whether it is the paper's.
 READ_VARIANTS = {"translation_invariant": True, "cosine": False}
 WRITE_VARIANTS = {"tangent": True, "softmax": False}
@@ -112,9 +116,10 @@ class MemoryConfig:
             raise ValueError(
                 f"score cells and cell channels must be >= 1, got {self.score_cells} and {self.cell_channels}"
             )
-        if not self.reading_rate > 0 or not self.writing_rate > 0:
+        low, high = RATE_RANGE
+        if not (low <= self.reading_rate <= high and low <= self.writing_rate <= high):
             raise ValueError(
-                f"reading and writing rates must be > 0, got gamma_r={self.reading_rate}, "
+                f"reading and writing rates must be in [{low:g}, {high:g}], got gamma_r={self.reading_rate}, "
                 f"gamma_w={self.writing_rate}"
             )
 

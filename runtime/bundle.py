@@ -22,7 +22,7 @@ from typing import Any
 import numpy as np
 
 from vismem.core.errors import BundleError, StateError
-from vismem.core.memory_config import READ_VARIANTS, SCORE_MODES, WRITE_VARIANTS, MemoryConfig
+from vismem.core.memory_config import RATE_RANGE, READ_VARIANTS, SCORE_MODES, WRITE_VARIANTS, MemoryConfig
 from vismem.runtime.state import MemoryState, load_state
 
 log = logging.getLogger(__name__)
@@ -283,7 +283,6 @@ class Bundle:
 MAX_INPUT_SIDE = 4096  # encoder input width and height in pixels (a 4096 x 4096 input is 200 MB)
 MAX_FEATURE_CHANNELS = 16384
 MAX_MEMORY_SIZE = 65536  # N, the memory's cubes
-RATE_RANGE = (0.1, 100.0)  # gamma_r, gamma_w: the range a ground station may tune them in too
 MEAN_RANGE = (0.0, 1.0)  # per channel, on the 0..1 pixel scale
 STD_RANGE = (1e-3, 10.0)
 MAX_IR_VERSION = 99

@@ -31,7 +31,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
-from vismem.runtime.bundle import RATE_RANGE  # the rates a bundle may carry are the rates one may tune
+from vismem.core.memory_config import RATE_RANGE  # the rates a bundle may carry are the rates one may tune
 
 __all__ = ["ParamSpec", "LiveParameters", "PARAM_ID_LENGTH", "EXTRA_KEY"]
 

@@ -300,7 +300,8 @@ def test_int8_encoder_is_optional_and_measured(tmp_path: Path) -> None:
         (["--checkpoint", "WRONG"], "does not match efficientnet_lite0"),
         (["--checkpoint", "MISSING"], "file not found"),
         (["--int8"], "--int8 needs --calibration"),
-        (["--writing-rate", "-1"], "rates must be > 0"),
+        (["--writing-rate", "-1"], "rates must be in [0.1, 100]"),
+        (["--reading-rate", "1e300"], "rates must be in [0.1, 100]"),
         (["--score-cells", "0"], "score cells and cell channels must be >= 1"),
     ],
 )
