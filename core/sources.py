@@ -3,7 +3,9 @@
 ``open_source(spec)`` decides the kind from ``spec`` and returns a :class:`FrameSource`:
 
 - files and folders hand over every frame in order (optionally a ``frame_range``), so an
-  evaluation or a learning run sees exactly the frames in the file;
+  evaluation or a learning run sees exactly the frames in the file; a folder skips (and counts)
+  an image it cannot decode, and one above :data:`MAX_IMAGE_PIXELS`, which it refuses from the
+  file's header before decoding anything (:func:`image_size`), so memory stays bounded;
 - live sources (camera index, RTSP/HTTP/UDP/TCP/RTMP URL, GStreamer pipeline) always hand over
   the newest frame: a grabber thread reads continuously into a one-slot buffer, frames that are
   overwritten before the consumer takes them are counted in ``dropped``, and a source that drops
@@ -16,8 +18,10 @@ naming the file or URL and what was expected.
 
 from __future__ import annotations
 
+import logging
 import os
 import re
+import struct
 import threading
 import time
 from collections.abc import Callable, Iterator
@@ -28,6 +32,8 @@ import cv2
 import numpy as np
 
 from vismem.core.errors import SourceError
+
+_LOG = logging.getLogger("vismem.sources")
 
 IMAGE_EXTENSIONS = frozenset({".jpg", ".jpeg", ".png", ".bmp", ".tif", ".tiff", ".webp"})
 URL_SCHEMES = ("rtsp://", "rtsps://", "http://", "https://", "udp://", "tcp://", "rtmp://", "rtmps://")
@@ -41,6 +47,12 @@ _env_lock = threading.Lock()
 
 #: Frame rate assumed for folders and for video files that report none.
 DEFAULT_FPS = 25.0
+#: The largest image or video frame a source decodes (width x height): 100 megapixels, 300 MB as
+#: BGR, far above any camera frame the encoder's 256 px input needs. Larger images are refused
+#: from their header, before a byte of pixels is decoded.
+MAX_IMAGE_PIXELS = 100_000_000
+#: Undecodable images a folder names one by one in the log; the rest are only counted.
+SKIPS_NAMED = 10
 
 
 @dataclass
@@ -80,6 +92,124 @@ def to_bgr(image: np.ndarray) -> np.ndarray:
     return np.ascontiguousarray(image)
 
 
+# ------------------------------------------------------------------------------ image headers
+
+_PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
+#: JPEG start-of-frame markers (baseline, progressive, lossless, ...): C0-CF but DHT, JPG, DAC.
+_JPEG_SOF = frozenset(range(0xC0, 0xD0)) - {0xC4, 0xC8, 0xCC}
+_TIFF_WIDTH, _TIFF_HEIGHT = 256, 257
+_SEGMENTS_READ = 4096  # JPEG segments or TIFF tags walked before giving up on a header
+
+
+def image_size(path: str | os.PathLike) -> tuple[int, int] | None:
+    """(width, height) from an image file's header, without decoding its pixels: PNG (IHDR),
+    JPEG (the SOF segment), BMP, TIFF and BigTIFF (the first IFD), WebP (VP8, VP8L, VP8X).
+
+    None when the file is none of those or its header is cut short (a zero-byte file, text named
+    ``.jpg``). Reads a few bytes only, seeking past JPEG segments and to the TIFF directory.
+    Raises OSError when the file cannot be read.
+    """
+    with open(path, "rb") as handle:
+        head = handle.read(32)
+        try:
+            if head.startswith(_PNG_SIGNATURE) and head[12:16] == b"IHDR":
+                return struct.unpack(">II", head[16:24])
+            if head.startswith(b"\xff\xd8"):
+                return _jpeg_size(handle)
+            if head.startswith(b"BM") and len(head) >= 26:
+                if struct.unpack("<I", head[14:18])[0] == 12:  # BITMAPCOREHEADER: 16-bit sizes
+                    return struct.unpack("<HH", head[18:22])
+                width, height = struct.unpack("<ii", head[18:26])
+                return abs(width), abs(height)  # a negative height: rows stored top-down
+            if head[:4] in (b"II*\x00", b"MM\x00*", b"II+\x00", b"MM\x00+"):
+                return _tiff_size(handle, head)
+            if head.startswith(b"RIFF") and head[8:12] == b"WEBP":
+                return _webp_size(head)
+        except struct.error:  # a header cut short
+            return None
+    return None
+
+
+def _jpeg_size(handle) -> tuple[int, int] | None:
+    """Walk the JPEG segments after SOI to the first start-of-frame; None if a scan comes first."""
+    handle.seek(2)
+    for _ in range(_SEGMENTS_READ):
+        byte = handle.read(1)
+        if byte != b"\xff":
+            return None
+        marker = handle.read(1)
+        while marker == b"\xff":  # fill bytes
+            marker = handle.read(1)
+        if not marker:
+            return None
+        code = marker[0]
+        if code == 0x01 or 0xD0 <= code <= 0xD8:  # TEM, RSTn, SOI: no length
+            continue
+        if code in (0xD9, 0xDA):  # end of image, or a scan before any frame header
+            return None
+        (length,) = struct.unpack(">H", handle.read(2))
+        if code in _JPEG_SOF:
+            _precision, height, width = struct.unpack(">BHH", handle.read(5))
+            return (width, height) if width and height else None
+        if length < 2:
+            return None
+        handle.seek(length - 2, os.SEEK_CUR)
+    return None
+
+
+def _tiff_size(handle, head: bytes) -> tuple[int, int] | None:
+    """ImageWidth and ImageLength from the first image file directory of a TIFF or BigTIFF."""
+    order = "<" if head[:2] == b"II" else ">"
+    big = head[2:4] in (b"+\x00", b"\x00+")
+    if big:
+        (offset,) = struct.unpack(order + "Q", head[8:16])
+        count_format, entry_format, entry_size = "Q", "HHQ8s", 20
+    else:
+        (offset,) = struct.unpack(order + "I", head[4:8])
+        count_format, entry_format, entry_size = "H", "HHI4s", 12
+    handle.seek(offset)
+    (count,) = struct.unpack(order + count_format, handle.read(struct.calcsize(count_format)))
+    sizes: dict[int, int] = {}
+    for _ in range(min(count, _SEGMENTS_READ)):
+        tag, kind, _n, value = struct.unpack(order + entry_format, handle.read(entry_size))
+        if tag in (_TIFF_WIDTH, _TIFF_HEIGHT):
+            value_format = {3: "H", 4: "I", 16: "Q"}.get(kind)
+            if value_format is None:
+                return None
+            sizes[tag] = struct.unpack(order + value_format, value[: struct.calcsize(value_format)])[0]
+            if len(sizes) == 2:
+                return sizes[_TIFF_WIDTH], sizes[_TIFF_HEIGHT]
+    return None
+
+
+def _webp_size(head: bytes) -> tuple[int, int] | None:
+    chunk = head[12:16]
+    if chunk == b"VP8 " and head[23:26] == b"\x9d\x01\x2a":  # lossy: the key frame's start code
+        width, height = struct.unpack("<HH", head[26:30])
+        return width & 0x3FFF, height & 0x3FFF
+    if chunk == b"VP8L" and head[20] == 0x2F:  # lossless: 14-bit width - 1 and height - 1
+        (bits,) = struct.unpack("<I", head[21:25])
+        return (bits & 0x3FFF) + 1, ((bits >> 14) & 0x3FFF) + 1
+    if chunk == b"VP8X":  # extended: 24-bit canvas width - 1 and height - 1
+        return int.from_bytes(head[24:27], "little") + 1, int.from_bytes(head[27:30], "little") + 1
+    return None
+
+
+def image_problem(path: str | os.PathLike) -> str | None:
+    """Why the image at ``path`` must not be decoded (unreadable, not an image, above
+    :data:`MAX_IMAGE_PIXELS`), from its header; None if it may be."""
+    try:
+        size = image_size(path)
+    except OSError as error:
+        return f"cannot be read ({error.strerror or error})"
+    if size is None:
+        return "is not a PNG, JPEG, BMP, TIFF or WebP image (or its header is cut short)"
+    width, height = size
+    if width * height > MAX_IMAGE_PIXELS:
+        return f"is {width}x{height}, above the {MAX_IMAGE_PIXELS / 1e6:g}-megapixel limit"
+    return None
+
+
 class FrameSource:
     """Iterate for frames; ``close()`` (or a ``with`` block) releases the device or file.
 
@@ -100,6 +230,11 @@ class FrameSource:
     @property
     def reconnects(self) -> int:
         """Reopen attempts after the first open (0 for files)."""
+        return 0
+
+    @property
+    def skipped(self) -> int:
+        """Images a folder left out, undecodable or too large (0 for other sources)."""
         return 0
 
     @property
@@ -158,7 +293,13 @@ def _natural_key(path: Path) -> list[object]:
 
 
 class FolderSource(FrameSource):
-    """The images of one folder in natural order (frame2 before frame10); index = position."""
+    """The images of one folder in natural order (frame2 before frame10); index = position.
+
+    An image that cannot be decoded (zero bytes, text named ``.jpg``, a float TIFF) or is larger
+    than :data:`MAX_IMAGE_PIXELS` (refused from its header) is skipped: logged (the first
+    :data:`SKIPS_NAMED` by name), counted in ``skipped``, and its index left out, so the frames
+    after it keep their positions (and their labels).
+    """
 
     kind = "folder"
 
@@ -172,6 +313,8 @@ class FolderSource(FrameSource):
             raise SourceError(f"no images ({', '.join(sorted(IMAGE_EXTENSIONS))}) in folder {folder}")
         start, stop = _check_range(frame_range)
         self._files = files
+        self._skipped = 0
+        self._counted = False
         self._next = start
         self._stop = len(files) if stop is None else min(stop, len(files))
         if start >= len(files):
@@ -182,16 +325,49 @@ class FolderSource(FrameSource):
     def __len__(self) -> int:
         return len(self._files)
 
+    @property
+    def skipped(self) -> int:
+        """Images left out so far: undecodable, or above the pixel limit."""
+        return self._skipped
+
     def read(self, timeout: float | None = None) -> Frame | None:
-        if self._closed or self._next >= self._stop:
-            return None
-        path = self._files[self._next]
+        while not self._closed and self._next < self._stop:
+            index, path = self._next, self._files[self._next]
+            self._next += 1
+            image, problem = _decode_image(path)
+            if image is not None:
+                return Frame(index, image, video_time(index, None, None), path=str(path))
+            self._skip(path, problem)
+        if self._skipped and not self._counted:
+            self._counted = True  # said once, at the end
+            _LOG.warning(
+                "folder %s: %d of %d images skipped (unreadable, or above the %g-megapixel limit)",
+                self.name,
+                self._skipped,
+                len(self._files),
+                MAX_IMAGE_PIXELS / 1e6,
+            )
+        return None
+
+    def _skip(self, path: Path, problem: str) -> None:
+        self._skipped += 1
+        if self._skipped <= SKIPS_NAMED:
+            more = "; further ones are only counted" if self._skipped == SKIPS_NAMED else ""
+            _LOG.warning("skipping image %s: it %s%s", path, problem, more)
+
+
+def _decode_image(path: Path) -> tuple[np.ndarray | None, str]:
+    """The image as BGR uint8, or None and why not (its header is checked before decoding)."""
+    problem = image_problem(path)
+    if problem is not None:
+        return None, problem
+    try:
         image = cv2.imread(str(path), cv2.IMREAD_COLOR)
-        if image is None:
-            raise SourceError(f"could not decode image {path}: not a readable {path.suffix} image")
-        frame = Frame(self._next, to_bgr(image), video_time(self._next, None, None), path=str(path))
-        self._next += 1
-        return frame
+    except cv2.error:
+        image = None
+    if image is None:
+        return None, f"could not be decoded as a {path.suffix} image"
+    return to_bgr(image), ""
 
 
 class VideoFileSource(FrameSource):
@@ -209,6 +385,14 @@ class VideoFileSource(FrameSource):
             raise SourceError(
                 f"could not decode video file {path}: OpenCV cannot open it as a video "
                 "(corrupt or unsupported)"
+            )
+        width, height = (
+            int(self._cap.get(p) or 0) for p in (cv2.CAP_PROP_FRAME_WIDTH, cv2.CAP_PROP_FRAME_HEIGHT)
+        )
+        if width * height > MAX_IMAGE_PIXELS:  # refused from the container's header, before decoding
+            self._cap.release()
+            raise SourceError(
+                f"video file {path} is {width}x{height}, above the {MAX_IMAGE_PIXELS / 1e6:g}-megapixel limit"
             )
         self._fps = self._cap.get(cv2.CAP_PROP_FPS) or None
         self._count = int(self._cap.get(cv2.CAP_PROP_FRAME_COUNT) or 0)
@@ -280,7 +464,9 @@ class LiveSource(FrameSource):
     ``opener()`` returns an opened cv2.VideoCapture or None. When reads fail the thread reopens
     with exponential backoff (``backoff_initial`` doubling up to ``backoff_max``) and gives up
     after ``give_up_after`` seconds without a frame (None = never); the consumer then gets a
-    SourceError. The first open must succeed within ``open_timeout`` unless ``wait_for_stream``.
+    SourceError. A drop-out and the return are each logged as a warning. The first open is
+    retried the same way for ``wait_for_source`` seconds (0: one try), and its first frame must
+    then arrive within ``open_timeout``; with ``wait_for_stream`` it is retried for ever.
     """
 
     live = True
@@ -296,6 +482,7 @@ class LiveSource(FrameSource):
         give_up_after: float | None = None,
         wait_for_stream: bool = False,
         open_timeout: float = 10.0,
+        wait_for_source: float = 0.0,
     ) -> None:
         super().__init__(name)
         self.kind = kind
@@ -304,6 +491,7 @@ class LiveSource(FrameSource):
         self._backoff_max = backoff_max
         self._give_up_after = give_up_after
         self._wait_for_stream = wait_for_stream
+        self._wait_for_source = wait_for_source
         self._cond = threading.Condition()
         self._stop = threading.Event()
         self._slot: Frame | None = None
@@ -314,16 +502,20 @@ class LiveSource(FrameSource):
         self._fps: float | None = None
         self._error: SourceError | None = None
         self._started = False  # a first frame arrived
+        self._dropped_out_at: float | None = None  # monotonic time of the last drop-out, until it is back
         self._thread = threading.Thread(target=self._run, name=f"vismem-grabber {name}", daemon=True)
         self._thread.start()
         if wait_for_stream:
             return
         with self._cond:
-            self._cond.wait_for(lambda: self._started or self._error is not None, timeout=open_timeout)
+            self._cond.wait_for(
+                lambda: self._started or self._error is not None, timeout=wait_for_source + open_timeout
+            )
             error, started = self._error, self._started
         if not started:
             self.close()
-            raise error or SourceError(f"{_LABELS[kind]} {name} gave no frame within {open_timeout:g} s")
+            waited = wait_for_source + open_timeout
+            raise error or SourceError(f"{_LABELS[kind]} {name} gave no frame within {waited:g} s")
 
     @property
     def dropped(self) -> int:
@@ -349,35 +541,61 @@ class LiveSource(FrameSource):
                     with self._cond:
                         self._reconnects += 1
                 attempts += 1
-                try:
-                    cap = self._opener()
-                except cv2.error:  # a backend that throws on open is just a failed open
-                    cap = None
-                if cap is not None:
-                    try:
-                        cap.set(cv2.CAP_PROP_BUFFERSIZE, 1)  # not every backend supports it
-                        self._fps = cap.get(cv2.CAP_PROP_FPS) or self._fps
-                        if self._pump(cap):
-                            delay, down_since = self._backoff_initial, time.monotonic()
-                    finally:
-                        cap.release()
+                opened, got = self._attempt()
+                if got:
+                    delay, down_since = self._backoff_initial, time.monotonic()
                 if self._stop.is_set():
                     break
+                if got:
+                    self._dropped_out_at = down_since
+                    _LOG.warning("%s %s dropped out: reconnecting", _LABELS[self.kind], self.name)
+                wait = delay
                 if not self._started and not self._wait_for_stream:
-                    what = "opened but gave no frame" if cap is not None else "could not be opened"
-                    raise SourceError(f"{_LABELS[self.kind]} {self.name} {what}: {_HINTS[self.kind]}")
+                    wait = min(delay, self._first_open_left(opened, attempts, down_since))
                 if self._give_up_after is not None and time.monotonic() - down_since > self._give_up_after:
                     raise SourceError(
                         f"{_LABELS[self.kind]} {self.name} gave no frame for {self._give_up_after:g} s;"
                         " gave up reconnecting"
                     )
-                self._stop.wait(delay)
+                self._stop.wait(wait)
                 delay = min(delay * 2, self._backoff_max)
         except SourceError as exc:
             self._fail(exc)
         except Exception as exc:  # noqa: BLE001 - any grabber crash must reach the consumer
             message = f"{_LABELS[self.kind]} {self.name}: frame grabber failed: {type(exc).__name__}: {exc}"
             self._fail(SourceError(" ".join(message.split())))
+
+    def _attempt(self) -> tuple[bool, bool]:
+        """Open once and read until the capture fails: (whether it opened, whether frames came)."""
+        try:
+            cap = self._opener()
+        except cv2.error:  # a backend that throws on open is just a failed open
+            cap = None
+        if cap is None:
+            return False, False
+        try:
+            cap.set(cv2.CAP_PROP_BUFFERSIZE, 1)  # not every backend supports it
+            self._fps = cap.get(cv2.CAP_PROP_FPS) or self._fps
+            return True, self._pump(cap)
+        finally:
+            cap.release()
+
+    def _first_open_left(self, opened: bool, attempts: int, since: float) -> float:
+        """Seconds left to retry a first open that failed; the one-line error once none are."""
+        what = "opened but gave no frame" if opened else "could not be opened"
+        left = self._wait_for_source - (time.monotonic() - since)
+        if left <= 0:
+            within = f" within {self._wait_for_source:g} s" if self._wait_for_source > 0 else ""
+            raise SourceError(f"{_LABELS[self.kind]} {self.name} {what}{within}: {_HINTS[self.kind]}")
+        if attempts == 1:
+            _LOG.warning(
+                "%s %s %s; retrying for up to %g s",
+                _LABELS[self.kind],
+                self.name,
+                what,
+                self._wait_for_source,
+            )
+        return left
 
     def _fail(self, error: SourceError) -> None:
         with self._cond:
@@ -391,6 +609,14 @@ class LiveSource(FrameSource):
             ok, image = cap.read()
             if not ok or image is None:
                 break
+            if not got and self._dropped_out_at is not None:
+                _LOG.warning(
+                    "%s %s is back after %.1f s without frames",
+                    _LABELS[self.kind],
+                    self.name,
+                    time.monotonic() - self._dropped_out_at,
+                )
+                self._dropped_out_at = None
             got = True
             now = time.time()
             frame = Frame(self._grabbed, to_bgr(image), now, timestamp=now)
@@ -506,13 +732,16 @@ def open_source(
     wait_for_stream: bool = False,
     open_timeout: float = 10.0,
     io_timeout: float = 5.0,
+    wait_for_source: float = 0.0,
 ) -> FrameSource:
     """Open a camera index, video file, image folder, stream URL or GStreamer pipeline.
 
     ``frame_range`` = [start, stop) selects frames of a file or folder. For live sources,
     ``backoff_*`` and ``give_up_after`` control reconnection, ``wait_for_stream`` lets the first
-    open be retried like a drop-out instead of failing, ``open_timeout`` bounds the first open,
-    and ``io_timeout`` bounds each FFmpeg open/read of a network stream.
+    open be retried like a drop-out instead of failing, ``wait_for_source`` retries a failing first
+    open for that many seconds only (a camera still booting; then the one-line error),
+    ``open_timeout`` bounds the wait for the first frame once open, and ``io_timeout`` bounds
+    each FFmpeg open/read of a network stream. Files and folders open at once or fail.
     """
     kind = source_kind(spec)
     text = os.fspath(spec) if not isinstance(spec, int) else str(spec)
@@ -544,4 +773,5 @@ def open_source(
         give_up_after=give_up_after,
         wait_for_stream=wait_for_stream,
         open_timeout=open_timeout,
+        wait_for_source=wait_for_source,
     )

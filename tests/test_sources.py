@@ -8,9 +8,12 @@ Every wait is bounded; ffmpeg is killed in fixture teardown.
 
 from __future__ import annotations
 
+import re
 import socket
+import struct
 import threading
 import time
+import zlib
 from pathlib import Path
 
 import cv2
@@ -19,7 +22,17 @@ import pytest
 from media import Streamer, free_port, needs_ffmpeg, sample_video  # noqa: E402
 
 from vismem.core.errors import SourceError, VismemError
-from vismem.core.sources import DEFAULT_FPS, Frame, LiveSource, open_source, source_kind, to_bgr, video_time
+from vismem.core.sources import (
+    DEFAULT_FPS,
+    MAX_IMAGE_PIXELS,
+    Frame,
+    LiveSource,
+    image_size,
+    open_source,
+    source_kind,
+    to_bgr,
+    video_time,
+)
 
 
 @pytest.fixture(scope="module")
@@ -195,15 +208,95 @@ def test_folder_natural_order_and_content(tmp_path: Path) -> None:
         assert [Path(f.path).name for f in source] == ["frame2.png", "frame03.PNG"]
 
 
-def test_folder_corrupt_image_names_it(tmp_path: Path) -> None:
+def test_folder_skips_and_counts_undecodable_images(tmp_path: Path, caplog) -> None:
     cv2.imwrite(str(tmp_path / "a1.png"), _solid(1))
     (tmp_path / "a2.png").write_bytes(b"\x89PNG\r\n\x1a\n this is not really a png")
-    cv2.imwrite(str(tmp_path / "a3.png"), _solid(3))
+    (tmp_path / "a3.jpg").write_bytes(b"")  # zero bytes
+    (tmp_path / "a4.jpg").write_text("a text file named .jpg\n")
+    assert cv2.imwrite(str(tmp_path / "a5.tif"), np.full((8, 8, 3), 0.5, np.float32))  # a float TIFF
+    cv2.imwrite(str(tmp_path / "a6.png"), _solid(6))
+    caplog.set_level("WARNING", logger="vismem.sources")
     with open_source(tmp_path) as source:
-        assert next(source).index == 0
-        with pytest.raises(SourceError) as excinfo:
-            next(source)
-    _one_line_error(excinfo, str(tmp_path / "a2.png"), "could not decode")
+        frames = list(source)  # the run goes on past them
+        assert source.skipped == 4
+    assert [f.index for f in frames] == [0, 5]  # the frames after them keep their positions
+    assert np.array_equal(frames[1].image, _solid(6))
+    logged = caplog.text
+    for name in ("a2.png", "a3.jpg", "a4.jpg", "a5.tif"):
+        assert f"skipping image {tmp_path / name}" in logged
+    assert f"folder {tmp_path}: 4 of 6 images skipped" in logged
+    with open_source(tmp_path, frame_range=(1, 5)) as source:  # nothing decodable in the range
+        assert list(source) == [] and source.skipped == 4
+
+
+def _png_header(width: int, height: int) -> bytes:
+    """A PNG signature and IHDR chunk (with its CRC) claiming width x height, then a tiny IDAT."""
+
+    def chunk(kind: bytes, data: bytes) -> bytes:
+        return struct.pack(">I", len(data)) + kind + data + struct.pack(">I", zlib.crc32(kind + data))
+
+    ihdr = struct.pack(">IIBBBBB", width, height, 8, 2, 0, 0, 0)
+    return b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", ihdr) + chunk(b"IDAT", zlib.compress(b"\0" * 64))
+
+
+def test_an_image_above_the_pixel_limit_is_refused_from_its_header(
+    tmp_path: Path, monkeypatch, caplog
+) -> None:
+    cv2.imwrite(str(tmp_path / "b1.png"), _solid(1))
+    (tmp_path / "b2.png").write_bytes(_png_header(20000, 20000))  # 400 megapixels: 1.2 GB decoded
+    cv2.imwrite(str(tmp_path / "b3.png"), _solid(3))
+    decoded: list[str] = []
+    imread = cv2.imread
+    monkeypatch.setattr(
+        cv2, "imread", lambda path, *flags: decoded.append(Path(path).name) or imread(path, *flags)
+    )
+    caplog.set_level("WARNING", logger="vismem.sources")
+    with open_source(tmp_path) as source:
+        assert [f.index for f in source] == [0, 2] and source.skipped == 1
+    assert decoded == ["b1.png", "b3.png"]  # never handed to the decoder
+    assert "20000x20000, above the 100-megapixel limit" in caplog.text
+    assert MAX_IMAGE_PIXELS == 100_000_000
+
+
+def test_image_size_reads_every_format_from_its_header(tmp_path: Path) -> None:
+    image = np.random.default_rng(0).integers(0, 255, (23, 37, 3), dtype=np.uint8)
+    written = {
+        "p.png": [],
+        "j.jpg": [],
+        "progressive.jpg": [cv2.IMWRITE_JPEG_PROGRESSIVE, 1],
+        "b.bmp": [],
+        "t.tif": [],
+        "lossy.webp": [cv2.IMWRITE_WEBP_QUALITY, 80],
+        "lossless.webp": [cv2.IMWRITE_WEBP_QUALITY, 101],
+    }
+    for name, params in written.items():
+        assert cv2.imwrite(str(tmp_path / name), image, params), name
+        assert image_size(tmp_path / name) == (37, 23), name
+    # a JPEG with an APP segment (EXIF-like) before its frame header
+    jpeg = (tmp_path / "j.jpg").read_bytes()
+    app = b"\xff\xe1" + struct.pack(">H", 2 + 1000) + b"Exif\0\0" + bytes(994)
+    (tmp_path / "app.jpg").write_bytes(jpeg[:2] + app + jpeg[2:])
+    assert image_size(tmp_path / "app.jpg") == (37, 23)
+    # a big-endian TIFF and a BigTIFF, by hand: just the header and the first directory
+    big_endian = b"MM\x00*" + struct.pack(">IH", 8, 2)
+    big_endian += struct.pack(">HHIHH", 256, 3, 1, 640, 0) + struct.pack(">HHII", 257, 4, 1, 480)
+    (tmp_path / "m.tif").write_bytes(big_endian + b"\0" * 8)
+    assert image_size(tmp_path / "m.tif") == (640, 480)
+    bigtiff = b"II+\x00" + struct.pack("<HHQQ", 8, 0, 16, 2)
+    bigtiff += struct.pack("<HHQQ", 256, 16, 1, 70000) + struct.pack("<HHQQ", 257, 3, 1, 9)
+    (tmp_path / "big.tif").write_bytes(bigtiff)
+    assert image_size(tmp_path / "big.tif") == (70000, 9)
+    (tmp_path / "png_header.png").write_bytes(_png_header(20000, 20000))
+    assert image_size(tmp_path / "png_header.png") == (20000, 20000)
+    for name, data in {
+        "empty.jpg": b"",
+        "text.jpg": b"just text, no JPEG",
+        "cut.jpg": jpeg[:40],
+        "cut.png": b"\x89PNG\r\n\x1a\n\0\0\0\x0dIHDR\0\0",
+        "cut.tif": b"II*\x00" + struct.pack("<I", 4096),
+    }.items():
+        (tmp_path / name).write_bytes(data)
+        assert image_size(tmp_path / name) is None, name
 
 
 def test_empty_folder(tmp_path: Path) -> None:
@@ -337,7 +430,8 @@ def test_live_stream_newest_frame_policy(tcp_stream: Streamer) -> None:
 
 
 @needs_ffmpeg
-def test_live_stream_drops_out_and_comes_back(tcp_stream: Streamer) -> None:
+def test_live_stream_drops_out_and_comes_back(tcp_stream: Streamer, caplog) -> None:
+    caplog.set_level("WARNING", logger="vismem.sources")
     source = _open_live(tcp_stream.url)
     try:
         frame = source.read(timeout=15.0)
@@ -354,11 +448,15 @@ def test_live_stream_drops_out_and_comes_back(tcp_stream: Streamer) -> None:
                 last = late.index
         assert source.reconnects >= reconnects_before + 3
         assert source.read(timeout=0.3) is None and source.running
+        # the operator is told, once
+        assert caplog.text.count(f"stream {tcp_stream.url} dropped out: reconnecting") == 1
+        assert "is back" not in caplog.text
         tcp_stream.start()  # the stream comes back on the same address
         back = source.read(timeout=20.0)
         assert back is not None and back.index > last
         assert back.image.shape == (272, 640, 3)
         assert source.read(timeout=5.0) is not None
+        assert re.search(rf"stream {re.escape(tcp_stream.url)} is back after \d+\.\d s", caplog.text)
     finally:
         started = time.monotonic()
         source.close()
@@ -388,6 +486,47 @@ def test_stream_not_running_is_one_line_error() -> None:
         open_source(url, io_timeout=2.0, open_timeout=5.0)
     assert time.monotonic() - start < 6.0
     _one_line_error(excinfo, url)
+
+
+def test_wait_for_source_retries_then_one_line_error(caplog) -> None:
+    url = f"tcp://127.0.0.1:{free_port()}"  # nothing listening: every open is refused
+    caplog.set_level("WARNING", logger="vismem.sources")
+    start = time.monotonic()
+    with pytest.raises(SourceError) as excinfo:
+        open_source(url, wait_for_source=1.5, io_timeout=1.0, backoff_initial=0.1, backoff_max=0.4)
+    waited = time.monotonic() - start
+    assert 1.5 <= waited < 6.0
+    _one_line_error(excinfo, url, "could not be opened within 1.5 s")
+    assert f"stream {url} could not be opened; retrying for up to 1.5 s" in caplog.text
+    with pytest.raises(SourceError) as excinfo:
+        open_source(97, wait_for_source=0.5, backoff_initial=0.1)
+    _one_line_error(excinfo, "camera index 97 could not be opened within 0.5 s")
+
+
+@needs_ffmpeg
+def test_wait_for_source_opens_a_stream_that_comes_up_late(bikes: Path) -> None:
+    port = free_port()
+    streamer = Streamer(bikes, f"tcp://127.0.0.1:{port}?listen=1")
+    late = threading.Timer(2.0, streamer.start)  # the camera boots after vismem starts
+    late.start()
+    source = None
+    try:
+        start = time.monotonic()
+        source = open_source(
+            f"tcp://127.0.0.1:{port}",
+            wait_for_source=30.0,
+            io_timeout=3.0,
+            backoff_initial=0.2,
+            backoff_max=0.5,
+        )
+        assert time.monotonic() - start >= 1.9 and source.reconnects >= 1
+        assert source.read(timeout=10.0) is not None
+    finally:
+        late.cancel()
+        late.join()
+        if source is not None:
+            source.close()
+        streamer.stop()
 
 
 @needs_ffmpeg
