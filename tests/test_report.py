@@ -404,6 +404,152 @@ def test_an_image_outside_the_events_folder_is_neither_linked_nor_embedded(tmp_p
     assert "secret" not in page and "1 skipped" in page
 
 
+def _write_lines(path: Path, *lines: dict, mode: str = "a") -> None:
+    """Hand-written log lines: json.dumps writes NaN and Infinity as the JSON reader's constants."""
+    with open(path, mode) as handle:
+        for line in lines:
+            handle.write(json.dumps({"schema": 1, **line}) + "\n")
+
+
+def test_the_report_reads_nothing_outside_the_run_folder(tmp_path: Path, capsys) -> None:
+    run, _ = make_run(tmp_path / "a", frames=30, events=(4, 20), geotag=False)
+    layout = RunLayout(run)
+    secret = tmp_path / "secret.jpg"
+    save_event_jpeg(secret, _frame_image(99), None)
+    event = {"kind": "event", "frame": 25, "t_s": 2.5, "score": 0.9, "level": 0.6, "reason": "threshold"}
+    names = [
+        str(secret),
+        "../secret.jpg",
+        f"file://{secret}",
+        "..\\secret.jpg",
+        "file:secret.jpg",
+        "%2e%2e%2fsecret.jpg",
+    ]
+    _write_lines(layout.events_log, *({**event, "wall_time_s": EPOCH, "image": name} for name in names))
+    loaded = report.load_run(run)
+    assert loaded.skipped_lines == 4  # a path, not a name in the events folder: the reader skips the line
+    assert [e.logged_image for e in loaded.events[2:]] == ["file:secret.jpg", "%2e%2e%2fsecret.jpg"]
+    assert all(e.image is None for e in loaded.events[2:])  # plain names that are not in the folder
+    page = report.write_report(run, embed_frames=True)["html"].read_text()
+    embedded = [
+        base64.b64decode(data) for data in re.findall(r"data:image/jpeg;base64,([A-Za-z0-9+/=]+)", page)
+    ]
+    assert len(embedded) == 4 and secret.read_bytes() not in embedded  # events 4 and 20: thumbnail and frame
+    assert str(secret) not in page and str(tmp_path / "secret") not in page
+    # the run folder's own logs and events folder must not lead out of it either
+    outside = tmp_path / "outside"
+    outside.mkdir()
+    shutil.move(str(layout.events_dir), str(outside / "events"))
+    (outside / "events" / event_image_name(4)).write_bytes(secret.read_bytes())
+    layout.events_dir.symlink_to(outside / "events")
+    with pytest.raises(VismemError, match="leads outside the run folder"):
+        report.load_run(run)
+    assert cli_main(["report", str(run)]) == 2
+    error = capsys.readouterr().err.strip()
+    assert "\n" not in error and f"{layout.events_dir} leads outside the run folder" in error
+    assert "give --events DIR to read it anyway" in error
+    assert len(report.load_run(run, events_dir=outside / "events").events) == 4  # named on purpose: read
+    layout.events_dir.unlink()
+    shutil.move(str(outside / "events"), str(layout.events_dir))
+    layout.events_log.rename(outside / "events.jsonl")
+    layout.events_log.symlink_to(outside / "events.jsonl")  # the events log itself
+    with pytest.raises(VismemError, match="leads outside its events folder"):
+        report.load_run(run)
+    layout.events_log.unlink()
+    layout.frames_log.rename(outside / "frames.jsonl")
+    layout.frames_log.symlink_to(outside / "frames.jsonl")  # and the per-frame log
+    with pytest.raises(VismemError, match="frames.jsonl leads outside the run folder"):
+        report.load_run(run)
+    assert len(report.load_run(run, frames_log=layout.frames_log).frames) == 30
+
+
+def test_unusable_numbers_are_skipped_with_a_note(tmp_path: Path, capsys) -> None:
+    layout = RunLayout(tmp_path / "run")
+    layout.events_dir.mkdir(parents=True)
+    nan, inf = math.nan, math.inf
+    fine = {"kind": "frame", "score": 0.1, "level": 0.1, "event": False}
+    where = {"lat_deg": LAT0, "lon_deg": LON0, "alt_m": ALT0, "relative_alt_m": 10.0, "age_s": 0.1}
+    frames = [
+        {**fine, "frame": i, "t_s": i / FPS, "geotag": {**where, "lat_deg": LAT0 + i * 1e-5}}
+        for i in range(8)
+    ]
+    frames[1].update(score=nan, level=inf)
+    frames[2].update(t_s=1e308, score=1e308, level=-inf, event=True)
+    frames[3]["geotag"].update(alt_m=nan, relative_alt_m=1e308, age_s=inf)
+    frames[4]["latency_ms"] = {"total": nan, "encoder": 9.5, "memory": "fast"}
+    frames[5]["frame"] = 10**400  # an index beyond any float: the frame is left out
+    _write_lines(layout.frames_log, *frames)
+    _write_lines(
+        layout.events_log,
+        {
+            "kind": "event",
+            "frame": 2,
+            "t_s": 1e308,
+            "score": nan,
+            "level": 1e308,
+            "reason": 42,
+            "wall_time_s": inf,
+            "utc_s": 1e308,
+            "image": None,
+            "geotag": {**where, "alt_m": 1e308, "relative_alt_m": nan, "age_s": nan},
+        },
+        {
+            "kind": "event",
+            "frame": 6,
+            "t_s": 0.6,
+            "score": 0.9,
+            "level": 0.7,
+            "reason": "threshold",
+            "wall_time_s": EPOCH,
+            "utc_s": -inf,
+            "geotag": where,
+        },
+        {"kind": "audit", "what": {"not": "a name"}, "after_frame": 3, "wall_time_s": EPOCH},
+        {"kind": "mavlink", "wall_time_s": EPOCH, "messages": 5, "frame": 6, "image_index": 0},
+    )
+    assert cli_main(["report", str(layout.root)]) == 0  # no "Axis limits cannot be NaN or Inf"
+    out = capsys.readouterr().out
+    counts = {
+        "frame": 1,
+        "geotag.age_s": 2,
+        "geotag.alt_m": 2,
+        "geotag.relative_alt_m": 2,
+        "latency_ms": 2,
+        "level": 3,
+        "score": 3,
+        "t_s": 2,
+        "utc_s": 2,
+        "wall_time_s": 1,
+    }
+    run = report.load_run(layout.root)
+    assert dict(run.bad_numbers) == counts
+    assert [f.frame for f in run.frames] == [0, 1, 2, 3, 4, 6, 7]
+    assert (run.frames[1].score, run.frames[1].level, run.frames[2].t_s) == (None, None, None)
+    assert run.frames[4].latency_ms == {"encoder": 9.5}
+    first = run.events[0]
+    assert (first.t_s, first.level, first.score, first.reason, first.time_utc) == (
+        None,
+        None,
+        None,
+        None,
+        None,
+    )
+    assert run.events[1].time_utc == datetime.fromtimestamp(EPOCH, tz=timezone.utc)  # no UTC: the wall clock
+    assert run.audit == {"other": 1} and run.messages_sent == 0
+    text = "20 skipped (NaN, infinite or out of range: frame 1, geotag.age_s 2, geotag.alt_m 2"
+    assert f"unusable numbers: {text}" in out
+    page = layout.report_file("html").read_text()
+    assert 'id="bad-numbers-note"' in page and text in page
+    shown = re.sub(r"base64,[A-Za-z0-9+/=]+", "", page).replace("(NaN, infinite", "")
+    assert not re.search(r"\b(nan|inf|infinity)\b", shown, re.IGNORECASE)  # no number shown as NaN or inf
+    strict = {"parse_constant": lambda name: pytest.fail(f"{name} in the GeoJSON")}
+    features = json.loads(layout.report_file("geojson").read_text(), **strict)["features"]
+    assert features[0]["properties"]["alt_m"] is None and features[0]["properties"]["position_age_s"] is None
+    assert features[0]["geometry"]["coordinates"] == [LON0, LAT0]  # no altitude: two coordinates
+    ET.parse(layout.report_file("kml"))
+    assert _png(layout.report_file("map")).std() > 5 and _png(layout.report_file("timeline")).std() > 5
+
+
 def test_missing_matplotlib_is_one_line(monkeypatch, tmp_path: Path) -> None:
     import sys
 

@@ -6,6 +6,8 @@ import argparse
 from pathlib import Path
 
 from vismem.runtime.records import RunLayout
+from vismem.tools.cli import OneLineParser
+from vismem.tools.report.page import bad_numbers_text
 from vismem.tools.report.write import write_report_of
 
 __all__ = ["build_parser", "main"]
@@ -13,7 +15,7 @@ __all__ = ["build_parser", "main"]
 
 def build_parser(prog: str | None = None) -> argparse.ArgumentParser:
     files = ", ".join(RunLayout.REPORT[key] for key in ("map", "timeline", "geojson", "kml"))
-    parser = argparse.ArgumentParser(
+    parser = OneLineParser(
         prog=prog,
         description=f"A run folder -> {files} and {RunLayout.REPORT['html']} "
         "(one self-contained page) for the flight review.",
@@ -66,6 +68,10 @@ def main(argv: list[str] | None = None, prog: str | None = None) -> int:
         )
     else:
         print(f"{len(run.frames)} frames, {len(run.events)} events, {len(run.geotagged)} geotagged")
+    if run.skipped_lines:
+        print(f"unreadable lines: {run.skipped_lines} skipped")
+    if run.bad_numbers:
+        print(f"unusable numbers: {bad_numbers_text(run)}")
     for key in ("html", "map", "timeline", "geojson", "kml"):
         print(f"  {key:<8} {paths[key]}")
     return 0

@@ -57,11 +57,16 @@ def iso(when: datetime | None) -> str | None:
 
 
 def fmt(value: float | None, digits: int = 3) -> str:
-    return "-" if value is None else f"{value:.{digits}f}"
+    return "-" if value is None or not math.isfinite(value) else f"{value:.{digits}f}"
 
 
 def _altitude(value: float | None) -> float | None:
     return round(value, 3) if value is not None and math.isfinite(value) else None
+
+
+def _known(value: float | None) -> float | None:
+    """None for a number the report skipped (NaN inside a geotag): JSON has no NaN."""
+    return value if value is not None and math.isfinite(value) else None
 
 
 def event_properties(event: Event, base: Path) -> dict[str, Any]:
@@ -79,7 +84,7 @@ def event_properties(event: Event, base: Path) -> dict[str, Any]:
         "image_index": event.image_index,
         "alt_m": _altitude(geotag.alt_m) if geotag else None,
         "relative_alt_m": _altitude(geotag.relative_alt_m) if geotag else None,
-        "position_age_s": geotag.age_s if geotag else None,
+        "position_age_s": _known(geotag.age_s) if geotag else None,
     }
 
 

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import base64
 import html
+import math
 import os
 import statistics
 import urllib.parse
@@ -18,7 +19,7 @@ from vismem.runtime.vehicle import Geotag
 from vismem.tools.report.geo import THUMB_WIDTH, below, fmt, iso
 from vismem.tools.report.run import Event, RunData
 
-__all__ = ["render_html", "folder_name"]
+__all__ = ["render_html", "folder_name", "bad_numbers_text"]
 
 AUDIT_NAMES = {"param": "parameter changes", "command": "commands", "link": "MAVLink link notes"}
 
@@ -61,7 +62,13 @@ def _where(geotag: Geotag | None) -> str:
         f"{abs(geotag.lat_deg):.6f}° {'N' if geotag.lat_deg >= 0 else 'S'}, "
         f"{abs(geotag.lon_deg):.6f}° {'E' if geotag.lon_deg >= 0 else 'W'}"
     )
-    text += f", {geotag.alt_m:.1f} m AMSL ({geotag.relative_alt_m:.1f} m above home)"
+    heights = [
+        f"{value:.1f} m {where}"
+        for value, where in ((geotag.alt_m, "AMSL"), (geotag.relative_alt_m, "above home"))
+        if math.isfinite(value)  # NaN: a height the report skipped as unusable
+    ]
+    if heights:
+        text += ", " + heights[0] + (f" ({heights[1]})" if len(heights) == 2 else "")
     return text
 
 
@@ -206,7 +213,16 @@ def _summary_rows(run: RunData) -> list[tuple[str, str]]:
     rows.append(("Read", "; ".join(logs)))
     if run.skipped_lines:
         rows.append(("Unreadable lines", f"{run.skipped_lines} skipped (a log cut off mid-line?)"))
+    if run.bad_numbers:
+        rows.append(("Unusable numbers", bad_numbers_text(run)))
     return rows
+
+
+def bad_numbers_text(run: RunData) -> str:
+    """How many logged numbers were skipped as unusable, by field (the page and the command line)."""
+    fields = ", ".join(f"{name} {count}" for name, count in sorted(run.bad_numbers.items()))
+    total = sum(run.bad_numbers.values())
+    return f"{total} skipped (NaN, infinite or out of range: {fields})"
 
 
 def _caption(event: Event) -> tuple[str, str, str | None]:
@@ -282,6 +298,12 @@ def _summary_section(run: RunData) -> str:
         f"<tr><th>{html.escape(k)}</th><td>{html.escape(v)}</td></tr>" for k, v in _summary_rows(run)
     )
     body = [f'<section id="summary"><h2>Summary</h2><table class="summary">{rows}</table>']
+    if run.bad_numbers:
+        body.append(
+            '<p class="note" id="bad-numbers-note">Some numbers in the logs are unusable (NaN, '
+            f"infinite or out of range: a damaged or hand-edited log): {html.escape(bad_numbers_text(run))}. "
+            "They are left out of the figures, the table and the GeoJSON/KML as unknown.</p>"
+        )
     if run.empty:
         body.append(
             '<p class="note" id="empty-note">This run is empty: the logs hold no frames and no '
