@@ -463,6 +463,21 @@ def test_the_report_reads_nothing_outside_the_run_folder(tmp_path: Path, capsys)
     assert len(report.load_run(run, frames_log=layout.frames_log).frames) == 30
 
 
+def test_an_event_image_above_the_pixel_limit_is_not_decoded(tmp_path: Path, monkeypatch) -> None:
+    run, _ = make_run(tmp_path, frames=30, events=(4, 20), geotag=False)
+    huge = cv2.imencode(".png", np.zeros((8, 8, 3), np.uint8))[1].tobytes()
+    huge = huge[:16] + struct.pack(">II", 20000, 20000) + huge[24:]  # the header claims 400 megapixels
+    (RunLayout(run).events_dir / event_image_name(20)).write_bytes(huge)
+    decoded: list[int] = []
+    imdecode = cv2.imdecode
+    monkeypatch.setattr(
+        cv2, "imdecode", lambda data, flags: decoded.append(data.size) or imdecode(data, flags)
+    )
+    page = report.write_report(run)["html"].read_text()
+    assert len(decoded) == 1  # event 4 only
+    assert page.count('class="thumb"') == 1 and "image unreadable: frame_000020.jpg" in page
+
+
 def test_unusable_numbers_are_skipped_with_a_note(tmp_path: Path, capsys) -> None:
     layout = RunLayout(tmp_path / "run")
     layout.events_dir.mkdir(parents=True)

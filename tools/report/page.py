@@ -15,6 +15,7 @@ from collections import Counter
 from datetime import datetime, timezone
 from pathlib import Path
 
+from vismem.core.sources import image_problem
 from vismem.runtime.vehicle import Geotag
 from vismem.tools.report.geo import THUMB_WIDTH, below, fmt, iso
 from vismem.tools.report.run import Event, RunData
@@ -36,10 +37,13 @@ def _data_uri(data: bytes, mime: str) -> str:
 
 
 def _thumbnail(path: Path, width: int = THUMB_WIDTH) -> tuple[bytes, int, int] | None:
-    """A small JPEG of a saved frame and its size, or None if it cannot be read."""
+    """A small JPEG of a saved frame and its size, or None if it cannot be read or is too large to
+    decode (its header names more than ``MAX_IMAGE_PIXELS``)."""
     import cv2
     import numpy as np
 
+    if image_problem(path) is not None:
+        return None
     try:
         data = np.fromfile(str(path), dtype=np.uint8)
     except OSError:
