@@ -279,20 +279,30 @@ class Checkpointer:
         return True
 
 
+#: The signals that stop a run cleanly: Ctrl-C, a service manager's stop, and the hangup of an SSH
+#: session that drops (SIGHUP does not exist on Windows).
+STOP_SIGNALS: tuple[int, ...] = tuple(
+    getattr(signal, name) for name in ("SIGINT", "SIGTERM", "SIGHUP") if hasattr(signal, name)
+)
+
+
 class SignalHandlers:
-    """SIGINT/SIGTERM handlers that only request a stop; ``uninstall()`` restores the previous ones.
+    """Stop-signal handlers (:data:`STOP_SIGNALS`) that only request a stop; ``uninstall()``
+    restores the previous ones.
 
     The handler sets ``stop_requested`` (and ``signal_name``) and calls ``on_stop``; it does no I/O,
     so the loop finishes its frame and saves outside it. A second SIGINT while stopping raises
     KeyboardInterrupt, so a person can still force a hung exit (the state files stay complete,
-    as every write is atomic). Use as a context manager or call ``uninstall()``.
+    as every write is atomic). A SIGHUP that is ignored when they are installed (``nohup``) stays
+    ignored: whoever started the run asked it to outlive the terminal. Use as a context manager
+    or call ``uninstall()``.
     """
 
     def __init__(
         self, on_stop: Callable[[], None] | None = None, signals: tuple[int, ...] | None = None
     ) -> None:
         self.on_stop = on_stop
-        self.signals = signals if signals is not None else (signal.SIGINT, signal.SIGTERM)
+        self.signals = signals if signals is not None else STOP_SIGNALS
         self.stop_requested = threading.Event()
         self.signal_name: str | None = None
         self._previous: dict[int, Any] = {}
@@ -301,6 +311,8 @@ class SignalHandlers:
         if threading.current_thread() is not threading.main_thread():
             raise RuntimeError("signal handlers can only be installed from the main thread")
         for number in self.signals:
+            if number == getattr(signal, "SIGHUP", None) and signal.getsignal(number) == signal.SIG_IGN:
+                continue  # nohup
             self._previous[number] = signal.signal(number, self._handle)
         return self
 
@@ -329,7 +341,7 @@ class SignalHandlers:
 
 
 def install_signal_handlers(on_stop: Callable[[], None] | None = None) -> SignalHandlers:
-    """Make SIGINT and SIGTERM request a clean stop (main thread only); see SignalHandlers."""
+    """Make SIGINT, SIGTERM and SIGHUP request a clean stop (main thread only); see SignalHandlers."""
     return SignalHandlers(on_stop).install()
 
 

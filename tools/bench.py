@@ -42,6 +42,7 @@ import argparse
 import json
 import os
 import platform
+import sys
 import time
 from pathlib import Path
 
@@ -60,6 +61,7 @@ from vismem.runtime.learning import short_term_learning  # noqa: E402
 from vismem.runtime.loop import LoopOptions, OnlineLoop  # noqa: E402
 from vismem.runtime.preprocess import Preprocessor  # noqa: E402
 from vismem.runtime.records import RunLayout, read_records  # noqa: E402
+from vismem.tools.cli import OneLineParser, non_negative_int, positive_int, thread_count  # noqa: E402
 
 STAGES = (
     "decode",
@@ -622,7 +624,7 @@ def print_recorded(result: dict) -> None:
 
 def main(argv: list[str] | None = None, prog: str | None = None) -> int:
     """Benchmark a bundle and print the per-stage table."""
-    parser = argparse.ArgumentParser(
+    parser = OneLineParser(
         prog=prog,
         description=__doc__.splitlines()[0],
         epilog=__doc__.split("\n\n", 1)[1],
@@ -637,10 +639,12 @@ def main(argv: list[str] | None = None, prog: str | None = None) -> int:
         "latency_ms (its frames.jsonl)",
     )
     parser.add_argument(
-        "--threads", type=int, default=2, help="onnxruntime (and torch) intra-op threads (default 2)"
+        "--threads", type=thread_count, default=2, help="onnxruntime (and torch) intra-op threads (default 2)"
     )
-    parser.add_argument("--frames", type=int, default=200, help="frames to time (default 200)")
-    parser.add_argument("--warmup", type=int, default=10, help="untimed frames first (default 10)")
+    parser.add_argument("--frames", type=positive_int, default=200, help="frames to time (default 200)")
+    parser.add_argument(
+        "--warmup", type=non_negative_int, default=10, help="untimed frames first (default 10)"
+    )
     parser.add_argument(
         "--source",
         help="video file or image folder to take frames from, or 'synthetic' "
@@ -651,11 +655,13 @@ def main(argv: list[str] | None = None, prog: str | None = None) -> int:
     )
     parser.add_argument(
         "--learn-images",
-        type=int,
+        type=non_negative_int,
         default=100,
         help="images for the short-term learning throughput, 0 to skip (default 100)",
     )
-    parser.add_argument("--learn-epochs", type=int, default=2, help="epochs of that learning run (default 2)")
+    parser.add_argument(
+        "--learn-epochs", type=positive_int, default=2, help="epochs of that learning run (default 2)"
+    )
     parser.add_argument(
         "--compare",
         action="store_true",
@@ -681,8 +687,6 @@ def main(argv: list[str] | None = None, prog: str | None = None) -> int:
         return 0
     if not args.bundle:
         raise VismemError("give --bundle DIR (or --run RUN_DIR for a recorded run's latencies)")
-    if args.frames < 1 or args.warmup < 0 or args.learn_images < 0 or args.learn_epochs < 1:
-        raise VismemError("--frames must be >= 1, --warmup and --learn-images >= 0, --learn-epochs >= 1")
     if args.compare:
         _torch()  # fail before the run, not after it
     source = args.source or default_source()
@@ -709,5 +713,7 @@ def main(argv: list[str] | None = None, prog: str | None = None) -> int:
     return 0
 
 
-if __name__ == "__main__":
-    raise SystemExit(main())
+if __name__ == "__main__":  # python -m: errors as one line, like the vismem command
+    from vismem.tools.cli import main as cli_main
+
+    raise SystemExit(cli_main(["bench", *sys.argv[1:]]))

@@ -12,10 +12,12 @@ import argparse
 import json
 import sys
 
-from vismem.core.errors import VismemError
 from vismem.runtime.bundle import load_bundle
 from vismem.runtime.golden import check
-from vismem.tools.cli import OneLineParser
+from vismem.tools.cli import NumberRange, OneLineParser
+
+#: A relative deviation: more than nothing, less than all.
+TOLERANCE = NumberRange(float, 0, 1, open_low=True, open_high=True)
 
 
 def build_parser(prog: str | None = None) -> argparse.ArgumentParser:
@@ -29,13 +31,13 @@ def build_parser(prog: str | None = None) -> argparse.ArgumentParser:
     )
     parser.add_argument(
         "--tolerance",
-        type=float,
+        type=TOLERANCE,
         help="largest relative deviation of a graph's float output on recorded inputs "
         "(default: the bundle's, 1e-5)",
     )
     parser.add_argument(
         "--sequence-tolerance",
-        type=float,
+        type=TOLERANCE,
         help="the same for the scores of the free-running 50-frame sequence, where kernel rounding "
         "grows where two cubes compete (default: the bundle's, 1e-4)",
     )
@@ -45,9 +47,6 @@ def build_parser(prog: str | None = None) -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None, prog: str | None = None) -> int:
     args = build_parser(prog).parse_args(argv)
-    for flag, value in (("--tolerance", args.tolerance), ("--sequence-tolerance", args.sequence_tolerance)):
-        if value is not None and not 0 < value < 1:
-            raise VismemError(f"{flag} must be in (0, 1), got {value}")
     bundle = load_bundle(args.bundle)
     report = check(bundle, args.provider, args.tolerance, args.sequence_tolerance)
     if args.json:
@@ -81,5 +80,7 @@ def main(argv: list[str] | None = None, prog: str | None = None) -> int:
     return 0 if report.passed else 1
 
 
-if __name__ == "__main__":
-    sys.exit(main())
+if __name__ == "__main__":  # python -m: errors as one line, like the vismem command
+    from vismem.tools.cli import main as cli_main
+
+    raise SystemExit(cli_main(["check", *sys.argv[1:]]))

@@ -10,6 +10,8 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import math
+import re
 import sys
 from dataclasses import dataclass
 
@@ -67,10 +69,80 @@ SUBCOMMANDS: dict[str, Subcommand] = {
 
 
 class OneLineParser(argparse.ArgumentParser):
-    """argparse whose usage errors are one line: 'vismem SUBCOMMAND: error: ...', exit status 2."""
+    """argparse whose usage errors are one line: 'vismem SUBCOMMAND: error: ...', exit status 2.
+
+    A value refused by one of the :class:`NumberRange` types reads as a sentence about its flag:
+    ``--budget must be in [0, 1000], got -1``.
+    """
 
     def error(self, message: str) -> None:  # type: ignore[override]
+        refused = re.fullmatch(r"argument ([^\s:/]+)[^:]*: (must .*)", message)
+        if refused:
+            message = f"{refused.group(1)} {refused.group(2)}"
         raise VismemError(f"{message} (see --help)")
+
+
+class NumberRange:
+    """An argparse ``type=``: one number of ``kind`` (int or float), finite, within the bounds.
+
+    ``low``/``high`` are inclusive unless ``open_low``/``open_high``; None leaves that side open.
+    A refused value raises ``argparse.ArgumentTypeError`` saying what was expected, which
+    :class:`OneLineParser` prints as one line naming the flag. Every numeric flag of every
+    subcommand goes through one of these, so the range of each is written once, at the flag.
+    """
+
+    def __init__(
+        self,
+        kind: type = float,
+        low: float | None = None,
+        high: float | None = None,
+        *,
+        open_low: bool = False,
+        open_high: bool = False,
+    ) -> None:
+        self.kind, self.low, self.high = kind, low, high
+        self.open_low, self.open_high = open_low, open_high
+        self.__name__ = kind.__name__  # what argparse calls the type in its own messages
+
+    def __call__(self, text: str) -> int | float:
+        try:
+            value = self.kind(text)
+        except (TypeError, ValueError):
+            raise argparse.ArgumentTypeError(f"invalid {self.kind.__name__} value: {text!r}") from None
+        if not math.isfinite(value):
+            raise argparse.ArgumentTypeError(f"must be a finite number, got {text}")
+        if not self.accepts(value):
+            raise argparse.ArgumentTypeError(f"must be {self.describe()}, got {text}")
+        return value
+
+    def accepts(self, value: float) -> bool:
+        """Whether ``value`` lies within the bounds."""
+        if self.low is not None and (value <= self.low if self.open_low else value < self.low):
+            return False
+        return self.high is None or not (value >= self.high if self.open_high else value > self.high)
+
+    def describe(self) -> str:
+        """The bounds as the error message says them: ">= 1", "> 0", "in [0, 5]", "in (0, 1)"."""
+        if self.low is not None and self.high is not None:
+            left, right = "(" if self.open_low else "[", ")" if self.open_high else "]"
+            return f"in {left}{self.low:g}, {self.high:g}{right}"
+        if self.low is not None:
+            return f"{'>' if self.open_low else '>='} {self.low:g}"
+        if self.high is not None:
+            return f"{'<' if self.open_high else '<='} {self.high:g}"
+        return "a finite number"
+
+
+finite_float = NumberRange(float)
+non_negative_float = NumberRange(float, 0)
+positive_float = NumberRange(float, 0, open_low=True)
+probability = NumberRange(float, 0, 1)
+positive_int = NumberRange(int, 1)
+non_negative_int = NumberRange(int, 0)
+#: onnxruntime and PyTorch intra-op threads (the default, no flag, is the library's own: all cores).
+thread_count = NumberRange(int, 1, 1024)
+#: A random seed: what numpy's and PyTorch's generators both take.
+seed_value = NumberRange(int, 0, 2**32 - 1)
 
 
 class UsageError(Exception):

@@ -20,6 +20,7 @@ from vismem.core.errors import BundleError, VismemError
 from vismem.runtime.bundle import MANIFEST, load_bundle
 from vismem.runtime.records import RunLayout, read_records
 from vismem.tools import learn, run
+from vismem.tools.cli import OneLineParser, thread_count
 from vismem.tools.samples import sample_video
 
 LEARN_FRAMES = ":30"  # bikes.mp4 cuts to a new scene at frame 30
@@ -29,7 +30,7 @@ DEMO_MAVLINK = "udpout:127.0.0.1:14550"
 
 
 def build_parser(prog: str | None = None) -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog=prog, description=__doc__.splitlines()[0])
+    parser = OneLineParser(prog=prog, description=__doc__.splitlines()[0])
     parser.add_argument(
         "--out",
         type=Path,
@@ -44,7 +45,9 @@ def build_parser(prog: str | None = None) -> argparse.ArgumentParser:
         metavar="START:STOP",
         help=f"frames of the source learnt as uninteresting first (default {LEARN_FRAMES})",
     )
-    parser.add_argument("--threads", type=int, default=None, help="onnxruntime threads (default: all cores)")
+    parser.add_argument(
+        "--threads", type=thread_count, default=None, help="onnxruntime threads (default: all cores)"
+    )
     return parser
 
 

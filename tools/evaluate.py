@@ -65,9 +65,17 @@ from vismem.runtime.loop import LoopOptions, OnlineLoop
 from vismem.runtime.records import RunLayout, read_records
 from vismem.runtime.state import MemoryState, load_state
 from vismem.tools import metrics
-from vismem.tools.cli import OneLineParser
+from vismem.tools.cli import (
+    OneLineParser,
+    non_negative_int,
+    positive_float,
+    positive_int,
+    seed_value,
+    thread_count,
+)
 from vismem.tools.labels import read_labels
 from vismem.tools.plotting import pyplot
+from vismem.tools.run import MIN_GAP_S, THRESHOLD
 
 DEFAULT_OUT = Path("runs/eval")
 
@@ -577,7 +585,7 @@ def build_parser(prog: str | None = None) -> argparse.ArgumentParser:
         help="short-term learning on these frames of --source before the run",
     )
     parser.add_argument(
-        "--learn-epochs", type=int, default=20, help="short-term learning epoch limit (default 20)"
+        "--learn-epochs", type=positive_int, default=20, help="short-term learning epoch limit (default 20)"
     )
     parser.add_argument(
         "--state", type=Path, help="start from this learned memory state (from 'vismem learn')"
@@ -589,15 +597,20 @@ def build_parser(prog: str | None = None) -> argparse.ArgumentParser:
     )
     parser.add_argument(
         "--delta",
-        type=float,
+        type=positive_float,
         nargs="+",
         default=list(metrics.DEFAULT_DELTAS),
         help="deltas (default 1 2 3 4)",
     )
     parser.add_argument(
-        "--tolerance", type=int, default=metrics.DEFAULT_TOLERANCE, help="frame tolerance (default 1)"
+        "--tolerance",
+        type=non_negative_int,
+        default=metrics.DEFAULT_TOLERANCE,
+        help="frame tolerance (default 1)",
     )
-    parser.add_argument("--k-min", type=int, default=1, help="K_min of the online ranking (default 1)")
+    parser.add_argument(
+        "--k-min", type=positive_int, default=1, help="K_min of the online ranking (default 1)"
+    )
     parser.add_argument(
         "--signal",
         choices=("score", "level"),
@@ -608,7 +621,7 @@ def build_parser(prog: str | None = None) -> argparse.ArgumentParser:
         "--smooth",
         "--window",
         dest="smooth",
-        type=int,
+        type=positive_int,
         default=LoopOptions.smoothing_frames,
         metavar="K",
         help=f"the level is the mean score of the last K frames, as in 'vismem run' (default "
@@ -616,19 +629,20 @@ def build_parser(prog: str | None = None) -> argparse.ArgumentParser:
     )
     parser.add_argument(
         "--threshold",
-        type=float,
-        help="event threshold on the level (events and timeline; default: each bundle's for its score mode)",
+        type=THRESHOLD,
+        help="event threshold on the level, 0 to 2 (events and timeline; default: each bundle's for "
+        "its score mode)",
     )
     parser.add_argument(
-        "--min-gap", type=float, default=1.0, help="minimum seconds between events (default 1)"
+        "--min-gap", type=MIN_GAP_S, default=1.0, help="minimum seconds between events (default 1)"
     )
-    parser.add_argument("--seed", type=int, default=0, help="seed of the random baseline (default 0)")
-    parser.add_argument("--max-frames", type=int, help="evaluate only the first N frames")
+    parser.add_argument("--seed", type=seed_value, default=0, help="seed of the random baseline (default 0)")
+    parser.add_argument("--max-frames", type=positive_int, help="evaluate only the first N frames")
     parser.add_argument("--no-plots", action="store_true", help="skip the PNGs (no matplotlib needed)")
     parser.add_argument(
         "--provider", action="append", metavar="EP", help="execution provider: cpu (default), cuda, tensorrt"
     )
-    parser.add_argument("--threads", type=int, help="onnxruntime threads (default: all cores)")
+    parser.add_argument("--threads", type=thread_count, help="onnxruntime threads (default: all cores)")
     return parser
 
 
@@ -640,12 +654,6 @@ def main(argv: list[str] | None = None, prog: str | None = None) -> int:
         raise VismemError(
             "--no-short-term compares against short-term learning: give --learn-frames or --state"
         )
-    if args.smooth < 1 or args.tolerance < 0 or args.k_min < 1:
-        raise VismemError("--smooth and --k-min must be >= 1 and --tolerance >= 0")
-    if args.threshold is not None and not math.isfinite(args.threshold):
-        raise VismemError(f"--threshold must be a finite number, got {args.threshold}")
-    if args.max_frames is not None and args.max_frames < 1:
-        raise VismemError("--max-frames must be >= 1")
     if not args.no_plots:
         _pyplot()  # fail before the run, not after it
     try:
@@ -655,5 +663,7 @@ def main(argv: list[str] | None = None, prog: str | None = None) -> int:
     return 0
 
 
-if __name__ == "__main__":
-    sys.exit(main())
+if __name__ == "__main__":  # python -m: errors as one line, like the vismem command
+    from vismem.tools.cli import main as cli_main
+
+    raise SystemExit(cli_main(["eval", *sys.argv[1:]]))

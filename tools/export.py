@@ -12,6 +12,14 @@ from vismem.core.memory_config import DEFAULT_SCORE, READ_VARIANTS, SCORE_MODES,
 from vismem.export.bundle_writer import ExportOptions, write_bundle
 from vismem.export.onnx_export import DEFAULT_OPSET
 from vismem.models.encoders import DEFAULT_ENCODER, ENCODERS
+from vismem.tools.cli import NumberRange, OneLineParser, seed_value
+
+#: Memory cubes: each is a backbone feature map (EfficientNet-Lite0 at 256 px: 80 KB), so 10000 is
+#: most of a gigabyte of memory, far beyond the paper's N = 100.
+MEMORY_SIZE = NumberRange(int, 1, 10_000)
+#: gamma_r, gamma_w: finite and at most the live parameters' INT_READ_RATE / INT_WRITE_RATE maximum
+#: (a float32 in the bundle; 1e300 would become inf). The lower bound, > 0, is MemoryConfig's own.
+RATE = NumberRange(float, None, 100.0)
 
 
 def parse_size(text: str) -> tuple[int, int]:
@@ -35,7 +43,7 @@ def read_frames(source: str, limit: int) -> list:
 
 
 def build_parser(prog: str | None = None) -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
+    parser = OneLineParser(
         prog=prog,
         description="Export the encoder and the memory read/write steps to ONNX, check them against PyTorch, "
         "and write a bundle for 'vismem run'.",
@@ -65,22 +73,22 @@ def build_parser(prog: str | None = None) -> argparse.ArgumentParser:
     memory = MemoryConfig(score=DEFAULT_SCORE)  # the defaults, written once: in the dataclass
     parser.add_argument(
         "--memory-size",
-        type=int,
+        type=MEMORY_SIZE,
         default=memory.size,
         metavar="N",
-        help=f"number of memory cubes N (default {memory.size})",
+        help=f"number of memory cubes N, up to {MEMORY_SIZE.high:g} (default {memory.size})",
     )
     parser.add_argument(
         "--reading-rate",
-        type=float,
+        type=RATE,
         default=memory.reading_rate,
-        help=f"gamma_r (default {memory.reading_rate:g})",
+        help=f"gamma_r, > 0 and at most {RATE.high:g} (default {memory.reading_rate:g})",
     )
     parser.add_argument(
         "--writing-rate",
-        type=float,
+        type=RATE,
         default=memory.writing_rate,
-        help=f"gamma_w (default {memory.writing_rate:g})",
+        help=f"gamma_w, > 0 and at most {RATE.high:g} (default {memory.writing_rate:g})",
     )
     parser.add_argument(
         "--read",
@@ -125,7 +133,9 @@ def build_parser(prog: str | None = None) -> argparse.ArgumentParser:
         default=DEFAULT_OPSET,
         help=f"ONNX opset: {DEFAULT_OPSET}, the one the compatibility matrix tests",
     )
-    parser.add_argument("--seed", type=int, default=0, help="seed of the random initial memory (default 0)")
+    parser.add_argument(
+        "--seed", type=seed_value, default=0, help="seed of the random initial memory (default 0)"
+    )
     parser.add_argument(
         "--frames",
         metavar="SRC",
@@ -147,8 +157,6 @@ def build_parser(prog: str | None = None) -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None, prog: str | None = None) -> int:
     """Parse the flags, export, print where the bundle is and its parity numbers."""
     args = build_parser(prog).parse_args(argv)
-    if args.memory_size < 1:
-        raise VismemError(f"--memory-size must be >= 1, got {args.memory_size}")
     training_checkpoint = _training_checkpoint(args)
     args.backbone = args.backbone or DEFAULT_ENCODER
     if args.backbone not in ENCODERS:

@@ -28,7 +28,7 @@ from vismem.runtime.engine import PROVIDER_ALIASES, MemoryEngine
 from vismem.runtime.inference import FeatureExtractor
 from vismem.runtime.learning import EpochResult, encode_frames, short_term_learning
 from vismem.runtime.state import load_state, save_state
-from vismem.tools.cli import OneLineParser
+from vismem.tools.cli import OneLineParser, positive_int, thread_count
 
 
 def parse_frames(text: str) -> tuple[int, int | None]:
@@ -83,21 +83,26 @@ def build_parser(prog: str | None = None) -> argparse.ArgumentParser:
         help="frames [START, STOP) of the video or folder, either side optional (e.g. :150, 30:76)",
     )
     parser.add_argument(
-        "--every", type=int, default=1, metavar="K", help="take every K-th frame (default 1: all)"
+        "--every", type=positive_int, default=1, metavar="K", help="take every K-th frame (default 1: all)"
     )
     parser.add_argument(
-        "--limit", type=int, metavar="N", help="take at most N images (needed for a live source)"
+        "--limit", type=positive_int, metavar="N", help="take at most N images (needed for a live source)"
     )
-    parser.add_argument("--epochs", type=int, default=20, metavar="E", help="epoch limit (default 20)")
+    parser.add_argument(
+        "--epochs", type=positive_int, default=20, metavar="E", help="epoch limit (default 20)"
+    )
     parser.add_argument(
         "--patience",
-        type=int,
+        type=positive_int,
         default=3,
         metavar="P",
         help="stop when the read-back error has not improved for P epochs (default 3, the paper's)",
     )
     parser.add_argument(
-        "--threads", type=int, metavar="N", help="onnxruntime threads (default: onnxruntime's, all cores)"
+        "--threads",
+        type=thread_count,
+        metavar="N",
+        help="onnxruntime threads (default: onnxruntime's, all cores)",
     )
     parser.add_argument(
         "--provider",
@@ -129,16 +134,6 @@ def _check_output(path: Path) -> None:
 def main(argv: list[str] | None = None, prog: str | None = None) -> int:
     """Run short-term learning and save the learned memory state."""
     args = build_parser(prog).parse_args(argv)
-    if args.epochs < 1:
-        raise VismemError(f"--epochs must be >= 1, got {args.epochs}")
-    if args.patience < 1:
-        raise VismemError(f"--patience must be >= 1, got {args.patience}")
-    if args.every < 1:
-        raise VismemError(f"--every must be >= 1, got {args.every}")
-    if args.limit is not None and args.limit < 1:
-        raise VismemError(f"--limit must be >= 1, got {args.limit}")
-    if args.threads is not None and args.threads < 0:
-        raise VismemError(f"--threads must be >= 0 (0: onnxruntime's default), got {args.threads}")
     frame_range = parse_frames(args.frames) if args.frames is not None else None
     state_path = Path(args.state).expanduser()
     _check_output(state_path)
@@ -217,7 +212,7 @@ def main(argv: list[str] | None = None, prog: str | None = None) -> int:
         on_epoch=on_epoch,
     )
     report.encode_seconds = encode_seconds
-    save_state(state_path, memory.state())
+    save_state(state_path, memory.state())  # a full disk: one line, any earlier FILE kept
     print(
         f"learned {report.images} image{'s' if report.images != 1 else ''} in {report.epochs} "
         f"epoch{'s' if report.epochs != 1 else ''} ({report.reason}); best epoch {report.best_epoch}, "

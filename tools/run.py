@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import argparse
 import logging
-import math
 import sys
 import time
 from pathlib import Path
@@ -20,8 +19,26 @@ from vismem.runtime.outputs import format_summary
 from vismem.runtime.persistence import Checkpointer, StateStore, install_signal_handlers
 from vismem.runtime.state import MemoryState
 from vismem.runtime.vehicle import VehicleState
+from vismem.tools.cli import (
+    NumberRange,
+    OneLineParser,
+    non_negative_float,
+    positive_int,
+    thread_count,
+)
 
 log = logging.getLogger("vismem.run")
+
+#: The flags that set a live MAVLink parameter take its range (runtime.mavlink_params: INT_THRESHOLD,
+#: INT_MIN_GAP, INT_BUDGET, INT_STREAM_HZ, INT_GEO_AGE), so a value the ground station would be
+#: refused is refused at the command line too.
+THRESHOLD = NumberRange(float, 0.0, 2.0)
+MIN_GAP_S = NumberRange(float, 0.0, 3600.0)
+BUDGET = NumberRange(int, 0, 1000)
+SCORE_RATE_HZ = NumberRange(float, 0.0, 5.0)
+GEOTAG_MAX_AGE_S = NumberRange(float, 0.1, 10.0)
+#: MAVLink system ids (0 is the broadcast address).
+SYSTEM_ID = NumberRange(int, 1, 255)
 
 
 def add_run_arguments(parser: argparse.ArgumentParser) -> None:
@@ -33,7 +50,7 @@ def add_run_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument(
         "--checkpoint-every",
-        type=float,
+        type=non_negative_float,
         default=30.0,
         metavar="SECONDS",
         help="checkpoint the state every this many seconds (default 30; 0 = every frame)",
@@ -43,13 +60,21 @@ def add_run_arguments(parser: argparse.ArgumentParser) -> None:
         "--events", type=Path, metavar="DIR", help="folder for events.jsonl and a JPEG per interesting frame"
     )
     parser.add_argument(
+        "--wait-for-source",
+        type=non_negative_float,
+        default=0.0,
+        metavar="SECONDS",
+        help="a live source (camera, stream, pipeline) that will not open yet is retried for this long "
+        "before the run gives up (a camera still booting; default 0: one try)",
+    )
+    parser.add_argument(
         "--video", type=Path, metavar="FILE.mp4", help="annotated video with the interest level bar"
     )
     parser.add_argument(
         "--smooth",
         "--window",
         dest="smooth",
-        type=int,
+        type=positive_int,
         default=LoopOptions.smoothing_frames,
         metavar="K",
         help=f"the level is the mean score of the last K frames (1 = the raw score; default "
@@ -64,21 +89,25 @@ def add_run_arguments(parser: argparse.ArgumentParser) -> None:
     suggested = ", ".join(f"{mode.event_threshold:g} for {mode.name}" for mode in SCORE_MODES.values())
     parser.add_argument(
         "--threshold",
-        type=float,
-        help=f"level threshold for an event (default: the bundle's for its score mode: {suggested})",
+        type=THRESHOLD,
+        help=f"level threshold for an event, 0 to 2 (default: the bundle's for its score mode: {suggested})",
     )
     parser.add_argument(
         "--min-gap",
-        type=float,
+        type=MIN_GAP_S,
         default=1.0,
         metavar="SECONDS",
-        help="minimum time between events (default 1)",
+        help="minimum time between events, up to 3600 (default 1)",
     )
-    parser.add_argument("--budget", type=int, metavar="N", help="at most N events in any 60 s")
-    parser.add_argument("--rank-k", type=int, default=1, metavar="K", help="rank policy: top K (default 1)")
+    parser.add_argument(
+        "--budget", type=BUDGET, metavar="N", help="at most N events in any 60 s, up to 1000 (0: no limit)"
+    )
+    parser.add_argument(
+        "--rank-k", type=positive_int, default=1, metavar="K", help="rank policy: top K (default 1)"
+    )
     parser.add_argument(
         "--rank-window",
-        type=int,
+        type=positive_int,
         default=100,
         metavar="N",
         help="rank policy: of the last N frames (default 100)",
@@ -86,14 +115,16 @@ def add_run_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--no-online", action="store_true", help="ablation: read only, never write frames into the memory"
     )
-    parser.add_argument("--max-frames", type=int, metavar="N", help="stop after N frames")
+    parser.add_argument("--max-frames", type=positive_int, metavar="N", help="stop after N frames")
     parser.add_argument(
         "--provider",
         action="append",
         metavar="EP",
         help="execution provider: cpu (default), cuda, tensorrt; repeat to list fallbacks",
     )
-    parser.add_argument("--threads", type=int, default=None, help="onnxruntime threads (default: all cores)")
+    parser.add_argument(
+        "--threads", type=thread_count, default=None, help="onnxruntime threads (default: all cores)"
+    )
     parser.add_argument(
         "--int8", action="store_true", help="use the bundle's INT8 encoder (exported with --int8)"
     )
@@ -126,20 +157,20 @@ def add_run_arguments(parser: argparse.ArgumentParser) -> None:
     )
     mav.add_argument(
         "--mavlink-sysid",
-        type=int,
+        type=SYSTEM_ID,
         metavar="ID",
         help="system id to use (default: learned from the autopilot's HEARTBEAT; 1 until then)",
     )
     mav.add_argument(
         "--geotag-max-age",
-        type=float,
+        type=GEOTAG_MAX_AGE_S,
         default=1.0,
         metavar="SECONDS",
-        help="geotag an event only with a position at most this old (default 1; INT_GEO_AGE)",
+        help="geotag an event only with a position at most this old, 0.1 to 10 (default 1; INT_GEO_AGE)",
     )
     mav.add_argument(
         "--score-rate",
-        type=float,
+        type=SCORE_RATE_HZ,
         default=2.0,
         metavar="HZ",
         help="NAMED_VALUE_FLOAT INT_SCORE stream rate, 0 = off (default 2, at most 5; INT_STREAM_HZ)",
@@ -147,9 +178,7 @@ def add_run_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def build_parser(prog: str | None = None) -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
-        prog=prog, description="Score every frame's interest online and learn as it goes."
-    )
+    parser = OneLineParser(prog=prog, description="Score every frame's interest online and learn as it goes.")
     parser.add_argument("--bundle", required=True, type=Path, help="bundle folder written by 'vismem export'")
     parser.add_argument(
         "--source",
@@ -161,16 +190,15 @@ def build_parser(prog: str | None = None) -> argparse.ArgumentParser:
 
 
 def loop_options(args: argparse.Namespace) -> LoopOptions:
+    """The loop's options from the flags (each flag's own range is its ``type=``); here what spans
+    flags, and outputs that cannot be written where they point."""
     if args.report and not (args.log or args.events):
         raise VismemError("--report needs --log FILE.jsonl or --events DIR to report on")
-    if args.smooth < 1:
-        raise VismemError(f"--smooth must be >= 1, got {args.smooth}")
     if args.policy == "rank" and not 1 <= args.rank_k <= args.rank_window:
         raise VismemError(
             f"--rank-k must be between 1 and --rank-window ({args.rank_window}), got {args.rank_k}"
         )
-    if (args.threshold is not None and not math.isfinite(args.threshold)) or args.min_gap < 0:
-        raise VismemError("--threshold must be finite and --min-gap >= 0")
+    check_output_paths(args)
     return LoopOptions(
         smoothing_frames=args.smooth,
         policy=args.policy,
@@ -187,6 +215,28 @@ def loop_options(args: argparse.Namespace) -> LoopOptions:
         int8=args.int8,
         realtime=getattr(args, "realtime", False),
     )
+
+
+def check_output_paths(args: argparse.Namespace) -> None:
+    """One line, before anything opens, for an output that points at the wrong kind of thing:
+    ``--events`` at a file (or below one), ``--log`` / ``--video`` / ``--state`` at a folder."""
+    for flag, path, folder in (
+        ("--events", args.events, True),
+        ("--log", args.log, False),
+        ("--video", args.video, False),
+        ("--state", args.state, False),
+    ):
+        if path is None:
+            continue
+        if folder and path.exists() and not path.is_dir():
+            raise VismemError(
+                f"--events {path} is a file; give a folder for events.jsonl and the event frames"
+            )
+        if not folder and path.is_dir():
+            raise VismemError(f"{flag} {path} is a folder; give a file name")
+        above = next((parent for parent in Path(path).parents if parent.exists()), None)
+        if above is not None and not above.is_dir():
+            raise VismemError(f"{flag} {path}: {above} is a file, not a folder")
 
 
 #: Persisted parameters and the flag that sets each; a flag given with a non-default value wins.
@@ -246,7 +296,7 @@ def run_online(args: argparse.Namespace, source_spec: str, out=print) -> OnlineL
     bundle = load_bundle(args.bundle)
     options = loop_options(args)
     link_options = mavlink_options(args)  # a bad URL or key fails here, before the camera opens
-    source = open_source(source_spec)
+    source = open_source(source_spec, wait_for_source=getattr(args, "wait_for_source", 0.0))
     store, state = _resume(bundle, args.state, out)
     memory = MemoryEngine(bundle, state, args.provider, args.threads)
     # The MAVLink receiver feeds the vehicle's position and clock; without a link nothing is geotagged.

@@ -26,6 +26,17 @@ from vismem.core import sizes
 from vismem.core.errors import VismemError
 from vismem.models.encoders import ENCODERS
 from vismem.models.train import TrainConfig, train
+from vismem.tools.cli import (
+    NumberRange,
+    OneLineParser,
+    non_negative_float,
+    non_negative_int,
+    positive_float,
+    positive_int,
+    probability,
+    seed_value,
+    thread_count,
+)
 
 _FIELDS = {spec.name: spec for spec in dataclasses.fields(TrainConfig)}
 _TYPES = typing.get_type_hints(TrainConfig)
@@ -33,6 +44,28 @@ _TYPES = typing.get_type_hints(TrainConfig)
 DERIVED_FIELDS = ("input_width", "input_height", "progress", "resume")
 #: Fields with no flag: the schedule's floor stays as the dataclass sets it.
 FIELDS_WITHOUT_FLAG = ("min_lr_ratio",)
+#: The range of each numeric flag, checked as the flag is parsed (one line naming it).
+FLAG_RANGES: dict[str, NumberRange] = {
+    "val_fraction": NumberRange(float, 0, 1, open_high=True),
+    "val_limit": positive_int,
+    "frame_step": positive_int,
+    "decoder_width": NumberRange(int, 1, 4096),
+    "epochs": positive_int,
+    "batch_size": positive_int,
+    "lr": positive_float,
+    "warmup_steps": non_negative_int,
+    "weight_decay": non_negative_float,
+    "encoder_lr_scale": non_negative_float,
+    "crop_scale": NumberRange(float, 0, 1, open_low=True),
+    "hflip": probability,
+    "vflip": probability,
+    "blur": probability,
+    "brightness": NumberRange(float, 0, 5),  # a gain of exp(+-5) already turns a frame black or white
+    "workers": NumberRange(int, 0, 256),
+    "threads": thread_count,
+    "seed": seed_value,
+    "stop_after_epochs": positive_int,
+}
 
 
 def parse_size(text: str) -> tuple[int, int]:
@@ -80,7 +113,7 @@ def _add(group: argparse._ArgumentGroup, name: str, help: str, *aliases: str, **
             raise TypeError(f"TrainConfig.{name}: a switch must default to False")
         options.setdefault("action", "store_true")
     else:
-        options.setdefault("type", _value_type(name))
+        options.setdefault("type", FLAG_RANGES.get(name, _value_type(name)))
     if spec.default is dataclasses.MISSING and spec.default_factory is dataclasses.MISSING:
         options["required"] = True
     else:
@@ -93,7 +126,7 @@ def _add(group: argparse._ArgumentGroup, name: str, help: str, *aliases: str, **
 
 def build_parser(prog: str | None = None) -> argparse.ArgumentParser:
     """Every ``vismem train`` flag, grouped as ``--help`` shows them."""
-    parser = argparse.ArgumentParser(
+    parser = OneLineParser(
         prog=prog,
         description="Train the autoencoder (encoder + 5-block decoder, MSE reconstruction) on images, "
         "videos or COCO; checkpoints go to --out as last.pt/best.pt with a JSON config beside each. Works "
@@ -225,25 +258,12 @@ def _add_output_flags(out: argparse._ArgumentGroup) -> None:
 
 
 def _check(args: argparse.Namespace) -> None:
-    """One line naming the flag for a value the loop cannot use."""
-    checks = [
-        (args.epochs >= 1, f"--epochs must be >= 1, got {args.epochs}"),
-        (args.batch_size >= 1, f"--batch-size must be >= 1, got {args.batch_size}"),
-        (args.lr > 0, f"--lr must be > 0, got {args.lr}"),
-        (args.workers >= 0, f"--workers must be >= 0, got {args.workers}"),
-        (args.threads is None or args.threads >= 1, f"--threads must be >= 1, got {args.threads}"),
-        (args.frame_step >= 1, f"--frame-step must be >= 1, got {args.frame_step}"),
-        (0 <= args.val_fraction < 1, f"--val-fraction must be in [0, 1), got {args.val_fraction}"),
-        (0 < args.crop_scale <= 1, f"--crop-scale must be in (0, 1], got {args.crop_scale}"),
-        (args.decoder_width >= 1, f"--decoder-width must be >= 1, got {args.decoder_width}"),
-        (
-            args.encoder in ENCODERS,
-            f"--encoder: unknown backbone {args.encoder!r}; choose one of {', '.join(ENCODERS)}",
-        ),
-    ]
-    for ok, message in checks:
-        if not ok:
-            raise VismemError(message)
+    """One line naming the flag for a value the loop cannot use (the numbers' ranges are their
+    flags' ``type=``, :data:`FLAG_RANGES`)."""
+    if args.encoder not in ENCODERS:
+        raise VismemError(
+            f"--encoder: unknown backbone {args.encoder!r}; choose one of {', '.join(ENCODERS)}"
+        )
 
 
 def config_from_args(args: argparse.Namespace) -> TrainConfig:

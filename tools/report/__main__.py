@@ -2,6 +2,6 @@
 
 import sys
 
-from vismem.tools.report.command import main
+from vismem.tools.cli import main
 
-sys.exit(main(prog="python -m vismem.tools.report"))
+sys.exit(main(["report", *sys.argv[1:]]))
