@@ -72,7 +72,7 @@ class OneLineParser(argparse.ArgumentParser):
     """argparse whose usage errors are one line: 'vismem SUBCOMMAND: error: ...', exit status 2.
 
     A value refused by one of the :class:`NumberRange` types reads as a sentence about its flag:
-    ``--budget must be in [0, 1000], got -1``.
+    ``--budget must be >= 0 and <= 1000, got -1``.
     """
 
     def error(self, message: str) -> None:  # type: ignore[override]
@@ -122,15 +122,18 @@ class NumberRange:
         return self.high is None or not (value >= self.high if self.open_high else value > self.high)
 
     def describe(self) -> str:
-        """The bounds as the error message says them: ">= 1", "> 0", "in [0, 5]", "in (0, 1)"."""
-        if self.low is not None and self.high is not None:
-            left, right = "(" if self.open_low else "[", ")" if self.open_high else "]"
-            return f"in {left}{self.low:g}, {self.high:g}{right}"
+        """The bounds as the error message says them: ">= 1", "> 0", ">= 0 and <= 5"."""
+        bounds = []
         if self.low is not None:
-            return f"{'>' if self.open_low else '>='} {self.low:g}"
+            bounds.append(f"{'>' if self.open_low else '>='} {_shown(self.low)}")
         if self.high is not None:
-            return f"{'<' if self.open_high else '<='} {self.high:g}"
-        return "a finite number"
+            bounds.append(f"{'<' if self.open_high else '<='} {_shown(self.high)}")
+        return " and ".join(bounds) or "a finite number"
+
+
+def _shown(bound: float) -> str:
+    """A bound as a person writes it: 4294967295, 0.1, 3600."""
+    return str(int(bound)) if float(bound).is_integer() else f"{bound:g}"
 
 
 finite_float = NumberRange(float)
