@@ -21,6 +21,7 @@ import numpy as np
 import pytest
 from media import Streamer, free_port, needs_ffmpeg, sample_video  # noqa: E402
 
+from vismem.core import sources
 from vismem.core.errors import SourceError, VismemError
 from vismem.core.sources import (
     DEFAULT_FPS,
@@ -256,6 +257,13 @@ def test_an_image_above_the_pixel_limit_is_refused_from_its_header(
     assert decoded == ["b1.png", "b3.png"]  # never handed to the decoder
     assert "20000x20000, above the 100-megapixel limit" in caplog.text
     assert MAX_IMAGE_PIXELS == 100_000_000
+
+
+def test_a_video_above_the_pixel_limit_is_refused_at_open(bikes: Path, monkeypatch) -> None:
+    monkeypatch.setattr(sources, "MAX_IMAGE_PIXELS", 640 * 272 - 1)  # bikes.mp4 is 640x272
+    with pytest.raises(SourceError) as excinfo:
+        open_source(bikes)
+    _one_line_error(excinfo, str(bikes), "is 640x272, above the 0.174079-megapixel limit")
 
 
 def test_image_size_reads_every_format_from_its_header(tmp_path: Path) -> None:
