@@ -303,8 +303,10 @@ def test_demo_sends_to_the_local_ground_station_port(small_bundle: Path, tmp_pat
     monkeypatch.setattr(learn, "main", lambda argv: 0)
     monkeypatch.setattr(
         run,
-        "run_online",
-        lambda args, source: seen.setdefault("args", args) and type("L", (), {"frames": 1})(),
+        "run_session",
+        lambda args, source: (
+            seen.setdefault("args", args) and run.RunOutcome(type("L", (), {"frames": 1})(), {}, [], [])
+        ),
     )
     assert demo.main(["--bundle", str(small_bundle), "--out", str(tmp_path)]) == 0
     assert seen["args"].mavlink == "udpout:127.0.0.1:14550"

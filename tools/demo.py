@@ -119,7 +119,7 @@ def main(argv: list[str] | None = None, prog: str | None = None) -> int:
             "--report",
         ]
     )
-    loop = run.run_online(run_args, source)
+    outcome = run.run_session(run_args, source)
     frames = event_frames(layout)
     print(f"\ninteresting frames ({len(frames)}): {', '.join(str(frame) for frame in frames)}")
     print(
@@ -127,7 +127,7 @@ def main(argv: list[str] | None = None, prog: str | None = None) -> int:
         f"({layout.EVENTS_LOG} + JPEGs with density maps), {layout.VIDEO}, {layout.REPORT['html']} "
         f"(flight review); memory state {state}"
     )
-    return 0 if loop.frames else 1
+    return outcome.exit_status if outcome.loop.frames else 1
 
 
 def event_frames(layout: RunLayout) -> list[int]:

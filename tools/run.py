@@ -306,14 +306,10 @@ class RunOutcome:
         return 1 if self.not_saved else 0
 
 
-def run_online(args: argparse.Namespace, source_spec: str, out=print) -> OnlineLoop:
-    """Resume the memory, run the loop over the source, checkpoint, and print the summary."""
-    return run_session(args, source_spec, out).loop
-
-
 def run_session(args: argparse.Namespace, source_spec: str, out=print) -> RunOutcome:
-    """Run as ``run_online`` does, and say which outputs were saved and what was lost (the exit
-    status of ``vismem run``). A failing output never ends the run: the loop counts and retries."""
+    """Resume the memory, run the loop over the source, checkpoint, print the summary, and say which
+    outputs were saved and what was lost (the exit status of ``vismem run``). A failing output
+    never ends the run: the loop counts and retries."""
     bundle = load_bundle(args.bundle)
     options = loop_options(args)
     link_options = mavlink_options(args)  # a bad URL or key fails here, before the camera opens
