@@ -168,6 +168,7 @@ class MemoryEngine:
         self._sessions = {"read": self.read_session, "write": self.write_session, "step": self.step_session}
         self._projection = bundle.cell_projection()
         self._resident: ResidentMemory | None = None
+        self._initial: ResidentMemory | None = None  # the bundle's initial memory, once keep_initial ran
         # Graph inputs by name: the memory state, the rates, and the nearest-cell inputs if any.
         self._bound: dict[str, ort.OrtValue] = {}
         self.reading_rate = bundle.memory.reading_rate
@@ -229,6 +230,24 @@ class MemoryEngine:
         # Host OrtValues share the arrays' memory, so the in-place writes are what the next run sees.
         self._bound.update({name: self._ortvalue(array, "cpu") for name, array in arrays.items()})
         self._resident = resident
+
+    def keep_initial(self) -> None:
+        """Load the bundle's initial memory once and keep it in RAM in the graphs' resident form
+        (as much RAM again as the memory), so that ``reset`` costs a copy."""
+        if self._initial is None:
+            self._initial = to_resident(self.bundle.initial_state(), self._projection)
+
+    def reset(self) -> None:
+        """Refill the memory in place with the bundle's initial memory (MAV_CMD_USER_1): a copy of
+        the arrays ``keep_initial`` holds, so no disk read, no DFT and no new OrtValues; the arrays
+        stay the ones onnxruntime is bound to. The rates are kept."""
+        self.keep_initial()
+        initial, resident = self._initial, self._resident
+        np.copyto(resident.spectrum, initial.spectrum)
+        np.copyto(resident.sqnorm, initial.sqnorm)
+        np.copyto(resident.usage_complement, initial.usage_complement)
+        if resident.cells is not None:
+            np.copyto(resident.cells, initial.cells)
 
     def state(self) -> MemoryState:
         """The current memory as a canonical spatial state (a copy)."""

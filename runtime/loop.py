@@ -9,7 +9,10 @@ at exit.
 
 Other threads (the MAVLink link) never touch the memory or the policy directly: they ``post``
 a request that ``run`` executes on the loop thread between frames (and while a live source is
-silent), so a live parameter change or a command is never concurrent with a frame.
+silent), so a live parameter change or a command is never concurrent with a frame. The queue
+is bounded (a full one refuses), identical waiting requests are merged, and one drain runs only
+a few requests for a few milliseconds and none after a stop request: no flood of requests can
+keep frames from being scored or a SIGTERM from being honoured.
 The loop writes the run records (``vismem.runtime.records``): a FrameRecord per frame, an
 EventRecord per interesting frame, geotagged from the ``VehicleState`` the MAVLink receiver
 feeds. Listeners only read a result; what they do they publish as their own records
@@ -18,11 +21,12 @@ feeds. Listeners only read a result; what they do they publish as their own reco
 
 from __future__ import annotations
 
+import enum
 import logging
-import queue
+import threading
 import time
 from collections import deque
-from collections.abc import Callable
+from collections.abc import Callable, Hashable
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, Protocol
@@ -102,6 +106,87 @@ class LoopOptions:
     realtime: bool = False  # pace files and folders at their frame rate (replays, ground-station tests)
 
 
+#: Requests from other threads that may wait for the loop at most; more are refused, so a flood
+#: (of MAVLink commands, say) can never pile up work for the loop thread.
+MAX_PENDING_REQUESTS = 64
+#: One drain runs at most this many requests, or for about this long, then the next frame is scored.
+DRAIN_MAX_REQUESTS = 8
+DRAIN_MAX_S = 0.05
+
+#: ``done(outcome, error)``: how a posted request went (its return value, or the exception it raised).
+RequestDone = Callable[[Any, Exception | None], None]
+
+
+class Posted(enum.Enum):
+    """What ``OnlineLoop.post`` did with a request."""
+
+    QUEUED = "queued"
+    MERGED = "merged"  # into an identical request still waiting: it runs once for both
+    REFUSED = "refused"  # the queue is full: the request never runs
+
+
+@dataclass
+class PendingRequest:
+    """A request waiting for the loop thread, and everyone waiting for its outcome."""
+
+    action: Callable[[], Any]
+    merge_key: Hashable | None = None
+    callers: list[RequestDone] = field(default_factory=list)
+
+    def run(self) -> None:
+        """Run the action once and tell every caller (loop thread); nothing raised escapes."""
+        outcome, error = None, None
+        try:
+            outcome = self.action()
+        except Exception as failure:
+            log.exception("request %r from another thread failed", self.action)
+            error = failure
+        for done in self.callers:
+            try:
+                done(outcome, error)
+            except Exception:
+                log.exception("the completion of request %r failed", self.action)
+
+
+class RequestQueue:
+    """The loop's bounded FIFO of requests from other threads; identical ones (same merge key) that
+    are still waiting are merged. Thread-safe."""
+
+    def __init__(self, size: int) -> None:
+        self.size = size
+        self._pending: deque[PendingRequest] = deque()
+        self._by_key: dict[Hashable, PendingRequest] = {}
+        self._lock = threading.Lock()
+
+    def put(self, action: Callable[[], Any], merge_key: Hashable | None, done: RequestDone | None) -> Posted:
+        with self._lock:
+            waiting = self._by_key.get(merge_key) if merge_key is not None else None
+            if waiting is not None:
+                if done is not None:
+                    waiting.callers.append(done)
+                return Posted.MERGED
+            if len(self._pending) >= self.size:
+                return Posted.REFUSED
+            request = PendingRequest(action, merge_key, [done] if done is not None else [])
+            self._pending.append(request)
+            if merge_key is not None:
+                self._by_key[merge_key] = request
+            return Posted.QUEUED
+
+    def take(self) -> PendingRequest | None:
+        """The oldest waiting request (no longer mergeable), or None."""
+        with self._lock:
+            if not self._pending:
+                return None
+            request = self._pending.popleft()
+            if request.merge_key is not None:
+                self._by_key.pop(request.merge_key, None)
+            return request
+
+    def __len__(self) -> int:
+        return len(self._pending)
+
+
 def build_policy(options: LoopOptions) -> EventPolicy:
     if options.policy == "rank":
         return RankPolicy(
@@ -143,7 +228,7 @@ class OnlineLoop:
         self.stop_requested = False
         self.vehicle = vehicle  # geotags for the records; None: no position source
         self.recent_features: deque[np.ndarray] = deque(maxlen=max(1, int(self.options.recent_frames)))
-        self._requests: queue.SimpleQueue[Callable[[], None]] = queue.SimpleQueue()
+        self._requests = RequestQueue(MAX_PENDING_REQUESTS)
         self._frames_log = RecordLog(self.options.log_path) if self.options.log_path else None
         self._events_log = None
         if self.options.events_dir:
@@ -194,28 +279,48 @@ class OnlineLoop:
 
     # ------------------------------------------------------------------ requests from other threads
 
-    def post(self, request: Callable[[], None]) -> None:
-        """Run ``request()`` on the loop thread between frames (thread-safe, never blocks)."""
-        self._requests.put(request)
+    def post(
+        self,
+        request: Callable[[], Any],
+        merge_key: Hashable | None = None,
+        done: RequestDone | None = None,
+    ) -> Posted:
+        """Run ``request()`` on the loop thread between frames (thread-safe, never blocks).
 
-    def drain_requests(self) -> int:
-        """Execute the posted requests (call on the loop thread); returns how many ran."""
+        A request with the ``merge_key`` of one still waiting is merged into it: it runs once and
+        every caller's ``done(outcome, error)`` hears how it went. At most MAX_PENDING_REQUESTS
+        wait; beyond that a request is refused (``Posted.REFUSED``) and never runs.
+        """
+        return self._requests.put(request, merge_key, done)
+
+    def drain_requests(self, max_requests: int = DRAIN_MAX_REQUESTS, max_s: float = DRAIN_MAX_S) -> int:
+        """Execute posted requests, oldest first (call on the loop thread); returns how many ran.
+
+        Stops when none is left, a stop is requested, ``max_requests`` ran or ``max_s`` seconds
+        passed: the rest wait for the next drain, so a flood of requests never keeps a frame
+        from being scored or a stop (SIGTERM) from being honoured.
+        """
         done = 0
-        while True:
-            try:
-                request = self._requests.get_nowait()
-            except queue.Empty:
-                return done
+        deadline = time.perf_counter() + max_s
+        while done < max_requests and not self.stop_requested:
+            request = self._requests.take()
+            if request is None:
+                break
             done += 1
-            try:
-                request()
-            except Exception:
-                log.exception("request %r from another thread failed", request)
+            request.run()
+            if time.perf_counter() >= deadline:
+                break
+        return done
+
+    def prepare_reset(self) -> None:
+        """Load the bundle's initial memory into RAM now, so that even the first ``reset_memory``
+        costs a copy (the MAVLink link calls this when it starts)."""
+        self.memory.keep_initial()
 
     def reset_memory(self) -> None:
-        """Forget everything: the bundle's initial memory, a fresh level and no recent frames (loop
-        thread)."""
-        self.memory.load(self.bundle.initial_state())
+        """Forget everything: the bundle's initial memory refilled in place (kept in RAM, no disk
+        read), a fresh level and no recent frames (loop thread)."""
+        self.memory.reset()
         self.smoother.reset()
         self.recent_features.clear()
 

@@ -9,6 +9,7 @@ from collections import Counter
 from collections.abc import Callable
 from typing import TYPE_CHECKING, Any
 
+from vismem.runtime.mavlink.audit import AuditAggregator
 from vismem.runtime.mavlink.messages import describe, event_messages, heartbeat, score_value
 from vismem.runtime.mavlink.protocol import Autopilot, Captures, Protocol
 from vismem.runtime.mavlink.transport import COMPONENT_ID, MavlinkOptions, Transport
@@ -26,12 +27,15 @@ class MavlinkLink:
     """One MAVLink 2 component (191) on one link, a frame listener of an
     :class:`~vismem.runtime.loop.OnlineLoop`.
 
-    ``loop`` needs ``post``, ``audit``, ``publish``, ``reset_memory``, ``mark_uninteresting``,
-    ``listeners`` and ``vehicle`` (a loop built without a VehicleState gets one here: the link is
-    its position source); ``params`` is the loop's :class:`LiveParameters`. ``on_frame`` only
-    queues (loop thread, microseconds) and publishes one MessageRecord per frame it sent something
-    for: an event's messages, an INT_SCORE value. ``start()`` adds the link to the loop's
-    listeners and starts its two threads; ``close()`` stops them (bounded).
+    ``loop`` needs ``post``, ``audit``, ``publish``, ``prepare_reset``, ``reset_memory``,
+    ``mark_uninteresting``, ``listeners`` and ``vehicle`` (a loop built without a VehicleState
+    gets one here: the link is its position source), and may have ``first_image_index`` (where
+    this run's CAMERA_IMAGE_CAPTURED image_index starts: indices only grow, across restarts too);
+    ``params`` is the loop's :class:`LiveParameters`. ``on_frame`` only queues (loop thread,
+    microseconds) and publishes one MessageRecord per frame it sent something for: an event's
+    messages, an INT_SCORE value. Audits go through an :class:`AuditAggregator`. ``start()``
+    readies the loop's reset, adds the link to the loop's listeners and starts its two threads;
+    ``close()`` stops them (bounded) and writes the audits still counted.
     """
 
     COUNTERS = (
@@ -51,8 +55,12 @@ class MavlinkLink:
         "param_sets",
         "param_refused",
         "commands",
+        "busy",
+        "merged",
         "unsupported_commands",
         "resends",
+        "untrusted_heartbeats",
+        "signing_save_errors",
     )
 
     def __init__(
@@ -72,28 +80,38 @@ class MavlinkLink:
         self.stats: Counter[str] = Counter()
         self.transport = Transport(options, self.stats, heartbeat, clock)
         self.captures = Captures()
-        self.autopilot = Autopilot(self.transport, self.vehicle, options, self.stats, self._audit, clock)
+        self.audits = AuditAggregator(loop.audit, clock=clock)
+        audit = self.audits.audit
+        self.autopilot = Autopilot(self.transport, self.vehicle, options, self.stats, audit, clock)
         self.protocol = Protocol(
-            self.transport, loop, params, self.autopilot, self.captures, self.stats, self._audit
+            self.transport, loop, params, self.autopilot, self.captures, self.stats, audit, clock
         )
         self._boot = clock()
-        self._image_index = 0
+        self._image_index = int(getattr(loop, "first_image_index", 0))
         self._statustext_id = 0
         self._last_score = -math.inf
 
     # ------------------------------------------------------------------ lifecycle
 
     def start(self) -> MavlinkLink:
+        self.loop.prepare_reset()  # the initial memory into RAM now: MAV_CMD_USER_1 then costs a copy
         if self not in self.loop.listeners:
             self.loop.listeners.append(self)
-        self.transport.start(self.protocol.handle, self.autopilot.periodic)
+        self.transport.start(self.protocol.handle, self._periodic)
         return self
 
     def close(self, timeout: float = 3.0) -> None:
-        """Stop listening, let the sender empty its queue for up to ``flush_s``, end both threads."""
+        """Stop listening, let the sender empty its queue for up to ``flush_s``, end both threads,
+        write the audits still being counted."""
         if self in self.loop.listeners:
             self.loop.listeners.remove(self)
         self.transport.close(timeout)
+        self.audits.close()
+
+    def _periodic(self, now: float) -> None:
+        """The receiver thread's periodic work: the autopilot's heartbeat and streams, the audits."""
+        self.autopilot.periodic(now)
+        self.audits.flush(now)
 
     def summary(self) -> str:
         """One line for the end of a run."""
@@ -109,7 +127,8 @@ class MavlinkLink:
             f"({self.autopilot.sysid_source} system id{', signed' if self.options.key else ''}): "
             f"sent {s['sent']}, dropped {self.transport.queue.dropped} (queue full), "
             f"received {s['received']}, rejected {s['rejected']} (signing), malformed {s['malformed']}, "
-            f"unexpected {s['unexpected']}; {autopilot}"
+            f"unexpected {s['unexpected']}, busy {s['busy']} (rate-limited or queue full), "
+            f"untrusted heartbeats {s['untrusted_heartbeats']}; {autopilot}"
         )
 
     def counters(self) -> dict[str, int]:
@@ -154,7 +173,3 @@ class MavlinkLink:
 
     def _boot_ms(self, now: float) -> int:
         return int((now - self._boot) * 1e3) & 0xFFFFFFFF
-
-    def _audit(self, what: str, **details: Any) -> None:
-        """An AuditRecord from any thread: written by the loop thread, between frames."""
-        self.loop.post(lambda: self.loop.audit(what, **details))

@@ -1,7 +1,9 @@
 """What the MAVLink link does with what it receives (on the receiver thread).
 
 - **The autopilot** (:class:`Autopilot`): the first HEARTBEAT from component 1 of a real
-  autopilot type names it (and, without ``--mavlink-sysid``, this component's system id); its
+  autopilot type names it (and, without ``--mavlink-sysid``, this component's system id); with
+  a signing key only a validly signed one does (MAVLink lets unsigned HEARTBEATs through, so an
+  unsigned one must not name the vehicle: it is counted as ``untrusted_heartbeats``). Its
   system id, GLOBAL_POSITION_INT and SYSTEM_TIME go into the loop's
   :class:`~vismem.runtime.vehicle.VehicleState`, which geotags the frames. GLOBAL_POSITION_INT
   (5 Hz) and SYSTEM_TIME (1 Hz) are requested with MAV_CMD_SET_MESSAGE_INTERVAL when it is first
@@ -17,9 +19,13 @@
   HEARTBEAT sends one; anything else is MAV_RESULT_UNSUPPORTED.
 
 Whatever changes the loop (a parameter, a command) is posted to the loop and runs there between
-frames; every change, refusal and link event becomes an AuditRecord ("param", "command",
-"link"). Malformed packets, rejected (signing) packets and packets addressed to us that we do not
-understand are counted, never fatal.
+frames. A flood cannot pile up work there: each loop command runs at most once per its interval
+in LOOP_COMMANDS, one still waiting absorbs identical ones (each still acknowledged), and when
+the loop's bounded queue is full the command is refused; both refusals are answered
+MAV_RESULT_TEMPORARILY_REJECTED, as ArduPilot answers for a busy component (a refused PARAM_SET
+gets the current value back). Every change, refusal and link event becomes an AuditRecord
+("param", "command", "link"), identical ones aggregated (``audit``). Malformed packets, rejected
+(signing) packets and packets addressed to us that we do not understand are counted, never fatal.
 """
 
 from __future__ import annotations
@@ -27,21 +33,50 @@ from __future__ import annotations
 import logging
 import math
 import threading
+import time
 from collections import Counter, OrderedDict
-from collections.abc import Callable
+from collections.abc import Callable, Hashable
+from dataclasses import dataclass
 from typing import Any
 
+from vismem.runtime.loop import Posted
 from vismem.runtime.mavlink.messages import command_ack, describe, heartbeat, message_interval, param_value
 from vismem.runtime.mavlink.transport import COMPONENT_ID, MavlinkOptions, Transport, mavlink
 from vismem.runtime.mavlink_params import LiveParameters
 from vismem.runtime.vehicle import VehicleState
 
-__all__ = ["CMD_RESET_MEMORY", "CMD_MARK_UNINTERESTING", "Captures", "Autopilot", "Protocol"]
+__all__ = [
+    "CMD_RESET_MEMORY",
+    "CMD_MARK_UNINTERESTING",
+    "LoopCommand",
+    "LOOP_COMMANDS",
+    "Captures",
+    "Autopilot",
+    "Protocol",
+]
 
 _LOG = logging.getLogger("vismem.mavlink")
 
 CMD_RESET_MEMORY = mavlink.MAV_CMD_USER_1  # 31010
 CMD_MARK_UNINTERESTING = mavlink.MAV_CMD_USER_2  # 31011
+
+
+@dataclass(frozen=True)
+class LoopCommand:
+    """A command that runs on the loop thread: its name in the audit log, and the least time between
+    two that are accepted (one sooner is answered MAV_RESULT_TEMPORARILY_REJECTED)."""
+
+    name: str
+    min_interval_s: float
+
+
+#: The loop's commands and their rate limits: a reset costs a copy of the memory and writing the
+#: recent frames costs up to ``recent_frames`` writes, so neither is needed more than once a second.
+LOOP_COMMANDS = {
+    CMD_RESET_MEMORY: LoopCommand("reset memory", 1.0),
+    CMD_MARK_UNINTERESTING: LoopCommand("mark the current scene uninteresting", 1.0),
+}
+
 STREAM_RETRY_S = 5.0
 KEPT_IMAGES = 1000  # captures kept for MAV_CMD_REQUEST_MESSAGE re-sends
 _NOT_AUTOPILOTS = frozenset(
@@ -130,6 +165,11 @@ class Autopilot:
         """Whether this link has heard the autopilot at all."""
         return self._seen is not None
 
+    def trusted(self, message: Any) -> bool:
+        """Whether ``message`` may speak for the autopilot: always without a key; with one, only if
+        it carried a valid signature (an unsigned or badly signed HEARTBEAT gets this far)."""
+        return self.options.key is None or message.get_signed()
+
     def on_heartbeat(self, message: Any) -> None:
         system, component = message.get_srcSystem(), message.get_srcComponent()
         if (
@@ -137,6 +177,9 @@ class Autopilot:
             or message.autopilot == mavlink.MAV_AUTOPILOT_INVALID
             or message.type in _NOT_AUTOPILOTS
         ):
+            return
+        if not self.trusted(message):  # a spoof, or an autopilot without the key: it names nothing
+            self.stats["untrusted_heartbeats"] += 1
             return
         if self.options.sysid is not None and system != self.options.sysid:
             return
@@ -181,11 +224,12 @@ class Autopilot:
             self.stats["stream_acks" if accepted else "stream_refusals"] += 1
 
     def sent_it(self, message: Any) -> bool:
-        """Whether the autopilot (component 1 of its system) sent ``message``."""
+        """Whether the autopilot (component 1 of its system) sent ``message``, signed if there is a key."""
         return (
             self.vehicle.system_id is not None
             and message.get_srcSystem() == self.vehicle.system_id
             and message.get_srcComponent() == mavlink.MAV_COMP_ID_AUTOPILOT1
+            and self.trusted(message)
         )
 
     def periodic(self, now: float) -> None:
@@ -238,6 +282,7 @@ class Protocol:
         captures: Captures,
         stats: Counter[str],
         audit: Audit,
+        clock: Callable[[], float] = time.monotonic,
     ) -> None:
         self.transport = transport
         self.loop = loop
@@ -246,6 +291,8 @@ class Protocol:
         self.captures = captures
         self.stats = stats
         self.audit = audit
+        self.clock = clock
+        self._last_accepted: dict[int, float] = {}  # LOOP_COMMANDS command -> when one was last accepted
         self._handlers: dict[str, Callable[[Any], None]] = {
             "HEARTBEAT": autopilot.on_heartbeat,
             "GLOBAL_POSITION_INT": autopilot.on_position,
@@ -318,24 +365,28 @@ class Protocol:
             self._refuse(name, value, problem, source)
             return
 
-        def apply() -> None:  # on the loop thread, between frames
+        def apply() -> tuple[float, float] | str:  # on the loop thread, between frames
             previous = self.params.get(name)
             try:
-                now = self.params.set(name, value)
+                return previous, self.params.set(name, value)
             except ValueError as error:
-                self._refuse(name, value, str(error), source)
+                return str(error)
+
+        def done(outcome: tuple[float, float] | str | None, _error: Exception | None) -> None:
+            if not isinstance(outcome, tuple):  # refused by the loop's objects (or failed: logged there)
+                self._refuse(name, value, str(outcome), source)
                 return
             self.stats["param_sets"] += 1
-            self.loop.audit(
-                "param",
-                name=name,
-                value=now,
-                previous=previous,
-                source=source,
-                mavlink=[self._send_value(name)],
-            )
+            previous, now = outcome
+            reply = self._send_value(name)
+            self.audit("param", name=name, value=now, previous=previous, source=source, mavlink=[reply])
 
-        self.loop.post(apply)
+        posted = self.loop.post(apply, merge_key=("param", name, value), done=done)
+        if posted is Posted.MERGED:  # the same value for the same parameter is waiting: set once, both echoed
+            self.stats["merged"] += 1
+        elif posted is Posted.REFUSED:
+            self.stats["busy"] += 1
+            self._refuse(name, value, "the loop is busy (its request queue is full)", source)
 
     def _refuse(self, name: str, value: float, problem: str, source: list[int]) -> None:
         self.stats["param_refused"] += 1
@@ -369,15 +420,11 @@ class Protocol:
             "source": _source(message),
         }
         if command == CMD_RESET_MEMORY:
-            self._on_loop(message, lambda: self.loop.reset_memory(), {**details, "name": "reset memory"})
+            self._on_loop(message, lambda: self.loop.reset_memory(), (command,), details)
         elif command == CMD_MARK_UNINTERESTING:
             count = message.param1
             frames = int(count) if math.isfinite(count) and count >= 1 else None
-            self._on_loop(
-                message,
-                lambda: self.loop.mark_uninteresting(frames),
-                {**details, "name": "mark the current scene uninteresting"},
-            )
+            self._on_loop(message, lambda: self.loop.mark_uninteresting(frames), (command, frames), details)
         elif command == mavlink.MAV_CMD_REQUEST_MESSAGE:
             self._on_request_message(message, {**details, "name": "request message"})
         else:
@@ -385,25 +432,42 @@ class Protocol:
             ack = self._ack(message, mavlink.MAV_RESULT_UNSUPPORTED)
             self.audit("command", **details, result="MAV_RESULT_UNSUPPORTED", mavlink=[ack])
 
-    def _on_loop(self, message: Any, action: Callable[[], Any], details: dict[str, Any]) -> None:
-        """Run a command's action on the loop thread, then acknowledge it with the outcome."""
+    def _on_loop(
+        self, message: Any, action: Callable[[], Any], merge_key: Hashable, details: dict[str, Any]
+    ) -> None:
+        """Run a LOOP_COMMANDS command's action on the loop thread, then acknowledge it with the
+        outcome; too soon after the last one, or with the loop's queue full, TEMPORARILY_REJECTED."""
+        spec = LOOP_COMMANDS[message.command]
+        details = {**details, "name": spec.name}
+        now = self.clock()
+        last = self._last_accepted.get(message.command)
+        if last is not None and now - last < spec.min_interval_s:
+            self._busy(message, details, f"at most one every {spec.min_interval_s:g} s")
+            return
 
-        def run() -> None:
-            try:
-                outcome = action()
-            except Exception as error:
-                _LOG.exception("MAVLink command %s failed", details["name"])
+        def done(outcome: Any, error: Exception | None) -> None:  # loop thread, once per command
+            if error is not None:
                 result, extra = mavlink.MAV_RESULT_FAILED, {"error": str(error)}
             else:
                 result = mavlink.MAV_RESULT_ACCEPTED
                 extra = {"frames_written": outcome} if outcome is not None else {}
             self.stats["commands"] += 1
             ack = self._ack(message, result)
-            self.loop.audit(
-                "command", **details, **extra, result=_RESULT_NAMES.get(result, result), mavlink=[ack]
-            )
+            self.audit("command", **details, **extra, result=_RESULT_NAMES.get(result, result), mavlink=[ack])
 
-        self.loop.post(run)
+        posted = self.loop.post(action, merge_key=("command", *merge_key), done=done)
+        if posted is Posted.REFUSED:
+            self._busy(message, details, "the loop's request queue is full")
+            return
+        if posted is Posted.MERGED:  # an identical command still waits: it runs once for both
+            self.stats["merged"] += 1
+        self._last_accepted[message.command] = now
+
+    def _busy(self, message: Any, details: dict[str, Any], why: str) -> None:
+        """Answer a loop command MAV_RESULT_TEMPORARILY_REJECTED (receiver thread)."""
+        self.stats["busy"] += 1
+        ack = self._ack(message, mavlink.MAV_RESULT_TEMPORARILY_REJECTED)
+        self.audit("command", **details, result="MAV_RESULT_TEMPORARILY_REJECTED", refused=why, mavlink=[ack])
 
     def _on_request_message(self, message: Any, details: dict[str, Any]) -> None:
         wanted = message.param1
