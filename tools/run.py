@@ -121,8 +121,10 @@ def add_run_arguments(parser: argparse.ArgumentParser) -> None:
     mav.add_argument(
         "--mavlink-key",
         metavar="KEY",
-        help="MAVLink 2 signing: a passphrase, or a file holding it (sha256 as MAVProxy's 'signing key'); "
-        "everything sent is signed, unsigned input other than HEARTBEAT/RADIO_STATUS is rejected",
+        help="MAVLink 2 signing: a passphrase, or a file holding it (sha256 as MAVProxy's 'signing key'; "
+        "anything with a / or starting with ~ or . must be an existing file); everything sent is signed, "
+        "unsigned input other than HEARTBEAT/RADIO_STATUS is rejected, only signed traffic names the "
+        "autopilot; the signing timestamp is kept in STATE.signing",
     )
     mav.add_argument(
         "--mavlink-sysid",
@@ -288,7 +290,7 @@ def run_online(args: argparse.Namespace, source_spec: str, out=print) -> OnlineL
         source.close()
         if link:
             link.close()
-        loop.drain_requests()  # what the link posted last (audit records) still reaches the events log
+        loop.drain_requests()  # what the link posted last still runs (nothing once a stop was requested)
         loop.close()
         if checkpointer:
             checkpointer.final_save()
@@ -331,16 +333,20 @@ def _summarise(loop: OnlineLoop, link, args: argparse.Namespace, elapsed: float,
 
 
 def mavlink_options(args: argparse.Namespace):
-    """The MAVLink link's options if ``--mavlink`` was given (imports pymavlink only then), else None."""
+    """The MAVLink link's options if ``--mavlink`` was given (imports pymavlink only then), else None.
+
+    With a key and ``--state STATE``, the signing timestamp persists in ``STATE.signing``."""
     url = getattr(args, "mavlink", None)
     if not url:
         if getattr(args, "mavlink_key", None) or getattr(args, "mavlink_sysid", None) is not None:
             raise VismemError("--mavlink-key and --mavlink-sysid need --mavlink URL")
         return None
-    from vismem.runtime.mavlink import MavlinkOptions, load_key
+    from vismem.runtime.mavlink import MavlinkOptions, load_key, signing_timestamp_path
 
     key = load_key(args.mavlink_key) if args.mavlink_key else None
-    return MavlinkOptions(url, sysid=args.mavlink_sysid, key=key)
+    state = getattr(args, "state", None)
+    stamp = signing_timestamp_path(state) if key is not None and state is not None else None
+    return MavlinkOptions(url, sysid=args.mavlink_sysid, key=key, signing_timestamp_path=stamp)
 
 
 def start_mavlink(loop: OnlineLoop, params: LiveParameters, options, out=print):
@@ -351,10 +357,15 @@ def start_mavlink(loop: OnlineLoop, params: LiveParameters, options, out=print):
 
     link = MavlinkLink(loop, params, options).start()
     who = f"system {options.sysid}" if options.sysid is not None else "the autopilot's system id"
-    out(
-        f"mavlink: {options.url} as component 191 of {who}{', signed' if options.key else ''}; "
-        f"parameters {', '.join(params.names())}"
-    )
+    signed = ""
+    if options.key is not None:
+        where = options.signing_timestamp_path
+        signed = (
+            f", signed (signing timestamp {where})"
+            if where
+            else ", signed (signing timestamp not kept: no --state)"
+        )
+    out(f"mavlink: {options.url} as component 191 of {who}{signed}; parameters {', '.join(params.names())}")
     return link
 
 

@@ -7,19 +7,29 @@ opens the link (retrying every ``reconnect_s``: a TCP peer or a serial device th
 yet never blocks the loop), reads and hands each message to the protocol. Importing this module
 selects MAVLink 2 before pymavlink is imported (signing, chunked STATUSTEXT); every other module
 of the package gets pymavlink's ``mavlink`` from here.
+
+Signing follows the MAVLink signing guide's timestamp rules: the timestamp this link signs with
+starts at the larger of the clock and the one saved by the previous run (:class:`SigningTimestamp`,
+``STATE.signing`` beside the state), follows a validly signed peer that is ahead, grows with
+every message, and is saved every ``signing_save_s`` (at most a minute) and at close. A received
+signature is checked before its timestamp is remembered, so a badly signed packet with a far
+future timestamp cannot lock a peer's stream out (pymavlink's own check records it first).
 """
 
 from __future__ import annotations
 
 import hashlib
+import hmac
+import json
 import logging
 import os
 import re
+import struct
 import threading
 import time
 from collections import Counter, deque
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -28,6 +38,7 @@ os.environ["MAVLINK20"] = "1"  # before pymavlink is imported: MAVLink 2 (signin
 from pymavlink import mavutil  # noqa: E402
 
 from vismem.core.errors import VismemError  # noqa: E402
+from vismem.core.files import write_atomic  # noqa: E402
 
 if mavutil.mavlink.WIRE_PROTOCOL_VERSION != "2.0":  # pymavlink was imported before, in MAVLink 1 mode
     mavutil.set_dialect(mavutil.current_dialect)
@@ -41,6 +52,8 @@ __all__ = [
     "parse_url",
     "passphrase_key",
     "load_key",
+    "signing_timestamp_path",
+    "SigningTimestamp",
     "DropOldestQueue",
     "Transport",
 ]
@@ -52,6 +65,10 @@ DEFAULT_SYSID = 1  # the ArduPilot/PX4 default, used until the autopilot is hear
 HEARTBEAT_PERIOD_S = 1.0
 _ALWAYS_ACCEPTED = frozenset({mavlink.MAVLINK_MSG_ID_HEARTBEAT, mavlink.MAVLINK_MSG_ID_RADIO_STATUS})
 _SIGNING_EPOCH = 1420070400  # 2015-01-01, the MAVLink 2 signing timestamp's origin (10 us units)
+_SIGNING_UNITS_PER_S = 100_000
+_STALE_STREAM = 60 * _SIGNING_UNITS_PER_S  # a new stream more than a minute behind is a replay
+_SIGNING_STAMP = struct.Struct("<IH")  # the 48-bit timestamp of a signature block
+SIGNING_SAVE_S = 30.0  # the signing guide asks for at least once a minute
 _NETWORK = ("udpin:", "udpout:", "udp:", "udpbcast:", "tcp:", "tcpin:")
 
 
@@ -91,9 +108,16 @@ def passphrase_key(passphrase: str) -> bytes:
 
 
 def load_key(spec: str) -> bytes:
-    """``--mavlink-key``: the path of a file holding the passphrase, or the passphrase itself."""
+    """``--mavlink-key``: the path of a file holding the passphrase, or the passphrase itself.
+
+    Anything that looks like a path (a path separator in it, or starting with ``~`` or ``.``)
+    names a file, which must exist: a mistyped key file never silently becomes the passphrase.
+    """
     text = str(spec)
-    path = Path(text).expanduser()
+    try:
+        path = Path(text).expanduser()
+    except RuntimeError:  # ~user of no such user
+        path = Path(text)
     if path.is_file():
         try:
             passphrase = path.read_text(encoding="utf-8").strip()
@@ -102,9 +126,27 @@ def load_key(spec: str) -> bytes:
         if not passphrase:
             raise VismemError(f"--mavlink-key {text}: the key file is empty")
         return passphrase_key(passphrase)
+    if _looks_like_path(text):
+        if path.exists():
+            raise VismemError(f"--mavlink-key {text}: not a file (expected a file holding the passphrase)")
+        raise VismemError(
+            f"--mavlink-key {text}: no such key file (a passphrase may not contain a path separator "
+            "or start with ~ or .)"
+        )
     if not text.strip():
         raise VismemError("--mavlink-key: empty passphrase")
     return passphrase_key(text)
+
+
+def _looks_like_path(text: str) -> bool:
+    """A path separator in it, or a start with ``~`` or ``.``: meant as a file, not a passphrase."""
+    return any(sep in text for sep in {"/", os.sep, os.altsep or "/"}) or text.startswith(("~", "."))
+
+
+def signing_timestamp_path(state: str | os.PathLike) -> Path:
+    """Where the signing timestamp of a run with ``--state STATE`` is kept: ``STATE.signing``."""
+    state = Path(state)
+    return state.with_name(state.name + ".signing")
 
 
 @dataclass
@@ -112,14 +154,16 @@ class MavlinkOptions:
     """How the link runs (the tunable rates live in LiveParameters); checked before anything opens."""
 
     url: str
-    sysid: int | None = None  # None: learn the autopilot's from its HEARTBEAT
-    key: bytes | None = None  # None: no signing, accept everything
+    sysid: int | None = None  # None: learn the autopilot's from its (signed, with a key) HEARTBEAT
+    key: bytes | None = field(default=None, repr=False)  # None: no signing, accept everything
     heartbeat_gap_s: float = 3.0  # autopilot heartbeat silence after which it counts as lost
     position_interval_s: float = 0.2  # GLOBAL_POSITION_INT requested at 5 Hz
     time_interval_s: float = 1.0  # SYSTEM_TIME requested at 1 Hz
     queue_size: int = 256
     reconnect_s: float = 2.0  # wait between attempts to open the link
     flush_s: float = 1.0  # at close, how long the sender may keep emptying its queue
+    signing_timestamp_path: Path | None = None  # None: the signing timestamp starts from the clock
+    signing_save_s: float = SIGNING_SAVE_S
 
     def __post_init__(self) -> None:
         parse_url(self.url)
@@ -129,6 +173,8 @@ class MavlinkOptions:
             raise VismemError("a MAVLink 2 signing key is 32 bytes")
         if self.queue_size < 1:
             raise VismemError("the MAVLink queue needs room for at least one message")
+        if not 0 < self.signing_save_s <= 60:
+            raise VismemError("the signing timestamp must be saved at least once a minute")
 
 
 # ----------------------------------------------------------------------------------------------
@@ -137,7 +183,41 @@ class MavlinkOptions:
 
 def _signing_now() -> int:
     """The current time as a MAVLink 2 signing timestamp (10 us units since 2015-01-01)."""
-    return int((max(time.time(), _SIGNING_EPOCH) - _SIGNING_EPOCH) * 1e5)
+    return int((max(time.time(), _SIGNING_EPOCH) - _SIGNING_EPOCH) * _SIGNING_UNITS_PER_S)
+
+
+class SigningTimestamp:
+    """The signing timestamp a link persists between runs: a small JSON file,
+    ``{"timestamp": N}``, N the least timestamp the next run may sign with (10 us units since
+    2015-01-01). Written atomically; it never holds the key. A missing or damaged file reads as
+    0 (the clock alone then decides), with a warning for a damaged one."""
+
+    def __init__(self, path: str | os.PathLike) -> None:
+        self.path = Path(path)
+
+    def load(self) -> int:
+        try:
+            text = self.path.read_text(encoding="utf-8")
+        except FileNotFoundError:
+            return 0
+        except (OSError, UnicodeDecodeError) as error:
+            _LOG.warning(
+                "cannot read the MAVLink signing timestamp %s (%s); using the clock", self.path, error
+            )
+            return 0
+        try:
+            value = json.loads(text)["timestamp"]
+        except (ValueError, TypeError, KeyError, IndexError):
+            value = None
+        if isinstance(value, bool) or not isinstance(value, int) or not 0 <= value < 2**48:
+            _LOG.warning("the MAVLink signing timestamp %s is damaged; using the clock", self.path)
+            return 0
+        return value
+
+    def save(self, timestamp: int) -> None:
+        """Raises VismemError (one line) when the file cannot be written."""
+        text = json.dumps({"timestamp": int(timestamp)}) + "\n"
+        write_atomic(self.path, text.encode("ascii"), what="MAVLink signing timestamp", fsync=True)
 
 
 def _allow_unsigned(_mav: Any, message_id: int) -> bool:
@@ -145,15 +225,36 @@ def _allow_unsigned(_mav: Any, message_id: int) -> bool:
     return message_id in _ALWAYS_ACCEPTED
 
 
-def _encoder(sysid: int, key: bytes | None) -> Any:
+def _encoder(sysid: int, key: bytes | None, timestamp: int) -> Any:
     """The sender thread's packer: every message it packs is signed when there is a key."""
     encoder = mavlink.MAVLink(None, srcSystem=sysid, srcComponent=COMPONENT_ID)
     if key is not None:
         encoder.signing.secret_key = key
         encoder.signing.sign_outgoing = True
         encoder.signing.link_id = 0
-        encoder.signing.timestamp = _signing_now()
+        encoder.signing.timestamp = timestamp
     return encoder
+
+
+def _check_signature(mav: Any, msgbuf: bytearray, src_system: int, src_component: int) -> bool:
+    """pymavlink's signature check in the signing guide's order: the signature first, then the
+    timestamp against its stream's (replays) or, for a new stream, against ours (a minute stale);
+    only a valid packet's timestamp is remembered and may move ours forward."""
+    signing = mav.signing
+    digest = hashlib.sha256(signing.secret_key + bytes(msgbuf[:-6])).digest()[:6]
+    if not hmac.compare_digest(digest, bytes(msgbuf[-6:])):
+        return False
+    low, high = _SIGNING_STAMP.unpack(bytes(msgbuf[-12:-6]))
+    timestamp = low + (high << 32)
+    stream = (msgbuf[-13], src_system, src_component)
+    last = signing.stream_timestamps.get(stream)
+    if (last is not None and timestamp <= last) or (
+        last is None and timestamp + _STALE_STREAM < signing.timestamp
+    ):
+        return False
+    signing.stream_timestamps[stream] = timestamp
+    signing.timestamp = max(signing.timestamp, timestamp)
+    return True
 
 
 def _verify_input(conn: Any, key: bytes) -> None:
@@ -162,6 +263,8 @@ def _verify_input(conn: Any, key: bytes) -> None:
     conn.mav.signing.sign_outgoing = False  # the sender thread signs, with its own encoder
     conn.mav.signing.allow_unsigned_callback = _allow_unsigned
     conn.mav.signing.timestamp = _signing_now()  # streams more than a minute stale are replays
+    mav = conn.mav
+    mav.check_signature = lambda msgbuf, system, component: _check_signature(mav, msgbuf, system, component)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -225,7 +328,15 @@ class Transport:
         self.queue = DropOldestQueue(options.queue_size)
         self.clock = clock
         self._heartbeat = heartbeat
-        self._encoder = _encoder(self.sysid, options.key)
+        self._signing_file = (
+            SigningTimestamp(options.signing_timestamp_path)
+            if options.key is not None and options.signing_timestamp_path is not None
+            else None
+        )
+        stored = self._signing_file.load() if self._signing_file else 0
+        self._encoder = _encoder(self.sysid, options.key, max(_signing_now(), stored))
+        self._signing_saved_at: float | None = None
+        self._signing_save_failed = False
         self._conn: Any = None
         self._connected = threading.Event()
         self._stop = threading.Event()
@@ -268,6 +379,12 @@ class Transport:
     # ------------------------------------------------------------------ sender thread
 
     def _send_loop(self) -> None:
+        try:
+            self._send_until_closed()
+        finally:
+            self._save_signing_timestamp(final=True)
+
+    def _send_until_closed(self) -> None:
         next_heartbeat = self.clock()
         flush_deadline: float | None = None
         while not self._stop.is_set():
@@ -277,6 +394,11 @@ class Transport:
                     flush_deadline = now + self.options.flush_s
                 if not len(self.queue) or now >= flush_deadline or self._conn is None:
                     return
+            if self._signing_file and (
+                self._signing_saved_at is None or now - self._signing_saved_at >= self.options.signing_save_s
+            ):
+                self._signing_saved_at = now
+                self._save_signing_timestamp(final=False)
             conn = self._conn
             if conn is None:
                 self._connected.wait(0.1)
@@ -288,13 +410,35 @@ class Transport:
             if message is not None:
                 self._write(conn, message)
 
+    def _save_signing_timestamp(self, final: bool) -> None:
+        """Persist the signing timestamp (sender thread): at close the next one this link would use;
+        while running that plus the most it can grow until the next save, so that a run killed
+        between two saves still never makes the next one sign with a timestamp it already used."""
+        if self._signing_file is None:
+            return
+        timestamp = self._encoder.signing.timestamp
+        if not final:
+            timestamp += int(2 * self.options.signing_save_s * _SIGNING_UNITS_PER_S)
+        try:
+            self._signing_file.save(timestamp)
+        except VismemError as error:  # a full or read-only disk: signing goes on, counted and said once
+            self.stats["signing_save_errors"] += 1
+            if not self._signing_save_failed:
+                _LOG.warning("%s; the signing timestamp is not persisted", error)
+            self._signing_save_failed = True
+            return
+        self._signing_save_failed = False
+
     def _write(self, conn: Any, message: Any) -> None:
         """Pack (and sign) on the sender thread only: the encoder's sequence and signing state are its own."""
         encoder = self._encoder
         encoder.srcSystem = self.sysid
         if encoder.signing.sign_outgoing:
-            # an idle link must not fall behind real time, or a peer that restarts rejects us as stale
-            encoder.signing.timestamp = max(encoder.signing.timestamp, _signing_now())
+            # an idle link must not fall behind real time, or a peer that restarts rejects us as stale;
+            # a validly signed peer ahead of us moves us forward (the receiving parser follows it)
+            encoder.signing.timestamp = max(
+                encoder.signing.timestamp, _signing_now(), int(conn.mav.signing.timestamp or 0)
+            )
         try:
             buffer = message.pack(encoder)
             encoder.seq = (encoder.seq + 1) % 256
