@@ -72,14 +72,13 @@ class Flooded:
         self.loop.run(source)
         self.returned_at = time.perf_counter()
 
-    def start(self) -> Flooded:
+    def start(self) -> None:
         self.runner.start()
         heard = self.gcs.wait(lambda m: m.get_type() == "HEARTBEAT" and m.get_srcSystem() == SYSID, 10)
         assert heard is not None, "the link never answered"
         deadline = time.monotonic() + 10
         while len(self.recorder.rows) < 5 and time.monotonic() < deadline:
             time.sleep(0.05)
-        return self
 
     def flood(self, count: int, seconds: float, stop_after: float | None = None) -> float | None:
         """Send ``count`` resets evenly over ``seconds`` while collecting the ACKs; with ``stop_after``,
@@ -117,8 +116,9 @@ class Flooded:
 def test_a_reset_flood_never_blinds_the_loop(default_bundle: Path, tmp_path: Path, clip_frames) -> None:
     """400 resets in 4 s: frames keep coming at 10 FPS, every reset is acknowledged (the excess
     TEMPORARILY_REJECTED), a reset that runs is merged or rate-limited, the log aggregates."""
-    flooded = Flooded(default_bundle, tmp_path / "events", clip_frames, seconds=30).start()
+    flooded = Flooded(default_bundle, tmp_path / "events", clip_frames, seconds=30)
     try:
+        flooded.start()
         started = time.perf_counter()
         flooded.flood(FLOOD, FLOOD_S)
         flooded.collect_acks(FLOOD, timeout=5)
@@ -126,8 +126,8 @@ def test_a_reset_flood_never_blinds_the_loop(default_bundle: Path, tmp_path: Pat
         assert flooded.runner.is_alive()
     finally:
         flooded.close()
-    scored = [row["clock"] for row in flooded.recorder.rows if started - 0.2 <= row["clock"] <= ended]
-    gaps = np.diff(scored)
+    scored = [row["clock"] for row in flooded.recorder.rows if started <= row["clock"] <= ended]
+    gaps = np.diff([started, *scored, ended])
     assert len(scored) >= 10 * (ended - started) * 0.8 and gaps.max() <= 0.5, (
         f"{len(scored)} frames scored in {ended - started:.1f} s, the longest gap {gaps.max():.2f} s"
     )
@@ -150,20 +150,27 @@ def test_a_reset_flood_never_blinds_the_loop(default_bundle: Path, tmp_path: Pat
     }
     counters = flooded.link.counters()
     assert counters["commands"] == accepted and counters["busy"] == rejected
+    print(
+        f"{FLOOD} resets in {FLOOD_S:g} s: {len(scored)} frames scored in {ended - started:.1f} s, "
+        f"longest gap {gaps.max():.3f} s; {accepted} accepted, {rejected} TEMPORARILY_REJECTED; "
+        f"{len(audits)} audit records"
+    )
 
 
 def test_a_stop_request_is_honoured_within_2_s_mid_flood(
     default_bundle: Path, tmp_path: Path, clip_frames
 ) -> None:
     """SIGTERM sets ``stop_requested``: in the middle of a reset flood the loop returns within 2 s."""
-    flooded = Flooded(default_bundle, tmp_path / "events", clip_frames, seconds=30).start()
+    flooded = Flooded(default_bundle, tmp_path / "events", clip_frames, seconds=30)
     try:
+        flooded.start()
         stopped_at = flooded.flood(FLOOD, FLOOD_S, stop_after=FLOOD_S / 2)
         flooded.runner.join(5)
         assert stopped_at is not None and flooded.returned_at is not None, "the loop did not stop"
         assert flooded.returned_at - stopped_at <= 2.0, (
             f"stopped {flooded.returned_at - stopped_at:.2f} s late"
         )
+        print(f"stop honoured {flooded.returned_at - stopped_at:.3f} s after it was requested mid-flood")
     finally:
         flooded.close()
 
@@ -253,6 +260,7 @@ def test_a_reset_refills_the_memory_in_ram_without_the_disk(
     state = loop.memory.state()
     np.testing.assert_array_equal(state.usage_complement, fresh.state().usage_complement)
     np.testing.assert_allclose(state.memory, fresh.state().memory, atol=1e-6)
+    np.testing.assert_array_equal(loop.memory._resident.spectrum, fresh._resident.spectrum)  # bit for bit
     feature = loop.extractor(clip_frames[20])
     assert loop.memory.observe(feature).score == pytest.approx(fresh.observe(feature).score, abs=1e-6)
     loop.close()

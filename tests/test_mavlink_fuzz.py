@@ -226,3 +226,9 @@ def test_random_and_mutated_frames_never_stop_the_link_or_the_loop(
     assert link.vehicle.system_id is None and link.transport.sysid == DEFAULT_SYSID
     assert link.autopilot.sysid_source == "default"
     assert counters["sent_PARAM_VALUE"] > before
+    print(
+        "fuzz input:",
+        dict(kinds),
+        "counted:",
+        {k: counters[k] for k in ("received", "malformed", "rejected")},
+    )
