@@ -307,3 +307,37 @@ def test_rate_limit_and_merge_over_the_link(small_bundle: Path, tmp_path: Path) 
         loop.close()
     counters = link.counters()
     assert counters["busy"] == 1 and counters["merged"] == 1 and counters["commands"] == 2
+
+
+def test_identical_audits_within_a_second_are_one_counted_record() -> None:
+    """The first audit of a kind is written at once, identical ones within the next second are one
+    record with their count when that second is over; a different audit is its own record."""
+    from vismem.runtime.mavlink.audit import AuditAggregator
+
+    now = [100.0]
+    written: list[tuple[str, dict]] = []
+    audits = AuditAggregator(lambda what, **details: written.append((what, details)), clock=lambda: now[0])
+    for step in range(10):
+        now[0] = 100.0 + step * 0.05
+        audits.audit("command", name="reset memory", result="MAV_RESULT_TEMPORARILY_REJECTED")
+    audits.audit("param", name="INT_MIN_GAP", value=2.0)
+    assert written == [
+        ("command", {"name": "reset memory", "result": "MAV_RESULT_TEMPORARILY_REJECTED"}),
+        ("param", {"name": "INT_MIN_GAP", "value": 2.0}),
+    ]
+    audits.flush(100.9)
+    assert len(written) == 2  # the second is not over yet
+    audits.flush(101.0)
+    assert written[2] == (
+        "command",
+        {"name": "reset memory", "result": "MAV_RESULT_TEMPORARILY_REJECTED", "count": 9, "over_s": 0.4},
+    )
+    audits.flush(102.0)
+    assert len(written) == 3  # the param audit had no repeats: nothing more
+    now[0] = 102.0
+    audits.audit("command", name="reset memory", result="MAV_RESULT_TEMPORARILY_REJECTED")
+    audits.audit("command", name="reset memory", result="MAV_RESULT_TEMPORARILY_REJECTED")
+    audits.close()  # the counted one is written; afterwards every audit is written as it comes
+    audits.audit("link", note="x")
+    audits.audit("link", note="x")
+    assert [entry[1].get("count") for entry in written[3:]] == [None, 1, None, None]

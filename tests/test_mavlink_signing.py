@@ -250,3 +250,28 @@ def test_the_key_is_never_written(small_bundle: Path, tmp_path: Path) -> None:
     for secret in (KEY.encode(), key, key.hex().encode(), key.hex().upper().encode()):
         assert not any(secret in blob for blob in written)
     assert str(signing).encode() in result.stdout  # where the timestamp lives is said at start
+
+
+def test_a_signing_timestamp_that_cannot_be_saved_is_counted_and_signing_goes_on(
+    small_bundle: Path, tmp_path: Path
+) -> None:
+    receiver = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    receiver.bind(("127.0.0.1", 0))
+    blocker = tmp_path / "not-a-folder"
+    blocker.write_text("x")  # the timestamp's folder is a file: every save fails
+    loop = OnlineLoop(small_bundle)
+    options = MavlinkOptions(
+        f"udpout:127.0.0.1:{receiver.getsockname()[1]}",
+        sysid=3,
+        key=load_key(KEY),
+        signing_timestamp_path=blocker / "state.npz.signing",
+        signing_save_s=0.2,
+    )
+    try:
+        link = MavlinkLink(loop, LiveParameters(loop, stream_hz=0.0), options).start()
+        stamps = _signed_timestamps(receiver, 1.2)
+        link.close()
+    finally:
+        receiver.close()
+        loop.close()
+    assert len(stamps) >= 1 and link.counters()["signing_save_errors"] >= 2
