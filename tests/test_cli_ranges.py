@@ -253,15 +253,23 @@ def test_sighup_saves_like_sigterm(small_bundle: Path, tmp_path: Path) -> None:
     log, state = tmp_path / "frames.jsonl", tmp_path / "state.npz"
     command = [*VISMEM, "run", "--bundle", str(small_bundle), "--source", str(sample_video("bikes.mp4"))]
     command += ["--state", str(state), "--checkpoint-every", "1000", "--log", str(log), "--threads", "1"]
-    process = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    process = subprocess.Popen(
+        command,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        # A login shell's default, even when the tests themselves run under nohup (SIGHUP ignored).
+        preexec_fn=lambda: signal.signal(signal.SIGHUP, signal.SIG_DFL),
+    )
     try:
-        deadline = time.monotonic() + 60
+        deadline = time.monotonic() + 180  # generous: a loaded CI machine starts slowly
         while time.monotonic() < deadline and process.poll() is None:
             if log.exists() and len(log.read_text().splitlines()) > 20:
                 break
             time.sleep(0.1)
         assert process.poll() is None, process.communicate()[1]
-        process.send_signal(signal.SIGHUP)  # the SSH session drops
+        assert log.exists() and len(log.read_text().splitlines()) > 20, "the run never got going"
+        process.send_signal(signal.SIGHUP)  # the SSH session drops (the loop is running: handlers are in)
         stdout, stderr = process.communicate(timeout=30)
     finally:
         if process.poll() is None:
