@@ -8,7 +8,6 @@ under the threshold when the hand enters), so it is the one compared.
 
 from __future__ import annotations
 
-import json
 import os
 import subprocess
 import sys
@@ -19,6 +18,8 @@ import cv2
 import pytest
 from arm64 import Arm64Python, arm64_python
 from platforms import opencv_doc_clip
+
+from vismem.runtime.records import FrameRecord, read_records
 
 #: tree.avi frames: the tree in wind (0-9), then the hand entering at the top right (labelled at 53-54).
 FRAMES = (*range(0, 10), *range(50, 60))
@@ -76,10 +77,9 @@ def _run_args(bundle: Path, source: Path, out: Path) -> list[str]:
     ]
 
 
-def _results(out: Path) -> tuple[list[dict], list[int]]:
-    frames = [json.loads(line) for line in (out / "frames.jsonl").read_text().splitlines()]
-    lines = (out / "events" / "events.jsonl").read_text().splitlines()
-    events = [json.loads(line)["frame"] for line in lines]
+def _results(out: Path) -> tuple[list[FrameRecord], list[int]]:
+    frames = read_records(out / "frames.jsonl").frames
+    events = [event.frame for event in read_records(out / "events" / "events.jsonl").events]
     return frames, events
 
 
@@ -114,8 +114,8 @@ def test_arm64_scores_match_x86(
 
     (x86_frames, x86_events), (arm_frames, arm_events) = _results(x86), _results(arm)
     indices = list(range(len(FRAMES)))
-    assert [row["frame"] for row in arm_frames] == [row["frame"] for row in x86_frames] == indices
-    differences = [abs(a["score"] - b["score"]) for a, b in zip(arm_frames, x86_frames)]
+    assert [row.frame for row in arm_frames] == [row.frame for row in x86_frames] == indices
+    differences = [abs(a.score - b.score) for a, b in zip(arm_frames, x86_frames)]
     print(
         f"\narm64 ({machine}, onnxruntime {ort_version}, {THREADS} threads): max |score diff| "
         f"{max(differences):.2e}, {seconds / len(FRAMES):.2f} s/frame ({seconds:.0f} s with start-up), "
@@ -123,6 +123,6 @@ def test_arm64_scores_match_x86(
     )
     worst = max(range(len(FRAMES)), key=differences.__getitem__)
     assert differences[worst] <= TOLERANCE, f"frame {worst}: {arm_frames[worst]} vs x86 {x86_frames[worst]}"
-    assert [row["event"] for row in arm_frames] == [row["event"] for row in x86_frames]
+    assert [row.event for row in arm_frames] == [row.event for row in x86_frames]
     assert arm_events == x86_events
     assert any(frame > 1 for frame in x86_events), f"no event when the hand enters: {x86_events}"

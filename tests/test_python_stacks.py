@@ -22,6 +22,7 @@ from platforms import unavailable
 from stacks import Stack, install, installed_versions, make_venv, outdated, run
 
 from vismem.runtime.bundle import ONNXRUNTIME_TESTED, release
+from vismem.runtime.records import FrameRecord, read_records
 
 #: Largest |score| or |level| difference allowed from the reference, per frame. Scores are float32 graph
 #: outputs in [0, ~1.1]; export parity bounds ONNX against PyTorch at ~1e-5, and onnxruntime releases may
@@ -47,7 +48,7 @@ STACKS = (
 class ClipRun:
     """What one `vismem run` over the sample clip wrote: the per-frame log and the event frames."""
 
-    rows: list[dict]
+    rows: list[FrameRecord]
     events: list[int]
     stderr: str
 
@@ -82,11 +83,13 @@ def vismem_run(vismem: list[str | Path], bundle: Path, out: Path) -> ClipRun:
     )
     assert result.returncode == 0, f"{vismem[0]} run failed:\n{result.stderr[-3000:]}"
     assert "Traceback" not in result.stderr, result.stderr
-    rows = [json.loads(line) for line in (out / "frames.jsonl").read_text().splitlines()]
-    events = [json.loads(line) for line in (out / "events" / "events.jsonl").read_text().splitlines()]
+    rows = read_records(out / "frames.jsonl").frames
+    events = read_records(out / "events" / "events.jsonl").events
     for event in events:
-        assert Path(event["image"]).is_file(), f"no JPEG for the event at frame {event['frame']}"
-    return ClipRun(rows, [event["frame"] for event in events], result.stderr)
+        assert event.image and (out / "events" / event.image).is_file(), (
+            f"no JPEG for the event at frame {event.frame}"
+        )
+    return ClipRun(rows, [event.frame for event in events], result.stderr)
 
 
 @pytest.fixture(scope="module")
@@ -94,7 +97,7 @@ def reference(small_bundle: Path, tmp_path_factory: pytest.TempPathFactory) -> C
     """The run in the test environment itself: what every stack must reproduce."""
     entry = "from vismem.tools.cli import entry; raise SystemExit(entry())"
     clip = vismem_run([sys.executable, "-c", entry], small_bundle, tmp_path_factory.mktemp("reference"))
-    assert [row["frame"] for row in clip.rows] == list(range(len(clip.rows))) and len(clip.rows) >= 240
+    assert [row.frame for row in clip.rows] == list(range(len(clip.rows))) and len(clip.rows) >= 240
     # Several events, so that matching them means something (which cuts they find is test_run's business).
     assert len(clip.events) >= 3, clip.events
     print(f"\n[reference] python {sys.version.split()[0]}: {len(clip.rows)} frames, events at {clip.events}")
@@ -144,7 +147,9 @@ def _expect_versions(stack: Stack, versions: dict) -> None:
 
 
 def _max_difference(reference: ClipRun, clip: ClipRun, key: str) -> float:
-    return max(abs(ours[key] - theirs[key]) for ours, theirs in zip(clip.rows, reference.rows))
+    return max(
+        abs(getattr(ours, key) - getattr(theirs, key)) for ours, theirs in zip(clip.rows, reference.rows)
+    )
 
 
 def test_lean_install_runs_the_clip_like_the_reference(
@@ -165,7 +170,7 @@ def test_lean_install_runs_the_clip_like_the_reference(
         assert not stale, f"pip finds newer releases than it installed for {stack.name}: {stale}"
 
     clip = vismem_run([python.parent / "vismem"], small_bundle, tmp_path / "run")
-    assert [row["frame"] for row in clip.rows] == [row["frame"] for row in reference.rows]
+    assert [row.frame for row in clip.rows] == [row.frame for row in reference.rows]
     score, level = _max_difference(reference, clip, "score"), _max_difference(reference, clip, "level")
     summary = {key: versions[key] for key in ("python", "numpy", "onnxruntime", "opencv", "pymavlink")}
     record_property(
@@ -190,5 +195,5 @@ def test_lean_install_runs_the_clip_like_the_reference(
         print(f"[{stack.name}] stderr warnings: " + " | ".join(warnings))
 
     assert clip.events == reference.events
-    assert [row["event"] for row in clip.rows] == [row["event"] for row in reference.rows]
+    assert [row.event for row in clip.rows] == [row.event for row in reference.rows]
     assert score <= SCORE_TOLERANCE and level <= SCORE_TOLERANCE, (score, level)
