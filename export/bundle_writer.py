@@ -93,15 +93,16 @@ def check_output_folder(out: Path, force: bool) -> None:
 def build_manifest(options: ExportOptions, feature_shape: tuple[int, int, int], operators: dict) -> dict:
     info = encoder_info(options.backbone)
     config = options.memory
-    graphs = {
-        name: {
-            "file": f"{name}.onnx",
-            "inputs": list(inputs),
-            "outputs": list(outputs),
-            "operators": operators.get(name, {}),
-        }
-        for name, (inputs, outputs) in bundle_format.graph_signatures(config.score).items()
-    }
+    signatures = bundle_format.graph_signatures(config.score)
+    graphs = {}
+    for name in bundle_format.REQUIRED_GRAPHS:
+        inputs, outputs = signatures[bundle_format.SAME_SIGNATURE.get(name, name)]
+        graphs[name] = {"file": f"{name}.onnx", "inputs": list(inputs), "outputs": list(outputs)}
+        memory_graph = bundle_format.graph_lowering(name)
+        if memory_graph:
+            lowering = memory_graph[1]
+            graphs[name].update(lowering=lowering, dtype=bundle_format.DFT_LOWERINGS[lowering])
+        graphs[name]["operators"] = operators.get(name, {})
     score = {
         "mode": config.score,
         "cells": config.score_cells,
@@ -158,6 +159,14 @@ def build_manifest(options: ExportOptions, feature_shape: tuple[int, int, int], 
                 "tolerance": golden.TOLERANCE,
                 "sequence_tolerance": golden.SEQUENCE_TOLERANCE,
                 "recorded_with": golden.software_versions(),
+            },
+            "lowerings": {
+                lowering: {
+                    "dtype": dtype,
+                    "tolerance": golden.LOWERING_TOLERANCES[lowering][0],
+                    "sequence_tolerance": golden.LOWERING_TOLERANCES[lowering][1],
+                }
+                for lowering, dtype in bundle_format.DFT_LOWERINGS.items()
             },
         },
         "graphs": graphs,

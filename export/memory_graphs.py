@@ -17,6 +17,14 @@ reference); the nearest-cell mode adds the projected memory cells and the projec
 and returns the rewritten cells. The write returns only the cubes it changes (see
 ``NEGLIGIBLE_WEIGHT``). Input and output names: ``vismem.runtime.bundle.graph_signatures``.
 
+Two lowerings of the DFTs (``vismem.runtime.bundle.DFT_LOWERINGS``), exported side by side:
+
+- ``op``: ``torch.fft`` -> the ONNX ``DFT`` operator, the similarities in float64 (the CPU
+  execution provider's conditioning);
+- ``matmul``: both transforms as products with constant DFT matrices built in float64 numpy,
+  exact for the bundle's h x w, and everything in float32: execution providers without a DFT
+  kernel or float64 (OpenVINO, CUDA, TensorRT) run the whole graph.
+
 The reading and writing rates (gamma_r, gamma_w) are scalar float32 graph *inputs* after the
 state inputs (and before the nearest-cell inputs), not constants: the runtime binds the
 manifest's values and can change them between frames (MAVLink live tuning) without
@@ -40,7 +48,10 @@ from vismem.models.memory import (
     sharpened_softmax,
     usage_corrected,
 )
-from vismem.runtime.bundle import NEGLIGIBLE_WEIGHT
+from vismem.runtime.bundle import DFT_LOWERINGS, NEGLIGIBLE_WEIGHT
+
+#: The torch dtype each lowering takes the similarities and the resident spectrum in.
+LOWERING_DTYPES = {"op": SIMILARITY_DTYPE, "matmul": torch.float32}
 
 
 def active_cubes(weights: torch.Tensor) -> torch.Tensor:
@@ -77,33 +88,69 @@ def phase_table(height: int, width: int) -> np.ndarray:
     return np.stack((np.cos(angle), np.sin(angle)), axis=-1)
 
 
+def forward_dft_matrix(height: int, width: int) -> np.ndarray:
+    """(h*w, 2K) float64: x (C, h*w) times it is rfft2(x), real parts in columns :K, imaginary in K:."""
+    phases = phase_table(height, width)  # exp(+j theta); the forward transform takes exp(-j theta)
+    return np.concatenate((phases[..., 0], -phases[..., 1]), axis=1)
+
+
+def inverse_dft_matrix(height: int, width: int) -> np.ndarray:
+    """(2K, h*w) float64: [Re | Im] of B half spectra (B, 2K) times it is irfft2, (B, h*w).
+
+    x = 1/(h w) sum_k c_k Re(X_k exp(+j theta)), c_k the Hermitian (Parseval) weights: each
+    half-spectrum column but 0 and Nyquist also stands for its mirrored conjugate.
+    """
+    phases = phase_table(height, width)
+    weights = parseval_weights(height, width)[:, None] / (height * width)
+    return np.concatenate((weights * phases[..., 0].T, -weights * phases[..., 1].T), axis=0)
+
+
 class FourierMemorySteps(nn.Module):
     """Shared pieces of the read and write graphs for one feature shape and memory config."""
 
-    def __init__(self, feature_shape: tuple[int, int, int], config: MemoryConfig) -> None:
+    def __init__(
+        self, feature_shape: tuple[int, int, int], config: MemoryConfig, lowering: str = "op"
+    ) -> None:
         super().__init__()
+        if lowering not in DFT_LOWERINGS:
+            raise ValueError(f"unknown DFT lowering {lowering!r}; choose from {', '.join(DFT_LOWERINGS)}")
         self.channels, self.height, self.width = feature_shape
         self.config = config
+        self.lowering = lowering
+        self.dtype = LOWERING_DTYPES[lowering]
         self.frequencies = self.height * (self.width // 2 + 1)
         # Column w - l holds the conjugate of column l of a real signal's spectrum (l > w // 2).
         mirror = [self.width - column for column in range(self.width // 2 + 1, self.width)]
         self.register_buffer("mirror_columns", torch.tensor(mirror, dtype=torch.int64))
         self.register_buffer(
-            "parseval", torch.tensor(parseval_weights(self.height, self.width), dtype=SIMILARITY_DTYPE)
+            "parseval", torch.tensor(parseval_weights(self.height, self.width), dtype=self.dtype)
         )
         if config.translation_invariant_read:
             # (K, 2, h*w): gathered by shift into the read-out's (K, 2, k) coefficients with no
             # transpose before the float64 MatMul (onnxruntime < 1.28 fuses that pair into a
             # FusedMatMul that has no float64 kernel).
-            phases = torch.tensor(phase_table(self.height, self.width), dtype=SIMILARITY_DTYPE)
+            phases = torch.tensor(phase_table(self.height, self.width), dtype=self.dtype)
             self.register_buffer("phases", phases.permute(1, 2, 0).contiguous())
+        if lowering == "matmul":  # built in float64, rounded once to float32
+            for name, matrix in (
+                ("forward_matrix", forward_dft_matrix(self.height, self.width)),
+                ("inverse_matrix", inverse_dft_matrix(self.height, self.width)),
+            ):
+                self.register_buffer(name, torch.tensor(matrix.astype(np.float32)))
 
     def feature_spectrum(self, x: torch.Tensor) -> torch.Tensor:
-        """rfft2 of x (C, h, w), packed like the memory: (K, 2C), real parts then imaginary, in
-        ``SIMILARITY_DTYPE``."""
+        """rfft2 of x (C, h, w), packed like the memory: (K, 2C), real parts then imaginary, in the
+        lowering's dtype."""
+        if self.lowering == "matmul":
+            packed = torch.matmul(x.reshape(self.channels, -1), self.forward_matrix)  # (C, 2K)
+            return (
+                packed.reshape(self.channels, 2, self.frequencies)
+                .permute(2, 1, 0)
+                .reshape(self.frequencies, 2 * self.channels)
+            )
         spectrum = torch.view_as_real(torch.fft.rfft2(x))  # (C, h, w//2+1, 2)
         spectrum = spectrum.reshape(self.channels, self.frequencies, 2).permute(1, 2, 0)  # (K, 2, C)
-        return spectrum.reshape(self.frequencies, 2 * self.channels).to(SIMILARITY_DTYPE)
+        return spectrum.reshape(self.frequencies, 2 * self.channels).to(self.dtype)
 
     def inverse(self, real: torch.Tensor, imag: torch.Tensor) -> torch.Tensor:
         """irfft2 of B half spectra given as (B, K) real and imaginary parts -> (B, h, w).
@@ -114,6 +161,9 @@ class FourierMemorySteps(nn.Module):
         its missing columns are the conjugates of the columns mirrored about 0; the real part of
         the full inverse over w is then exactly irfft2.
         """
+        if self.lowering == "matmul":
+            flat = torch.matmul(torch.cat((real, imag), dim=1), self.inverse_matrix)  # (B, h*w)
+            return flat.reshape(real.shape[0], self.height, self.width)
         half = (real.shape[0], self.height, self.width // 2 + 1)
         rows = torch.view_as_real(
             torch.fft.ifft(torch.complex(real.reshape(half), imag.reshape(half)), dim=1)
@@ -129,8 +179,8 @@ class FourierMemorySteps(nn.Module):
         return torch.matmul(self.parseval, real) / (self.height * self.width)
 
     def norms(self, x: torch.Tensor, sqnorm: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """Epsilon-guarded ||x|| and ||M_i|| (N,), in ``SIMILARITY_DTYPE``."""
-        x_norm = torch.linalg.vector_norm(x.to(SIMILARITY_DTYPE).flatten(), dim=0).clamp_min(NORM_EPS)
+        """Epsilon-guarded ||x|| and ||M_i|| (N,), in the lowering's dtype."""
+        x_norm = torch.linalg.vector_norm(x.to(self.dtype).flatten(), dim=0).clamp_min(NORM_EPS)
         return x_norm, sqnorm.clamp_min(0.0).sqrt().clamp_min(NORM_EPS)
 
     def read(
@@ -256,11 +306,12 @@ class FourierMemorySteps(nn.Module):
         cosine = inner / (x_norm * cube_norms)
         weights, complement = addressing_weights(cosine, writing_rate, self.config.tangent_write)
         if self.config.use_usage:
-            weights, complement = usage_corrected(weights, complement, usage_complement.to(SIMILARITY_DTYPE))
+            weights, complement = usage_corrected(weights, complement, usage_complement.to(self.dtype))
         # 1 - u' = (1 - w)(1 - u): exact in complements, where u itself rounds to 1 in float32.
-        new_usage_complement = (complement * usage_complement.to(SIMILARITY_DTYPE)).to(usage_complement.dtype)
+        new_usage_complement = (complement * usage_complement.to(self.dtype)).to(usage_complement.dtype)
         # Only the active cubes are rewritten (the graph returns them and the runtime puts them back
-        # in place). ||M_i'||^2 = (1-w)^2 ||M_i||^2 + 2 w (1-w) <x, M_i> + w^2 ||x||^2, all float64.
+        # in place). ||M_i'||^2 = (1-w)^2 ||M_i||^2 + 2 w (1-w) <x, M_i> + w^2 ||x||^2,
+        # in the lowering's dtype.
         # A cube is rewritten where w ||x|| is above 2^-24 ||M_i||: where the change w (x - M_i) is
         # one that float32 could hold (a fixed cut-off on w would skip writes into small cubes,
         # e.g. the initial random ones, that a large feature still moves).
@@ -370,7 +421,7 @@ class WriteGraph(nn.Module):
 
 
 def example_inputs(
-    feature_shape: tuple[int, int, int], config: MemoryConfig, seed: int = 0
+    feature_shape: tuple[int, int, int], config: MemoryConfig, seed: int = 0, lowering: str = "op"
 ) -> dict[str, torch.Tensor]:
     """Representative inputs for tracing the graphs (values matter only for the exporter's checks)."""
     generator = torch.Generator().manual_seed(seed)
@@ -384,8 +435,10 @@ def example_inputs(
         "feature": torch.randn(1, channels, height, width, generator=generator),
         "memory_spectrum": torch.randn(
             frequencies, size, 2 * channels, generator=generator, dtype=SIMILARITY_DTYPE
+        ).to(LOWERING_DTYPES[lowering]),
+        "memory_sqnorm": (torch.rand(size, generator=generator, dtype=torch.float64) + 1.0).to(
+            LOWERING_DTYPES[lowering]
         ),
-        "memory_sqnorm": torch.rand(size, generator=generator, dtype=torch.float64) + 1.0,
         "usage_complement": 1.0 - torch.rand(size, generator=generator) * 0.5,
         "reading_rate": torch.tensor(float(reading_rate), dtype=torch.float32),
         "writing_rate": torch.tensor(float(writing_rate), dtype=torch.float32),

@@ -2,7 +2,9 @@
 
 - Encoder: onnxruntime vs the torch encoder on random inputs and on real frames.
 - Memory: a 50-frame online loop (read, score, write) through the runtime's ``MemoryEngine``
-  on the exported graphs (read + write, and the fused step) vs ``vismem.models.memory.VisualMemory``,
+  on the exported graphs (read + write, and the fused step), in each DFT lowering (the matmul
+  lowering's float32 held to the same bounds, reported in ``ParityReport.matmul``)
+  vs ``vismem.models.memory.VisualMemory``,
   fed the same features, the reference stepping from the graphs' state at every frame: |score
   difference|, memory and usage relative error, argmax shifts. The free-running divergence is
   reported beside them.
@@ -66,6 +68,8 @@ class ParityReport:
     usage_near_ties: int = 0
     free_running_score_max_abs_diff: float = 0.0
     free_running_memory_rel_error: float = 0.0
+    #: The matmul lowering's memory loop (its own report, same bounds); None before it ran.
+    matmul: ParityReport | None = None
     tolerances: dict = field(
         default_factory=lambda: {
             "score_abs": SCORE_TOLERANCE,
@@ -89,6 +93,8 @@ class ParityReport:
             problems.append(f"memory relative error {self.memory_max_rel_error:.2e} > {MEMORY_TOLERANCE:g}")
         if self.shift_mismatches:
             problems.append(f"{self.shift_mismatches} argmax shifts differ")
+        if self.matmul is not None:
+            problems += [f"matmul lowering: {problem}" for problem in self.matmul.failures]
         return problems
 
     @property
@@ -96,7 +102,24 @@ class ParityReport:
         return not self.failures
 
     def as_dict(self) -> dict:
-        return {**asdict(self), "passed": self.passed}
+        record = {**asdict(self), "passed": self.passed}
+        if self.matmul is not None:
+            record["matmul"] = {key: record["matmul"][key] for key in LOOP_FIELDS}
+        return record
+
+
+#: The fields of a memory-loop check (what the matmul lowering's report keeps).
+LOOP_FIELDS = (
+    "loop_frames",
+    "score_max_abs_diff",
+    "memory_max_rel_error",
+    "usage_max_abs_error",
+    "shift_mismatches",
+    "shift_near_ties",
+    "usage_near_ties",
+    "free_running_score_max_abs_diff",
+    "free_running_memory_rel_error",
+)
 
 
 def check_encoder(
@@ -152,8 +175,11 @@ def check_memory_loop(
     features: list[np.ndarray],
     report: ParityReport,
     fused: bool = False,
+    lowering: str = "op",
 ) -> None:
     """Run the online loop on both implementations from ``state`` and record the differences.
+
+    ``lowering`` chooses the graphs (``vismem.runtime.bundle.DFT_LOWERINGS``).
 
     Each frame starts the reference from the graphs' current state, so the bounds measure what
     the graphs compute per frame. Left to run freely, two float32 implementations drift apart
@@ -162,7 +188,7 @@ def check_memory_loop(
     """
     reference = _reference(bundle, config, state)
     free_running = _reference(bundle, config, state)
-    engine = MemoryEngine(bundle, state)
+    engine = MemoryEngine(bundle, state, dft=lowering)
     for feature in features:
         x = torch.from_numpy(feature[0])
         _assign(reference, engine.state())
@@ -282,6 +308,8 @@ def run_parity(
     check_encoder(encoder, extractor, random_images + real_images, report)
     frames = pan_sequence(real_frames_bgr, loop_frames)
     features = np.stack([extractor.extract(frame) for frame in frames])
-    for fused in (False, True):
-        check_memory_loop(bundle, config, state, list(features), report, fused=fused)
+    report.matmul = ParityReport()
+    for lowering, loop_report in (("op", report), ("matmul", report.matmul)):
+        for fused in (False, True):
+            check_memory_loop(bundle, config, state, list(features), loop_report, fused, lowering)
     return report, features

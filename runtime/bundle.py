@@ -28,8 +28,13 @@ from vismem.runtime.state import MemoryState, load_state
 log = logging.getLogger(__name__)
 
 FORMAT = "vismem-bundle"
-FORMAT_VERSION = 4
-"""Version 4: graphs every onnxruntime from 1.16 loads (IR 8, no one-sided inverse DFT); the write
+FORMAT_VERSION = 5
+"""Version 5: the memory graphs in two DFT lowerings (``DFT_LOWERINGS``): ``read``, ``write`` and
+``step`` with the ONNX DFT operator in float64, and ``read_matmul``, ``write_matmul`` and
+``step_matmul`` with the DFTs as constant-matrix products in float32 for execution providers
+without DFT or float64; each graph entry names its ``lowering`` and ``dtype``, the portability
+block the tolerances of each lowering, the golden records both.
+Version 4: graphs every onnxruntime from 1.16 loads (IR 8, no one-sided inverse DFT); the write
 carries the usage as its complement 1 - u (``usage_complement``), exact where u rounds to 1; golden
 records for ``vismem check``. Version 3: the write graphs return only the cubes they change
 (``written_cubes``, ``written_spectra``), which the runtime puts back in place; the read returns
@@ -52,6 +57,29 @@ GOLDEN = "golden.npz"  # golden inputs and outputs for ``vismem check`` (vismem.
 IR_VERSION = 8
 OPSET = 18
 ONNXRUNTIME_TESTED = ("1.16.3", "1.32.0")
+
+
+#: The DFT lowerings of the memory graphs and the element type of their resident spectrum and norms.
+DFT_LOWERINGS = {"op": "float64", "matmul": "float32"}
+#: The memory graphs, each exported in every lowering.
+MEMORY_GRAPHS = ("read", "write", "step")
+#: The memory tensors that take the lowering's dtype (the rest are float32 or int64 in both).
+LOWERED_TENSORS = ("memory_spectrum", "memory_sqnorm", "written_spectra", "new_memory_sqnorm")
+_ELEMENT_TYPES = {"float64": "tensor(double)", "float32": "tensor(float)"}
+
+
+def graph_name(graph: str, lowering: str) -> str:
+    """The bundle's name of a memory graph in a lowering: 'read' (op), 'read_matmul' (matmul)."""
+    return graph if lowering == "op" else f"{graph}_{lowering}"
+
+
+def graph_lowering(name: str) -> tuple[str, str] | None:
+    """(memory graph, lowering) a bundle graph name stands for, or None for the other graphs."""
+    for lowering in DFT_LOWERINGS:
+        for graph in MEMORY_GRAPHS:
+            if graph_name(graph, lowering) == name:
+                return graph, lowering
+    return None
 
 
 def graph_signatures(score: str = "global") -> dict[str, tuple[tuple[str, ...], tuple[str, ...]]]:
@@ -94,7 +122,10 @@ def graph_signatures(score: str = "global") -> dict[str, tuple[tuple[str, ...], 
     return {"encoder": (("image",), ("feature",)), "read": read, "write": write, "step": step}
 
 
-REQUIRED_GRAPHS = ("encoder", "read", "write", "step")
+REQUIRED_GRAPHS = (
+    "encoder",
+    *(graph_name(graph, lowering) for lowering in DFT_LOWERINGS for graph in MEMORY_GRAPHS),
+)
 
 
 @dataclass(frozen=True)
@@ -126,9 +157,15 @@ def shape_text(shape: tuple | list | None) -> str:
 
 
 def tensor_specs(
-    input_size: tuple[int, int], feature_shape: tuple[int, int, int], size: int, cell_channels: int
+    input_size: tuple[int, int],
+    feature_shape: tuple[int, int, int],
+    size: int,
+    cell_channels: int,
+    lowering: str = "op",
 ) -> dict[str, TensorSpec]:
     """Every tensor a bundle's graphs exchange with the runtime, by name (one name, one meaning).
+
+    ``LOWERED_TENSORS`` take the element type of the graphs' DFT ``lowering``.
 
     ``input_size`` is (height, width); the memory's spectrum is (K, N, 2C) with K = h (w // 2 + 1)
     (``ResidentMemory``); the nearest-cell cells are (N, h w, c) with c = ``cell_channels``.
@@ -159,7 +196,11 @@ def tensor_specs(
         "write_weights": (single, (size,)),
         "written_cells": (single, (None, cells, cell_channels)),
     }
-    return {name: TensorSpec(name, kind, shape) for name, (kind, shape) in shapes.items()}
+    lowered = _ELEMENT_TYPES[DFT_LOWERINGS[lowering]]
+    return {
+        name: TensorSpec(name, lowered if name in LOWERED_TENSORS else kind, shape)
+        for name, (kind, shape) in shapes.items()
+    }
 
 
 REPRESENTATION = "rfft2-frequency-major"  # see vismem.runtime.state.ResidentMemory
@@ -195,6 +236,12 @@ class Portability:
     onnxruntime_newest: str
     tolerance: float  # a graph's float outputs on the golden inputs, relative
     sequence_tolerance: float  # the scores of the free-running golden sequence, relative
+    #: lowering -> (tolerance, sequence_tolerance) its memory graphs are held to.
+    lowering_tolerances: dict[str, tuple[float, float]]
+
+    def tolerances(self, lowering: str) -> tuple[float, float]:
+        """(tolerance, sequence_tolerance) for the memory graphs of ``lowering``."""
+        return self.lowering_tolerances[lowering]
 
 
 def release(version: str) -> tuple[int, ...]:
@@ -245,11 +292,13 @@ class Bundle:
     def graph_tensors(self, name: str) -> tuple[tuple[TensorSpec, ...], tuple[TensorSpec, ...]]:
         """The inputs and outputs graph ``name`` must have for this bundle, in order."""
         inputs, outputs = self.signatures[SAME_SIGNATURE.get(name, name)]
+        memory_graph = graph_lowering(name)
         specs = tensor_specs(
             (self.input.height, self.input.width),
             self.feature_shape,
             self.memory.size,
             self.memory.cell_channels,
+            memory_graph[1] if memory_graph else "op",
         )
         return tuple(specs[n] for n in inputs), tuple(specs[n] for n in outputs)
 
@@ -297,7 +346,10 @@ RESIZE_METHODS = (
     "INTER_NEAREST_EXACT",
 )
 #: Graphs the runtime may run besides REQUIRED_GRAPHS, and whose signature they share.
-SAME_SIGNATURE = {"encoder_int8": "encoder"}
+SAME_SIGNATURE = {
+    "encoder_int8": "encoder",
+    **{graph_name(graph, "matmul"): graph for graph in MEMORY_GRAPHS},
+}
 _SHA256 = re.compile(r"[0-9a-f]{64}")
 
 
@@ -493,7 +545,19 @@ def _portability_spec(portability: _Section) -> Portability:
         golden.number(key, 0.0, 1.0, low_open=True, high_open=True)
         for key in ("tolerance", "sequence_tolerance")
     ]
-    return Portability(portability.integer("ir_version", 1, MAX_IR_VERSION), *tested, *tolerances)
+    lowerings = portability.section("lowerings", tuple(DFT_LOWERINGS))
+    lowering_tolerances = {}
+    for lowering, dtype in DFT_LOWERINGS.items():
+        entry = lowerings.section(lowering, ("dtype", "tolerance", "sequence_tolerance"), ("parity",))
+        entry.string("dtype", (dtype,))
+        entry.typed("parity", dict, "a JSON object")
+        lowering_tolerances[lowering] = tuple(
+            entry.number(key, 0.0, 1.0, low_open=True, high_open=True)
+            for key in ("tolerance", "sequence_tolerance")
+        )
+    return Portability(
+        portability.integer("ir_version", 1, MAX_IR_VERSION), *tested, *tolerances, lowering_tolerances
+    )
 
 
 def _check_graphs(graphs: _Section, score: str, where: str) -> None:
@@ -512,8 +576,13 @@ def _check_graphs(graphs: _Section, score: str, where: str) -> None:
                 if key in entry:
                     entry.strings(key)
             continue
-        entry = _Section(graphs.value[name], graph, ("file", "inputs", "outputs"), ("operators",))
+        memory_graph = graph_lowering(name)
+        lowered = ("lowering", "dtype") if memory_graph else ()
+        entry = _Section(graphs.value[name], graph, ("file", "inputs", "outputs", *lowered), ("operators",))
         entry.typed("operators", dict, "a JSON object")
+        if memory_graph:
+            entry.string("lowering", (memory_graph[1],))
+            entry.string("dtype", (DFT_LOWERINGS[memory_graph[1]],))
         if (entry.strings("inputs"), entry.strings("outputs")) != expected:
             raise BundleError(
                 f"{graph}: has inputs {entry.value['inputs']} and outputs {entry.value['outputs']}, "
@@ -590,7 +659,7 @@ def parse_manifest(
     _check_graphs(top.section("graphs", strict=False), memory_config.score, where)
     _check_files(top.section("files", strict=False))
     portability = _portability_spec(
-        top.section("portability", ("ir_version", "onnxruntime_tested", "golden"))
+        top.section("portability", ("ir_version", "onnxruntime_tested", "golden", "lowerings"))
     )
     return input_spec, feature_shape, memory_config, event_threshold, portability
 

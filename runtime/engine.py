@@ -10,6 +10,11 @@ whole memory (``ResidentMemory.apply_write``). The canonical spatial state is pr
 when asked for (checkpoints, exit). With a CUDA or TensorRT provider, onnxruntime copies the
 memory to the device for each graph run.
 
+Each memory graph comes in two DFT lowerings (``vismem.runtime.bundle.DFT_LOWERINGS``): ``op``
+(the ONNX DFT operator, float64 similarities) and ``matmul`` (constant DFT matrices, float32 end
+to end). ``resolve_lowering`` picks ``op`` on the CPU execution provider and ``matmul`` on every
+other, which has no DFT kernel (CUDA, TensorRT) or no float64 (OpenVINO).
+
 The reading and writing rates are scalar inputs of the graphs (bundle format 2): they start at
 the manifest's values and can be changed between frames (``MemoryEngine.reading_rate`` /
 ``writing_rate``, e.g. by a MAVLink PARAM_SET) without reloading anything.
@@ -24,7 +29,7 @@ import numpy as np
 import onnxruntime as ort
 
 from vismem.core.errors import BundleError, VismemError
-from vismem.runtime.bundle import Bundle, shape_text
+from vismem.runtime.bundle import DFT_LOWERINGS, MEMORY_GRAPHS, Bundle, graph_name, shape_text
 from vismem.runtime.state import MemoryState, ResidentMemory, from_resident, to_resident
 
 log = logging.getLogger(__name__)
@@ -34,7 +39,23 @@ PROVIDER_ALIASES = {
     "cpu": "CPUExecutionProvider",
     "cuda": "CUDAExecutionProvider",
     "tensorrt": "TensorrtExecutionProvider",
+    "openvino": "OpenVINOExecutionProvider",
 }
+#: Options each provider is created with (OpenVINO on the companion computer's CPU, in float32).
+PROVIDER_OPTIONS = {"OpenVINOExecutionProvider": {"device_type": "CPU"}}
+#: ``--dft`` choices: a lowering, or ``auto`` (``resolve_lowering``).
+DFT_CHOICES = (*DFT_LOWERINGS, "auto")
+
+
+def resolve_lowering(dft: str | None, providers: list[str]) -> str:
+    """The memory graphs' DFT lowering: as asked, or for ``auto`` (the default) the DFT-op graphs on
+    the CPU execution provider and the matmul graphs on any other first provider."""
+    dft = dft or "auto"
+    if dft not in DFT_CHOICES:
+        raise VismemError(f"unknown DFT lowering {dft!r}; choose from {', '.join(DFT_CHOICES)}")
+    if dft != "auto":
+        return dft
+    return "op" if providers[0] == "CPUExecutionProvider" else "matmul"
 
 
 def resolve_providers(requested: list[str] | None) -> list[str]:
@@ -120,10 +141,46 @@ def session_options(threads: int | None) -> ort.SessionOptions:
     return options
 
 
+def _with_options(providers: list[str]) -> list:
+    return [(name, PROVIDER_OPTIONS[name]) if name in PROVIDER_OPTIONS else name for name in providers]
+
+
+@dataclass(frozen=True)
+class PlacedSession:
+    """A session and where its nodes run: ``placement`` names the provider(s) onnxruntime assigned."""
+
+    session: ort.InferenceSession
+    placement: str  # "all nodes on X", or "split between X and CPUExecutionProvider"
+
+
+def open_placed_session(path, providers: list[str], threads: int | None) -> PlacedSession:
+    """A session, first with CPU fallback disabled when the first provider is not the CPU.
+
+    ``get_providers()`` lists a provider even when it took no node; a session that cannot be
+    created without the CPU proves a split, one that can proves every node is on the first
+    provider (onnxruntime's ``session.disable_cpu_ep_fallback``).
+    """
+    primary = providers[0]
+    if primary != "CPUExecutionProvider":
+        strict = session_options(threads)
+        strict.add_session_config_entry("session.disable_cpu_ep_fallback", "1")
+        try:
+            session = ort.InferenceSession(str(path), sess_options=strict, providers=_with_options([primary]))
+            return PlacedSession(session, f"all nodes on {primary}")
+        except Exception:  # noqa: BLE001 - a node onnxruntime gives the CPU: open it with fallback below
+            pass
+    session = open_session(path, providers, threads)
+    if primary == "CPUExecutionProvider":
+        return PlacedSession(session, "all nodes on CPUExecutionProvider")
+    return PlacedSession(session, f"split between {session.get_providers()[0]} and CPUExecutionProvider")
+
+
 def open_session(path, providers: list[str], threads: int | None) -> ort.InferenceSession:
     """An InferenceSession, with onnxruntime's load errors turned into one line naming the file."""
     try:
-        return ort.InferenceSession(str(path), sess_options=session_options(threads), providers=providers)
+        return ort.InferenceSession(
+            str(path), sess_options=session_options(threads), providers=_with_options(providers)
+        )
     except Exception as error:  # onnxruntime raises its own exception types
         detail = " ".join(str(error).split())[:200]
         raise BundleError(f"{path}: onnxruntime cannot load this graph ({detail})") from None
@@ -169,8 +226,8 @@ class ReadResult:
 
 
 class MemoryEngine:
-    """The bundle's read, write and step graphs over a memory state held in host arrays onnxruntime
-    reads in place."""
+    """The bundle's read, write and step graphs in one DFT lowering (``dft``: op, matmul or auto) over a
+    memory state held in host arrays onnxruntime reads in place."""
 
     def __init__(
         self,
@@ -178,20 +235,27 @@ class MemoryEngine:
         state: MemoryState,
         providers: list[str] | None = None,
         threads: int | None = None,
+        dft: str | None = None,
     ) -> None:
         self.bundle = bundle
         self.providers = resolve_providers(providers)
+        self.lowering = resolve_lowering(dft, self.providers)
+        self._dtype = np.dtype(DFT_LOWERINGS[self.lowering])
         self._signatures = bundle.signatures  # built once: _run looks them up every frame
         self.device = (
             "cuda" if self.providers[0] in ("CUDAExecutionProvider", "TensorrtExecutionProvider") else "cpu"
         )
-        self.read_session = open_session(bundle.graph_path("read"), self.providers, threads)
-        self.write_session = open_session(bundle.graph_path("write"), self.providers, threads)
-        self.step_session = open_session(bundle.graph_path("step"), self.providers, threads)
-        self._check_signature("read", self.read_session)
-        self._check_signature("write", self.write_session)
-        self._check_signature("step", self.step_session)
-        self._sessions = {"read": self.read_session, "write": self.write_session, "step": self.step_session}
+        #: Graph file name (read, read_matmul, ...) -> where its nodes run, for the start-up output.
+        self.placement: dict[str, str] = {}
+        self._sessions: dict[str, ort.InferenceSession] = {}
+        for graph in MEMORY_GRAPHS:
+            name = graph_name(graph, self.lowering)
+            placed = open_placed_session(bundle.graph_path(name), self.providers, threads)
+            check_graph(bundle, name, placed.session)
+            self._sessions[graph], self.placement[name] = placed.session, placed.placement
+        self.read_session, self.write_session, self.step_session = (
+            self._sessions[graph] for graph in MEMORY_GRAPHS
+        )
         self._projection = bundle.cell_projection()
         self._resident: ResidentMemory | None = None
         self._initial: ResidentMemory | None = None  # the bundle's initial memory, once keep_initial ran
@@ -228,9 +292,6 @@ class MemoryEngine:
         self._bound[name] = self._ortvalue(np.array(rate32, dtype=np.float32), "cpu")
         return float(rate32)
 
-    def _check_signature(self, name: str, session: ort.InferenceSession) -> None:
-        check_graph(self.bundle, name, session)
-
     def _ortvalue(self, array: np.ndarray, device: str | None = None) -> ort.OrtValue:
         return ort.OrtValue.ortvalue_from_numpy(np.ascontiguousarray(array), device or self.device, 0)
 
@@ -239,7 +300,7 @@ class MemoryEngine:
         self.bundle.check_state(state, "memory state")
         if not state.is_finite():
             raise VismemError("refusing to load a memory state with non-finite values")
-        resident = to_resident(state, self._projection)
+        resident = to_resident(state, self._projection, self._dtype)
         arrays = {
             "memory_spectrum": resident.spectrum,
             "memory_sqnorm": resident.sqnorm,
@@ -255,7 +316,7 @@ class MemoryEngine:
         """Load the bundle's initial memory once and keep it in RAM in the graphs' resident form
         (as much RAM again as the memory), so that ``reset`` costs a copy."""
         if self._initial is None:
-            self._initial = to_resident(self.bundle.initial_state(), self._projection)
+            self._initial = to_resident(self.bundle.initial_state(), self._projection, self._dtype)
 
     def reset(self) -> None:
         """Refill the memory in place with the bundle's initial memory (MAV_CMD_USER_1): a copy of

@@ -7,7 +7,10 @@ outputs within a relative tolerance of their scale (``TOLERANCE`` for each graph
 inputs, ``SEQUENCE_TOLERANCE`` for the scores of the free-running sequence), integer outputs
 (argmax shifts of the cubes that take part in the read-out, the cubes a write rewrites) equal.
 It is the first command to run on a drone after copying a bundle: a device that passes computes
-what the export computed.
+what the export computed. The memory graphs are recorded in every DFT lowering (keys named by
+the bundle's graph, ``read/...`` and ``read_matmul/...``); a check runs the lowering its
+execution provider would run (``vismem.runtime.engine.resolve_lowering``), held to that
+lowering's tolerances from the manifest.
 """
 
 from __future__ import annotations
@@ -19,8 +22,8 @@ import numpy as np
 import onnxruntime as ort
 
 from vismem.core.errors import BundleError
-from vismem.runtime.bundle import GOLDEN, NEGLIGIBLE_WEIGHT, Bundle
-from vismem.runtime.engine import MemoryEngine
+from vismem.runtime.bundle import DFT_LOWERINGS, GOLDEN, MEMORY_GRAPHS, NEGLIGIBLE_WEIGHT, Bundle, graph_name
+from vismem.runtime.engine import MemoryEngine, resolve_lowering, resolve_providers
 from vismem.runtime.inference import FeatureExtractor
 
 #: Relative deviation (max |got - recorded| / max |recorded|) a device may show on a graph's float
@@ -31,6 +34,16 @@ TOLERANCE = 1e-5
 #: compete, as the float64 equations do under 1e-7 feature noise (1.3e-4 on bikes.mp4); measured
 #: 2.1e-5 between onnxruntime 1.16-1.18 and 1.32, far below the 1e-3 an event could notice.
 SEQUENCE_TOLERANCE = 1e-4
+#: The float32 matmul lowering, run by another execution provider than the one that recorded it
+#: (OpenVINO vs the CPU provider measured: see docs/results.md), on recorded inputs and over the
+#: free-running sequence.
+MATMUL_TOLERANCE = 1e-4
+MATMUL_SEQUENCE_TOLERANCE = 1e-3
+#: lowering -> (tolerance, sequence_tolerance), written into the manifest's portability block.
+LOWERING_TOLERANCES = {
+    "op": (TOLERANCE, SEQUENCE_TOLERANCE),
+    "matmul": (MATMUL_TOLERANCE, MATMUL_SEQUENCE_TOLERANCE),
+}
 #: Too large to keep (every cube of a dense first write): checked through the norms they give
 #: (``new_memory_sqnorm``) and the frames after them.
 UNRECORDED = ("written_spectra", "written_cells")
@@ -45,12 +58,13 @@ def record(bundle: Bundle, frame_bgr: np.ndarray, features: np.ndarray) -> dict[
     extractor = FeatureExtractor(bundle)
     image = extractor.preprocess(frame_bgr).copy()
     arrays = {"image": image, "encoder/feature": extractor.encode(image), "features": features}
-    arrays.update(_memory_outputs(bundle, features))
+    for lowering in DFT_LOWERINGS:
+        arrays.update(_memory_outputs(bundle, features, lowering=lowering))
     return arrays
 
 
 def _memory_outputs(
-    bundle: Bundle, features: np.ndarray, providers: list[str] | None = None
+    bundle: Bundle, features: np.ndarray, providers: list[str] | None = None, lowering: str = "op"
 ) -> dict[str, np.ndarray]:
     """Single read and write shots from the initial memory, then the free-running online sequence.
 
@@ -58,12 +72,12 @@ def _memory_outputs(
     cubes in the read-out): where two cubes compete the addressing weights move 10^2 times more
     than the scores. The single write shot checks the written cubes exactly.
     """
-    engine = MemoryEngine(bundle, bundle.initial_state(), providers)
+    engine = MemoryEngine(bundle, bundle.initial_state(), providers, dft=lowering)
     outputs: dict[str, np.ndarray] = {}
     for graph in ("read", "write"):  # single shots from the initial memory
         for name, value in engine.run_graph(graph, features[0]).items():
             if name not in UNRECORDED:
-                outputs[f"{graph}/{name}"] = value
+                outputs[f"{graph_name(graph, lowering)}/{name}"] = value
     steps: dict[str, list[np.ndarray]] = {"score": [], "score_map": [], "shifts": []}
     for feature in features:
         read = engine.observe(feature)
@@ -71,7 +85,8 @@ def _memory_outputs(
         steps["score_map"].append(read.score_map)
         # Shifts matter only for the cubes in the read-out; elsewhere a near-tie may go either way.
         steps["shifts"].append(np.where((read.weights > NEGLIGIBLE_WEIGHT)[:, None], read.shifts, -1))
-    outputs.update({f"step/{name}": np.stack(values) for name, values in steps.items()})
+    step = graph_name("step", lowering)
+    outputs.update({f"{step}/{name}": np.stack(values) for name, values in steps.items()})
     return outputs
 
 
@@ -84,6 +99,7 @@ class CheckReport:
     mismatches: list[str] = field(default_factory=list)  # integer outputs that differ
     versions: dict[str, str] = field(default_factory=dict)
     providers: list[str] = field(default_factory=list)
+    lowering: str = "op"  # the memory graphs' DFT lowering that was checked
 
     @property
     def failures(self) -> list[str]:
@@ -118,12 +134,19 @@ def check(
     providers: list[str] | None = None,
     tolerance: float | None = None,
     sequence_tolerance: float | None = None,
+    dft: str | None = None,
 ) -> CheckReport:
-    """Reproduce the bundle's golden records here, to the tolerances its manifest records unless given."""
-    tolerance = bundle.portability.tolerance if tolerance is None else tolerance
-    sequence_tolerance = (
-        bundle.portability.sequence_tolerance if sequence_tolerance is None else sequence_tolerance
-    )
+    """Reproduce the bundle's golden records here, to the tolerances its manifest records unless given.
+
+    The encoder and the memory graphs of one lowering (``dft``: op, matmul or auto) are checked.
+    """
+    lowering = resolve_lowering(dft, resolve_providers(providers))
+    memory_tolerance, memory_sequence_tolerance = bundle.portability.tolerances(lowering)
+    limits = {
+        "encoder": bundle.portability.tolerance if tolerance is None else tolerance,
+        "graph": memory_tolerance if tolerance is None else tolerance,
+        "sequence": memory_sequence_tolerance if sequence_tolerance is None else sequence_tolerance,
+    }
     path = bundle.path / GOLDEN
     try:
         with np.load(path, allow_pickle=False) as archive:
@@ -133,26 +156,38 @@ def check(
     extractor = FeatureExtractor(bundle, providers)
     got = {
         "encoder/feature": extractor.encode(golden["image"]),
-        **_memory_outputs(bundle, golden["features"], providers),
+        **_memory_outputs(bundle, golden["features"], providers, lowering),
     }
-    report = CheckReport(versions=software_versions(), providers=extractor.providers)
+    checked = {"encoder", *(graph_name(graph, lowering) for graph in MEMORY_GRAPHS)}
+    report = CheckReport(versions=software_versions(), providers=extractor.providers, lowering=lowering)
     for name, expected in sorted(golden.items()):
-        if name in ("image", "features"):
+        graph = name.split("/")[0]
+        if name in ("image", "features") or graph not in checked:
             continue
-        actual = got.get(name)
-        if actual is None or actual.shape != expected.shape:
-            report.mismatches.append(
-                f"{name}: shape {None if actual is None else actual.shape}, recorded {expected.shape}"
+        _compare(report, name, got.get(name), expected)
+        if name in report.deviations:
+            kind = (
+                "encoder"
+                if graph == "encoder"
+                else "sequence"
+                if graph == graph_name("step", lowering)
+                else "graph"
             )
-        elif expected.dtype.kind in "biu":
-            if not np.array_equal(actual, expected):
-                report.mismatches.append(
-                    f"{name}: {int(np.sum(actual != expected))} of {expected.size} values differ"
-                )
-        else:
-            scale = max(float(np.abs(expected).max(initial=0.0)), 1e-12)
-            report.deviations[name] = float(
-                np.abs(actual.astype(np.float64) - expected).max(initial=0.0) / scale
-            )
-            report.limits[name] = sequence_tolerance if name.startswith("step/") else tolerance
+            report.limits[name] = limits[kind]
     return report
+
+
+def _compare(report: CheckReport, name: str, actual: np.ndarray | None, expected: np.ndarray) -> None:
+    """One recorded output: integers equal, floats as their deviation relative to their scale."""
+    if actual is None or actual.shape != expected.shape:
+        report.mismatches.append(
+            f"{name}: shape {None if actual is None else actual.shape}, recorded {expected.shape}"
+        )
+    elif expected.dtype.kind in "biu":
+        if not np.array_equal(actual, expected):
+            report.mismatches.append(
+                f"{name}: {int(np.sum(actual != expected))} of {expected.size} values differ"
+            )
+    else:
+        scale = max(float(np.abs(expected).max(initial=0.0)), 1e-12)
+        report.deviations[name] = float(np.abs(actual.astype(np.float64) - expected).max(initial=0.0) / scale)

@@ -12,7 +12,7 @@ import numpy as np
 
 from vismem.core.errors import BundleError
 from vismem.runtime.bundle import Bundle
-from vismem.runtime.engine import check_graph, open_session, resolve_providers
+from vismem.runtime.engine import check_graph, open_placed_session, resolve_providers
 from vismem.runtime.preprocess import Preprocessor
 
 
@@ -39,7 +39,8 @@ class FeatureExtractor:
             raise BundleError(
                 f"{bundle.path}: has no INT8 encoder; export it with 'vismem export --int8 --calibration SRC'"
             )
-        self.session = open_session(bundle.graph_path(graph), self.providers, threads)
+        placed = open_placed_session(bundle.graph_path(graph), self.providers, threads)
+        self.session, self.placement = placed.session, placed.placement  # where its nodes run
         check_graph(bundle, graph, self.session)  # image (1, 3, H, W) -> feature (1, C, h, w), float32
 
     def preprocess(self, image_bgr: np.ndarray) -> np.ndarray:

@@ -297,12 +297,13 @@ def _read_extra(raw: np.ndarray, path: Path) -> dict[str, Any]:
 class ResidentMemory:
     """The memory as the graphs hold it between frames.
 
-    ``spectrum`` (K, N, 2C) float64 with K = h * (w // 2 + 1) (the similarities are taken in
+    ``spectrum`` (K, N, 2C) in the graphs' lowering's dtype (float64 for the DFT-op graphs, float32
+    for the matmul graphs an accelerator runs whole), with K = h * (w // 2 + 1) (the similarities are taken in
     float64, and a float64 resident memory saves them a cast of the whole memory every frame;
     on disk the state is float32): ``spectrum[k, i, c]`` and
     ``spectrum[k, i, C + c]`` are the real and imaginary parts of rfft2(M_i,c) at frequency k
     (row-major over h, w // 2 + 1). With frequency first, both memory contractions of a read
-    are batched matrix products. ``sqnorm`` (N,) float64 holds ||M_i||^2, updated by the write
+    are batched matrix products. ``sqnorm`` (N,), in the same dtype, holds ||M_i||^2, updated by the write
     graph's float64 recurrence and recomputed here at every conversion. ``usage_complement`` (N,) is
     1 - u as in MemoryState.
     ``cells`` (N, h*w, c), only for the nearest-cell score: every memory cell (a C-vector)
@@ -353,8 +354,10 @@ class ResidentMemory:
         self.usage_complement[...] = usage_complement
 
 
-def to_resident(state: MemoryState, projection: np.ndarray | None = None) -> ResidentMemory:
-    """Canonical spatial state -> the graphs' Fourier-resident form (computed in float64).
+def to_resident(
+    state: MemoryState, projection: np.ndarray | None = None, dtype: np.dtype | type = np.float64
+) -> ResidentMemory:
+    """Canonical spatial state -> the graphs' Fourier-resident form (computed in float64, kept in ``dtype``).
 
     With the nearest-cell score's ``projection`` (C, c), also the memory's projected cells.
     """
@@ -369,8 +372,8 @@ def to_resident(state: MemoryState, projection: np.ndarray | None = None) -> Res
             memory.reshape(size, channels, -1).transpose(0, 2, 1) @ projection, dtype=np.float32
         )
     return ResidentMemory(
-        spectrum=np.ascontiguousarray(packed),
-        sqnorm=sqnorm,
+        spectrum=np.ascontiguousarray(packed, dtype=dtype),
+        sqnorm=np.ascontiguousarray(sqnorm, dtype=dtype),
         usage_complement=state.usage_complement.copy(),
         cells=cells,
     )

@@ -61,9 +61,17 @@ def test_default_bundle_contents(default_bundle: Path) -> None:
         "manifest.json",
         "memory.npz",
         "read.onnx",
+        "read_matmul.onnx",
         "step.onnx",
+        "step_matmul.onnx",
         "write.onnx",
+        "write_matmul.onnx",
     ]
+    for name in ("read", "write", "step"):  # both DFT lowerings, listed with their dtype
+        assert manifest["graphs"][name]["lowering"] == "op" and manifest["graphs"][name]["dtype"] == "float64"
+        matmul = manifest["graphs"][f"{name}_matmul"]
+        assert matmul["lowering"] == "matmul" and matmul["dtype"] == "float32"
+        assert "DFT" not in matmul["operators"] and matmul["operators"]["MatMul"] >= 1
     assert manifest["backbone"]["name"] == "efficientnet_lite0"
     assert manifest["input"] == {
         **manifest["input"],
@@ -133,6 +141,9 @@ def test_default_bundle_parity_report(default_bundle: Path) -> None:
     assert report["score_max_abs_diff"] <= 1e-4
     assert report["memory_max_rel_error"] <= 1e-3
     assert report["shift_mismatches"] == 0
+    matmul = report["matmul"]  # the float32 lowering, held to the same bounds
+    assert matmul["loop_frames"] == 100 and matmul["shift_mismatches"] == 0
+    assert matmul["score_max_abs_diff"] <= 1e-4 and matmul["memory_max_rel_error"] <= 1e-3
 
 
 def test_canonical_state_round_trip_through_the_runtime(default_bundle: Path) -> None:

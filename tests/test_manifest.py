@@ -100,7 +100,7 @@ def _open(folder: Path) -> None:
         ("graphs/read", ["read.onnx"], "graph 'read'"),
         ("memory/size", 1.5, "size"),
         ("memory/score/cells", 17, "cells"),  # more than the 4 x 4 feature has
-        ("format_version", 4.0, "format version"),
+        ("format_version", 5.0, "format version"),
     ],
 )
 def test_the_reported_manifest_faults_are_one_line_at_load(
@@ -268,7 +268,8 @@ SECTIONS = (
     "graphs/write",
     "graphs/step",
 )
-GRAPHS = ("encoder", "read", "write", "step")
+GRAPHS = ("encoder", "read", "write", "step", "read_matmul", "write_matmul", "step_matmul")
+LOWERED_GRAPHS = GRAPHS[1:]
 TYPE_SWAPS = ("5", None, True, [], {}, [[0.5], [0.5], [0.5]])
 
 
@@ -290,7 +291,13 @@ def _candidates(manifest: dict[str, Any]) -> list[tuple[str, str, Any]]:
         add(path, [1e300] * 3, [-1.0] * 3, [0.0, 0.5, 0.5] if path == "input/std" else [7.0] * 3)
     for path in ENUMS:
         add(path, 3, None, [], "", "INTER_MAX" if path == "input/resize" else "something-else")
-    add("format_version", 3, 5, "4", 4.0, None, True)
+    add("format_version", 4, 6, "5", 5.0, None, True)
+    for graph in LOWERED_GRAPHS:  # the lowering and dtype a memory graph declares are its own
+        add(f"graphs/{graph}/lowering", None, "fft", "op" if graph.endswith("_matmul") else "matmul")
+        add(f"graphs/{graph}/dtype", None, "float16", "float64" if graph.endswith("_matmul") else "float32")
+    for lowering in ("op", "matmul"):
+        add(f"portability/lowerings/{lowering}/tolerance", None, "1e-5", NAN, 0.0, 1.0, -1e-5)
+        add(f"portability/lowerings/{lowering}/dtype", None, "float16")
     add("memory/usage", "true", 1, None, [])
     add("portability/onnxruntime_tested", ["1.16.3"], "1.16.3", [1, 2], None, ["a", "b"], [])
     for path in SECTIONS:
@@ -321,6 +328,13 @@ def _candidates(manifest: dict[str, Any]) -> list[tuple[str, str, Any]]:
         "memory/usage",
         "portability/onnxruntime_tested",
         *(f"graphs/{graph}/{key}" for graph in GRAPHS for key in ("file", "inputs", "outputs")),
+        *(f"graphs/{graph}/{key}" for graph in LOWERED_GRAPHS for key in ("lowering", "dtype")),
+        "portability/lowerings",
+        *(
+            f"portability/lowerings/{lowering}/{key}"
+            for lowering in ("op", "matmul")
+            for key in ("dtype", "tolerance", "sequence_tolerance")
+        ),
         "files/read.onnx",
     ]
     out.extend((f"{path} deleted", path, _DELETE) for path in required)

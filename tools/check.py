@@ -15,6 +15,7 @@ import sys
 from vismem.runtime.bundle import load_bundle
 from vismem.runtime.golden import check
 from vismem.tools.cli import NumberRange, OneLineParser
+from vismem.tools.run import add_dft_argument
 
 #: A relative deviation: more than nothing, less than all.
 TOLERANCE = NumberRange(float, 0, 1, open_low=True, open_high=True)
@@ -27,8 +28,9 @@ def build_parser(prog: str | None = None) -> argparse.ArgumentParser:
         "--provider",
         action="append",
         metavar="EP",
-        help="execution provider: cpu (default), cuda, tensorrt; repeat to list fallbacks",
+        help="execution provider: cpu (default), openvino, cuda, tensorrt; repeat to list fallbacks",
     )
+    add_dft_argument(parser)
     parser.add_argument(
         "--tolerance",
         type=TOLERANCE,
@@ -48,7 +50,7 @@ def build_parser(prog: str | None = None) -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None, prog: str | None = None) -> int:
     args = build_parser(prog).parse_args(argv)
     bundle = load_bundle(args.bundle)
-    report = check(bundle, args.provider, args.tolerance, args.sequence_tolerance)
+    report = check(bundle, args.provider, args.tolerance, args.sequence_tolerance, args.dft)
     if args.json:
         print(
             json.dumps(
@@ -60,12 +62,15 @@ def main(argv: list[str] | None = None, prog: str | None = None) -> int:
                     "failures": report.failures,
                     "versions": report.versions,
                     "providers": report.providers,
+                    "lowering": report.lowering,
                 }
             )
         )
         return 0 if report.passed else 1
     versions = ", ".join(f"{name} {value}" for name, value in report.versions.items())
-    print(f"{bundle.path}: {versions}; providers {', '.join(report.providers)}")
+    print(
+        f"{bundle.path}: {versions}; providers {', '.join(report.providers)}; {report.lowering} DFT lowering"
+    )
     worst = sorted(report.deviations.items(), key=lambda item: -item[1])[:3]
     print("largest deviations: " + ", ".join(f"{name} {value:.1e}" for name, value in worst))
     for failure in report.failures:

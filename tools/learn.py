@@ -31,6 +31,7 @@ from vismem.runtime.learning import EpochResult, encode_frames, short_term_learn
 from vismem.runtime.persistence import StateStore
 from vismem.runtime.state import MemoryState, save_state
 from vismem.tools.cli import OneLineParser, positive_int, thread_count
+from vismem.tools.run import add_dft_argument, placement_line
 
 
 def parse_frames(text: str) -> tuple[int, int | None]:
@@ -114,6 +115,7 @@ def build_parser(prog: str | None = None) -> argparse.ArgumentParser:
         help=f"execution provider ({', '.join(sorted(PROVIDER_ALIASES))}), repeatable, in priority order "
         "(default cpu; CPU is always the fallback)",
     )
+    add_dft_argument(parser)
     parser.add_argument(
         "--quiet", action="store_true", help="no progress bars or per-epoch lines: only the summary"
     )
@@ -185,7 +187,8 @@ def main(argv: list[str] | None = None, prog: str | None = None) -> int:
     say(start_note)
 
     extractor = FeatureExtractor(bundle, args.provider, args.threads)
-    memory = MemoryEngine(bundle, state, args.provider, args.threads)
+    memory = MemoryEngine(bundle, state, args.provider, args.threads, args.dft)
+    say(placement_line(extractor, memory))
     encode_start = time.perf_counter()
     features = encode_frames(
         bundle,

@@ -13,7 +13,7 @@ from vismem.core.errors import VismemError
 from vismem.core.memory_config import PAPER_SCORE, SCORE_MODES
 from vismem.core.sources import open_source
 from vismem.runtime.bundle import load_bundle
-from vismem.runtime.engine import MemoryEngine
+from vismem.runtime.engine import DFT_CHOICES, MemoryEngine
 from vismem.runtime.loop import LoopOptions, OnlineLoop
 from vismem.runtime.mavlink_params import EXTRA_KEY, LiveParameters
 from vismem.runtime.outputs import format_summary
@@ -121,8 +121,9 @@ def add_run_arguments(parser: argparse.ArgumentParser) -> None:
         "--provider",
         action="append",
         metavar="EP",
-        help="execution provider: cpu (default), cuda, tensorrt; repeat to list fallbacks",
+        help="execution provider: cpu (default), openvino, cuda, tensorrt; repeat to list fallbacks",
     )
+    add_dft_argument(parser)
     parser.add_argument(
         "--threads", type=thread_count, default=None, help="onnxruntime threads (default: all cores)"
     )
@@ -308,6 +309,25 @@ class RunOutcome:
         return 1 if self.not_saved else 0
 
 
+def add_dft_argument(parser: argparse.ArgumentParser) -> None:
+    """``--dft op|matmul|auto``: the memory graphs' DFT lowering (``engine.resolve_lowering``)."""
+    parser.add_argument(
+        "--dft",
+        choices=DFT_CHOICES,
+        default="auto",
+        help="DFT lowering of the memory graphs: op (ONNX DFT, float64), matmul (constant DFT matrices, "
+        "float32), auto (default: op on the CPU provider, matmul on any other)",
+    )
+
+
+def placement_line(extractor, memory: MemoryEngine) -> str:
+    """Which lowering the memory graphs use and where each graph's nodes run (checked, not assumed)."""
+    graphs = {"encoder": extractor.placement, **memory.placement}
+    return f"graphs ({memory.lowering} DFT lowering): " + "; ".join(
+        f"{name} {placement}" for name, placement in graphs.items()
+    )
+
+
 def run_session(args: argparse.Namespace, source_spec: str, out=print) -> RunOutcome:
     """Resume the memory, run the loop over the source, checkpoint, print the summary, and say which
     outputs were saved and what was lost (the exit status of ``vismem run``). A failing output
@@ -317,10 +337,11 @@ def run_session(args: argparse.Namespace, source_spec: str, out=print) -> RunOut
     link_options = mavlink_options(args)  # a bad URL or key fails here, before the camera opens
     source = open_source(source_spec, wait_for_source=getattr(args, "wait_for_source", 0.0))
     store, state = _resume(bundle, args.state, out)
-    memory = MemoryEngine(bundle, state, args.provider, args.threads)
+    memory = MemoryEngine(bundle, state, args.provider, args.threads, args.dft)
     # The MAVLink receiver feeds the vehicle's position and clock; without a link nothing is geotagged.
     vehicle = VehicleState(max_age_s=getattr(args, "geotag_max_age", 1.0)) if link_options else None
     loop = OnlineLoop(bundle, memory, options, args.provider, args.threads, vehicle=vehicle)
+    out(placement_line(loop.extractor, memory))
     params = live_parameters(loop, args, state.extra, out)
     link = start_mavlink(loop, params, link_options, out)
     checkpointer = (
