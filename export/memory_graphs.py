@@ -48,7 +48,7 @@ from vismem.models.memory import (
     sharpened_softmax,
     usage_corrected,
 )
-from vismem.runtime.bundle import DFT_LOWERINGS, NEGLIGIBLE_WEIGHT
+from vismem.runtime.bundle import DFT_LOWERINGS, NEGLIGIBLE_WEIGHT, RATE_SHAPES
 
 #: The torch dtype each lowering takes the similarities and the resident spectrum in.
 LOWERING_DTYPES = {"op": SIMILARITY_DTYPE, "matmul": torch.float32}
@@ -440,6 +440,6 @@ def example_inputs(
             LOWERING_DTYPES[lowering]
         ),
         "usage_complement": 1.0 - torch.rand(size, generator=generator) * 0.5,
-        "reading_rate": torch.tensor(float(reading_rate), dtype=torch.float32),
-        "writing_rate": torch.tensor(float(writing_rate), dtype=torch.float32),
+        "reading_rate": torch.tensor(float(reading_rate), dtype=torch.float32).reshape(RATE_SHAPES[lowering]),
+        "writing_rate": torch.tensor(float(writing_rate), dtype=torch.float32).reshape(RATE_SHAPES[lowering]),
     }

@@ -66,6 +66,9 @@ MEMORY_GRAPHS = ("read", "write", "step")
 #: The memory tensors that take the lowering's dtype (the rest are float32 or int64 in both).
 LOWERED_TENSORS = ("memory_spectrum", "memory_sqnorm", "written_spectra", "new_memory_sqnorm")
 _ELEMENT_TYPES = {"float64": "tensor(double)", "float32": "tensor(float)"}
+#: The rates' shape per lowering: OpenVINO's CPU plugin refuses a 0-d graph input (onnxruntime-openvino
+#: 1.24 hands it over as shape (1,)), so the matmul graphs take them as (1,).
+RATE_SHAPES = {"op": (), "matmul": (1,)}
 
 
 def graph_name(graph: str, lowering: str) -> str:
@@ -197,6 +200,7 @@ def tensor_specs(
         "written_cells": (single, (None, cells, cell_channels)),
     }
     lowered = _ELEMENT_TYPES[DFT_LOWERINGS[lowering]]
+    shapes.update({rate: (single, RATE_SHAPES[lowering]) for rate in ("reading_rate", "writing_rate")})
     return {
         name: TensorSpec(name, lowered if name in LOWERED_TENSORS else kind, shape)
         for name, (kind, shape) in shapes.items()

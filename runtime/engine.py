@@ -29,7 +29,7 @@ import numpy as np
 import onnxruntime as ort
 
 from vismem.core.errors import BundleError, VismemError
-from vismem.runtime.bundle import DFT_LOWERINGS, MEMORY_GRAPHS, Bundle, graph_name, shape_text
+from vismem.runtime.bundle import DFT_LOWERINGS, MEMORY_GRAPHS, RATE_SHAPES, Bundle, graph_name, shape_text
 from vismem.runtime.state import MemoryState, ResidentMemory, from_resident, to_resident
 
 log = logging.getLogger(__name__)
@@ -289,7 +289,8 @@ class MemoryEngine:
         if not (np.isfinite(rate) and rate > 0):
             raise VismemError(f"{name} must be a finite number > 0, got {value!r}")
         rate32 = np.float32(rate)
-        self._bound[name] = self._ortvalue(np.array(rate32, dtype=np.float32), "cpu")
+        shape = RATE_SHAPES[self.lowering]
+        self._bound[name] = self._ortvalue(np.array(rate32, dtype=np.float32).reshape(shape), "cpu")
         return float(rate32)
 
     def _ortvalue(self, array: np.ndarray, device: str | None = None) -> ort.OrtValue:

@@ -34,9 +34,9 @@ TOLERANCE = 1e-5
 #: compete, as the float64 equations do under 1e-7 feature noise (1.3e-4 on bikes.mp4); measured
 #: 2.1e-5 between onnxruntime 1.16-1.18 and 1.32, far below the 1e-3 an event could notice.
 SEQUENCE_TOLERANCE = 1e-4
-#: The float32 matmul lowering, run by another execution provider than the one that recorded it
-#: (OpenVINO vs the CPU provider measured: see docs/results.md), on recorded inputs and over the
-#: free-running sequence.
+#: The float32 matmul lowering on another execution provider than the one that recorded it: measured
+#: OpenVINO 1.24.1 against the CPU provider's records, <= 3e-6 on recorded inputs and 3.4e-4 on the
+#: free-running sequence's score maps (float32 rounding grown where cubes compete).
 MATMUL_TOLERANCE = 1e-4
 MATMUL_SEQUENCE_TOLERANCE = 1e-3
 #: lowering -> (tolerance, sequence_tolerance), written into the manifest's portability block.
