@@ -112,10 +112,11 @@ def openvino_folder() -> Path:
     return folder
 
 
-def with_openvino(arguments: list[str], folder: Path) -> subprocess.CompletedProcess:
+def with_openvino(arguments: list[str], folder: Path, cwd: Path) -> subprocess.CompletedProcess:
+    """Python with onnxruntime-openvino first on the path, in ``cwd`` (where profiles are written)."""
     environment = {**os.environ, "PYTHONPATH": str(folder)}
     return subprocess.run(
-        [sys.executable, *arguments], capture_output=True, text=True, env=environment, timeout=600
+        [sys.executable, *arguments], capture_output=True, text=True, env=environment, timeout=600, cwd=cwd
     )
 
 
@@ -124,8 +125,10 @@ def openvino() -> Path:
     return openvino_folder()
 
 
-def test_the_matmul_graphs_run_whole_on_openvino_with_cpu_parity(openvino: Path, small_bundle: Path) -> None:
-    done = with_openvino(["-c", PROBE, str(small_bundle), str(FRAMES)], openvino)
+def test_the_matmul_graphs_run_whole_on_openvino_with_cpu_parity(
+    openvino: Path, small_bundle: Path, tmp_path: Path
+) -> None:
+    done = with_openvino(["-c", PROBE, str(small_bundle), str(FRAMES)], openvino, tmp_path)
     assert done.returncode == 0, done.stderr[-2000:]
     report = json.loads(done.stdout.strip().splitlines()[-1])
     assert report["onnxruntime"].startswith(str(openvino)), report["onnxruntime"]
@@ -139,9 +142,11 @@ def test_the_matmul_graphs_run_whole_on_openvino_with_cpu_parity(openvino: Path,
     assert report["op_refused"] is True
 
 
-def test_vismem_check_passes_on_openvino_with_the_matmul_lowering(openvino: Path, small_bundle: Path) -> None:
+def test_vismem_check_passes_on_openvino_with_the_matmul_lowering(
+    openvino: Path, small_bundle: Path, tmp_path: Path
+) -> None:
     arguments = ["-m", "vismem.tools.cli", "check", "--bundle", str(small_bundle)]
-    done = with_openvino([*arguments, "--provider", "openvino", "--json"], openvino)
+    done = with_openvino([*arguments, "--provider", "openvino", "--json"], openvino, tmp_path)
     assert done.returncode == 0, done.stdout[-2000:] + done.stderr[-2000:]
     report = json.loads(done.stdout.strip().splitlines()[-1])
     assert report["passed"] and report["lowering"] == "matmul"  # auto: matmul off the CPU provider
