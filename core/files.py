@@ -16,6 +16,17 @@ from pathlib import Path
 from vismem.core.errors import VismemError
 
 
+def _process_umask() -> int:
+    """The process's umask. Reading it means setting it for a moment, which another thread writing
+    a file at that moment would see: so it is read once, at import, and never again."""
+    mask = os.umask(0o022)
+    os.umask(mask)
+    return mask
+
+
+_UMASK = _process_umask()
+
+
 def write_atomic(
     path: str | os.PathLike[str],
     data: bytes | Callable[[Path], None],
@@ -45,9 +56,7 @@ def write_atomic(
         if fsync:
             with open(temporary, "rb+") as written:
                 os.fsync(written.fileno())
-        umask = os.umask(0)
-        os.umask(umask)
-        os.chmod(temporary, 0o666 & ~umask)
+        os.chmod(temporary, 0o666 & ~_UMASK)
         os.replace(temporary, path)
         temporary = None
     except OSError as error:

@@ -62,11 +62,12 @@ from vismem.runtime.records import (
     event_image_name,
     events_log_in,
     next_image_index,
+    set_aside_unreadable,
     unused_path,
 )
 from vismem.runtime.vehicle import Geotag, VehicleState
 
-log = logging.getLogger(__name__)
+_LOG = logging.getLogger(__name__)
 
 
 @dataclass
@@ -150,13 +151,13 @@ class PendingRequest:
         try:
             outcome = self.action()
         except Exception as failure:
-            log.exception("request %r from another thread failed", self.action)
+            _LOG.exception("request %r from another thread failed", self.action)
             error = failure
         for done in self.callers:
             try:
                 done(outcome, error)
             except Exception:
-                log.exception("the completion of request %r failed", self.action)
+                _LOG.exception("the completion of request %r failed", self.action)
 
 
 class RequestQueue:
@@ -251,6 +252,10 @@ class OnlineLoop:
         self._frames_log: RecordLog | None = None
         if options.events_dir:
             events_log = events_log_in(options.events_dir)
+            for log in (events_log, options.log_path):
+                aside = set_aside_unreadable(log) if log else None
+                if aside:  # an older vismem's log, or not a run log: keep it, start a readable one
+                    _LOG.warning("%s is not a run log this vismem reads: moved to %s", log, aside.name)
             self.first_image_index = next_image_index(events_log)
             try:
                 options.events_dir.mkdir(parents=True, exist_ok=True)
@@ -315,7 +320,7 @@ class OnlineLoop:
             try:
                 listener.on_frame(result)
             except Exception:  # a listener's bug must not stop the scoring
-                log.exception("frame listener %r failed", listener)
+                _LOG.exception("frame listener %r failed", listener)
         self._record(result)
         return result
 
@@ -377,7 +382,7 @@ class OnlineLoop:
         return len(recent)
 
     def audit(self, what: str, **details: Any) -> None:
-        """Record a live change (``what``: "param", "command" or "link") in the events log (loop thread)."""
+        """Record a live change (``what``: "param", "command" or "link") in the events log (any thread)."""
         self.publish(AuditRecord(what, self.frames - 1, time.time(), details))
 
     def publish(self, record: Record) -> None:

@@ -51,6 +51,8 @@ __all__ = [
 ]
 
 _LOG = logging.getLogger(__name__)
+#: Backlogged log lines written per new record once the disk has room again (all of them at close).
+BACKLOG_BATCH = 256
 
 
 # ----------------------------------------------------------------------------------------------
@@ -218,13 +220,18 @@ class JsonlLog:
             self.health.lost += 1
         self._unwritten.append(line.encode("utf-8") + b"\n")
         if self.health.due():
-            self._write_unwritten()
+            # A backlog after a full disk goes out a batch per record, not all at once under the
+            # caller's lock: the loop thread must not stall for 10 000 lines.
+            self._write_unwritten(BACKLOG_BATCH)
         return not self._unwritten
 
-    def _write_unwritten(self) -> None:
-        """Write the buffered lines in order until one fails; a failed line is cut back off the file."""
+    def _write_unwritten(self, limit: int | None = None) -> None:
+        """Write the buffered lines in order (at most ``limit``) until one fails; a failed line is cut
+        back off the file."""
         descriptor = self._file.fileno()
-        while self._unwritten:
+        written = 0
+        while self._unwritten and (limit is None or written < limit):
+            written += 1
             data = b"\n" + self._unwritten[0] if self._torn else self._unwritten[0]
             end = None
             try:

@@ -19,6 +19,7 @@ import json
 import math
 import os
 import threading
+import time
 from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Any, ClassVar
@@ -285,6 +286,30 @@ def next_image_index(events_log: str | os.PathLike[str]) -> int:
         return 0
     indices = [m.image_index for m in read_records(events_log).messages if m.image_index is not None]
     return max(indices) + 1 if indices else 0
+
+
+def set_aside_unreadable(log: Path) -> Path | None:
+    """Move a log this vismem cannot read (another schema, not a run log) aside to
+    ``NAME.unreadable-<time>``, so a run appends to a log it can read back; returns where it went."""
+    if not log.is_file() or _first_line_is_a_record(log):
+        return None
+    aside = log.with_name(f"{log.name}.unreadable-{time.strftime('%Y%m%d-%H%M%S')}")
+    os.replace(log, aside)
+    return aside
+
+
+def _first_line_is_a_record(log: Path) -> bool:
+    """Whether the first line of a log carries this schema (the reader refuses a file whose lines do
+    not): a look at one line, so a long flight's log costs nothing at start."""
+    with open(log, encoding="utf-8", errors="replace") as handle:
+        for text in handle:
+            if text.strip():
+                try:
+                    line = json.loads(text)
+                except ValueError:
+                    return True  # a torn line: the reader skips it
+                return isinstance(line, dict) and line.get("schema") == SCHEMA_VERSION
+    return True  # empty
 
 
 @dataclass(frozen=True)

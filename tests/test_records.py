@@ -155,3 +155,16 @@ def test_vehicle_state_geotags_only_fresh_positions_in_degrees_and_metres():
     assert fix.lat_e7 == 473977419 and age == pytest.approx(1.1)
     vehicle.update_position(0, 0, 0, 0)  # MAVLink's "no fix": the last real one stays
     assert vehicle.fix()[0].lat_e7 == 473977419
+
+
+def test_a_log_this_vismem_cannot_read_is_set_aside_not_appended_to(tmp_path):
+    from vismem.runtime.records import set_aside_unreadable
+
+    old = tmp_path / "events.jsonl"
+    old.write_text(json.dumps({"frame": 3, "reason": "level 0.5", "image": "frame_000003.jpg"}) + "\n")
+    aside = set_aside_unreadable(old)
+    assert aside is not None and not old.exists() and aside.read_text().startswith('{"frame": 3')
+    with RecordLog(old, append=True) as log:
+        log.write(FrameRecord(0, 0.0, 0.1, 0.1, False))
+    assert set_aside_unreadable(old) is None  # readable now: stays where it is
+    assert read_records(old).frames == [FrameRecord(0, 0.0, 0.1, 0.1, False)]

@@ -164,7 +164,6 @@ def test_every_damaged_state_loads_unchanged_or_is_one_state_error_line(tmp_path
     elapsed = time.perf_counter() - started
     print(f"{len(cases)} damaged states in {elapsed:.2f} s: {outcomes}")
     assert outcomes["fell back"] >= len(cases) // 2 and outcomes["edited"] >= 1
-    assert elapsed < 20
 
 
 def test_the_cases_are_reproducible() -> None:

@@ -136,7 +136,6 @@ def _shown(bound: float) -> str:
     return str(int(bound)) if float(bound).is_integer() else f"{bound:g}"
 
 
-finite_float = NumberRange(float)
 non_negative_float = NumberRange(float, 0)
 positive_float = NumberRange(float, 0, open_low=True)
 probability = NumberRange(float, 0, 1)

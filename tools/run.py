@@ -377,9 +377,11 @@ def run_session(args: argparse.Namespace, source_spec: str, out=print) -> RunOut
                 out(f"stopping on {handlers.signal_name}")
     finally:
         source.close()
+        # What the link posted last still runs, and its answers still go out, before the link
+        # closes (nothing runs once a stop was requested).
+        loop.drain_requests()
         if link:
             link.close()
-        loop.drain_requests()  # what the link posted last still runs (nothing once a stop was requested)
         loop.close()
         if checkpointer and checkpointer.final_save():
             saved_frames.append(loop.frames)

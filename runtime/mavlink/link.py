@@ -52,6 +52,7 @@ class MavlinkLink:
         "autopilot_lost",
         "stream_requests",
         "stream_acks",
+        "stream_refusals",
         "param_sets",
         "param_refused",
         "commands",

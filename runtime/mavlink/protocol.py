@@ -95,7 +95,8 @@ _RESULT_NAMES = {
     if name.startswith("MAV_RESULT_") and isinstance(value, int) and name != "MAV_RESULT_ENUM_END"
 }
 
-#: ``audit(what, **details)``: an AuditRecord, written on the loop thread (callable from any thread).
+#: ``audit(what, **details)``: an AuditRecord, written at once on the calling thread
+#: (the events log is thread-safe).
 Audit = Callable[..., None]
 
 
