@@ -75,7 +75,7 @@ from vismem.tools.cli import (
 )
 from vismem.tools.labels import read_labels
 from vismem.tools.plotting import pyplot
-from vismem.tools.run import MIN_GAP_S, THRESHOLD
+from vismem.tools.run import MIN_GAP_S, THRESHOLD, add_smoothing_argument
 
 DEFAULT_OUT = Path("runs/eval")
 
@@ -621,16 +621,7 @@ def build_parser(prog: str | None = None) -> argparse.ArgumentParser:
         default="score",
         help="evaluate the raw score (default) or the smoothed level",
     )
-    parser.add_argument(
-        "--smooth",
-        "--window",
-        dest="smooth",
-        type=positive_int,
-        default=LoopOptions.smoothing_frames,
-        metavar="K",
-        help=f"the level is the mean score of the last K frames, as in 'vismem run' (default "
-        f"{LoopOptions.smoothing_frames})",
-    )
+    add_smoothing_argument(parser)
     parser.add_argument(
         "--threshold",
         type=THRESHOLD,

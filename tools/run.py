@@ -42,6 +42,20 @@ GEOTAG_MAX_AGE_S = NumberRange(float, 0.1, 10.0)
 SYSTEM_ID = NumberRange(int, 1, 255)
 
 
+def add_smoothing_argument(parser: argparse.ArgumentParser) -> None:
+    """``--smooth K`` (alias ``--window``): the level is the mean score of the last K frames."""
+    parser.add_argument(
+        "--smooth",
+        "--window",
+        dest="smooth",
+        type=positive_int,
+        default=LoopOptions.smoothing_frames,
+        metavar="K",
+        help=f"the level is the mean score of the last K frames (1 = the raw score; default "
+        f"{LoopOptions.smoothing_frames})",
+    )
+
+
 def add_run_arguments(parser: argparse.ArgumentParser) -> None:
     """The flags of the online loop (shared with ``vismem demo``)."""
     parser.add_argument(
@@ -71,16 +85,7 @@ def add_run_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--video", type=Path, metavar="FILE.mp4", help="annotated video with the interest level bar"
     )
-    parser.add_argument(
-        "--smooth",
-        "--window",
-        dest="smooth",
-        type=positive_int,
-        default=LoopOptions.smoothing_frames,
-        metavar="K",
-        help=f"the level is the mean score of the last K frames (1 = the raw score; default "
-        f"{LoopOptions.smoothing_frames})",
-    )
+    add_smoothing_argument(parser)
     parser.add_argument(
         "--policy",
         choices=("threshold", "rank"),
