@@ -49,7 +49,9 @@ def _bundle(folder: Path, size: int = SIZE, feature: tuple[int, int, int] = FEAT
         feature_shape=feature,
         memory=MemoryConfig(size, 0.5, 0.5),
         event_threshold=0.25,
-        portability=Portability(8, "1.16.3", "1.32.0", 1e-5, 1e-4),
+        portability=Portability(
+            8, "1.16.3", "1.32.0", 1e-5, 1e-4, {"op": (1e-5, 1e-4), "matmul": (1e-4, 1e-3)}
+        ),
     )
 
 
