@@ -33,10 +33,21 @@ from typing import Any
 
 from vismem.core.memory_config import RATE_RANGE  # the rates a bundle may carry are the rates one may tune
 
-__all__ = ["ParamSpec", "LiveParameters", "PARAM_ID_LENGTH", "EXTRA_KEY"]
+__all__ = ["ParamSpec", "LiveParameters", "PARAM_ID_LENGTH", "EXTRA_KEY", "PARAM_RANGES"]
 
 PARAM_ID_LENGTH = 16
 EXTRA_KEY = "params"  # where values() goes in the memory state's extra metadata
+#: The closed range of each tunable parameter, written once: the command-line flags that set
+#: the same values (``vismem run --threshold`` ...) take theirs from here.
+PARAM_RANGES: dict[str, tuple[float, float]] = {
+    "INT_WRITE_RATE": RATE_RANGE,
+    "INT_READ_RATE": RATE_RANGE,
+    "INT_THRESHOLD": (0.0, 2.0),
+    "INT_MIN_GAP": (0.0, 3600.0),
+    "INT_BUDGET": (0.0, 1000.0),
+    "INT_STREAM_HZ": (0.0, 5.0),
+    "INT_GEO_AGE": (0.1, 10.0),
+}
 
 _LOG = logging.getLogger("vismem.runtime.mavlink_params")
 
@@ -85,12 +96,12 @@ class LiveParameters:
         policy = loop.policy
         table: list[tuple[ParamSpec, Callable[[], float], Callable[[float], None]]] = [
             (
-                ParamSpec("INT_WRITE_RATE", *RATE_RANGE, "memory writing rate gamma_w"),
+                ParamSpec("INT_WRITE_RATE", *PARAM_RANGES["INT_WRITE_RATE"], "memory writing rate gamma_w"),
                 lambda: loop.memory.writing_rate,
                 lambda v: setattr(loop.memory, "writing_rate", v),
             ),
             (
-                ParamSpec("INT_READ_RATE", *RATE_RANGE, "memory reading rate gamma_r"),
+                ParamSpec("INT_READ_RATE", *PARAM_RANGES["INT_READ_RATE"], "memory reading rate gamma_r"),
                 lambda: loop.memory.reading_rate,
                 lambda v: setattr(loop.memory, "reading_rate", v),
             ),
@@ -98,29 +109,38 @@ class LiveParameters:
         if hasattr(policy, "threshold"):
             table.append(
                 (
-                    ParamSpec("INT_THRESHOLD", 0.0, 2.0, "event level threshold"),
+                    ParamSpec("INT_THRESHOLD", *PARAM_RANGES["INT_THRESHOLD"], "event level threshold"),
                     lambda: policy.threshold,
                     lambda v: setattr(policy, "threshold", v),
                 )
             )
         table += [
             (
-                ParamSpec("INT_MIN_GAP", 0.0, 3600.0, "minimum seconds between events"),
+                ParamSpec("INT_MIN_GAP", *PARAM_RANGES["INT_MIN_GAP"], "minimum seconds between events"),
                 lambda: policy.min_gap_s,
                 lambda v: setattr(policy, "min_gap_s", v),
             ),
             (
-                ParamSpec("INT_BUDGET", 0.0, 1000.0, "events per minute, 0 = no budget", integral=True),
+                ParamSpec(
+                    "INT_BUDGET",
+                    *PARAM_RANGES["INT_BUDGET"],
+                    "events per minute, 0 = no budget",
+                    integral=True,
+                ),
                 lambda: float(policy.budget_per_minute or 0),
                 lambda v: setattr(policy, "budget_per_minute", int(v)),
             ),
             (
-                ParamSpec("INT_STREAM_HZ", 0.0, 5.0, "INT_SCORE stream rate (Hz), 0 = off"),
+                ParamSpec(
+                    "INT_STREAM_HZ", *PARAM_RANGES["INT_STREAM_HZ"], "INT_SCORE stream rate (Hz), 0 = off"
+                ),
                 lambda: self.stream_hz,
                 lambda v: setattr(self, "stream_hz", float(v)),
             ),
             (
-                ParamSpec("INT_GEO_AGE", 0.1, 10.0, "oldest position used for a geotag (s)"),
+                ParamSpec(
+                    "INT_GEO_AGE", *PARAM_RANGES["INT_GEO_AGE"], "oldest position used for a geotag (s)"
+                ),
                 self._geotag_max_age,
                 self._set_geotag_max_age,
             ),

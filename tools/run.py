@@ -15,7 +15,7 @@ from vismem.core.sources import open_source
 from vismem.runtime.bundle import load_bundle
 from vismem.runtime.engine import DFT_CHOICES, MemoryEngine
 from vismem.runtime.loop import LoopOptions, OnlineLoop
-from vismem.runtime.mavlink_params import EXTRA_KEY, LiveParameters
+from vismem.runtime.mavlink_params import EXTRA_KEY, PARAM_RANGES, LiveParameters
 from vismem.runtime.outputs import format_summary
 from vismem.runtime.persistence import Checkpointer, StateStore, install_signal_handlers
 from vismem.runtime.state import MemoryState
@@ -33,11 +33,11 @@ log = logging.getLogger("vismem.run")
 #: The flags that set a live MAVLink parameter take its range (runtime.mavlink_params: INT_THRESHOLD,
 #: INT_MIN_GAP, INT_BUDGET, INT_STREAM_HZ, INT_GEO_AGE), so a value the ground station would be
 #: refused is refused at the command line too.
-THRESHOLD = NumberRange(float, 0.0, 2.0)
-MIN_GAP_S = NumberRange(float, 0.0, 3600.0)
-BUDGET = NumberRange(int, 0, 1000)
-SCORE_RATE_HZ = NumberRange(float, 0.0, 5.0)
-GEOTAG_MAX_AGE_S = NumberRange(float, 0.1, 10.0)
+THRESHOLD = NumberRange(float, *PARAM_RANGES["INT_THRESHOLD"])
+MIN_GAP_S = NumberRange(float, *PARAM_RANGES["INT_MIN_GAP"])
+BUDGET = NumberRange(int, *(int(bound) for bound in PARAM_RANGES["INT_BUDGET"]))
+SCORE_RATE_HZ = NumberRange(float, *PARAM_RANGES["INT_STREAM_HZ"])
+GEOTAG_MAX_AGE_S = NumberRange(float, *PARAM_RANGES["INT_GEO_AGE"])
 #: MAVLink system ids (0 is the broadcast address).
 SYSTEM_ID = NumberRange(int, 1, 255)
 
