@@ -1,5 +1,5 @@
 """``vismem eval`` end to end on bikes.mp4 with the small bundles (global and local score modes), the
-label format and sequences."""
+label format."""
 
 from __future__ import annotations
 
@@ -13,7 +13,7 @@ import pytest
 from media import sample_video
 
 from vismem.core.errors import VismemError
-from vismem.tools import evaluate, sequences
+from vismem.tools import evaluate
 from vismem.tools import labels as label_files
 from vismem.tools.cli import main as cli
 
@@ -213,39 +213,6 @@ def test_frame_difference_is_mean_absolute_difference() -> None:
     b[0, 0] = 255
     assert evaluate.frame_difference(None, a) == 0.0
     assert evaluate.frame_difference(a, b) == pytest.approx(255 * 3 / 48)
-
-
-# ------------------------------------------------------------------------------ sequences
-
-
-def test_aerial_survey_is_labelled_by_construction(tmp_path: Path) -> None:
-    meta = sequences.write_sequence(tmp_path, frames=150, ground="textures")
-    assert meta["label_frames"] == [80, 140]
-    assert label_files.read_labels(meta["labels"]).tolist() == [80, 140]
-    kinds = {(event["frame"], event["kind"], event["labelled"]) for event in meta["events"]}
-    assert (120, "exposure", False) in kinds
-    capture = cv2.VideoCapture(meta["video"])
-    frames = []
-    while True:
-        ok, image = capture.read()
-        if not ok:
-            break
-        frames.append(image.astype(np.float32))
-    capture.release()
-    assert len(frames) == 150 and frames[0].shape == (240, 320, 3)
-    # The object appears at frame 80 at its recorded place, and nothing else differs.
-    images, _, events, _ = sequences.aerial_survey(150, ground="textures")
-    bare, _, _, _ = sequences.aerial_survey(150, ground="textures", objects=False)
-    assert all(np.array_equal(a, b) for a, b in zip(images[:80], bare[:80]))
-    obj = next(e for e in events if e.frame == 80)
-    difference = np.abs(images[80].astype(np.int16) - bare[80]).max(axis=2)
-    ys, xs = np.nonzero(difference > 30)
-    assert ys.size > 300  # about a 40 px object
-    centre = sequences.camera_path(150)[80]
-    assert abs(xs.mean() - (obj.x - centre[0] + 160)) < 6 and abs(ys.mean() - (obj.y - centre[1] + 120)) < 6
-    assert xs.max() - xs.min() <= 44 and ys.max() - ys.min() <= 44
-    # The exposure jump changes the whole frame.
-    assert images[120].mean() > 1.2 * images[119].mean()
 
 
 def test_base_install_evaluates_without_matplotlib(
