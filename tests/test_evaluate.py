@@ -13,7 +13,8 @@ import pytest
 from media import sample_video
 
 from vismem.core.errors import VismemError
-from vismem.tools import evaluate, sequences
+from vismem.runtime.loop import LoopOptions
+from vismem.tools import evaluate, event_metrics, sequences
 from vismem.tools import labels as label_files
 from vismem.tools.cli import main as cli
 
@@ -275,3 +276,110 @@ def test_base_install_evaluates_without_matplotlib(
     done = subprocess.run([*common, "--no-plots"], capture_output=True, text=True)
     assert done.returncode == 0, done.stderr
     assert "frame difference" in done.stdout and (tmp_path / "out" / "metrics.json").is_file()
+
+
+# ------------------------------------------------------------------------------ event stream
+
+
+def test_event_stream_rows_are_the_loops_events_against_the_labels(bikes_eval) -> None:
+    out, result, printed = bikes_eval
+    stream = result["event_stream"]
+    assert (stream["within_frames"], stream["early_frames"], stream["fps"]) == (3, 1, 25.0)
+    runs = ["ours", "top-2 density", "nearest cell top-2 (64 ch)"]
+    names = [row["method"] for row in stream["rows"]]
+    assert names == runs + [evaluate.matched_baseline_name(name) for name in runs]
+    assert stream["table"] in printed
+    rows = {row["method"]: row for row in stream["rows"]}
+    for name in runs:
+        assert stream["policies"][name]["policy"] == "threshold"
+        assert (
+            stream["policies"][name]["smoothing_frames"] == 3 and stream["policies"][name]["min_gap_s"] == 1.0
+        )
+        # The rows are the metric of the events the loop fired, at the run's settings.
+        expected = event_metrics.event_stream(name, result["events"][name], BIKES_CUTS, 25.0, 250)
+        assert rows[name] == expected.row()
+        assert rows[name]["threshold"] == result["settings"]["thresholds"][name]
+    assert rows["ours"]["found"] >= 3, rows["ours"]  # the cuts are easy (test above)
+
+
+def test_loop_events_replay_and_frame_difference_matches_their_rate(bikes_eval) -> None:
+    out, result, _ = bikes_eval
+    with open(out / "scores.csv", newline="") as handle:
+        columns = list(zip(*csv.reader(handle)))
+    scores = {column[0]: np.array(column[1:], dtype=float) for column in columns}
+    times = np.arange(250) / 25.0
+    options = LoopOptions(
+        smoothing_frames=3, threshold=result["settings"]["thresholds"]["ours"], min_gap_s=1.0
+    )
+    # The loop's events are the same policy on the same smoothed scores (here as the CSV has them).
+    replayed = event_metrics.policy_events(
+        event_metrics.smoothed_levels(scores["ours"], options), times, options
+    )
+    assert replayed == result["events"]["ours"]
+    baseline = {row["method"]: row for row in result["event_stream"]["rows"]}[
+        evaluate.matched_baseline_name("ours")
+    ]
+    matched = event_metrics.matched_rate(
+        scores["frame difference"], times, options, len(result["events"]["ours"])
+    )
+    assert baseline["event_frames"] == list(matched.events)
+    assert baseline["threshold"] == pytest.approx(matched.threshold, rel=1e-5)
+    assert abs(baseline["events"] - len(result["events"]["ours"])) <= 1
+
+
+def test_preflight_rows_learn_the_footage_first(small_bundle: Path, tmp_path: Path) -> None:
+    labels = _labels(tmp_path)
+    printed: list[str] = []
+    args = evaluate.build_parser().parse_args(
+        [
+            "--bundle",
+            str(small_bundle),
+            "--source",
+            str(sample_video()),
+            "--labels",
+            str(labels),
+            "--out",
+            str(tmp_path / "out"),
+            "--preflight",
+            f"{sample_video()}:0:30",
+            "--learn-epochs",
+            "3",
+            "--max-frames",
+            "100",
+            "--no-plots",
+        ]
+    )
+    outcome = evaluate.evaluate_video(args, out=printed.append)
+    name, twin = "top-2 density", evaluate.preflighted_name("top-2 density")
+    assert outcome.run_names == [name, twin]
+    methods = [row["method"] for row in outcome.result["methods"]]
+    assert methods == [name, twin, "frame difference", "random"]
+    saved = json.loads((tmp_path / "out" / "metrics.json").read_text())
+    assert saved["preflight"][twin]["images"] == 30 and saved["preflight"][twin]["frames"] == [0, 30]
+    assert name not in saved["preflight"]
+    assert any(line.startswith(f"{twin}: preflight learning on ") for line in printed)
+    # The same frames, a memory that has seen the first 30: those frames score lower after preflight.
+    with open(tmp_path / "out" / "scores.csv", newline="") as handle:
+        columns = {column[0]: np.array(column[1:], dtype=float) for column in zip(*csv.reader(handle))}
+    assert columns[twin][1:30].mean() < columns[name][1:30].mean()
+    stream_names = [stream.name for stream in outcome.streams]
+    assert stream_names == [
+        name,
+        twin,
+        evaluate.matched_baseline_name(name),
+        evaluate.matched_baseline_name(twin),
+    ]
+
+
+def test_preflight_footage_forms(tmp_path: Path) -> None:
+    video = str(sample_video())
+    assert evaluate.parse_preflight(video) == evaluate.PreflightFootage(video, None)
+    assert evaluate.parse_preflight(f"{video}:10:") == evaluate.PreflightFootage(video, (10, None))
+    assert evaluate.parse_preflight(video, (0, 40)).frames == (0, 40)
+    with pytest.raises(VismemError, match="already names frames"):
+        evaluate.parse_preflight(f"{video}:0:30", (0, 40))
+    with pytest.raises(VismemError, match="no such video"):
+        evaluate.parse_preflight(str(tmp_path / "missing.mp4:0:30"))
+    odd = tmp_path / "a:1:2"  # a file whose own name looks like a range is taken as it is
+    odd.write_bytes(b"")
+    assert evaluate.parse_preflight(str(odd)) == evaluate.PreflightFootage(str(odd), None)

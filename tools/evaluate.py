@@ -57,10 +57,10 @@ import numpy as np
 
 from vismem.core.errors import VismemError
 from vismem.core.files import write_atomic
-from vismem.core.sources import Frame, open_source
-from vismem.runtime.bundle import load_bundle
+from vismem.core.sources import DEFAULT_FPS, Frame, open_source
+from vismem.runtime.bundle import Bundle, load_bundle
 from vismem.runtime.engine import MemoryEngine
-from vismem.runtime.learning import encode_frames, short_term_learning
+from vismem.runtime.learning import LearnReport, encode_frames, short_term_learning
 from vismem.runtime.loop import LoopOptions, OnlineLoop
 from vismem.runtime.records import RunLayout, read_records
 from vismem.runtime.state import MemoryState, load_state
@@ -73,11 +73,19 @@ from vismem.tools.cli import (
     seed_value,
     thread_count,
 )
+from vismem.tools.event_metrics import (
+    DEFAULT_WITHIN,
+    EventStream,
+    event_stream,
+    format_event_table,
+    matched_rate,
+)
 from vismem.tools.labels import read_labels
 from vismem.tools.plotting import pyplot
-from vismem.tools.run import MIN_GAP_S, THRESHOLD, add_smoothing_argument
+from vismem.tools.run import BUDGET, MIN_GAP_S, THRESHOLD, add_smoothing_argument
 
 DEFAULT_OUT = Path("runs/eval")
+FRAME_DIFFERENCE = "frame difference"  # the naive baseline's name in every table
 
 
 # ------------------------------------------------------------------------------------ methods
@@ -94,19 +102,101 @@ class Series:
     ms: list[float] = field(default_factory=list)
 
 
-class _BundleRun:
-    """Everything scored with one bundle: the main loop and its run-time ablations."""
+@dataclass(frozen=True)
+class PreflightFootage:
+    """The footage short-term learning runs on before a ``+ preflight`` run: a video (or image
+    folder) and optionally frames [start, stop) of it."""
 
-    def __init__(self, bundle_dir: Path, name: str, args: argparse.Namespace, source: str, out=print) -> None:
+    path: str
+    frames: tuple[int, int | None] | None = None
+
+    def describe(self) -> str:
+        if self.frames is None:
+            return self.path
+        return f"{self.path} frames {self.frames[0]}:{'' if self.frames[1] is None else self.frames[1]}"
+
+
+def split_footage(text: str) -> tuple[str, tuple[int, int | None] | None]:
+    """``FILE`` -> (FILE, None); ``FILE:START:STOP`` (either side optional) -> (FILE, (start, stop))
+    when the whole text is not itself a path that exists."""
+    head, _, stop = text.rpartition(":")
+    path, colon, start = head.rpartition(":")
+    numbers = all(not part.strip() or part.strip().isdigit() for part in (start, stop))
+    if colon and numbers and not Path(text).exists():
+        return path, _frame_range(f"{start}:{stop}")
+    return text, None
+
+
+def parse_preflight(text: str, frames: tuple[int, int | None] | None = None) -> PreflightFootage:
+    """``--preflight FOOTAGE`` (``split_footage``); ``frames`` (``--preflight-frames``) cannot go
+    with a range in the text."""
+    path, ranged = split_footage(text)
+    if ranged is not None and frames is not None:
+        raise VismemError(f"--preflight {text} already names frames: leave out --preflight-frames")
+    if not path or not Path(path).exists():
+        raise VismemError(f"--preflight {path or text}: no such video or image folder")
+    return PreflightFootage(path, ranged or frames)
+
+
+@dataclass
+class PreflightResult:
+    """What the preflight step did to a run's memory (and, where it sets one, its threshold)."""
+
+    footage: PreflightFootage
+    report: LearnReport
+    threshold: float  # the loop's event threshold after the step
+
+    def as_dict(self) -> dict:
+        return {
+            "footage": self.footage.path,
+            "frames": list(self.footage.frames) if self.footage.frames else None,
+            "images": self.report.images,
+            "epochs": self.report.epochs,
+            "best_error": self.report.best_error,
+            "seconds": round(self.report.seconds, 2),
+            "threshold": self.threshold,
+        }
+
+
+def _preflight(
+    bundle: Bundle, memory: MemoryEngine, loop: OnlineLoop, footage: PreflightFootage, max_epochs: int = 20
+) -> PreflightResult:
+    """Short-term learning on the preflight footage (paper V-B), as ``vismem learn`` does it:
+    encode every frame with the loop's extractor, write them into ``memory`` until the read-back
+    error stops improving. The one place the ``+ preflight`` rows get their memory from."""
+    features = encode_frames(bundle, footage.path, footage.frames, extractor=loop.extractor)
+    report = short_term_learning(bundle, memory, features, max_epochs=max_epochs)
+    return PreflightResult(footage, report, loop.options.threshold)
+
+
+class _BundleRun:
+    """Everything scored with one bundle: the main loop and its run-time ablations (none for a
+    ``+ preflight`` run, which is the same bundle after :func:`_preflight`)."""
+
+    def __init__(
+        self,
+        bundle_dir: Path,
+        name: str,
+        args: argparse.Namespace,
+        source: str,
+        out=print,
+        preflight: PreflightFootage | None = None,
+    ) -> None:
         self.bundle = load_bundle(bundle_dir)
         self.name = name
         initial = self.bundle.initial_state()
         learned: MemoryState | None = None
-        self.learn_report = None
+        self.learn_report: LearnReport | None = None
+        self.preflight: PreflightResult | None = None
         if args.state:
             learned = load_state(args.state)
             self.bundle.check_state(learned, args.state)
-        options = LoopOptions(smoothing_frames=args.smooth, threshold=args.threshold, min_gap_s=args.min_gap)
+        options = LoopOptions(
+            smoothing_frames=args.smooth,
+            threshold=args.threshold,
+            min_gap_s=args.min_gap,
+            budget_per_minute=args.budget,
+        )
         memory = MemoryEngine(self.bundle, learned or initial, args.provider, args.threads)
         self.loop = OnlineLoop(self.bundle, memory, options, args.provider, args.threads)
         if args.learn_frames:
@@ -117,30 +207,27 @@ class _BundleRun:
             learned = memory.state()
             out(
                 f"{name}: short-term learning on frames {args.learn_frames[0]}:{args.learn_frames[1] or ''}: "
-                f"{self.learn_report.images} images, {self.learn_report.epochs} epochs "
-                f"({self.learn_report.reason}), {self.learn_report.seconds:.1f} s"
+                f"{_learned(self.learn_report)}"
             )
-        start = learned or initial
+        if preflight is not None:
+            self.preflight = _preflight(self.bundle, memory, self.loop, preflight, args.learn_epochs)
+            out(f"{name}: preflight learning on {preflight.describe()}: {_learned(self.preflight.report)}")
         self.main = Series(name, "method", str(bundle_dir))
         self.variants: list[tuple[Series, MemoryEngine, bool]] = []
-        if args.no_online:
-            self.variants.append(
-                (
-                    Series(f"{name} w/o online", "ablation", str(bundle_dir)),
-                    MemoryEngine(self.bundle, start, args.provider, args.threads),
-                    False,
-                )
-            )
-        if args.no_short_term:
-            self.variants.append(
-                (
-                    Series(f"{name} w/o short-term", "ablation", str(bundle_dir)),
-                    MemoryEngine(self.bundle, initial, args.provider, args.threads),
-                    True,
-                )
-            )
+        if preflight is None:
+            self._add_variants(args, str(bundle_dir), learned or initial, initial)
         self.levels: list[float] = []
         self.events: list[int] = []
+
+    def _add_variants(self, args: argparse.Namespace, bundle_dir: str, start, initial) -> None:
+        if args.no_online:
+            memory = MemoryEngine(self.bundle, start, args.provider, args.threads)
+            self.variants.append((Series(f"{self.name} w/o online", "ablation", bundle_dir), memory, False))
+        if args.no_short_term:
+            memory = MemoryEngine(self.bundle, initial, args.provider, args.threads)
+            self.variants.append(
+                (Series(f"{self.name} w/o short-term", "ablation", bundle_dir), memory, True)
+            )
 
     def process(self, frame: Frame) -> None:
         result = self.loop.process(frame)
@@ -161,6 +248,10 @@ class _BundleRun:
 
     def close(self) -> None:
         self.loop.close()
+
+
+def _learned(report: LearnReport) -> str:
+    return f"{report.images} images, {report.epochs} epochs ({report.reason}), {report.seconds:.1f} s"
 
 
 def frame_difference(previous: np.ndarray | None, image: np.ndarray) -> float:
@@ -196,36 +287,120 @@ def _names(bundles: list[Path], given: list[str] | None) -> list[str]:
     return names
 
 
+def preflighted_name(name: str) -> str:
+    """The table's name for a bundle's run after preflight learning."""
+    return f"{name} + preflight"
+
+
+def matched_baseline_name(name: str) -> str:
+    """The event table's name for frame difference thresholded to the events of run ``name``."""
+    return f"{FRAME_DIFFERENCE} @ {name} rate"
+
+
+@dataclass
+class ScoredVideo:
+    """The frames as every run saw them: frame difference, each frame's time and the frame rate."""
+
+    difference: Series
+    times: np.ndarray  # seconds: each frame's t, what the event policies count gaps in
+    fps: float
+    seconds: float  # wall time of the scoring
+
+    @property
+    def frames(self) -> int:
+        return int(self.times.size)
+
+
+@dataclass
+class VideoEvaluation:
+    """One labelled video evaluated: what metrics.json holds (``result``) and the typed rows behind it."""
+
+    result: dict
+    evaluations: list[metrics.Evaluation]
+    streams: list[EventStream]
+    run_names: list[str]  # the loops run, in order; their event streams carry these names
+
+    def evaluation(self, name: str) -> metrics.Evaluation:
+        return next(item for item in self.evaluations if item.name == name)
+
+    def stream(self, name: str) -> EventStream:
+        return next(item for item in self.streams if item.name == name)
+
+
 def run_evaluation(args: argparse.Namespace, out=print) -> dict:
     """Score the video with every method, evaluate them, write the outputs; returns the JSON result."""
+    return evaluate_video(args, out).result
+
+
+def evaluate_video(args: argparse.Namespace, out=print) -> VideoEvaluation:
+    """Score the video with every method, evaluate the scores (AUC-OP ...) and the event streams,
+    write the outputs."""
     labels_all = read_labels(args.labels)
-    names = _names(args.bundle, args.name)
-    runs = [_BundleRun(path, name, args, args.source, out) for path, name in zip(args.bundle, names)]
-    difference, frames, seconds = _score_video(args, runs)
+    runs = _make_runs(args, out)
+    scored = _score_video(args, runs)
+    frames = scored.frames
     labels = _labels_within(labels_all, frames, f"the {frames} frames evaluated", args.labels, out)
     randoms = Series("random", "baseline", scores=list(np.random.default_rng(args.seed).random(frames)))
-    series = [s for run in runs for s in run.series()] + [difference, randoms]
+    series = [s for run in runs for s in run.series()] + [scored.difference, randoms]
     signals = [np.asarray(item.scores, dtype=np.float64) for item in series]
     if args.signal == "level":
         signals = [trailing_mean(signal, args.smooth) for signal in signals]
     evaluations = _evaluate(series, signals, labels, args)
-    main = runs[0]
-    result = {
+    streams = _event_streams(runs, scored, labels, args)
+    result = _bundle_result(args, runs, scored, labels, series, evaluations, streams)
+    _write_bundle_outputs(args, result, runs, series, evaluations, labels)
+    out(
+        f"{Path(args.source).name}: {frames} frames, {labels.size} labelled, tolerance {args.tolerance}, "
+        f"signal {args.signal}, {scored.seconds:.1f} s"
+    )
+    _print_tables(result, labels, out)
+    timing = ", ".join(f"{item.name} {np.median(item.ms):.2f}" for item in series if item.ms)
+    out(f"ms/frame (median): {timing}")
+    out("wrote " + ", ".join(result["outputs"].values()))
+    return VideoEvaluation(result, evaluations, streams, [run.name for run in runs])
+
+
+def _make_runs(args: argparse.Namespace, out=print) -> list[_BundleRun]:
+    """One run per bundle, and with ``--preflight`` its ``+ preflight`` twin right after it."""
+    names = _names(args.bundle, args.name)
+    footage = parse_preflight(args.preflight, args.preflight_frames) if args.preflight else None
+    runs = []
+    for path, name in zip(args.bundle, names):
+        runs.append(_BundleRun(path, name, args, args.source, out))
+        if footage is not None:
+            runs.append(_BundleRun(path, preflighted_name(name), args, args.source, out, footage))
+    return runs
+
+
+def _bundle_result(
+    args: argparse.Namespace,
+    runs: list[_BundleRun],
+    scored: ScoredVideo,
+    labels: np.ndarray,
+    series: list[Series],
+    evaluations: list[metrics.Evaluation],
+    streams: list[EventStream],
+) -> dict:
+    """The JSON of a bundle evaluation (metrics.json)."""
+    return {
         "source": str(args.source),
         "labels_file": str(args.labels),
-        "frames": frames,
+        "frames": scored.frames,
+        "fps": scored.fps,
         "labels": labels.tolist(),
         "signal": args.signal,
         "settings": {
             **_settings(args),
             "learn_frames": args.learn_frames,
             "state": str(args.state) if args.state else None,
+            "preflight": args.preflight,
             "thresholds": {run.name: run.loop.options.threshold for run in runs},
         },
         "machine": f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores",
-        "seconds": round(seconds, 2),
+        "seconds": round(scored.seconds, 2),
         "methods": _method_rows(series, evaluations),
         "events": {run.name: run.events for run in runs},
+        "event_stream": _event_stream_json(runs, scored, streams, args),
         "short_term": {
             run.name: {
                 "images": run.learn_report.images,
@@ -236,39 +411,95 @@ def run_evaluation(args: argparse.Namespace, out=print) -> dict:
             for run in runs
             if run.learn_report is not None
         },
+        "preflight": {run.name: run.preflight.as_dict() for run in runs if run.preflight is not None},
         **_tables(evaluations, args),
     }
+
+
+def _write_bundle_outputs(
+    args: argparse.Namespace,
+    result: dict,
+    runs: list[_BundleRun],
+    series: list[Series],
+    evaluations: list[metrics.Evaluation],
+    labels: np.ndarray,
+) -> None:
+    """metrics.json, scores.csv and (unless --no-plots) the PNGs; their paths go into result["outputs"]."""
     args.out.mkdir(parents=True, exist_ok=True)
-    json_path = args.json or args.out / "metrics.json"
-    Path(json_path).write_text(json.dumps(result, indent=2) + "\n")
-    _write_csv(args.out / "scores.csv", series, labels, frames)
+    json_path = Path(args.json or args.out / "metrics.json")
+    _write_csv(args.out / "scores.csv", series, labels, result["frames"])
     outputs = {"json": str(json_path), "scores": str(args.out / "scores.csv")}
     if not args.no_plots:
         plt = _pyplot()
         outputs["curves"] = str(
             plot_curves(plt, evaluations, args.out / "online_precision.png", args.tolerance)
         )
+        main = runs[0]
         threshold = main.loop.options.threshold
         timeline = plot_timeline(plt, main, series, labels, args.out / "timeline.png", args.source, threshold)
         outputs["timeline"] = str(timeline)
     result["outputs"] = outputs
-    out(
-        f"{Path(args.source).name}: {frames} frames, {labels.size} labelled, tolerance {args.tolerance}, "
-        f"signal {args.signal}, {seconds:.1f} s"
-    )
-    _print_tables(result, labels, out)
-    timing = ", ".join(f"{item.name} {np.median(item.ms):.2f}" for item in series if item.ms)
-    out(f"ms/frame (median): {timing}")
-    out("wrote " + ", ".join(outputs.values()))
-    return result
+    write_atomic(json_path, (json.dumps(result, indent=2) + "\n").encode(), what="evaluation result")
 
 
-def _score_video(args: argparse.Namespace, runs: list[_BundleRun]) -> tuple[Series, int, float]:
+def _event_streams(
+    runs: list[_BundleRun], scored: ScoredVideo, labels: np.ndarray, args: argparse.Namespace
+) -> list[EventStream]:
+    """Each run's events against the labels, then frame difference at each run's event rate
+    (through that run's own policy settings: vismem.tools.event_metrics)."""
+    common = {"within": args.within, "early": args.tolerance}
+    streams = [
+        event_stream(
+            run.name,
+            run.events,
+            labels,
+            scored.fps,
+            scored.frames,
+            threshold=run.loop.options.threshold,
+            **common,
+        )
+        for run in runs
+    ]
+    for run in runs:
+        matched = matched_rate(scored.difference.scores, scored.times, run.loop.options, len(run.events))
+        name = matched_baseline_name(run.name)
+        streams.append(
+            event_stream(
+                name, matched.events, labels, scored.fps, scored.frames, threshold=matched.threshold, **common
+            )
+        )
+    return streams
+
+
+def _event_stream_json(
+    runs: list[_BundleRun], scored: ScoredVideo, streams: list[EventStream], args: argparse.Namespace
+) -> dict:
+    return {
+        "within_frames": args.within,
+        "early_frames": args.tolerance,
+        "fps": scored.fps,
+        "minutes": round(scored.frames / scored.fps / 60.0, 4),
+        "policies": {
+            run.name: {
+                "policy": run.loop.options.policy,
+                "smoothing_frames": run.loop.options.smoothing_frames,
+                **run.loop.policy.params(),
+            }
+            for run in runs
+        },
+        "rows": [stream.row() for stream in streams],
+        "table": format_event_table(streams),
+    }
+
+
+def _score_video(args: argparse.Namespace, runs: list[_BundleRun]) -> ScoredVideo:
     """Decode the video once, in order, and score every frame with every run and the frame difference."""
-    difference = Series("frame difference", "baseline")
+    difference = Series(FRAME_DIFFERENCE, "baseline")
     frame_indices: list[int] = []
+    times: list[float] = []
     previous = None
     source = open_source(args.source)
+    fps = source.fps or DEFAULT_FPS
     began = time.perf_counter()
     try:
         for frame in source:
@@ -281,6 +512,7 @@ def _score_video(args: argparse.Namespace, runs: list[_BundleRun]) -> tuple[Seri
             difference.ms.append(1e3 * (time.perf_counter() - started))
             previous = frame.image
             frame_indices.append(frame.index)
+            times.append(frame.t)
     finally:
         source.close()
         for run in runs:
@@ -290,7 +522,9 @@ def _score_video(args: argparse.Namespace, runs: list[_BundleRun]) -> tuple[Seri
         raise VismemError(f"{args.source}: no frames decoded")
     if frame_indices != list(range(frames)):
         raise VismemError(f"{args.source}: frames did not decode in order from 0; cannot align the labels")
-    return difference, frames, time.perf_counter() - began
+    return ScoredVideo(
+        difference, np.asarray(times, dtype=np.float64), float(fps), time.perf_counter() - began
+    )
 
 
 def _labels_within(labels_all: np.ndarray, frames: int, where: str, labels_path, out=print) -> np.ndarray:
@@ -352,6 +586,13 @@ def _tables(evaluations: list[metrics.Evaluation], args: argparse.Namespace) -> 
 
 def _print_tables(result: dict, labels: np.ndarray, out=print) -> None:
     out(result["table"])
+    if "event_stream" in result:
+        stream = result["event_stream"]
+        out(
+            f"event stream: a labelled thing is found by an event {stream['early_frames']} frame(s) before "
+            f"to {stream['within_frames']} after its first frame; {stream['minutes']:.2f} min of video"
+        )
+        out(stream["table"])
     if labels.size <= 30:
         out(result["per_label_table"])
 
@@ -453,7 +694,18 @@ def plot_timeline(
 # ------------------------------------------------------------------------------ recorded runs
 
 RECORDED = "recorded run"  # the table's name for the scores a run logged
-_BUNDLE_ONLY = ("bundle", "source", "name", "no_online", "learn_frames", "state", "no_short_term")
+_BUNDLE_ONLY = (
+    "bundle",
+    "source",
+    "name",
+    "no_online",
+    "learn_frames",
+    "state",
+    "no_short_term",
+    "preflight",
+    "preflight_frames",
+    "sequences",
+)
 
 
 def recorded_signal(
@@ -534,8 +786,25 @@ def check_mode(args: argparse.Namespace) -> None:
         if given:
             flags = ", ".join("--" + name.replace("_", "-") for name in given)
             raise VismemError(f"--run scores what a run recorded: {flags} run bundles and cannot go with it")
+    elif args.sequences is not None:
+        given = [
+            name
+            for name in ("source", "labels", "preflight", "preflight_frames", "json")
+            if getattr(args, name)
+        ]
+        if given:
+            flags = ", ".join("--" + name.replace("_", "-") for name in given)
+            raise VismemError(
+                f"--sequences takes each sequence's video, labels and preflight from its json: drop {flags}"
+            )
+        if not args.bundle:
+            raise VismemError("--sequences needs --bundle DIR")
     elif not args.bundle or not args.source:
         raise VismemError("give --bundle DIR and --source VIDEO (or --run RUN_DIR for a recorded run)")
+    if args.labels is None and args.sequences is None:
+        raise VismemError("give --labels FILE (frame indices, one per line)")
+    if args.preflight_frames is not None and not args.preflight:
+        raise VismemError("--preflight-frames needs --preflight FOOTAGE")
 
 
 # ------------------------------------------------------------------------------ command line
@@ -573,8 +842,13 @@ def build_parser(prog: str | None = None) -> argparse.ArgumentParser:
         help="instead of --bundle/--source: score the per-frame scores a run recorded (its frames.jsonl)",
     )
     parser.add_argument(
-        "--labels", required=True, type=Path, help="label file: frame indices, one per line, '#' comments"
+        "--sequences",
+        type=Path,
+        metavar="DIR",
+        help="instead of --source/--labels: every DIR/*.json of 'python -m vismem.tools.sequences', "
+        "each with and without its preflight footage, into one table (vismem.tools.event_suite)",
     )
+    parser.add_argument("--labels", type=Path, help="label file: frame indices, one per line, '#' comments")
     parser.add_argument(
         "--out", type=Path, default=DEFAULT_OUT, help=f"output folder (default {DEFAULT_OUT})"
     )
@@ -587,6 +861,18 @@ def build_parser(prog: str | None = None) -> argparse.ArgumentParser:
         type=_frame_range,
         metavar="START:STOP",
         help="short-term learning on these frames of --source before the run",
+    )
+    parser.add_argument(
+        "--preflight",
+        metavar="FOOTAGE",
+        help="add '+ preflight' rows: each bundle again after short-term learning on this video or "
+        "image folder (FILE:START:STOP for frames [START, STOP) of it)",
+    )
+    parser.add_argument(
+        "--preflight-frames",
+        type=_frame_range,
+        metavar="START:STOP",
+        help="frames [START, STOP) of --preflight (instead of FILE:START:STOP)",
     )
     parser.add_argument(
         "--learn-epochs", type=positive_int, default=20, help="short-term learning epoch limit (default 20)"
@@ -631,6 +917,20 @@ def build_parser(prog: str | None = None) -> argparse.ArgumentParser:
     parser.add_argument(
         "--min-gap", type=MIN_GAP_S, default=1.0, help="minimum seconds between events (default 1)"
     )
+    parser.add_argument(
+        "--budget",
+        type=BUDGET,
+        metavar="N",
+        help="at most N events in any 60 s, up to 1000 (default: no limit)",
+    )
+    parser.add_argument(
+        "--within",
+        type=non_negative_int,
+        default=DEFAULT_WITHIN,
+        metavar="N",
+        help=f"event stream: an event finds a labelled thing up to N frames after its first frame "
+        f"(and --tolerance frames before it; default {DEFAULT_WITHIN})",
+    )
     parser.add_argument("--seed", type=seed_value, default=0, help="seed of the random baseline (default 0)")
     parser.add_argument("--max-frames", type=positive_int, help="evaluate only the first N frames")
     parser.add_argument("--no-plots", action="store_true", help="skip the PNGs (no matplotlib needed)")
@@ -652,7 +952,14 @@ def main(argv: list[str] | None = None, prog: str | None = None) -> int:
     if not args.no_plots:
         _pyplot()  # fail before the run, not after it
     try:
-        evaluate_recorded_run(args) if args.run is not None else run_evaluation(args)
+        if args.run is not None:
+            evaluate_recorded_run(args)
+        elif args.sequences is not None:
+            from vismem.tools.event_suite import run_suite
+
+            run_suite(args)
+        else:
+            run_evaluation(args)
     except metrics.MetricError as error:
         raise VismemError(str(error)) from None
     return 0
