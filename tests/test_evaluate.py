@@ -296,9 +296,11 @@ def test_event_stream_rows_are_the_loops_events_against_the_labels(bikes_eval) -
             stream["policies"][name]["smoothing_frames"] == 3 and stream["policies"][name]["min_gap_s"] == 1.0
         )
         # The rows are the metric of the events the loop fired, at the run's settings.
-        expected = event_metrics.event_stream(name, result["events"][name], BIKES_CUTS, 25.0, 250)
+        threshold = result["settings"]["thresholds"][name]
+        expected = event_metrics.event_stream(
+            name, result["events"][name], BIKES_CUTS, 25.0, 250, threshold=threshold
+        )
         assert rows[name] == expected.row()
-        assert rows[name]["threshold"] == result["settings"]["thresholds"][name]
     assert rows["ours"]["found"] >= 3, rows["ours"]  # the cuts are easy (test above)
 
 

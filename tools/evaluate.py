@@ -12,8 +12,18 @@ and prints one table row per method:
 - bundles exported with a local score mode (``vismem export --score top_k_density`` or
   ``nearest_cell``; docs/design.md section 2) are rows named after their mode: the
   graphs compute those scores, exactly as ``vismem run`` would;
+- ``--preflight FOOTAGE`` (a video or image folder, ``FILE:START:STOP`` or ``--preflight-frames``
+  for part of it): each bundle again as ``NAME + preflight``, after short-term learning on that
+  footage (:func:`_preflight`, as ``vismem learn`` does it);
 - the naive baselines, on the same frames: ``frame difference`` (mean absolute difference of
   the BGR frame to the previous one, 0 for the first frame) and ``random`` (seeded uniform).
+
+The second table scores the event stream, what an operator sees (``vismem.tools.event_metrics``):
+each run's events - its loop's policy at the run's ``--threshold``, ``--smooth``, ``--min-gap``
+and ``--budget`` - against the labelled things: how many are found within ``--within`` frames
+(3) of first sight, false events per minute, the median delay; and frame difference thresholded
+through the same policy to each run's number of events (``frame difference @ NAME rate``).
+``--sequences DIR`` evaluates every sequence json of DIR into one table (``vismem.tools.event_suite``).
 
 ``vismem eval --run RUN_DIR --labels FILE`` scores a recorded run instead: the ``score`` of every
 FrameRecord in RUN_DIR/frames.jsonl (``--signal level``: the ``level`` the run recorded), beside
@@ -26,13 +36,13 @@ per-frame score (``--signal level`` scores the smoothed level instead, with the 
 smoothing applied to every row, baselines included).
 
 Writes to ``--out`` (default ``runs/eval``): ``metrics.json`` (the table, the curves, each
-label's share of AUC-OP, the settings, the median ms per frame: for the method row the loop's
-preprocess + encoder + memory step, for ablation and baseline rows only their own extra work
-on the shared frame and feature), ``scores.csv`` (every method's score per frame and the labels),
-``online_precision.png`` (one panel per method, the paper's figure style: curves over n/N,
-AUC in brackets) and ``timeline.png`` (the level over the video with the labelled frames and
-the events of the threshold policy). The PNGs need matplotlib (in the dev and train extras);
-``--no-plots`` skips them.
+label's share of AUC-OP, the event stream under ``event_stream``, the settings, the median ms
+per frame: for the method row the loop's preprocess + encoder + memory step, for ablation and
+baseline rows only their own extra work on the shared frame and feature), ``scores.csv``
+(every method's score per frame and the labels), ``online_precision.png`` (one panel per
+method, the paper's figure style: curves over n/N, AUC in brackets) and ``timeline.png`` (the
+level over the video with the labelled frames and the events of the threshold policy). The
+PNGs need matplotlib (in the dev and train extras); ``--no-plots`` skips them.
 
 The label file format is in ``vismem.tools.labels``. Labels past the last frame evaluated
 (``--max-frames``) are dropped with a note.
@@ -816,6 +826,36 @@ def _frame_range(text: str) -> tuple[int, int | None]:
     return parse_frames(text)
 
 
+def _add_event_arguments(parser: argparse.ArgumentParser) -> None:
+    """The event stream's flags: the policy's budget, the window that finds a thing, preflight rows."""
+    parser.add_argument(
+        "--budget",
+        type=BUDGET,
+        metavar="N",
+        help="at most N events in any 60 s, up to 1000 (default: no limit)",
+    )
+    parser.add_argument(
+        "--within",
+        type=non_negative_int,
+        default=DEFAULT_WITHIN,
+        metavar="N",
+        help=f"event stream: an event finds a labelled thing up to N frames after its first frame "
+        f"(and --tolerance frames before it; default {DEFAULT_WITHIN})",
+    )
+    parser.add_argument(
+        "--preflight",
+        metavar="FOOTAGE",
+        help="add '+ preflight' rows: each bundle again after short-term learning on this video or "
+        "image folder (FILE:START:STOP for frames [START, STOP) of it)",
+    )
+    parser.add_argument(
+        "--preflight-frames",
+        type=_frame_range,
+        metavar="START:STOP",
+        help="frames [START, STOP) of --preflight (instead of FILE:START:STOP)",
+    )
+
+
 def build_parser(prog: str | None = None) -> argparse.ArgumentParser:
     parser = OneLineParser(
         prog=prog,
@@ -863,18 +903,6 @@ def build_parser(prog: str | None = None) -> argparse.ArgumentParser:
         help="short-term learning on these frames of --source before the run",
     )
     parser.add_argument(
-        "--preflight",
-        metavar="FOOTAGE",
-        help="add '+ preflight' rows: each bundle again after short-term learning on this video or "
-        "image folder (FILE:START:STOP for frames [START, STOP) of it)",
-    )
-    parser.add_argument(
-        "--preflight-frames",
-        type=_frame_range,
-        metavar="START:STOP",
-        help="frames [START, STOP) of --preflight (instead of FILE:START:STOP)",
-    )
-    parser.add_argument(
         "--learn-epochs", type=positive_int, default=20, help="short-term learning epoch limit (default 20)"
     )
     parser.add_argument(
@@ -917,20 +945,7 @@ def build_parser(prog: str | None = None) -> argparse.ArgumentParser:
     parser.add_argument(
         "--min-gap", type=MIN_GAP_S, default=1.0, help="minimum seconds between events (default 1)"
     )
-    parser.add_argument(
-        "--budget",
-        type=BUDGET,
-        metavar="N",
-        help="at most N events in any 60 s, up to 1000 (default: no limit)",
-    )
-    parser.add_argument(
-        "--within",
-        type=non_negative_int,
-        default=DEFAULT_WITHIN,
-        metavar="N",
-        help=f"event stream: an event finds a labelled thing up to N frames after its first frame "
-        f"(and --tolerance frames before it; default {DEFAULT_WITHIN})",
-    )
+    _add_event_arguments(parser)
     parser.add_argument("--seed", type=seed_value, default=0, help="seed of the random baseline (default 0)")
     parser.add_argument("--max-frames", type=positive_int, help="evaluate only the first N frames")
     parser.add_argument("--no-plots", action="store_true", help="skip the PNGs (no matplotlib needed)")

@@ -245,8 +245,8 @@ def format_event_table(streams: Sequence[EventStream]) -> str:
     within = streams[0].within
     width = max(12, *(len(s.name) for s in streams))
     header = (
-        f"{'event stream':<{width}} {'events':>7} {f'found <={within} fr':>13} {'false':>6} {'false/min':>10} "
-        f"{'median delay':>16}"
+        f"{'event stream':<{width}} {'events':>7} {f'found <={within} fr':>13} {'false':>6} "
+        f"{'false/min':>10} {'median delay':>16}"
     )
     lines = [header, "-" * len(header)]
     for stream in streams:
