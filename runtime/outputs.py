@@ -9,7 +9,8 @@ video, and per-stage latency statistics with the final summary.
   that cannot be written wait in a bounded buffer for the next try.
 - :func:`density_overlay` / :func:`save_event_jpeg`: the paper's density-map figures (VI-F):
   per-cell difference between the feature and its recollection, upsampled to the frame,
-  colour-mapped and blended over it.
+  colour-mapped and blended over it; an event JPEG puts the plain frame on the left and that
+  overlay on the right (:func:`event_picture`), so what made the frame interesting stays visible.
 - :func:`draw_level_bar` / :class:`AnnotatedVideoWriter`: the interest level as a bar at the
   frame's right edge, like the paper's figures.
 - :class:`LatencyStats` / :func:`format_summary`: per-stage latency percentiles and the summary
@@ -42,6 +43,7 @@ __all__ = [
     "JsonlLog",
     "density_overlay",
     "draw_level_bar",
+    "event_picture",
     "save_event_jpeg",
     "AnnotatedVideoWriter",
     "LatencyStats",
@@ -406,6 +408,14 @@ def draw_level_bar(
     return out
 
 
+def event_picture(image_bgr: np.ndarray, density: np.ndarray, alpha: float = 0.45) -> np.ndarray:
+    """The frame and its density overlay side by side (H, 2W): the left half is the frame as the
+    camera saw it, the right half the same frame under its density map. A blended overlay alone
+    hides the small thing that made the frame interesting under the colours."""
+    frame = _check_bgr(image_bgr)
+    return np.concatenate([frame, density_overlay(frame, density, alpha=alpha)], axis=1)
+
+
 def save_event_jpeg(
     path: str | os.PathLike[str],
     image_bgr: np.ndarray,
@@ -413,7 +423,8 @@ def save_event_jpeg(
     quality: int = 90,
     alpha: float = 0.45,
 ) -> Path:
-    """Write an interesting frame with its density overlay as a JPEG; returns the path.
+    """Write an interesting frame beside its density overlay (:func:`event_picture`) as a JPEG;
+    returns the path.
 
     Encoded with ``cv2.imencode`` and written to a temporary file that is then renamed into
     place, rather than ``cv2.imwrite``: imwrite only says False without a reason, and a half
@@ -430,7 +441,7 @@ def save_event_jpeg(
         or not 1 <= int(quality) <= 100
     ):
         raise ValueError(f"JPEG quality must be an integer in [1, 100], got {quality!r}")
-    picture = _check_bgr(image_bgr) if density is None else density_overlay(image_bgr, density, alpha=alpha)
+    picture = _check_bgr(image_bgr) if density is None else event_picture(image_bgr, density, alpha=alpha)
     ok, encoded = cv2.imencode(".jpg", picture, [cv2.IMWRITE_JPEG_QUALITY, int(quality)])
     if not ok:
         raise VismemError(f"cannot encode event frame {path} as JPEG")

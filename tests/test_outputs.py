@@ -297,13 +297,33 @@ def test_save_event_jpeg_is_readable_with_the_right_size(tmp_path) -> None:
     path = save_event_jpeg(tmp_path / "events" / "frame_000042.jpg", image, density, quality=95)
     assert path == tmp_path / "events" / "frame_000042.jpg"
     back = cv2.imread(str(path))
-    assert back is not None and back.shape == (72, 120, 3)
-    # it is the overlay, not the plain frame (JPEG is lossy: compare loosely)
-    want = density_overlay(image, density).astype(np.float32)
-    assert np.abs(back.astype(np.float32) - want).mean() < 8
+    assert back is not None and back.shape == (72, 240, 3)  # the frame, then the frame under its map
     assert not list((tmp_path / "events").glob(".*"))  # no temporary left behind
     plain = save_event_jpeg(tmp_path / "plain.jpeg", image, None)
     assert cv2.imread(str(plain)).shape == (72, 120, 3)
+
+
+def test_event_jpeg_shows_the_frame_left_and_its_density_map_right(tmp_path) -> None:
+    # a textured frame with a small bright "object": the left half must keep it as it was
+    rng = np.random.default_rng(3)
+    yy, xx = np.mgrid[0:96, 0:128]
+    image = np.stack([xx * 1.5, yy * 2.0, 80 + 40 * np.sin(xx / 9.0)], axis=-1)
+    image = np.clip(image + rng.normal(0, 3, image.shape), 0, 255).astype(np.uint8)
+    image[28:44, 72:88] = (250, 250, 250)
+    density = np.zeros((4, 4), np.float32)
+    density[1, 2] = 1.5  # the cell over the object (rows 24-47, columns 64-95) is the novel one
+    path = save_event_jpeg(tmp_path / "frame_000007.jpg", image, density, quality=95)
+    back = cv2.imread(str(path)).astype(np.float32)
+    assert back.shape == (96, 256, 3)
+    left, right = back[:, :128], back[:, 128:]
+    assert np.abs(left - image).mean() < 3.0  # the frame itself, within JPEG error
+    assert np.abs(left - image).max() < 40
+    overlay = density_overlay(image, density).astype(np.float32)
+    assert np.abs(right - overlay).mean() < 3.0  # the right half is the map over the frame
+    assert np.abs(right - image).mean() > 20  # and not the plain frame: the colours are there
+    # what the right half adds to the frame is the colour map: red over the object, blue elsewhere
+    heat = (right - 0.55 * image) / 0.45
+    assert heat[36, 80, 2] > 100 > heat[36, 80, 0] and heat[8, 8, 0] > 100 > heat[8, 8, 2]
 
 
 def test_save_event_jpeg_unwritable_path_is_one_line_vismem_error(tmp_path) -> None:

@@ -27,7 +27,7 @@ __all__ = [
 ]
 
 KML_NAMESPACE = "http://www.opengis.net/kml/2.2"
-THUMB_WIDTH = 320  # px: the thumbnails of the page and the KML balloons
+THUMB_WIDTH = 480  # px: the thumbnails of the page and the KML balloons (an event JPEG is frame + overlay)
 
 
 def below(path: Path, base: Path) -> bool:

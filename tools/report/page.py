@@ -104,7 +104,7 @@ table.summary th{text-align:left;font-weight:600;padding:3px 18px 3px 0;vertical
 table.summary td{padding:3px 0}
 img.figure{display:block;max-width:100%;height:auto;margin:0 auto}
 .note{border-left:4px solid #e0a800;background:#fff8e1;padding:10px 14px;margin:8px 0}
-.grid{display:grid;grid-template-columns:repeat(auto-fill,minmax(250px,1fr));gap:14px}
+.grid{display:grid;grid-template-columns:repeat(auto-fill,minmax(340px,1fr));gap:14px}
 figure.event{margin:0;border:1px solid var(--line);border-radius:6px;overflow:hidden;
   background:#fafbfc}
 figure.event a.thumb{display:block;background:#000;cursor:zoom-in}
