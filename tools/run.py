@@ -11,7 +11,7 @@ from pathlib import Path
 
 from vismem.core.errors import VismemError
 from vismem.core.memory_config import PAPER_SCORE, SCORE_MODES
-from vismem.core.sources import open_source
+from vismem.core.sources import FrameSource, open_source
 from vismem.runtime.bundle import load_bundle
 from vismem.runtime.engine import DFT_CHOICES, MemoryEngine
 from vismem.runtime.loop import LoopOptions, OnlineLoop
@@ -333,14 +333,19 @@ def placement_line(extractor, memory: MemoryEngine) -> str:
     )
 
 
-def run_session(args: argparse.Namespace, source_spec: str, out=print) -> RunOutcome:
+def run_session(args: argparse.Namespace, source_spec: str | FrameSource, out=print) -> RunOutcome:
     """Resume the memory, run the loop over the source, checkpoint, print the summary, and say which
     outputs were saved and what was lost (the exit status of ``vismem run``). A failing output
-    never ends the run: the loop counts and retries."""
+    never ends the run: the loop counts and retries. ``source_spec`` is what ``--source`` names,
+    or a source already open (the demo flight's camera), which the session closes."""
     bundle = load_bundle(args.bundle)
     options = loop_options(args)
     link_options = mavlink_options(args)  # a bad URL or key fails here, before the camera opens
-    source = open_source(source_spec, wait_for_source=getattr(args, "wait_for_source", 0.0))
+    source = (
+        source_spec
+        if isinstance(source_spec, FrameSource)
+        else open_source(source_spec, wait_for_source=getattr(args, "wait_for_source", 0.0))
+    )
     store, state = _resume(bundle, args.state, out)
     memory = MemoryEngine(bundle, state, args.provider, args.threads, args.dft)
     # The MAVLink receiver feeds the vehicle's position and clock; without a link nothing is geotagged.
