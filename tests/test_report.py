@@ -818,7 +818,8 @@ def test_page_in_a_headless_browser(geotagged_run, plain_run, chromium: DevTools
             await_promise=True,
         )
         big = json.loads(big)
-        assert big["hidden"] is False and big["width"] == 480 and big["shown"] > 400, big
+        # the event JPEG is the 480 px frame beside its overlay
+        assert big["hidden"] is False and big["width"] == 2 * 480 and big["shown"] > 400, big
         assert big["src"] == f"events/frame_{events[1]:06d}.jpg" and f"frame {events[1]}" in big["caption"], (
             big
         )
