@@ -236,16 +236,10 @@ def fly(
             f"{track.home.lon_deg:.6f}; autopilot stand-in on {autopilot.companion_url}, relaying to "
             f"udpout:127.0.0.1:{gcs_port}"
         )
+        outputs = {"--log": layout.frames_log, "--events": layout.events_dir, "--video": layout.video}
         run_args = run.build_parser().parse_args(
             ["--bundle", str(bundle), "--source", str(video), "--state", str(state)]
-            + [
-                "--log",
-                str(layout.frames_log),
-                "--events",
-                str(layout.events_dir),
-                "--video",
-                str(layout.video),
-            ]
+            + [text for flag, path in outputs.items() for text in (flag, str(path))]
             + [*threads_flag, *threshold_flag, "--mavlink", autopilot.companion_url, "--report"]
         )
         with SurveyCamera(video, autopilot, paced=paced) as camera:
