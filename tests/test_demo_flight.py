@@ -7,6 +7,7 @@ for the module, with a ground-station listener on a free loopback port in place 
 
 from __future__ import annotations
 
+import json
 import math
 import threading
 import time
@@ -257,7 +258,9 @@ def test_the_sequence_written_is_the_survey(flight) -> None:
     result, _, _ = flight
     folder = result.layout.root.parent / "sequence"
     assert (folder / "aerial_survey.mp4").is_file()
-    np.testing.assert_allclose(result.track.east_m, (sequences.camera_path(FRAMES)[:, 0] - 200) * 0.1)
+    meta = json.loads((folder / "aerial_survey.json").read_text())
+    east = (sequences.camera_path(FRAMES)[:, 0] - 200) * meta["metres_per_pixel"]
+    np.testing.assert_allclose(result.track.east_m, east)
 
 
 def test_flight_refuses_a_source_in_one_line(tmp_path) -> None:

@@ -9,7 +9,7 @@
 4. where everything is.
 
 ``vismem demo --flight`` shows the mission end to end, with a map: it writes a short constructed
-aerial survey (``tools/sequences.py``), learns its hover frames as uninteresting, and flies it
+aerial survey (``tools/sequences/``), learns its preflight footage as uninteresting, and flies it
 with an autopilot stand-in (``tools/autopilot_standin.py``: a loopback ArduPilot quadcopter over
 a field near Zurich that reports the survey's track, ``tools/flight.py``, and routes the
 component's MAVLink to the ground-station port as a vehicle's autopilot does), so every event
@@ -25,6 +25,8 @@ import shutil
 from dataclasses import dataclass
 from pathlib import Path
 
+import numpy as np
+
 from vismem.core.errors import BundleError, VismemError
 from vismem.runtime.bundle import MANIFEST, load_bundle
 from vismem.runtime.records import EventRecord, RunLayout, read_records
@@ -39,13 +41,13 @@ LEARN_FRAMES = ":30"  # bikes.mp4 cuts to a new scene at frame 30
 #: by default. Nobody listening costs the loop nothing (UDP, sent from the link's own thread).
 DEMO_MAVLINK = "udpout:127.0.0.1:14550"
 
-#: The demo flight: the first FLIGHT_FRAMES frames of the aerial survey (10 fps: the hover, the
-#: pan over new ground with three objects appearing, and the start of the pan back), flown at
-#: the frame rate, so the flight lasts FLIGHT_FRAMES / 10 s.
+#: The demo flight: the first FLIGHT_FRAMES frames of the aerial survey sequence (10 fps: the
+#: hover, the pan over new ground with three objects appearing, and the start of the pan back),
+#: flown at the frame rate, so the flight lasts FLIGHT_FRAMES / 10 s. Scikit-image's textures
+#: are its ground, so that the demo is the same on every machine.
+FLIGHT_SEQUENCE = "aerial_survey"
 FLIGHT_FRAMES = 260
-FLIGHT_LEARN_FRAMES = ":40"  # the survey hovers over its start for frames 0-49
-METRES_PER_PIXEL = 0.1  # the survey's map: 0.1 m per pixel, a 32 x 24 m view
-ALTITUDE_M = 25.0  # above home: a 32 m wide view with a 65-degree lens
+ALTITUDE_M = 50.0  # above home: the sequences' 0.2 m per pixel make a 64 m wide view, a 65-degree lens
 
 
 def build_parser(prog: str | None = None) -> argparse.ArgumentParser:
@@ -62,7 +64,7 @@ def build_parser(prog: str | None = None) -> argparse.ArgumentParser:
         "--learn-frames",
         metavar="START:STOP",
         help=f"frames of the source learnt as uninteresting first (default {LEARN_FRAMES}; "
-        f"with --flight {FLIGHT_LEARN_FRAMES}, the hover before the survey)",
+        "--flight learns the survey's own preflight footage)",
     )
     parser.add_argument(
         "--threads", type=thread_count, default=None, help="onnxruntime threads (default: all cores)"
@@ -196,9 +198,15 @@ class Flight:
         ]
 
 
-def survey_track(frames: int) -> FlightTrack:
-    """The flight track of the aerial survey's first ``frames`` frames (its camera path)."""
-    return flight_track(sequences.camera_path(frames), METRES_PER_PIXEL, sequences.FPS, ALTITUDE_M)
+def survey_track(meta: dict) -> FlightTrack:
+    """The flight track of a written sequence (its json: camera centres, heading and map scale)."""
+    return flight_track(
+        np.asarray(meta["camera_centres_px"], dtype=np.float64),
+        float(meta["metres_per_pixel"]),
+        float(meta["fps"]),
+        ALTITUDE_M,
+        heading_deg=np.asarray(meta["heading_deg"], dtype=np.float64),
+    )
 
 
 def fly(
@@ -217,17 +225,17 @@ def fly(
     threshold (default: the bundle's)."""
     folder.mkdir(parents=True, exist_ok=True)
     out(f"[2/4] sequence: the aerial survey's first {frames} frames into {folder / 'sequence'}")
-    meta = sequences.write_sequence(folder / "sequence", frames)
-    video = Path(meta["video"])
-    track = survey_track(meta["frames"])
+    meta = sequences.write_sequence(folder / "sequence", FLIGHT_SEQUENCE, frames, ground="textures")
+    video, preflight = Path(meta["video"]), Path(meta["preflight"])
+    track = survey_track(meta)
     state, layout = folder / "state.npz", RunLayout(folder / "run")
     if layout.root.exists():
         shutil.rmtree(layout.root)  # each flight starts clean
     threads_flag = ["--threads", str(threads)] if threads else []
     threshold_flag = ["--threshold", str(threshold)] if threshold is not None else []
-    out(f"[3/4] short-term learning: the hover, frames {FLIGHT_LEARN_FRAMES} of {video.name}")
+    out(f"[3/4] short-term learning: the preflight footage {preflight.name}, the same kind of ground")
     learn.main(
-        ["--bundle", str(bundle), "--source", str(video), "--frames", FLIGHT_LEARN_FRAMES]
+        ["--bundle", str(bundle), "--source", str(preflight)]
         + ["--state", str(state), "--fresh", *threads_flag]
     )
     with AutopilotStandIn(track, f"udpout:127.0.0.1:{gcs_port}") as autopilot:

@@ -26,7 +26,7 @@ FPS = 10.0
 MIN_FRAMES = 60
 PREFLIGHT_FRAMES = 100
 #: Nominal ground sample distance of every map (the flight track is this times the camera centres).
-METRES_PER_PIXEL = 0.5
+METRES_PER_PIXEL = 0.2
 NOISE_SIGMA = 2.0  # sensor noise, grey levels
 SHAKE_PX = 2.0  # the camera's usual jitter (+- px), not part of camera_centres_px
 OPENCV_DOC_DATA = "usr/share/doc/opencv-doc/examples/data"
