@@ -1,11 +1,15 @@
-"""From raw interest scores to events: a smoothed level and the policies that pick event frames.
+"""From raw interest scores to events: the event signal, its threshold and the policies that pick
+event frames.
 
-The online loop feeds every frame's raw score through a :class:`LevelSmoother` (the ``level``
-of the per-frame log) and asks an :class:`EventPolicy` whether the frame is an event. Two
-policies:
+The online loop hands every frame's raw score to one :class:`EventDetector`, which turns it into
+the *event signal* (:class:`EventSignal`, the ``level`` of the per-frame log; its kinds are
+:data:`SIGNAL_KINDS`), keeps the threshold (explicit, derived from a preflight calibration, or
+adapted online from the recent history: ``vismem.runtime.calibration``) and asks an
+:class:`EventPolicy` whether the frame is an event. Two policies:
 
-- :class:`ThresholdPolicy`: level >= threshold, at least a minimum gap since the previous event
-  (seconds of ``t`` and/or frames) and at most a budget of events in any sliding 60 s window.
+- :class:`ThresholdPolicy`: level >= threshold, re-armed (hysteresis) only once the level fell
+  below an off-threshold, at least a minimum gap since the previous event (seconds of ``t``
+  and/or frames) and at most a budget of events in any sliding 60 s window.
 - :class:`RankPolicy`: the online ranking of the paper's AUC-OP metric - a frame is an event when
   its level ranks within the top K of the last n levels (the window ending at this frame; no
   later frame is ever looked at), with the same gap/budget limits.
@@ -21,9 +25,31 @@ import bisect
 import math
 import numbers
 from collections import deque
+from collections.abc import Sequence
+from dataclasses import dataclass
 from typing import Protocol, runtime_checkable
 
-__all__ = ["LevelSmoother", "EventPolicy", "ThresholdPolicy", "RankPolicy", "BUDGET_WINDOW_S"]
+from vismem.runtime.calibration import (
+    DEFAULT_K,
+    MAD_FLOOR,
+    Distribution,
+    RunningDistribution,
+    ScoreCalibration,
+)
+
+__all__ = [
+    "LevelSmoother",
+    "EventPolicy",
+    "ThresholdPolicy",
+    "RankPolicy",
+    "BUDGET_WINDOW_S",
+    "SIGNAL_KINDS",
+    "EventSignal",
+    "EventDetector",
+    "Decision",
+    "DetectorParam",
+    "DETECTOR_PARAMS",
+]
 
 BUDGET_WINDOW_S = 60.0
 """Length of the sliding window the per-minute budget is counted over, in seconds of ``t``."""
@@ -257,11 +283,16 @@ def _position(frame_index: int, t: float) -> tuple[int, float]:
 
 
 class ThresholdPolicy:
-    """Event when level >= threshold, subject to a minimum gap and a per-minute budget.
+    """Event when level >= threshold, with optional hysteresis, a minimum gap and a per-minute budget.
 
     ``min_gap_s`` (seconds of ``t``) and ``min_gap_frames`` both have to have passed since the
     last event (0 disables either); ``budget_per_minute`` caps the events in any sliding 60 s
     window of ``t`` - an event exactly 60 s ago no longer counts (None or 0: no budget).
+    With an ``off_threshold`` (hysteresis) the policy fires once per excursion: after an event it
+    is disarmed until the level falls below ``off_threshold``, so one plateau above the threshold
+    is one event however long it lasts. Only an emitted event disarms: a crossing the gap or the
+    budget held back fires as soon as they allow, if the level is still up. None: no hysteresis
+    (every frame at or above the threshold is a candidate).
     """
 
     reason = "threshold"
@@ -272,8 +303,11 @@ class ThresholdPolicy:
         min_gap_s: float = 0.0,
         min_gap_frames: int = 0,
         budget_per_minute: int | None = None,
+        off_threshold: float | None = None,
     ) -> None:
         self.threshold = threshold
+        self.off_threshold = off_threshold
+        self._armed = True
         self._gate = _Gate(min_gap_s, min_gap_frames, budget_per_minute)
 
     @property
@@ -283,6 +317,19 @@ class ThresholdPolicy:
     @threshold.setter
     def threshold(self, value: float) -> None:
         self._threshold = _finite_float("threshold", value)
+
+    @property
+    def off_threshold(self) -> float | None:
+        return self._off
+
+    @off_threshold.setter
+    def off_threshold(self, value: float | None) -> None:
+        self._off = None if value is None else _finite_float("off_threshold", value)
+
+    @property
+    def armed(self) -> bool:
+        """Whether the next crossing can fire (always, without hysteresis)."""
+        return self._armed or self._off is None
 
     min_gap_s = property(
         lambda self: self._gate.min_gap_s, lambda self, v: setattr(self._gate, "min_gap_s", v)
@@ -299,10 +346,20 @@ class ThresholdPolicy:
         frame_index, t = _position(frame_index, t)
         level = _level(level)
         self._gate.observe(frame_index, t)
-        if level >= self._threshold and self._gate.allows(frame_index, t):
+        if self._off is not None and level < self._off:
+            self._armed = True
+        if level >= self._threshold and self.armed and self._gate.allows(frame_index, t):
             self._gate.fire(frame_index, t)
+            self._armed = False
             return self.reason
         return None
+
+    def skip(self, frame_index: int, t: float, level: float) -> None:
+        """A frame that cannot be an event (the detector's warm-up): time and re-arming still count."""
+        frame_index, t = _position(frame_index, t)
+        self._gate.observe(frame_index, t)
+        if self._off is not None and _level(level) < self._off:
+            self._armed = True
 
     def params(self) -> dict[str, float]:
         """The tunable parameters by name, as floats (budget 0 = off)."""
@@ -317,8 +374,9 @@ class ThresholdPolicy:
         setattr(self, name, value)
 
     def reset(self) -> None:
-        """Forget past events (gap and budget start afresh)."""
+        """Forget past events (gap and budget start afresh; armed again)."""
         self._gate.reset()
+        self._armed = True
 
     def __repr__(self) -> str:
         return f"ThresholdPolicy({', '.join(f'{k}={v:g}' for k, v in self.params().items())})"
@@ -466,3 +524,328 @@ class RankPolicy:
 
     def __repr__(self) -> str:
         return f"RankPolicy({', '.join(f'{k}={v:g}' for k, v in self.params().items())})"
+
+
+# ----------------------------------------------------------------------------------------------
+# the event signal and the detector the loop uses
+
+#: The event signals by kind: how a frame's raw score becomes the level the policy thresholds.
+SIGNAL_KINDS: dict[str, str] = {
+    "score": "the raw score itself",
+    "mean": "the mean of the last K scores (a step reaches its height only K - 1 frames late)",
+    "max": "the largest of the last K scores (rises on the frame the score does, falls K - 1 frames late)",
+    "min": "the smallest of the last K scores (a debounce: above a threshold after K frames above it)",
+    "zscore": "(score - median) / MAD of the scores of the previous H frames (robust z-score)",
+    "onset": "score - median of the scores of the previous H frames (the rise above the recent baseline)",
+    "rise": "score - the previous frame's score (the rise from one frame to the next)",
+}
+#: The event signal the loop uses unless told otherwise, and its K (docs/results.md: chosen by measurement).
+DEFAULT_SIGNAL = "rise"
+DEFAULT_SIGNAL_FRAMES = 3
+#: Frames of history the robust z-score and the online threshold look back over.
+DEFAULT_HISTORY = 100
+#: Without a calibration, no event before this many frames of history (the online threshold's warm-up).
+DEFAULT_WARMUP = 10
+#: Hysteresis: re-arm once the level is below median + DEFAULT_REARM x (threshold - median).
+DEFAULT_REARM = 0.5
+
+
+class EventSignal:
+    """The event signal of one kind (:data:`SIGNAL_KINDS`): ``update(score)`` -> the frame's level.
+
+    ``frames`` is the K of ``mean``, ``max`` and ``min`` (1: every kind but ``zscore`` is the raw
+    score); ``history`` the H of ``zscore``, whose first frame (no history yet) reads 0.
+    Causal: a frame's level depends on it and earlier scores only.
+    """
+
+    def __init__(
+        self, kind: str = DEFAULT_SIGNAL, frames: int = DEFAULT_SIGNAL_FRAMES, history: int = DEFAULT_HISTORY
+    ) -> None:
+        if kind not in SIGNAL_KINDS:
+            raise ValueError(f"event signal must be one of {', '.join(SIGNAL_KINDS)}, got {kind!r}")
+        self.kind = kind
+        self._frames = _int("frames", frames, 1)
+        self._history = _int("history", history, 2)
+        self._mean = LevelSmoother(self._frames)
+        self._recent: deque[float] = deque(maxlen=self._frames)
+        self._past = RunningDistribution(self._history)
+
+    @property
+    def frames(self) -> int:
+        return self._frames
+
+    @property
+    def history(self) -> int:
+        return self._history
+
+    @property
+    def name(self) -> str:
+        """The kind with its window, as a calibration records it: "max2", "mean3", "zscore100", "score"."""
+        if self.kind in ("zscore", "onset"):
+            return f"{self.kind}{self._history}"
+        if self.kind == "rise":
+            return "rise"
+        return "score" if self.kind == "score" or self._frames == 1 else f"{self.kind}{self._frames}"
+
+    def update(self, score: float) -> float:
+        """Add one raw score and return the frame's level."""
+        value = _finite_float("score", score)
+        if self.kind == "mean":
+            return self._mean.update(value)
+        if self.kind in ("zscore", "onset"):
+            level = 0.0
+            if len(self._past):
+                median = self._past.median()
+                level = value - median
+                if self.kind == "zscore":
+                    level /= max(self._past.mad(), MAD_FLOOR * max(1.0, abs(median)))
+            self._past.add(value)
+            return level
+        if self.kind == "rise":
+            level = value - self._recent[-1] if self._recent else 0.0
+            self._recent.append(value)
+            return level
+        self._recent.append(value)
+        if self.kind == "max":
+            return max(self._recent)
+        if self.kind == "min":
+            return min(self._recent)
+        return value
+
+    def replay(self, scores: Sequence[float]) -> list[float]:
+        """The levels a fresh signal of these settings gives ``scores`` (this one is not touched)."""
+        fresh = EventSignal(self.kind, self._frames, self._history)
+        return [fresh.update(score) for score in scores]
+
+    def reset(self) -> None:
+        """Forget all scores (after the memory was reset)."""
+        self._mean.reset()
+        self._recent.clear()
+        self._past.clear()
+
+
+@dataclass(frozen=True)
+class Decision:
+    """What the detector made of one frame: its event signal (the log's ``level``), the reason the
+    policy fired (None: not an event) and the threshold in effect (None: rank policy or warm-up)."""
+
+    signal: float
+    reason: str | None
+    threshold: float | None = None
+
+    @property
+    def event(self) -> bool:
+        return self.reason is not None
+
+
+@dataclass(frozen=True)
+class DetectorParam:
+    """One live-tunable parameter of the detector: the ground station's name, the detector's
+    attribute, its closed range, and whether it only exists with the threshold policy."""
+
+    name: str
+    attribute: str
+    minimum: float
+    maximum: float
+    description: str
+    integral: bool = False
+    threshold_only: bool = False
+
+
+#: The detector's live parameters, written once: MAVLink (``runtime.mavlink_params``) and the
+#: ``vismem run`` flags take names and ranges from here.
+DETECTOR_PARAMS: tuple[DetectorParam, ...] = (
+    DetectorParam(
+        "INT_THRESHOLD",
+        "threshold",
+        0.0,
+        2.0,
+        "event threshold on the signal (fixes it)",
+        threshold_only=True,
+    ),
+    DetectorParam(
+        "INT_THR_K", "k", 0.0, 100.0, "threshold = median + k x MAD (derives it again)", threshold_only=True
+    ),
+    DetectorParam(
+        "INT_REARM",
+        "rearm",
+        0.0,
+        1.0,
+        "re-arm below median + this x (threshold - median)",
+        threshold_only=True,
+    ),
+    DetectorParam("INT_MIN_GAP", "min_gap_s", 0.0, 3600.0, "minimum seconds between events"),
+    DetectorParam(
+        "INT_BUDGET", "budget_per_minute", 0.0, 1000.0, "events per minute, 0 = no budget", integral=True
+    ),
+)
+
+
+class EventDetector:
+    """The loop's one event detector: raw score -> event signal -> threshold -> policy -> Decision.
+
+    With a :class:`ThresholdPolicy` the threshold is an explicit value if one was given
+    (``threshold = ...``: ``--threshold``, INT_THRESHOLD, a restored parameter). Otherwise it is
+    median + k x MAD: of the event signal of the held-out preflight frames (a
+    :class:`ScoreCalibration`, replayed through this signal if it recorded another one), raised to
+    the same rule over the signal of the last ``history`` frames before this one once ``warmup``
+    frames were seen (a preflight hover scores calmer than a survey: the flight's own spread
+    counts too); without a calibration the online rule alone, and no event before ``warmup``.
+    Setting ``k`` drops an explicit threshold (the rule derives it again). Hysteresis: after an
+    event the policy re-arms only once the signal falls below median + rearm x (threshold -
+    median) (``rearm`` None: no hysteresis). A :class:`RankPolicy` gets the signal as it is.
+    """
+
+    def __init__(
+        self,
+        policy: EventPolicy,
+        signal: EventSignal | None = None,
+        *,
+        threshold: float | None = None,
+        k: float = DEFAULT_K,
+        rearm: float | None = DEFAULT_REARM,
+        calibration: ScoreCalibration | None = None,
+        history: int = DEFAULT_HISTORY,
+        warmup: int = DEFAULT_WARMUP,
+    ) -> None:
+        self.policy = policy
+        self.signal = signal or EventSignal()
+        self.k = k
+        self.rearm = rearm
+        self.warmup = _int("warmup", warmup, 1)
+        self._past = RunningDistribution(_int("history", history, 2))
+        self.calibration = calibration
+        self._reference = self._reference_of(calibration)
+        self._explicit: float | None = None
+        self.threshold_origin = ""
+        if threshold is not None:
+            self.set_threshold(threshold, "given")
+
+    def _reference_of(self, calibration: ScoreCalibration | None) -> Distribution | None:
+        """The calibration's distribution of this detector's signal (replayed if it recorded another)."""
+        if calibration is None:
+            return None
+        if calibration.signal == self.signal.name:
+            return calibration.signal_distribution
+        if not calibration.scores:
+            return None
+        return Distribution.of(self.signal.replay(calibration.scores))
+
+    # -- parameters ------------------------------------------------------------------------
+    @property
+    def uses_threshold(self) -> bool:
+        return isinstance(self.policy, ThresholdPolicy)
+
+    @property
+    def threshold_source(self) -> str | None:
+        """ "explicit", "calibration" or "adaptive" (None with the rank policy)."""
+        if not self.uses_threshold:
+            return None
+        if self._explicit is not None:
+            return "explicit"
+        return "calibration" if self._reference is not None else "adaptive"
+
+    @property
+    def threshold(self) -> float | None:
+        """The threshold the next frame is held to (None during the online warm-up, or rank policy)."""
+        return self._threshold_and_baseline()[0]
+
+    @threshold.setter
+    def threshold(self, value: float | None) -> None:
+        self.set_threshold(value, "set")
+
+    def set_threshold(self, value: float | None, origin: str) -> None:
+        """Fix the threshold (``origin`` says who: "--threshold", "INT_THRESHOLD"); None derives it again."""
+        self._explicit = None if value is None else _finite_float("threshold", value)
+        self.threshold_origin = origin if value is not None else ""
+
+    @property
+    def k(self) -> float:
+        return self._k
+
+    @k.setter
+    def k(self, value: float) -> None:
+        self._k = _non_negative_float("k", value)
+        self._explicit = None
+
+    @property
+    def rearm(self) -> float | None:
+        return self._rearm
+
+    @rearm.setter
+    def rearm(self, value: float | None) -> None:
+        if value is not None:
+            value = _non_negative_float("rearm", value)
+            if value > 1:
+                raise ValueError(f"rearm must be in [0, 1], got {value!r}")
+        self._rearm = value
+
+    min_gap_s = property(
+        lambda self: self.policy.min_gap_s, lambda self, v: setattr(self.policy, "min_gap_s", v)
+    )
+    budget_per_minute = property(
+        lambda self: self.policy.budget_per_minute,
+        lambda self, v: setattr(self.policy, "budget_per_minute", v),
+    )
+
+    # -- frames ----------------------------------------------------------------------------
+    def _threshold_and_baseline(self) -> tuple[float | None, float | None]:
+        if not self.uses_threshold:
+            return None, None
+        reference, past = self._reference, self._past
+        if self._explicit is not None:
+            baseline = reference.median if reference else (past.median() if len(past) else self._explicit)
+            return self._explicit, baseline
+        online = (past.threshold(self._k), past.median()) if len(past) >= self.warmup else None
+        if reference is not None:
+            calibrated = (reference.threshold(self._k), reference.median)
+            return max(calibrated, online) if online is not None else calibrated
+        return online if online is not None else (None, None)
+
+    def update(self, frame_index: int, t: float, score: float) -> Decision:
+        """One frame, in order: its event signal, and whether the policy makes it an event."""
+        level = self.signal.update(score)
+        threshold, baseline = self._threshold_and_baseline()
+        if not self.uses_threshold:
+            reason = self.policy.decide(frame_index, t, level)
+        elif threshold is None:
+            self.policy.skip(frame_index, t, level)
+            reason = None
+        else:
+            self.policy.threshold = threshold
+            if self._rearm is None:
+                self.policy.off_threshold = None
+            else:
+                self.policy.off_threshold = min(threshold, baseline + self._rearm * (threshold - baseline))
+            reason = self.policy.decide(frame_index, t, level)
+        self._past.add(level)
+        return Decision(level, reason, threshold)
+
+    def forget_signal(self) -> None:
+        """Forget the signal's history (the memory was reset): the online threshold warms up again."""
+        self.signal.reset()
+        self._past.clear()
+
+    def describe(self) -> str:
+        """Where the threshold comes from, in one line (``vismem run`` prints it)."""
+        signal = f"the {self.signal.name} signal"
+        if not self.uses_threshold:
+            return f"events: {self.policy!r} on {signal}"
+        source = self.threshold_source
+        if source == "explicit":
+            return f"threshold {self._explicit:.4g} on {signal} ({self.threshold_origin})"
+        if source == "calibration":
+            ref = self._reference
+            return (
+                f"threshold {ref.threshold(self._k):.4g} = median {ref.median:.4g} + {self._k:g} x MAD "
+                f"{ref.mad:.4g} of {signal} from {ref.frames} held-out preflight frames (raised to median + "
+                f"{self._k:g} x MAD of the last {self._past.window} frames where that is higher)"
+            )
+        return (
+            f"threshold adaptive: median + {self._k:g} x MAD of {signal} over the last {self._past.window} "
+            f"frames, no events in the first {self.warmup} (no preflight calibration: 'vismem learn' "
+            "records one)"
+        )
+
+    def __repr__(self) -> str:
+        return f"EventDetector({self.signal.name}, {self.policy!r}, k={self._k:g}, rearm={self._rearm})"

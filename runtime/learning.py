@@ -38,6 +38,15 @@ snapshotted (``MemoryEngine.state()``) whenever an epoch sets a new best, and at
 engine is loaded with the state at the end of the **best** epoch, not the last one. The
 result - what ``memory.state()`` returns afterwards and ``vismem learn`` saves - is therefore
 the memory that recalled the images best.
+
+**Holdout and calibration.** ``vismem learn`` holds out the last part of the frames it is given
+(``split_holdout``, :data:`DEFAULT_HOLDOUT` of them), learns on the rest, then runs the held-out
+frames through the online step exactly as the loop would (``calibrate``: read, score, then write,
+one frame at a time, in order) and records how they scored - the raw scores and the event
+signal's distribution, a :class:`~vismem.runtime.calibration.ScoreCalibration` - in the saved
+state. ``vismem run`` derives its threshold from it (median + k x MAD), the same on every score
+mode and scene. The held-out frames stay written into the memory, as a flight over them would
+have left it.
 """
 
 from __future__ import annotations
@@ -54,7 +63,9 @@ import numpy as np
 from vismem.core.errors import SourceError, VismemError
 from vismem.core.sources import open_source, source_kind
 from vismem.runtime.bundle import Bundle
+from vismem.runtime.calibration import ScoreCalibration
 from vismem.runtime.engine import MemoryEngine
+from vismem.runtime.events import EventSignal
 from vismem.runtime.inference import FeatureExtractor
 from vismem.runtime.state import MemoryState
 
@@ -62,6 +73,10 @@ from vismem.runtime.state import MemoryState
 TOLERANCE = 1e-6
 #: Absolute improvement below which a change of the error is rounding noise.
 FLOOR = 1e-10
+#: The share of the frames given that ``vismem learn`` holds out for the calibration (the last ones).
+DEFAULT_HOLDOUT = 0.2
+#: Fewer held-out frames than this give no calibration (a median and MAD of a few frames say little).
+MIN_HOLDOUT_FRAMES = 5
 
 
 class Progress(Protocol):
@@ -284,3 +299,31 @@ def encode_frames(
     if not features:
         raise SourceError(f"no images to learn from in {source_spec}")
     return features
+
+
+def split_holdout(features: list[np.ndarray], fraction: float = DEFAULT_HOLDOUT) -> tuple[list, list]:
+    """(frames to learn on, frames held out): the last ``round(fraction * n)`` are held out.
+
+    Fewer than MIN_HOLDOUT_FRAMES held out, or nothing left to learn on, and nothing is held out."""
+    if not 0.0 <= fraction < 1.0:
+        raise VismemError(f"the holdout must be a fraction in [0, 1), got {fraction}")
+    held = round(fraction * len(features))
+    if held < MIN_HOLDOUT_FRAMES or held >= len(features):
+        return list(features), []
+    return list(features[:-held]), list(features[-held:])
+
+
+def calibrate(
+    bundle: Bundle, memory: MemoryEngine, features: list[np.ndarray], signal: EventSignal | None = None
+) -> ScoreCalibration:
+    """Run ``features`` through the online step (read, score, then write, in order, as the loop does)
+    and record their score distribution and that of the event ``signal`` (the loop's default if
+    None); the memory keeps the writes."""
+    if not features:
+        raise VismemError("a calibration needs at least one held-out frame")
+    shape = tuple(bundle.feature_shape)
+    scores = [
+        float(memory.observe(_as_feature(x, shape, position)).score) for position, x in enumerate(features)
+    ]
+    signal = signal or EventSignal()
+    return ScoreCalibration.of(bundle.memory.score, signal.name, scores, signal.replay(scores))

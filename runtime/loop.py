@@ -2,10 +2,10 @@
 
 Per frame: preprocess exactly as the manifest says, encode, then one fused step graph that
 reads the memory, scores the frame and writes it (read before write: a frame never explains
-itself). The level is the smoothed score; an event policy decides which frames are
-interesting; interesting frames are saved with their density map and handed to listeners
-(MAVLink, a GUI). The memory state stays inside onnxruntime and is checkpointed on a timer and
-at exit.
+itself). The level is the event signal of the score; the event detector (its threshold from a
+preflight calibration or the recent history) decides which frames are interesting; interesting
+frames are saved with their density map and handed to listeners (MAVLink, a GUI). The memory
+state stays inside onnxruntime and is checkpointed on a timer and at exit.
 
 Other threads (the MAVLink link) never touch the memory or the policy directly: they ``post``
 a request that ``run`` executes on the loop thread between frames (and while a live source is
@@ -29,7 +29,7 @@ import threading
 import time
 from collections import deque
 from collections.abc import Callable, Hashable
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Protocol
 
@@ -38,10 +38,17 @@ import numpy as np
 from vismem.core.errors import VismemError
 from vismem.core.sources import Frame, FrameSource
 from vismem.runtime.bundle import Bundle, load_bundle
+from vismem.runtime.calibration import DEFAULT_K, ScoreCalibration
 from vismem.runtime.engine import MemoryEngine
 from vismem.runtime.events import (
+    DEFAULT_HISTORY,
+    DEFAULT_REARM,
+    DEFAULT_SIGNAL,
+    DEFAULT_SIGNAL_FRAMES,
+    DEFAULT_WARMUP,
+    EventDetector,
     EventPolicy,
-    LevelSmoother,
+    EventSignal,
     RankPolicy,
     ThresholdPolicy,
 )
@@ -77,7 +84,7 @@ class FrameResult:
     frame: Frame
     t: float  # seconds: video time for files, wall-clock for live sources
     score: float
-    level: float
+    level: float  # the event signal (EventSignal) the detector held to its threshold
     reason: str | None  # why the event policy fired; None: not an event
     latency_ms: dict[str, float]
     feature: np.ndarray = field(repr=False)
@@ -101,9 +108,15 @@ class FrameListener(Protocol):
 class LoopOptions:
     """Settings of the online loop that are not in the bundle."""
 
-    smoothing_frames: int = 3  # the level is the mean score of this many frames
+    smoothing_frames: int = DEFAULT_SIGNAL_FRAMES  # the K of the event signal (events.SIGNAL_KINDS)
+    signal: str = DEFAULT_SIGNAL  # the event signal's kind
     policy: str = "threshold"  # or "rank"
-    threshold: float | None = None  # None: the bundle's suggestion for its score mode
+    threshold: float | None = None  # an explicit threshold; None: median + k MAD (calibration or online)
+    threshold_k: float = DEFAULT_K
+    rearm: float | None = DEFAULT_REARM  # hysteresis (None: none)
+    history_frames: int = DEFAULT_HISTORY  # the online threshold's (and the z-score's) history
+    warmup_frames: int = DEFAULT_WARMUP  # no events before this many frames without a calibration
+    calibration: ScoreCalibration | None = None  # from the state ('vismem learn'); its mode must match
     min_gap_s: float = 1.0
     budget_per_minute: int | None = None
     rank_top_k: int = 1
@@ -199,16 +212,38 @@ class RequestQueue:
         return len(self._pending)
 
 
-def build_policy(options: LoopOptions) -> EventPolicy:
+def build_detector(options: LoopOptions, score_mode: str) -> EventDetector:
+    """The loop's event detector from its options; a calibration of another score mode is not used."""
+    policy: EventPolicy
     if options.policy == "rank":
-        return RankPolicy(
+        policy = RankPolicy(
             options.rank_top_k,
             options.rank_window,
             min_gap_s=options.min_gap_s,
             budget_per_minute=options.budget_per_minute,
         )
-    return ThresholdPolicy(
-        options.threshold, min_gap_s=options.min_gap_s, budget_per_minute=options.budget_per_minute
+    else:
+        policy = ThresholdPolicy(
+            0.0, min_gap_s=options.min_gap_s, budget_per_minute=options.budget_per_minute
+        )
+    calibration = options.calibration
+    if calibration is not None and calibration.score_mode != score_mode:
+        _LOG.warning(
+            "the state's calibration is of the %s score, this bundle scores %s: not used",
+            calibration.score_mode,
+            score_mode,
+        )
+        calibration = None
+    signal = EventSignal(options.signal, options.smoothing_frames, options.history_frames)
+    return EventDetector(
+        policy,
+        signal,
+        threshold=options.threshold,
+        k=options.threshold_k,
+        rearm=options.rearm,
+        calibration=calibration,
+        history=options.history_frames,
+        warmup=options.warmup_frames,
     )
 
 
@@ -226,12 +261,9 @@ class OnlineLoop:
     ) -> None:
         self.bundle = bundle if isinstance(bundle, Bundle) else load_bundle(bundle)
         self.options = options or LoopOptions()
-        if self.options.threshold is None:
-            self.options = replace(self.options, threshold=self.bundle.event_threshold)
         self.extractor = FeatureExtractor(self.bundle, providers, threads, int8=self.options.int8)
         self.memory = memory or MemoryEngine(self.bundle, self.bundle.initial_state(), providers, threads)
-        self.smoother = LevelSmoother(self.options.smoothing_frames)
-        self.policy = build_policy(self.options)
+        self.detector = build_detector(self.options, self.bundle.memory.score)
         self.latency = LatencyStats()
         self.listeners: list[FrameListener] = []
         self.frames = 0
@@ -297,8 +329,7 @@ class OnlineLoop:
         else:
             read = self.memory.read(feature)
         stepped = time.perf_counter()
-        level = self.smoother.update(read.score)
-        event = self.policy.decide(frame.index, frame.t, level)
+        decision = self.detector.update(frame.index, frame.t, read.score)
         latency = {
             "preprocess_ms": 1e3 * (prepared - start),
             "encoder_ms": 1e3 * (encoded - prepared),
@@ -307,9 +338,17 @@ class OnlineLoop:
         self.recent_features.append(feature)  # the extractor hands out a new array each frame: no copy needed
         geotag = self.vehicle.geotag() if self.vehicle is not None else None
         result = FrameResult(
-            frame, frame.t, read.score, level, event, latency, feature[0], read.score_map, geotag=geotag
+            frame,
+            frame.t,
+            read.score,
+            decision.signal,
+            decision.reason,
+            latency,
+            feature[0],
+            read.score_map,
+            geotag=geotag,
         )
-        if event:
+        if decision.event:
             self.events += 1
             result.image_path = self._save_event(result)
         latency["total_ms"] = 1e3 * (time.perf_counter() - start)
@@ -366,9 +405,9 @@ class OnlineLoop:
 
     def reset_memory(self) -> None:
         """Forget everything: the bundle's initial memory refilled in place (kept in RAM, no disk
-        read), a fresh level and no recent frames (loop thread)."""
+        read), a fresh event signal and no recent frames (loop thread)."""
         self.memory.reset()
-        self.smoother.reset()
+        self.detector.forget_signal()
         self.recent_features.clear()
 
     def mark_uninteresting(self, frames: int | None = None) -> int:
@@ -454,7 +493,7 @@ class OnlineLoop:
             except VismemError as error:
                 health.failed(str(error), lost=1)
                 return
-        threshold = getattr(self.policy, "threshold", None)
+        threshold = self.detector.threshold
         self._video.write(result.frame.image, result.level, threshold, result.event)
         health.succeeded()
 

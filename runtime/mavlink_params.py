@@ -11,12 +11,19 @@ name            what it changes                              range           def
 ==============  ===========================================  ==============  ============
 INT_WRITE_RATE  gamma_w, sharpness of the memory's writes     0.1 .. 100      the bundle's
 INT_READ_RATE   gamma_r, sharpness of the memory's reads      0.1 .. 100      the bundle's
-INT_THRESHOLD   event level threshold (threshold policy)      0 .. 2          --threshold
+INT_THRESHOLD   event threshold on the signal (fixes it)      0 .. 2          --threshold
+INT_THR_K       threshold = median + k x MAD (derives again)  0 .. 100        --threshold-k
+INT_REARM       hysteresis: re-arm below median + this x      0 .. 1          --rearm
+                (threshold - median)
 INT_MIN_GAP     minimum seconds between events                0 .. 3600       --min-gap
 INT_BUDGET      at most this many events per minute, 0 = off  0 .. 1000 (int) --budget
 INT_STREAM_HZ   NAMED_VALUE_FLOAT INT_SCORE rate, 0 = off     0 .. 5          --score-rate
 INT_GEO_AGE     oldest position (s) used for a geotag         0.1 .. 10       --geotag-max-age
 ==============  ===========================================  ==============  ============
+
+The event detector's parameters (INT_THRESHOLD to INT_BUDGET) are ``runtime.events.DETECTOR_PARAMS``;
+INT_THRESHOLD, INT_THR_K and INT_REARM exist only with the threshold policy. While the online
+threshold warms up (no calibration, first frames) INT_THRESHOLD reads as its maximum: nothing fires.
 
 ``set`` changes the running loop and must run on the loop thread (the MAVLink link posts it
 there, between frames); ``values()`` is what is persisted with the memory state (the state's
@@ -32,6 +39,7 @@ from dataclasses import dataclass
 from typing import Any
 
 from vismem.core.memory_config import RATE_RANGE  # the rates a bundle may carry are the rates one may tune
+from vismem.runtime.events import DETECTOR_PARAMS, DetectorParam
 
 __all__ = ["ParamSpec", "LiveParameters", "PARAM_ID_LENGTH", "EXTRA_KEY", "PARAM_RANGES"]
 
@@ -42,9 +50,7 @@ EXTRA_KEY = "params"  # where values() goes in the memory state's extra metadata
 PARAM_RANGES: dict[str, tuple[float, float]] = {
     "INT_WRITE_RATE": RATE_RANGE,
     "INT_READ_RATE": RATE_RANGE,
-    "INT_THRESHOLD": (0.0, 2.0),
-    "INT_MIN_GAP": (0.0, 3600.0),
-    "INT_BUDGET": (0.0, 1000.0),
+    **{param.name: (param.minimum, param.maximum) for param in DETECTOR_PARAMS},
     "INT_STREAM_HZ": (0.0, 5.0),
     "INT_GEO_AGE": (0.1, 10.0),
 }
@@ -79,6 +85,26 @@ class ParamSpec:
         return None
 
 
+def _detector_entry(
+    detector: Any, param: DetectorParam
+) -> tuple[ParamSpec, Callable[[], float], Callable[[float], None]]:
+    """One detector parameter: its spec, a getter (None, as during the online warm-up, reads as the
+    maximum) and a setter (integral values as int; INT_THRESHOLD says who set it)."""
+    spec = ParamSpec(param.name, param.minimum, param.maximum, param.description, param.integral)
+
+    def get() -> float:
+        value = getattr(detector, param.attribute)
+        return param.maximum if value is None else float(value)
+
+    def set_value(value: float) -> None:
+        if param.attribute == "threshold":
+            detector.set_threshold(value, param.name)
+        else:
+            setattr(detector, param.attribute, int(value) if param.integral else value)
+
+    return spec, get, set_value
+
+
 class LiveParameters:
     """The tunable parameters of one :class:`~vismem.runtime.loop.OnlineLoop`, by MAVLink name.
 
@@ -93,7 +119,7 @@ class LiveParameters:
         self.loop = loop
         self.stream_hz = 0.0
         self._unattached_max_age_s = 1.0  # INT_GEO_AGE while the loop has no VehicleState
-        policy = loop.policy
+        detector = loop.detector
         table: list[tuple[ParamSpec, Callable[[], float], Callable[[float], None]]] = [
             (
                 ParamSpec("INT_WRITE_RATE", *PARAM_RANGES["INT_WRITE_RATE"], "memory writing rate gamma_w"),
@@ -106,30 +132,12 @@ class LiveParameters:
                 lambda v: setattr(loop.memory, "reading_rate", v),
             ),
         ]
-        if hasattr(policy, "threshold"):
-            table.append(
-                (
-                    ParamSpec("INT_THRESHOLD", *PARAM_RANGES["INT_THRESHOLD"], "event level threshold"),
-                    lambda: policy.threshold,
-                    lambda v: setattr(policy, "threshold", v),
-                )
-            )
         table += [
-            (
-                ParamSpec("INT_MIN_GAP", *PARAM_RANGES["INT_MIN_GAP"], "minimum seconds between events"),
-                lambda: policy.min_gap_s,
-                lambda v: setattr(policy, "min_gap_s", v),
-            ),
-            (
-                ParamSpec(
-                    "INT_BUDGET",
-                    *PARAM_RANGES["INT_BUDGET"],
-                    "events per minute, 0 = no budget",
-                    integral=True,
-                ),
-                lambda: float(policy.budget_per_minute or 0),
-                lambda v: setattr(policy, "budget_per_minute", int(v)),
-            ),
+            _detector_entry(detector, param)
+            for param in DETECTOR_PARAMS
+            if detector.uses_threshold or not param.threshold_only
+        ]
+        table += [
             (
                 ParamSpec(
                     "INT_STREAM_HZ", *PARAM_RANGES["INT_STREAM_HZ"], "INT_SCORE stream rate (Hz), 0 = off"

@@ -59,6 +59,7 @@ from vismem.core.errors import VismemError
 from vismem.core.files import write_atomic
 from vismem.core.sources import Frame, open_source
 from vismem.runtime.bundle import load_bundle
+from vismem.runtime.calibration import ScoreCalibration
 from vismem.runtime.engine import MemoryEngine
 from vismem.runtime.learning import encode_frames, short_term_learning
 from vismem.runtime.loop import LoopOptions, OnlineLoop
@@ -106,7 +107,13 @@ class _BundleRun:
         if args.state:
             learned = load_state(args.state)
             self.bundle.check_state(learned, args.state)
-        options = LoopOptions(smoothing_frames=args.smooth, threshold=args.threshold, min_gap_s=args.min_gap)
+        calibration = ScoreCalibration.from_extra(learned.extra) if learned is not None else None
+        options = LoopOptions(
+            smoothing_frames=args.smooth,
+            threshold=args.threshold,
+            min_gap_s=args.min_gap,
+            calibration=calibration,
+        )
         memory = MemoryEngine(self.bundle, learned or initial, args.provider, args.threads)
         self.loop = OnlineLoop(self.bundle, memory, options, args.provider, args.threads)
         if args.learn_frames:
@@ -206,8 +213,11 @@ def run_evaluation(args: argparse.Namespace, out=print) -> dict:
     randoms = Series("random", "baseline", scores=list(np.random.default_rng(args.seed).random(frames)))
     series = [s for run in runs for s in run.series()] + [difference, randoms]
     signals = [np.asarray(item.scores, dtype=np.float64) for item in series]
-    if args.signal == "level":
-        signals = [trailing_mean(signal, args.smooth) for signal in signals]
+    if args.signal == "level":  # the loop's own event signal for its rows, the causal mean for the rest
+        levels = {id(run.main): np.asarray(run.levels, dtype=np.float64) for run in runs}
+        signals = [
+            levels.get(id(item), trailing_mean(sig, args.smooth)) for item, sig in zip(series, signals)
+        ]
     evaluations = _evaluate(series, signals, labels, args)
     main = runs[0]
     result = {
@@ -220,7 +230,7 @@ def run_evaluation(args: argparse.Namespace, out=print) -> dict:
             **_settings(args),
             "learn_frames": args.learn_frames,
             "state": str(args.state) if args.state else None,
-            "thresholds": {run.name: run.loop.options.threshold for run in runs},
+            "thresholds": {run.name: run.loop.detector.threshold for run in runs},
         },
         "machine": f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores",
         "seconds": round(seconds, 2),
@@ -248,7 +258,7 @@ def run_evaluation(args: argparse.Namespace, out=print) -> dict:
         outputs["curves"] = str(
             plot_curves(plt, evaluations, args.out / "online_precision.png", args.tolerance)
         )
-        threshold = main.loop.options.threshold
+        threshold = main.loop.detector.threshold
         timeline = plot_timeline(plt, main, series, labels, args.out / "timeline.png", args.source, threshold)
         outputs["timeline"] = str(timeline)
     result["outputs"] = outputs
@@ -418,7 +428,10 @@ def plot_timeline(
         linewidth=1.4,
         label=f"level (mean of {run.loop.options.smoothing_frames} frames)",
     )
-    top.axhline(threshold, color="tab:red", linestyle="--", linewidth=0.8, label=f"threshold {threshold:g}")
+    if threshold is not None:
+        top.axhline(
+            threshold, color="tab:red", linestyle="--", linewidth=0.8, label=f"threshold {threshold:g}"
+        )
     if run.events:
         top.scatter(
             run.events,

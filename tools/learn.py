@@ -7,6 +7,13 @@ until the read-back error has not improved for ``--patience`` epochs (3, as in t
 ``--epochs`` is reached. The memory of the best epoch is saved (atomically) to FILE, which
 ``vismem run --state FILE`` starts from: the learned scenes are then uninteresting.
 
+The last ``--holdout`` of the frames (default 20 %) are not learned on: after learning they run
+through the online step, read before write as ``vismem run`` would, and how they scored is saved
+in FILE as its score calibration. ``vismem run --state FILE`` derives its event threshold from
+it: median + k x MAD of the held-out frames' event signal, whatever the score mode or the scene.
+With fewer than 5 held-out frames (or ``--holdout 0``) no calibration is written and the run's
+threshold adapts online.
+
 If FILE already holds a state of this bundle, learning continues from it (so scenes can be
 added over several runs); ``--fresh`` starts from the bundle's initial memory instead.
 See vismem.runtime.learning for the error measure and the early-stopping rule.
@@ -25,13 +32,25 @@ from vismem.core.errors import VismemError
 from vismem.core.progress import ProgressBar
 from vismem.core.sources import source_kind
 from vismem.runtime.bundle import INITIAL_STATE, Bundle, load_bundle
+from vismem.runtime.calibration import CALIBRATION_KEY, DEFAULT_K
 from vismem.runtime.engine import PROVIDER_ALIASES, MemoryEngine
 from vismem.runtime.inference import FeatureExtractor
-from vismem.runtime.learning import EpochResult, encode_frames, short_term_learning
+from vismem.runtime.learning import (
+    DEFAULT_HOLDOUT,
+    MIN_HOLDOUT_FRAMES,
+    EpochResult,
+    calibrate,
+    encode_frames,
+    short_term_learning,
+    split_holdout,
+)
 from vismem.runtime.persistence import StateStore
 from vismem.runtime.state import MemoryState, save_state
-from vismem.tools.cli import OneLineParser, positive_int, thread_count
+from vismem.tools.cli import NumberRange, OneLineParser, positive_int, thread_count
 from vismem.tools.run import add_dft_argument, placement_line
+
+#: --holdout: a share of the frames, below 1 (something must be left to learn on).
+HOLDOUT = NumberRange(float, 0.0, 0.9)
 
 
 def parse_frames(text: str) -> tuple[int, int | None]:
@@ -90,6 +109,14 @@ def build_parser(prog: str | None = None) -> argparse.ArgumentParser:
     )
     parser.add_argument(
         "--limit", type=positive_int, metavar="N", help="take at most N images (needed for a live source)"
+    )
+    parser.add_argument(
+        "--holdout",
+        type=HOLDOUT,
+        default=DEFAULT_HOLDOUT,
+        metavar="FRACTION",
+        help=f"hold out the last FRACTION of the frames, 0 to 0.9, and calibrate the run's threshold on "
+        f"them (default {DEFAULT_HOLDOUT:g}; 0: no calibration)",
     )
     parser.add_argument(
         "--epochs", type=positive_int, default=20, metavar="E", help="epoch limit (default 20)"
@@ -214,17 +241,40 @@ def main(argv: list[str] | None = None, prog: str | None = None) -> int:
             f"mean score {result.score:.4g}"
         )
 
+    learn, held_out = split_holdout(features, args.holdout)
+    if held_out:
+        say(f"holding out the last {len(held_out)} of {len(features)} images for the calibration")
     report = short_term_learning(
         bundle,
         memory,
-        features,
+        learn,
         max_epochs=args.epochs,
         patience=args.patience,
         progress=progress,
         on_epoch=on_epoch,
     )
     report.encode_seconds = encode_seconds
-    save_state(state_path, memory.state())  # a full disk: one line, any earlier FILE kept
+    learned = memory.state()
+    extra = {"score": bundle.memory.score}
+    if held_out:
+        calibration = calibrate(bundle, memory, held_out)
+        extra[CALIBRATION_KEY] = calibration.to_extra()
+        learned = memory.state()  # the held-out frames written, as a flight over them would leave it
+        scores = calibration.score
+        print(
+            f"calibrated on {calibration.frames} held-out frames: score median {scores.median:.4g}, MAD "
+            f"{scores.mad:.4g}, max {scores.maximum:.4g}; 'vismem run' threshold "
+            f"{calibration.signal_distribution.threshold(DEFAULT_K):.4g} on the {calibration.signal} signal "
+            f"(median + {DEFAULT_K:g} x MAD)"
+        )
+    elif args.holdout > 0:
+        print(
+            f"no calibration: {len(features)} images leave fewer than {MIN_HOLDOUT_FRAMES} to hold out "
+            "(the run's threshold will adapt online)"
+        )
+    save_state(
+        state_path, MemoryState(learned.memory, extra=extra, usage_complement=learned.usage_complement)
+    )
     print(
         f"learned {report.images} image{'s' if report.images != 1 else ''} in {report.epochs} "
         f"epoch{'s' if report.epochs != 1 else ''} ({report.reason}); best epoch {report.best_epoch}, "

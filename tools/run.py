@@ -6,14 +6,16 @@ import argparse
 import logging
 import sys
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
-from vismem.core.errors import VismemError
-from vismem.core.memory_config import PAPER_SCORE, SCORE_MODES
+from vismem.core.errors import StateError, VismemError
+from vismem.core.memory_config import PAPER_SCORE
 from vismem.core.sources import open_source
 from vismem.runtime.bundle import load_bundle
+from vismem.runtime.calibration import CALIBRATION_KEY, ScoreCalibration
 from vismem.runtime.engine import DFT_CHOICES, MemoryEngine
+from vismem.runtime.events import SIGNAL_KINDS
 from vismem.runtime.loop import LoopOptions, OnlineLoop
 from vismem.runtime.mavlink_params import EXTRA_KEY, PARAM_RANGES, LiveParameters
 from vismem.runtime.outputs import format_summary
@@ -34,6 +36,8 @@ log = logging.getLogger("vismem.run")
 #: INT_MIN_GAP, INT_BUDGET, INT_STREAM_HZ, INT_GEO_AGE), so a value the ground station would be
 #: refused is refused at the command line too.
 THRESHOLD = NumberRange(float, *PARAM_RANGES["INT_THRESHOLD"])
+THRESHOLD_K = NumberRange(float, *PARAM_RANGES["INT_THR_K"])
+REARM = NumberRange(float, *PARAM_RANGES["INT_REARM"])
 MIN_GAP_S = NumberRange(float, *PARAM_RANGES["INT_MIN_GAP"])
 BUDGET = NumberRange(int, *(int(bound) for bound in PARAM_RANGES["INT_BUDGET"]))
 SCORE_RATE_HZ = NumberRange(float, *PARAM_RANGES["INT_STREAM_HZ"])
@@ -43,7 +47,7 @@ SYSTEM_ID = NumberRange(int, 1, 255)
 
 
 def add_smoothing_argument(parser: argparse.ArgumentParser) -> None:
-    """``--smooth K`` (alias ``--window``): the level is the mean score of the last K frames."""
+    """``--smooth K`` (alias ``--window``): the K of the mean, max and min event signals."""
     parser.add_argument(
         "--smooth",
         "--window",
@@ -51,7 +55,7 @@ def add_smoothing_argument(parser: argparse.ArgumentParser) -> None:
         type=positive_int,
         default=LoopOptions.smoothing_frames,
         metavar="K",
-        help=f"the level is the mean score of the last K frames (1 = the raw score; default "
+        help=f"K of the --signal mean, max and min: over the last K frames (default "
         f"{LoopOptions.smoothing_frames})",
     )
 
@@ -85,6 +89,13 @@ def add_run_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--video", type=Path, metavar="FILE.mp4", help="annotated video with the interest level bar"
     )
+    parser.add_argument(
+        "--signal",
+        choices=tuple(SIGNAL_KINDS),
+        default=LoopOptions.signal,
+        help=f"the event signal the threshold applies to (default {LoopOptions.signal}: "
+        f"{SIGNAL_KINDS[LoopOptions.signal]}; docs/design.md section 2)",
+    )
     add_smoothing_argument(parser)
     parser.add_argument(
         "--policy",
@@ -92,11 +103,26 @@ def add_run_arguments(parser: argparse.ArgumentParser) -> None:
         default="threshold",
         help="event policy: level >= --threshold, or top --rank-k of the last --rank-window frames",
     )
-    suggested = ", ".join(f"{mode.event_threshold:g} for {mode.name}" for mode in SCORE_MODES.values())
     parser.add_argument(
         "--threshold",
         type=THRESHOLD,
-        help=f"level threshold for an event, 0 to 2 (default: the bundle's for its score mode: {suggested})",
+        help="a fixed threshold on the event signal, 0 to 2 (default: median + k x MAD of the signal of "
+        "the held-out preflight frames 'vismem learn' calibrated, or of the last frames; INT_THRESHOLD)",
+    )
+    parser.add_argument(
+        "--threshold-k",
+        type=THRESHOLD_K,
+        default=LoopOptions.threshold_k,
+        metavar="K",
+        help=f"the k of median + k x MAD, 0 to 100 (default {LoopOptions.threshold_k:g}; INT_THR_K)",
+    )
+    parser.add_argument(
+        "--rearm",
+        type=REARM,
+        default=LoopOptions.rearm,
+        metavar="R",
+        help="hysteresis: after an event, re-arm once the signal is below median + R x (threshold - median), "
+        f"0 to 1 (default {LoopOptions.rearm:g}; INT_REARM)",
     )
     parser.add_argument(
         "--min-gap",
@@ -210,8 +236,11 @@ def loop_options(args: argparse.Namespace) -> LoopOptions:
     check_output_paths(args)
     return LoopOptions(
         smoothing_frames=args.smooth,
+        signal=getattr(args, "signal", LoopOptions.signal),
         policy=args.policy,
         threshold=args.threshold,
+        threshold_k=getattr(args, "threshold_k", LoopOptions.threshold_k),
+        rearm=getattr(args, "rearm", LoopOptions.rearm),
         min_gap_s=args.min_gap,
         budget_per_minute=args.budget,
         rank_top_k=args.rank_k,
@@ -251,6 +280,8 @@ def check_output_paths(args: argparse.Namespace) -> None:
 #: Persisted parameters and the flag that sets each; a flag given with a non-default value wins.
 _PARAM_FLAGS = {
     "INT_THRESHOLD": "threshold",
+    "INT_THR_K": "threshold_k",
+    "INT_REARM": "rearm",
     "INT_MIN_GAP": "min_gap",
     "INT_BUDGET": "budget",
     "INT_STREAM_HZ": "score_rate",
@@ -342,23 +373,21 @@ def run_session(args: argparse.Namespace, source_spec: str, out=print) -> RunOut
     link_options = mavlink_options(args)  # a bad URL or key fails here, before the camera opens
     source = open_source(source_spec, wait_for_source=getattr(args, "wait_for_source", 0.0))
     store, state = _resume(bundle, args.state, out)
+    calibration = state_calibration(state, out)
+    options = replace(options, calibration=calibration)
     memory = MemoryEngine(bundle, state, args.provider, args.threads, args.dft)
     # The MAVLink receiver feeds the vehicle's position and clock; without a link nothing is geotagged.
     vehicle = VehicleState(max_age_s=getattr(args, "geotag_max_age", 1.0)) if link_options else None
     loop = OnlineLoop(bundle, memory, options, args.provider, args.threads, vehicle=vehicle)
     out(placement_line(loop.extractor, memory))
     params = live_parameters(loop, args, state.extra, out)
+    if args.threshold is not None:
+        loop.detector.threshold_origin = "--threshold"
+    out(loop.detector.describe())
     link = start_mavlink(loop, params, link_options, out)
     checkpointer = (
         Checkpointer(
-            store,
-            memory.state,
-            args.checkpoint_every,
-            get_extra=lambda: {
-                "frames": loop.frames,
-                "score": bundle.memory.score,
-                EXTRA_KEY: params.values(),
-            },
+            store, memory.state, args.checkpoint_every, get_extra=lambda: checkpoint_extra(loop, params)
         )
         if store
         else None
@@ -393,6 +422,28 @@ def run_session(args: argparse.Namespace, source_spec: str, out=print) -> RunOut
     outcome = _outcome(loop, args, checkpointer, saved_frames[-1] if saved_frames else None)
     _summarise(outcome, link, args, time.perf_counter() - started, out)
     return outcome
+
+
+def state_calibration(state: MemoryState, out=print) -> ScoreCalibration | None:
+    """The preflight calibration ``vismem learn`` stored in the state, if any (an unusable one: a note)."""
+    try:
+        return ScoreCalibration.from_extra(state.extra)
+    except StateError as error:
+        out(f"note: {error}; the threshold adapts online instead")
+        return None
+
+
+def checkpoint_extra(loop: OnlineLoop, params: LiveParameters) -> dict:
+    """The metadata saved with each checkpoint: frames, score mode, the live parameters (a threshold
+    only where it was fixed: a derived one is derived again on resume) and the calibration."""
+    values = params.values()
+    if loop.detector.threshold_source != "explicit":
+        values.pop("INT_THRESHOLD", None)
+    extra = {"frames": loop.frames, "score": loop.bundle.memory.score, EXTRA_KEY: values}
+    calibration = loop.detector.calibration
+    if calibration is not None:
+        extra[CALIBRATION_KEY] = calibration.to_extra()
+    return extra
 
 
 def _resume(bundle, state_path: Path | None, out=print) -> tuple[StateStore | None, MemoryState]:

@@ -1,0 +1,248 @@
+"""Score calibration on held-out preflight footage, and the threshold rule derived from it.
+
+Each score mode (and each scene) puts the interest score on its own scale, so a fixed threshold
+per mode fires too often on one scene and too rarely on the next. ``vismem learn`` therefore holds
+out the last part of the preflight footage, learns on the rest, runs the held-out frames through
+the online step (read before write, as the loop does) and records how they scored: a
+:class:`ScoreCalibration`, saved in the memory state's ``extra`` under :data:`CALIBRATION_KEY` and
+read back by ``vismem run``. The run's threshold is then
+
+    threshold = median + k * MAD
+
+of the held-out frames' event signal (MAD: the median absolute deviation from the median,
+unscaled), which is scale-free across score modes and scenes. Without a calibration the same rule
+is applied online to the recent history (:class:`RunningDistribution`: the last ``history``
+signal values before the frame). ``k`` is :data:`DEFAULT_K`, chosen by measurement
+(docs/results.md, ``python -m vismem.tools.event_sweep``).
+"""
+
+from __future__ import annotations
+
+import bisect
+import math
+from collections import deque
+from collections.abc import Iterable, Sequence
+from dataclasses import asdict, dataclass, field
+from typing import Any
+
+import numpy as np
+
+from vismem.core.errors import StateError
+
+__all__ = [
+    "CALIBRATION_KEY",
+    "DEFAULT_K",
+    "MAD_FLOOR",
+    "QUANTILES",
+    "MAX_KEPT_SCORES",
+    "Distribution",
+    "ScoreCalibration",
+    "RunningDistribution",
+    "robust_threshold",
+]
+
+#: Where the calibration lives in a memory state's ``extra`` metadata.
+CALIBRATION_KEY = "calibration"
+#: The multiple of the MAD above the median that a frame's signal must reach to be an event.
+DEFAULT_K = 6.0
+#: Smallest MAD the rule uses, relative to max(1, |median|): a flat history (a still test pattern)
+#: must not put the threshold on the median itself, where every frame would fire.
+MAD_FLOOR = 1e-6
+#: The quantiles a calibration records (besides median, MAD and maximum), for the record and review.
+QUANTILES = (0.05, 0.25, 0.75, 0.9, 0.95, 0.99)
+#: At most this many held-out raw scores are kept in the state (the last ones): the run replays them
+#: through its own event signal when its settings differ from the ones calibrated.
+MAX_KEPT_SCORES = 2000
+
+
+def robust_threshold(median: float, mad: float, k: float) -> float:
+    """The threshold rule: median + k * MAD, the MAD floored at MAD_FLOOR * max(1, |median|)."""
+    return float(median + k * max(mad, MAD_FLOOR * max(1.0, abs(median))))
+
+
+@dataclass(frozen=True)
+class Distribution:
+    """Median, MAD, quantiles and maximum of one series of values (held-out scores or signals)."""
+
+    frames: int
+    median: float
+    mad: float
+    maximum: float
+    quantiles: dict[str, float] = field(default_factory=dict)  # "0.95" -> value
+
+    @classmethod
+    def of(cls, values: Iterable[float]) -> Distribution:
+        """The distribution of ``values`` (finite numbers, at least one), computed in float64."""
+        array = np.asarray(list(values), dtype=np.float64)
+        if array.size == 0 or not np.all(np.isfinite(array)):
+            raise ValueError("a distribution needs at least one value, all finite")
+        median = float(np.median(array))
+        return cls(
+            frames=int(array.size),
+            median=median,
+            mad=float(np.median(np.abs(array - median))),
+            maximum=float(array.max()),
+            quantiles={f"{q:g}": float(np.quantile(array, q)) for q in QUANTILES},
+        )
+
+    def threshold(self, k: float) -> float:
+        """median + k * MAD (``robust_threshold``)."""
+        return robust_threshold(self.median, self.mad, k)
+
+    @classmethod
+    def from_dict(cls, data: Any) -> Distribution:
+        if not isinstance(data, dict):
+            raise ValueError("a distribution must be an object")
+        numbers = {name: data.get(name) for name in ("median", "mad", "maximum")}
+        for name, value in numbers.items():
+            if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+                raise ValueError(f"{name} must be a finite number, got {value!r}")
+        if numbers["mad"] < 0:
+            raise ValueError(f"mad must be >= 0, got {numbers['mad']!r}")
+        frames = data.get("frames")
+        if isinstance(frames, bool) or not isinstance(frames, int) or frames < 1:
+            raise ValueError(f"frames must be a positive integer, got {frames!r}")
+        quantiles = data.get("quantiles", {})
+        if not isinstance(quantiles, dict) or not all(
+            isinstance(v, (int, float)) and not isinstance(v, bool) for v in quantiles.values()
+        ):
+            raise ValueError("quantiles must map names to numbers")
+        return cls(frames, *(float(numbers[n]) for n in ("median", "mad", "maximum")), dict(quantiles))
+
+
+@dataclass(frozen=True)
+class ScoreCalibration:
+    """How held-out preflight frames scored online: the raw score's distribution and the event
+    signal's (``signal`` names the signal and its settings, ``EventSignal.name``).
+
+    ``scores`` are the held-out raw scores themselves (the last MAX_KEPT_SCORES), in order, so a
+    run whose event signal differs from ``signal`` replays them through its own (``signal_of``).
+    """
+
+    score_mode: str
+    signal: str
+    score: Distribution
+    signal_distribution: Distribution
+    scores: tuple[float, ...] = ()
+
+    @property
+    def frames(self) -> int:
+        return self.score.frames
+
+    @classmethod
+    def of(
+        cls, score_mode: str, signal: str, scores: Sequence[float], signals: Sequence[float]
+    ) -> ScoreCalibration:
+        """The calibration of held-out frames' raw ``scores`` and event ``signals`` (one each per frame)."""
+        return cls(
+            score_mode,
+            signal,
+            Distribution.of(scores),
+            Distribution.of(signals),
+            tuple(float(s) for s in list(scores)[-MAX_KEPT_SCORES:]),
+        )
+
+    def to_extra(self) -> dict[str, Any]:
+        """The JSON object stored under ``extra[CALIBRATION_KEY]``."""
+        data = asdict(self)
+        data["scores"] = list(self.scores)
+        return data
+
+    @classmethod
+    def from_extra(cls, extra: Any) -> ScoreCalibration | None:
+        """The calibration in a state's ``extra`` metadata; None if it holds none.
+
+        A malformed entry is a StateError naming what is wrong (the caller decides whether to go
+        on without it)."""
+        if not isinstance(extra, dict) or CALIBRATION_KEY not in extra:
+            return None
+        data = extra[CALIBRATION_KEY]
+        try:
+            if not isinstance(data, dict):
+                raise ValueError("it must be an object")
+            for name in ("score_mode", "signal"):
+                if not isinstance(data.get(name), str):
+                    raise ValueError(f"{name} must be a string")
+            scores = data.get("scores", [])
+            if not isinstance(scores, list) or not all(
+                isinstance(s, (int, float)) and not isinstance(s, bool) and math.isfinite(s) for s in scores
+            ):
+                raise ValueError("scores must be a list of finite numbers")
+            return cls(
+                data["score_mode"],
+                data["signal"],
+                Distribution.from_dict(data.get("score")),
+                Distribution.from_dict(data.get("signal_distribution")),
+                tuple(float(s) for s in scores),
+            )
+        except ValueError as error:
+            raise StateError(f"the state's score calibration is unusable: {error}") from None
+
+    def describe(self, k: float, threshold: float, what: str = "held-out preflight frames") -> str:
+        """ "threshold 0.123 = median 0.05 + 4 x MAD 0.018 from 40 held-out preflight frames"."""
+        signal = self.signal_distribution
+        return (
+            f"threshold {threshold:.4g} = median {signal.median:.4g} + {k:g} x MAD {signal.mad:.4g} "
+            f"from {signal.frames} {what}"
+        )
+
+
+class RunningDistribution:
+    """Median and MAD of the last ``window`` values, online (the rule without a calibration).
+
+    A sorted copy of the window gives the median in O(1) after an O(window) insertion; the MAD,
+    asked for once per frame, costs one O(window) pass - microseconds for a window of a few hundred.
+    """
+
+    def __init__(self, window: int) -> None:
+        if isinstance(window, bool) or not isinstance(window, int) or window < 1:
+            raise ValueError(f"history must be a whole number of frames >= 1, got {window!r}")
+        self._window = window
+        self._recent: deque[float] = deque()
+        self._sorted: list[float] = []
+
+    @property
+    def window(self) -> int:
+        return self._window
+
+    @window.setter
+    def window(self, value: int) -> None:
+        if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+            raise ValueError(f"history must be a whole number of frames >= 1, got {value!r}")
+        self._window = value
+        while len(self._recent) > value:
+            self._drop_oldest()
+
+    def __len__(self) -> int:
+        return len(self._recent)
+
+    def add(self, value: float) -> None:
+        self._recent.append(float(value))
+        bisect.insort(self._sorted, float(value))
+        if len(self._recent) > self._window:
+            self._drop_oldest()
+
+    def median(self) -> float:
+        """The median of the window (the mean of the two middle values for an even count)."""
+        if not self._sorted:
+            raise ValueError("no values yet")
+        middle = len(self._sorted) // 2
+        if len(self._sorted) % 2:
+            return self._sorted[middle]
+        return 0.5 * (self._sorted[middle - 1] + self._sorted[middle])
+
+    def mad(self) -> float:
+        median = self.median()
+        return float(np.median(np.abs(np.asarray(self._sorted) - median)))
+
+    def threshold(self, k: float) -> float:
+        """median + k * MAD of the window (``robust_threshold``)."""
+        return robust_threshold(self.median(), self.mad(), k)
+
+    def clear(self) -> None:
+        self._recent.clear()
+        self._sorted.clear()
+
+    def _drop_oldest(self) -> None:
+        old = self._recent.popleft()
+        del self._sorted[bisect.bisect_left(self._sorted, old)]
