@@ -298,3 +298,208 @@ def test_rank_policy_is_fast_for_large_windows() -> None:
         policy.decide(i, i / 30.0, lv)
     per_frame_us = (time.perf_counter() - start) / len(levels) * 1e6
     assert per_frame_us < 200  # a few microseconds in practice
+
+
+# ---------------------------------------------------------------------------------------------
+# EventSignal and EventDetector
+
+from vismem.runtime.calibration import (  # noqa: E402
+    MAD_FLOOR,
+    Distribution,
+    RunningDistribution,
+    ScoreCalibration,
+)
+from vismem.runtime.events import DETECTOR_PARAMS, EventDetector, EventSignal  # noqa: E402
+
+
+def _quiet(n: int, seed: int = 0, level: float = 0.1, spread: float = 0.01) -> list[float]:
+    return list(level + spread * np.random.default_rng(seed).standard_normal(n))
+
+
+def _detect(detector: EventDetector, scores, fps: float = 10.0) -> tuple[list[int], list[float]]:
+    events, levels = [], []
+    for i, score in enumerate(scores):
+        decision = detector.update(i, i / fps, float(score))
+        levels.append(decision.signal)
+        if decision.event:
+            events.append(i)
+    return events, levels
+
+
+def test_signals_against_numpy() -> None:
+    scores = np.array(_quiet(300, seed=3, spread=0.2))
+    previous = np.concatenate([[np.nan], scores[:-1]])
+    want = {
+        "score": scores,
+        "mean": np.array([scores[max(0, i - 2) : i + 1].mean() for i in range(300)]),
+        "max": np.array([scores[max(0, i - 2) : i + 1].max() for i in range(300)]),
+        "min": np.array([scores[max(0, i - 2) : i + 1].min() for i in range(300)]),
+        "rise": np.nan_to_num(scores - previous, nan=0.0),
+        "onset": np.array([0.0] + [scores[i] - np.median(scores[max(0, i - 20) : i]) for i in range(1, 300)]),
+    }
+    mads = [
+        np.median(np.abs(scores[max(0, i - 20) : i] - np.median(scores[max(0, i - 20) : i])))
+        for i in range(1, 300)
+    ]
+    want["zscore"] = np.concatenate([[0.0], (want["onset"][1:]) / np.maximum(mads, MAD_FLOOR)])
+    for kind, expected in want.items():
+        got = EventSignal(kind, 3, 20).replay(scores)
+        np.testing.assert_allclose(got, expected, rtol=1e-12, atol=1e-12, err_msg=kind)
+
+
+def test_running_distribution_matches_numpy() -> None:
+    values = np.random.default_rng(1).random(500)
+    running = RunningDistribution(37)
+    for i, value in enumerate(values):
+        running.add(value)
+        window = values[max(0, i - 36) : i + 1]
+        assert running.median() == pytest.approx(np.median(window), abs=1e-15)
+        assert running.mad() == pytest.approx(np.median(np.abs(window - np.median(window))), abs=1e-15)
+
+
+def test_a_spike_fires_on_its_frame_not_later() -> None:
+    scores = _quiet(60)
+    scores[40] = 0.6
+    for kind in ("rise", "score", "max", "onset", "zscore"):
+        events, _ = _detect(EventDetector(ThresholdPolicy(0.0), EventSignal(kind, 3, 20)), scores)
+        assert events == [40], kind
+    # the causal mean it replaces reaches a spike's height late and lower: with the same rule it
+    # fires on frame 40 only because the spike is far above the noise, and a 3-frame step of the
+    # same height would have reached the mean's full level only on frame 42
+    mean = EventSignal("mean", 3).replay(scores)
+    assert mean[40] == pytest.approx(np.mean(scores[38:41]))
+
+
+def test_hysteresis_stops_a_second_event_on_one_plateau() -> None:
+    scores = _quiet(40) + [0.6] * 30 + [0.58, 0.62] * 10 + _quiet(30, seed=1)
+    with_hysteresis = EventDetector(ThresholdPolicy(0.0), EventSignal("score"), threshold=0.4, rearm=0.5)
+    assert _detect(with_hysteresis, scores)[0] == [40]  # one event for the whole plateau (5 s)
+    without = EventDetector(ThresholdPolicy(0.0), EventSignal("score"), threshold=0.4, rearm=None)
+    # without hysteresis the plateau fires again every min gap (0 here: every frame)
+    assert len(_detect(without, scores)[0]) > 1
+    # after the level fell below the off-threshold the detector is armed again
+    again = scores + [0.6] * 5
+    rearmed = EventDetector(ThresholdPolicy(0.0), EventSignal("score"), threshold=0.4)
+    assert _detect(rearmed, again)[0] == [40, 120]
+    # the derived threshold with the same hysteresis: one event for the plateau too
+    assert _detect(EventDetector(ThresholdPolicy(0.0), EventSignal("score")), scores)[0] == [40]
+
+
+def test_gap_and_budget_still_hold() -> None:
+    scores = []
+    for _ in range(200):
+        scores += _quiet(4, seed=len(scores)) + [0.9]  # a spike every 5 frames (0.5 s at 10 fps)
+    gap = EventDetector(ThresholdPolicy(0.0, min_gap_s=2.0), EventSignal("rise"))
+    events, _ = _detect(gap, scores)
+    assert len(events) > 10 and min(np.diff(events)) >= 20  # 2 s = 20 frames
+    budget = EventDetector(ThresholdPolicy(0.0, budget_per_minute=3), EventSignal("rise"))
+    events, _ = _detect(budget, scores)
+    frames = np.array(events)  # 600 frames = 60 s
+    assert all(((frames > f - 600) & (frames <= f)).sum() <= 3 for f in frames) and len(events) == 3 * 2
+
+
+def test_calibrated_threshold_is_median_plus_k_mad_of_the_held_out_signal() -> None:
+    held_out = _quiet(40, seed=5, spread=0.03)
+    signal = EventSignal("rise")
+    calibration = ScoreCalibration.of("top_k_density", signal.name, held_out, signal.replay(held_out))
+    levels = np.diff(np.asarray(held_out, dtype=np.float64), prepend=held_out[0])
+    want = np.median(levels) + 4.0 * np.median(np.abs(levels - np.median(levels)))
+    detector = EventDetector(ThresholdPolicy(0.0), EventSignal("rise"), k=4.0, calibration=calibration)
+    assert detector.threshold_source == "calibration" and detector.threshold == pytest.approx(want, rel=1e-12)
+    # another signal replays the kept scores: its own distribution
+    other = EventDetector(ThresholdPolicy(0.0), EventSignal("score"), k=4.0, calibration=calibration)
+    scores = np.asarray(held_out)
+    assert other.threshold == pytest.approx(
+        np.median(scores) + 4 * np.median(np.abs(scores - np.median(scores)))
+    )
+    assert "held-out preflight frames" in detector.describe() and "40" in detector.describe()
+
+
+def test_a_calibrated_detector_can_fire_on_frame_0_only_above_the_calibration() -> None:
+    held_out = _quiet(40, seed=5, spread=0.03)
+    calibration = ScoreCalibration.of("top_k_density", "score", held_out, held_out)
+    calm = EventDetector(ThresholdPolicy(0.0), EventSignal("score"), calibration=calibration)
+    assert _detect(calm, [0.1] + _quiet(10))[0] == []
+    new_scene = EventDetector(ThresholdPolicy(0.0), EventSignal("score"), calibration=calibration)
+    assert _detect(new_scene, [0.9] + _quiet(10))[0] == [0]  # a calibration: no warm-up needed
+
+
+def test_online_adaptation_without_calibration() -> None:
+    scores = [0.9] + _quiet(99, spread=0.01) + [0.5] + _quiet(50, seed=2, spread=0.01)
+    detector = EventDetector(ThresholdPolicy(0.0), EventSignal("score"), k=6.0, warmup=10)
+    assert detector.threshold is None and detector.threshold_source == "adaptive"
+    events, levels = _detect(detector, scores)
+    assert events == [100]  # frame 0 is in the warm-up; the quiet frames stay below median + 6 MAD
+    past = np.asarray(levels[-100:])
+    assert detector.threshold == pytest.approx(
+        np.median(past) + 6 * np.median(np.abs(past - np.median(past)))
+    )
+    # a scene ten times louder: the same rule, the same single event
+    loud = EventDetector(ThresholdPolicy(0.0), EventSignal("score"), k=6.0, warmup=10)
+    assert _detect(loud, [10 * s for s in scores])[0] == [100]
+    # a flat history does not put the threshold on the median
+    flat = EventDetector(ThresholdPolicy(0.0), EventSignal("score"))
+    assert _detect(flat, [0.2] * 50)[0] == []
+
+
+def test_the_online_rule_raises_a_calm_calibration() -> None:
+    calm = _quiet(40, spread=0.001)
+    calibration = ScoreCalibration.of("top_k_density", "score", calm, calm)
+    flight = _quiet(200, seed=4, spread=0.05)
+    detector = EventDetector(ThresholdPolicy(0.0), EventSignal("score"), k=6.0, calibration=calibration)
+    _detect(detector, flight)
+    past = np.asarray(flight[-100:])
+    online = np.median(past) + 6 * np.median(np.abs(past - np.median(past)))
+    assert detector.threshold == pytest.approx(max(online, calibration.signal_distribution.threshold(6.0)))
+    assert detector.threshold > calibration.signal_distribution.threshold(6.0)
+
+
+def test_explicit_threshold_and_k_and_rearm_live() -> None:
+    detector = EventDetector(ThresholdPolicy(0.0), EventSignal("score"), k=6.0)
+    _detect(detector, _quiet(30))
+    detector.set_threshold(0.3, "INT_THRESHOLD")
+    assert detector.threshold == 0.3 and detector.threshold_source == "explicit"
+    assert "0.3" in detector.describe() and "INT_THRESHOLD" in detector.describe()
+    detector.k = 3.0  # derives the threshold again
+    assert detector.threshold_source == "adaptive" and detector.threshold < 0.3
+    detector.rearm = 0.25
+    assert detector.rearm == 0.25
+    for bad in ("rearm", "k"):
+        with pytest.raises(ValueError):
+            setattr(detector, bad, -1.0)
+    with pytest.raises(ValueError):
+        detector.rearm = 1.5
+
+
+def test_detector_params_table() -> None:
+    names = [param.name for param in DETECTOR_PARAMS]
+    assert len(set(names)) == len(names) and all(
+        len(name) <= 16 and name.startswith("INT_") for name in names
+    )
+    detector = EventDetector(ThresholdPolicy(0.0), EventSignal("score"))
+    for param in DETECTOR_PARAMS:
+        assert hasattr(detector, param.attribute), param
+
+
+def test_rank_policy_gets_the_signal() -> None:
+    scores = _quiet(50)
+    scores[30] = 0.8
+    detector = EventDetector(RankPolicy(1, 20, min_history=10), EventSignal("rise"))
+    events, levels = _detect(detector, scores)
+    assert 30 in events and detector.threshold is None and detector.threshold_source is None
+    assert levels == pytest.approx(EventSignal("rise").replay(scores))
+
+
+def test_distribution_round_trip_and_validation() -> None:
+    values = _quiet(25, seed=9)
+    distribution = Distribution.of(values)
+    assert distribution.median == pytest.approx(np.median(values))
+    assert distribution.quantiles["0.9"] == pytest.approx(np.quantile(values, 0.9))
+    calibration = ScoreCalibration.of("global", "rise", values, EventSignal("rise").replay(values))
+    assert ScoreCalibration.from_extra({"calibration": calibration.to_extra()}) == calibration
+    assert ScoreCalibration.from_extra({}) is None
+    from vismem.core.errors import StateError
+
+    broken = calibration.to_extra() | {"score": {"median": "x"}}
+    with pytest.raises(StateError, match="calibration is unusable"):
+        ScoreCalibration.from_extra({"calibration": broken})

@@ -19,14 +19,18 @@ from media import sample_video
 from vismem.core.errors import VismemError
 from vismem.core.progress import ProgressBar
 from vismem.runtime.bundle import load_bundle
+from vismem.runtime.calibration import DEFAULT_K, ScoreCalibration
 from vismem.runtime.engine import MemoryEngine
+from vismem.runtime.events import DEFAULT_WARMUP, EventSignal
 from vismem.runtime.learning import (
     EpochResult,
     LearnReport,
     encode_frames,
     improved,
     short_term_learning,
+    split_holdout,
 )
+from vismem.runtime.records import read_records
 from vismem.runtime.state import MemoryState, load_state, save_state
 from vismem.tools.cli import main as cli_main
 from vismem.tools.learn import parse_frames
@@ -334,3 +338,67 @@ def test_progress_bar_in_a_log_writes_periodic_lines_only_for_long_jobs() -> Non
     bar.update()
     bar.close()
     assert silent.getvalue() == ""
+
+
+# ------------------------------------------------------------------------------------ calibration
+
+
+def test_split_holdout() -> None:
+    features = [np.full((1, 1), i) for i in range(30)]
+    learn_on, held = split_holdout(features, 0.2)
+    assert [int(x[0, 0]) for x in held] == list(range(24, 30)) and len(learn_on) == 24
+    assert split_holdout(features[:10], 0.2) == (features[:10], [])  # 2 held out: too few to calibrate
+    assert split_holdout(features, 0.0)[1] == []
+    with pytest.raises(VismemError, match="holdout"):
+        split_holdout(features, 1.0)
+
+
+def test_learn_calibrates_on_held_out_frames_and_the_run_derives_its_threshold(
+    small_bundle, bundle, video, tmp_path, capsys
+) -> None:
+    """`vismem learn` on bikes frames :30 holds out 24-29, calibrates on them (a real state file with
+    its checksum), and `vismem run` from that state derives median + k MAD from it: no event at
+    frame 0 (the scene preflight covered), the cut at frame 30 is one."""
+    state_path = tmp_path / "learned.npz"
+    learn_args = ["learn", "--bundle", str(small_bundle), "--source", str(video), "--frames", ":30"]
+    assert cli_main([*learn_args, "--state", str(state_path), "--quiet"]) == 0
+    assert "calibrated on 6 held-out frames" in capsys.readouterr().out
+    state = load_state(state_path)  # checksum verified
+    calibration = ScoreCalibration.from_extra(state.extra)
+    assert calibration is not None and calibration.frames == 6 and calibration.signal == EventSignal().name
+
+    # The same by hand: learn on frames 0-23, then read-before-write frames 24-29.
+    features = encode_frames(bundle, video, frame_range=(0, 30))
+    memory = MemoryEngine(bundle, bundle.initial_state())
+    short_term_learning(bundle, memory, features[:24])
+    scores = np.array([memory.observe(x).score for x in features[24:]], dtype=np.float64)
+    np.testing.assert_allclose(calibration.scores, scores, rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(state.memory, memory.state().memory, rtol=1e-5, atol=1e-6)  # writes kept
+    rises = np.diff(np.asarray(calibration.scores), prepend=calibration.scores[0])
+    want = np.median(rises) + DEFAULT_K * np.median(np.abs(rises - np.median(rises)))
+    assert calibration.signal_distribution.threshold(DEFAULT_K) == pytest.approx(want, rel=1e-12)
+
+    log = tmp_path / "frames.jsonl"
+    run_args = ["run", "--bundle", str(small_bundle), "--source", str(video), "--state", str(state_path)]
+    assert cli_main([*run_args, "--max-frames", "41", "--log", str(log), "--quiet"]) == 0
+    printed = capsys.readouterr().out
+    assert f"threshold {want:.4g} = median {np.median(rises):.4g} + {DEFAULT_K:g} x MAD" in printed
+    assert "from 6 held-out preflight frames" in printed
+    events = [record.frame for record in read_records(log).frames if record.event]
+    assert 0 not in events and 30 in events
+    # the checkpoints keep the calibration, and no derived threshold is saved as a fixed one
+    resumed = load_state(state_path)
+    assert ScoreCalibration.from_extra(resumed.extra) == calibration
+    assert (
+        "INT_THRESHOLD" not in resumed.extra["params"] and resumed.extra["params"]["INT_THR_K"] == DEFAULT_K
+    )
+
+
+def test_a_run_without_calibration_adapts_online(small_bundle, video, tmp_path, capsys) -> None:
+    log = tmp_path / "frames.jsonl"
+    args = ["run", "--bundle", str(small_bundle), "--source", str(video), "--max-frames", "41"]
+    assert cli_main([*args, "--log", str(log), "--quiet"]) == 0
+    assert "threshold adaptive: median + 6 x MAD" in capsys.readouterr().out
+    frames = read_records(log).frames
+    assert not any(record.event for record in frames[:DEFAULT_WARMUP])
+    assert any(record.event for record in frames)
