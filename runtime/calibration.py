@@ -10,10 +10,11 @@ read back by ``vismem run``. The run's threshold is then
     threshold = median + k * MAD
 
 of the held-out frames' event signal (MAD: the median absolute deviation from the median,
-unscaled), which is scale-free across score modes and scenes. Without a calibration the same rule
-is applied online to the recent history (:class:`RunningDistribution`: the last ``history``
-signal values before the frame). ``k`` is :data:`DEFAULT_K`, chosen by measurement
-(docs/results.md, ``python -m vismem.tools.event_sweep``).
+unscaled), which is scale-free across score modes and scenes. The same rule over the recent
+history (:class:`RunningDistribution`: the last ``history`` signal values before the frame)
+raises it where the flight scores more spread than the preflight did, and is the whole rule
+without a calibration (``runtime.events.EventDetector``). ``k`` is :data:`DEFAULT_K`, chosen by
+measurement on labelled sequences (``python -m vismem.tools.event_sweep``).
 """
 
 from __future__ import annotations
@@ -177,14 +178,6 @@ class ScoreCalibration:
             )
         except ValueError as error:
             raise StateError(f"the state's score calibration is unusable: {error}") from None
-
-    def describe(self, k: float, threshold: float, what: str = "held-out preflight frames") -> str:
-        """ "threshold 0.123 = median 0.05 + 4 x MAD 0.018 from 40 held-out preflight frames"."""
-        signal = self.signal_distribution
-        return (
-            f"threshold {threshold:.4g} = median {signal.median:.4g} + {k:g} x MAD {signal.mad:.4g} "
-            f"from {signal.frames} {what}"
-        )
 
 
 class RunningDistribution:

@@ -784,7 +784,7 @@ class EventDetector:
         lambda self: self.policy.min_gap_s, lambda self, v: setattr(self.policy, "min_gap_s", v)
     )
     budget_per_minute = property(
-        lambda self: self.policy.budget_per_minute,
+        lambda self: self.policy.budget_per_minute or 0,  # 0: no budget, as the policy takes it
         lambda self, v: setattr(self.policy, "budget_per_minute", v),
     )
 
