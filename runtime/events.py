@@ -653,8 +653,12 @@ class DetectorParam:
 
 
 #: The detector's live parameters, written once: MAVLink (``runtime.mavlink_params``) and the
-#: ``vismem run`` flags take names and ranges from here.
+#: ``vismem run`` flags take names and ranges from here. INT_THR_K comes before INT_THRESHOLD:
+#: setting k derives the threshold again, so a restore in this order keeps a fixed threshold.
 DETECTOR_PARAMS: tuple[DetectorParam, ...] = (
+    DetectorParam(
+        "INT_THR_K", "k", 0.0, 100.0, "threshold = median + k x MAD (derives it again)", threshold_only=True
+    ),
     DetectorParam(
         "INT_THRESHOLD",
         "threshold",
@@ -662,9 +666,6 @@ DETECTOR_PARAMS: tuple[DetectorParam, ...] = (
         2.0,
         "event threshold on the signal (fixes it)",
         threshold_only=True,
-    ),
-    DetectorParam(
-        "INT_THR_K", "k", 0.0, 100.0, "threshold = median + k x MAD (derives it again)", threshold_only=True
     ),
     DetectorParam(
         "INT_REARM",

@@ -11,8 +11,8 @@ name            what it changes                              range           def
 ==============  ===========================================  ==============  ============
 INT_WRITE_RATE  gamma_w, sharpness of the memory's writes     0.1 .. 100      the bundle's
 INT_READ_RATE   gamma_r, sharpness of the memory's reads      0.1 .. 100      the bundle's
-INT_THRESHOLD   event threshold on the signal (fixes it)      0 .. 2          --threshold
 INT_THR_K       threshold = median + k x MAD (derives again)  0 .. 100        --threshold-k
+INT_THRESHOLD   event threshold on the signal (fixes it)      0 .. 2          --threshold
 INT_REARM       hysteresis: re-arm below median + this x      0 .. 1          --rearm
                 (threshold - median)
 INT_MIN_GAP     minimum seconds between events                0 .. 3600       --min-gap
@@ -224,7 +224,11 @@ class LiveParameters:
         applied: dict[str, float] = {}
         if not isinstance(saved, dict):
             return applied
-        for name, value in saved.items():
+        # in the table's order (INT_THR_K before INT_THRESHOLD), whatever order the state kept
+        ordered = sorted(
+            saved.items(), key=lambda item: self._order.index(item[0]) if item[0] in self else -1
+        )
+        for name, value in ordered:
             if name not in self._specs:
                 _LOG.warning("ignoring the saved parameter %s (not a parameter of this loop)", name)
                 continue

@@ -20,6 +20,7 @@ import pytest
 from media import sample_video
 
 from vismem.core.errors import VismemError
+from vismem.runtime.events import EventDetector, ThresholdPolicy
 from vismem.runtime.mavlink_params import LiveParameters
 from vismem.runtime.persistence import STOP_SIGNALS, install_signal_handlers
 from vismem.runtime.state import load_state
@@ -135,13 +136,15 @@ def test_number_ranges_say_what_they_take() -> None:
 
 def test_the_flags_of_live_parameters_take_the_parameters_ranges() -> None:
     """A value a ground station's PARAM_SET would be refused is refused as a flag, and the other way round."""
-    policy = SimpleNamespace(threshold=0.4, min_gap_s=1.0, budget_per_minute=None)
+    detector = EventDetector(ThresholdPolicy(0.0, min_gap_s=1.0), threshold=0.4)
     loop = SimpleNamespace(
-        policy=policy, memory=SimpleNamespace(writing_rate=5.0, reading_rate=5.0), vehicle=None
+        detector=detector, memory=SimpleNamespace(writing_rate=5.0, reading_rate=5.0), vehicle=None
     )
     params = LiveParameters(loop)
     flags = {
         "INT_THRESHOLD": run_cli.THRESHOLD,
+        "INT_THR_K": run_cli.THRESHOLD_K,
+        "INT_REARM": run_cli.REARM,
         "INT_MIN_GAP": run_cli.MIN_GAP_S,
         "INT_BUDGET": run_cli.BUDGET,
         "INT_STREAM_HZ": run_cli.SCORE_RATE_HZ,

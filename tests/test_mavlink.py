@@ -38,6 +38,7 @@ from paced import PacedSource, Recorder  # noqa: E402
 from vismem.core.errors import VismemError  # noqa: E402
 from vismem.core.sources import Frame, FrameSource, open_source  # noqa: E402
 from vismem.runtime.bundle import load_bundle  # noqa: E402
+from vismem.runtime.calibration import DEFAULT_K  # noqa: E402
 from vismem.runtime.engine import MemoryEngine  # noqa: E402
 from vismem.runtime.inference import FeatureExtractor  # noqa: E402
 from vismem.runtime.loop import LoopOptions, OnlineLoop  # noqa: E402
@@ -61,7 +62,9 @@ KEY = "vismem-test-passphrase"
 PARAMS = [
     "INT_WRITE_RATE",
     "INT_READ_RATE",
+    "INT_THR_K",
     "INT_THRESHOLD",
+    "INT_REARM",
     "INT_MIN_GAP",
     "INT_BUDGET",
     "INT_STREAM_HZ",
@@ -199,6 +202,8 @@ def test_live_parameters_are_range_checked_real32_and_restorable(small_bundle: P
             "INT_WRITE_RATE": bundle.memory.writing_rate,
             "INT_READ_RATE": bundle.memory.reading_rate,
             "INT_THRESHOLD": 0.3,
+            "INT_THR_K": DEFAULT_K,
+            "INT_REARM": 0.5,
             "INT_MIN_GAP": 2.0,
             "INT_BUDGET": 0.0,
             "INT_STREAM_HZ": 4.0,
@@ -217,14 +222,14 @@ def test_live_parameters_are_range_checked_real32_and_restorable(small_bundle: P
         with pytest.raises(ValueError):
             params.set(name, value)
     assert params.set("INT_WRITE_RATE", 2.5) == 2.5 and loop.memory.writing_rate == 2.5
-    assert params.set("INT_THRESHOLD", 0.4) == pytest.approx(0.4) and loop.policy.threshold == pytest.approx(
+    assert params.set("INT_THRESHOLD", 0.4) == pytest.approx(
         0.4
-    )
-    assert params.set("INT_BUDGET", 6) == 6 and loop.policy.budget_per_minute == 6
+    ) and loop.detector.threshold == pytest.approx(0.4)
+    assert params.set("INT_BUDGET", 6) == 6 and loop.detector.budget_per_minute == 6
     fresh = LiveParameters(OnlineLoop(small_bundle))
     applied = fresh.restore({**params.values(), "INT_UNKNOWN": 3.0, "INT_MIN_GAP": 1e9})
     assert applied["INT_WRITE_RATE"] == 2.5 and "INT_UNKNOWN" not in applied and "INT_MIN_GAP" not in applied
-    assert fresh.loop.memory.writing_rate == 2.5 and fresh.loop.policy.threshold == pytest.approx(0.4)
+    assert fresh.loop.memory.writing_rate == 2.5 and fresh.loop.detector.threshold == pytest.approx(0.4)
     vehicle = VehicleState(max_age_s=3.0)  # with a position source, INT_GEO_AGE is its limit: one place
     tagged = LiveParameters(OnlineLoop(small_bundle, vehicle=vehicle), geotag_max_age_s=0.5)
     assert vehicle.max_age_s == 0.5 and tagged.set("INT_GEO_AGE", 2.0) == 2.0 and vehicle.max_age_s == 2.0
@@ -275,7 +280,10 @@ def test_component_speaks_the_protocols_to_a_ground_station(
     """Heartbeat, PARAM list/read/set (range-checked, applied between frames), commands and their
     ACKs, the re-send of a capture; garbage, bad CRCs, unknown ids and other targets ignored and counted."""
     port = _udp_port()
-    loop = OnlineLoop(small_bundle, options=LoopOptions(events_dir=tmp_path / "events", min_gap_s=0.5))
+    loop = OnlineLoop(
+        small_bundle,
+        options=LoopOptions(events_dir=tmp_path / "events", min_gap_s=0.5, threshold=0.35, signal="score"),
+    )
     params = LiveParameters(loop, stream_hz=5.0)
     link = MavlinkLink(loop, params, MavlinkOptions(f"udpin:127.0.0.1:{port}", sysid=7)).start()
     gcs = Peer(f"udpout:127.0.0.1:{port}")
@@ -315,12 +323,9 @@ def test_component_speaks_the_protocols_to_a_ground_station(
             7, COMPONENT_ID, b"INT_THRESHOLD", 7.0, mavlink.MAV_PARAM_TYPE_REAL32
         )  # out of range
         echo = gcs.wait(lambda m: ours(m, "PARAM_VALUE") and m.param_id == "INT_THRESHOLD", 3)
-        threshold = load_bundle(small_bundle).event_threshold  # unchanged: the bundle's default
         assert (
-            echo is not None
-            and echo.param_value == pytest.approx(threshold)
-            and loop.policy.threshold == threshold
-        )
+            echo is not None and echo.param_value == pytest.approx(0.35) and loop.detector.threshold == 0.35
+        )  # unchanged
         gcs.mav.param_set_send(
             7, 1, b"INT_MIN_GAP", 9.0, mavlink.MAV_PARAM_TYPE_REAL32
         )  # for the autopilot, not us
@@ -441,7 +446,9 @@ def test_dead_absent_or_slow_peers_never_slow_the_scoring(small_bundle: Path, cl
         "absent serial": "/dev/ttyVISMEM_ABSENT,57600",
         "slow tcp": f"tcp:127.0.0.1:{slow_server.getsockname()[1]}",
     }
-    loop = OnlineLoop(small_bundle, options=LoopOptions(threshold=0.0, min_gap_s=0.0, smoothing_frames=1))
+    loop = OnlineLoop(
+        small_bundle, options=LoopOptions(threshold=0.0, min_gap_s=0.0, signal="score", rearm=None)
+    )
     params = LiveParameters(loop, stream_hz=5.0)
     medians, counters = {}, {}
     try:
@@ -491,7 +498,7 @@ def test_link_loss_never_pauses_scoring_and_stale_positions_are_not_used(
     events_dir = tmp_path / "events"
     loop = OnlineLoop(
         small_bundle,
-        options=LoopOptions(threshold=0.0, min_gap_s=0.25, smoothing_frames=1, events_dir=events_dir),
+        options=LoopOptions(threshold=0.0, min_gap_s=0.25, signal="score", rearm=None, events_dir=events_dir),
         vehicle=VehicleState(),
     )
     params = LiveParameters(loop, stream_hz=2.0, geotag_max_age_s=0.5)
@@ -627,8 +634,10 @@ def test_vismem_run_tags_events_to_mavproxy_through_the_autopilot(
         str(tmp_path / "frames.jsonl"),
         "--score-rate",
         "4",
-        "--smooth",
-        "1",  # raw scores: the small memory recalls a cut's scene one frame later (test_run)
+        "--signal",
+        "score",  # raw scores: the small memory recalls a cut's scene one frame later (test_run)
+        "--threshold",
+        "0.4",
         "--mavlink",
         f"udpout:127.0.0.1:{companion}",
     )
@@ -737,9 +746,8 @@ def test_vismem_run_tags_events_to_mavproxy_through_the_autopilot(
     assert {v["param_id"] for v in values} == set(PARAMS) and {v["param_type"] for v in values} == {9}
     writes = [v["param_value"] for v in values if v["param_id"] == "INT_WRITE_RATE"]
     assert writes[-1] == 2.5
-    default = load_bundle(small_bundle).event_threshold
     assert [v["param_value"] for v in values if v["param_id"] == "INT_THRESHOLD"][-1] == pytest.approx(
-        default
+        0.4
     )  # 9 refused
     acks = {(a["data"]["command"], a["data"]["result"]) for a in ours if a["meta"]["type"] == "COMMAND_ACK"}
     assert acks >= {
@@ -919,7 +927,7 @@ def test_signed_link_accepts_the_right_key_end_to_end_and_rejects_others(
 
 def test_a_threshold_tuned_for_another_score_mode_is_not_restored(small_bundle: Path) -> None:
     """States from before score modes (scored the paper's way) or from another mode keep their other
-    tuned parameters, but their INT_THRESHOLD is on another scale: the bundle's default applies."""
+    tuned parameters, but their INT_THRESHOLD is on another scale: the threshold is derived instead."""
     from vismem.tools.run import build_parser, live_parameters, loop_options
 
     args = build_parser().parse_args(["--bundle", str(small_bundle), "--source", "x.mp4"])
@@ -927,14 +935,15 @@ def test_a_threshold_tuned_for_another_score_mode_is_not_restored(small_bundle: 
     assert bundle.memory.score == "top_k_density"
     tuned = {"INT_THRESHOLD": 0.3, "INT_WRITE_RATE": 2.5}
     for saved, threshold in (
-        ({"params": tuned}, bundle.event_threshold),
-        ({"score": "global", "params": tuned}, bundle.event_threshold),
+        ({"params": tuned}, None),
+        ({"score": "global", "params": tuned}, None),
         ({"score": "top_k_density", "params": tuned}, 0.3),
     ):
         printed: list[str] = []
         loop = OnlineLoop(bundle, options=loop_options(args))
         live_parameters(loop, args, saved, out=printed.append)
-        assert loop.policy.threshold == pytest.approx(threshold) and loop.memory.writing_rate == 2.5, saved
+        assert loop.detector.threshold == pytest.approx(threshold) and loop.memory.writing_rate == 2.5, saved
+        assert loop.detector.threshold_source == ("explicit" if threshold else "adaptive")
         assert any("INT_THRESHOLD was tuned for the global score" in line for line in printed) == (
             threshold != 0.3
         )

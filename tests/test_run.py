@@ -91,7 +91,7 @@ def test_run_finds_the_scene_cuts_and_writes_every_output(small_bundle: Path, tm
 def test_loop_scores_equal_the_parity_loop(small_bundle: Path) -> None:
     """The loop's scores are the graphs' scores, and the graphs pass export parity on these frames."""
     bundle = load_bundle(small_bundle)
-    loop = OnlineLoop(bundle, options=LoopOptions(smoothing_frames=1))
+    loop = OnlineLoop(bundle, options=LoopOptions(signal="score"))
     extractor = FeatureExtractor(bundle)
     separate = MemoryEngine(bundle, bundle.initial_state())
     features = []
@@ -338,7 +338,7 @@ def test_a_disk_that_fills_and_frees_mid_run_loses_no_log_line(
     monkeypatch.setattr(os, "write", write)
     monkeypatch.setattr(loop_module, "save_event_jpeg", save)
     options = LoopOptions(
-        threshold=0.0, min_gap_s=0.0, smoothing_frames=1, log_path=log, events_dir=events_dir
+        threshold=0.0, min_gap_s=0.0, signal="score", rearm=None, log_path=log, events_dir=events_dir
     )
     loop = OnlineLoop(small_bundle, options=options)
     with open_source(sample_video("bikes.mp4"), frame_range=(0, 40)) as source:
@@ -379,6 +379,10 @@ def test_a_restart_keeps_every_line_and_continues_the_image_numbering(
         str(video),
         "--max-frames",
         "30",
+        "--signal",
+        "score",  # the fresh memory's first frames score high: events to number
+        "--threshold",
+        "0.4",
         "--quiet",
     ]
     assert main(args) == 0
