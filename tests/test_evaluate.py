@@ -277,13 +277,9 @@ def test_loop_events_replay_and_frame_difference_matches_their_rate(bikes_eval) 
         columns = list(zip(*csv.reader(handle)))
     scores = {column[0]: np.array(column[1:], dtype=float) for column in columns}
     times = np.arange(250) / 25.0
-    options = LoopOptions(
-        smoothing_frames=3, threshold=result["settings"]["thresholds"]["ours"], min_gap_s=1.0
-    )
-    # The loop's events are the same policy on the same smoothed scores (here as the CSV has them).
-    replayed = event_metrics.policy_events(
-        event_metrics.smoothed_levels(scores["ours"], options), times, options
-    )
+    options = LoopOptions(min_gap_s=1.0)  # the eval's defaults: no calibration, the online threshold
+    # The loop's events are its own detector on the same raw scores (here as the CSV has them).
+    replayed = event_metrics.detector_events(scores["ours"], times, options, "global")
     assert replayed == result["events"]["ours"]
     baseline = {row["method"]: row for row in result["event_stream"]["rows"]}[
         evaluate.matched_baseline_name("ours")

@@ -13,7 +13,7 @@ from vismem.tools.event_metrics import (
     labelled_things,
     matched_rate,
     policy_events,
-    smoothed_levels,
+    signal_levels,
 )
 from vismem.tools.metrics import MetricError
 
@@ -77,20 +77,20 @@ def _peaks() -> np.ndarray:
 
 def test_policy_replay_is_the_loops_threshold_policy() -> None:
     scores, times = _peaks(), np.arange(100) / FPS
-    options = LoopOptions(smoothing_frames=1, threshold=0.5, min_gap_s=1.0)
+    options = LoopOptions(signal="score", threshold=0.5, min_gap_s=1.0)
     # Level >= 4: frames 10, 30, 35; 35 is 0.5 s after 30, inside the 1 s gap.
     assert policy_events(scores, times, options, 4.0) == [10, 30]
     policy = ThresholdPolicy(4.0, min_gap_s=1.0)
     assert [i for i in range(100) if policy.decide(i, times[i], scores[i])] == [10, 30]
     # The smoothing is the loop's: a mean of two frames halves a one-frame peak and spreads it.
-    smooth = LoopOptions(smoothing_frames=2, threshold=0.5, min_gap_s=0.0)
-    np.testing.assert_allclose(smoothed_levels(scores, smooth)[[10, 11, 12]], [2.5, 2.5, 0.0])
-    assert policy_events(smoothed_levels(scores, smooth), times, smooth, 2.5) == [10, 11]
+    smooth = LoopOptions(signal="mean", smoothing_frames=2, threshold=0.5, min_gap_s=0.0)
+    np.testing.assert_allclose(signal_levels(scores, smooth)[[10, 11, 12]], [2.5, 2.5, 0.0])
+    assert policy_events(signal_levels(scores, smooth), times, smooth, 2.5) == [10, 11]
 
 
 def test_matched_rate_fires_as_many_events_as_the_method() -> None:
     scores, times = _peaks(), np.arange(100) / FPS
-    options = LoopOptions(smoothing_frames=1, threshold=0.5, min_gap_s=1.0)
+    options = LoopOptions(signal="score", threshold=0.5, min_gap_s=1.0)
     # Events by threshold: 5 -> 1, 4.5 -> 2 (10, 35), 4 -> 2 (10, 30), 3 -> 3, 2 -> 4, 0 -> 10
     # (every frame passes; the 1 s gap lets one in every 10 frames).
     three = matched_rate(scores, times, options, 3)
@@ -108,7 +108,7 @@ def test_matched_rate_fires_as_many_events_as_the_method() -> None:
 
 def test_matched_rate_keeps_the_budget() -> None:
     scores, times = _peaks(), np.arange(100) / FPS
-    budget = LoopOptions(smoothing_frames=1, threshold=0.5, min_gap_s=1.0, budget_per_minute=2)
+    budget = LoopOptions(signal="score", threshold=0.5, min_gap_s=1.0, budget_per_minute=2)
     capped = matched_rate(scores, times, budget, 3)
     assert len(capped.events) == 2 and not capped.exact
     with pytest.raises(MetricError, match="frame times"):

@@ -69,8 +69,15 @@ from vismem.core.errors import VismemError
 from vismem.core.files import write_atomic
 from vismem.core.sources import DEFAULT_FPS, Frame, open_source
 from vismem.runtime.bundle import Bundle, load_bundle
+from vismem.runtime.calibration import ScoreCalibration
 from vismem.runtime.engine import MemoryEngine
-from vismem.runtime.learning import LearnReport, encode_frames, short_term_learning
+from vismem.runtime.learning import (
+    DEFAULT_HOLDOUT,
+    LearnReport,
+    encode_frames,
+    preflight_learning,
+    short_term_learning,
+)
 from vismem.runtime.loop import LoopOptions, OnlineLoop
 from vismem.runtime.records import RunLayout, read_records
 from vismem.runtime.state import MemoryState, load_state
@@ -154,7 +161,8 @@ class PreflightResult:
 
     footage: PreflightFootage
     report: LearnReport
-    threshold: float  # the loop's event threshold after the step
+    threshold: float | None  # the loop's event threshold after the step (None: still warming up)
+    held_out: int  # frames the calibration was made from (0: none, the threshold adapts online)
 
     def as_dict(self) -> dict:
         return {
@@ -165,18 +173,28 @@ class PreflightResult:
             "best_error": self.report.best_error,
             "seconds": round(self.report.seconds, 2),
             "threshold": self.threshold,
+            "held_out": self.held_out,
         }
 
 
 def _preflight(
-    bundle: Bundle, memory: MemoryEngine, loop: OnlineLoop, footage: PreflightFootage, max_epochs: int = 20
+    bundle: Bundle,
+    memory: MemoryEngine,
+    loop: OnlineLoop,
+    footage: PreflightFootage,
+    max_epochs: int = 20,
+    holdout: float = DEFAULT_HOLDOUT,
 ) -> PreflightResult:
-    """Short-term learning on the preflight footage (paper V-B), as ``vismem learn`` does it:
-    encode every frame with the loop's extractor, write them into ``memory`` until the read-back
-    error stops improving. The one place the ``+ preflight`` rows get their memory from."""
+    """Preflight learning as ``vismem learn`` does it (``preflight_learning``): learn the footage
+    but its last ``holdout``, calibrate the loop's threshold on those. The one place the
+    ``+ preflight`` rows get their memory and threshold from."""
     features = encode_frames(bundle, footage.path, footage.frames, extractor=loop.extractor)
-    report = short_term_learning(bundle, memory, features, max_epochs=max_epochs)
-    return PreflightResult(footage, report, loop.options.threshold)
+    learned = preflight_learning(
+        bundle, memory, features, holdout, loop.detector.signal, max_epochs=max_epochs
+    )
+    if learned.calibration is not None:
+        loop.use_calibration(learned.calibration)
+    return PreflightResult(footage, learned.report, loop.detector.threshold, learned.held_out)
 
 
 class _BundleRun:
@@ -201,11 +219,13 @@ class _BundleRun:
         if args.state:
             learned = load_state(args.state)
             self.bundle.check_state(learned, args.state)
+        calibration = ScoreCalibration.from_extra(learned.extra) if learned is not None else None
         options = LoopOptions(
             smoothing_frames=args.smooth,
             threshold=args.threshold,
             min_gap_s=args.min_gap,
             budget_per_minute=args.budget,
+            calibration=calibration,
         )
         memory = MemoryEngine(self.bundle, learned or initial, args.provider, args.threads)
         self.loop = OnlineLoop(self.bundle, memory, options, args.provider, args.threads)
@@ -353,8 +373,11 @@ def evaluate_video(args: argparse.Namespace, out=print) -> VideoEvaluation:
     randoms = Series("random", "baseline", scores=list(np.random.default_rng(args.seed).random(frames)))
     series = [s for run in runs for s in run.series()] + [scored.difference, randoms]
     signals = [np.asarray(item.scores, dtype=np.float64) for item in series]
-    if args.signal == "level":
-        signals = [trailing_mean(signal, args.smooth) for signal in signals]
+    if args.signal == "level":  # the loop's own event signal for its rows, the causal mean for the rest
+        levels = {id(run.main): np.asarray(run.levels, dtype=np.float64) for run in runs}
+        signals = [
+            levels.get(id(item), trailing_mean(sig, args.smooth)) for item, sig in zip(series, signals)
+        ]
     evaluations = _evaluate(series, signals, labels, args)
     streams = _event_streams(runs, scored, labels, args)
     result = _bundle_result(args, runs, scored, labels, series, evaluations, streams)
@@ -404,7 +427,7 @@ def _bundle_result(
             "learn_frames": args.learn_frames,
             "state": str(args.state) if args.state else None,
             "preflight": args.preflight,
-            "thresholds": {run.name: run.loop.options.threshold for run in runs},
+            "thresholds": {run.name: run.loop.detector.threshold for run in runs},
         },
         "machine": f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores",
         "seconds": round(scored.seconds, 2),
@@ -445,7 +468,7 @@ def _write_bundle_outputs(
             plot_curves(plt, evaluations, args.out / "online_precision.png", args.tolerance)
         )
         main = runs[0]
-        threshold = main.loop.options.threshold
+        threshold = main.loop.detector.threshold
         timeline = plot_timeline(plt, main, series, labels, args.out / "timeline.png", args.source, threshold)
         outputs["timeline"] = str(timeline)
     result["outputs"] = outputs
@@ -465,7 +488,7 @@ def _event_streams(
             labels,
             scored.fps,
             scored.frames,
-            threshold=run.loop.options.threshold,
+            threshold=run.loop.detector.threshold,
             **common,
         )
         for run in runs
@@ -492,8 +515,11 @@ def _event_stream_json(
         "policies": {
             run.name: {
                 "policy": run.loop.options.policy,
-                "smoothing_frames": run.loop.options.smoothing_frames,
-                **run.loop.policy.params(),
+                "signal": run.loop.detector.signal.name,
+                "threshold_source": run.loop.detector.threshold_source,
+                "k": run.loop.detector.k,
+                "rearm": run.loop.detector.rearm,
+                **run.loop.detector.policy.params(),
             }
             for run in runs
         },
@@ -669,7 +695,10 @@ def plot_timeline(
         linewidth=1.4,
         label=f"level (mean of {run.loop.options.smoothing_frames} frames)",
     )
-    top.axhline(threshold, color="tab:red", linestyle="--", linewidth=0.8, label=f"threshold {threshold:g}")
+    if threshold is not None:
+        top.axhline(
+            threshold, color="tab:red", linestyle="--", linewidth=0.8, label=f"threshold {threshold:g}"
+        )
     if run.events:
         top.scatter(
             run.events,

@@ -21,10 +21,10 @@ the frame rate and the number of frames evaluated:
   (``/ fps``); the table gives the median.
 
 **The matched-rate baseline.** Frame difference has no threshold of its own, so it is given the
-method's event rate: its scores go through the loop's own level smoothing
-(``runtime.events.LevelSmoother``) and a threshold policy built by ``runtime.loop.build_policy``
-from the method's ``LoopOptions`` (same smoothing, minimum gap and budget), and the threshold is
-searched over the sorted values of that level so that it fires as many events as the method did
+method's event rate: its scores become the loop's own event signal (``runtime.events.EventSignal``
+of the method's ``LoopOptions``) and go through the loop's threshold policy with the same minimum
+gap and budget at a fixed threshold, searched over the sorted values of that signal so that it
+fires as many events as the method did
 (:func:`matched_rate`). The count is not exactly monotone in the threshold (a new early event's
 gap can suppress a later one), so the search is a bisection that keeps whichever neighbouring
 threshold comes closest to the method's count (a tie: the one with at least as many events).
@@ -34,12 +34,12 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 
 import numpy as np
 
-from vismem.runtime.events import LevelSmoother
-from vismem.runtime.loop import LoopOptions, build_policy
+from vismem.runtime.events import EventSignal, ThresholdPolicy
+from vismem.runtime.loop import LoopOptions, build_detector
 from vismem.tools.metrics import MetricError
 
 DEFAULT_WITHIN = 3
@@ -169,20 +169,32 @@ def event_stream(
 # ------------------------------------------------------------------ the matched-rate baseline
 
 
-def smoothed_levels(scores: Sequence[float] | np.ndarray, options: LoopOptions) -> np.ndarray:
-    """The level the loop would compute from these raw scores (its own LevelSmoother)."""
-    smoother = LevelSmoother(options.smoothing_frames)
-    return np.asarray([smoother.update(float(score)) for score in scores], dtype=np.float64)
+def signal_levels(scores: Sequence[float] | np.ndarray, options: LoopOptions) -> np.ndarray:
+    """The event signal the loop would compute from these raw scores (its own ``EventSignal``)."""
+    signal = EventSignal(options.signal, options.smoothing_frames, options.history_frames)
+    return np.asarray(signal.replay([float(score) for score in scores]), dtype=np.float64)
 
 
-def policy_events(
-    levels: np.ndarray, times: np.ndarray, options: LoopOptions, threshold: float | None = None
-) -> list[int]:
-    """The frames the loop's threshold policy fires on for these levels, built as the loop builds it
-    (``build_policy``) from ``options`` - with ``threshold`` instead of the options' one when given."""
-    chosen = options.threshold if threshold is None else threshold
-    policy = build_policy(replace(options, policy="threshold", threshold=chosen))
+def policy_events(levels: np.ndarray, times: np.ndarray, options: LoopOptions, threshold: float) -> list[int]:
+    """The frames the loop's threshold policy (``ThresholdPolicy`` with the options' minimum gap and
+    budget) fires on for these levels at a fixed ``threshold``."""
+    policy = ThresholdPolicy(
+        threshold, min_gap_s=options.min_gap_s, budget_per_minute=options.budget_per_minute
+    )
     return [i for i, (t, level) in enumerate(zip(times, levels)) if policy.decide(i, float(t), float(level))]
+
+
+def detector_events(
+    scores: Sequence[float] | np.ndarray, times: np.ndarray, options: LoopOptions, score_mode: str
+) -> list[int]:
+    """The frames the loop's own event detector (``build_detector``: signal, threshold rule,
+    calibration, gap, budget) fires on for these raw scores."""
+    detector = build_detector(options, score_mode)
+    return [
+        i
+        for i, (t, score) in enumerate(zip(times, scores))
+        if detector.update(i, float(t), float(score)).event
+    ]
 
 
 @dataclass(frozen=True)
@@ -204,9 +216,9 @@ def matched_rate(
     options: LoopOptions,
     target: int,
 ) -> MatchedRate:
-    """The threshold on the smoothed ``scores`` at which the loop's policy (``options``: smoothing,
-    minimum gap, budget) fires ``target`` events, or as near as it gets (module docstring)."""
-    levels = smoothed_levels(scores, options)
+    """The fixed threshold on the event signal of ``scores`` at which the loop's policy (``options``:
+    signal, minimum gap, budget) fires ``target`` events, or as near as it gets (module docstring)."""
+    levels = signal_levels(scores, options)
     times = np.asarray(times, dtype=np.float64)
     if levels.size != times.size:
         raise MetricError(f"{levels.size} scores but {times.size} frame times")
