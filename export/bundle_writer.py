@@ -16,13 +16,17 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+import onnx
 import torch
 
 from vismem import __version__
 from vismem.core.errors import VismemError
 from vismem.core.memory_config import DEFAULT_SCORE
+from vismem.export.memory_graphs import apply_write_graph
 from vismem.export.onnx_export import (
     DEFAULT_OPSET,
+    check_float32,
+    check_graph,
     export_encoder,
     export_graph,
     export_memory_graphs,
@@ -265,6 +269,7 @@ def _export_graphs(
     }
     progress(f"exporting memory read/write graphs (N={options.memory.size})")
     operators.update(export_memory_graphs(feature_shape, options.memory, staging, options.opset))
+    operators.update(_export_apply_write(feature_shape, options.memory, staging))
     if decoder is not None:
         progress("exporting the decoder (feature -> image)")
         operators["decoder"] = export_graph(
@@ -275,6 +280,22 @@ def _export_graphs(
             staging / "decoder.onnx",
             options.opset,
         )
+    return operators
+
+
+def _export_apply_write(
+    feature_shape: tuple[int, int, int], config: MemoryConfig, staging: Path
+) -> dict[str, dict[str, int]]:
+    """apply_write.onnx in each lowering (the device-resident memory's scatter); operator counts."""
+    operators = {}
+    signature = bundle_format.graph_signatures(config.score)[bundle_format.APPLY_WRITE]
+    for lowering in bundle_format.DFT_LOWERINGS:
+        name = bundle_format.graph_name(bundle_format.APPLY_WRITE, lowering)
+        path = staging / f"{name}.onnx"
+        onnx.save_model(apply_write_graph(feature_shape, config, lowering), str(path))
+        operators[name] = check_graph(path, *signature)
+        if lowering == "matmul":
+            check_float32(path)
     return operators
 
 

@@ -25,6 +25,11 @@ Two lowerings of the DFTs (``vismem.runtime.bundle.DFT_LOWERINGS``), exported si
   exact for the bundle's h x w, and everything in float32: execution providers without a DFT
   kernel or float64 (OpenVINO, CUDA, TensorRT) run the whole graph.
 
+``apply_write_graph`` builds the small graph a device-resident memory runs after each write: the
+write's changed cubes (``written_spectra`` at ``written_cubes``, and ``written_cells``) scattered
+into the whole memory (ONNX ``ScatterND``, exact), so the memory never leaves the device between
+frames. It has no torch module: its one operator is written directly.
+
 The reading and writing rates (gamma_r, gamma_w) are scalar float32 graph *inputs* after the
 state inputs (and before the nearest-cell inputs), not constants: the runtime binds the
 manifest's values and can change them between frames (MAVLink live tuning) without
@@ -34,7 +39,9 @@ re-exporting. Called from PyTorch without them, the modules use the config's rat
 from __future__ import annotations
 
 import numpy as np
+import onnx
 import torch
+from onnx import TensorProto, helper
 from torch import nn
 
 from vismem.models.memory import (
@@ -48,7 +55,16 @@ from vismem.models.memory import (
     sharpened_softmax,
     usage_corrected,
 )
-from vismem.runtime.bundle import DFT_LOWERINGS, NEGLIGIBLE_WEIGHT, RATE_SHAPES
+from vismem.runtime.bundle import (
+    APPLY_WRITE,
+    DFT_LOWERINGS,
+    IR_VERSION,
+    NEGLIGIBLE_WEIGHT,
+    OPSET,
+    RATE_SHAPES,
+    graph_signatures,
+    tensor_specs,
+)
 
 #: The torch dtype each lowering takes the similarities and the resident spectrum in.
 LOWERING_DTYPES = {"op": SIMILARITY_DTYPE, "matmul": torch.float32}
@@ -443,3 +459,65 @@ def example_inputs(
         "reading_rate": torch.tensor(float(reading_rate), dtype=torch.float32).reshape(RATE_SHAPES[lowering]),
         "writing_rate": torch.tensor(float(writing_rate), dtype=torch.float32).reshape(RATE_SHAPES[lowering]),
     }
+
+
+#: onnxruntime's element type names -> ONNX's, for the graph written without the exporter.
+_ONNX_TYPES = {
+    "tensor(float)": TensorProto.FLOAT,
+    "tensor(double)": TensorProto.DOUBLE,
+    "tensor(int64)": TensorProto.INT64,
+}
+
+
+def apply_write_graph(
+    feature_shape: tuple[int, int, int], config: MemoryConfig, lowering: str = "op"
+) -> onnx.ModelProto:
+    """apply_write.onnx: (memory_spectrum (K, N, 2C), written_cubes (k,), written_spectra (K, k, 2C)
+    [, memory_cells (N, h w, c), written_cells (k, h w, c)]) -> the memory with those cubes replaced.
+
+    The spectrum's cubes are its second axis, so the ScatterND indices (K, k, 2) pair every
+    frequency with every written cube; the cells' cubes are their first axis (indices (k, 1)).
+    Tensor types and shapes come from ``vismem.runtime.bundle.tensor_specs``; the number of
+    written cubes is the symbolic size ``written``.
+    """
+    channels, height, width = feature_shape
+    frequencies = height * (width // 2 + 1)
+    specs = tensor_specs((1, 1), feature_shape, config.size, min(config.cell_channels, channels), lowering)
+    inputs, outputs = graph_signatures(config.score)[APPLY_WRITE]
+
+    def value_info(name: str) -> onnx.ValueInfoProto:
+        spec = specs[name]
+        shape = ["written" if size is None else size for size in spec.shape]
+        return helper.make_tensor_value_info(name, _ONNX_TYPES[spec.element_type], shape)
+
+    def constant(name: str, values: np.ndarray) -> onnx.NodeProto:
+        return helper.make_node("Constant", [], [name], value=onnx.numpy_helper.from_array(values, name))
+
+    nodes = [
+        constant("frequency_index", np.arange(frequencies, dtype=np.int64).reshape(frequencies, 1, 1)),
+        constant("frequency_count", np.array([frequencies], dtype=np.int64)),
+        constant("one", np.array([1], dtype=np.int64)),
+        constant("spectrum_axes", np.array([0, 2], dtype=np.int64)),
+        helper.make_node("Shape", ["written_cubes"], ["cube_count"]),
+        helper.make_node("Concat", ["frequency_count", "cube_count", "one"], ["index_shape"], axis=0),
+        helper.make_node("Unsqueeze", ["written_cubes", "spectrum_axes"], ["cube_index"]),
+        helper.make_node("Expand", ["frequency_index", "index_shape"], ["frequency_indices"]),
+        helper.make_node("Expand", ["cube_index", "index_shape"], ["cube_indices"]),
+        helper.make_node("Concat", ["frequency_indices", "cube_indices"], ["spectrum_indices"], axis=2),
+        helper.make_node(
+            "ScatterND", ["memory_spectrum", "spectrum_indices", "written_spectra"], ["new_memory_spectrum"]
+        ),
+    ]
+    if config.score == "nearest_cell":
+        nodes += [
+            helper.make_node("Unsqueeze", ["written_cubes", "one"], ["cell_indices"]),
+            helper.make_node(
+                "ScatterND", ["memory_cells", "cell_indices", "written_cells"], ["new_memory_cells"]
+            ),
+        ]
+    graph = helper.make_graph(
+        nodes, APPLY_WRITE, [value_info(name) for name in inputs], [value_info(name) for name in outputs]
+    )
+    model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", OPSET)], ir_version=IR_VERSION)
+    onnx.checker.check_model(model)
+    return model

@@ -2,9 +2,10 @@
 
 - Encoder: onnxruntime vs the torch encoder on random inputs and on real frames.
 - Memory: a 50-frame online loop (read, score, write) through the runtime's ``MemoryEngine``
-  on the exported graphs (read + write, and the fused step), in each DFT lowering (the matmul
-  lowering's float32 held to the same bounds, reported in ``ParityReport.matmul``)
-  vs ``vismem.models.memory.VisualMemory``,
+  on the exported graphs (read + write with the memory on the host, and the fused step with the
+  memory device-resident, the ``apply_write`` graph scattering the written cubes), in each DFT
+  lowering (the matmul lowering's float32 held to the same bounds, reported in
+  ``ParityReport.matmul``) vs ``vismem.models.memory.VisualMemory``,
   fed the same features, the reference stepping from the graphs' state at every frame: |score
   difference|, memory and usage relative error, argmax shifts. The free-running divergence is
   reported beside them.
@@ -18,6 +19,9 @@ sides decide it on the complements 1 - w_i and 1 - u_i, which keep their relativ
 w and u approach 1; frames where those are closer than float32 can tell (relative) are counted
 as usage near-ties, and there the graphs' write must match the reference's write with either
 outcome of that branch.
+
+- Apply-write: the ``apply_write`` graph of each lowering against numpy's index assignment on
+  random memories, for none, one, some and all cubes written: bit for bit (it only moves values).
 """
 
 from __future__ import annotations
@@ -36,8 +40,8 @@ from vismem.models.memory import (
     cube_cosine,
     usage_corrected,
 )
-from vismem.runtime.bundle import Bundle
-from vismem.runtime.engine import MemoryEngine
+from vismem.runtime.bundle import APPLY_WRITE, DFT_LOWERINGS, Bundle, graph_name
+from vismem.runtime.engine import MemoryEngine, open_session
 from vismem.runtime.inference import FeatureExtractor
 from vismem.runtime.state import MemoryState
 
@@ -68,6 +72,8 @@ class ParityReport:
     usage_near_ties: int = 0
     free_running_score_max_abs_diff: float = 0.0
     free_running_memory_rel_error: float = 0.0
+    #: Values of the apply_write graph's output that differ from numpy's index assignment (must be 0).
+    apply_write_mismatches: int = 0
     #: The matmul lowering's memory loop (its own report, same bounds); None before it ran.
     matmul: ParityReport | None = None
     tolerances: dict = field(
@@ -93,6 +99,8 @@ class ParityReport:
             problems.append(f"memory relative error {self.memory_max_rel_error:.2e} > {MEMORY_TOLERANCE:g}")
         if self.shift_mismatches:
             problems.append(f"{self.shift_mismatches} argmax shifts differ")
+        if self.apply_write_mismatches:
+            problems.append(f"apply_write changes {self.apply_write_mismatches} values it should copy")
         if self.matmul is not None:
             problems += [f"matmul lowering: {problem}" for problem in self.matmul.failures]
         return problems
@@ -119,6 +127,7 @@ LOOP_FIELDS = (
     "usage_near_ties",
     "free_running_score_max_abs_diff",
     "free_running_memory_rel_error",
+    "apply_write_mismatches",
 )
 
 
@@ -176,10 +185,12 @@ def check_memory_loop(
     report: ParityReport,
     fused: bool = False,
     lowering: str = "op",
+    resident: str = "host",
 ) -> None:
     """Run the online loop on both implementations from ``state`` and record the differences.
 
-    ``lowering`` chooses the graphs (``vismem.runtime.bundle.DFT_LOWERINGS``).
+    ``lowering`` chooses the graphs (``vismem.runtime.bundle.DFT_LOWERINGS``), ``resident`` where
+    the engine keeps the memory (``vismem.runtime.engine.RESIDENCIES``).
 
     Each frame starts the reference from the graphs' current state, so the bounds measure what
     the graphs compute per frame. Left to run freely, two float32 implementations drift apart
@@ -188,7 +199,7 @@ def check_memory_loop(
     """
     reference = _reference(bundle, config, state)
     free_running = _reference(bundle, config, state)
-    engine = MemoryEngine(bundle, state, dft=lowering)
+    engine = MemoryEngine(bundle, state, dft=lowering, resident=resident)
     for feature in features:
         x = torch.from_numpy(feature[0])
         _assign(reference, engine.state())
@@ -264,6 +275,34 @@ def _compare_states(
     )
 
 
+def check_apply_write(bundle: Bundle, lowering: str, report: ParityReport, seed: int = 0) -> None:
+    """The apply_write graph against numpy's ``memory[:, cubes] = spectra`` (and cells), exactly."""
+    session = open_session(
+        bundle.graph_path(graph_name(APPLY_WRITE, lowering)), ["CPUExecutionProvider"], None
+    )
+    rng = np.random.default_rng(seed)
+    channels, height, width = bundle.feature_shape
+    size, frequencies = bundle.memory.size, height * (width // 2 + 1)
+    dtype = np.dtype(DFT_LOWERINGS[lowering])
+    cells = (size, height * width, bundle.memory.cell_channels)
+    for count in (0, 1, max(1, size // 3), size):
+        cubes = np.sort(rng.choice(size, count, replace=False)).astype(np.int64)
+        feeds = {
+            "memory_spectrum": rng.standard_normal((frequencies, size, 2 * channels)).astype(dtype),
+            "written_cubes": cubes,
+            "written_spectra": rng.standard_normal((frequencies, count, 2 * channels)).astype(dtype),
+        }
+        expected = [feeds["memory_spectrum"].copy()]
+        expected[0][:, cubes] = feeds["written_spectra"]
+        if bundle.memory.score == "nearest_cell":
+            feeds["memory_cells"] = rng.standard_normal(cells).astype(np.float32)
+            feeds["written_cells"] = rng.standard_normal((count, *cells[1:])).astype(np.float32)
+            expected.append(feeds["memory_cells"].copy())
+            expected[1][cubes] = feeds["written_cells"]
+        got = session.run(None, {arg.name: feeds[arg.name] for arg in session.get_inputs()})
+        report.apply_write_mismatches += sum(int(np.sum(a != b)) for a, b in zip(got, expected))
+
+
 def pan_sequence(images_bgr: list[np.ndarray], frames: int) -> list[np.ndarray]:
     """A camera pan over real photos: sliding crops, one photo after another (hard cuts between them).
 
@@ -310,6 +349,7 @@ def run_parity(
     features = np.stack([extractor.extract(frame) for frame in frames])
     report.matmul = ParityReport()
     for lowering, loop_report in (("op", report), ("matmul", report.matmul)):
-        for fused in (False, True):
-            check_memory_loop(bundle, config, state, list(features), loop_report, fused, lowering)
+        check_apply_write(bundle, lowering, loop_report, seed)
+        for fused, resident in ((False, "host"), (True, "device")):
+            check_memory_loop(bundle, config, state, list(features), loop_report, fused, lowering, resident)
     return report, features

@@ -28,8 +28,14 @@ from vismem.runtime.state import MemoryState, load_state
 log = logging.getLogger(__name__)
 
 FORMAT = "vismem-bundle"
-FORMAT_VERSION = 5
-"""Version 5: the memory graphs in two DFT lowerings (``DFT_LOWERINGS``): ``read``, ``write`` and
+FORMAT_VERSION = 6
+#: Bundle formats this vismem loads: a version-5 bundle has no ``apply_write`` graphs, so its memory
+#: stays in host RAM (``vismem.runtime.engine.MemoryEngine``).
+READABLE_FORMAT_VERSIONS = (5, 6)
+"""Version 6: one more graph per DFT lowering, ``apply_write`` (``apply_write_matmul``), which puts a
+write's changed cubes (and cells) into the full memory on the execution provider's device, so a
+device-resident memory never comes to the host per frame.
+Version 5: the memory graphs in two DFT lowerings (``DFT_LOWERINGS``): ``read``, ``write`` and
 ``step`` with the ONNX DFT operator in float64, and ``read_matmul``, ``write_matmul`` and
 ``step_matmul`` with the DFTs as constant-matrix products in float32 for execution providers
 without DFT or float64; each graph entry names its ``lowering`` and ``dtype``, the portability
@@ -63,8 +69,19 @@ ONNXRUNTIME_TESTED = ("1.16.3", "1.32.0")
 DFT_LOWERINGS = {"op": "float64", "matmul": "float32"}
 #: The memory graphs, each exported in every lowering.
 MEMORY_GRAPHS = ("read", "write", "step")
+#: The graph (format 6) that scatters a write's changed cubes into the whole memory, in every lowering:
+#: what a device-resident memory runs after each write instead of ``ResidentMemory.apply_write``.
+APPLY_WRITE = "apply_write"
+#: Every graph exported in each lowering.
+LOWERED_GRAPHS = (*MEMORY_GRAPHS, APPLY_WRITE)
 #: The memory tensors that take the lowering's dtype (the rest are float32 or int64 in both).
-LOWERED_TENSORS = ("memory_spectrum", "memory_sqnorm", "written_spectra", "new_memory_sqnorm")
+LOWERED_TENSORS = (
+    "memory_spectrum",
+    "memory_sqnorm",
+    "written_spectra",
+    "new_memory_sqnorm",
+    "new_memory_spectrum",
+)
 _ELEMENT_TYPES = {"float64": "tensor(double)", "float32": "tensor(float)"}
 #: The rates' shape per lowering: OpenVINO's CPU plugin refuses a 0-d graph input (onnxruntime-openvino
 #: 1.24 hands it over as shape (1,)), so the matmul graphs take them as (1,).
@@ -79,7 +96,7 @@ def graph_name(graph: str, lowering: str) -> str:
 def graph_lowering(name: str) -> tuple[str, str] | None:
     """(memory graph, lowering) a bundle graph name stands for, or None for the other graphs."""
     for lowering in DFT_LOWERINGS:
-        for graph in MEMORY_GRAPHS:
+        for graph in LOWERED_GRAPHS:
             if graph_name(graph, lowering) == name:
                 return graph, lowering
     return None
@@ -122,13 +139,31 @@ def graph_signatures(score: str = "global") -> dict[str, tuple[tuple[str, ...], 
         ),
         read[1] + write[1],
     )
-    return {"encoder": (("image",), ("feature",)), "read": read, "write": write, "step": step}
+    # A write's changed cubes (and cells) scattered into the whole memory, as a new tensor.
+    apply_write = (
+        (
+            "memory_spectrum",
+            "written_cubes",
+            "written_spectra",
+            *(("memory_cells", "written_cells") if cells else ()),
+        ),
+        ("new_memory_spectrum", *(("new_memory_cells",) if cells else ())),
+    )
+    return {
+        "encoder": (("image",), ("feature",)),
+        "read": read,
+        "write": write,
+        "step": step,
+        APPLY_WRITE: apply_write,
+    }
 
 
-REQUIRED_GRAPHS = (
-    "encoder",
-    *(graph_name(graph, lowering) for lowering in DFT_LOWERINGS for graph in MEMORY_GRAPHS),
-)
+#: The graphs a bundle of each readable format version lists.
+_FORMAT_GRAPHS = {
+    5: ("encoder", *(graph_name(graph, lowering) for lowering in DFT_LOWERINGS for graph in MEMORY_GRAPHS)),
+    6: ("encoder", *(graph_name(graph, lowering) for lowering in DFT_LOWERINGS for graph in LOWERED_GRAPHS)),
+}
+REQUIRED_GRAPHS = _FORMAT_GRAPHS[FORMAT_VERSION]
 
 
 @dataclass(frozen=True)
@@ -198,6 +233,8 @@ def tensor_specs(
         "new_usage_complement": (single, (size,)),
         "write_weights": (single, (size,)),
         "written_cells": (single, (None, cells, cell_channels)),
+        "new_memory_spectrum": (double, (frequencies, size, 2 * channels)),
+        "new_memory_cells": (single, (size, cells, cell_channels)),
     }
     lowered = _ELEMENT_TYPES[DFT_LOWERINGS[lowering]]
     shapes.update({rate: (single, RATE_SHAPES[lowering]) for rate in ("reading_rate", "writing_rate")})
@@ -312,6 +349,11 @@ class Bundle:
     def has_graph(self, name: str) -> bool:
         return name in self.manifest["graphs"]
 
+    @property
+    def format_version(self) -> int:
+        """The manifest's format version (one of ``READABLE_FORMAT_VERSIONS``, checked at load)."""
+        return int(self.manifest["format_version"])
+
     def initial_state(self) -> MemoryState:
         """The memory the bundle starts from (already checksum-verified by ``load_state``)."""
         try:
@@ -352,7 +394,7 @@ RESIZE_METHODS = (
 #: Graphs the runtime may run besides REQUIRED_GRAPHS, and whose signature they share.
 SAME_SIGNATURE = {
     "encoder_int8": "encoder",
-    **{graph_name(graph, "matmul"): graph for graph in MEMORY_GRAPHS},
+    **{graph_name(graph, "matmul"): graph for graph in LOWERED_GRAPHS},
 }
 _SHA256 = re.compile(r"[0-9a-f]{64}")
 
@@ -564,9 +606,9 @@ def _portability_spec(portability: _Section) -> Portability:
     )
 
 
-def _check_graphs(graphs: _Section, score: str, where: str) -> None:
+def _check_graphs(graphs: _Section, score: str, where: str, version: int = FORMAT_VERSION) -> None:
     """Every graph entry names a file; those the runtime runs have the inputs and outputs it binds."""
-    for name in REQUIRED_GRAPHS:
+    for name in _FORMAT_GRAPHS[version]:
         if name not in graphs:
             raise BundleError(f"{where}: no '{name}' graph listed")
     signatures = graph_signatures(score)
@@ -635,13 +677,13 @@ def parse_manifest(
     if manifest.get("format") != FORMAT:
         raise BundleError(f"{where}: not a vismem bundle manifest (format {_shown(manifest.get('format'))})")
     version = manifest.get("format_version")
-    if not isinstance(version, int) or isinstance(version, bool) or version != FORMAT_VERSION:
+    if not isinstance(version, int) or isinstance(version, bool) or version not in READABLE_FORMAT_VERSIONS:
         hint = ""
         if isinstance(version, int) and not isinstance(version, bool) and version < FORMAT_VERSION:
             hint = " (an older bundle: re-export it with 'vismem export --out DIR --force')"
+        readable = " and ".join(map(str, READABLE_FORMAT_VERSIONS))
         raise BundleError(
-            f"{where}: bundle format version {_shown(version)}, "
-            f"this vismem reads version {FORMAT_VERSION}{hint}"
+            f"{where}: bundle format version {_shown(version)}, this vismem reads versions {readable}{hint}"
         )
     top = _Section(manifest, where, _TOP_REQUIRED, strict=False)
     for key, (kind, name) in _TOP_INFORMATIONAL.items():
@@ -660,7 +702,7 @@ def parse_manifest(
         ),
         feature_shape,
     )
-    _check_graphs(top.section("graphs", strict=False), memory_config.score, where)
+    _check_graphs(top.section("graphs", strict=False), memory_config.score, where, version)
     _check_files(top.section("files", strict=False))
     portability = _portability_spec(
         top.section("portability", ("ir_version", "onnxruntime_tested", "golden", "lowerings"))

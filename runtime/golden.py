@@ -44,6 +44,10 @@ LOWERING_TOLERANCES = {
     "op": (TOLERANCE, SEQUENCE_TOLERANCE),
     "matmul": (MATMUL_TOLERANCE, MATMUL_SEQUENCE_TOLERANCE),
 }
+#: The encoder's limit when it runs in FP16 on TensorRT (``vismem check --fp16``): FP16 keeps 11
+#: significant bits (a relative 4.9e-4 per rounding), grown through the encoder's layers; the memory's
+#: cosine similarities are what a feature error of this size moves. A bound, not yet a measurement.
+FP16_ENCODER_TOLERANCE = 1e-2
 #: Too large to keep (every cube of a dense first write): checked through the norms they give
 #: (``new_memory_sqnorm``) and the frames after them.
 UNRECORDED = ("written_spectra", "written_cells")
@@ -135,15 +139,19 @@ def check(
     tolerance: float | None = None,
     sequence_tolerance: float | None = None,
     dft: str | None = None,
+    fp16: bool = False,
 ) -> CheckReport:
     """Reproduce the bundle's golden records here, to the tolerances its manifest records unless given.
 
-    The encoder and the memory graphs of one lowering (``dft``: op, matmul or auto) are checked.
+    The encoder and the memory graphs of one lowering (``dft``: op, matmul or auto) are checked;
+    ``fp16``: the encoder's TensorRT engine in FP16, held to ``FP16_ENCODER_TOLERANCE``.
     """
     lowering = resolve_lowering(dft, resolve_providers(providers))
     memory_tolerance, memory_sequence_tolerance = bundle.portability.tolerances(lowering)
     limits = {
-        "encoder": bundle.portability.tolerance if tolerance is None else tolerance,
+        "encoder": (FP16_ENCODER_TOLERANCE if fp16 else bundle.portability.tolerance)
+        if tolerance is None
+        else tolerance,
         "graph": memory_tolerance if tolerance is None else tolerance,
         "sequence": memory_sequence_tolerance if sequence_tolerance is None else sequence_tolerance,
     }
@@ -153,7 +161,7 @@ def check(
             golden = {name: archive[name] for name in archive.files}
     except (OSError, ValueError) as error:
         raise BundleError(f"{path}: unreadable golden records ({error})") from None
-    extractor = FeatureExtractor(bundle, providers)
+    extractor = FeatureExtractor(bundle, providers, fp16=fp16)
     got = {
         "encoder/feature": extractor.encode(golden["image"]),
         **_memory_outputs(bundle, golden["features"], providers, lowering),

@@ -114,6 +114,7 @@ class LoopOptions:
     max_frames: int | None = None
     online_writes: bool = True  # False: the paper's "no online learning" ablation
     int8: bool = False
+    fp16: bool = False  # the encoder's TensorRT engine in FP16 (FeatureExtractor(fp16=True))
     recent_frames: int = 25  # features kept for "mark the current scene uninteresting"
     realtime: bool = False  # pace files and folders at their frame rate (replays, ground-station tests)
 
@@ -228,7 +229,9 @@ class OnlineLoop:
         self.options = options or LoopOptions()
         if self.options.threshold is None:
             self.options = replace(self.options, threshold=self.bundle.event_threshold)
-        self.extractor = FeatureExtractor(self.bundle, providers, threads, int8=self.options.int8)
+        self.extractor = FeatureExtractor(
+            self.bundle, providers, threads, int8=self.options.int8, fp16=self.options.fp16
+        )
         self.memory = memory or MemoryEngine(self.bundle, self.bundle.initial_state(), providers, threads)
         self.smoother = LevelSmoother(self.options.smoothing_frames)
         self.policy = build_policy(self.options)

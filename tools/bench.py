@@ -55,14 +55,14 @@ import onnxruntime as ort  # noqa: E402
 
 from vismem.core.errors import VismemError  # noqa: E402
 from vismem.runtime.bundle import Bundle, load_bundle  # noqa: E402
-from vismem.runtime.engine import MemoryEngine  # noqa: E402
-from vismem.runtime.inference import FeatureExtractor  # noqa: E402
+from vismem.runtime.engine import RESIDENCIES, MemoryEngine  # noqa: E402
+from vismem.runtime.inference import FeatureExtractor, fp16_cosine_line  # noqa: E402
 from vismem.runtime.learning import short_term_learning  # noqa: E402
 from vismem.runtime.loop import LoopOptions, OnlineLoop  # noqa: E402
 from vismem.runtime.preprocess import Preprocessor  # noqa: E402
 from vismem.runtime.records import RunLayout, read_records  # noqa: E402
 from vismem.tools.cli import OneLineParser, non_negative_int, positive_int, thread_count  # noqa: E402
-from vismem.tools.run import add_dft_argument  # noqa: E402
+from vismem.tools.run import add_dft_argument, add_fp16_argument  # noqa: E402
 
 STAGES = (
     "decode",
@@ -236,17 +236,22 @@ def benchmark(
     providers: list[str] | None = None,
     source: str | None = None,
     dft: str | None = None,
+    resident: str | None = None,
+    fp16: bool = False,
 ) -> dict:
     """Time each stage over ``frames`` frames of ``source`` after ``warmup``; returns stats and setup.
 
-    ``dft`` is the memory graphs' lowering (op, matmul or auto, as ``vismem run --dft``)."""
+    ``dft`` is the memory graphs' lowering (op, matmul or auto, as ``vismem run --dft``), ``resident``
+    where the memory lives (host or device; default the engine's: device on CUDA and TensorRT),
+    ``fp16`` the encoder in FP16 on TensorRT (as ``vismem run --fp16``)."""
     source = source or default_source()
     rss_start = memory_footprint()
     bundle = load_bundle(bundle_dir)
     # The loop exactly as 'vismem run' builds it: its own feature extractor and fused-step memory.
-    memory = MemoryEngine(bundle, bundle.initial_state(), providers, threads, dft)
-    loop = OnlineLoop(bundle, memory, LoopOptions(), providers, threads)
-    separate = MemoryEngine(bundle, bundle.initial_state(), providers, threads, dft)  # read/write graphs
+    memory = MemoryEngine(bundle, bundle.initial_state(), providers, threads, dft, resident)
+    loop = OnlineLoop(bundle, memory, LoopOptions(fp16=fp16), providers, threads)
+    fp16_line = fp16_cosine_line(loop.extractor, threads) if fp16 else None
+    separate = MemoryEngine(bundle, bundle.initial_state(), providers, threads, dft, resident)  # read/write
     probe, mavlink_note = _mavlink_probe(loop)
     stages: dict[str, list[float]] = {name: [] for name in STAGES}
     feed = FrameFeed(source, frames + warmup)
@@ -311,6 +316,8 @@ def benchmark(
         "threads": threads,
         "providers": loop.memory.providers,
         "dft": loop.memory.lowering,
+        "resident": loop.memory.residency,
+        "fp16": fp16_line,
         "placement": {"encoder": loop.extractor.placement, **loop.memory.placement},
         "onnxruntime_pool": "global (shared by the sessions)" if _global_pool() else "per session",
         "frames_timed": frames,
@@ -336,12 +343,14 @@ def learning_throughput(
     providers: list[str] | None = None,
     source: str | None = None,
     dft: str | None = None,
+    resident: str | None = None,
+    fp16: bool = False,
 ) -> dict:
     """Short-term learning on ``images`` frames (cycled from ``source``) for ``epochs`` epochs."""
     source = source or default_source()
     bundle = load_bundle(bundle_dir)
-    extractor = FeatureExtractor(bundle, providers, threads)
-    memory = MemoryEngine(bundle, bundle.initial_state(), providers, threads, dft)
+    extractor = FeatureExtractor(bundle, providers, threads, fp16=fp16)
+    memory = MemoryEngine(bundle, bundle.initial_state(), providers, threads, dft, resident)
     began = time.perf_counter()
     features = [extractor.extract(image) for image, _ in FrameFeed(source, images)]
     encode_s = time.perf_counter() - began
@@ -533,10 +542,12 @@ def print_report(result: dict) -> None:
         f"{result['threads']} threads ({result['onnxruntime_pool']} pool), {', '.join(result['providers'])}"
     )
     print(f"machine: {result['machine']}")
+    if result.get("fp16"):
+        print(result["fp16"])
     print(
         "placement ("
         + result["dft"]
-        + " DFT lowering): "
+        + f" DFT lowering, {result['resident']}-resident memory): "
         + "; ".join(f"{name} {where}" for name, where in result["placement"].items())
     )
     shape = result["frame_shape"]
@@ -668,6 +679,13 @@ def main(argv: list[str] | None = None, prog: str | None = None) -> int:
         "--provider", action="append", help="execution provider: cpu (default), openvino, cuda, tensorrt"
     )
     add_dft_argument(parser)
+    add_fp16_argument(parser)
+    parser.add_argument(
+        "--resident",
+        choices=RESIDENCIES,
+        help="where the memory lives between frames: host arrays or onnxruntime device buffers "
+        "(default: device on cuda and tensorrt, host elsewhere)",
+    )
     parser.add_argument(
         "--learn-images",
         type=non_negative_int,
@@ -705,10 +723,28 @@ def main(argv: list[str] | None = None, prog: str | None = None) -> int:
     if args.compare:
         _torch()  # fail before the run, not after it
     source = args.source or default_source()
-    result = benchmark(args.bundle, args.frames, args.threads, args.warmup, args.provider, source, args.dft)
+    result = benchmark(
+        args.bundle,
+        args.frames,
+        args.threads,
+        args.warmup,
+        args.provider,
+        source,
+        args.dft,
+        args.resident,
+        args.fp16,
+    )
     if args.learn_images:
         result["learning"] = learning_throughput(
-            args.bundle, args.learn_images, args.learn_epochs, args.threads, args.provider, source, args.dft
+            args.bundle,
+            args.learn_images,
+            args.learn_epochs,
+            args.threads,
+            args.provider,
+            source,
+            args.dft,
+            args.resident,
+            args.fp16,
         )
     if args.compare:
         compare = compare_eager(load_bundle(args.bundle), args.frames, args.warmup, args.threads, source)

@@ -14,8 +14,9 @@ import sys
 
 from vismem.runtime.bundle import load_bundle
 from vismem.runtime.golden import check
+from vismem.runtime.inference import FeatureExtractor, fp16_cosine_line
 from vismem.tools.cli import NumberRange, OneLineParser
-from vismem.tools.run import add_dft_argument
+from vismem.tools.run import add_dft_argument, add_fp16_argument
 
 #: A relative deviation: more than nothing, less than all.
 TOLERANCE = NumberRange(float, 0, 1, open_low=True, open_high=True)
@@ -31,6 +32,7 @@ def build_parser(prog: str | None = None) -> argparse.ArgumentParser:
         help="execution provider: cpu (default), openvino, cuda, tensorrt; repeat to list fallbacks",
     )
     add_dft_argument(parser)
+    add_fp16_argument(parser)
     parser.add_argument(
         "--tolerance",
         type=TOLERANCE,
@@ -50,7 +52,8 @@ def build_parser(prog: str | None = None) -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None, prog: str | None = None) -> int:
     args = build_parser(prog).parse_args(argv)
     bundle = load_bundle(args.bundle)
-    report = check(bundle, args.provider, args.tolerance, args.sequence_tolerance, args.dft)
+    report = check(bundle, args.provider, args.tolerance, args.sequence_tolerance, args.dft, args.fp16)
+    fp16_line = fp16_cosine_line(FeatureExtractor(bundle, args.provider, fp16=True)) if args.fp16 else None
     if args.json:
         print(
             json.dumps(
@@ -63,6 +66,7 @@ def main(argv: list[str] | None = None, prog: str | None = None) -> int:
                     "versions": report.versions,
                     "providers": report.providers,
                     "lowering": report.lowering,
+                    "fp16": fp16_line,
                 }
             )
         )
@@ -71,6 +75,8 @@ def main(argv: list[str] | None = None, prog: str | None = None) -> int:
     print(
         f"{bundle.path}: {versions}; providers {', '.join(report.providers)}; {report.lowering} DFT lowering"
     )
+    if fp16_line:
+        print(fp16_line)
     worst = sorted(report.deviations.items(), key=lambda item: -item[1])[:3]
     print("largest deviations: " + ", ".join(f"{name} {value:.1e}" for name, value in worst))
     for failure in report.failures:

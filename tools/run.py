@@ -14,6 +14,7 @@ from vismem.core.memory_config import PAPER_SCORE, SCORE_MODES
 from vismem.core.sources import open_source
 from vismem.runtime.bundle import load_bundle
 from vismem.runtime.engine import DFT_CHOICES, MemoryEngine
+from vismem.runtime.inference import fp16_cosine_line
 from vismem.runtime.loop import LoopOptions, OnlineLoop
 from vismem.runtime.mavlink_params import EXTRA_KEY, PARAM_RANGES, LiveParameters
 from vismem.runtime.outputs import format_summary
@@ -129,6 +130,7 @@ def add_run_arguments(parser: argparse.ArgumentParser) -> None:
         help="execution provider: cpu (default), openvino, cuda, tensorrt; repeat to list fallbacks",
     )
     add_dft_argument(parser)
+    add_fp16_argument(parser)
     parser.add_argument(
         "--threads", type=thread_count, default=None, help="onnxruntime threads (default: all cores)"
     )
@@ -222,6 +224,7 @@ def loop_options(args: argparse.Namespace) -> LoopOptions:
         max_frames=args.max_frames,
         online_writes=not args.no_online,
         int8=args.int8,
+        fp16=getattr(args, "fp16", False),
         realtime=getattr(args, "realtime", False),
     )
 
@@ -325,10 +328,21 @@ def add_dft_argument(parser: argparse.ArgumentParser) -> None:
     )
 
 
+def add_fp16_argument(parser: argparse.ArgumentParser) -> None:
+    """``--fp16``: the encoder's TensorRT engine in FP16 (``FeatureExtractor(fp16=True)``)."""
+    parser.add_argument(
+        "--fp16",
+        action="store_true",
+        help="run the encoder in FP16 on TensorRT (needs --provider tensorrt; prints the feature cosine "
+        "against the FP32 encoder at start)",
+    )
+
+
 def placement_line(extractor, memory: MemoryEngine) -> str:
-    """Which lowering the memory graphs use and where each graph's nodes run (checked, not assumed)."""
+    """Which lowering the memory graphs use, where the memory lives and where each graph's nodes run
+    (checked, not assumed)."""
     graphs = {"encoder": extractor.placement, **memory.placement}
-    return f"graphs ({memory.lowering} DFT lowering): " + "; ".join(
+    return f"graphs ({memory.lowering} DFT lowering, {memory.residency}-resident memory): " + "; ".join(
         f"{name} {placement}" for name, placement in graphs.items()
     )
 
@@ -347,6 +361,8 @@ def run_session(args: argparse.Namespace, source_spec: str, out=print) -> RunOut
     vehicle = VehicleState(max_age_s=getattr(args, "geotag_max_age", 1.0)) if link_options else None
     loop = OnlineLoop(bundle, memory, options, args.provider, args.threads, vehicle=vehicle)
     out(placement_line(loop.extractor, memory))
+    if options.fp16:
+        out(fp16_cosine_line(loop.extractor, args.threads))
     params = live_parameters(loop, args, state.extra, out)
     link = start_mavlink(loop, params, link_options, out)
     checkpointer = (
