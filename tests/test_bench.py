@@ -144,3 +144,59 @@ def test_compare_without_torch_is_one_line(monkeypatch) -> None:
     monkeypatch.setattr(builtins, "__import__", no_torch)
     with pytest.raises(bench.VismemError, match="--compare needs torch"):
         bench._torch()
+
+
+def _short_bench(capsys, small_bundle, *args: str) -> dict:
+    return _bench_json(
+        capsys,
+        "--bundle",
+        str(small_bundle),
+        "--frames",
+        "3",
+        "--warmup",
+        "1",
+        "--source",
+        "synthetic",
+        "--learn-images",
+        "2",
+        "--learn-epochs",
+        "1",
+        *args,
+    )
+
+
+def test_bench_times_the_device_resident_memory_it_is_asked_for(small_bundle, capsys) -> None:
+    """--resident device on the CPU: the loop's own engine keeps the memory in onnxruntime's buffers and
+    runs apply_write, which the placement lists; every stage has its rows."""
+    result = _short_bench(capsys, small_bundle, "--resident", "device", "--dft", "matmul")
+    assert result["resident"] == "device" and result["dft"] == "matmul"
+    assert result["placement"]["apply_write_matmul"] == "all nodes on CPUExecutionProvider"
+    assert all(result["stages_ms"][name]["median"] > 0 for name in ("step", "online step", "read+write"))
+    assert result["learning"]["learn_images_per_s"] > 0
+    assert _short_bench(capsys, small_bundle)["resident"] == "host"  # the CPU provider's default
+
+
+def test_bench_with_a_gpu_provider(small_bundle, capsys) -> None:
+    """--provider cuda: on a GPU the rows are CUDA's with the memory on the device; without one the
+    provider is skipped with a warning and the rows are the CPU's."""
+    import onnxruntime as ort
+
+    result = _short_bench(capsys, small_bundle, "--provider", "cuda")
+    assert result["stages_ms"]["online step"]["median"] > 0
+    if "CUDAExecutionProvider" in ort.get_available_providers():
+        assert result["providers"][0] == "CUDAExecutionProvider"
+        assert (result["dft"], result["resident"]) == ("matmul", "device")
+    else:
+        assert result["providers"] == ["CPUExecutionProvider"]
+        assert (result["dft"], result["resident"]) == ("op", "host")
+
+
+def test_bench_fp16_without_tensorrt_is_one_line(small_bundle, capsys) -> None:
+    import onnxruntime as ort
+
+    if "TensorrtExecutionProvider" in ort.get_available_providers():
+        pytest.skip("this onnxruntime has TensorRT")
+    argv = ["bench", "--bundle", str(small_bundle), "--frames", "1", "--source", "synthetic", "--fp16"]
+    assert main(argv) == 2
+    lines = capsys.readouterr().err.strip().splitlines()
+    assert len(lines) == 1 and "needs --provider tensorrt" in lines[0], lines

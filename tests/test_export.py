@@ -56,6 +56,8 @@ def test_registry_rejects_bad_names_and_sizes() -> None:
 def test_default_bundle_contents(default_bundle: Path) -> None:
     manifest = json.loads((default_bundle / "manifest.json").read_text())
     assert sorted(p.name for p in default_bundle.iterdir()) == [
+        "apply_write.onnx",
+        "apply_write_matmul.onnx",
         "encoder.onnx",
         "golden.npz",
         "manifest.json",
@@ -67,11 +69,16 @@ def test_default_bundle_contents(default_bundle: Path) -> None:
         "write.onnx",
         "write_matmul.onnx",
     ]
-    for name in ("read", "write", "step"):  # both DFT lowerings, listed with their dtype
+    for name in ("read", "write", "step", "apply_write"):  # both DFT lowerings, listed with their dtype
         assert manifest["graphs"][name]["lowering"] == "op" and manifest["graphs"][name]["dtype"] == "float64"
         matmul = manifest["graphs"][f"{name}_matmul"]
         assert matmul["lowering"] == "matmul" and matmul["dtype"] == "float32"
-        assert "DFT" not in matmul["operators"] and matmul["operators"]["MatMul"] >= 1
+        assert "DFT" not in matmul["operators"]
+        assert matmul["operators"]["ScatterND" if name == "apply_write" else "MatMul"] >= 1
+    assert manifest["format_version"] == 6
+    # The device-resident memory's scatter, checked bit for bit at export in both lowerings.
+    assert manifest["parity"]["apply_write_mismatches"] == 0
+    assert manifest["parity"]["matmul"]["apply_write_mismatches"] == 0
     assert manifest["backbone"]["name"] == "efficientnet_lite0"
     assert manifest["input"] == {
         **manifest["input"],
@@ -91,7 +98,7 @@ def test_default_bundle_contents(default_bundle: Path) -> None:
     # Portable: IR 8 / opset 18 (onnxruntime 1.16 reads them), no one-sided inverse DFT.
     assert manifest["portability"]["ir_version"] == 8 and manifest["opset"] == 18
     assert manifest["portability"]["onnxruntime_tested"][0] == "1.16.3"
-    for name in ("encoder", "read", "write", "step"):
+    for name in ("encoder", "read", "write", "step", "apply_write"):
         graph = onnx.load(str(default_bundle / f"{name}.onnx"))
         assert graph.ir_version == 8 and [(o.domain, o.version) for o in graph.opset_import] == [("", 18)], (
             name

@@ -77,6 +77,7 @@ def _open(folder: Path) -> None:
     bundle = load_bundle(folder)
     FeatureExtractor(bundle)
     MemoryEngine(bundle, bundle.initial_state())
+    MemoryEngine(bundle, bundle.initial_state(), resident="device")  # opens apply_write too
 
 
 # --------------------------------------------------------------------------- the reported cases
@@ -196,6 +197,8 @@ def _another_graph(folder: Path, graph: str, change: str) -> None:
         ("step", "5 x 5 score map", "output 'score_map'"),
         ("encoder", "256 px input", "input 'image'"),
         ("encoder", "1280 channels", "output 'feature'"),
+        ("apply_write", "N = 21", "input 'memory_spectrum'"),
+        ("apply_write", "read.onnx", "graph 'apply_write' has inputs"),
     ],
 )
 def test_a_swapped_graph_is_refused_before_the_first_frame(
@@ -268,7 +271,17 @@ SECTIONS = (
     "graphs/write",
     "graphs/step",
 )
-GRAPHS = ("encoder", "read", "write", "step", "read_matmul", "write_matmul", "step_matmul")
+GRAPHS = (
+    "encoder",
+    "read",
+    "write",
+    "step",
+    "apply_write",
+    "read_matmul",
+    "write_matmul",
+    "step_matmul",
+    "apply_write_matmul",
+)
 LOWERED_GRAPHS = GRAPHS[1:]
 TYPE_SWAPS = ("5", None, True, [], {}, [[0.5], [0.5], [0.5]])
 
@@ -291,7 +304,7 @@ def _candidates(manifest: dict[str, Any]) -> list[tuple[str, str, Any]]:
         add(path, [1e300] * 3, [-1.0] * 3, [0.0, 0.5, 0.5] if path == "input/std" else [7.0] * 3)
     for path in ENUMS:
         add(path, 3, None, [], "", "INTER_MAX" if path == "input/resize" else "something-else")
-    add("format_version", 4, 6, "5", 5.0, None, True)
+    add("format_version", 4, 7, "6", 6.0, None, True)
     for graph in LOWERED_GRAPHS:  # the lowering and dtype a memory graph declares are its own
         add(f"graphs/{graph}/lowering", None, "fft", "op" if graph.endswith("_matmul") else "matmul")
         add(f"graphs/{graph}/dtype", None, "float16", "float64" if graph.endswith("_matmul") else "float32")

@@ -13,7 +13,7 @@ import torch
 from memory_oracle import OracleMemory
 
 from vismem.core.errors import StateError
-from vismem.export.memory_graphs import NEGLIGIBLE_WEIGHT, parseval_weights
+from vismem.export.memory_graphs import NEGLIGIBLE_WEIGHT, apply_write_graph, parseval_weights
 from vismem.export.onnx_export import export_memory_graphs
 from vismem.models.memory import (
     MemoryConfig,
@@ -21,7 +21,7 @@ from vismem.models.memory import (
     cell_projection,
     project_cells,
 )
-from vismem.runtime.bundle import graph_signatures
+from vismem.runtime.bundle import APPLY_WRITE, graph_signatures
 from vismem.runtime.state import MemoryState, from_resident, to_resident
 
 VARIANTS = {
@@ -346,3 +346,37 @@ def test_nearest_cell_graphs_track_the_memory_cells_and_learn_a_new_object(tmp_p
         torch.from_numpy(graphs.state().memory), torch.from_numpy(graphs.projection)
     ).numpy()
     np.testing.assert_allclose(graphs.resident.cells, derived, rtol=1e-4, atol=1e-5)
+
+
+@pytest.mark.parametrize("lowering", ["op", "matmul"])
+@pytest.mark.parametrize("variant", ["paper", "nearest-cell"])
+def test_apply_write_graph_puts_the_written_cubes_in_place(lowering: str, variant: str) -> None:
+    """apply_write against numpy's index assignment, bit for bit, for no, one, some and every cube, on an
+    odd feature shape (5 x 3: K = 10); the inputs and outputs are the signature's."""
+    config, shape = VARIANTS[variant], (4, 5, 3)
+    model = apply_write_graph(shape, config, lowering)
+    session = ort.InferenceSession(model.SerializeToString(), providers=["CPUExecutionProvider"])
+    inputs, outputs = graph_signatures(config.score)[APPLY_WRITE]
+    assert tuple(arg.name for arg in session.get_inputs()) == inputs
+    assert tuple(arg.name for arg in session.get_outputs()) == outputs
+    dtype = np.float64 if lowering == "op" else np.float32
+    rng = np.random.default_rng(7)
+    frequencies, cells = 5 * (3 // 2 + 1), (config.size, 15, config.cell_channels)
+    for cubes in ([], [4], [0, 2, 5], list(range(config.size))):
+        cubes = np.array(cubes, dtype=np.int64)
+        feeds = {
+            "memory_spectrum": rng.standard_normal((frequencies, config.size, 8)).astype(dtype),
+            "written_cubes": cubes,
+            "written_spectra": rng.standard_normal((frequencies, len(cubes), 8)).astype(dtype),
+            "memory_cells": rng.standard_normal(cells).astype(np.float32),
+            "written_cells": rng.standard_normal((len(cubes), *cells[1:])).astype(np.float32),
+        }
+        got = dict(zip(outputs, session.run(None, {name: feeds[name] for name in inputs})))
+        spectrum = feeds["memory_spectrum"].copy()
+        spectrum[:, cubes] = feeds["written_spectra"]
+        np.testing.assert_array_equal(got["new_memory_spectrum"], spectrum)
+        assert got["new_memory_spectrum"].dtype == dtype
+        if "new_memory_cells" in got:
+            memory_cells = feeds["memory_cells"].copy()
+            memory_cells[cubes] = feeds["written_cells"]
+            np.testing.assert_array_equal(got["new_memory_cells"], memory_cells)

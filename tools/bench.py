@@ -19,6 +19,10 @@ p90 (and p99) per stage after ``--warmup`` untimed frames:
   frame's messages; the link is not started, no thread sends them); ``n/a`` without pymavlink;
 - ``total``: decode + online step + mavlink, one loop iteration.
 
+``--provider cuda`` or ``tensorrt`` times the path ``vismem run`` takes there: the matmul lowering
+with the memory device-resident (``--resident host|device`` chooses, on any provider) and, with
+``--fp16``, the encoder's TensorRT engine in FP16 (its feature cosine against FP32 is printed).
+
 Then the process's resident memory (VmRSS and its peak VmHWM from /proc/self/status, or
 getrusage) after the loop, and short-term learning throughput: ``--learn-images`` frames
 (cycled from the source) encoded, then ``--learn-epochs`` epochs of write + read through
