@@ -314,9 +314,6 @@ class HostMemory:
     #: Write outputs this residency keeps off the host: none.
     device_outputs: frozenset[str] = frozenset()
 
-    def bind_output(self, binding: ort.IOBinding, name: str) -> None:
-        raise AssertionError(f"{name} is bound to the host in host residency")
-
     def __init__(self, resident: ResidentMemory, bound: dict[str, ort.OrtValue]) -> None:
         self.resident = resident
         # Host OrtValues share the arrays' memory, so the in-place writes are what the next run sees.
@@ -326,6 +323,10 @@ class HostMemory:
                 for name, array in _state_arrays(resident).items()
             }
         )
+
+    def bind_output(self, binding: ort.IOBinding, name: str) -> None:
+        """Never called: no output stays off the host (``device_outputs`` is empty)."""
+        raise AssertionError(f"{name} is bound to the host in host residency")
 
     def commit(self, outputs: dict[str, np.ndarray]) -> None:
         self.resident.apply_write(
