@@ -72,7 +72,9 @@ def test_rows_are_the_per_sequence_metrics(suite) -> None:
         assert row["median_delay_frames"] == stream["median_delay_frames"]
         assert metrics["frames"] == 120 and metrics["labels"] == [80]
     held = json.loads((out / "hover_moving" / "metrics.json").read_text())
-    assert held["preflight"]["top-2 density + preflight"]["images"] == 40
+    preflight = held["preflight"]["top-2 density + preflight"]
+    # 40 frames of footage: the first 32 learned, the last 8 held out for the threshold's calibration.
+    assert (preflight["images"], preflight["held_out"]) == (32, 8)
     assert not json.loads((out / "aerial_survey" / "metrics.json").read_text())["preflight"]
 
 
