@@ -9,7 +9,9 @@ re-synchronised to the other.
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 from media import sample_video
@@ -17,7 +19,7 @@ from memory_oracle import FourierOracleMemory, density
 from platforms import opencv_doc_clip
 
 from vismem.core.sources import VideoFileSource
-from vismem.runtime.bundle import Bundle
+from vismem.runtime.bundle import Bundle, load_bundle
 from vismem.runtime.engine import MemoryEngine
 from vismem.runtime.events import LevelSmoother
 from vismem.runtime.inference import FeatureExtractor
@@ -37,9 +39,10 @@ def clip_features(bundle: Bundle, clip: str, frames: int | None = None) -> np.nd
     return np.concatenate(features)[:, None]
 
 
-def graph_scores(bundle: Bundle, features: np.ndarray) -> np.ndarray:
-    """Per-frame scores of the bundle's fused step, free-running from its initial memory."""
-    engine = MemoryEngine(bundle, bundle.initial_state())
+def graph_scores(bundle: Bundle, features: np.ndarray, lowering: str) -> np.ndarray:
+    """Per-frame scores of the bundle's fused step in one DFT lowering, free-running from its initial
+    memory."""
+    engine = MemoryEngine(bundle, bundle.initial_state(), dft=lowering)
     return np.array([engine.observe(feature).score for feature in features])
 
 
@@ -80,7 +83,9 @@ class Deviation:
     """How far the graphs' scores are from the oracle's over one clip."""
 
     clip: str
+    lowering: str
     frames: int
+    within_1e4: float  # fraction of frames with |d score| <= 1e-4
     within_1e3: float  # fraction of frames with |d score| <= 1e-3
     max_abs: float
     event_frames_differ: int  # frames above the event threshold in one and not the other
@@ -88,24 +93,37 @@ class Deviation:
 
     def line(self) -> str:
         return (
-            f"{self.clip}: {self.frames} frames, {100 * self.within_1e3:.1f}% within 1e-3, max |d score| "
-            f"{self.max_abs:.2e}, event frames differing: {self.event_frames_differ} (oracle), "
+            f"{self.clip} ({self.lowering} DFT lowering): {self.frames} frames, "
+            f"{100 * self.within_1e4:.1f}% within 1e-4, {100 * self.within_1e3:.1f}% within 1e-3, "
+            f"max |d score| {self.max_abs:.2e}, event frames differing: {self.event_frames_differ} (oracle), "
             f"{self.perturbed_event_frames_differ} (1e-5 perturbed features)"
         )
 
 
-def deviation(bundle: Bundle, clip: str, frames: int | None = None, seed: int = 0) -> Deviation:
+@functools.lru_cache(maxsize=len(CLIPS))
+def clip_reference(bundle_path: Path, clip: str, frames: int | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """A clip's features and the float64 oracle's scores on them, computed once for every lowering."""
+    bundle = load_bundle(bundle_path)
     features = clip_features(bundle, clip, frames)
-    got, want = graph_scores(bundle, features), oracle_scores(bundle, features)
+    return features, oracle_scores(bundle, features)
+
+
+def deviation(
+    bundle: Bundle, clip: str, lowering: str, frames: int | None = None, seed: int = 0
+) -> Deviation:
+    features, want = clip_reference(bundle.path, clip, frames)
+    got = graph_scores(bundle, features, lowering)
     rng = np.random.default_rng(seed)
     noisy = (features * (1.0 + PERTURBATION * rng.standard_normal(features.shape))).astype(np.float32)
-    perturbed = graph_scores(bundle, noisy)
+    perturbed = graph_scores(bundle, noisy, lowering)
     threshold = bundle.event_threshold
     above, oracle_above, perturbed_above = (levels(s) >= threshold for s in (got, want, perturbed))
     difference = np.abs(got - want)
     return Deviation(
         clip,
+        lowering,
         len(features),
+        float(np.mean(difference <= 1e-4)),
         float(np.mean(difference <= 1e-3)),
         float(difference.max()),
         int(np.sum(above != oracle_above)),
