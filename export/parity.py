@@ -189,9 +189,12 @@ def check_memory_loop(
     reference = _reference(bundle, config, state)
     free_running = _reference(bundle, config, state)
     engine = MemoryEngine(bundle, state, dft=lowering)
+    # The graphs' spatial state (an inverse DFT of the whole memory, the loop's largest cost at
+    # large N) is taken once per frame, after the write: it is where the next frame starts.
+    current = engine.state()
     for feature in features:
         x = torch.from_numpy(feature[0])
-        _assign(reference, engine.state())
+        _assign(reference, current)
         # What the read sees, before the write.
         correlation = cross_correlation(x, reference.memory).flatten(1)
         alternative = _flipped_usage_write(reference, config, x)
@@ -204,7 +207,8 @@ def check_memory_loop(
             engine.write(feature)
         report.loop_frames += 1
         _compare_reads(report, got, expected, correlation, bundle.feature_shape[2])
-        _compare_states(report, engine.state(), reference, free_running, alternative)
+        current = engine.state()
+        _compare_states(report, current, reference, free_running, alternative)
         report.free_running_score_max_abs_diff = max(
             report.free_running_score_max_abs_diff, abs(got.score - float(free_score))
         )
