@@ -320,7 +320,9 @@ def test_preflight_rows_learn_the_footage_first(small_bundle: Path, tmp_path: Pa
     methods = [row["method"] for row in outcome.result["methods"]]
     assert methods == [name, twin, "frame difference", "random"]
     saved = json.loads((tmp_path / "out" / "metrics.json").read_text())
-    assert saved["preflight"][twin]["images"] == 30 and saved["preflight"][twin]["frames"] == [0, 30]
+    # 30 frames: the first 24 learned, the last 20 % (6) held out for the threshold's calibration.
+    assert saved["preflight"][twin]["images"] == 24 and saved["preflight"][twin]["held_out"] == 6
+    assert saved["preflight"][twin]["frames"] == [0, 30]
     assert name not in saved["preflight"]
     assert any(line.startswith(f"{twin}: preflight learning on ") for line in printed)
     # The same frames, a memory that has seen the first 30: those frames score lower after preflight.
@@ -348,3 +350,49 @@ def test_preflight_footage_forms(tmp_path: Path) -> None:
     odd = tmp_path / "a:1:2"  # a file whose own name looks like a range is taken as it is
     odd.write_bytes(b"")
     assert evaluate.parse_preflight(str(odd)) == evaluate.PreflightFootage(str(odd), None)
+
+
+def test_detector_flags_reach_the_loop_and_its_events(small_bundle: Path, tmp_path: Path) -> None:
+    """eval takes run's detector flags (tools.run.add_detector_arguments): the run's loop gets them,
+    and its events are that detector replayed over the logged scores."""
+    args = evaluate.build_parser().parse_args(
+        [
+            "--bundle",
+            str(small_bundle),
+            "--source",
+            str(sample_video()),
+            "--labels",
+            str(_labels(tmp_path)),
+            "--out",
+            str(tmp_path / "out"),
+            "--max-frames",
+            "80",
+            "--no-plots",
+            "--event-signal",
+            "max",
+            "--smooth",
+            "2",
+            "--threshold-k",
+            "2.5",
+            "--rearm",
+            "0.25",
+            "--min-gap",
+            "0.4",
+            "--budget",
+            "7",
+        ]
+    )
+    outcome = evaluate.evaluate_video(args, out=lambda line: None)
+    policy = outcome.result["event_stream"]["policies"]["top-2 density"]
+    assert policy["signal"] == "max2" and policy["k"] == 2.5 and policy["rearm"] == 0.25
+    assert policy["min_gap_s"] == 0.4 and policy["budget_per_minute"] == 7
+    with open(tmp_path / "out" / "scores.csv", newline="") as handle:
+        columns = {column[0]: np.array(column[1:], dtype=float) for column in zip(*csv.reader(handle))}
+    options = LoopOptions(
+        signal="max", smoothing_frames=2, threshold_k=2.5, rearm=0.25, min_gap_s=0.4, budget_per_minute=7
+    )
+    times = np.arange(80) / 25.0
+    expected = event_metrics.detector_events(columns["top-2 density"], times, options, "top_k_density")
+    assert outcome.result["events"]["top-2 density"] == expected
+    default = event_metrics.detector_events(columns["top-2 density"], times, LoopOptions(), "top_k_density")
+    assert expected != default  # the flags changed what fired

@@ -634,7 +634,7 @@ def test_vismem_run_tags_events_to_mavproxy_through_the_autopilot(
         str(tmp_path / "frames.jsonl"),
         "--score-rate",
         "4",
-        "--signal",
+        "--event-signal",
         "score",  # raw scores: the small memory recalls a cut's scene one frame later (test_run)
         "--threshold",
         "0.4",

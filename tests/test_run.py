@@ -379,7 +379,7 @@ def test_a_restart_keeps_every_line_and_continues_the_image_numbering(
         str(video),
         "--max-frames",
         "30",
-        "--signal",
+        "--event-signal",
         "score",  # the fresh memory's first frames score high: events to number
         "--threshold",
         "0.4",
@@ -596,3 +596,30 @@ def test_live_stream_drop_out_keeps_the_memory(small_bundle: Path, tmp_path: Pat
     assert len(rows) == 60 and before < 60
     indices = [row.frame for row in rows]
     assert indices == sorted(indices) and len(set(indices)) == 60  # live indices keep counting across the gap
+
+
+def test_run_and_eval_share_the_detector_flags() -> None:
+    """One set of detector flags (tools.run.add_detector_arguments): run and eval parse them alike
+    into the loop's options; run's old --signal is gone (eval's --signal scores score or level)."""
+    from vismem.tools import evaluate
+    from vismem.tools import run as run_tool
+
+    detector = ["--event-signal", "zscore", "--threshold-k", "3.5", "--rearm", "0.2", "--min-gap", "2"]
+    run_args = run_tool.build_parser().parse_args(
+        ["--bundle", "b", "--source", "0", *detector, "--budget", "5"]
+    )
+    eval_args = evaluate.build_parser().parse_args(["--signal", "level", *detector, "--budget", "5"])
+    options = run_tool.loop_options(run_args)
+    assert (options.signal, options.threshold_k, options.rearm, options.min_gap_s) == (
+        "zscore",
+        3.5,
+        0.2,
+        2.0,
+    )
+    assert options.budget_per_minute == 5 and options.threshold is None
+    assert run_tool.detector_options(eval_args) == run_tool.detector_options(run_args)
+    assert eval_args.signal == "level"
+    defaults = run_tool.detector_options(evaluate.build_parser().parse_args([]))
+    assert defaults == LoopOptions()
+    with pytest.raises(VismemError, match="unrecognized arguments: --signal rise"):
+        run_tool.build_parser().parse_args(["--bundle", "b", "--source", "0", "--signal", "rise"])

@@ -19,10 +19,12 @@ and prints one table row per method:
   the BGR frame to the previous one, 0 for the first frame) and ``random`` (seeded uniform).
 
 The second table scores the event stream, what an operator sees (``vismem.tools.event_metrics``):
-each run's events - its loop's policy at the run's ``--threshold``, ``--smooth``, ``--min-gap``
-and ``--budget`` - against the labelled things: how many are found within ``--within`` frames
-(3) of first sight, false events per minute, the median delay; and frame difference thresholded
-through the same policy to each run's number of events (``frame difference @ NAME rate``).
+each run's events - its loop's detector at the run's detector flags (the ones ``vismem run``
+takes: ``--event-signal``, ``--smooth``, ``--threshold`` or median + ``--threshold-k`` MAD,
+``--rearm``, ``--min-gap``, ``--budget``) - against the labelled things: how many are found
+within ``--within`` frames (3) of first sight, false events per minute, the median delay; and
+frame difference thresholded through the same policy to each run's number of events
+(``frame difference @ NAME rate``).
 ``--sequences DIR`` evaluates every sequence json of DIR into one table (``vismem.tools.event_suite``).
 
 ``vismem eval --run RUN_DIR --labels FILE`` scores a recorded run instead: the ``score`` of every
@@ -99,7 +101,7 @@ from vismem.tools.event_metrics import (
 )
 from vismem.tools.labels import read_labels
 from vismem.tools.plotting import pyplot
-from vismem.tools.run import BUDGET, MIN_GAP_S, THRESHOLD, add_smoothing_argument
+from vismem.tools.run import add_detector_arguments, detector_options
 
 DEFAULT_OUT = Path("runs/eval")
 FRAME_DIFFERENCE = "frame difference"  # the naive baseline's name in every table
@@ -220,13 +222,7 @@ class _BundleRun:
             learned = load_state(args.state)
             self.bundle.check_state(learned, args.state)
         calibration = ScoreCalibration.from_extra(learned.extra) if learned is not None else None
-        options = LoopOptions(
-            smoothing_frames=args.smooth,
-            threshold=args.threshold,
-            min_gap_s=args.min_gap,
-            budget_per_minute=args.budget,
-            calibration=calibration,
-        )
+        options = detector_options(args, LoopOptions(calibration=calibration))
         memory = MemoryEngine(self.bundle, learned or initial, args.provider, args.threads)
         self.loop = OnlineLoop(self.bundle, memory, options, args.provider, args.threads)
         if args.learn_frames:
@@ -591,6 +587,12 @@ def _settings(args: argparse.Namespace) -> dict:
         "k_min": args.k_min,
         "ties": "pessimistic",
         "smooth": args.smooth,
+        "event_signal": args.event_signal,
+        "threshold": args.threshold,
+        "threshold_k": args.threshold_k,
+        "rearm": args.rearm,
+        "min_gap_s": args.min_gap,
+        "budget_per_minute": args.budget,
         "seed": args.seed,
     }
 
@@ -856,13 +858,7 @@ def _frame_range(text: str) -> tuple[int, int | None]:
 
 
 def _add_event_arguments(parser: argparse.ArgumentParser) -> None:
-    """The event stream's flags: the policy's budget, the window that finds a thing, preflight rows."""
-    parser.add_argument(
-        "--budget",
-        type=BUDGET,
-        metavar="N",
-        help="at most N events in any 60 s, up to 1000 (default: no limit)",
-    )
+    """The event stream's flags: the window that finds a thing, the preflight rows."""
     parser.add_argument(
         "--within",
         type=non_negative_int,
@@ -962,18 +958,10 @@ def build_parser(prog: str | None = None) -> argparse.ArgumentParser:
         "--signal",
         choices=("score", "level"),
         default="score",
-        help="evaluate the raw score (default) or the smoothed level",
+        help="what the ranking metrics score: the raw score (default) or the loop's event signal "
+        "(its level; --event-signal picks which signal the detector computes)",
     )
-    add_smoothing_argument(parser)
-    parser.add_argument(
-        "--threshold",
-        type=THRESHOLD,
-        help="event threshold on the level, 0 to 2 (events and timeline; default: each bundle's for "
-        "its score mode)",
-    )
-    parser.add_argument(
-        "--min-gap", type=MIN_GAP_S, default=1.0, help="minimum seconds between events (default 1)"
-    )
+    add_detector_arguments(parser)
     _add_event_arguments(parser)
     parser.add_argument("--seed", type=seed_value, default=0, help="seed of the random baseline (default 0)")
     parser.add_argument("--max-frames", type=positive_int, help="evaluate only the first N frames")

@@ -55,8 +55,70 @@ def add_smoothing_argument(parser: argparse.ArgumentParser) -> None:
         type=positive_int,
         default=LoopOptions.smoothing_frames,
         metavar="K",
-        help=f"K of the --signal mean, max and min: over the last K frames (default "
+        help=f"K of the --event-signal mean, max and min: over the last K frames (default "
         f"{LoopOptions.smoothing_frames})",
+    )
+
+
+def add_detector_arguments(parser: argparse.ArgumentParser) -> None:
+    """The event detector's flags (runtime.events.EventDetector), one set for ``vismem run``,
+    ``vismem demo`` and ``vismem eval``: the event signal and its K, the threshold (fixed, or
+    median + k MAD), the hysteresis, the gap and the budget. :func:`detector_options` reads them."""
+    parser.add_argument(
+        "--event-signal",
+        choices=tuple(SIGNAL_KINDS),
+        default=LoopOptions.signal,
+        help=f"the event signal the threshold applies to (default {LoopOptions.signal}: "
+        f"{SIGNAL_KINDS[LoopOptions.signal]}; docs/design.md section 2)",
+    )
+    add_smoothing_argument(parser)
+    parser.add_argument(
+        "--threshold",
+        type=THRESHOLD,
+        help="a fixed threshold on the event signal, 0 to 2 (default: median + k x MAD of the signal of "
+        "the held-out preflight frames 'vismem learn' calibrated, or of the last frames; INT_THRESHOLD)",
+    )
+    parser.add_argument(
+        "--threshold-k",
+        type=THRESHOLD_K,
+        default=LoopOptions.threshold_k,
+        metavar="K",
+        help=f"the k of median + k x MAD, 0 to 100 (default {LoopOptions.threshold_k:g}; INT_THR_K)",
+    )
+    parser.add_argument(
+        "--rearm",
+        type=REARM,
+        default=LoopOptions.rearm,
+        metavar="R",
+        help="hysteresis: after an event, re-arm once the signal is below median + R x (threshold - median), "
+        f"0 to 1 (default {LoopOptions.rearm:g}; INT_REARM)",
+    )
+    parser.add_argument(
+        "--min-gap",
+        type=MIN_GAP_S,
+        default=LoopOptions.min_gap_s,
+        metavar="SECONDS",
+        help=f"minimum time between events, up to 3600 (default {LoopOptions.min_gap_s:g}; INT_MIN_GAP)",
+    )
+    parser.add_argument(
+        "--budget",
+        type=BUDGET,
+        metavar="N",
+        help="at most N events in any 60 s, up to 1000 (default and 0: no limit; INT_BUDGET)",
+    )
+
+
+def detector_options(args: argparse.Namespace, options: LoopOptions | None = None) -> LoopOptions:
+    """``options`` (default: LoopOptions()) with the detector fields of :func:`add_detector_arguments`."""
+    return replace(
+        options or LoopOptions(),
+        signal=args.event_signal,
+        smoothing_frames=args.smooth,
+        threshold=args.threshold,
+        threshold_k=args.threshold_k,
+        rearm=args.rearm,
+        min_gap_s=args.min_gap,
+        budget_per_minute=args.budget,
     )
 
 
@@ -89,50 +151,12 @@ def add_run_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--video", type=Path, metavar="FILE.mp4", help="annotated video with the interest level bar"
     )
-    parser.add_argument(
-        "--signal",
-        choices=tuple(SIGNAL_KINDS),
-        default=LoopOptions.signal,
-        help=f"the event signal the threshold applies to (default {LoopOptions.signal}: "
-        f"{SIGNAL_KINDS[LoopOptions.signal]}; docs/design.md section 2)",
-    )
-    add_smoothing_argument(parser)
+    add_detector_arguments(parser)
     parser.add_argument(
         "--policy",
         choices=("threshold", "rank"),
         default="threshold",
         help="event policy: level >= --threshold, or top --rank-k of the last --rank-window frames",
-    )
-    parser.add_argument(
-        "--threshold",
-        type=THRESHOLD,
-        help="a fixed threshold on the event signal, 0 to 2 (default: median + k x MAD of the signal of "
-        "the held-out preflight frames 'vismem learn' calibrated, or of the last frames; INT_THRESHOLD)",
-    )
-    parser.add_argument(
-        "--threshold-k",
-        type=THRESHOLD_K,
-        default=LoopOptions.threshold_k,
-        metavar="K",
-        help=f"the k of median + k x MAD, 0 to 100 (default {LoopOptions.threshold_k:g}; INT_THR_K)",
-    )
-    parser.add_argument(
-        "--rearm",
-        type=REARM,
-        default=LoopOptions.rearm,
-        metavar="R",
-        help="hysteresis: after an event, re-arm once the signal is below median + R x (threshold - median), "
-        f"0 to 1 (default {LoopOptions.rearm:g}; INT_REARM)",
-    )
-    parser.add_argument(
-        "--min-gap",
-        type=MIN_GAP_S,
-        default=1.0,
-        metavar="SECONDS",
-        help="minimum time between events, up to 3600 (default 1)",
-    )
-    parser.add_argument(
-        "--budget", type=BUDGET, metavar="N", help="at most N events in any 60 s, up to 1000 (0: no limit)"
     )
     parser.add_argument(
         "--rank-k", type=positive_int, default=1, metavar="K", help="rank policy: top K (default 1)"
@@ -234,15 +258,8 @@ def loop_options(args: argparse.Namespace) -> LoopOptions:
             f"--rank-k must be between 1 and --rank-window ({args.rank_window}), got {args.rank_k}"
         )
     check_output_paths(args)
-    return LoopOptions(
-        smoothing_frames=args.smooth,
-        signal=getattr(args, "signal", LoopOptions.signal),
+    options = LoopOptions(
         policy=args.policy,
-        threshold=args.threshold,
-        threshold_k=getattr(args, "threshold_k", LoopOptions.threshold_k),
-        rearm=getattr(args, "rearm", LoopOptions.rearm),
-        min_gap_s=args.min_gap,
-        budget_per_minute=args.budget,
         rank_top_k=args.rank_k,
         rank_window=args.rank_window,
         log_path=args.log,
@@ -253,6 +270,7 @@ def loop_options(args: argparse.Namespace) -> LoopOptions:
         int8=args.int8,
         realtime=getattr(args, "realtime", False),
     )
+    return detector_options(args, options)
 
 
 def check_output_paths(args: argparse.Namespace) -> None:
