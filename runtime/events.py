@@ -49,6 +49,8 @@ __all__ = [
     "Decision",
     "DetectorParam",
     "DETECTOR_PARAMS",
+    "REARM_OFF",
+    "THRESHOLD_MAX",
 ]
 
 BUDGET_WINDOW_S = 60.0
@@ -539,7 +541,8 @@ SIGNAL_KINDS: dict[str, str] = {
     "onset": "score - median of the scores of the previous H frames (the rise above the recent baseline)",
     "rise": "score - the previous frame's score (the rise from one frame to the next)",
 }
-#: The event signal the loop uses unless told otherwise, and its K (docs/results.md: chosen by measurement).
+#: The event signal the loop uses unless told otherwise (docs/results.md: chosen by measurement), and
+#: the K of the kinds that have one (``mean``, ``max``, ``min``).
 DEFAULT_SIGNAL = "rise"
 DEFAULT_SIGNAL_FRAMES = 3
 #: Frames of history the robust z-score and the online threshold look back over.
@@ -548,13 +551,18 @@ DEFAULT_HISTORY = 100
 DEFAULT_WARMUP = 10
 #: Hysteresis: re-arm once the level is below median + DEFAULT_REARM x (threshold - median).
 DEFAULT_REARM = 0.5
+#: The rearm value that means no hysteresis where a number must stand for it (INT_REARM, --rearm).
+REARM_OFF = -1.0
+#: The largest threshold one may fix (--threshold, INT_THRESHOLD), for every signal kind.
+THRESHOLD_MAX = 1000.0
 
 
 class EventSignal:
     """The event signal of one kind (:data:`SIGNAL_KINDS`): ``update(score)`` -> the frame's level.
 
-    ``frames`` is the K of ``mean``, ``max`` and ``min`` (1: every kind but ``zscore`` is the raw
-    score); ``history`` the H of ``zscore``, whose first frame (no history yet) reads 0.
+    ``frames`` is the K of ``mean``, ``max`` and ``min`` (1: those three are the raw score; the
+    other kinds ignore it); ``history`` the H of ``zscore`` and ``onset``, whose first frame (no
+    history yet) reads 0, as does ``rise``'s.
     Causal: a frame's level depends on it and earlier scores only.
     """
 
@@ -650,11 +658,14 @@ class DetectorParam:
     description: str
     integral: bool = False
     threshold_only: bool = False
+    off: float | None = None  # the value that stands for the attribute's None ("off"), if it has one
 
 
 #: The detector's live parameters, written once: MAVLink (``runtime.mavlink_params``) and the
 #: ``vismem run`` flags take names and ranges from here. INT_THR_K comes before INT_THRESHOLD:
 #: setting k derives the threshold again, so a restore in this order keeps a fixed threshold.
+#: INT_THRESHOLD's range fits every signal kind (a z-score threshold is median + k MAD of
+#: z-scores, several units; a score's is below 2).
 DETECTOR_PARAMS: tuple[DetectorParam, ...] = (
     DetectorParam(
         "INT_THR_K", "k", 0.0, 100.0, "threshold = median + k x MAD (derives it again)", threshold_only=True
@@ -663,17 +674,18 @@ DETECTOR_PARAMS: tuple[DetectorParam, ...] = (
         "INT_THRESHOLD",
         "threshold",
         0.0,
-        2.0,
+        THRESHOLD_MAX,
         "event threshold on the signal (fixes it)",
         threshold_only=True,
     ),
     DetectorParam(
         "INT_REARM",
         "rearm",
-        0.0,
+        REARM_OFF,
         1.0,
-        "re-arm below median + this x (threshold - median)",
+        f"re-arm below median + this x (threshold - median), {REARM_OFF:g} = no hysteresis",
         threshold_only=True,
+        off=REARM_OFF,
     ),
     DetectorParam("INT_MIN_GAP", "min_gap_s", 0.0, 3600.0, "minimum seconds between events"),
     DetectorParam(
@@ -713,8 +725,13 @@ class EventDetector:
         self.signal = signal or EventSignal()
         self.k = k
         self.rearm = rearm
-        self.warmup = _int("warmup", warmup, 1)
         self._past = RunningDistribution(_int("history", history, 2))
+        self.warmup = _int("warmup", warmup, 1)
+        if self.warmup > self._past.window:
+            raise ValueError(
+                f"warmup must be at most history ({self._past.window} frames), got {self.warmup}: "
+                "without a calibration no event would ever fire"
+            )
         self.calibration = calibration
         self._reference = self._reference_of(calibration)
         self._explicit: float | None = None
@@ -822,10 +839,16 @@ class EventDetector:
         self._past.add(level)
         return Decision(level, reason, threshold)
 
-    def forget_signal(self) -> None:
-        """Forget the signal's history (the memory was reset): the online threshold warms up again."""
+    def reset(self) -> None:
+        """Start afresh (the memory was reset to the bundle's initial one): the signal's history,
+        the calibration (measured on the memory that is gone: the threshold adapts online again,
+        warm-up included) and the policy's state (armed, no gap or budget history). An explicit
+        threshold stays: it was set by hand."""
         self.signal.reset()
         self._past.clear()
+        self.calibration = None
+        self._reference = None
+        self.policy.reset()
 
     def describe(self) -> str:
         """Where the threshold comes from, in one line (``vismem run`` prints it)."""

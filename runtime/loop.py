@@ -213,6 +213,11 @@ class RequestQueue:
         return len(self._pending)
 
 
+def event_signal(options: LoopOptions) -> EventSignal:
+    """The event signal the loop computes from its raw scores (kind, K and history of ``options``)."""
+    return EventSignal(options.signal, options.smoothing_frames, options.history_frames)
+
+
 def build_detector(options: LoopOptions, score_mode: str) -> EventDetector:
     """The loop's event detector from its options; a calibration of another score mode is not used."""
     policy: EventPolicy
@@ -224,6 +229,7 @@ def build_detector(options: LoopOptions, score_mode: str) -> EventDetector:
             budget_per_minute=options.budget_per_minute,
         )
     else:
+        # the detector sets the policy's threshold every frame; 0.0 only until the first one
         policy = ThresholdPolicy(
             0.0, min_gap_s=options.min_gap_s, budget_per_minute=options.budget_per_minute
         )
@@ -235,10 +241,9 @@ def build_detector(options: LoopOptions, score_mode: str) -> EventDetector:
             score_mode,
         )
         calibration = None
-    signal = EventSignal(options.signal, options.smoothing_frames, options.history_frames)
     return EventDetector(
         policy,
-        signal,
+        event_signal(options),
         threshold=options.threshold,
         k=options.threshold_k,
         rearm=options.rearm,
@@ -414,9 +419,12 @@ class OnlineLoop:
 
     def reset_memory(self) -> None:
         """Forget everything: the bundle's initial memory refilled in place (kept in RAM, no disk
-        read), a fresh event signal and no recent frames (loop thread)."""
+        read), a fresh event signal, no calibration (it was measured on the memory that is gone:
+        the threshold adapts online again, with its warm-up), a fresh policy and no recent frames
+        (loop thread). Checkpoints from here on carry no calibration."""
         self.memory.reset()
-        self.detector.forget_signal()
+        self.detector.reset()
+        self.options = replace(self.options, calibration=None)
         self.recent_features.clear()
 
     def mark_uninteresting(self, frames: int | None = None) -> int:

@@ -77,20 +77,42 @@ def _peaks() -> np.ndarray:
 
 def test_policy_replay_is_the_loops_threshold_policy() -> None:
     scores, times = _peaks(), np.arange(100) / FPS
-    options = LoopOptions(signal="score", threshold=0.5, min_gap_s=1.0)
+    options = LoopOptions(signal="score", threshold=0.5, min_gap_s=1.0, rearm=None)
     # Level >= 4: frames 10, 30, 35; 35 is 0.5 s after 30, inside the 1 s gap.
     assert policy_events(scores, times, options, 4.0) == [10, 30]
     policy = ThresholdPolicy(4.0, min_gap_s=1.0)
     assert [i for i in range(100) if policy.decide(i, times[i], scores[i])] == [10, 30]
     # The smoothing is the loop's: a mean of two frames halves a one-frame peak and spreads it.
-    smooth = LoopOptions(signal="mean", smoothing_frames=2, threshold=0.5, min_gap_s=0.0)
+    smooth = LoopOptions(signal="mean", smoothing_frames=2, threshold=0.5, min_gap_s=0.0, rearm=None)
     np.testing.assert_allclose(signal_levels(scores, smooth)[[10, 11, 12]], [2.5, 2.5, 0.0])
     assert policy_events(signal_levels(scores, smooth), times, smooth, 2.5) == [10, 11]
 
 
+def test_policy_replay_keeps_the_methods_hysteresis() -> None:
+    # A plateau of 4 at frames 10-29 and a dip to 3 at 20: without hysteresis (and no gap) every
+    # frame >= 3.5 fires; with rearm 0.5 the policy re-arms only below median 0 + 0.5 x 3.5 = 1.75,
+    # so the plateau is one event, and a later peak after a fall to 0 is the second.
+    scores, times = np.zeros(100), np.arange(100) / FPS
+    scores[10:30], scores[20], scores[60] = 4.0, 3.0, 4.0
+    off = LoopOptions(signal="score", min_gap_s=0.0, rearm=None)
+    assert policy_events(scores, times, off, 3.5) == [*range(10, 20), *range(21, 30), 60]
+    on = LoopOptions(signal="score", min_gap_s=0.0, rearm=0.5)
+    assert policy_events(scores, times, on, 3.5) == [10, 60]
+    # The median is of the levels so far: after 10 zeros it is 0; a re-arm level of 1.75 < 3.
+    assert matched_rate(scores, times, on, 2).events == (10, 60)
+
+
+def test_a_late_event_for_a_thing_never_found_is_false_not_a_repeat() -> None:
+    # Thing 10-20: found only by an event in [9, 13]. Event 18 is in its span but late, and the
+    # thing was never found: false. Thing 50-60 found at 51: event 58 is a repeat of it.
+    stream = event_stream("ours", [18, 51, 58], [*range(10, 21), *range(50, 61)], FPS, 600, within=3)
+    assert stream.found == ((50, 51),)
+    assert stream.false_events == (18,) and stream.repeats == 1
+
+
 def test_matched_rate_fires_as_many_events_as_the_method() -> None:
     scores, times = _peaks(), np.arange(100) / FPS
-    options = LoopOptions(signal="score", threshold=0.5, min_gap_s=1.0)
+    options = LoopOptions(signal="score", threshold=0.5, min_gap_s=1.0, rearm=None)
     # Events by threshold: 5 -> 1, 4.5 -> 2 (10, 35), 4 -> 2 (10, 30), 3 -> 3, 2 -> 4, 0 -> 10
     # (every frame passes; the 1 s gap lets one in every 10 frames).
     three = matched_rate(scores, times, options, 3)
@@ -108,7 +130,7 @@ def test_matched_rate_fires_as_many_events_as_the_method() -> None:
 
 def test_matched_rate_keeps_the_budget() -> None:
     scores, times = _peaks(), np.arange(100) / FPS
-    budget = LoopOptions(signal="score", threshold=0.5, min_gap_s=1.0, budget_per_minute=2)
+    budget = LoopOptions(signal="score", threshold=0.5, min_gap_s=1.0, budget_per_minute=2, rearm=None)
     capped = matched_rate(scores, times, budget, 3)
     assert len(capped.events) == 2 and not capped.exact
     with pytest.raises(MetricError, match="frame times"):

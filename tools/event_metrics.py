@@ -13,18 +13,20 @@ the frame rate and the number of frames evaluated:
   accepts it). Each event finds at most one thing and each thing is found at most once; the
   pairing is a maximum matching, made greedily in time order (each event takes the earliest
   thing it can still find - optimal here because every window has the same length).
-- **False events.** An event is false when it lies outside ``[a - tol, b + N]`` of every thing
-  (``b`` = the thing's last frame). An event inside a window that finds nothing is a
-  *repeat* of a thing already found (its window is not free), not a false alarm; repeats are
-  counted apart. False events per minute divide by the video's length, ``frames / fps / 60``.
+- **Repeats and false events.** An event that finds nothing is a *repeat* when it lies inside
+  ``[a - tol, b + N]`` (``b`` = the thing's last frame) of a thing already found - the same
+  thing seen again, not a false alarm; repeats are counted apart. Every other event that finds
+  nothing is false: outside every thing's span, or late in the span of a thing never found (after
+  its find window, so it is neither a find nor a repeat of one). False events per minute divide
+  by the video's length, ``frames / fps / 60``.
 - **Delay.** Per found thing ``e - a`` in frames (negative down to ``-tol``) and seconds
   (``/ fps``); the table gives the median.
 
 **The matched-rate baseline.** Frame difference has no threshold of its own, so it is given the
-method's event rate: its scores become the loop's own event signal (``runtime.events.EventSignal``
-of the method's ``LoopOptions``) and go through the loop's threshold policy with the same minimum
-gap and budget at a fixed threshold, searched over the sorted values of that signal so that it
-fires as many events as the method did
+method's event rate: its scores become the loop's own event signal (``runtime.loop.event_signal``
+of the method's ``LoopOptions``) and go through the loop's detector at a fixed threshold - the same
+hysteresis (``rearm``), minimum gap and budget - the threshold searched over the sorted values of
+that signal so that it fires as many events as the method did
 (:func:`matched_rate`). The count is not exactly monotone in the threshold (a new early event's
 gap can suppress a later one), so the search is a bisection that keeps whichever neighbouring
 threshold comes closest to the method's count (a tie: the one with at least as many events).
@@ -38,8 +40,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from vismem.runtime.events import EventSignal, ThresholdPolicy
-from vismem.runtime.loop import LoopOptions, build_detector
+from vismem.runtime.events import EventDetector, EventSignal, ThresholdPolicy
+from vismem.runtime.loop import LoopOptions, build_detector, event_signal
 from vismem.tools.metrics import MetricError
 
 DEFAULT_WITHIN = 3
@@ -124,7 +126,7 @@ def event_stream(
     early: int = 1,
     threshold: float | None = None,
 ) -> EventStream:
-    """Match the events to the labelled things: found, false and repeated events (module docstring)."""
+    """Match the events to the labelled things: found, repeated and false events (module docstring)."""
     if not (math.isfinite(fps) and fps > 0):
         raise MetricError(f"the frame rate must be > 0, got {fps}")
     if frames < 1 or within < 0 or early < 0:
@@ -146,7 +148,7 @@ def event_stream(
         if free is not None:
             taken[free] = True
             found.append((things[free][0], event))
-        elif any(a - early <= event <= b + within for a, b in things):
+        elif any(taken[i] and a - early <= event <= b + within for i, (a, b) in enumerate(things)):
             repeats += 1
         else:
             false_events.append(event)
@@ -170,18 +172,30 @@ def event_stream(
 
 
 def signal_levels(scores: Sequence[float] | np.ndarray, options: LoopOptions) -> np.ndarray:
-    """The event signal the loop would compute from these raw scores (its own ``EventSignal``)."""
-    signal = EventSignal(options.signal, options.smoothing_frames, options.history_frames)
-    return np.asarray(signal.replay([float(score) for score in scores]), dtype=np.float64)
+    """The event signal the loop would compute from these raw scores (``runtime.loop.event_signal``)."""
+    return np.asarray(event_signal(options).replay([float(score) for score in scores]), dtype=np.float64)
 
 
 def policy_events(levels: np.ndarray, times: np.ndarray, options: LoopOptions, threshold: float) -> list[int]:
-    """The frames the loop's threshold policy (``ThresholdPolicy`` with the options' minimum gap and
-    budget) fires on for these levels at a fixed ``threshold``."""
+    """The frames the loop's detector fires on for these levels at a fixed ``threshold``: its
+    threshold policy with the options' hysteresis (re-armed below median + rearm x (threshold -
+    median), the median of the levels so far), minimum gap and budget."""
     policy = ThresholdPolicy(
         threshold, min_gap_s=options.min_gap_s, budget_per_minute=options.budget_per_minute
     )
-    return [i for i, (t, level) in enumerate(zip(times, levels)) if policy.decide(i, float(t), float(level))]
+    detector = EventDetector(
+        policy,
+        EventSignal("score"),  # the levels are the signal already
+        threshold=threshold,
+        rearm=options.rearm,
+        history=options.history_frames,
+        warmup=options.warmup_frames,
+    )
+    return [
+        i
+        for i, (t, level) in enumerate(zip(times, levels))
+        if detector.update(i, float(t), float(level)).event
+    ]
 
 
 def detector_events(
