@@ -658,7 +658,21 @@ class DetectorParam:
     description: str
     integral: bool = False
     threshold_only: bool = False
-    off: float | None = None  # the value that stands for the attribute's None ("off"), if it has one
+    off: float | None = None  # where the attribute may be None ("off"): the number that stands for it
+
+    def attribute_value(self, number: float) -> float | int | None:
+        """The attribute's value for a number (a flag's, a PARAM_SET's): integral as int; where the
+        parameter can be off, any negative number is off (None)."""
+        if self.off is not None and number < 0:
+            return None
+        return int(number) if self.integral else number
+
+    def number(self, value: float | None) -> float:
+        """The number a value travels as: None as ``off`` (or, without one, the maximum: nothing
+        fires while the online threshold warms up)."""
+        if value is None:
+            return self.maximum if self.off is None else self.off
+        return float(value)
 
 
 #: The detector's live parameters, written once: MAVLink (``runtime.mavlink_params``) and the

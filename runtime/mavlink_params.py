@@ -12,9 +12,9 @@ name            what it changes                              range           def
 INT_WRITE_RATE  gamma_w, sharpness of the memory's writes     0.1 .. 100      the bundle's
 INT_READ_RATE   gamma_r, sharpness of the memory's reads      0.1 .. 100      the bundle's
 INT_THR_K       threshold = median + k x MAD (derives again)  0 .. 100        --threshold-k
-INT_THRESHOLD   event threshold on the signal (fixes it)      0 .. 2          --threshold
-INT_REARM       hysteresis: re-arm below median + this x      0 .. 1          --rearm
-                (threshold - median)
+INT_THRESHOLD   event threshold on the signal (fixes it)      0 .. 1000       --threshold
+INT_REARM       hysteresis: re-arm below median + this x      -1 .. 1         --rearm
+                (threshold - median); negative = off
 INT_MIN_GAP     minimum seconds between events                0 .. 3600       --min-gap
 INT_BUDGET      at most this many events per minute, 0 = off  0 .. 1000 (int) --budget
 INT_STREAM_HZ   NAMED_VALUE_FLOAT INT_SCORE rate, 0 = off     0 .. 5          --score-rate
@@ -24,6 +24,7 @@ INT_GEO_AGE     oldest position (s) used for a geotag         0.1 .. 10       --
 The event detector's parameters (INT_THRESHOLD to INT_BUDGET) are ``runtime.events.DETECTOR_PARAMS``;
 INT_THRESHOLD, INT_THR_K and INT_REARM exist only with the threshold policy. While the online
 threshold warms up (no calibration, first frames) INT_THRESHOLD reads as its maximum: nothing fires.
+INT_REARM reads -1 while the hysteresis is off, so a persisted "off" comes back off.
 
 ``set`` changes the running loop and must run on the loop thread (the MAVLink link posts it
 there, between frames); ``values()`` is what is persisted with the memory state (the state's
@@ -88,19 +89,19 @@ class ParamSpec:
 def _detector_entry(
     detector: Any, param: DetectorParam
 ) -> tuple[ParamSpec, Callable[[], float], Callable[[float], None]]:
-    """One detector parameter: its spec, a getter (None, as during the online warm-up, reads as the
-    maximum) and a setter (integral values as int; INT_THRESHOLD says who set it)."""
+    """One detector parameter: its spec, a getter (None: ``DetectorParam.number``, the maximum
+    during the online warm-up, -1 for INT_REARM off) and a setter (``DetectorParam.attribute_value``;
+    INT_THRESHOLD says who set it)."""
     spec = ParamSpec(param.name, param.minimum, param.maximum, param.description, param.integral)
 
     def get() -> float:
-        value = getattr(detector, param.attribute)
-        return param.maximum if value is None else float(value)
+        return param.number(getattr(detector, param.attribute))
 
     def set_value(value: float) -> None:
         if param.attribute == "threshold":
             detector.set_threshold(value, param.name)
         else:
-            setattr(detector, param.attribute, int(value) if param.integral else value)
+            setattr(detector, param.attribute, param.attribute_value(value))
 
     return spec, get, set_value
 

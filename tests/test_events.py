@@ -479,6 +479,34 @@ def test_detector_params_table() -> None:
     detector = EventDetector(ThresholdPolicy(0.0), EventSignal("score"))
     for param in DETECTOR_PARAMS:
         assert hasattr(detector, param.attribute), param
+    # the one table: MAVLink's ranges and the vismem run flags' ranges are its ranges
+    from vismem.runtime.mavlink_params import PARAM_RANGES
+    from vismem.tools import run
+
+    flags = {
+        "INT_THR_K": run.THRESHOLD_K,
+        "INT_THRESHOLD": run.THRESHOLD,
+        "INT_REARM": run.REARM,
+        "INT_MIN_GAP": run.MIN_GAP_S,
+        "INT_BUDGET": run.BUDGET,
+    }
+    assert set(flags) == set(names)
+    for param in DETECTOR_PARAMS:
+        assert PARAM_RANGES[param.name] == (param.minimum, param.maximum), param
+        assert (flags[param.name].low, flags[param.name].high) == (param.minimum, param.maximum), param
+    # a z-score threshold (several units) fits the range
+    assert run.THRESHOLD("6.5") == 6.5
+
+
+def test_rearm_off_round_trips_through_the_parameter_number() -> None:
+    rearm = next(param for param in DETECTOR_PARAMS if param.name == "INT_REARM")
+    detector = EventDetector(ThresholdPolicy(0.0), EventSignal("score"), rearm=None)
+    saved = rearm.number(detector.rearm)
+    assert saved == -1.0 and rearm.minimum <= saved <= rearm.maximum
+    detector.rearm = 0.5
+    detector.rearm = rearm.attribute_value(saved)
+    assert detector.rearm is None
+    assert rearm.attribute_value(0.0) == 0.0 and rearm.number(0.25) == 0.25
 
 
 def test_rank_policy_gets_the_signal() -> None:
@@ -503,3 +531,25 @@ def test_distribution_round_trip_and_validation() -> None:
     broken = calibration.to_extra() | {"score": {"median": "x"}}
     with pytest.raises(StateError, match="calibration is unusable"):
         ScoreCalibration.from_extra({"calibration": broken})
+
+
+def test_a_warmup_longer_than_the_history_is_refused() -> None:
+    with pytest.raises(ValueError, match="warmup must be at most history"):
+        EventDetector(ThresholdPolicy(0.0), EventSignal("score"), history=20, warmup=21)
+    assert EventDetector(ThresholdPolicy(0.0), EventSignal("score"), history=20, warmup=20).warmup == 20
+
+
+def test_a_detector_reset_forgets_the_calibration_and_the_policy() -> None:
+    held_out = _quiet(40, seed=5, spread=0.01)
+    calibration = ScoreCalibration.of("top_k_density", "score", held_out, held_out)
+    detector = EventDetector(
+        ThresholdPolicy(0.0, min_gap_s=100.0), EventSignal("score"), calibration=calibration
+    )
+    assert _detect(detector, [0.9, 0.1, 0.9])[0] == [0]  # the gap holds the second back
+    detector.reset()
+    assert detector.calibration is None and detector.threshold_source == "adaptive"
+    assert _detect(detector, [0.9] + _quiet(9))[0] == []  # the online warm-up again
+    explicit = EventDetector(ThresholdPolicy(0.0, min_gap_s=100.0), EventSignal("score"), threshold=0.5)
+    assert _detect(explicit, [0.9])[0] == [0]
+    explicit.reset()
+    assert explicit.threshold == 0.5 and _detect(explicit, [0.9])[0] == [0]  # no gap left over

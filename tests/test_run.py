@@ -623,3 +623,55 @@ def test_run_and_eval_share_the_detector_flags() -> None:
     assert defaults == LoopOptions()
     with pytest.raises(VismemError, match="unrecognized arguments: --signal rise"):
         run_tool.build_parser().parse_args(["--bundle", "b", "--source", "0", "--signal", "rise"])
+
+
+def test_a_fixed_threshold_survives_a_resume(small_bundle: Path, tmp_path: Path) -> None:
+    """The saved INT_THR_K is restored before INT_THRESHOLD and would derive the threshold again:
+    --threshold wins over it, on the first run and on the one that resumes the state."""
+    from vismem.tools.run import build_parser, run_session
+
+    bikes, state = str(sample_video("bikes.mp4")), tmp_path / "state.npz"
+    flags = ["--bundle", str(small_bundle), "--source", bikes, "--state", str(state), "--max-frames", "6"]
+    for attempt in ("first", "resumed"):
+        printed: list[str] = []
+        outcome = run_session(
+            build_parser().parse_args([*flags, "--threshold", "0.4"]), bikes, printed.append
+        )
+        detector = outcome.loop.detector
+        assert (detector.threshold, detector.threshold_source) == (0.4, "explicit"), (attempt, printed)
+        assert "threshold 0.4" in "\n".join(printed) and "(--threshold)" in "\n".join(printed)
+        assert load_state(state).extra["params"]["INT_THRESHOLD"] == pytest.approx(0.4)
+    # --threshold-k wins over the saved fixed threshold: the threshold is derived again
+    outcome = run_session(build_parser().parse_args([*flags, "--threshold-k", "8"]), bikes, lambda line: None)
+    assert outcome.loop.detector.threshold_source == "adaptive" and outcome.loop.detector.k == 8.0
+
+
+def test_a_memory_reset_drops_the_calibration_and_the_policy_state(small_bundle: Path) -> None:
+    """The calibration was measured on the learned memory, gone after MAV_CMD_USER_1: the threshold
+    adapts online again (warm-up included), the policy is armed with no gap history, and the
+    checkpoints carry no calibration."""
+    from vismem.runtime.calibration import CALIBRATION_KEY, ScoreCalibration
+    from vismem.runtime.mavlink_params import LiveParameters
+    from vismem.tools.run import checkpoint_extra
+
+    bundle = load_bundle(small_bundle)
+    held_out = [0.1, 0.12, 0.11, 0.13, 0.1, 0.12]
+    calibration = ScoreCalibration.of(bundle.memory.score, "score", held_out, held_out)
+    options = LoopOptions(signal="score", smoothing_frames=1, calibration=calibration, min_gap_s=100.0)
+    loop = OnlineLoop(bundle, options=options)
+    params = LiveParameters(loop)
+    assert loop.detector.threshold_source == "calibration"
+    assert checkpoint_extra(loop, params)[CALIBRATION_KEY] == calibration.to_extra()
+    source = open_source(str(sample_video("bikes.mp4")))
+    try:
+        frames = [next(iter(source)) for _ in range(3)]
+    finally:
+        source.close()
+    events = [loop.process(frame).event for frame in frames]
+    assert events[0]  # the first frame of a new scene is above the calm calibration
+    loop.reset_memory()
+    assert loop.detector.calibration is None and loop.options.calibration is None
+    assert loop.detector.threshold_source == "adaptive" and loop.detector.threshold is None  # warm-up
+    # a fresh policy: armed, and no 100 s gap left over from the event at frame 0
+    assert loop.detector.policy.armed and loop.detector.policy.decide(3, frames[2].t + 0.1, 1e3)
+    assert CALIBRATION_KEY not in checkpoint_extra(loop, params)

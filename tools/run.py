@@ -15,7 +15,7 @@ from vismem.core.sources import FrameSource, open_source
 from vismem.runtime.bundle import load_bundle
 from vismem.runtime.calibration import CALIBRATION_KEY, ScoreCalibration
 from vismem.runtime.engine import DFT_CHOICES, MemoryEngine
-from vismem.runtime.events import SIGNAL_KINDS
+from vismem.runtime.events import DETECTOR_PARAMS, SIGNAL_KINDS
 from vismem.runtime.inference import fp16_cosine_line
 from vismem.runtime.loop import LoopOptions, OnlineLoop
 from vismem.runtime.mavlink_params import EXTRA_KEY, PARAM_RANGES, LiveParameters
@@ -43,6 +43,7 @@ MIN_GAP_S = NumberRange(float, *PARAM_RANGES["INT_MIN_GAP"])
 BUDGET = NumberRange(int, *(int(bound) for bound in PARAM_RANGES["INT_BUDGET"]))
 SCORE_RATE_HZ = NumberRange(float, *PARAM_RANGES["INT_STREAM_HZ"])
 GEOTAG_MAX_AGE_S = NumberRange(float, *PARAM_RANGES["INT_GEO_AGE"])
+_REARM_PARAM = next(param for param in DETECTOR_PARAMS if param.name == "INT_REARM")
 #: MAVLink system ids (0 is the broadcast address).
 SYSTEM_ID = NumberRange(int, 1, 255)
 
@@ -76,8 +77,9 @@ def add_detector_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--threshold",
         type=THRESHOLD,
-        help="a fixed threshold on the event signal, 0 to 2 (default: median + k x MAD of the signal of "
-        "the held-out preflight frames 'vismem learn' calibrated, or of the last frames; INT_THRESHOLD)",
+        help=f"a fixed threshold on the event signal, 0 to {THRESHOLD.high:g} (default: median + k x MAD of "
+        "the signal of the held-out preflight frames 'vismem learn' calibrated, or of the last frames; "
+        "INT_THRESHOLD)",
     )
     parser.add_argument(
         "--threshold-k",
@@ -92,7 +94,7 @@ def add_detector_arguments(parser: argparse.ArgumentParser) -> None:
         default=LoopOptions.rearm,
         metavar="R",
         help="hysteresis: after an event, re-arm once the signal is below median + R x (threshold - median), "
-        f"0 to 1 (default {LoopOptions.rearm:g}; INT_REARM)",
+        f"0 to 1, negative: no hysteresis (default {LoopOptions.rearm:g}; INT_REARM)",
     )
     parser.add_argument(
         "--min-gap",
@@ -117,7 +119,7 @@ def detector_options(args: argparse.Namespace, options: LoopOptions | None = Non
         smoothing_frames=args.smooth,
         threshold=args.threshold,
         threshold_k=args.threshold_k,
-        rearm=args.rearm,
+        rearm=_REARM_PARAM.attribute_value(args.rearm),
         min_gap_s=args.min_gap,
         budget_per_minute=args.budget,
     )
@@ -298,16 +300,30 @@ def check_output_paths(args: argparse.Namespace) -> None:
             raise VismemError(f"{flag} {path}: {above} is a file, not a folder")
 
 
-#: Persisted parameters and the flag that sets each; a flag given with a non-default value wins.
-_PARAM_FLAGS = {
-    "INT_THRESHOLD": "threshold",
-    "INT_THR_K": "threshold_k",
-    "INT_REARM": "rearm",
-    "INT_MIN_GAP": "min_gap",
-    "INT_BUDGET": "budget",
-    "INT_STREAM_HZ": "score_rate",
-    "INT_GEO_AGE": "geotag_max_age",
+#: Each flag that sets a persisted parameter, and the saved parameters it wins over when given with a
+#: non-default value: its own, and those that would undo it on restore (a saved INT_THR_K derives
+#: the threshold again, a saved INT_THRESHOLD fixes it over a new k).
+_FLAG_OVERRIDES = {
+    "threshold": ("INT_THRESHOLD", "INT_THR_K"),
+    "threshold_k": ("INT_THR_K", "INT_THRESHOLD"),
+    "rearm": ("INT_REARM",),
+    "min_gap": ("INT_MIN_GAP",),
+    "budget": ("INT_BUDGET",),
+    "score_rate": ("INT_STREAM_HZ",),
+    "geotag_max_age": ("INT_GEO_AGE",),
 }
+
+
+def _overridden(args: argparse.Namespace) -> set[str]:
+    """The saved parameters the flags given (with a non-default value) win over."""
+    defaults = argparse.ArgumentParser()
+    add_run_arguments(defaults)
+    return {
+        name
+        for flag, names in _FLAG_OVERRIDES.items()
+        if getattr(args, flag, None) != defaults.get_default(flag)
+        for name in names
+    }
 
 
 def live_parameters(loop: OnlineLoop, args: argparse.Namespace, saved: dict, out=print) -> LiveParameters:
@@ -332,16 +348,8 @@ def live_parameters(loop: OnlineLoop, args: argparse.Namespace, saved: dict, out
             f"{loop.bundle.memory.score}: not restored"
         )
     if isinstance(stored, dict):
-        defaults = argparse.ArgumentParser()
-        add_run_arguments(defaults)
-        kept = {
-            name: value
-            for name, value in stored.items()
-            if not (
-                name in _PARAM_FLAGS
-                and getattr(args, _PARAM_FLAGS[name], None) != defaults.get_default(_PARAM_FLAGS[name])
-            )
-        }
+        overridden = _overridden(args)
+        kept = {name: value for name, value in stored.items() if name not in overridden}
         current = params.values()
         restored = {name: value for name, value in params.restore(kept).items() if value != current.get(name)}
         if restored:
@@ -349,6 +357,8 @@ def live_parameters(loop: OnlineLoop, args: argparse.Namespace, saved: dict, out
                 "parameters: restored from the state "
                 + ", ".join(f"{name}={value:g}" for name, value in restored.items())
             )
+    if args.threshold is not None and loop.detector.uses_threshold:
+        loop.detector.set_threshold(args.threshold, "--threshold")  # after the restore: the flag wins
     return params
 
 
@@ -420,8 +430,6 @@ def run_session(args: argparse.Namespace, source_spec: str | FrameSource, out=pr
     if options.fp16:
         out(fp16_cosine_line(loop.extractor, args.threads))
     params = live_parameters(loop, args, state.extra, out)
-    if args.threshold is not None:
-        loop.detector.threshold_origin = "--threshold"
     out(loop.detector.describe())
     link = start_mavlink(loop, params, link_options, out)
     checkpointer = (
@@ -474,7 +482,8 @@ def state_calibration(state: MemoryState, out=print) -> ScoreCalibration | None:
 
 def checkpoint_extra(loop: OnlineLoop, params: LiveParameters) -> dict:
     """The metadata saved with each checkpoint: frames, score mode, the live parameters (a threshold
-    only where it was fixed: a derived one is derived again on resume) and the calibration."""
+    only where it was fixed: a derived one is derived again on resume) and the calibration (none
+    once the memory was reset: ``OnlineLoop.reset_memory`` drops it)."""
     values = params.values()
     if loop.detector.threshold_source != "explicit":
         values.pop("INT_THRESHOLD", None)
