@@ -29,7 +29,9 @@ class ScoreMode:
 
     name: str
     summary: str  # one clause for help texts
-    event_threshold: float  # the level threshold an export suggests (the runtime's --threshold default)
+    # a level threshold for the mode, kept in the bundle's manifest as a suggestion; the runtime's
+    # threshold is median + k MAD of the event signal (``vismem run --threshold`` fixes one)
+    event_threshold: float
     local: bool  # averages the ``score_cells`` most novel cells of the density map
 
     def label(self, score_cells: int, cell_channels: int | None = None) -> str:

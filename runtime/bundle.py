@@ -305,7 +305,7 @@ class Bundle:
     input: InputSpec
     feature_shape: tuple[int, int, int]
     memory: MemoryConfig
-    event_threshold: float  # the level threshold the export suggests for its score mode
+    event_threshold: float  # the manifest's suggested level threshold for its score mode (not the run's)
     portability: Portability
 
     @property

@@ -46,7 +46,7 @@ REFUSED = [
     (RUN + ["--min-gap", "nan"], "--min-gap must be a finite number, got nan"),
     (RUN + ["--min-gap", "-0.5"], "--min-gap must be >= 0 and <= 3600, got -0.5"),
     (RUN + ["--threshold", "nan"], "--threshold must be a finite number, got nan"),
-    (RUN + ["--threshold", "5"], "--threshold must be >= 0 and <= 2, got 5"),
+    (RUN + ["--threshold", "5000"], "--threshold must be >= 0 and <= 1000, got 5000"),
     (RUN + ["--smooth", "0"], "--smooth must be >= 1, got 0"),
     (RUN + ["--window", "-3"], "--smooth must be >= 1, got -3"),
     (RUN + ["--rank-k", "0"], "--rank-k must be >= 1, got 0"),

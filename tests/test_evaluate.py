@@ -199,15 +199,6 @@ def test_label_format_comments_blank_lines_and_ranges(tmp_path: Path) -> None:
             label_files.parse_labels(bad)
 
 
-def test_trailing_mean_is_the_level_smoothing() -> None:
-    np.testing.assert_allclose(evaluate.trailing_mean([1, 2, 3, 4], 2), [1, 1.5, 2.5, 3.5])
-    from vismem.runtime.events import LevelSmoother
-
-    smoother = LevelSmoother(3)
-    values = np.random.default_rng(2).random(20)
-    np.testing.assert_allclose(evaluate.trailing_mean(values, 3), [smoother.update(v) for v in values])
-
-
 def test_frame_difference_is_mean_absolute_difference() -> None:
     a = np.zeros((4, 4, 3), np.uint8)
     b = a.copy()
@@ -267,6 +258,7 @@ def test_event_stream_rows_are_the_loops_events_against_the_labels(bikes_eval) -
         )
         # The rows are the metric of the events the loop fired, at the run's settings.
         threshold = result["settings"]["thresholds"][name]
+        assert policy["threshold"] == threshold and threshold is not None and threshold > 0.0  # not 0.0
         expected = event_metrics.event_stream(
             name, result["events"][name], BIKES_CUTS, 25.0, 250, threshold=threshold
         )

@@ -213,7 +213,7 @@ def test_live_parameters_are_range_checked_real32_and_restorable(small_bundle: P
     for name, value in (
         ("INT_WRITE_RATE", 0.0),
         ("INT_WRITE_RATE", math.nan),
-        ("INT_THRESHOLD", 2.5),
+        ("INT_THRESHOLD", 2500.0),
         ("INT_STREAM_HZ", 50.0),
         ("INT_BUDGET", 2.5),
         ("INT_MIN_GAP", -1.0),
@@ -230,6 +230,12 @@ def test_live_parameters_are_range_checked_real32_and_restorable(small_bundle: P
     applied = fresh.restore({**params.values(), "INT_UNKNOWN": 3.0, "INT_MIN_GAP": 1e9})
     assert applied["INT_WRITE_RATE"] == 2.5 and "INT_UNKNOWN" not in applied and "INT_MIN_GAP" not in applied
     assert fresh.loop.memory.writing_rate == 2.5 and fresh.loop.detector.threshold == pytest.approx(0.4)
+    # hysteresis off persists as off (-1), not as rearm 1.0 (on)
+    off = LiveParameters(OnlineLoop(small_bundle, options=LoopOptions(rearm=None)))
+    assert off.values()["INT_REARM"] == -1.0
+    resumed = LiveParameters(OnlineLoop(small_bundle))
+    assert resumed.restore(off.values())["INT_REARM"] == -1.0 and resumed.loop.detector.rearm is None
+    assert resumed.set("INT_REARM", 0.25) == 0.25 and resumed.loop.detector.rearm == 0.25
     vehicle = VehicleState(max_age_s=3.0)  # with a position source, INT_GEO_AGE is its limit: one place
     tagged = LiveParameters(OnlineLoop(small_bundle, vehicle=vehicle), geotag_max_age_s=0.5)
     assert vehicle.max_age_s == 0.5 and tagged.set("INT_GEO_AGE", 2.0) == 2.0 and vehicle.max_age_s == 2.0
@@ -647,7 +653,7 @@ def test_vismem_run_tags_events_to_mavproxy_through_the_autopilot(
         assert gcs.wait_for(f"Received {len(PARAMS)} parameters", 10), gcs.output()
         gcs.send(
             "param set INT_WRITE_RATE 2.5",
-            "param set INT_THRESHOLD 9",
+            "param set INT_THRESHOLD 1500",
             "param fetch INT_MIN_GAP",
             "long MAV_CMD_USER_2 10",
             "long MAV_CMD_DO_SET_SERVO 1 1500",
@@ -748,7 +754,7 @@ def test_vismem_run_tags_events_to_mavproxy_through_the_autopilot(
     assert writes[-1] == 2.5
     assert [v["param_value"] for v in values if v["param_id"] == "INT_THRESHOLD"][-1] == pytest.approx(
         0.4
-    )  # 9 refused
+    )  # 1500 refused
     acks = {(a["data"]["command"], a["data"]["result"]) for a in ours if a["meta"]["type"] == "COMMAND_ACK"}
     assert acks >= {
         (CMD_MARK_UNINTERESTING, 0),

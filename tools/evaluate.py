@@ -34,8 +34,8 @@ It writes metrics.json, scores.csv and online_precision.png.
 
 Metrics (``vismem.tools.metrics``): AUC-OP at delta = 1, 2, 3, 4 with a frame tolerance
 (``--tolerance``, default 1), precision at K and AUC-ROC. The signal scored is the raw
-per-frame score (``--signal level`` scores the smoothed level instead, with the same causal
-smoothing applied to every row, baselines included).
+per-frame score (``--signal level`` scores the loop's event signal instead - ``--event-signal``,
+``--smooth`` - computed the same causal way from every row's scores, baselines included).
 
 Writes to ``--out`` (default ``runs/eval``): ``metrics.json`` (the table, the curves, each
 label's share of AUC-OP, the event stream under ``event_stream``, the settings, the median ms
@@ -98,6 +98,7 @@ from vismem.tools.event_metrics import (
     event_stream,
     format_event_table,
     matched_rate,
+    signal_levels,
 )
 from vismem.tools.labels import read_labels
 from vismem.tools.plotting import pyplot
@@ -287,17 +288,6 @@ def frame_difference(previous: np.ndarray | None, image: np.ndarray) -> float:
     return float(cv2.absdiff(previous, image).mean())
 
 
-def trailing_mean(values: np.ndarray, window: int) -> np.ndarray:
-    """Causal running mean over the last ``window`` values (fewer during warm-up), like the level."""
-    values = np.asarray(values, dtype=np.float64)
-    if window <= 1:
-        return values.copy()
-    sums = np.concatenate([[0.0], np.cumsum(values)])
-    index = np.arange(1, values.size + 1)
-    first = np.maximum(index - window, 0)
-    return (sums[index] - sums[first]) / (index - first)
-
-
 # ---------------------------------------------------------------------------------- the run
 
 
@@ -369,10 +359,11 @@ def evaluate_video(args: argparse.Namespace, out=print) -> VideoEvaluation:
     randoms = Series("random", "baseline", scores=list(np.random.default_rng(args.seed).random(frames)))
     series = [s for run in runs for s in run.series()] + [scored.difference, randoms]
     signals = [np.asarray(item.scores, dtype=np.float64) for item in series]
-    if args.signal == "level":  # the loop's own event signal for its rows, the causal mean for the rest
-        levels = {id(run.main): np.asarray(run.levels, dtype=np.float64) for run in runs}
+    if args.signal == "level":  # every row through its run's event signal (baselines: the first run's)
+        owner = {id(item): run.loop.options for run in runs for item in run.series()}
         signals = [
-            levels.get(id(item), trailing_mean(sig, args.smooth)) for item, sig in zip(series, signals)
+            signal_levels(sig, owner.get(id(item), runs[0].loop.options))
+            for item, sig in zip(series, signals)
         ]
     evaluations = _evaluate(series, signals, labels, args)
     streams = _event_streams(runs, scored, labels, args)
@@ -516,6 +507,9 @@ def _event_stream_json(
                 "k": run.loop.detector.k,
                 "rearm": run.loop.detector.rearm,
                 **run.loop.detector.policy.params(),
+                # the detector's own (the policy's is only the last frame's copy; None: rank policy
+                # or the online warm-up)
+                "threshold": run.loop.detector.threshold,
             }
             for run in runs
         },
@@ -695,7 +689,7 @@ def plot_timeline(
         run.levels,
         color="tab:blue",
         linewidth=1.4,
-        label=f"level (mean of {run.loop.options.smoothing_frames} frames)",
+        label=f"level (the {run.loop.detector.signal.name} event signal)",
     )
     if threshold is not None:
         top.axhline(
@@ -752,8 +746,8 @@ _BUNDLE_ONLY = (
 def recorded_signal(
     run_dir: Path, signal: str = "score", max_frames: int | None = None
 ) -> tuple[np.ndarray, Path]:
-    """The per-frame ``score`` (or the run's own smoothed ``level``) of a recorded run, frame 0 first,
-    from its per-frame log (``RunLayout.frames_log``), and that log's path."""
+    """The per-frame ``score`` (or the run's own ``level``, its event signal) of a recorded run,
+    frame 0 first, from its per-frame log (``RunLayout.frames_log``), and that log's path."""
     log = RunLayout(Path(run_dir)).frames_log
     frames = read_records(log).frames[:max_frames]
     if not frames:
@@ -778,8 +772,9 @@ def evaluate_recorded_run(args: argparse.Namespace, out=print) -> dict:
     """``--run RUN_DIR``: score what a run logged (no bundle is run) against the labels, beside the
     seeded random baseline; writes metrics.json, scores.csv and (unless --no-plots) the curves.
 
-    ``--signal level`` takes the level the run recorded (its own smoothing); the random row is
-    smoothed with ``--smooth`` as in the bundle mode."""
+    ``--signal level`` takes the level the run recorded (its own event signal); the random row
+    goes through the event signal of the detector flags (``--event-signal``, ``--smooth``), as
+    in the bundle mode."""
     labels_all = read_labels(args.labels)
     signal, log = recorded_signal(args.run, args.signal, args.max_frames)
     frames = signal.size
@@ -789,7 +784,7 @@ def evaluate_recorded_run(args: argparse.Namespace, out=print) -> dict:
         Series(RECORDED, "method", scores=signal.tolist()),
         Series("random", "baseline", scores=randoms.tolist()),
     ]
-    random_signal = trailing_mean(randoms, args.smooth) if args.signal == "level" else randoms
+    random_signal = signal_levels(randoms, detector_options(args)) if args.signal == "level" else randoms
     evaluations = _evaluate(series, [signal, random_signal], labels, args)
     result = {
         "run": str(args.run),

@@ -26,7 +26,8 @@ the frame rate and the number of frames evaluated:
 method's event rate: its scores become the loop's own event signal (``runtime.loop.event_signal``
 of the method's ``LoopOptions``) and go through the loop's detector at a fixed threshold - the same
 hysteresis (``rearm``), minimum gap and budget - the threshold searched over the sorted values of
-that signal so that it fires as many events as the method did
+that signal at or above its median (below it the hysteresis rarely re-arms) so that it fires as
+many events as the method did
 (:func:`matched_rate`). The count is not exactly monotone in the threshold (a new early event's
 gap can suppress a later one), so the search is a bisection that keeps whichever neighbouring
 threshold comes closest to the method's count (a tie: the one with at least as many events).
@@ -238,7 +239,10 @@ def matched_rate(
         raise MetricError(f"{levels.size} scores but {times.size} frame times")
     if target <= 0:
         return MatchedRate(0, None, ())
-    values = np.unique(levels)  # ascending: a higher threshold, (about) fewer events
+    # ascending: a higher threshold, (about) fewer events. Only from the median up: below it the
+    # re-arm level (median + rearm x (threshold - median)) is below the median too, the policy
+    # rarely re-arms, and the count falls again - no event threshold lies there.
+    values = np.unique(levels[levels >= np.median(levels)])
     counts: dict[int, list[int]] = {}
 
     def fired(index: int) -> list[int]:

@@ -126,7 +126,7 @@ def draw_timeline(plt, run: RunData, path: Path) -> None:
     levels = [math.nan if frame.level is None else frame.level for frame in run.frames]
     if xs is not None:
         axis.plot(xs, scores, color="#9aa7b8", linewidth=0.8, alpha=0.8, label="score (raw)")
-        axis.plot(xs, levels, color="#1f4e9c", linewidth=1.6, label="level (smoothed)")
+        axis.plot(xs, levels, color="#1f4e9c", linewidth=1.6, label="level (event signal)")
     event_y = _event_marks(axis, run, xs, label, offset)
     axis.set_xlabel(label)
     axis.set_ylabel("interest")
