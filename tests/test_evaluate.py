@@ -14,7 +14,7 @@ from media import sample_video
 
 from vismem.core.errors import VismemError
 from vismem.runtime.loop import LoopOptions
-from vismem.tools import evaluate, event_metrics
+from vismem.tools import evaluate, event_metrics, metrics
 from vismem.tools import labels as label_files
 from vismem.tools.cli import main as cli
 
@@ -149,6 +149,15 @@ def test_vismem_eval_command_no_online_without_plots(small_bundle: Path, tmp_pat
     result = json.loads((tmp_path / "out" / "metrics.json").read_text())
     assert result["frames"] == 100 and result["labels"] == [30, 76]
     assert not (tmp_path / "out" / "timeline.png").exists()
+    # --signal level: every row, ablation and baselines too, is ranked on the loop's event signal
+    # (the default rise) of its raw scores, not on a running mean
+    with open(tmp_path / "out" / "scores.csv", newline="") as handle:
+        columns = {column[0]: np.array(column[1:], dtype=float) for column in zip(*csv.reader(handle))}
+    rows = {row["method"]: row for row in result["methods"]}
+    for name in ("top-2 density w/o online", "frame difference", "random"):
+        levels = event_metrics.signal_levels(columns[name], LoopOptions())
+        want = metrics.evaluate_scores(name, levels, np.array([30, 76]), tolerance=1).auc_roc
+        assert rows[name]["auc_roc"] == pytest.approx(want, abs=1e-12), name
 
 
 def test_usage_errors_are_one_line(small_bundle: Path, tmp_path: Path, capsys) -> None:
