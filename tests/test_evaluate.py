@@ -14,7 +14,7 @@ from media import sample_video
 
 from vismem.core.errors import VismemError
 from vismem.runtime.loop import LoopOptions
-from vismem.tools import evaluate, event_metrics
+from vismem.tools import evaluate, event_metrics, metrics
 from vismem.tools import labels as label_files
 from vismem.tools.cli import main as cli
 
@@ -149,6 +149,15 @@ def test_vismem_eval_command_no_online_without_plots(small_bundle: Path, tmp_pat
     result = json.loads((tmp_path / "out" / "metrics.json").read_text())
     assert result["frames"] == 100 and result["labels"] == [30, 76]
     assert not (tmp_path / "out" / "timeline.png").exists()
+    # --signal level: every row, ablation and baselines too, is ranked on the loop's event signal
+    # (the default rise) of its raw scores, not on a running mean
+    with open(tmp_path / "out" / "scores.csv", newline="") as handle:
+        columns = {column[0]: np.array(column[1:], dtype=float) for column in zip(*csv.reader(handle))}
+    rows = {row["method"]: row for row in result["methods"]}
+    for name in ("top-2 density w/o online", "frame difference", "random"):
+        levels = event_metrics.signal_levels(columns[name], LoopOptions())
+        want = metrics.evaluate_scores(name, levels, np.array([30, 76]), tolerance=1).auc_roc
+        assert rows[name]["auc_roc"] == pytest.approx(want, abs=1e-12), name
 
 
 def test_usage_errors_are_one_line(small_bundle: Path, tmp_path: Path, capsys) -> None:
@@ -197,15 +206,6 @@ def test_label_format_comments_blank_lines_and_ranges(tmp_path: Path) -> None:
     for bad in ("", "# only comments\n", "-3\n", "1.5\n", "9-4\n"):
         with pytest.raises(VismemError):
             label_files.parse_labels(bad)
-
-
-def test_trailing_mean_is_the_level_smoothing() -> None:
-    np.testing.assert_allclose(evaluate.trailing_mean([1, 2, 3, 4], 2), [1, 1.5, 2.5, 3.5])
-    from vismem.runtime.events import LevelSmoother
-
-    smoother = LevelSmoother(3)
-    values = np.random.default_rng(2).random(20)
-    np.testing.assert_allclose(evaluate.trailing_mean(values, 3), [smoother.update(v) for v in values])
 
 
 def test_frame_difference_is_mean_absolute_difference() -> None:
@@ -267,6 +267,7 @@ def test_event_stream_rows_are_the_loops_events_against_the_labels(bikes_eval) -
         )
         # The rows are the metric of the events the loop fired, at the run's settings.
         threshold = result["settings"]["thresholds"][name]
+        assert policy["threshold"] == threshold and threshold is not None and threshold > 0.0  # not 0.0
         expected = event_metrics.event_stream(
             name, result["events"][name], BIKES_CUTS, 25.0, 250, threshold=threshold
         )
