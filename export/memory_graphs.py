@@ -70,6 +70,15 @@ from vismem.runtime.bundle import (
 LOWERING_DTYPES = {"op": SIMILARITY_DTYPE, "matmul": torch.float32}
 
 
+def cells_channels(config: MemoryConfig, feature_channels: int) -> int:
+    """The nearest-cell cells' channel count c: ``cell_channels``, at most the feature's C.
+
+    The one rule for it: the graphs, the bundle's manifest and the parity check all size the
+    (N, h w, c) cells by it.
+    """
+    return min(config.cell_channels, feature_channels)
+
+
 def active_cubes(weights: torch.Tensor) -> torch.Tensor:
     """Indices (k,) of the cubes whose reading weight is above ``NEGLIGIBLE_WEIGHT``, ascending."""
     return torch.nonzero(weights > NEGLIGIBLE_WEIGHT).squeeze(1)
@@ -482,7 +491,7 @@ def apply_write_graph(
     """
     channels, height, width = feature_shape
     frequencies = height * (width // 2 + 1)
-    specs = tensor_specs((1, 1), feature_shape, config.size, min(config.cell_channels, channels), lowering)
+    specs = tensor_specs((1, 1), feature_shape, config.size, cells_channels(config, channels), lowering)
     inputs, outputs = graph_signatures(config.score)[APPLY_WRITE]
 
     def value_info(name: str) -> onnx.ValueInfoProto:

@@ -15,14 +15,11 @@ from conditioning import CLIPS, deviation
 
 from vismem.runtime.bundle import load_bundle
 
-#: Lowering -> (least fraction of frames within 1e-3 of the oracle, largest |d score|).
-#: op (float64 similarities, the CPU default): measured 100 % and 6.1e-4 on bikes.mp4.
-#: matmul (float32 end to end): a float32 cosine near 1 is off by up to 8e-7 (a sum of C h w
-#: products; 1 - s is 1e-2 - 1e-3 where cubes compete), which the tangent turns into up to 7e-5 in
-#: the weights, and the float32 resident state alone (the float64 steps rounded to float32 after
-#: every write) already gives 99.6 % and 4.3e-3 on bikes.mp4. Measured 98.0 % and 2.9e-2 there
-#: (tree.avi 98.5 %, 1.3e-3; vtest.avi 100 %, 4.9e-6): the same events, but not the op bounds,
-#: which is why auto keeps the DFT-op graphs on the CPU although the matmul step is faster there.
+#: Lowering -> (least fraction of frames within 1e-3 of the oracle, largest |d score|). op
+#: (float64 similarities) is the CPU default; matmul (float32 end to end) keeps the same event
+#: frames but drifts where cubes compete, hence its wider bounds. The measured figures per clip,
+#: and where the float32 lowering loses accuracy, are in docs/results.md ("Per execution provider
+#: and DFT lowering"); this test prints them (-s).
 BOUNDS = {"op": (0.99, 1e-2), "matmul": (0.97, 5e-2)}
 
 
