@@ -314,15 +314,17 @@ class HostMemory:
     #: Write outputs this residency keeps off the host: none.
     device_outputs: frozenset[str] = frozenset()
 
-    def __init__(self, resident: ResidentMemory, bound: dict[str, ort.OrtValue]) -> None:
+    def __init__(self, resident: ResidentMemory) -> None:
         self.resident = resident
         # Host OrtValues share the arrays' memory, so the in-place writes are what the next run sees.
-        bound.update(
-            {
-                name: ort.OrtValue.ortvalue_from_numpy(array, "cpu", 0)
-                for name, array in _state_arrays(resident).items()
-            }
-        )
+        self._front = {
+            name: ort.OrtValue.ortvalue_from_numpy(array, "cpu", 0)
+            for name, array in _state_arrays(resident).items()
+        }
+
+    def front(self) -> dict[str, ort.OrtValue]:
+        """The OrtValues the graphs bind as the state inputs, by input name."""
+        return dict(self._front)
 
     def bind_output(self, binding: ort.IOBinding, name: str) -> None:
         """Never called: no output stays off the host (``device_outputs`` is empty)."""
@@ -372,6 +374,8 @@ class DeviceMemory:
         self._apply = apply_session
         self._apply_inputs = [arg.name for arg in apply_session.get_inputs()]
         self._apply_outputs = [arg.name for arg in apply_session.get_outputs()]
+        # Built apart from ``bound``: an allocation failing part-way (device out of memory) leaves the
+        # engine's bound state as it was; ``MemoryEngine.load`` binds ``front()`` once all exist.
         self._buffers: dict[str, list[ort.OrtValue]] = {}
         for name, array in _state_arrays(resident).items():
             pair = [
@@ -379,7 +383,10 @@ class DeviceMemory:
             ]
             pair[0].update_inplace(np.ascontiguousarray(array))
             self._buffers[name] = pair
-            bound[name] = pair[0]
+
+    def front(self) -> dict[str, ort.OrtValue]:
+        """The front buffers, the state, by graph input name: what the graphs bind."""
+        return {name: pair[0] for name, pair in self._buffers.items()}
 
     def _spare(self, output: str) -> ort.OrtValue:
         return self._buffers[_STATE_OUTPUTS[output]][1]
@@ -466,7 +473,6 @@ class MemoryEngine:
         self._state_device = self.device if self.residency == "device" else "cpu"
         self._projection = bundle.cell_projection()
         self._memory: HostMemory | DeviceMemory | None = None
-        self._resident: ResidentMemory | None = None  # the host arrays, in host residency
         self._initial: ResidentMemory | None = None  # the bundle's initial memory, once keep_initial ran
         # Graph inputs by name: the memory state, the rates, and the nearest-cell inputs if any.
         self._bound: dict[str, ort.OrtValue] = {}
@@ -516,9 +522,12 @@ class MemoryEngine:
             raise VismemError("refusing to load a memory state with non-finite values")
         resident = to_resident(state, self._projection, self._dtype)
         if self.residency == "device":
-            self._memory = DeviceMemory(resident, self._bound, self.device, self._sessions[APPLY_WRITE])
+            memory = DeviceMemory(resident, self._bound, self.device, self._sessions[APPLY_WRITE])
         else:
-            self._memory, self._resident = HostMemory(resident, self._bound), resident
+            memory = HostMemory(resident)
+        # Only once the new memory is whole: its buffers bound and it the engine's memory, together.
+        self._bound.update(memory.front())
+        self._memory = memory
 
     def keep_initial(self) -> None:
         """Load the bundle's initial memory once and keep it in RAM in the graphs' resident form

@@ -12,7 +12,6 @@ import json
 import logging
 import shutil
 import subprocess
-import time
 from pathlib import Path
 
 import numpy as np
@@ -110,8 +109,10 @@ def test_state_is_the_only_copy_of_the_memory_to_the_host(bundle, features, monk
     """Every OrtValue turned into a numpy array is recorded (the real conversion still runs): over the
     frames none is a memory buffer; ``state()`` converts exactly the current buffers."""
     device = MemoryEngine(bundle, bundle.initial_state(), dft="matmul", resident="device")
-    assert device._resident is None  # no host arrays behind the state
     buffers = device._memory._buffers
+    # The graphs are bound to the device buffers' fronts, not to host arrays.
+    assert all(device._bound[name] is pair[0] for name, pair in buffers.items())
+    assert not hasattr(device._memory, "resident")
     every_buffer = {value.data_ptr() for pair in buffers.values() for value in pair}
     assert len(every_buffer) == 2 * len(buffers)
     converted: list[int] = []
@@ -132,6 +133,51 @@ def test_state_is_the_only_copy_of_the_memory_to_the_host(bundle, features, monk
     converted.clear()
     device.state()
     assert sorted(converted) == sorted(pair[0].data_ptr() for pair in buffers.values())
+
+
+def test_a_load_failing_part_way_leaves_the_bound_memory_as_it_was(bundle, features, monkeypatch) -> None:
+    """The third device buffer fails to allocate (device out of memory): the engine keeps its old
+    buffers bound and its old memory, and runs on from them."""
+    host, device = _engines(bundle, "matmul")
+    _assert_same_frames(host, device, features[:5])
+    before, bound, memory = device.state(), dict(device._bound), device._memory
+    allocate = ort.OrtValue.ortvalue_from_shape_and_type
+    calls = []
+
+    def failing(*args, **kwargs):
+        calls.append(args)
+        if len(calls) == 3:
+            raise RuntimeError("Failed to allocate memory for requested buffer")
+        return allocate(*args, **kwargs)
+
+    monkeypatch.setattr(ort.OrtValue, "ortvalue_from_shape_and_type", failing)
+    with pytest.raises(RuntimeError, match="allocate"):
+        device.load(bundle.initial_state())
+    monkeypatch.undo()
+    assert len(calls) == 3 and device._memory is memory
+    assert all(device._bound[name] is value for name, value in bound.items())
+    _assert_same_state(device.state(), before)
+    _assert_same_frames(host, device, features[5:10])
+
+
+def test_a_failing_apply_write_leaves_the_front_buffers_unchanged(bundle, features, monkeypatch) -> None:
+    host, device = _engines(bundle, "matmul")
+    _assert_same_frames(host, device, features[:5])
+    before, fronts = device.state(), dict(device._bound)
+    apply_session = device._sessions[APPLY_WRITE]
+
+    def failing(binding) -> None:
+        raise RuntimeError("apply_write failed on the device")
+
+    monkeypatch.setattr(apply_session, "run_with_iobinding", failing)
+    with pytest.raises(RuntimeError, match="apply_write failed"):
+        device.observe(features[5])
+    monkeypatch.undo()
+    after = device.state()
+    np.testing.assert_array_equal(after.memory, before.memory)
+    np.testing.assert_array_equal(after.usage_complement, before.usage_complement)
+    assert all(device._bound[name] is value for name, value in fronts.items())
+    _assert_same_frames(host, device, features[5:10])  # the host never saw frame 5 either
 
 
 def test_the_default_residency_and_a_bad_one(bundle) -> None:
@@ -267,25 +313,18 @@ def test_gpu_matches_the_cpu_with_every_memory_node_on_the_device(bundle, featur
 
 @needs_cuda
 @pytest.mark.parametrize("provider", GPU_PROVIDERS)
-def test_gpu_stage_latencies(bundle, features, provider) -> None:
-    """Median encoder, memory step and online step on the GPU, printed (a measurement, not a bound)."""
-    extractor = FeatureExtractor(bundle, [provider])
-    memory = MemoryEngine(bundle, bundle.initial_state(), [provider])
-    image = golden_images(bundle, 1)[0]
-    stages: dict[str, list[float]] = {"encoder": [], "memory step": [], "online step": []}
-    for index in range(60):
-        began = time.perf_counter()
-        feature = extractor.encode(image)
-        encoded = time.perf_counter()
-        memory.observe(features[index % len(features)])
-        stepped = time.perf_counter()
-        if index >= 10:
-            stages["encoder"].append(1e3 * (encoded - began))
-            stages["memory step"].append(1e3 * (stepped - encoded))
-            stages["online step"].append(1e3 * (stepped - began))
-        assert feature.shape == (1, *bundle.feature_shape)
-    medians = ", ".join(f"{stage} {np.median(values):.2f} ms" for stage, values in stages.items())
-    print(f"\n{_gpu_name()}, {memory.providers[0]}, N={bundle.memory.size}: {medians}")
+def test_bench_on_the_gpu_reports_device_resident_memory(small_bundle: Path, provider, capsys) -> None:
+    """``vismem bench --provider cuda --json`` runs, with the memory device-resident and every memory
+    graph on the GPU provider (its timings are the benchmark's business, not this test's)."""
+    args = ["bench", "--bundle", str(small_bundle), "--provider", provider, "--frames", "4", "--warmup", "1"]
+    assert main([*args, "--learn-images", "0", "--json"]) == 0
+    result = json.loads(capsys.readouterr().out)
+    name = result["providers"][0]
+    assert name == {"cuda": "CUDAExecutionProvider", "tensorrt": "TensorrtExecutionProvider"}[provider]
+    assert (result["resident"], result["dft"]) == ("device", "matmul")
+    memory_graphs = {graph: where for graph, where in result["placement"].items() if graph != "encoder"}
+    assert set(memory_graphs.values()) == {f"all nodes on {name}"}, result["placement"]
+    assert result["frames_timed"] == 4 and result["stages_ms"]["online step"]["median"] > 0
 
 
 @needs_cuda

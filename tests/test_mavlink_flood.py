@@ -260,7 +260,9 @@ def test_a_reset_refills_the_memory_in_ram_without_the_disk(
     state = loop.memory.state()
     np.testing.assert_array_equal(state.usage_complement, fresh.state().usage_complement)
     np.testing.assert_allclose(state.memory, fresh.state().memory, atol=1e-6)
-    np.testing.assert_array_equal(loop.memory._resident.spectrum, fresh._resident.spectrum)  # bit for bit
+    np.testing.assert_array_equal(
+        loop.memory._memory.resident.spectrum, fresh._memory.resident.spectrum
+    )  # bit for bit
     feature = loop.extractor(clip_frames[20])
     assert loop.memory.observe(feature).score == pytest.approx(fresh.observe(feature).score, abs=1e-6)
     loop.close()
