@@ -394,6 +394,47 @@ def test_learn_calibrates_on_held_out_frames_and_the_run_derives_its_threshold(
     )
 
 
+def test_learning_on_keeps_tuned_params_and_says_when_a_calibration_goes(
+    small_bundle, video, tmp_path, capsys
+) -> None:
+    """Continuing from a state a run saved: its live-tuned params stay; an earlier calibration that
+    --holdout 0 drops, or a new one replaces, is said in one line."""
+    state_path = tmp_path / "learned.npz"
+    args = ["learn", "--bundle", str(small_bundle), "--source", str(video), "--frames", ":30"]
+    args += ["--state", str(state_path), "--epochs", "1", "--quiet"]
+    assert cli_main(args) == 0
+    capsys.readouterr()
+    learned = load_state(state_path)
+    tuned = {"INT_THR_K": 4.5, "INT_REARM": 0.7}  # as a run saves PARAM_SETs (EXTRA_KEY)
+    save_state(
+        state_path,
+        MemoryState(
+            learned.memory,
+            extra={**learned.extra, "params": tuned},
+            usage_complement=learned.usage_complement,
+        ),
+    )
+
+    assert cli_main([*args, "--holdout", "0"]) == 0
+    lines = capsys.readouterr().out.splitlines()
+    dropped = [line for line in lines if "earlier calibration" in line]
+    assert dropped == [
+        "dropping the earlier calibration (6 held-out frames): this run calibrates on no held-out frames"
+    ]
+    state = load_state(state_path)
+    assert state.extra["params"] == tuned and ScoreCalibration.from_extra(state.extra) is None
+
+    assert cli_main(args) == 0  # no calibration before: nothing to say about one
+    assert not [line for line in capsys.readouterr().out.splitlines() if "earlier calibration" in line]
+    assert cli_main(args) == 0
+    lines = [line for line in capsys.readouterr().out.splitlines() if "earlier calibration" in line]
+    assert lines == [
+        "replacing the earlier calibration (6 held-out frames) with this run's (6 held-out frames)"
+    ]
+    state = load_state(state_path)
+    assert state.extra["params"] == tuned and ScoreCalibration.from_extra(state.extra).frames == 6
+
+
 def test_a_run_without_calibration_adapts_online(small_bundle, video, tmp_path, capsys) -> None:
     log = tmp_path / "frames.jsonl"
     args = ["run", "--bundle", str(small_bundle), "--source", str(video), "--max-frames", "41"]

@@ -28,11 +28,11 @@ import sys
 import time
 from pathlib import Path
 
-from vismem.core.errors import VismemError
+from vismem.core.errors import StateError, VismemError
 from vismem.core.progress import ProgressBar
 from vismem.core.sources import source_kind
 from vismem.runtime.bundle import INITIAL_STATE, Bundle, load_bundle
-from vismem.runtime.calibration import CALIBRATION_KEY, DEFAULT_K
+from vismem.runtime.calibration import CALIBRATION_KEY, DEFAULT_K, ScoreCalibration
 from vismem.runtime.engine import PROVIDER_ALIASES, MemoryEngine
 from vismem.runtime.inference import FeatureExtractor
 from vismem.runtime.learning import (
@@ -43,6 +43,7 @@ from vismem.runtime.learning import (
     preflight_learning,
     split_holdout,
 )
+from vismem.runtime.mavlink_params import EXTRA_KEY
 from vismem.runtime.persistence import StateStore
 from vismem.runtime.state import MemoryState, save_state
 from vismem.tools.cli import NumberRange, OneLineParser, positive_int, thread_count
@@ -187,6 +188,34 @@ def _starting_state(bundle: Bundle, state_path: Path, fresh: bool) -> tuple[Memo
     return resumed.state, note + " (--fresh starts from the bundle's initial memory)"
 
 
+def _learned_extra(
+    previous: dict, score: str, calibration: ScoreCalibration | None
+) -> tuple[dict, str | None]:
+    """The learned state's metadata, and a line when an earlier calibration is dropped or replaced.
+
+    Continuing from an existing state keeps its live-tuned parameters (``EXTRA_KEY``, which a run
+    saved from MAVLink PARAM_SETs); the calibration is always this preflight's, or none.
+    """
+    extra: dict = {"score": score}
+    if EXTRA_KEY in previous:
+        extra[EXTRA_KEY] = previous[EXTRA_KEY]
+    if calibration is not None:
+        extra[CALIBRATION_KEY] = calibration.to_extra()
+    note = None
+    if CALIBRATION_KEY in previous:
+        try:
+            earlier = ScoreCalibration.from_extra(previous)
+        except StateError:  # a malformed entry goes too, and says so the same way
+            earlier = None
+        what = f" ({earlier.frames} held-out frames)" if earlier is not None else ""
+        earlier_text = f"the earlier calibration{what}"
+        if calibration is None:
+            note = f"dropping {earlier_text}: this run calibrates on no held-out frames"
+        else:
+            note = f"replacing {earlier_text} with this run's ({calibration.frames} held-out frames)"
+    return extra, note
+
+
 def main(argv: list[str] | None = None, prog: str | None = None) -> int:
     """Run short-term learning and save the learned memory state."""
     args = build_parser(prog).parse_args(argv)
@@ -256,10 +285,11 @@ def main(argv: list[str] | None = None, prog: str | None = None) -> int:
     report = preflight.report
     report.encode_seconds = encode_seconds
     learned = memory.state()  # with the held-out frames written, as a flight over them would leave it
-    extra = {"score": bundle.memory.score}
     calibration = preflight.calibration
+    extra, note = _learned_extra(state.extra, bundle.memory.score, calibration)
+    if note:
+        print(note)
     if calibration is not None:
-        extra[CALIBRATION_KEY] = calibration.to_extra()
         scores = calibration.score
         print(
             f"calibrated on {calibration.frames} held-out frames: score median {scores.median:.4g}, MAD "
