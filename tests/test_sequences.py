@@ -142,9 +142,13 @@ def test_preflight_holds_none_of_the_labelled_things(name: str) -> None:
 @pytest.mark.parametrize("name", ["yaw_orbit", "hover_moving"])
 def test_written_files_and_json(name: str, tmp_path: Path) -> None:
     sequence = built(name)
-    meta = write_files(sequence, tmp_path)
-    on_disk = json.loads((tmp_path / f"{name}.json").read_text())
-    assert JSON_KEYS <= set(on_disk) and on_disk == meta
+    files = write_files(sequence, tmp_path)
+    assert files.json == tmp_path / f"{name}.json"
+    on_disk = json.loads(files.json.read_text())
+    assert JSON_KEYS <= set(on_disk)
+    assert (on_disk["video"], on_disk["labels"], on_disk["preflight"]) == tuple(
+        str(path) for path in (files.video, files.labels, files.preflight)
+    )
     assert on_disk["role"] == sequence.role and on_disk["size"] == list(VIEW) and on_disk["fps"] == 10.0
     assert len(on_disk["camera_centres_px"]) == len(on_disk["heading_deg"]) == len(sequence.frames)
     assert on_disk["camera_centres_px"][50] == pytest.approx(

@@ -25,8 +25,6 @@ import shutil
 from dataclasses import dataclass
 from pathlib import Path
 
-import numpy as np
-
 from vismem.core.errors import BundleError, VismemError
 from vismem.runtime.bundle import MANIFEST, load_bundle
 from vismem.runtime.records import EventRecord, RunLayout, read_records
@@ -78,7 +76,7 @@ def build_parser(prog: str | None = None) -> argparse.ArgumentParser:
     parser.add_argument(
         "--gcs-port",
         type=NumberRange(int, 1, 65535),
-        default=GCS_PORT,
+        default=None,
         metavar="PORT",
         help=f"--flight: the UDP port on 127.0.0.1 the stand-in relays the vehicle's MAVLink to "
         f"(QGroundControl's, default {GCS_PORT})",
@@ -112,6 +110,11 @@ def main(argv: list[str] | None = None, prog: str | None = None) -> int:
     out_dir: Path = args.out
     if args.flight:
         return flight_demo(args)
+    if args.gcs_port is not None:
+        raise VismemError(
+            "--gcs-port is the --flight stand-in's relay port; without --flight the demo sends to "
+            + DEMO_MAVLINK
+        )
     out_dir.mkdir(parents=True, exist_ok=True)
     bundle = args.bundle or ensure_bundle(out_dir / "bundle")
     source = args.source or str(sample_video("bikes.mp4"))
@@ -198,14 +201,14 @@ class Flight:
         ]
 
 
-def survey_track(meta: dict) -> FlightTrack:
-    """The flight track of a written sequence (its json: camera centres, heading and map scale)."""
+def survey_track(sequence: sequences.Sequence) -> FlightTrack:
+    """The flight track of a constructed sequence: its camera centres, heading and map scale."""
     return flight_track(
-        np.asarray(meta["camera_centres_px"], dtype=np.float64),
-        float(meta["metres_per_pixel"]),
-        float(meta["fps"]),
+        sequence.camera_centres_px,
+        sequence.metres_per_pixel,
+        sequence.fps,
         ALTITUDE_M,
-        heading_deg=np.asarray(meta["heading_deg"], dtype=np.float64),
+        heading_deg=sequence.heading_deg,
     )
 
 
@@ -219,15 +222,15 @@ def fly(
     threshold: float | None = None,
     out=print,
 ) -> Flight:
-    """Write the survey into ``folder/sequence``, learn its hover, fly it with the autopilot
-    stand-in (relaying to udpout:127.0.0.1:``gcs_port``) and report: the run is ``folder/run``.
-    ``paced=False`` flies as fast as the run scores (tests); ``threshold`` is the event
-    threshold (default: the bundle's)."""
+    """Write the survey into ``folder/sequence``, learn its preflight footage, fly it with the
+    autopilot stand-in (relaying to udpout:127.0.0.1:``gcs_port``) and report: the run is
+    ``folder/run``. ``paced=False`` flies as fast as the run scores (tests); ``threshold`` is a
+    fixed event threshold (default: the run's, derived from the preflight calibration)."""
     folder.mkdir(parents=True, exist_ok=True)
     out(f"[2/4] sequence: the aerial survey's first {frames} frames into {folder / 'sequence'}")
-    meta = sequences.write_sequence(folder / "sequence", FLIGHT_SEQUENCE, frames, ground="textures")
-    video, preflight = Path(meta["video"]), Path(meta["preflight"])
-    track = survey_track(meta)
+    written = sequences.write_sequence(folder / "sequence", FLIGHT_SEQUENCE, frames, ground="textures")
+    video, preflight = written.files.video, written.files.preflight
+    track = survey_track(written.sequence)
     state, layout = folder / "state.npz", RunLayout(folder / "run")
     if layout.root.exists():
         shutil.rmtree(layout.root)  # each flight starts clean
@@ -265,8 +268,9 @@ def flight_demo(args: argparse.Namespace) -> int:
     out_dir: Path = args.out
     out_dir.mkdir(parents=True, exist_ok=True)
     bundle = args.bundle or ensure_bundle(out_dir / "bundle", step="[1/4]")
-    flight = fly(bundle, out_dir / "flight", gcs_port=args.gcs_port, threads=args.threads)
-    print_flight(flight, args.gcs_port)
+    gcs_port = GCS_PORT if args.gcs_port is None else args.gcs_port
+    flight = fly(bundle, out_dir / "flight", gcs_port=gcs_port, threads=args.threads)
+    print_flight(flight, gcs_port)
     return flight.outcome.exit_status if flight.outcome.loop.frames else 1
 
 

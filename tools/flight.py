@@ -1,6 +1,6 @@
 """A survey flight's track: where the vehicle was at every frame of a constructed sequence.
 
-The constructed sequences (``tools/sequences.py``) know where their camera looked: the view's
+The constructed sequences (``tools/sequences/``) know where their camera looked: the view's
 centre in map pixels for every frame. Given the map's scale (metres per pixel), a home position
 and the flight's altitude, that is a flight track in WGS84: pixel x grows east, pixel y grows
 south (north up), and the metres east/north of home become degrees by the local flat-earth

@@ -24,7 +24,7 @@ keeping the events that fit.
 """
 
 from vismem.tools.sequences.builders.aerial_survey import SCHEDULE, camera_path
-from vismem.tools.sequences.common import Event, Footage, Sequence, ground_map
+from vismem.tools.sequences.common import Event, Footage, Sequence, SequenceFiles, WrittenSequence, ground_map
 from vismem.tools.sequences.registry import (
     SEQUENCES,
     SequenceSpec,
@@ -44,6 +44,7 @@ __all__ = [
     "Event",
     "Footage",
     "Sequence",
+    "SequenceFiles",
     "SequenceSpec",
     "aerial_survey",
     "altitude_change",
@@ -54,5 +55,6 @@ __all__ = [
     "lighting_change",
     "slow_pan",
     "write_sequence",
+    "WrittenSequence",
     "yaw_orbit",
 ]

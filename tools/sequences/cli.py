@@ -59,11 +59,13 @@ def main(argv: list[str] | None = None, prog: str | None = None) -> int:
     names = list(SEQUENCES) if args.all or not args.name else list(dict.fromkeys(args.name))
     for name in names:
         frames = None if args.frames is None else min(args.frames, SEQUENCES[name].full_frames)
-        meta = write_sequence(
+        written = write_sequence(
             args.out, name, frames, args.ground, args.images, args.seed, args.preflight_frames
         )
+        sequence, files = written.sequence, written.files
         print(
-            f"wrote {meta['video']} ({meta['role']}, {meta['frames']} frames, ground: {meta['ground']}), "
-            f"{meta['preflight']} and {meta['labels']} (labels {meta['label_frames']})"
+            f"wrote {files.video} ({sequence.role}, {len(sequence.frames)} frames, "
+            f"ground: {sequence.ground}), "
+            f"{files.preflight} and {files.labels} (labels {sequence.label_frames})"
         )
     return 0

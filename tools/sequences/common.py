@@ -384,8 +384,26 @@ def _write_video(path: Path, images: list[np.ndarray]) -> None:
     writer.release()
 
 
-def write_files(sequence: Sequence, out_dir: str | os.PathLike, comment: str = "") -> dict:
-    """Write NAME.mp4, NAME.labels.txt, NAME.preflight.mp4 and NAME.json; returns the json's content."""
+@dataclass(frozen=True)
+class SequenceFiles:
+    """Where ``write_files`` wrote a sequence."""
+
+    video: Path
+    labels: Path
+    preflight: Path
+    json: Path
+
+
+@dataclass(frozen=True)
+class WrittenSequence:
+    """A built sequence (the typed record) and the files it was written to."""
+
+    sequence: Sequence
+    files: SequenceFiles
+
+
+def write_files(sequence: Sequence, out_dir: str | os.PathLike, comment: str = "") -> SequenceFiles:
+    """Write NAME.mp4, NAME.labels.txt, NAME.preflight.mp4 and NAME.json; returns their paths."""
     from vismem.tools.labels import write_labels
 
     folder = Path(out_dir)
@@ -425,8 +443,9 @@ def write_files(sequence: Sequence, out_dir: str | os.PathLike, comment: str = "
         "view_scale": np.round(sequence.view_scale, 4).tolist(),
         "metres_per_pixel": sequence.metres_per_pixel,
     }
-    write_atomic(folder / f"{name}.json", (json.dumps(meta, indent=2) + "\n").encode(), what="sequence json")
-    return meta
+    json_path = folder / f"{name}.json"
+    write_atomic(json_path, (json.dumps(meta, indent=2) + "\n").encode(), what="sequence json")
+    return SequenceFiles(video, labels_path, preflight, json_path)
 
 
 Builder = Callable[..., Footage]

@@ -17,7 +17,7 @@ from vismem.tools.sequences.builders import hover_moving as hover_moving_flight
 from vismem.tools.sequences.builders import lighting_change as lighting_change_flight
 from vismem.tools.sequences.builders import slow_pan as slow_pan_flight
 from vismem.tools.sequences.builders import yaw_orbit as yaw_orbit_flight
-from vismem.tools.sequences.common import Builder, Sequence, labels_of, write_files
+from vismem.tools.sequences.common import Builder, Sequence, WrittenSequence, labels_of, write_files
 
 ROLES = ("tune", "held-out")
 
@@ -116,11 +116,11 @@ def write_sequence(
     images: str | os.PathLike | None = None,
     seed: int = 0,
     preflight_frames: int = 100,
-) -> dict:
+) -> WrittenSequence:
     """Build ``name`` and write NAME.mp4, NAME.labels.txt, NAME.preflight.mp4 and NAME.json into
-    ``out_dir``; returns the json's content."""
+    ``out_dir``; returns the sequence and the paths written."""
     sequence = build_sequence(name, frames, ground, images, seed, preflight_frames=preflight_frames)
-    return write_files(sequence, out_dir)
+    return WrittenSequence(sequence, write_files(sequence, out_dir))
 
 
 def _named_builder(name: str):
