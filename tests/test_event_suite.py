@@ -11,6 +11,10 @@ from vismem.core.errors import VismemError
 from vismem.tools import evaluate, event_suite, sequences
 from vismem.tools.cli import main as cli
 
+#: The held-out sequences of the suite, at 120 frames, with their labelled frames.
+HELD_OUT = {"hover_moving": [80], "yaw_orbit": [70]}
+LABELS = {"aerial_survey": [80], **HELD_OUT}
+
 
 @pytest.fixture(scope="module")
 def suite(small_bundle: Path, tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, dict, str]:
@@ -22,10 +26,10 @@ def suite(small_bundle: Path, tmp_path_factory: pytest.TempPathFactory) -> tuple
     for key in ("role", "preflight"):
         legacy.pop(key)
     (folder / "aerial_survey.json").write_text(json.dumps(legacy))
-    held = sequences.write_sequence(
-        folder, "hover_moving", frames=120, ground="textures", preflight_frames=40
-    )
-    assert held["role"] == "held-out" and held["label_frames"] == [80]
+    # Two held-out sequences, so that their mean is not either row.
+    for name, labels in HELD_OUT.items():
+        held = sequences.write_sequence(folder, name, frames=120, ground="textures", preflight_frames=40)
+        assert held.sequence.role == "held-out" and held.sequence.label_frames == labels
     out = root / "out"
     code = cli(
         [
@@ -54,6 +58,9 @@ def test_rows_are_the_per_sequence_metrics(suite) -> None:
         ("hover_moving", "held-out", "top-2 density"),
         ("hover_moving", "held-out", "top-2 density + preflight"),
         ("hover_moving", "held-out", "frame difference"),
+        ("yaw_orbit", "held-out", "top-2 density"),
+        ("yaw_orbit", "held-out", "top-2 density + preflight"),
+        ("yaw_orbit", "held-out", "frame difference"),
     ]
     for row in result["rows"]:
         metrics = json.loads((out / row["sequence"] / "metrics.json").read_text())
@@ -70,7 +77,7 @@ def test_rows_are_the_per_sequence_metrics(suite) -> None:
         )
         assert row["false_per_minute"] == pytest.approx(stream["false_per_minute"], abs=1e-4)
         assert row["median_delay_frames"] == stream["median_delay_frames"]
-        assert metrics["frames"] == 120 and metrics["labels"] == [80]
+        assert metrics["frames"] == 120 and metrics["labels"] == LABELS[row["sequence"]]
     held = json.loads((out / "hover_moving" / "metrics.json").read_text())
     preflight = held["preflight"]["top-2 density + preflight"]
     # 40 frames of footage: the first 32 learned, the last 8 held out for the threshold's calibration.
@@ -79,16 +86,43 @@ def test_rows_are_the_per_sequence_metrics(suite) -> None:
 
 
 def test_held_out_mean_and_notes(suite) -> None:
+    """Each mean row against the mean of the two held-out sequences' rows, by hand."""
     _, result, _ = suite
-    held = [row for row in result["rows"] if row["role"] == "held-out"]
     means = result["held_out_mean"]
-    assert [row["method"] for row in means] == [row["method"] for row in held]
-    for mean, row in zip(means, held):  # one held-out sequence: its mean is itself
-        assert mean["sequences"] == 1 and mean["auc_op"] == row["auc_op"] and mean["found"] == row["found"]
-        assert mean["false_per_minute"] == pytest.approx(row["false_per_minute"])
+    assert [row["method"] for row in means] == [
+        "top-2 density",
+        "top-2 density + preflight",
+        "frame difference",
+    ]
+    for mean in means:
+        hover, yaw = (
+            next(row for row in result["rows"] if row["sequence"] == name and row["method"] == mean["method"])
+            for name in HELD_OUT
+        )
+        assert mean["sequences"] == 2 and (mean["sequence"], mean["role"]) == ("mean", "held-out")
+        for delta in ("1", "2", "3"):
+            assert mean["auc_op"][delta] == pytest.approx((hover["auc_op"][delta] + yaw["auc_op"][delta]) / 2)
+        for key in ("found", "things", "false_per_minute", "events"):
+            assert mean[key] == pytest.approx((hover[key] + yaw[key]) / 2), key
+        delays = [
+            row["median_delay_frames"] for row in (hover, yaw) if row["median_delay_frames"] is not None
+        ]
+        if delays:
+            assert mean["median_delay_frames"] == pytest.approx(sum(delays) / len(delays))
+        else:
+            assert mean["median_delay_frames"] is None
     notes = " ".join(result["notes"])
     assert "aerial_survey: no role" in notes and "aerial_survey: no preflight" in notes
-    assert "hover_moving" not in notes
+    assert "hover_moving" not in notes and "yaw_orbit" not in notes
+
+
+def test_found_cell_of_a_mean_row_has_two_decimals_and_the_share() -> None:
+    row = event_suite.SuiteRow("mean", "held-out", "ours", {}, 7 / 3, 10 / 3, 0.0, None, None, 3.0, 3)
+    assert event_suite.found_cell(row) == "2.33/3.33 (70%)"
+    one = event_suite.SuiteRow("yaw_orbit", "held-out", "ours", {}, 2.0, 3.0, 0.0, None, None, 3.0)
+    assert event_suite.found_cell(one) == "2/3"
+    none = event_suite.SuiteRow("mean", "held-out", "ours", {}, 0.0, 0.0, 0.0, None, None, 0.0, 2)
+    assert event_suite.found_cell(none) == "0.00/0.00"
 
 
 def test_markdown_table_shows_the_same_numbers(suite) -> None:
@@ -110,10 +144,10 @@ def test_markdown_table_shows_the_same_numbers(suite) -> None:
     assert len(body) == len(result["rows"]) + len(result["held_out_mean"])
     for cells, row in zip(body, result["rows"] + result["held_out_mean"]):
         bold = row["role"] == "held-out"
-        assert cells[0].startswith("**") == bold and (row["sequence"] in cells[0] or "mean of 1" in cells[0])
+        assert cells[0].startswith("**") == bold and (row["sequence"] in cells[0] or "mean of 2" in cells[0])
         assert cells[2] == row["method"]
         assert [float(c) for c in cells[3:6]] == [round(row["auc_op"][d], 3) for d in ("1", "2", "3")]
-        assert cells[6] == f"{row['found']:g}/{row['things']:g}"
+        assert cells[6] == event_suite.found_cell(event_suite.SuiteRow(**row))
         assert float(cells[7]) == round(row["false_per_minute"], 2)
         if row["median_delay_frames"] is None:
             assert cells[8] == "-"

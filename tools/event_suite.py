@@ -36,14 +36,14 @@ from vismem.tools.evaluate import (
     matched_baseline_name,
     split_footage,
 )
+from vismem.tools.sequences.registry import ROLES
 
-ROLES = ("tune", "held-out")
 SUITE_DELTAS = (1.0, 2.0, 3.0)
 
 
 @dataclass(frozen=True)
-class SequenceSpec:
-    """One sequence of the suite, from its json."""
+class SuiteSequence:
+    """One sequence of the suite, as its json names it (the registry's roles; any json of that form)."""
 
     name: str
     role: str
@@ -74,7 +74,7 @@ def _located(value: object, key: str, json_path: Path) -> Path:
     raise VismemError(f"{json_path}: {key} {value} not found (nor beside the json)")
 
 
-def read_sequence(json_path: Path) -> SequenceSpec:
+def read_sequence(json_path: Path) -> SuiteSequence:
     """A sequence json (module docstring); missing role -> tune, missing preflight -> none, with notes."""
     try:
         meta = json.loads(Path(json_path).read_text())
@@ -96,7 +96,7 @@ def read_sequence(json_path: Path) -> SequenceSpec:
     else:
         path, preflight_frames = split_footage(str(preflight))
         preflight = _located(path, "preflight", json_path)
-    return SequenceSpec(
+    return SuiteSequence(
         name,
         role,
         meta.get("difficulty"),
@@ -110,7 +110,7 @@ def read_sequence(json_path: Path) -> SequenceSpec:
     )
 
 
-def read_sequences(folder: Path) -> list[SequenceSpec]:
+def read_sequences(folder: Path) -> list[SuiteSequence]:
     """Every DIR/*.json, by name."""
     if not Path(folder).is_dir():
         raise VismemError(f"--sequences {folder}: not a folder")
@@ -140,7 +140,7 @@ class SuiteRow:
     notes: list[str] = field(default_factory=list)
 
 
-def sequence_rows(spec: SequenceSpec, evaluation: VideoEvaluation) -> list[SuiteRow]:
+def sequence_rows(spec: SuiteSequence, evaluation: VideoEvaluation) -> list[SuiteRow]:
     """The suite's rows for one evaluated sequence: each run, then frame difference at the first
     run's event rate."""
     rows = [_row(spec, name, evaluation, name) for name in evaluation.run_names]
@@ -148,7 +148,7 @@ def sequence_rows(spec: SequenceSpec, evaluation: VideoEvaluation) -> list[Suite
     return rows
 
 
-def _row(spec: SequenceSpec, method: str, evaluation: VideoEvaluation, stream_name: str) -> SuiteRow:
+def _row(spec: SuiteSequence, method: str, evaluation: VideoEvaluation, stream_name: str) -> SuiteRow:
     auc = evaluation.evaluation(method).online.auc
     stream = evaluation.stream(stream_name)
     return SuiteRow(
@@ -190,8 +190,17 @@ def held_out_means(rows: list[SuiteRow]) -> list[SuiteRow]:
     return means
 
 
+def found_cell(row: SuiteRow) -> str:
+    """Things found of labelled things: counts on a sequence's row; on a mean row, the means to 2
+    decimals and the share found (mean found / mean things, the share over all held-out things)."""
+    if row.sequence != "mean":
+        return f"{row.found:g}/{row.things:g}"
+    share = f" ({row.found / row.things:.0%})" if row.things else ""
+    return f"{row.found:.2f}/{row.things:.2f}{share}"
+
+
 def _cells(row: SuiteRow) -> list[str]:
-    found = f"{row.found:g}/{row.things:g}"
+    found = found_cell(row)
     delay = (
         "-"
         if row.median_delay_frames is None
@@ -274,7 +283,7 @@ def _text(path: Path | None) -> str | None:
     return None if path is None else str(path)
 
 
-def _sequence_args(args: argparse.Namespace, spec: SequenceSpec) -> argparse.Namespace:
+def _sequence_args(args: argparse.Namespace, spec: SuiteSequence) -> argparse.Namespace:
     """The eval flags for one sequence: its video, labels, preflight and output folder."""
     one = copy.copy(args)
     one.source, one.labels = str(spec.video), spec.labels
