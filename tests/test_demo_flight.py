@@ -266,3 +266,72 @@ def test_the_sequence_written_is_the_survey(flight) -> None:
 def test_flight_refuses_a_source_in_one_line(tmp_path) -> None:
     with pytest.raises(VismemError, match="--flight flies its own"):
         demo.main(["--flight", "--out", str(tmp_path), "--source", "x.mp4", "--bundle", str(tmp_path)])
+
+
+def test_gcs_port_without_flight_is_refused_in_one_line(tmp_path, capsys) -> None:
+    from vismem.tools.cli import main as cli_main
+
+    assert cli_main(["demo", "--out", str(tmp_path), "--gcs-port", "14560", "--bundle", str(tmp_path)]) == 2
+    lines = capsys.readouterr().err.strip().splitlines()
+    assert len(lines) == 1 and "--gcs-port" in lines[0] and "--flight" in lines[0], lines
+    assert not any(tmp_path.iterdir())  # refused before any work
+
+
+def _short_track():
+    centres = np.stack([np.linspace(200, 220, 20), np.full(20, 150.0)], axis=1)
+    return flight_track(centres, 0.2, 10.0, 50.0)
+
+
+def test_a_standin_whose_gcs_link_fails_closes_its_companion_socket(monkeypatch) -> None:
+    from vismem.tools.autopilot_standin import AutopilotStandIn
+
+    opened = []
+    connect = AutopilotStandIn._connect
+
+    def recording(self, url: str):
+        conn = connect(self, url)
+        opened.append(conn)
+        return conn
+
+    monkeypatch.setattr(AutopilotStandIn, "_connect", recording)
+    with pytest.raises(VismemError, match="cannot open udpout:127.0.0.1:notaport"):
+        AutopilotStandIn(_short_track(), "udpout:127.0.0.1:notaport")
+    (companion,) = opened
+    assert companion.port.fileno() == -1  # the companion's socket was closed, not leaked
+
+
+def test_close_unblocks_a_stuck_thread_and_says_when_it_does_not_stop(caplog) -> None:
+    from vismem.tools.autopilot_standin import AutopilotStandIn
+
+    standin = AutopilotStandIn(_short_track(), None)
+    sockets = [conn.port for conn in standin.links]
+    with standin:  # a normal flight: the thread stops and the sockets close
+        assert standin.wait_for_companion(0.05) is False
+    assert not standin._thread.is_alive() and all(sock.fileno() == -1 for sock in sockets)
+
+    # A thread stuck in a receive: closing its socket ends it, with no traceback.
+    stuck = AutopilotStandIn(_short_track(), None)
+    errors = []
+    stuck_socket = stuck._companion.port
+
+    def blocked_receive() -> None:
+        try:
+            stuck_socket.settimeout(None)
+            stuck_socket.recv(1)  # blocks until the socket is closed
+        except OSError as error:
+            errors.append(error)
+
+    stuck._run = blocked_receive
+    stuck.start()
+    assert stuck.close(timeout=0.2) is True and not stuck._thread.is_alive()
+    # A thread that ignores everything: close says so in one warning, after closing the sockets.
+    release = threading.Event()
+    ignoring = AutopilotStandIn(_short_track(), None)
+    ignoring._run = lambda: release.wait(5)
+    ignoring.start()
+    with caplog.at_level("WARNING", logger="vismem.tools.autopilot_standin"):
+        assert ignoring.close(timeout=0.05) is False
+    assert ignoring._companion.port.fileno() == -1
+    assert ["did not stop" in record.getMessage() for record in caplog.records] == [True]
+    release.set()
+    ignoring._thread.join(1)

@@ -32,8 +32,10 @@ Nothing in ``runtime/`` knows about any of this: it hears an autopilot and gets 
 
 from __future__ import annotations
 
+import logging
 import math
 import select
+import socket
 import threading
 import time
 from collections import Counter
@@ -45,6 +47,8 @@ from vismem.core.sources import Frame, FrameSource, VideoFileSource
 from vismem.runtime.mavlink.transport import mavlink, mavutil
 from vismem.tools.flight import FlightTrack
 
+log = logging.getLogger(__name__)
+
 __all__ = ["AutopilotStandIn", "SurveyCamera", "GCS_PORT"]
 
 #: QGroundControl's (and MAVProxy's) default UDP port: where the stand-in relays everything.
@@ -54,6 +58,18 @@ COPTER_AUTO_MODE = 3  # ArduCopter's custom_mode for AUTO: flying a mission
 #: From a frame's exposure to the frame reaching the computer (a USB or CSI camera: tens of ms).
 #: The position of the exposure reaches the component's receiver thread meanwhile.
 CAMERA_LATENCY_S = 0.02
+
+
+def _close_link(conn: Any) -> None:
+    """Close a link; its socket shut down first, which (unlike close alone) wakes a thread blocked in
+    a receive on it."""
+    sock = getattr(conn, "port", None)
+    if isinstance(sock, socket.socket):
+        try:
+            sock.shutdown(socket.SHUT_RDWR)
+        except OSError:
+            pass  # an unconnected UDP socket says ENOTCONN, and is shut down all the same
+    conn.close()
 
 
 class AutopilotStandIn:
@@ -82,7 +98,11 @@ class AutopilotStandIn:
         port = self._companion.port.getsockname()[1]
         self.companion_url = f"udpout:127.0.0.1:{port}"
         self.gcs_url = gcs_url
-        self._gcs = self._connect(gcs_url) if gcs_url else None
+        try:
+            self._gcs = self._connect(gcs_url) if gcs_url else None
+        except BaseException:
+            self._companion.close()  # no half-opened stand-in keeps its companion port
+            raise
         self._lock = threading.Lock()  # one sender at a time: the camera's capture and this thread
         self._frame = 0  # the frame the vehicle is at
         self._next_fix_t: float | None = None  # flight time of the next fix due at a capture
@@ -113,12 +133,28 @@ class AutopilotStandIn:
         self._thread.start()
         return self
 
-    def close(self, timeout: float = 2.0) -> None:
+    def close(self, timeout: float = 2.0) -> bool:
+        """Stop the thread and close the links; whether the thread stopped (a warning if not).
+
+        The thread sees the stop between two polls (20 ms); one still running after ``timeout``
+        (stuck in a send or a receive) is unblocked by closing its sockets, then given
+        ``timeout`` again: a closed link ends its loop, never with a traceback.
+        """
         self._stop.set()
-        if self._thread is not None:
-            self._thread.join(timeout)
+        thread = self._thread
+        if thread is not None:
+            thread.join(timeout)
         for conn in self.links:
-            conn.close()
+            _close_link(conn)
+        if thread is None or not thread.is_alive():
+            return True
+        thread.join(timeout)
+        if thread.is_alive():
+            log.warning(
+                "autopilot stand-in: its thread did not stop within %.1f s of closing its links", 2 * timeout
+            )
+            return False
+        return True
 
     def __enter__(self) -> AutopilotStandIn:
         return self.start()
@@ -147,6 +183,13 @@ class AutopilotStandIn:
     # ------------------------------------------------------------------ the thread
 
     def _run(self) -> None:
+        try:
+            self._loop()
+        except (OSError, ValueError):
+            if not self._stop.is_set():
+                raise  # a link failing while flying is a real error; once closing, the expected end
+
+    def _loop(self) -> None:
         next_heartbeat = next_time = 0.0
         while not self._stop.is_set():
             now = time.monotonic()
