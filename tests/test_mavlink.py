@@ -547,7 +547,9 @@ def test_link_loss_never_pauses_scoring_and_stale_positions_are_not_used(
     rows = recorder.rows
     assert len(rows) == 240
     gaps = np.diff([row["clock"] for row in rows])
-    assert gaps.max() < 0.25, f"scoring paused for {gaps.max():.3f} s"  # frames come every 0.05 s
+    # Frames come every 0.05 s; a loop that waited on the dead link would pause for at least the
+    # 1.5 s heartbeat gap. 0.5 s (the flood test's bound) leaves room for a loaded 2-core machine.
+    assert gaps.max() < 0.5, f"scoring paused for {gaps.max():.3f} s"
     # An idle machine may clock down between frames, so compare with the latency of the same paced
     # frames without MAVLink as well as with the link's healthy phase, whichever is higher.
     reference = max(
