@@ -326,8 +326,8 @@ def test_component_speaks_the_protocols_to_a_ground_station(
         echo = gcs.wait(lambda m: ours(m, "PARAM_VALUE") and m.param_id == "INT_WRITE_RATE", 3)
         assert echo is not None and echo.param_value == 2.5 and loop.memory.writing_rate == 2.5
         gcs.mav.param_set_send(
-            7, COMPONENT_ID, b"INT_THRESHOLD", 7.0, mavlink.MAV_PARAM_TYPE_REAL32
-        )  # out of range
+            7, COMPONENT_ID, b"INT_THRESHOLD", 7000.0, mavlink.MAV_PARAM_TYPE_REAL32
+        )  # out of range (0 to 1000)
         echo = gcs.wait(lambda m: ours(m, "PARAM_VALUE") and m.param_id == "INT_THRESHOLD", 3)
         assert (
             echo is not None and echo.param_value == pytest.approx(0.35) and loop.detector.threshold == 0.35
