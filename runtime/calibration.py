@@ -224,13 +224,15 @@ class RunningDistribution:
             return self._sorted[middle]
         return 0.5 * (self._sorted[middle - 1] + self._sorted[middle])
 
-    def mad(self) -> float:
-        median = self.median()
-        return float(np.median(np.abs(np.asarray(self._sorted) - median)))
+    def mad(self, median: float | None = None) -> float:
+        """The median absolute deviation about ``median`` (the window's, unless given)."""
+        centre = self.median() if median is None else median
+        return float(np.median(np.abs(np.asarray(self._sorted) - centre)))
 
     def threshold(self, k: float) -> float:
         """median + k * MAD of the window (``robust_threshold``)."""
-        return robust_threshold(self.median(), self.mad(), k)
+        median = self.median()
+        return robust_threshold(median, self.mad(median), k)
 
     def clear(self) -> None:
         self._recent.clear()

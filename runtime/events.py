@@ -35,6 +35,7 @@ from vismem.runtime.calibration import (
     Distribution,
     RunningDistribution,
     ScoreCalibration,
+    robust_threshold,
 )
 
 __all__ = [
@@ -828,7 +829,10 @@ class EventDetector:
         if self._explicit is not None:
             baseline = reference.median if reference else (past.median() if len(past) else self._explicit)
             return self._explicit, baseline
-        online = (past.threshold(self._k), past.median()) if len(past) >= self.warmup else None
+        online = None
+        if len(past) >= self.warmup:
+            median = past.median()
+            online = (robust_threshold(median, past.mad(median), self._k), median)
         if reference is not None:
             calibrated = (reference.threshold(self._k), reference.median)
             return max(calibrated, online) if online is not None else calibrated

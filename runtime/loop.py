@@ -91,6 +91,7 @@ class FrameResult:
     score_map: np.ndarray = field(repr=False)  # (h, w): the per-cell novelty the score summarises
     image_path: Path | None = None  # the saved event frame
     geotag: Geotag | None = None  # where the vehicle was, if a fresh position was known
+    threshold: float | None = None  # what the level was held to (None: warming up, or the rank policy)
 
     @property
     def event(self) -> bool:
@@ -355,6 +356,7 @@ class OnlineLoop:
             feature[0],
             read.score_map,
             geotag=geotag,
+            threshold=decision.threshold,
         )
         if decision.event:
             self.events += 1
@@ -510,8 +512,7 @@ class OnlineLoop:
             except VismemError as error:
                 health.failed(str(error), lost=1)
                 return
-        threshold = self.detector.threshold
-        self._video.write(result.frame.image, result.level, threshold, result.event)
+        self._video.write(result.frame.image, result.level, result.threshold, result.event)
         health.succeeded()
 
     # ------------------------------------------------------------------ a whole source

@@ -71,7 +71,6 @@ from vismem.core.errors import VismemError
 from vismem.core.files import write_atomic
 from vismem.core.sources import DEFAULT_FPS, Frame, open_source
 from vismem.runtime.bundle import Bundle, load_bundle
-from vismem.runtime.calibration import ScoreCalibration
 from vismem.runtime.engine import MemoryEngine
 from vismem.runtime.learning import (
     DEFAULT_HOLDOUT,
@@ -102,7 +101,7 @@ from vismem.tools.event_metrics import (
 )
 from vismem.tools.labels import read_labels
 from vismem.tools.plotting import pyplot
-from vismem.tools.run import add_detector_arguments, detector_options
+from vismem.tools.run import add_detector_arguments, detector_options, state_calibration
 
 DEFAULT_OUT = Path("runs/eval")
 FRAME_DIFFERENCE = "frame difference"  # the naive baseline's name in every table
@@ -222,7 +221,7 @@ class _BundleRun:
         if args.state:
             learned = load_state(args.state)
             self.bundle.check_state(learned, args.state)
-        calibration = ScoreCalibration.from_extra(learned.extra) if learned is not None else None
+        calibration = state_calibration(learned, out) if learned is not None else None
         options = detector_options(args, LoopOptions(calibration=calibration))
         memory = MemoryEngine(self.bundle, learned or initial, args.provider, args.threads)
         self.loop = OnlineLoop(self.bundle, memory, options, args.provider, args.threads)
