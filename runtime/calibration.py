@@ -9,11 +9,13 @@ read back by ``vismem run``. The run's threshold is then
 
     threshold = median + k * MAD
 
-of the held-out frames' event signal (MAD: the median absolute deviation from the median,
-unscaled), which is scale-free across score modes and scenes. The same rule over the recent
-history (:class:`RunningDistribution`: the last ``history`` signal values before the frame)
-raises it where the flight scores more spread than the preflight did, and is the whole rule
-without a calibration (``runtime.events.EventDetector``). ``k`` is :data:`DEFAULT_K`, chosen by
+of the event signal (MAD: the median absolute deviation from the median, unscaled), which is
+scale-free across score modes and scenes. By default the values are the held-out frames' signal
+pooled with the recent history (:class:`RunningDistribution`: the last ``history`` signal values
+before the frame, with the held-out ones as its fixed ``reference``): 20 held-out frames alone give
+a noisy MAD, and the flight's own spread counts as soon as it is seen. Without a calibration the
+recent history is the whole rule (``runtime.events.EventDetector``, which also keeps the former
+rule, the calibration's threshold raised by the history's). ``k`` is :data:`DEFAULT_K`, chosen by
 measurement on labelled sequences (``python -m vismem.tools.event_sweep``).
 """
 
@@ -45,7 +47,7 @@ __all__ = [
 #: Where the calibration lives in a memory state's ``extra`` metadata.
 CALIBRATION_KEY = "calibration"
 #: The multiple of the MAD above the median that a frame's signal must reach to be an event.
-DEFAULT_K = 6.0
+DEFAULT_K = 7.0
 #: Smallest MAD the rule uses, relative to max(1, |median|): a flat history (a still test pattern)
 #: must not put the threshold on the median itself, where every frame would fire.
 MAD_FLOOR = 1e-6
@@ -181,18 +183,40 @@ class ScoreCalibration:
 
 
 class RunningDistribution:
-    """Median and MAD of the last ``window`` values, online (the rule without a calibration).
+    """Median and MAD of the last ``window`` values, online, pooled with a fixed ``reference``
+    (the held-out preflight frames' signal; none: the rule without a calibration).
 
-    A sorted copy of the window gives the median in O(1) after an O(window) insertion; the MAD,
-    asked for once per frame, costs one O(window) pass - microseconds for a window of a few hundred.
+    A sorted copy of the values gives the median in O(1) after an O(n) insertion; the MAD, asked
+    for once per frame, costs one O(n) pass - microseconds for a few hundred values. ``len`` counts
+    the recent values only (the warm-up counts flight frames).
     """
 
-    def __init__(self, window: int) -> None:
+    def __init__(self, window: int, reference: Iterable[float] = ()) -> None:
         if isinstance(window, bool) or not isinstance(window, int) or window < 1:
             raise ValueError(f"history must be a whole number of frames >= 1, got {window!r}")
         self._window = window
         self._recent: deque[float] = deque()
         self._sorted: list[float] = []
+        self._reference: tuple[float, ...] = ()
+        self.reference = reference
+
+    @property
+    def reference(self) -> tuple[float, ...]:
+        """The fixed values pooled with the window (they never drop out)."""
+        return self._reference
+
+    @reference.setter
+    def reference(self, values: Iterable[float]) -> None:
+        values = tuple(float(v) for v in values)
+        if not all(math.isfinite(v) for v in values):
+            raise ValueError("reference values must be finite")
+        self._reference = values
+        self._sorted = sorted(values + tuple(self._recent))
+
+    @property
+    def size(self) -> int:
+        """How many values the median and MAD are taken over (reference and window)."""
+        return len(self._sorted)
 
     @property
     def window(self) -> int:
@@ -216,7 +240,8 @@ class RunningDistribution:
             self._drop_oldest()
 
     def median(self) -> float:
-        """The median of the window (the mean of the two middle values for an even count)."""
+        """The median of the reference and the window (the mean of the two middle values for an
+        even count)."""
         if not self._sorted:
             raise ValueError("no values yet")
         middle = len(self._sorted) // 2
@@ -225,18 +250,20 @@ class RunningDistribution:
         return 0.5 * (self._sorted[middle - 1] + self._sorted[middle])
 
     def mad(self, median: float | None = None) -> float:
-        """The median absolute deviation about ``median`` (the window's, unless given)."""
+        """The median absolute deviation about ``median`` (this distribution's, unless given)."""
         centre = self.median() if median is None else median
         return float(np.median(np.abs(np.asarray(self._sorted) - centre)))
 
     def threshold(self, k: float) -> float:
-        """median + k * MAD of the window (``robust_threshold``)."""
+        """median + k * MAD of the reference and the window (``robust_threshold``)."""
         median = self.median()
         return robust_threshold(median, self.mad(median), k)
 
     def clear(self) -> None:
+        """Forget the window and the reference."""
         self._recent.clear()
         self._sorted.clear()
+        self._reference = ()
 
     def _drop_oldest(self) -> None:
         old = self._recent.popleft()

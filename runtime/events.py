@@ -47,6 +47,8 @@ __all__ = [
     "SIGNAL_KINDS",
     "EventSignal",
     "EventDetector",
+    "THRESHOLD_RULES",
+    "DEFAULT_THRESHOLD_RULE",
     "Decision",
     "DetectorParam",
     "DETECTOR_PARAMS",
@@ -556,6 +558,16 @@ DEFAULT_REARM = 0.5
 REARM_OFF = -1.0
 #: The largest threshold one may fix (--threshold, INT_THRESHOLD), for every signal kind.
 THRESHOLD_MAX = 1000.0
+#: How a preflight calibration and the recent history make the derived threshold (--threshold-rule);
+#: without a calibration both are the recent history's median + k x MAD after the warm-up.
+THRESHOLD_RULES = {
+    "pooled": "median + k x MAD of the held-out preflight frames' signal and the last history "
+    "frames' together",
+    "raise": "median + k x MAD of the held-out preflight frames' signal, raised to the same rule over the "
+    "last history frames where that is higher",
+}
+#: The rule the loop uses unless told otherwise (docs/results.md: chosen on the tune sequences).
+DEFAULT_THRESHOLD_RULE = "pooled"
 
 
 class EventSignal:
@@ -714,11 +726,15 @@ class EventDetector:
 
     With a :class:`ThresholdPolicy` the threshold is an explicit value if one was given
     (``threshold = ...``: ``--threshold``, INT_THRESHOLD, a restored parameter). Otherwise it is
-    median + k x MAD: of the event signal of the held-out preflight frames (a
-    :class:`ScoreCalibration`, replayed through this signal if it recorded another one), raised to
-    the same rule over the signal of the last ``history`` frames before this one once ``warmup``
-    frames were seen (a preflight hover scores calmer than a survey: the flight's own spread
-    counts too); without a calibration the online rule alone, and no event before ``warmup``.
+    median + k x MAD of the event signal (:data:`THRESHOLD_RULES`). With a
+    :class:`ScoreCalibration` (replayed through this signal if it recorded another one) and the
+    ``pooled`` rule, of the held-out preflight frames' signal and that of the last ``history``
+    frames before this one, taken together: the calibration alone at the first frame, the
+    flight's own spread more and more (a preflight hover scores calmer than a survey), and more
+    values than the few held-out frames give a steadier MAD. The ``raise`` rule takes the
+    calibration's threshold, raised to the history's once ``warmup`` frames were seen (also what
+    ``pooled`` does with a calibration that kept no scores). Without a calibration, the history's
+    alone, and no event before ``warmup``.
     Setting ``k`` drops an explicit threshold (the rule derives it again). Hysteresis: after an
     event the policy re-arms only once the signal falls below median + rearm x (threshold -
     median) (``rearm`` None: no hysteresis). A :class:`RankPolicy` gets the signal as it is.
@@ -735,7 +751,11 @@ class EventDetector:
         calibration: ScoreCalibration | None = None,
         history: int = DEFAULT_HISTORY,
         warmup: int = DEFAULT_WARMUP,
+        rule: str = DEFAULT_THRESHOLD_RULE,
     ) -> None:
+        if rule not in THRESHOLD_RULES:
+            raise ValueError(f"threshold rule must be one of {', '.join(THRESHOLD_RULES)}, got {rule!r}")
+        self._rule = rule
         self.policy = policy
         self.signal = signal or EventSignal()
         self.k = k
@@ -749,6 +769,10 @@ class EventDetector:
             )
         self.calibration = calibration
         self._reference = self._reference_of(calibration)
+        self._pooled = False  # whether the history holds the calibration's values (``pooled``)
+        if rule == "pooled" and self._reference is not None and calibration.scores:
+            self._past.reference = self.signal.replay(calibration.scores)
+            self._pooled = True
         self._explicit: float | None = None
         self.threshold_origin = ""
         if threshold is not None:
@@ -765,6 +789,11 @@ class EventDetector:
         return Distribution.of(self.signal.replay(calibration.scores))
 
     # -- parameters ------------------------------------------------------------------------
+    @property
+    def rule(self) -> str:
+        """How a calibration and the history make the threshold (:data:`THRESHOLD_RULES`; fixed)."""
+        return self._rule
+
     @property
     def uses_threshold(self) -> bool:
         return isinstance(self.policy, ThresholdPolicy)
@@ -829,6 +858,9 @@ class EventDetector:
         if self._explicit is not None:
             baseline = reference.median if reference else (past.median() if len(past) else self._explicit)
             return self._explicit, baseline
+        if self._pooled:
+            median = past.median()
+            return robust_threshold(median, past.mad(median), self._k), median
         online = None
         if len(past) >= self.warmup:
             median = past.median()
@@ -866,6 +898,7 @@ class EventDetector:
         self._past.clear()
         self.calibration = None
         self._reference = None
+        self._pooled = False
         self.policy.reset()
 
     def describe(self) -> str:
@@ -876,6 +909,15 @@ class EventDetector:
         source = self.threshold_source
         if source == "explicit":
             return f"threshold {self._explicit:.4g} on {signal} ({self.threshold_origin})"
+        if source == "calibration" and self._pooled:
+            median = self._past.median()
+            mad = self._past.mad(median)
+            threshold = robust_threshold(median, mad, self._k)
+            return (
+                f"threshold {threshold:.4g} = median {median:.4g} + {self._k:g} x "
+                f"MAD {mad:.4g} of {signal} over {self._reference.frames} held-out preflight frames, pooled "
+                f"with the last {self._past.window} frames as they come"
+            )
         if source == "calibration":
             ref = self._reference
             return (
@@ -890,4 +932,7 @@ class EventDetector:
         )
 
     def __repr__(self) -> str:
-        return f"EventDetector({self.signal.name}, {self.policy!r}, k={self._k:g}, rearm={self._rearm})"
+        return (
+            f"EventDetector({self.signal.name}, {self.policy!r}, k={self._k:g}, rearm={self._rearm}, "
+            f"rule={self.rule})"
+        )

@@ -45,6 +45,7 @@ from vismem.runtime.events import (
     DEFAULT_REARM,
     DEFAULT_SIGNAL,
     DEFAULT_SIGNAL_FRAMES,
+    DEFAULT_THRESHOLD_RULE,
     DEFAULT_WARMUP,
     EventDetector,
     EventPolicy,
@@ -116,6 +117,7 @@ class LoopOptions:
     threshold_k: float = DEFAULT_K
     rearm: float | None = DEFAULT_REARM  # hysteresis (None: none)
     history_frames: int = DEFAULT_HISTORY  # the online threshold's (and the z-score's) history
+    threshold_rule: str = DEFAULT_THRESHOLD_RULE  # how calibration and history combine (THRESHOLD_RULES)
     warmup_frames: int = DEFAULT_WARMUP  # no events before this many frames without a calibration
     calibration: ScoreCalibration | None = None  # from the state ('vismem learn'); its mode must match
     min_gap_s: float = 1.0
@@ -251,6 +253,7 @@ def build_detector(options: LoopOptions, score_mode: str) -> EventDetector:
         calibration=calibration,
         history=options.history_frames,
         warmup=options.warmup_frames,
+        rule=options.threshold_rule,
     )
 
 

@@ -111,6 +111,16 @@ def test_held_out_mean_and_notes(suite) -> None:
             assert mean["median_delay_frames"] == pytest.approx(sum(delays) / len(delays))
         else:
             assert mean["median_delay_frames"] is None
+    # the one tune sequence (aerial_survey, counted as tune): its means are its own rows
+    tune_rows = [row for row in result["rows"] if row["role"] == "tune"]
+    assert [row["method"] for row in result["tune_mean"]] == [row["method"] for row in tune_rows]
+    for mean, row in zip(result["tune_mean"], tune_rows):
+        assert (mean["sequence"], mean["role"], mean["sequences"]) == ("mean", "tune", 1)
+        assert (mean["found"], mean["things"], mean["false_per_minute"]) == (
+            row["found"],
+            row["things"],
+            row["false_per_minute"],
+        )
     notes = " ".join(result["notes"])
     assert "aerial_survey: no role" in notes and "aerial_survey: no preflight" in notes
     assert "hover_moving" not in notes and "yaw_orbit" not in notes
@@ -141,10 +151,12 @@ def test_markdown_table_shows_the_same_numbers(suite) -> None:
         "median delay",
     ]
     body = [[cell.strip() for cell in line.strip("|").split("|")] for line in lines[1:]]
-    assert len(body) == len(result["rows"]) + len(result["held_out_mean"])
-    for cells, row in zip(body, result["rows"] + result["held_out_mean"]):
+    means = result["tune_mean"] + result["held_out_mean"]
+    assert len(body) == len(result["rows"]) + len(means)
+    for cells, row in zip(body, result["rows"] + means):
         bold = row["role"] == "held-out"
-        assert cells[0].startswith("**") == bold and (row["sequence"] in cells[0] or "mean of 2" in cells[0])
+        mean_name = f"mean of {row['sequences']} {row['role']}"
+        assert cells[0].startswith("**") == bold and (row["sequence"] in cells[0] or mean_name in cells[0])
         assert cells[2] == row["method"]
         assert [float(c) for c in cells[3:6]] == [round(row["auc_op"][d], 3) for d in ("1", "2", "3")]
         assert cells[6] == event_suite.found_cell(event_suite.SuiteRow(**row))

@@ -46,6 +46,8 @@ def test_the_pass_calibrates_caches_and_replays_the_same_rows(small_bundle, labe
     # preflight_learning's split: 30 frames, the last 6 held out for the calibration
     assert scored.calibration is not None and scored.calibration.frames == 6
     assert "calibration: 6 held-out frames" in capsys.readouterr().out
+    # with a calibration, each threshold rule is a candidate mode
+    assert {row["mode"] for row in first["rows"]} == {"bundle", "pooled", "raise", "adaptive"}
     # Every row's counts are the event-stream rule's over its own replayed events.
     fps = 1.0 / event_sweep.frame_step(scored.times)
     for row in first["rows"]:

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 
@@ -357,6 +359,24 @@ def test_running_distribution_matches_numpy() -> None:
         assert running.mad() == pytest.approx(np.median(np.abs(window - np.median(window))), abs=1e-15)
 
 
+def test_running_distribution_pools_a_fixed_reference_with_its_window() -> None:
+    rng = np.random.default_rng(2)
+    reference, values = rng.random(20), rng.random(300)
+    running = RunningDistribution(50, reference)
+    assert len(running) == 0 and running.size == 20
+    assert running.median() == pytest.approx(np.median(reference), abs=1e-15)
+    for i, value in enumerate(values):
+        running.add(value)
+        pooled = np.concatenate([reference, values[max(0, i - 49) : i + 1]])
+        assert len(running) == min(i + 1, 50) and running.size == pooled.size
+        assert running.median() == pytest.approx(np.median(pooled), abs=1e-15)
+        assert running.mad() == pytest.approx(np.median(np.abs(pooled - np.median(pooled))), abs=1e-15)
+    running.clear()
+    assert running.size == 0 and running.reference == ()
+    with pytest.raises(ValueError, match="finite"):
+        RunningDistribution(5, [0.1, float("nan")])
+
+
 def test_a_spike_fires_on_its_frame_not_later() -> None:
     scores = _quiet(60)
     scores[40] = 0.6
@@ -442,16 +462,54 @@ def test_online_adaptation_without_calibration() -> None:
     assert _detect(flat, [0.2] * 50)[0] == []
 
 
-def test_the_online_rule_raises_a_calm_calibration() -> None:
+def test_the_raise_rule_raises_a_calm_calibration() -> None:
     calm = _quiet(40, spread=0.001)
     calibration = ScoreCalibration.of("top_k_density", "score", calm, calm)
     flight = _quiet(200, seed=4, spread=0.05)
-    detector = EventDetector(ThresholdPolicy(0.0), EventSignal("score"), k=6.0, calibration=calibration)
+    detector = EventDetector(
+        ThresholdPolicy(0.0), EventSignal("score"), k=6.0, calibration=calibration, rule="raise"
+    )
     _detect(detector, flight)
     past = np.asarray(flight[-100:])
     online = np.median(past) + 6 * np.median(np.abs(past - np.median(past)))
     assert detector.threshold == pytest.approx(max(online, calibration.signal_distribution.threshold(6.0)))
     assert detector.threshold > calibration.signal_distribution.threshold(6.0)
+
+
+def _robust(values: np.ndarray, k: float) -> float:
+    """The float64 oracle of the threshold rule: median + k MAD."""
+    median = np.median(values)
+    return float(median + k * np.median(np.abs(values - median)))
+
+
+def test_the_pooled_rule_is_median_plus_k_mad_of_held_out_and_history_together() -> None:
+    held_out = _quiet(20, seed=3, spread=0.02)
+    calibration = ScoreCalibration.of("top_k_density", "rise", held_out, EventSignal("rise").replay(held_out))
+    flight = _quiet(30, seed=4, spread=0.02) + [0.9] + _quiet(150, seed=6, spread=0.02)
+    detector = EventDetector(ThresholdPolicy(0.0), EventSignal("rise"), k=7.0, calibration=calibration)
+    assert detector.rule == "pooled" and detector.threshold_source == "calibration"
+    reference = np.diff(np.asarray(held_out, dtype=np.float64), prepend=held_out[0])
+    assert detector.threshold == pytest.approx(_robust(reference, 7.0), rel=1e-12)  # frame 0: held-out only
+    levels = np.asarray(EventSignal("rise").replay(flight))
+    for index, score in enumerate(flight):
+        decision = detector.update(index, index / 10, score)
+        seen = levels[max(0, index - 100) : index]  # the frames before this one, at most 100
+        assert decision.threshold == pytest.approx(_robust(np.concatenate([reference, seen]), 7.0), rel=1e-12)
+        assert decision.event == (index == 30)
+    assert "pooled with the last 100 frames" in detector.describe()
+
+
+def test_the_pooled_rule_without_kept_scores_is_the_raise_rule() -> None:
+    calm = _quiet(40, spread=0.001)
+    distribution_only = replace(ScoreCalibration.of("top_k_density", "score", calm, calm), scores=())
+    flight = _quiet(200, seed=4, spread=0.05)
+    pooled = EventDetector(ThresholdPolicy(0.0), EventSignal("score"), calibration=distribution_only)
+    raised = EventDetector(
+        ThresholdPolicy(0.0), EventSignal("score"), calibration=distribution_only, rule="raise"
+    )
+    assert _detect(pooled, flight) == _detect(raised, flight) and pooled.threshold == raised.threshold
+    with pytest.raises(ValueError, match="threshold rule must be one of pooled, raise"):
+        EventDetector(ThresholdPolicy(0.0), rule="max")
 
 
 def test_explicit_threshold_and_k_and_rearm_live() -> None:

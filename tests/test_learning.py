@@ -383,7 +383,7 @@ def test_learn_calibrates_on_held_out_frames_and_the_run_derives_its_threshold(
     assert cli_main([*run_args, "--max-frames", "41", "--log", str(log), "--quiet"]) == 0
     printed = capsys.readouterr().out
     assert f"threshold {want:.4g} = median {np.median(rises):.4g} + {DEFAULT_K:g} x MAD" in printed
-    assert "from 6 held-out preflight frames" in printed
+    assert "over 6 held-out preflight frames, pooled with the last 100 frames" in printed
     events = [record.frame for record in read_records(log).frames if record.event]
     assert 0 not in events and 30 in events
     # the checkpoints keep the calibration, and no derived threshold is saved as a fixed one
@@ -439,7 +439,7 @@ def test_a_run_without_calibration_adapts_online(small_bundle, video, tmp_path, 
     log = tmp_path / "frames.jsonl"
     args = ["run", "--bundle", str(small_bundle), "--source", str(video), "--max-frames", "41"]
     assert cli_main([*args, "--log", str(log), "--quiet"]) == 0
-    assert "threshold adaptive: median + 6 x MAD" in capsys.readouterr().out
+    assert f"threshold adaptive: median + {DEFAULT_K:g} x MAD" in capsys.readouterr().out
     frames = read_records(log).frames
     assert not any(record.event for record in frames[:DEFAULT_WARMUP])
     assert any(record.event for record in frames)

@@ -504,6 +504,7 @@ def _event_stream_json(
                 "signal": run.loop.detector.signal.name,
                 "threshold_source": run.loop.detector.threshold_source,
                 "k": run.loop.detector.k,
+                "rule": run.loop.detector.rule,
                 "rearm": run.loop.detector.rearm,
                 **run.loop.detector.policy.params(),
                 # the detector's own (the policy's is only the last frame's copy; None: rank policy
@@ -583,6 +584,7 @@ def _settings(args: argparse.Namespace) -> dict:
         "event_signal": args.event_signal,
         "threshold": args.threshold,
         "threshold_k": args.threshold_k,
+        "threshold_rule": args.threshold_rule,
         "rearm": args.rearm,
         "min_gap_s": args.min_gap,
         "budget_per_minute": args.budget,

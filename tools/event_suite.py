@@ -14,7 +14,8 @@ every other flag as given (``--learn-frames``, ``--threshold``, ``--smooth``, ``
 method (``ours``, ``ours + preflight``, ``frame difference``: AUC-OP at delta 1, 2, 3, labelled
 things found within ``--within`` frames, false events per minute, the median delay; frame
 difference's event columns at the first run's event rate) with held-out sequences marked, and
-the mean over the held-out rows per method - and ``OUT/suite.json`` with the same numbers.
+per method the mean over the tune rows (what settings are chosen on) and over the held-out rows
+(what they are reported on) - and ``OUT/suite.json`` with the same numbers.
 """
 
 from __future__ import annotations
@@ -124,7 +125,7 @@ def read_sequences(folder: Path) -> list[SuiteSequence]:
 
 @dataclass
 class SuiteRow:
-    """One method on one sequence (or, with ``sequence`` "mean", over the held-out sequences)."""
+    """One method on one sequence (or, with ``sequence`` "mean", over the sequences of its role)."""
 
     sequence: str
     role: str
@@ -165,9 +166,10 @@ def _row(spec: SuiteSequence, method: str, evaluation: VideoEvaluation, stream_n
     )
 
 
-def held_out_means(rows: list[SuiteRow]) -> list[SuiteRow]:
-    """Per method, the mean of the held-out rows (a delay over the sequences that have one)."""
-    held = [row for row in rows if row.role == "held-out"]
+def role_means(rows: list[SuiteRow], role: str) -> list[SuiteRow]:
+    """Per method, the mean of the rows of one role (a delay over the sequences that have one): the
+    tune means are what a setting is chosen on, the held-out means what it is reported on."""
+    held = [row for row in rows if row.role == role]
     means = []
     for method in dict.fromkeys(row.method for row in held):
         group = [row for row in held if row.method == method]
@@ -175,7 +177,7 @@ def held_out_means(rows: list[SuiteRow]) -> list[SuiteRow]:
         means.append(
             SuiteRow(
                 "mean",
-                "held-out",
+                role,
                 method,
                 {key: float(np.mean([row.auc_op[key] for row in group])) for key in group[0].auc_op},
                 float(np.mean([row.found for row in group])),
@@ -192,7 +194,7 @@ def held_out_means(rows: list[SuiteRow]) -> list[SuiteRow]:
 
 def found_cell(row: SuiteRow) -> str:
     """Things found of labelled things: counts on a sequence's row; on a mean row, the means to 2
-    decimals and the share found (mean found / mean things, the share over all held-out things)."""
+    decimals and the share found (mean found / mean things, the share over all the role's things)."""
     if row.sequence != "mean":
         return f"{row.found:g}/{row.things:g}"
     share = f" ({row.found / row.things:.0%})" if row.things else ""
@@ -208,7 +210,8 @@ def _cells(row: SuiteRow) -> list[str]:
     )
     sequence = row.sequence if row.role != "held-out" else f"**{row.sequence}**"
     if row.sequence == "mean":
-        sequence = f"**mean of {row.sequences} held-out**"
+        sequence = f"mean of {row.sequences} {row.role}"
+        sequence = sequence if row.role != "held-out" else f"**{sequence}**"
     return [
         sequence,
         row.role,
@@ -220,8 +223,10 @@ def _cells(row: SuiteRow) -> list[str]:
     ]
 
 
-def format_markdown(rows: list[SuiteRow], means: list[SuiteRow], within: int, notes: list[str]) -> str:
-    """The suite table (held-out sequences in bold), its mean rows and the notes."""
+def format_markdown(
+    rows: list[SuiteRow], tune_means: list[SuiteRow], means: list[SuiteRow], within: int, notes: list[str]
+) -> str:
+    """The suite table (held-out sequences in bold), its mean rows (tune, then held-out) and the notes."""
     header = [
         "sequence",
         "role",
@@ -232,7 +237,7 @@ def format_markdown(rows: list[SuiteRow], means: list[SuiteRow], within: int, no
         "median delay",
     ]
     lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
-    lines += ["| " + " | ".join(_cells(row)) + " |" for row in [*rows, *means]]
+    lines += ["| " + " | ".join(_cells(row)) + " |" for row in [*rows, *tune_means, *means]]
     if not means:
         lines.append("")
         lines.append("No held-out sequence: no mean row.")
@@ -253,8 +258,8 @@ def run_suite(args: argparse.Namespace, out=print) -> dict:
         out(f"== {spec.name} ({spec.role}{', ' + spec.difficulty if spec.difficulty else ''})")
         evaluation = evaluate_video(_sequence_args(args, spec), out)
         rows += sequence_rows(spec, evaluation)
-    means = held_out_means(rows)
-    table = format_markdown(rows, means, args.within, notes)
+    tune_means, means = role_means(rows, "tune"), role_means(rows, "held-out")
+    table = format_markdown(rows, tune_means, means, args.within, notes)
     args.out.mkdir(parents=True, exist_ok=True)
     result = {
         "sequences": [
@@ -268,6 +273,7 @@ def run_suite(args: argparse.Namespace, out=print) -> dict:
         ],
         "within_frames": args.within,
         "rows": [asdict(row) for row in rows],
+        "tune_mean": [asdict(row) for row in tune_means],
         "held_out_mean": [asdict(row) for row in means],
         "notes": notes,
         "table": table,

@@ -7,7 +7,8 @@ One online pass: short-term learning on the ``--preflight`` frames of VIDEO with
 real :class:`~vismem.runtime.loop.OnlineLoop` over every frame of VIDEO. The raw scores it logs
 are all a detector sees (events never change the memory), so every candidate
 :class:`~vismem.runtime.events.EventDetector` - signal kind and window, hysteresis, threshold
-from the calibration or adapted online, k - is then replayed over them exactly as the loop
+from the calibration by each threshold rule (``runtime.events.THRESHOLD_RULES``) or adapted
+online, k - is then replayed over them exactly as the loop
 would run it. Per candidate:
 
 - ``found`` and ``false/min``: the events matched to the labelled things by the event-stream
@@ -39,7 +40,7 @@ from vismem.core.sources import open_source
 from vismem.runtime.bundle import load_bundle
 from vismem.runtime.calibration import CALIBRATION_KEY, ScoreCalibration
 from vismem.runtime.engine import MemoryEngine
-from vismem.runtime.events import EventDetector, EventSignal, ThresholdPolicy
+from vismem.runtime.events import THRESHOLD_RULES, EventDetector, EventSignal, ThresholdPolicy
 from vismem.runtime.learning import encode_frames, preflight_learning
 from vismem.runtime.loop import LoopOptions, OnlineLoop
 from vismem.tools import metrics
@@ -63,7 +64,7 @@ SIGNALS = (
     ("onset", 1),
     ("rise", 1),
 )
-KS = (2.0, 3.0, 4.0, 6.0, 8.0, 12.0, 16.0, 24.0)
+KS = (2.0, 3.0, 4.0, 5.0, 6.0, 7.0, 8.0, 12.0, 16.0, 24.0)
 REARMS = (None, 0.5)
 DELTAS = (1.0, 2.0, 3.0)
 DEFAULT_HISTORY = 20
@@ -133,7 +134,7 @@ class SweepRow:
     """One candidate detector over the logged scores."""
 
     signal: str
-    mode: str  # "bundle", "calibration" or "adaptive": where the threshold comes from
+    mode: str  # where the threshold comes from: "bundle", a calibration by THRESHOLD_RULES, "adaptive"
     k: float
     rearm: float | None
     found: int
@@ -177,8 +178,16 @@ def replay(scored: Scored, signal: EventSignal, mode: str, k: float, rearm, min_
     """One candidate over the logged scores: (levels, event frames)."""
     policy = ThresholdPolicy(0.0, min_gap_s=min_gap_s)
     threshold = scored.bundle_threshold if mode == "bundle" else None
-    calibration = scored.calibration if mode == "calibration" else None
-    detector = EventDetector(policy, signal, threshold=threshold, k=k, rearm=rearm, calibration=calibration)
+    calibrated = mode in THRESHOLD_RULES
+    detector = EventDetector(
+        policy,
+        signal,
+        threshold=threshold,
+        k=k,
+        rearm=rearm,
+        calibration=scored.calibration if calibrated else None,
+        rule=mode if calibrated else "pooled",
+    )
     levels, events = [], []
     for index, (t, score) in enumerate(zip(scored.times, scored.scores)):
         decision = detector.update(index, t, score)
@@ -204,9 +213,10 @@ def frame_step(times: list[float]) -> float:
 
 
 def candidate_rows(scored: Scored, labels: np.ndarray, args: argparse.Namespace) -> list[SweepRow]:
-    """Every candidate detector (SIGNALS x threshold mode x rearm x k), matched to the labels."""
+    """Every candidate detector (SIGNALS x threshold mode x rearm x k), matched to the labels; with a
+    calibration, each threshold rule is a mode."""
     frames, fps = len(scored.scores), 1.0 / frame_step(scored.times)
-    modes = ["bundle"] + (["calibration"] if scored.calibration is not None else []) + ["adaptive"]
+    modes = ["bundle"] + (list(THRESHOLD_RULES) if scored.calibration is not None else []) + ["adaptive"]
     rows = []
     for kind, frames_k in SIGNALS:
         signal_auc = None

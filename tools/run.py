@@ -15,7 +15,7 @@ from vismem.core.sources import FrameSource, open_source
 from vismem.runtime.bundle import load_bundle
 from vismem.runtime.calibration import CALIBRATION_KEY, ScoreCalibration
 from vismem.runtime.engine import DFT_CHOICES, MemoryEngine
-from vismem.runtime.events import DETECTOR_PARAMS, SIGNAL_KINDS
+from vismem.runtime.events import DETECTOR_PARAMS, SIGNAL_KINDS, THRESHOLD_RULES
 from vismem.runtime.inference import fp16_cosine_line
 from vismem.runtime.loop import LoopOptions, OnlineLoop
 from vismem.runtime.mavlink_params import EXTRA_KEY, PARAM_RANGES, LiveParameters
@@ -89,6 +89,13 @@ def add_detector_arguments(parser: argparse.ArgumentParser) -> None:
         help=f"the k of median + k x MAD, 0 to 100 (default {LoopOptions.threshold_k:g}; INT_THR_K)",
     )
     parser.add_argument(
+        "--threshold-rule",
+        choices=tuple(THRESHOLD_RULES),
+        default=LoopOptions.threshold_rule,
+        help=f"how a preflight calibration and the last frames make the threshold (default "
+        f"{LoopOptions.threshold_rule}: {THRESHOLD_RULES[LoopOptions.threshold_rule]})",
+    )
+    parser.add_argument(
         "--rearm",
         type=REARM,
         default=LoopOptions.rearm,
@@ -119,6 +126,7 @@ def detector_options(args: argparse.Namespace, options: LoopOptions | None = Non
         smoothing_frames=args.smooth,
         threshold=args.threshold,
         threshold_k=args.threshold_k,
+        threshold_rule=args.threshold_rule,
         rearm=_REARM_PARAM.attribute_value(args.rearm),
         min_gap_s=args.min_gap,
         budget_per_minute=args.budget,
