@@ -16,7 +16,7 @@ before the frame, with the held-out ones as its fixed ``reference``): 20 held-ou
 a noisy MAD, and the flight's own spread counts as soon as it is seen. Without a calibration the
 recent history is the whole rule (``runtime.events.EventDetector``, which also keeps the former
 rule, the calibration's threshold raised by the history's). ``k`` is :data:`DEFAULT_K`, chosen by
-measurement on labelled sequences (``python -m vismem.tools.event_sweep``).
+measurement on the labelled tune sequences (``vismem eval --sequences``; docs/results.md section 4).
 """
 
 from __future__ import annotations

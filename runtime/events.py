@@ -49,6 +49,7 @@ __all__ = [
     "EventDetector",
     "THRESHOLD_RULES",
     "DEFAULT_THRESHOLD_RULE",
+    "POOLED_MIN_MAD_SHARE",
     "Decision",
     "DetectorParam",
     "DETECTOR_PARAMS",
@@ -558,13 +559,17 @@ DEFAULT_REARM = 0.5
 REARM_OFF = -1.0
 #: The largest threshold one may fix (--threshold, INT_THRESHOLD), for every signal kind.
 THRESHOLD_MAX = 1000.0
+#: The pooled rule's MAD is at least this share of the held-out frames' MAD: the flight may turn out
+#: calmer than the preflight and the threshold follows it down, but a stretch of frames the memory
+#: learned (a take-off over the preflight scene) rises by ~0 and would put it on the median.
+POOLED_MIN_MAD_SHARE = 0.5
 #: How a preflight calibration and the recent history make the derived threshold (--threshold-rule);
 #: without a calibration both are the recent history's median + k x MAD after the warm-up.
 THRESHOLD_RULES = {
-    "pooled": "median + k x MAD of the held-out preflight frames' signal and the last history "
-    "frames' together",
+    "pooled": "median + k x MAD of the held-out preflight frames' signal and the recent frames' "
+    f"together, the MAD at least {POOLED_MIN_MAD_SHARE:g} x the held-out one",
     "raise": "median + k x MAD of the held-out preflight frames' signal, raised to the same rule over the "
-    "last history frames where that is higher",
+    "recent frames where that is higher",
 }
 #: The rule the loop uses unless told otherwise (docs/results.md: chosen on the tune sequences).
 DEFAULT_THRESHOLD_RULE = "pooled"
@@ -731,7 +736,8 @@ class EventDetector:
     ``pooled`` rule, of the held-out preflight frames' signal and that of the last ``history``
     frames before this one, taken together: the calibration alone at the first frame, the
     flight's own spread more and more (a preflight hover scores calmer than a survey), and more
-    values than the few held-out frames give a steadier MAD. The ``raise`` rule takes the
+    values than the few held-out frames give a steadier MAD, never below
+    :data:`POOLED_MIN_MAD_SHARE` of the held-out frames' MAD. The ``raise`` rule takes the
     calibration's threshold, raised to the history's once ``warmup`` frames were seen (also what
     ``pooled`` does with a calibration that kept no scores). Without a calibration, the history's
     alone, and no event before ``warmup``.
@@ -859,8 +865,8 @@ class EventDetector:
             baseline = reference.median if reference else (past.median() if len(past) else self._explicit)
             return self._explicit, baseline
         if self._pooled:
-            median = past.median()
-            return robust_threshold(median, past.mad(median), self._k), median
+            median, mad = self._pooled_median_and_mad()
+            return robust_threshold(median, mad, self._k), median
         online = None
         if len(past) >= self.warmup:
             median = past.median()
@@ -869,6 +875,11 @@ class EventDetector:
             calibrated = (reference.threshold(self._k), reference.median)
             return max(calibrated, online) if online is not None else calibrated
         return online if online is not None else (None, None)
+
+    def _pooled_median_and_mad(self) -> tuple[float, float]:
+        """The pooled rule's median and MAD (the MAD floored at POOLED_MIN_MAD_SHARE of the held-out one)."""
+        median = self._past.median()
+        return median, max(self._past.mad(median), POOLED_MIN_MAD_SHARE * self._reference.mad)
 
     def update(self, frame_index: int, t: float, score: float) -> Decision:
         """One frame, in order: its event signal, and whether the policy makes it an event."""
@@ -910,13 +921,13 @@ class EventDetector:
         if source == "explicit":
             return f"threshold {self._explicit:.4g} on {signal} ({self.threshold_origin})"
         if source == "calibration" and self._pooled:
-            median = self._past.median()
-            mad = self._past.mad(median)
+            median, mad = self._pooled_median_and_mad()
             threshold = robust_threshold(median, mad, self._k)
             return (
                 f"threshold {threshold:.4g} = median {median:.4g} + {self._k:g} x "
-                f"MAD {mad:.4g} of {signal} over {self._reference.frames} held-out preflight frames, pooled "
-                f"with the last {self._past.window} frames as they come"
+                f"MAD {mad:.4g} of {signal} over {len(self._past.reference)} held-out preflight frames, "
+                f"pooled with the last {self._past.window} frames as they come (the MAD at least "
+                f"{POOLED_MIN_MAD_SHARE:g} x the held-out one)"
             )
         if source == "calibration":
             ref = self._reference

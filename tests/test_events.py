@@ -311,7 +311,12 @@ from vismem.runtime.calibration import (  # noqa: E402
     RunningDistribution,
     ScoreCalibration,
 )
-from vismem.runtime.events import DETECTOR_PARAMS, EventDetector, EventSignal  # noqa: E402
+from vismem.runtime.events import (  # noqa: E402
+    DETECTOR_PARAMS,
+    POOLED_MIN_MAD_SHARE,
+    EventDetector,
+    EventSignal,
+)
 
 
 def _quiet(n: int, seed: int = 0, level: float = 0.1, spread: float = 0.01) -> list[float]:
@@ -489,14 +494,33 @@ def test_the_pooled_rule_is_median_plus_k_mad_of_held_out_and_history_together()
     detector = EventDetector(ThresholdPolicy(0.0), EventSignal("rise"), k=7.0, calibration=calibration)
     assert detector.rule == "pooled" and detector.threshold_source == "calibration"
     reference = np.diff(np.asarray(held_out, dtype=np.float64), prepend=held_out[0])
+    held_mad = np.median(np.abs(reference - np.median(reference)))
     assert detector.threshold == pytest.approx(_robust(reference, 7.0), rel=1e-12)  # frame 0: held-out only
     levels = np.asarray(EventSignal("rise").replay(flight))
     for index, score in enumerate(flight):
         decision = detector.update(index, index / 10, score)
         seen = levels[max(0, index - 100) : index]  # the frames before this one, at most 100
-        assert decision.threshold == pytest.approx(_robust(np.concatenate([reference, seen]), 7.0), rel=1e-12)
+        pooled = np.concatenate([reference, seen])
+        median = np.median(pooled)
+        mad = max(np.median(np.abs(pooled - median)), POOLED_MIN_MAD_SHARE * held_mad)
+        assert decision.threshold == pytest.approx(median + 7.0 * mad, rel=1e-12)
         assert decision.event == (index == 30)
     assert "pooled with the last 100 frames" in detector.describe()
+
+
+def test_the_pooled_rule_keeps_half_the_held_out_mad_over_learned_frames() -> None:
+    """A flight that starts on the frames the memory learned rises by ~0: the pooled MAD would go to
+    the floor and any noise would fire; it stays at half the held-out MAD, and a thing still fires."""
+    held_out = _quiet(6, seed=3, spread=0.05)
+    calibration = ScoreCalibration.of("top_k_density", "rise", held_out, EventSignal("rise").replay(held_out))
+    learned = [1e-7 * (1 + (i % 3)) for i in range(30)]  # ~0, as replayed learned frames score
+    noise = list(0.05 + 0.01 * np.random.default_rng(8).random(20))
+    flight = learned + noise + [0.9] + noise
+    detector = EventDetector(ThresholdPolicy(0.0), EventSignal("rise"), k=7.0, calibration=calibration)
+    events, _ = _detect(detector, flight)
+    assert events == [50]
+    floor = POOLED_MIN_MAD_SHARE * calibration.signal_distribution.mad
+    assert detector.threshold >= 7.0 * floor and "at least 0.5 x the held-out one" in detector.describe()
 
 
 def test_the_pooled_rule_without_kept_scores_is_the_raise_rule() -> None:

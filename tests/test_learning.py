@@ -435,6 +435,22 @@ def test_learning_on_keeps_tuned_params_and_says_when_a_calibration_goes(
     assert state.extra["params"] == tuned and ScoreCalibration.from_extra(state.extra).frames == 6
 
 
+def test_the_demo_steps_give_the_five_cuts_of_bikes(
+    default_bundle: Path, video: Path, tmp_path: Path
+) -> None:
+    """What the README's demo prints, with the default bundle and detector: learn frames 0-29, then
+    run the whole clip from that state. The flight starts on the learned frames (their rise is ~0,
+    the pooled threshold's MAD floor holds) and fires on each hard cut and nothing else."""
+    state = tmp_path / "state.npz"
+    learn_args = ["learn", "--bundle", str(default_bundle), "--source", str(video), "--frames", ":30"]
+    assert cli_main([*learn_args, "--state", str(state), "--fresh", "--quiet"]) == 0
+    log = tmp_path / "frames.jsonl"
+    run_args = ["run", "--bundle", str(default_bundle), "--source", str(video), "--state", str(state)]
+    assert cli_main([*run_args, "--log", str(log), "--quiet"]) == 0
+    events = [record.frame for record in read_records(log).frames if record.event]
+    assert events == [30, 76, 137, 187, 242]
+
+
 def test_a_run_without_calibration_adapts_online(small_bundle, video, tmp_path, capsys) -> None:
     log = tmp_path / "frames.jsonl"
     args = ["run", "--bundle", str(small_bundle), "--source", str(video), "--max-frames", "41"]

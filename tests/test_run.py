@@ -605,6 +605,7 @@ def test_run_and_eval_share_the_detector_flags() -> None:
     from vismem.tools import run as run_tool
 
     detector = ["--event-signal", "zscore", "--threshold-k", "3.5", "--rearm", "0.2", "--min-gap", "2"]
+    detector += ["--threshold-rule", "raise"]
     run_args = run_tool.build_parser().parse_args(
         ["--bundle", "b", "--source", "0", *detector, "--budget", "5"]
     )
@@ -616,7 +617,7 @@ def test_run_and_eval_share_the_detector_flags() -> None:
         0.2,
         2.0,
     )
-    assert options.budget_per_minute == 5 and options.threshold is None
+    assert options.budget_per_minute == 5 and options.threshold is None and options.threshold_rule == "raise"
     assert run_tool.detector_options(eval_args) == run_tool.detector_options(run_args)
     assert eval_args.signal == "level"
     defaults = run_tool.detector_options(evaluate.build_parser().parse_args([]))

@@ -240,7 +240,7 @@ def format_markdown(
     lines += ["| " + " | ".join(_cells(row)) + " |" for row in [*rows, *tune_means, *means]]
     if not means:
         lines.append("")
-        lines.append("No held-out sequence: no mean row.")
+        lines.append("No held-out sequence: no held-out mean row.")
     if notes:
         lines.append("")
         lines += [f"- note: {note}" for note in notes]

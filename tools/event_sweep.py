@@ -40,7 +40,13 @@ from vismem.core.sources import open_source
 from vismem.runtime.bundle import load_bundle
 from vismem.runtime.calibration import CALIBRATION_KEY, ScoreCalibration
 from vismem.runtime.engine import MemoryEngine
-from vismem.runtime.events import THRESHOLD_RULES, EventDetector, EventSignal, ThresholdPolicy
+from vismem.runtime.events import (
+    DEFAULT_THRESHOLD_RULE,
+    THRESHOLD_RULES,
+    EventDetector,
+    EventSignal,
+    ThresholdPolicy,
+)
 from vismem.runtime.learning import encode_frames, preflight_learning
 from vismem.runtime.loop import LoopOptions, OnlineLoop
 from vismem.tools import metrics
@@ -186,7 +192,7 @@ def replay(scored: Scored, signal: EventSignal, mode: str, k: float, rearm, min_
         k=k,
         rearm=rearm,
         calibration=scored.calibration if calibrated else None,
-        rule=mode if calibrated else "pooled",
+        rule=mode if calibrated else DEFAULT_THRESHOLD_RULE,
     )
     levels, events = [], []
     for index, (t, score) in enumerate(zip(scored.times, scored.scores)):

@@ -293,9 +293,9 @@ def main(argv: list[str] | None = None, prog: str | None = None) -> int:
         scores = calibration.score
         print(
             f"calibrated on {calibration.frames} held-out frames: score median {scores.median:.4g}, MAD "
-            f"{scores.mad:.4g}, max {scores.maximum:.4g}; 'vismem run' threshold "
+            f"{scores.mad:.4g}, max {scores.maximum:.4g}; 'vismem run' threshold at its first frame "
             f"{calibration.signal_distribution.threshold(DEFAULT_K):.4g} on the {calibration.signal} signal "
-            f"(median + {DEFAULT_K:g} x MAD)"
+            f"(median + {DEFAULT_K:g} x MAD; then pooled with the flight's frames)"
         )
     elif args.holdout > 0:
         print(
