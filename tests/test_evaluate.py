@@ -260,11 +260,13 @@ def test_event_stream_rows_are_the_loops_events_against_the_labels(bikes_eval) -
     for name in runs:
         assert stream["policies"][name]["policy"] == "threshold"
         policy = stream["policies"][name]
-        assert (policy["signal"], policy["threshold_source"], policy["min_gap_s"]) == (
+        assert (policy["signal"], policy["threshold_source"], policy["min_gap_s"], policy["rule"]) == (
             "rise",
             "adaptive",
             1.0,
+            "pooled",
         )
+        assert result["settings"]["threshold_rule"] == "pooled"
         # The rows are the metric of the events the loop fired, at the run's settings.
         threshold = result["settings"]["thresholds"][name]
         assert policy["threshold"] == threshold and threshold is not None and threshold > 0.0  # not 0.0
