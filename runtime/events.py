@@ -775,10 +775,8 @@ class EventDetector:
             )
         self.calibration = calibration
         self._reference = self._reference_of(calibration)
-        self._pooled = False  # whether the history holds the calibration's values (``pooled``)
         if rule == "pooled" and self._reference is not None and calibration.scores:
             self._past.reference = self.signal.replay(calibration.scores)
-            self._pooled = True
         self._explicit: float | None = None
         self.threshold_origin = ""
         if threshold is not None:
@@ -799,6 +797,11 @@ class EventDetector:
     def rule(self) -> str:
         """How a calibration and the history make the threshold (:data:`THRESHOLD_RULES`; fixed)."""
         return self._rule
+
+    @property
+    def _pooled(self) -> bool:
+        """Whether the history holds the calibration's values (the ``pooled`` rule with kept scores)."""
+        return bool(self._past.reference)
 
     @property
     def uses_threshold(self) -> bool:
@@ -909,7 +912,6 @@ class EventDetector:
         self._past.clear()
         self.calibration = None
         self._reference = None
-        self._pooled = False
         self.policy.reset()
 
     def describe(self) -> str:
