@@ -29,9 +29,6 @@ log = logging.getLogger(__name__)
 
 FORMAT = "vismem-bundle"
 FORMAT_VERSION = 6
-#: Bundle formats this vismem loads: a version-5 bundle has no ``apply_write`` graphs, so its memory
-#: stays in host RAM (``vismem.runtime.engine.MemoryEngine``).
-READABLE_FORMAT_VERSIONS = (5, 6)
 """Version 6: one more graph per DFT lowering, ``apply_write`` (``apply_write_matmul``), which puts a
 write's changed cubes (and cells) into the full memory on the execution provider's device, so a
 device-resident memory never comes to the host per frame.
@@ -164,6 +161,9 @@ _FORMAT_GRAPHS = {
     6: ("encoder", *(graph_name(graph, lowering) for lowering in DFT_LOWERINGS for graph in LOWERED_GRAPHS)),
 }
 REQUIRED_GRAPHS = _FORMAT_GRAPHS[FORMAT_VERSION]
+#: Bundle formats this vismem loads: a version-5 bundle has no ``apply_write`` graphs, so its memory
+#: stays in host RAM (``vismem.runtime.engine.MemoryEngine``).
+READABLE_FORMAT_VERSIONS = tuple(_FORMAT_GRAPHS)
 
 
 @dataclass(frozen=True)

@@ -341,8 +341,9 @@ class HostMemory:
 
     def refill(self, initial: ResidentMemory) -> None:
         """Copy ``initial`` into the arrays onnxruntime is bound to."""
+        source = _state_arrays(initial)
         for name, array in _state_arrays(self.resident).items():
-            np.copyto(array, _state_arrays(initial)[name])
+            np.copyto(array, source[name])
 
     def snapshot(self) -> ResidentMemory:
         return self.resident
@@ -575,7 +576,8 @@ class MemoryEngine:
         values = dict(zip(outputs, binding.get_outputs()))
         arrays = {name: value.numpy() for name, value in values.items() if name not in kept}
         if commit:
-            self._memory.commit({**values, **arrays})
+            # host residency keeps no output on the device: the host arrays are all the write needs
+            self._memory.commit({**values, **arrays} if kept else arrays)
         return arrays
 
     @staticmethod
