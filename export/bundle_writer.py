@@ -57,6 +57,8 @@ class ExportOptions:
     parity_frames: list[np.ndarray] | None = None
     int8_calibration: list[np.ndarray] | None = None
     force: bool = False
+    #: How the runtime normalises a frame's exposure before the encoder (an EXPOSURE_MODES name).
+    exposure: str = bundle_format.DEFAULT_EXPOSURE
     #: A ``vismem train`` checkpoint: its encoder replaces ``backbone``/``weights`` and its decoder
     #: is exported as decoder.onnx (feature -> image).
     training_checkpoint: Path | None = None
@@ -139,7 +141,9 @@ def build_manifest(options: ExportOptions, feature_shape: tuple[int, int, int], 
             "mean": list(info.mean),
             "std": list(info.std),
             "resize": "INTER_AREA",
-            "layout": "NCHW float32, pixels / 255 then (x - mean) / std",
+            "exposure": options.exposure,
+            "exposure_target": bundle_format.DEFAULT_EXPOSURE_TARGET,
+            "layout": "NCHW float32, pixels x exposure gain / 255 then (x - mean) / std",
         },
         "feature": dict(zip(("channels", "height", "width"), feature_shape)),
         "memory": {

@@ -28,8 +28,10 @@ from vismem.runtime.state import MemoryState, load_state
 log = logging.getLogger(__name__)
 
 FORMAT = "vismem-bundle"
-FORMAT_VERSION = 6
-"""Version 6: one more graph per DFT lowering, ``apply_write`` (``apply_write_matmul``), which puts a
+FORMAT_VERSION = 7
+"""Version 7: the input section names how a frame's exposure is normalised before the encoder
+(``exposure``, ``exposure_target``; see ``EXPOSURE_MODES``); a version-6 bundle reads as ``none``.
+Version 6: one more graph per DFT lowering, ``apply_write`` (``apply_write_matmul``), which puts a
 write's changed cubes (and cells) into the full memory on the execution provider's device, so a
 device-resident memory never comes to the host per frame.
 Version 5: the memory graphs in two DFT lowerings (``DFT_LOWERINGS``): ``read``, ``write`` and
@@ -160,6 +162,7 @@ _FORMAT_GRAPHS = {
     5: ("encoder", *(graph_name(graph, lowering) for lowering in DFT_LOWERINGS for graph in MEMORY_GRAPHS)),
     6: ("encoder", *(graph_name(graph, lowering) for lowering in DFT_LOWERINGS for graph in LOWERED_GRAPHS)),
 }
+_FORMAT_GRAPHS[7] = _FORMAT_GRAPHS[6]
 REQUIRED_GRAPHS = _FORMAT_GRAPHS[FORMAT_VERSION]
 #: Bundle formats this vismem loads: a version-5 bundle has no ``apply_write`` graphs, so its memory
 #: stays in host RAM (``vismem.runtime.engine.MemoryEngine``).
@@ -256,6 +259,22 @@ def sha256_file(path: Path) -> str:
     return digest.hexdigest()
 
 
+#: How a frame's exposure is normalised before the encoder -> what it does. ``frame_mean`` scales the
+#: resized frame by one gain so that its mean pixel is ``exposure_target``: a camera's gain or
+#: exposure change is then no change to the memory (a whole-frame brightness step is not a new thing).
+EXPOSURE_MODES = {
+    "none": "the frame as the camera gives it",
+    "frame_mean": "the frame scaled by one gain to a fixed mean pixel",
+}
+DEFAULT_EXPOSURE = "frame_mean"  # what 'vismem export' writes
+#: The ImageNet images' mean luminance, the level the backbones were trained at.
+DEFAULT_EXPOSURE_TARGET = 0.45
+#: The most ``frame_mean`` scales a frame up or down: a black frame stays dark rather than becoming
+#: amplified sensor noise.
+MAX_EXPOSURE_GAIN = 4.0
+EXPOSURE_TARGET_RANGE = (0.05, 0.95)
+
+
 @dataclass(frozen=True)
 class InputSpec:
     """How a BGR camera frame becomes the encoder's input tensor."""
@@ -266,6 +285,9 @@ class InputSpec:
     mean: tuple[float, float, float]  # on the 0..1 scale, in channel_order
     std: tuple[float, float, float]
     resize: str  # an OpenCV interpolation name, e.g. "INTER_AREA"
+    exposure: str = "none"  # an EXPOSURE_MODES name
+    #: the mean pixel, on the 0..1 scale, that ``frame_mean`` scales a frame to
+    exposure_target: float = DEFAULT_EXPOSURE_TARGET
 
 
 @dataclass(frozen=True)
@@ -517,6 +539,10 @@ def _input_spec(spec: _Section) -> InputSpec:
         mean=spec.numbers("mean", 3, *MEAN_RANGE),  # type: ignore[arg-type]
         std=spec.numbers("std", 3, *STD_RANGE),  # type: ignore[arg-type]
         resize=spec.string("resize", RESIZE_METHODS),
+        exposure=spec.string("exposure", tuple(EXPOSURE_MODES)) if "exposure" in spec else "none",
+        exposure_target=spec.number("exposure_target", *EXPOSURE_TARGET_RANGE)
+        if "exposure_target" in spec
+        else DEFAULT_EXPOSURE_TARGET,
     )
 
 
@@ -691,7 +717,11 @@ def parse_manifest(
     if "backbone" in top:
         top.section("backbone", ("name",), strict=False).string("name")
     input_spec = _input_spec(
-        top.section("input", ("width", "height", "channel_order", "mean", "std", "resize"), ("layout",))
+        top.section(
+            "input",
+            ("width", "height", "channel_order", "mean", "std", "resize"),
+            ("layout", *(("exposure", "exposure_target") if version >= 7 else ())),
+        )
     )
     feature_shape = _feature_shape(top.section("feature", ("channels", "height", "width")), input_spec)
     memory_config, event_threshold = _memory_config(

@@ -6,13 +6,26 @@ import cv2
 import numpy as np
 
 from vismem.core.errors import VismemError
-from vismem.runtime.bundle import InputSpec
+from vismem.runtime.bundle import EXPOSURE_MODES, MAX_EXPOSURE_GAIN, InputSpec
+
+
+def exposure_gain(resized: np.ndarray, spec: InputSpec) -> float:
+    """The one gain ``spec.exposure`` applies to a resized uint8 frame: 1 for ``none``; for
+    ``frame_mean`` the gain that brings the frame's mean pixel to ``spec.exposure_target``, within
+    [1 / MAX_EXPOSURE_GAIN, MAX_EXPOSURE_GAIN] (a black frame is not amplified into noise)."""
+    if spec.exposure == "none":
+        return 1.0
+    mean = float(np.mean(cv2.mean(resized)[:3]))  # over all pixels and channels, on 0..255
+    gain = spec.exposure_target * 255.0 / max(mean, 1e-6)
+    return min(max(gain, 1.0 / MAX_EXPOSURE_GAIN), MAX_EXPOSURE_GAIN)
 
 
 class Preprocessor:
-    """BGR uint8 frame (H, W, 3) -> (1, 3, H, W) float32: resize, channel order, /255, (x - mean) / std.
+    """BGR uint8 frame (H, W, 3) -> (1, 3, H, W) float32: resize, channel order, exposure gain, /255,
+    (x - mean) / std.
 
-    Holds its output buffer, so the per-frame path allocates nothing large.
+    The exposure gain (``exposure_gain``) folds into the per-channel scale, so it costs one mean of
+    the resized frame. Holds its output buffer, so the per-frame path allocates nothing large.
     """
 
     def __init__(self, spec: InputSpec) -> None:
@@ -27,6 +40,11 @@ class Preprocessor:
         std = np.asarray(spec.std, dtype=np.float32)
         self.scale = (1.0 / (255.0 * std)).astype(np.float32)
         self.offset = (-np.asarray(spec.mean, dtype=np.float32) / std).astype(np.float32)
+        if spec.exposure not in EXPOSURE_MODES:
+            raise VismemError(
+                f"unknown exposure mode {spec.exposure!r} in the bundle manifest "
+                f"(one of {', '.join(EXPOSURE_MODES)})"
+            )
         self.output = np.empty((1, 3, spec.height, spec.width), dtype=np.float32)
 
     def __call__(self, frame_bgr: np.ndarray) -> np.ndarray:
@@ -44,9 +62,8 @@ class Preprocessor:
         resized = cv2.resize(frame_bgr, (self.spec.width, self.spec.height), interpolation=self.interpolation)
         if self.spec.channel_order == "RGB":
             resized = cv2.cvtColor(resized, cv2.COLOR_BGR2RGB)
+        scale = self.scale * np.float32(exposure_gain(resized, self.spec))
         for channel in range(3):
-            np.multiply(
-                resized[:, :, channel], self.scale[channel], out=self.output[0, channel], casting="unsafe"
-            )
+            np.multiply(resized[:, :, channel], scale[channel], out=self.output[0, channel], casting="unsafe")
             self.output[0, channel] += self.offset[channel]
         return self.output

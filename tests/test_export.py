@@ -75,7 +75,7 @@ def test_default_bundle_contents(default_bundle: Path) -> None:
         assert matmul["lowering"] == "matmul" and matmul["dtype"] == "float32"
         assert "DFT" not in matmul["operators"]
         assert matmul["operators"]["ScatterND" if name == "apply_write" else "MatMul"] >= 1
-    assert manifest["format_version"] == 6
+    assert manifest["format_version"] == 7
     # The device-resident memory's scatter, checked bit for bit at export in both lowerings.
     assert manifest["parity"]["apply_write_mismatches"] == 0
     assert manifest["parity"]["matmul"]["apply_write_mismatches"] == 0

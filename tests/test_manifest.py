@@ -102,6 +102,8 @@ def _open(folder: Path) -> None:
         ("memory/size", 1.5, "size"),
         ("memory/score/cells", 17, "cells"),  # more than the 4 x 4 feature has
         ("format_version", 5.0, "format version"),
+        ("input/exposure", "auto", "exposure"),
+        ("input/exposure_target", 1.5, "exposure_target"),
     ],
 )
 def test_the_reported_manifest_faults_are_one_line_at_load(
@@ -110,6 +112,18 @@ def test_the_reported_manifest_faults_are_one_line_at_load(
     _write(folder, _set(_manifest(folder), path, value))
     error = _one_line_bundle_error(lambda: load_bundle(folder), path)
     assert error.startswith(str(folder / MANIFEST)) and message in error, error
+
+
+def test_a_version_6_bundle_reads_as_the_camera_exposure_and_may_not_name_one(folder: Path) -> None:
+    manifest = _manifest(folder)
+    assert load_bundle(folder).input.exposure == "frame_mean"  # what an export writes now
+    manifest["format_version"] = 6
+    _write(folder, manifest)  # version 6 with the version-7 field: refused, naming it
+    assert "'exposure'" in _one_line_bundle_error(lambda: load_bundle(folder), "input/exposure")
+    for key in ("exposure", "exposure_target"):
+        del manifest["input"][key]
+    _write(folder, manifest)
+    assert load_bundle(folder).input.exposure == "none"
 
 
 def test_a_bad_manifest_is_rc_2_and_one_line_on_the_command_line(folder: Path, capsys) -> None:
@@ -304,7 +318,9 @@ def _candidates(manifest: dict[str, Any]) -> list[tuple[str, str, Any]]:
         add(path, [1e300] * 3, [-1.0] * 3, [0.0, 0.5, 0.5] if path == "input/std" else [7.0] * 3)
     for path in ENUMS:
         add(path, 3, None, [], "", "INTER_MAX" if path == "input/resize" else "something-else")
-    add("format_version", 4, 7, "6", 6.0, None, True)
+    add("format_version", 4, 8, "7", 7.0, None, True)
+    add("input/exposure", 3, None, [], "", "auto")  # optional (absent: the camera's), never unknown
+    add("input/exposure_target", *TYPE_SWAPS, NAN, INF, 0.0, -0.5, 1.5)
     for graph in LOWERED_GRAPHS:  # the lowering and dtype a memory graph declares are its own
         add(f"graphs/{graph}/lowering", None, "fft", "op" if graph.endswith("_matmul") else "matmul")
         add(f"graphs/{graph}/dtype", None, "float16", "float64" if graph.endswith("_matmul") else "float32")

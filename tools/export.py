@@ -19,6 +19,7 @@ from vismem.core.memory_config import (
 from vismem.export.bundle_writer import ExportOptions, write_bundle
 from vismem.export.onnx_export import DEFAULT_OPSET
 from vismem.models.encoders import DEFAULT_ENCODER, ENCODERS
+from vismem.runtime.bundle import DEFAULT_EXPOSURE, EXPOSURE_MODES
 from vismem.tools.cli import NumberRange, OneLineParser, seed_value
 
 #: Memory cubes: each is a backbone feature map (EfficientNet-Lite0 at 256 px: 80 KB), so 10000 is
@@ -76,6 +77,14 @@ def build_parser(prog: str | None = None) -> argparse.ArgumentParser:
         metavar="PX|WxH",
         help="encoder input size, a multiple of the backbone stride (default 256: an 8x8 feature map; "
         "for a training checkpoint, the size it was trained at)",
+    )
+    parser.add_argument(
+        "--exposure",
+        choices=tuple(EXPOSURE_MODES),
+        default=DEFAULT_EXPOSURE,
+        help="how the runtime normalises each frame's exposure before the encoder: "
+        + "; ".join(f"{name}: {what}" for name, what in EXPOSURE_MODES.items())
+        + f" (default {DEFAULT_EXPOSURE})",
     )
     memory = MemoryConfig(score=DEFAULT_SCORE)  # the defaults, written once: in the dataclass
     parser.add_argument(
@@ -193,6 +202,7 @@ def main(argv: list[str] | None = None, prog: str | None = None) -> int:
         parity_frames=read_frames(args.frames, 8) if args.frames else None,
         int8_calibration=read_frames(args.calibration, 64) if args.int8 else None,
         force=args.force,
+        exposure=args.exposure,
         training_checkpoint=training_checkpoint,
     )
     out, report = write_bundle(options)
