@@ -194,6 +194,10 @@ def write_bundle(options: ExportOptions, progress=print) -> tuple[Path, ParityRe
         )
     except ValueError as error:
         raise VismemError(str(error)) from None
+    if options.exposure not in bundle_format.EXPOSURE_MODES:
+        raise VismemError(
+            f"--exposure must be one of {', '.join(bundle_format.EXPOSURE_MODES)}, got {options.exposure!r}"
+        )
     check_output_folder(options.out, options.force)
     torch.manual_seed(options.seed)  # random-initialised backbones are reproducible
     encoder, decoder, training = _networks(options)
@@ -208,7 +212,8 @@ def write_bundle(options: ExportOptions, progress=print) -> tuple[Path, ParityRe
                 "inputs": ["feature"],
                 "outputs": ["image"],
                 "operators": operators["decoder"],
-                "output": training["input"]["decoder_output"],
+                # what the encoder saw: this bundle's preprocessing, its exposure gain included
+                "output": "the encoder's input, as input.layout says",
             }
             manifest["training"] = {
                 "checkpoint": str(options.training_checkpoint),

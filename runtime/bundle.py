@@ -30,7 +30,8 @@ log = logging.getLogger(__name__)
 FORMAT = "vismem-bundle"
 FORMAT_VERSION = 7
 """Version 7: the input section names how a frame's exposure is normalised before the encoder
-(``exposure``, ``exposure_target``; see ``EXPOSURE_MODES``); a version-6 bundle reads as ``none``.
+(``exposure``, ``exposure_target``; see ``EXPOSURE_MODES``); a version-5 or 6 bundle reads as
+``CAMERA_EXPOSURE``.
 Version 6: one more graph per DFT lowering, ``apply_write`` (``apply_write_matmul``), which puts a
 write's changed cubes (and cells) into the full memory on the execution provider's device, so a
 device-resident memory never comes to the host per frame.
@@ -267,12 +268,14 @@ EXPOSURE_MODES = {
     "frame_mean": "the frame scaled by one gain to a fixed mean pixel",
 }
 DEFAULT_EXPOSURE = "frame_mean"  # what 'vismem export' writes
+CAMERA_EXPOSURE = "none"  # what bundles before format 7 did
 #: The ImageNet images' mean luminance, the level the backbones were trained at.
 DEFAULT_EXPOSURE_TARGET = 0.45
 #: The most ``frame_mean`` scales a frame up or down: a black frame stays dark rather than becoming
 #: amplified sensor noise.
 MAX_EXPOSURE_GAIN = 4.0
 EXPOSURE_TARGET_RANGE = (0.05, 0.95)
+INPUT_FIELDS_SINCE_7 = ("exposure", "exposure_target")
 
 
 @dataclass(frozen=True)
@@ -285,7 +288,7 @@ class InputSpec:
     mean: tuple[float, float, float]  # on the 0..1 scale, in channel_order
     std: tuple[float, float, float]
     resize: str  # an OpenCV interpolation name, e.g. "INTER_AREA"
-    exposure: str = "none"  # an EXPOSURE_MODES name
+    exposure: str = CAMERA_EXPOSURE  # an EXPOSURE_MODES name
     #: the mean pixel, on the 0..1 scale, that ``frame_mean`` scales a frame to
     exposure_target: float = DEFAULT_EXPOSURE_TARGET
 
@@ -539,7 +542,7 @@ def _input_spec(spec: _Section) -> InputSpec:
         mean=spec.numbers("mean", 3, *MEAN_RANGE),  # type: ignore[arg-type]
         std=spec.numbers("std", 3, *STD_RANGE),  # type: ignore[arg-type]
         resize=spec.string("resize", RESIZE_METHODS),
-        exposure=spec.string("exposure", tuple(EXPOSURE_MODES)) if "exposure" in spec else "none",
+        exposure=spec.string("exposure", tuple(EXPOSURE_MODES)) if "exposure" in spec else CAMERA_EXPOSURE,
         exposure_target=spec.number("exposure_target", *EXPOSURE_TARGET_RANGE)
         if "exposure_target" in spec
         else DEFAULT_EXPOSURE_TARGET,
@@ -719,8 +722,10 @@ def parse_manifest(
     input_spec = _input_spec(
         top.section(
             "input",
-            ("width", "height", "channel_order", "mean", "std", "resize"),
-            ("layout", *(("exposure", "exposure_target") if version >= 7 else ())),
+            ("width", "height", "channel_order", "mean", "std", "resize", *INPUT_FIELDS_SINCE_7)
+            if version >= 7
+            else ("width", "height", "channel_order", "mean", "std", "resize"),
+            ("layout",),
         )
     )
     feature_shape = _feature_shape(top.section("feature", ("channels", "height", "width")), input_spec)

@@ -208,9 +208,12 @@ def test_ablation_variants_export_with_parity(tmp_path: Path) -> None:
         "3",
         "--writing-rate",
         "0.5",
+        "--exposure",
+        "none",
     ]
     assert main(args) == 0
     manifest = json.loads((out / "manifest.json").read_text())
+    assert manifest["input"]["exposure"] == "none" and load_bundle(out).input.exposure == "none"
     assert manifest["memory"] == {
         **manifest["memory"],
         "size": 12,

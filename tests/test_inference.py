@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from vismem.core.errors import BundleError, VismemError
-from vismem.runtime.bundle import MAX_EXPOSURE_GAIN, load_bundle
+from vismem.runtime.bundle import MAX_EXPOSURE_GAIN, Bundle, load_bundle
 from vismem.runtime.inference import FeatureExtractor
 
 
@@ -23,16 +23,23 @@ def _frames(count: int, shape=(90, 160, 3)) -> list[np.ndarray]:
     return [rng.integers(0, 256, shape, dtype=np.uint8) for _ in range(count)]
 
 
-def test_preprocess_is_the_manifest_normalisation_into_one_reused_buffer(extractor: FeatureExtractor) -> None:
+@pytest.mark.parametrize(
+    ("exposure", "brightness"), [("frame_mean", 1.0), ("frame_mean", 0.3), ("none", 1.0)]
+)
+def test_preprocess_is_the_manifest_normalisation_into_one_reused_buffer(
+    extractor: FeatureExtractor, exposure: str, brightness: float
+) -> None:
+    assert extractor.bundle.input.exposure == "frame_mean"  # what an export writes
+    extractor = FeatureExtractor(_with_exposure(extractor.bundle, exposure), threads=1)
     spec = extractor.bundle.input
-    assert spec.exposure == "frame_mean"  # what an export writes
-    frame = _frames(1)[0]
+    frame = (_frames(1)[0] * brightness).astype(np.uint8)  # 0.3: brightened, its brightest pixels clip
     got = extractor.preprocess(frame)
     resized = cv2.resize(frame, (spec.width, spec.height), interpolation=getattr(cv2, spec.resize))
     if spec.channel_order == "RGB":
         resized = resized[:, :, ::-1]
-    gained = resized * (spec.exposure_target * 255.0 / resized.mean())  # the mean pixel to the target
-    expected = ((gained / 255.0 - np.asarray(spec.mean)) / np.asarray(spec.std)).transpose(2, 0, 1)[None]
+    if exposure == "frame_mean":  # the mean pixel to the target, saturating at white
+        resized = np.minimum(resized * (spec.exposure_target * 255.0 / resized.mean()), 255.0)
+    expected = ((resized / 255.0 - np.asarray(spec.mean)) / np.asarray(spec.std)).transpose(2, 0, 1)[None]
     assert got.shape == (1, 3, spec.height, spec.width) and got.dtype == np.float32
     np.testing.assert_allclose(got, expected, atol=1e-5)
     assert extractor.preprocess(_frames(2)[1]) is got  # the per-frame path allocates no new input
@@ -56,7 +63,6 @@ def test_frame_mean_exposure_makes_a_camera_gain_change_no_change_to_the_feature
     same = _cosine(extractor(frame), extractor(darker))
     camera = FeatureExtractor(_with_exposure(extractor.bundle, "none"), threads=1)
     moved = _cosine(camera(frame), camera(darker))
-    print(gain, same, moved)
     assert same > 0.995, same  # only the darker frame's uint8 rounding differs
     assert moved < same - 0.005, (moved, same)  # the camera's own exposure moves the feature
 
@@ -76,7 +82,7 @@ def _cosine(a: np.ndarray, b: np.ndarray) -> float:
     return float(a @ b / (np.linalg.norm(a) * np.linalg.norm(b)))
 
 
-def _with_exposure(bundle, exposure: str):
+def _with_exposure(bundle: Bundle, exposure: str) -> Bundle:
     return dataclasses.replace(bundle, input=dataclasses.replace(bundle.input, exposure=exposure))
 
 

@@ -319,7 +319,7 @@ def _candidates(manifest: dict[str, Any]) -> list[tuple[str, str, Any]]:
     for path in ENUMS:
         add(path, 3, None, [], "", "INTER_MAX" if path == "input/resize" else "something-else")
     add("format_version", 4, 8, "7", 7.0, None, True)
-    add("input/exposure", 3, None, [], "", "auto")  # optional (absent: the camera's), never unknown
+    add("input/exposure", 3, None, [], "", "auto")
     add("input/exposure_target", *TYPE_SWAPS, NAN, INF, 0.0, -0.5, 1.5)
     for graph in LOWERED_GRAPHS:  # the lowering and dtype a memory graph declares are its own
         add(f"graphs/{graph}/lowering", None, "fft", "op" if graph.endswith("_matmul") else "matmul")
@@ -354,6 +354,8 @@ def _candidates(manifest: dict[str, Any]) -> list[tuple[str, str, Any]]:
         *ENUMS,
         *SECTIONS,
         "format_version",
+        "input/exposure",  # required from format 7 on
+        "input/exposure_target",
         "memory/usage",
         "portability/onnxruntime_tested",
         *(f"graphs/{graph}/{key}" for graph in GRAPHS for key in ("file", "inputs", "outputs")),
