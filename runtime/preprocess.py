@@ -13,7 +13,8 @@ def exposure_gain(resized: np.ndarray, spec: InputSpec) -> float:
     """The one gain ``spec.exposure`` applies to a resized uint8 frame: 1 for ``none``; for
     ``frame_mean`` the gain that brings the frame's mean pixel to ``spec.exposure_target``, within
     [1 / MAX_EXPOSURE_GAIN, MAX_EXPOSURE_GAIN] (a black frame is not amplified into noise).
-    Pixels the gain takes above 255 stay white (``Preprocessor``), as a camera's own gain saturates."""
+    Pixels the gain takes above 255 are kept, not clipped at white: clipping them lost a thing and
+    added false events on the tune sequences (docs/results.md section 4)."""
     if spec.exposure != "frame_mean":
         return 1.0
     mean = float(np.mean(cv2.mean(resized)[:3]))  # over all pixels and channels, on 0..255
@@ -26,8 +27,7 @@ class Preprocessor:
     (x - mean) / std.
 
     The exposure gain (``exposure_gain``) folds into the per-channel scale, so it costs one mean of
-    the resized frame (and, where it brightens, one clip at white). Holds its output buffer, so the
-    per-frame path allocates nothing large.
+    the resized frame. Holds its output buffer, so the per-frame path allocates nothing large.
     """
 
     def __init__(self, spec: InputSpec) -> None:
@@ -42,7 +42,6 @@ class Preprocessor:
         std = np.asarray(spec.std, dtype=np.float32)
         self.scale = (1.0 / (255.0 * std)).astype(np.float32)
         self.offset = (-np.asarray(spec.mean, dtype=np.float32) / std).astype(np.float32)
-        self.white = ((1.0 - np.asarray(spec.mean, dtype=np.float32)) / std).astype(np.float32)  # pixel 255
         if spec.exposure not in EXPOSURE_MODES:
             raise VismemError(
                 f"unknown exposure mode {spec.exposure!r} in the bundle manifest "
@@ -65,12 +64,8 @@ class Preprocessor:
         resized = cv2.resize(frame_bgr, (self.spec.width, self.spec.height), interpolation=self.interpolation)
         if self.spec.channel_order == "RGB":
             resized = cv2.cvtColor(resized, cv2.COLOR_BGR2RGB)
-        gain = exposure_gain(resized, self.spec)
-        scale = self.scale * np.float32(gain)
+        scale = self.scale * np.float32(exposure_gain(resized, self.spec))
         for channel in range(3):
-            plane = self.output[0, channel]
-            np.multiply(resized[:, :, channel], scale[channel], out=plane, casting="unsafe")
-            plane += self.offset[channel]
-            if gain > 1.0:
-                np.minimum(plane, self.white[channel], out=plane)
+            np.multiply(resized[:, :, channel], scale[channel], out=self.output[0, channel], casting="unsafe")
+            self.output[0, channel] += self.offset[channel]
         return self.output

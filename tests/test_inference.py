@@ -32,13 +32,13 @@ def test_preprocess_is_the_manifest_normalisation_into_one_reused_buffer(
     assert extractor.bundle.input.exposure == "frame_mean"  # what an export writes
     extractor = FeatureExtractor(_with_exposure(extractor.bundle, exposure), threads=1)
     spec = extractor.bundle.input
-    frame = (_frames(1)[0] * brightness).astype(np.uint8)  # 0.3: brightened, its brightest pixels clip
+    frame = (_frames(1)[0] * brightness).astype(np.uint8)  # 0.3: brightened past white (not clipped)
     got = extractor.preprocess(frame)
     resized = cv2.resize(frame, (spec.width, spec.height), interpolation=getattr(cv2, spec.resize))
     if spec.channel_order == "RGB":
         resized = resized[:, :, ::-1]
-    if exposure == "frame_mean":  # the mean pixel to the target, saturating at white
-        resized = np.minimum(resized * (spec.exposure_target * 255.0 / resized.mean()), 255.0)
+    if exposure == "frame_mean":  # the mean pixel to the target
+        resized = resized * (spec.exposure_target * 255.0 / resized.mean())
     expected = ((resized / 255.0 - np.asarray(spec.mean)) / np.asarray(spec.std)).transpose(2, 0, 1)[None]
     assert got.shape == (1, 3, spec.height, spec.width) and got.dtype == np.float32
     np.testing.assert_allclose(got, expected, atol=1e-5)
