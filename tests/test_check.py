@@ -14,6 +14,7 @@ import pytest
 
 from vismem.core.errors import BundleError
 from vismem.runtime.bundle import GOLDEN, load_bundle, sha256_file
+from vismem.runtime.golden import INACTIVE
 
 
 def _check(bundle: Path, *flags: str) -> subprocess.CompletedProcess:
@@ -62,6 +63,26 @@ def test_a_device_that_computes_otherwise_fails(small_bundle: Path, tmp_path: Pa
     assert done.returncode == 1 and "FAIL" in done.stdout
     for name in ("step/score", "write/written_cubes", "step/shifts"):
         assert name in done.stdout, name
+
+
+def test_a_cube_at_the_edge_of_one_read_out_only_is_not_compared(small_bundle: Path, tmp_path: Path) -> None:
+    """A cube in the recorded read-out but not in the device's (or the other way) contributes nothing
+    to either: its shift is not held equal; the shifts of the cubes in both still are."""
+    folder = tmp_path / "bundle"
+    shutil.copytree(small_bundle, folder)
+    with np.load(folder / GOLDEN) as archive:
+        golden = {name: archive[name] for name in archive.files}
+    shifts = golden["step/shifts"]
+    outside, inside = np.argwhere(shifts[:, :, 0] == INACTIVE)[0], np.argwhere(shifts[:, :, 0] != INACTIVE)[0]
+    shifts[tuple(outside)] = (1, 1)  # recorded as in the read-out, where this device leaves it out
+    np.savez(folder / GOLDEN, **golden)
+    _reseal(folder)
+    assert _check(folder).returncode == 0
+    shifts[tuple(inside)] = (shifts[tuple(inside)] + 1) % 2  # a cube both read out, at another shift
+    np.savez(folder / GOLDEN, **golden)
+    _reseal(folder)
+    done = _check(folder)
+    assert done.returncode == 1 and "step/shifts: 2 of" in done.stdout, done.stdout
 
 
 def test_a_bad_portability_field_is_one_line(small_bundle: Path, tmp_path: Path) -> None:

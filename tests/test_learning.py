@@ -105,7 +105,10 @@ def test_error_falls_and_early_stopping_keeps_the_best_epoch(bundle, segment) ->
     assert report.stopped_early and report.epochs < 20
     assert report.epochs == report.best_epoch + 3  # stopped exactly `patience` epochs after the best
     assert all(np.isfinite(report.errors)) and 0 < report.errors[0] < 1
-    assert report.best_error == min(report.errors) < 0.1 * report.errors[0]  # the memory learned the images
+    assert report.best_error < 0.1 * report.errors[0]  # the memory learned the images
+    # no later epoch beat the kept one by the rule's margin (smaller gains are not kept)
+    assert not any(improved(error, report.best_error) for error in report.errors[report.best_epoch :])
+    assert report.best_error <= min(report.errors[: report.best_epoch])
     assert len(report.scores) == report.epochs and report.scores[report.best_epoch - 1] < report.scores[0]
     assert [e.epoch for e in epochs] == list(range(1, report.epochs + 1))
     assert [e.best for e in epochs].count(True) >= 2 and epochs[report.best_epoch - 1].best

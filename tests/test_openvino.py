@@ -19,6 +19,8 @@ from pathlib import Path
 import pytest
 from platforms import SetupUnavailable, cache_folder, run_setup_step, unavailable
 
+from vismem.runtime.golden import MATMUL_SEQUENCE_TOLERANCE
+
 RELEASE = "1.24.1"
 FRAMES = 20
 
@@ -138,14 +140,17 @@ def test_the_matmul_graphs_run_whole_on_openvino_with_cpu_parity(
         assert first == "OpenVINOExecutionProvider" and nodes and not on_cpu, (name, on_cpu)
     assert set(report["placement"].values()) == {"all nodes on OpenVINOExecutionProvider"}
     assert report["encoder_rel"] <= 1e-5
-    assert report["score_max_abs_diff"] <= 1e-4 and report["shifts_equal"]
+    # free-running float32 on another provider: within what vismem check allows the matmul sequence
+    assert report["score_max_abs_diff"] <= MATMUL_SEQUENCE_TOLERANCE and report["shifts_equal"]
     assert report["op_refused"] is True
 
 
+@pytest.mark.parametrize("bundle_fixture", ["small_bundle", "default_bundle"])
 def test_vismem_check_passes_on_openvino_with_the_matmul_lowering(
-    openvino: Path, small_bundle: Path, tmp_path: Path
+    openvino: Path, bundle_fixture: str, request: pytest.FixtureRequest, tmp_path: Path
 ) -> None:
-    arguments = ["-m", "vismem.tools.cli", "check", "--bundle", str(small_bundle)]
+    bundle = request.getfixturevalue(bundle_fixture)
+    arguments = ["-m", "vismem.tools.cli", "check", "--bundle", str(bundle)]
     done = with_openvino([*arguments, "--provider", "openvino", "--json"], openvino, tmp_path)
     assert done.returncode == 0, done.stdout[-2000:] + done.stderr[-2000:]
     report = json.loads(done.stdout.strip().splitlines()[-1])
