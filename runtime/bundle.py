@@ -542,10 +542,15 @@ def _input_spec(spec: _Section) -> InputSpec:
         mean=spec.numbers("mean", 3, *MEAN_RANGE),  # type: ignore[arg-type]
         std=spec.numbers("std", 3, *STD_RANGE),  # type: ignore[arg-type]
         resize=spec.string("resize", RESIZE_METHODS),
-        exposure=spec.string("exposure", tuple(EXPOSURE_MODES)) if "exposure" in spec else CAMERA_EXPOSURE,
-        exposure_target=spec.number("exposure_target", *EXPOSURE_TARGET_RANGE)
-        if "exposure_target" in spec
-        else DEFAULT_EXPOSURE_TARGET,
+        # format 7 requires both fields and 5-6 refuse them; without them, InputSpec's defaults
+        **(
+            {
+                "exposure": spec.string("exposure", tuple(EXPOSURE_MODES)),
+                "exposure_target": spec.number("exposure_target", *EXPOSURE_TARGET_RANGE),
+            }
+            if "exposure" in spec
+            else {}
+        ),
     )
 
 
@@ -722,9 +727,8 @@ def parse_manifest(
     input_spec = _input_spec(
         top.section(
             "input",
-            ("width", "height", "channel_order", "mean", "std", "resize", *INPUT_FIELDS_SINCE_7)
-            if version >= 7
-            else ("width", "height", "channel_order", "mean", "std", "resize"),
+            ("width", "height", "channel_order", "mean", "std", "resize")
+            + (INPUT_FIELDS_SINCE_7 if version >= 7 else ()),
             ("layout",),
         )
     )

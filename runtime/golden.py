@@ -177,15 +177,8 @@ def check(
         if name in ("image", "features") or graph not in checked:
             continue
         actual = got.get(name)
-        if (
-            name == f"{graph_name('step', lowering)}/shifts"
-            and actual is not None
-            and actual.shape == expected.shape
-        ):
-            # A cube at the edge of the read-out (weight ~ 2^-24) may be in one device's and not the
-            # other's: it contributes nothing to either, so only the cubes in both are compared.
-            outside = (actual == INACTIVE) | (expected == INACTIVE)
-            actual, expected = np.where(outside, INACTIVE, actual), np.where(outside, INACTIVE, expected)
+        if name == f"{graph_name('step', lowering)}/shifts":
+            actual, expected = _in_both_read_outs(actual, expected)
         _compare(report, name, actual, expected)
         if name in report.deviations:
             kind = (
@@ -197,6 +190,18 @@ def check(
             )
             report.limits[name] = limits[kind]
     return report
+
+
+def _in_both_read_outs(
+    actual: np.ndarray | None, expected: np.ndarray
+) -> tuple[np.ndarray | None, np.ndarray]:
+    """The sequence's shifts with every cube outside either read-out marked INACTIVE in both: a cube
+    at the edge (weight ~ 2^-24) may be in one device's read-out and not the other's, and contributes
+    nothing to either. Shapes that differ are left for ``_compare`` to report."""
+    if actual is None or actual.shape != expected.shape:
+        return actual, expected
+    outside = (actual == INACTIVE) | (expected == INACTIVE)
+    return np.where(outside, INACTIVE, actual), np.where(outside, INACTIVE, expected)
 
 
 def _compare(report: CheckReport, name: str, actual: np.ndarray | None, expected: np.ndarray) -> None:
