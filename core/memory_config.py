@@ -125,6 +125,14 @@ class MemoryConfig:
                 f"gamma_w={self.writing_rate}"
             )
 
+    def cells_channels(self, feature_channels: int) -> int:
+        """The nearest-cell cells' channel count c: ``cell_channels``, at most the feature's C.
+
+        The one rule for it: the projection, the graphs, the bundle's manifest and the parity check
+        all size the (N, h w, c) cells by it (c = C means no projection).
+        """
+        return min(self.cell_channels, int(feature_channels))
+
     @property
     def read_variant(self) -> str:
         """The read's name in a manifest."""
@@ -141,7 +149,8 @@ class MemoryConfig:
 
     def variant_name(self, feature_channels: int | None = None) -> str:
         """'ours' for the paper's configuration, else its score mode and ablations, as tables name them."""
-        channels = self.cell_channels if feature_channels and self.cell_channels < feature_channels else None
+        projected = feature_channels and self.cells_channels(feature_channels) < feature_channels
+        channels = self.cell_channels if projected else None
         parts = [self.mode.label(self.score_cells, channels)] if self.mode.local else []
         if not self.translation_invariant_read:
             parts.append("w/o invariance")

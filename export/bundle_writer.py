@@ -22,7 +22,7 @@ import torch
 from vismem import __version__
 from vismem.core.errors import VismemError
 from vismem.core.memory_config import DEFAULT_SCORE
-from vismem.export.memory_graphs import apply_write_graph, cells_channels
+from vismem.export.memory_graphs import apply_write_graph
 from vismem.export.onnx_export import (
     DEFAULT_OPSET,
     check_float32,
@@ -115,7 +115,7 @@ def build_manifest(options: ExportOptions, feature_shape: tuple[int, int, int], 
         "event_threshold": config.mode.event_threshold,
     }
     if config.score == "nearest_cell":
-        channels = cells_channels(config, feature_shape[0])
+        channels = config.cells_channels(feature_shape[0])
         score.update(
             cell_channels=channels,
             projection=bundle_format.CELL_PROJECTION,

@@ -70,15 +70,6 @@ from vismem.runtime.bundle import (
 LOWERING_DTYPES = {"op": SIMILARITY_DTYPE, "matmul": torch.float32}
 
 
-def cells_channels(config: MemoryConfig, feature_channels: int) -> int:
-    """The nearest-cell cells' channel count c: ``cell_channels``, at most the feature's C.
-
-    The one rule for it: the graphs, the bundle's manifest and the parity check all size the
-    (N, h w, c) cells by it.
-    """
-    return min(config.cell_channels, feature_channels)
-
-
 def active_cubes(weights: torch.Tensor) -> torch.Tensor:
     """Indices (k,) of the cubes whose reading weight is above ``NEGLIGIBLE_WEIGHT``, ascending."""
     return torch.nonzero(weights > NEGLIGIBLE_WEIGHT).squeeze(1)
@@ -453,7 +444,7 @@ def example_inputs(
     channels, height, width = feature_shape
     frequencies = height * (width // 2 + 1)
     size, reading_rate, writing_rate = config.size, config.reading_rate, config.writing_rate
-    projection = cell_projection(channels, config.cell_channels)
+    projection = cell_projection(channels, config.cells_channels(channels))
     return {
         "memory_cells": torch.randn(size, height * width, projection.shape[1], generator=generator),
         "cell_projection": projection,
@@ -491,7 +482,7 @@ def apply_write_graph(
     """
     channels, height, width = feature_shape
     frequencies = height * (width // 2 + 1)
-    specs = tensor_specs((1, 1), feature_shape, config.size, cells_channels(config, channels), lowering)
+    specs = tensor_specs((1, 1), feature_shape, config.size, config.cells_channels(channels), lowering)
     inputs, outputs = graph_signatures(config.score)[APPLY_WRITE]
 
     def value_info(name: str) -> onnx.ValueInfoProto:
@@ -527,6 +518,5 @@ def apply_write_graph(
     graph = helper.make_graph(
         nodes, APPLY_WRITE, [value_info(name) for name in inputs], [value_info(name) for name in outputs]
     )
-    model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", OPSET)], ir_version=IR_VERSION)
-    onnx.checker.check_model(model)
-    return model
+    # The bundle writer checks it once written, as it does every graph.
+    return helper.make_model(graph, opset_imports=[helper.make_opsetid("", OPSET)], ir_version=IR_VERSION)

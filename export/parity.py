@@ -32,7 +32,6 @@ import numpy as np
 import torch
 from torch import nn
 
-from vismem.export.memory_graphs import cells_channels
 from vismem.models.memory import (
     MemoryConfig,
     VisualMemory,
@@ -289,7 +288,7 @@ def check_apply_write(bundle: Bundle, lowering: str, report: ParityReport, seed:
     channels, height, width = bundle.feature_shape
     size, frequencies = bundle.memory.size, height * (width // 2 + 1)
     dtype = np.dtype(DFT_LOWERINGS[lowering])
-    cells = (size, height * width, cells_channels(bundle.memory, channels))
+    cells = (size, height * width, bundle.memory.cells_channels(channels))
     for count in (0, 1, max(1, size // 3), size):
         cubes = np.sort(rng.choice(size, count, replace=False)).astype(np.int64)
         feeds = {

@@ -280,7 +280,8 @@ class VisualMemory(nn.Module):
         self.register_buffer("memory", torch.empty(self.config.size, channels, height, width))
         self.register_buffer("usage_complement", torch.ones(self.config.size))
         if self.config.score == "nearest_cell":
-            self.register_buffer("projection", cell_projection(channels, self.config.cell_channels))
+            projection = cell_projection(channels, self.config.cells_channels(channels))
+            self.register_buffer("projection", projection)
         self.reset(generator)
 
     @torch.no_grad()

@@ -569,5 +569,9 @@ def test_cell_projection_is_orthonormal_and_fixed() -> None:
     assert projection.shape == (320, 64) and projection.dtype == torch.float32
     torch.testing.assert_close(projection.T @ projection, torch.eye(64), atol=1e-5, rtol=0)
     assert torch.equal(projection, cell_projection(320, 64))  # the bundle and the reference agree
+    config = MemoryConfig(score="nearest_cell", cell_channels=64)
+    assert (config.cells_channels(320), config.cells_channels(16)) == (64, 16)  # at most the feature's C
+    assert torch.equal(cell_projection(16, config.cells_channels(16)), torch.eye(16))
+    assert config.variant_name(320).endswith("(64 ch)") and "ch)" not in config.variant_name(16)
     with pytest.raises(ValueError, match="score mode"):
         MemoryConfig(score="loudest")

@@ -48,7 +48,7 @@ class OrtMemory:
         )
         self.signatures = graph_signatures(config.score)
         self.projection = (
-            cell_projection(shape[0], config.cell_channels).numpy()
+            cell_projection(shape[0], config.cells_channels(shape[0])).numpy()
             if config.score == "nearest_cell"
             else None
         )
@@ -355,6 +355,7 @@ def test_apply_write_graph_puts_the_written_cubes_in_place(lowering: str, varian
     odd feature shape (5 x 3: K = 10); the inputs and outputs are the signature's."""
     config, shape = VARIANTS[variant], (4, 5, 3)
     model = apply_write_graph(shape, config, lowering)
+    onnx.checker.check_model(model)
     session = ort.InferenceSession(model.SerializeToString(), providers=["CPUExecutionProvider"])
     inputs, outputs = graph_signatures(config.score)[APPLY_WRITE]
     assert tuple(arg.name for arg in session.get_inputs()) == inputs
