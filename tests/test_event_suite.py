@@ -126,6 +126,42 @@ def test_held_out_mean_and_notes(suite) -> None:
     assert "hover_moving" not in notes and "yaw_orbit" not in notes
 
 
+def test_several_draws_pool_their_means(suite, small_bundle: Path, tmp_path: Path) -> None:
+    """Two folders (draws at seeds 0 and 1): rows named FOLDER/NAME, each written under OUT/FOLDER/NAME;
+    the seed-0 draw's rows are the single-folder suite's, and the held-out mean is over both draws."""
+    _, single, _ = suite
+    for seed in (0, 1):
+        sequences.write_sequence(
+            tmp_path / f"seed{seed}",
+            "hover_moving",
+            frames=120,
+            ground="textures",
+            seed=seed,
+            preflight_frames=40,
+        )
+    out = tmp_path / "out"
+    given = [str(tmp_path / "seed0"), str(tmp_path / "seed1")]
+    common = ["--bundle", str(small_bundle), "--learn-epochs", "3", "--no-plots"]
+    assert cli(["eval", "--sequences", *given, *common, "--out", str(out)]) == 0
+    result = json.loads((out / "suite.json").read_text())
+    rows = {(row["sequence"], row["method"]): row for row in result["rows"]}
+    assert {name for name, _ in rows} == {"seed0/hover_moving", "seed1/hover_moving"}
+    for draw in ("seed0", "seed1"):
+        assert (out / draw / "hover_moving" / "metrics.json").is_file()
+    for row in single["rows"]:
+        if row["sequence"] == "hover_moving":
+            assert rows["seed0/hover_moving", row["method"]] == {**row, "sequence": "seed0/hover_moving"}
+    for mean in result["held_out_mean"]:
+        pair = [rows[f"seed{seed}/hover_moving", mean["method"]] for seed in (0, 1)]
+        assert mean["sequences"] == 2
+        for key in ("found", "things", "false_per_minute"):
+            assert mean[key] == pytest.approx((pair[0][key] + pair[1][key]) / 2), key
+    assert "**seed1/hover_moving**" in (out / "suite.md").read_text()
+    (tmp_path / "other").mkdir()
+    with pytest.raises(VismemError, match="folders named seed0 more than once"):
+        event_suite.read_draws([tmp_path / "seed0", tmp_path / "other" / ".." / "seed0"])
+
+
 def test_found_cell_of_a_mean_row_has_two_decimals_and_the_share() -> None:
     row = event_suite.SuiteRow("mean", "held-out", "ours", {}, 7 / 3, 10 / 3, 0.0, None, None, 3.0, 3)
     assert event_suite.found_cell(row) == "2.33/3.33 (70%)"

@@ -25,7 +25,8 @@ takes: ``--event-signal``, ``--smooth``, ``--threshold`` or median + ``--thresho
 within ``--within`` frames (3) of first sight, false events per minute, the median delay; and
 frame difference thresholded through the same policy to each run's number of events
 (``frame difference @ NAME rate``).
-``--sequences DIR`` evaluates every sequence json of DIR into one table (``vismem.tools.event_suite``).
+``--sequences DIR [DIR ...]`` evaluates every sequence json of the folders into one table
+(``vismem.tools.event_suite``).
 
 ``vismem eval --run RUN_DIR --labels FILE`` scores a recorded run instead: the ``score`` of every
 FrameRecord in RUN_DIR/frames.jsonl (``--signal level``: the ``level`` the run recorded), beside
@@ -905,9 +906,11 @@ def build_parser(prog: str | None = None) -> argparse.ArgumentParser:
     parser.add_argument(
         "--sequences",
         type=Path,
+        nargs="+",
         metavar="DIR",
         help="instead of --source/--labels: every DIR/*.json of 'python -m vismem.tools.sequences', "
-        "each with and without its preflight footage, into one table (vismem.tools.event_suite)",
+        "each with and without its preflight footage, into one table (vismem.tools.event_suite); "
+        "several folders (draws with other --seed values) pool their means",
     )
     parser.add_argument("--labels", type=Path, help="label file: frame indices, one per line, '#' comments")
     parser.add_argument(

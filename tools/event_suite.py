@@ -1,5 +1,5 @@
-"""``vismem eval --sequences DIR``: every labelled sequence of a folder, with and without preflight
-learning, in one table.
+"""``vismem eval --sequences DIR [DIR ...]``: every labelled sequence of one or more folders, with and
+without preflight learning, in one table.
 
 DIR holds the ``NAME.json`` files ``python -m vismem.tools.sequences --out DIR`` writes; each
 names its ``video``, ``labels``, ``fps``, ``frames``, and, where it has them, its ``role``
@@ -16,6 +16,11 @@ things found within ``--within`` frames, false events per minute, the median del
 difference's event columns at the first run's event rate) with held-out sequences marked, and
 per method the mean over the tune rows (what settings are chosen on) and over the held-out rows
 (what they are reported on) - and ``OUT/suite.json`` with the same numbers.
+
+Several folders are several draws of the same kind of sequences (``python -m vismem.tools.sequences
+--seed S`` for each): one draw has a handful of labelled things, so one false event or miss moves a
+mean by 10 % or more. Each sequence is then named ``FOLDER/NAME`` (the folder's own name) and
+written to ``OUT/FOLDER/NAME/``, and the means are over every folder's sequences of a role.
 """
 
 from __future__ import annotations
@@ -23,7 +28,7 @@ from __future__ import annotations
 import argparse
 import copy
 import json
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -121,6 +126,26 @@ def read_sequences(folder: Path) -> list[SuiteSequence]:
             f"--sequences {folder}: no *.json (write them with python -m vismem.tools.sequences)"
         )
     return [read_sequence(path) for path in paths]
+
+
+def read_draws(folders: list[Path]) -> list[SuiteSequence]:
+    """The sequences of every folder; with more than one, each named ``FOLDER/NAME`` (module docstring),
+    so the folders' own names must differ."""
+    folders = [Path(folder) for folder in folders]
+    if len(folders) == 1:
+        return read_sequences(folders[0])
+    names = [folder.resolve().name for folder in folders]
+    twice = sorted({name for name in names if names.count(name) > 1})
+    if twice:
+        raise VismemError(
+            f"--sequences: folders named {', '.join(twice)} more than once; each draw's folder needs "
+            "its own name (it names the draw's rows and output folders)"
+        )
+    return [
+        replace(spec, name=f"{name}/{spec.name}")
+        for folder, name in zip(folders, names, strict=True)
+        for spec in read_sequences(folder)
+    ]
 
 
 @dataclass
@@ -248,8 +273,9 @@ def format_markdown(
 
 
 def run_suite(args: argparse.Namespace, out=print) -> dict:
-    """Evaluate every sequence of ``args.sequences`` (module docstring); returns suite.json's content."""
-    specs = read_sequences(args.sequences)
+    """Evaluate every sequence of the ``args.sequences`` folders (module docstring); returns suite.json's
+    content."""
+    specs = read_draws(args.sequences)
     rows: list[SuiteRow] = []
     notes = [note for spec in specs for note in spec.notes]
     for note in notes:
