@@ -14,6 +14,8 @@ __all__ = [
     "ScoreMode",
     "SCORE_MODES",
     "DEFAULT_SCORE",
+    "DEFAULT_SCORE_BORDER",
+    "DEFAULT_MEMORY",
     "PAPER_SCORE",
     "READ_VARIANTS",
     "WRITE_VARIANTS",
@@ -69,6 +71,12 @@ SCORE_MODES: dict[str, ScoreMode] = {
 #: What ``vismem export`` writes unless told otherwise: top-k density ties the paper's global score
 #: on hard cuts and beats it where new things are small, at the same cost (docs/results.md).
 DEFAULT_SCORE = "top_k_density"
+#: The border of cells the local scores leave out unless told otherwise: none. Leaving out one (a
+#: moving camera brings ground in and out there, the read's circular shift lines them up with the
+#: cube's opposite edge, a thing crossing the edge is half-seen) found more and fired less on the
+#: constructed sequences, but made the README demo fire on a learned frame (docs/results.md
+#: section 4), so it is ``vismem export --score-border 1``'s choice to make.
+DEFAULT_SCORE_BORDER = 0
 #: The paper's score, the reference module's default.
 PAPER_SCORE = "global"
 #: gamma_r and gamma_w: what an export, a bundle and a ground station (INT_READ_RATE, INT_WRITE_RATE)
@@ -97,7 +105,9 @@ class MemoryConfig:
     :data:`SCORE_MODES` entry (the paper's ``global`` here; ``vismem export`` defaults to
     :data:`DEFAULT_SCORE`); the local modes average the ``score_cells`` most novel cells, and
     ``nearest_cell`` compares cells after a fixed orthonormal projection to ``cell_channels``
-    channels (all channels when that is >= C), which keeps its cost small.
+    channels (all channels when that is >= C), which keeps its cost small. The local modes leave
+    the ``score_border`` cells next to each edge of the map out of that average (the map itself
+    keeps every cell).
     """
 
     size: int = 100
@@ -109,6 +119,7 @@ class MemoryConfig:
     score: str = PAPER_SCORE
     score_cells: int = 2
     cell_channels: int = 64
+    score_border: int = 0
 
     def __post_init__(self) -> None:
         if self.size < 1:
@@ -118,12 +129,25 @@ class MemoryConfig:
             raise ValueError(
                 f"score cells and cell channels must be >= 1, got {self.score_cells} and {self.cell_channels}"
             )
+        if self.score_border < 0:
+            raise ValueError(f"score border must be >= 0 cells, got {self.score_border}")
         low, high = RATE_RANGE
         if not (low <= self.reading_rate <= high and low <= self.writing_rate <= high):
             raise ValueError(
                 f"reading and writing rates must be in [{low:g}, {high:g}], got gamma_r={self.reading_rate}, "
                 f"gamma_w={self.writing_rate}"
             )
+
+    def scored_cells(self, height: int, width: int) -> tuple[slice, slice]:
+        """The rows and columns of an (h, w) map the local scores average over: all but
+        ``score_border`` cells at each edge; ValueError where that leaves none."""
+        border = self.score_border
+        if 2 * border >= min(height, width):
+            raise ValueError(
+                f"score border {border} leaves no cell of the {height}x{width} feature map "
+                f"(at most {(min(height, width) - 1) // 2})"
+            )
+        return slice(border, height - border), slice(border, width - border)
 
     def cells_channels(self, feature_channels: int) -> int:
         """The nearest-cell cells' channel count c: ``cell_channels``, at most the feature's C.
@@ -159,3 +183,8 @@ class MemoryConfig:
         if not self.use_usage:
             parts.append("w/o usage")
         return ", ".join(parts) or "ours"
+
+
+#: The memory ``vismem export`` writes unless told otherwise: the defaults above, in the paper's
+#: hyper-parameters.
+DEFAULT_MEMORY = MemoryConfig(score=DEFAULT_SCORE, score_border=DEFAULT_SCORE_BORDER)

@@ -12,7 +12,7 @@ import json
 import os
 import shutil
 import tempfile
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -21,7 +21,7 @@ import torch
 
 from vismem import __version__
 from vismem.core.errors import VismemError
-from vismem.core.memory_config import DEFAULT_SCORE
+from vismem.core.memory_config import DEFAULT_MEMORY
 from vismem.export.memory_graphs import apply_write_graph
 from vismem.export.onnx_export import (
     DEFAULT_OPSET,
@@ -51,7 +51,7 @@ class ExportOptions:
     weights: Path | None = None
     input_width: int = 256
     input_height: int = 256
-    memory: MemoryConfig = field(default_factory=lambda: MemoryConfig(score=DEFAULT_SCORE))
+    memory: MemoryConfig = DEFAULT_MEMORY
     opset: int = DEFAULT_OPSET
     seed: int = 0
     parity_frames: list[np.ndarray] | None = None
@@ -112,6 +112,7 @@ def build_manifest(options: ExportOptions, feature_shape: tuple[int, int, int], 
     score = {
         "mode": config.score,
         "cells": config.score_cells,
+        "border": config.score_border,
         "event_threshold": config.mode.event_threshold,
     }
     if config.score == "nearest_cell":
@@ -194,6 +195,10 @@ def write_bundle(options: ExportOptions, progress=print) -> tuple[Path, ParityRe
         )
     except ValueError as error:
         raise VismemError(str(error)) from None
+    try:
+        options.memory.scored_cells(*feature_shape[1:])
+    except ValueError as error:
+        raise VismemError(f"--score-border: {error}; give a smaller one (0 scores every cell)") from None
     if options.exposure not in bundle_format.EXPOSURE_MODES:
         raise VismemError(
             f"--exposure must be one of {', '.join(bundle_format.EXPOSURE_MODES)}, got {options.exposure!r}"

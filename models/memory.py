@@ -230,15 +230,18 @@ def frame_score(
 
     The map is what the score summarises: the density map (paper VI-F) for ``global`` and
     ``top_k_density``, the nearest-cell novelty for ``nearest_cell`` (which needs the memory's
-    projected cells and the projection).
+    projected cells and the projection). The local modes average the map's most novel cells
+    inside its ``score_border`` (``MemoryConfig.scored_cells``); the map keeps every cell.
     """
+    if config.score == "global":
+        return interest_score(x, readout), density_map(x, readout)
     if config.score == "nearest_cell":
         novelty = nearest_cell_novelty(project_cells(x[None], projection)[0], memory_cells)
-        return top_k_mean(novelty, config.score_cells), novelty.reshape(x.shape[1:])
-    density = density_map(x, readout)
-    if config.score == "top_k_density":
-        return top_k_mean(density, config.score_cells), density
-    return interest_score(x, readout), density
+        local_map = novelty.reshape(x.shape[1:])
+    else:
+        local_map = density_map(x, readout)
+    rows, cols = config.scored_cells(*local_map.shape)
+    return top_k_mean(local_map[rows, cols], config.score_cells), local_map
 
 
 def _norm(tensor: torch.Tensor, dim: int | None = None) -> torch.Tensor:

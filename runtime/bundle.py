@@ -28,7 +28,7 @@ from vismem.runtime.state import MemoryState, load_state
 log = logging.getLogger(__name__)
 
 FORMAT = "vismem-bundle"
-FORMAT_VERSION = 7
+FORMAT_VERSION = 8
 """Version 7: the input section names how a frame's exposure is normalised before the encoder
 (``exposure``, ``exposure_target``; see ``EXPOSURE_MODES``); a version-5 or 6 bundle reads as
 ``CAMERA_EXPOSURE``.
@@ -163,7 +163,7 @@ _FORMAT_GRAPHS = {
     5: ("encoder", *(graph_name(graph, lowering) for lowering in DFT_LOWERINGS for graph in MEMORY_GRAPHS)),
     6: ("encoder", *(graph_name(graph, lowering) for lowering in DFT_LOWERINGS for graph in LOWERED_GRAPHS)),
 }
-_FORMAT_GRAPHS[7] = _FORMAT_GRAPHS[6]
+_FORMAT_GRAPHS[7] = _FORMAT_GRAPHS[8] = _FORMAT_GRAPHS[6]
 REQUIRED_GRAPHS = _FORMAT_GRAPHS[FORMAT_VERSION]
 #: Bundle formats this vismem loads: a version-5 bundle has no ``apply_write`` graphs, so its memory
 #: stays in host RAM (``vismem.runtime.engine.MemoryEngine``).
@@ -564,15 +564,23 @@ def _feature_shape(feature: _Section, input_spec: InputSpec) -> tuple[int, int, 
 
 
 _SCORE_FIELDS = ("mode", "cells", "event_threshold")
+#: The cells next to the map's edges the local scores leave out (``MemoryConfig.score_border``):
+#: required from format 8 on; earlier bundles scored every cell.
+SCORE_FIELDS_SINCE_8 = ("border",)
 
 
-def _score_spec(score: _Section, feature_shape: tuple[int, int, int]) -> tuple[dict[str, Any], float]:
+def _score_spec(
+    score: _Section, feature_shape: tuple[int, int, int], version: int
+) -> tuple[dict[str, Any], float]:
     """The score section: the MemoryConfig fields it sets, and the suggested event threshold."""
     mode = score.string("mode", tuple(SCORE_MODES))
     channels, height, width = feature_shape
     fields: dict[str, Any] = {"score": mode, "score_cells": score.integer("cells", 1, height * width)}
+    if version >= 8:
+        fields["score_border"] = score.integer("border", 0, (min(height, width) - 1) // 2)
+    required = _SCORE_FIELDS + (SCORE_FIELDS_SINCE_8 if version >= 8 else ())
     if mode == "nearest_cell":
-        score = _Section(score.value, score.where, (*_SCORE_FIELDS, "cell_channels"), ("projection", "note"))
+        score = _Section(score.value, score.where, (*required, "cell_channels"), ("projection", "note"))
         fields["cell_channels"] = score.integer("cell_channels", 1, channels)
         if "projection" in score:
             score.string("projection", (CELL_PROJECTION,))
@@ -581,14 +589,20 @@ def _score_spec(score: _Section, feature_shape: tuple[int, int, int]) -> tuple[d
     return fields, threshold
 
 
-def _memory_config(memory: _Section, feature_shape: tuple[int, int, int]) -> tuple[MemoryConfig, float]:
+def _memory_config(
+    memory: _Section, feature_shape: tuple[int, int, int], version: int
+) -> tuple[MemoryConfig, float]:
     """The manifest's memory section as the MemoryConfig it was exported from, and its event threshold."""
     read = memory.string("read", tuple(READ_VARIANTS))
     write = memory.string("write", tuple(WRITE_VARIANTS))
     memory.string("representation", (REPRESENTATION,))
     memory.typed("initialisation", str, "a string")
-    score = memory.section("score", _SCORE_FIELDS, ("cell_channels", "projection", "note"))
-    fields, threshold = _score_spec(score, feature_shape)
+    score = memory.section(
+        "score",
+        _SCORE_FIELDS + (SCORE_FIELDS_SINCE_8 if version >= 8 else ()),
+        ("cell_channels", "projection", "note"),
+    )
+    fields, threshold = _score_spec(score, feature_shape, version)
     try:
         config = MemoryConfig(
             size=memory.integer("size", 1, MAX_MEMORY_SIZE),
@@ -740,6 +754,7 @@ def parse_manifest(
             ("initialisation",),
         ),
         feature_shape,
+        version,
     )
     _check_graphs(top.section("graphs", strict=False), memory_config.score, where, version)
     _check_files(top.section("files", strict=False))

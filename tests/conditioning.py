@@ -47,7 +47,8 @@ def graph_scores(bundle: Bundle, features: np.ndarray, lowering: str) -> np.ndar
 
 
 def oracle_scores(bundle: Bundle, features: np.ndarray) -> np.ndarray:
-    """Per-frame scores of the float64 oracle in the bundle's score mode (global or top-k density)."""
+    """Per-frame scores of the float64 oracle in the bundle's score mode (global or top-k density, the
+    map's border cells left out as the bundle says)."""
     spec, state = bundle.memory, bundle.initial_state()
     oracle = FourierOracleMemory(
         state.memory,
@@ -63,7 +64,9 @@ def oracle_scores(bundle: Bundle, features: np.ndarray) -> np.ndarray:
         x = feature[0].astype(np.float64)
         readout = oracle.read(x)["f"]
         if spec.score == "top_k_density":
-            scores.append(float(np.sort(density(x, readout).ravel())[-spec.score_cells :].mean()))
+            border = spec.score_border
+            inside = density(x, readout)[border : x.shape[1] - border, border : x.shape[2] - border]
+            scores.append(float(np.sort(inside.ravel())[-spec.score_cells :].mean()))
         elif spec.score == "global":
             scores.append(oracle.score(x, readout))
         else:

@@ -19,7 +19,15 @@ import onnxruntime as ort
 import pytest
 
 from vismem.core.errors import VismemError
-from vismem.runtime.bundle import APPLY_WRITE, INPUT_FIELDS_SINCE_7, MANIFEST, Bundle, graph_name, load_bundle
+from vismem.runtime.bundle import (
+    APPLY_WRITE,
+    INPUT_FIELDS_SINCE_7,
+    MANIFEST,
+    SCORE_FIELDS_SINCE_8,
+    Bundle,
+    graph_name,
+    load_bundle,
+)
 from vismem.runtime.engine import MemoryEngine
 from vismem.runtime.inference import FeatureExtractor, feature_cosine, golden_images
 from vismem.runtime.state import MemoryState
@@ -188,12 +196,14 @@ def test_the_default_residency_and_a_bad_one(bundle) -> None:
 
 
 def _format_5_copy(source: Path, folder: Path) -> Path:
-    """The bundle as format 5 wrote it: no apply_write graphs, no exposure fields."""
+    """The bundle as format 5 wrote it: no apply_write graphs, no exposure or score border fields."""
     shutil.copytree(source, folder)
     manifest = json.loads((folder / MANIFEST).read_text())
     manifest["format_version"] = 5
     for key in INPUT_FIELDS_SINCE_7:
         del manifest["input"][key]
+    for key in SCORE_FIELDS_SINCE_8:
+        del manifest["memory"]["score"][key]
     for lowering in ("op", "matmul"):
         name = graph_name(APPLY_WRITE, lowering)
         file = manifest["graphs"].pop(name)["file"]

@@ -17,7 +17,7 @@ from vismem.core.errors import BundleError
 from vismem.export import parity
 from vismem.models.efficientnet_lite import load_pretrained_efficientnet_lite0
 from vismem.models.encoders import ENCODERS, build_encoder, encoder_info
-from vismem.runtime.bundle import load_bundle, sha256_file
+from vismem.runtime.bundle import FORMAT_VERSION, load_bundle, sha256_file
 from vismem.runtime.engine import MemoryEngine
 from vismem.tools.cli import main
 
@@ -75,7 +75,7 @@ def test_default_bundle_contents(default_bundle: Path) -> None:
         assert matmul["lowering"] == "matmul" and matmul["dtype"] == "float32"
         assert "DFT" not in matmul["operators"]
         assert matmul["operators"]["ScatterND" if name == "apply_write" else "MatMul"] >= 1
-    assert manifest["format_version"] == 7
+    assert manifest["format_version"] == FORMAT_VERSION == 8
     # The device-resident memory's scatter, checked bit for bit at export in both lowerings.
     assert manifest["parity"]["apply_write_mismatches"] == 0
     assert manifest["parity"]["matmul"]["apply_write_mismatches"] == 0
@@ -111,7 +111,13 @@ def test_default_bundle_contents(default_bundle: Path) -> None:
             )
     bundle = load_bundle(default_bundle)
     assert bundle.feature_shape == (320, 8, 8)
-    assert manifest["memory"]["score"] == {"mode": "top_k_density", "cells": 2, "event_threshold": 0.4}
+    assert manifest["memory"]["score"] == {
+        "mode": "top_k_density",
+        "cells": 2,
+        "border": 0,
+        "event_threshold": 0.4,
+    }
+    assert bundle.memory.score_border == 0
 
 
 def test_nearest_cell_bundle_carries_its_projection(
@@ -210,6 +216,8 @@ def test_ablation_variants_export_with_parity(tmp_path: Path) -> None:
         "0.5",
         "--exposure",
         "none",
+        "--score-border",
+        "1",
     ]
     assert main(args) == 0
     manifest = json.loads((out / "manifest.json").read_text())
@@ -223,6 +231,7 @@ def test_ablation_variants_export_with_parity(tmp_path: Path) -> None:
         "reading_rate": 3.0,
         "writing_rate": 0.5,
     }
+    assert manifest["memory"]["score"]["border"] == 1 and load_bundle(out).memory.score_border == 1
     assert manifest["parity"]["passed"] and manifest["feature"]["height"] == 4
 
 
@@ -324,6 +333,8 @@ def test_int8_encoder_is_optional_and_measured(tmp_path: Path) -> None:
         (["--writing-rate", "-1"], "--writing-rate must be >= 0.1 and <= 100, got -1"),
         (["--reading-rate", "1e300"], "--reading-rate must be >= 0.1 and <= 100, got 1e300"),
         (["--score-cells", "0"], "score cells and cell channels must be >= 1"),
+        (["--score-border", "-1"], "score border must be >= 0 cells, got -1"),
+        (["--score-border", "1"], "--score-border: score border 1 leaves no cell of the 2x2 feature map"),
     ],
 )
 def test_bad_input_is_one_line_and_leaves_nothing(

@@ -104,6 +104,7 @@ def _open(folder: Path) -> None:
         ("format_version", 5.0, "format version"),
         ("input/exposure", "auto", "exposure"),
         ("input/exposure_target", 1.5, "exposure_target"),
+        ("memory/score/border", 2, "border"),  # would leave none of the 4 x 4 feature's cells
     ],
 )
 def test_the_reported_manifest_faults_are_one_line_at_load(
@@ -118,12 +119,26 @@ def test_a_version_6_bundle_reads_as_the_camera_exposure_and_may_not_name_one(fo
     manifest = _manifest(folder)
     assert load_bundle(folder).input.exposure == "frame_mean"  # what an export writes now
     manifest["format_version"] = 6
+    del manifest["memory"]["score"]["border"]  # a version-7 field (below)
     _write(folder, manifest)  # version 6 with the version-7 field: refused, naming it
     assert "'exposure'" in _one_line_bundle_error(lambda: load_bundle(folder), "input/exposure")
     for key in ("exposure", "exposure_target"):
         del manifest["input"][key]
     _write(folder, manifest)
     assert load_bundle(folder).input.exposure == "none"
+
+
+def test_a_version_7_bundle_scores_every_cell_and_may_not_name_a_border(folder: Path) -> None:
+    manifest = _manifest(folder)
+    manifest["memory"]["score"]["border"] = 1
+    _write(folder, manifest)
+    assert load_bundle(folder).memory.score_border == 1  # a format-8 bundle names its border
+    manifest["format_version"] = 7
+    _write(folder, manifest)  # version 7 with the version-8 field: refused, naming it
+    assert "'border'" in _one_line_bundle_error(lambda: load_bundle(folder), "memory/score/border")
+    del manifest["memory"]["score"]["border"]
+    _write(folder, manifest)
+    assert load_bundle(folder).memory.score_border == 0
 
 
 def test_a_bad_manifest_is_rc_2_and_one_line_on_the_command_line(folder: Path, capsys) -> None:
@@ -318,7 +333,8 @@ def _candidates(manifest: dict[str, Any]) -> list[tuple[str, str, Any]]:
         add(path, [1e300] * 3, [-1.0] * 3, [0.0, 0.5, 0.5] if path == "input/std" else [7.0] * 3)
     for path in ENUMS:
         add(path, 3, None, [], "", "INTER_MAX" if path == "input/resize" else "something-else")
-    add("format_version", 4, 8, "7", 7.0, None, True)
+    add("format_version", 4, 9, "8", 8.0, None, True)
+    add("memory/score/border", *TYPE_SWAPS, 1.5, -1, 2, 10**12, NAN, INF)
     add("input/exposure", 3, None, [], "", "auto")
     add("input/exposure_target", *TYPE_SWAPS, NAN, INF, 0.0, -0.5, 1.5)
     for graph in LOWERED_GRAPHS:  # the lowering and dtype a memory graph declares are its own
@@ -356,6 +372,7 @@ def _candidates(manifest: dict[str, Any]) -> list[tuple[str, str, Any]]:
         "format_version",
         "input/exposure",  # required from format 7 on
         "input/exposure_target",
+        "memory/score/border",  # required from format 8 on
         "memory/usage",
         "portability/onnxruntime_tested",
         *(f"graphs/{graph}/{key}" for graph in GRAPHS for key in ("file", "inputs", "outputs")),

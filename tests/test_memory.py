@@ -531,6 +531,31 @@ def test_top_k_mean_and_the_local_modes_on_a_hand_made_case() -> None:
             assert float(score) == pytest.approx(float(interest_score(x, recall)))
 
 
+def test_local_scores_leave_the_border_cells_out_and_keep_them_in_the_map() -> None:
+    """score_border B: the top-k mean over the map's inner (h - 2B) x (w - 2B) cells, as numpy takes it;
+    a novel edge cell stays in the map but not in the score; a border that leaves no cell is refused."""
+    from vismem.models.memory import frame_score
+
+    rng = np.random.default_rng(21)
+    x = torch.from_numpy(rng.standard_normal((6, 5, 6)))
+    recall = x + 0.3 * torch.from_numpy(rng.standard_normal((6, 5, 6)))
+    recall[:, 0, 3] = -x[:, 0, 3]  # the most novel cell sits on the top edge
+    for border in (0, 1, 2):
+        config = MemoryConfig(score="top_k_density", score_cells=3, score_border=border)
+        score, score_map = frame_score(x, recall, config)
+        inner = score_map.numpy()[border : 5 - border, border : 6 - border]
+        assert float(score) == pytest.approx(np.sort(inner.ravel())[-3:].mean())
+        assert float(score_map[0, 3]) == pytest.approx(2.0)  # the map keeps every cell
+    assert float(frame_score(x, recall, MemoryConfig(score="top_k_density", score_cells=1))[0]) == (
+        pytest.approx(2.0)
+    )
+    assert float(frame_score(x, recall, config)[0]) < 2.0
+    with pytest.raises(ValueError, match="score border 3 leaves no cell of the 5x6 feature map"):
+        frame_score(x, recall, MemoryConfig(score="top_k_density", score_border=3))
+    with pytest.raises(ValueError, match="score border must be >= 0"):
+        MemoryConfig(score_border=-1)
+
+
 def test_nearest_cell_finds_known_cells_wherever_they_sit() -> None:
     """A frame made of memory cells from other cubes and positions is known; a new cell is not."""
     from vismem.models.memory import (

@@ -9,6 +9,7 @@ from pathlib import Path
 from vismem.core import sizes
 from vismem.core.errors import VismemError
 from vismem.core.memory_config import (
+    DEFAULT_MEMORY,
     DEFAULT_SCORE,
     RATE_RANGE,
     READ_VARIANTS,
@@ -86,7 +87,7 @@ def build_parser(prog: str | None = None) -> argparse.ArgumentParser:
         + "; ".join(f"{name}: {what}" for name, what in EXPOSURE_MODES.items())
         + f" (default {DEFAULT_EXPOSURE})",
     )
-    memory = MemoryConfig(score=DEFAULT_SCORE)  # the defaults, written once: in the dataclass
+    memory = DEFAULT_MEMORY  # the defaults, written once: in core.memory_config
     parser.add_argument(
         "--memory-size",
         type=MEMORY_SIZE,
@@ -134,6 +135,15 @@ def build_parser(prog: str | None = None) -> argparse.ArgumentParser:
         metavar="K",
         help="cells the local scores average: a small object covers one or two "
         f"(default {memory.score_cells})",
+    )
+    parser.add_argument(
+        "--score-border",
+        type=int,
+        default=memory.score_border,
+        metavar="B",
+        help="the local scores leave out the B cells next to each edge of the map, where a moving "
+        f"camera brings ground in and out and a thing is half-seen (default {memory.score_border}; "
+        "0 = every cell)",
     )
     parser.add_argument(
         "--cell-channels",
@@ -251,6 +261,7 @@ def _memory_config(args: argparse.Namespace) -> MemoryConfig:
             score=args.score,
             score_cells=args.score_cells,
             cell_channels=args.cell_channels,
+            score_border=args.score_border,
         )
     except ValueError as error:
         raise VismemError(str(error)) from None
