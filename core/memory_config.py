@@ -16,6 +16,7 @@ __all__ = [
     "DEFAULT_SCORE",
     "DEFAULT_SCORE_BORDER",
     "DEFAULT_MEMORY",
+    "max_score_border",
     "PAPER_SCORE",
     "READ_VARIANTS",
     "WRITE_VARIANTS",
@@ -87,6 +88,11 @@ READ_VARIANTS = {"translation_invariant": True, "cosine": False}
 WRITE_VARIANTS = {"tangent": True, "softmax": False}
 
 
+def max_score_border(height: int, width: int) -> int:
+    """The widest border of an (h, w) map that leaves the local scores a cell."""
+    return (min(height, width) - 1) // 2
+
+
 def score_mode(name: str) -> ScoreMode:
     """The score mode called ``name``; ValueError naming the known ones otherwise."""
     try:
@@ -131,6 +137,8 @@ class MemoryConfig:
             )
         if self.score_border < 0:
             raise ValueError(f"score border must be >= 0 cells, got {self.score_border}")
+        if self.score_border and not self.mode.local:
+            raise ValueError(f"a score border is for the local score modes, not {self.score}")
         low, high = RATE_RANGE
         if not (low <= self.reading_rate <= high and low <= self.writing_rate <= high):
             raise ValueError(
@@ -141,11 +149,10 @@ class MemoryConfig:
     def scored_cells(self, height: int, width: int) -> tuple[slice, slice]:
         """The rows and columns of an (h, w) map the local scores average over: all but
         ``score_border`` cells at each edge; ValueError where that leaves none."""
-        border = self.score_border
-        if 2 * border >= min(height, width):
+        border, most = self.score_border, max_score_border(height, width)
+        if border > most:
             raise ValueError(
-                f"score border {border} leaves no cell of the {height}x{width} feature map "
-                f"(at most {(min(height, width) - 1) // 2})"
+                f"score border {border} leaves no cell of the {height}x{width} feature map (at most {most})"
             )
         return slice(border, height - border), slice(border, width - border)
 
@@ -176,6 +183,8 @@ class MemoryConfig:
         projected = feature_channels and self.cells_channels(feature_channels) < feature_channels
         channels = self.cell_channels if projected else None
         parts = [self.mode.label(self.score_cells, channels)] if self.mode.local else []
+        if self.score_border:
+            parts.append(f"border {self.score_border}")
         if not self.translation_invariant_read:
             parts.append("w/o invariance")
         if not self.tangent_write:

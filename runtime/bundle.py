@@ -22,14 +22,23 @@ from typing import Any
 import numpy as np
 
 from vismem.core.errors import BundleError, StateError
-from vismem.core.memory_config import RATE_RANGE, READ_VARIANTS, SCORE_MODES, WRITE_VARIANTS, MemoryConfig
+from vismem.core.memory_config import (
+    RATE_RANGE,
+    READ_VARIANTS,
+    SCORE_MODES,
+    WRITE_VARIANTS,
+    MemoryConfig,
+    max_score_border,
+)
 from vismem.runtime.state import MemoryState, load_state
 
 log = logging.getLogger(__name__)
 
 FORMAT = "vismem-bundle"
 FORMAT_VERSION = 8
-"""Version 7: the input section names how a frame's exposure is normalised before the encoder
+"""Version 8: the score section names the border of cells the local scores leave out
+(``border``, ``SCORE_FIELDS_SINCE_8``); a bundle of versions 5-7 scores every cell.
+Version 7: the input section names how a frame's exposure is normalised before the encoder
 (``exposure``, ``exposure_target``; see ``EXPOSURE_MODES``); a version-5 or 6 bundle reads as
 ``CAMERA_EXPOSURE``.
 Version 6: one more graph per DFT lowering, ``apply_write`` (``apply_write_matmul``), which puts a
@@ -569,6 +578,11 @@ _SCORE_FIELDS = ("mode", "cells", "event_threshold")
 SCORE_FIELDS_SINCE_8 = ("border",)
 
 
+def _score_fields(version: int) -> tuple[str, ...]:
+    """The score section's required fields in a bundle of ``version``."""
+    return _SCORE_FIELDS + (SCORE_FIELDS_SINCE_8 if version >= 8 else ())
+
+
 def _score_spec(
     score: _Section, feature_shape: tuple[int, int, int], version: int
 ) -> tuple[dict[str, Any], float]:
@@ -577,8 +591,8 @@ def _score_spec(
     channels, height, width = feature_shape
     fields: dict[str, Any] = {"score": mode, "score_cells": score.integer("cells", 1, height * width)}
     if version >= 8:
-        fields["score_border"] = score.integer("border", 0, (min(height, width) - 1) // 2)
-    required = _SCORE_FIELDS + (SCORE_FIELDS_SINCE_8 if version >= 8 else ())
+        fields["score_border"] = score.integer("border", 0, max_score_border(height, width))
+    required = _score_fields(version)
     if mode == "nearest_cell":
         score = _Section(score.value, score.where, (*required, "cell_channels"), ("projection", "note"))
         fields["cell_channels"] = score.integer("cell_channels", 1, channels)
@@ -597,11 +611,7 @@ def _memory_config(
     write = memory.string("write", tuple(WRITE_VARIANTS))
     memory.string("representation", (REPRESENTATION,))
     memory.typed("initialisation", str, "a string")
-    score = memory.section(
-        "score",
-        _SCORE_FIELDS + (SCORE_FIELDS_SINCE_8 if version >= 8 else ()),
-        ("cell_channels", "projection", "note"),
-    )
+    score = memory.section("score", _score_fields(version), ("cell_channels", "projection", "note"))
     fields, threshold = _score_spec(score, feature_shape, version)
     try:
         config = MemoryConfig(

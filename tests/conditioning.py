@@ -64,8 +64,7 @@ def oracle_scores(bundle: Bundle, features: np.ndarray) -> np.ndarray:
         x = feature[0].astype(np.float64)
         readout = oracle.read(x)["f"]
         if spec.score == "top_k_density":
-            border = spec.score_border
-            inside = density(x, readout)[border : x.shape[1] - border, border : x.shape[2] - border]
+            inside = density(x, readout)[spec.scored_cells(*x.shape[1:])]
             scores.append(float(np.sort(inside.ravel())[-spec.score_cells :].mean()))
         elif spec.score == "global":
             scores.append(oracle.score(x, readout))

@@ -333,7 +333,11 @@ def test_int8_encoder_is_optional_and_measured(tmp_path: Path) -> None:
         (["--writing-rate", "-1"], "--writing-rate must be >= 0.1 and <= 100, got -1"),
         (["--reading-rate", "1e300"], "--reading-rate must be >= 0.1 and <= 100, got 1e300"),
         (["--score-cells", "0"], "score cells and cell channels must be >= 1"),
-        (["--score-border", "-1"], "score border must be >= 0 cells, got -1"),
+        (["--score-border", "-1"], "--score-border must be >= 0, got -1"),
+        (
+            ["--score", "global", "--score-border", "1"],
+            "a score border is for the local score modes, not global",
+        ),
         (["--score-border", "1"], "--score-border: score border 1 leaves no cell of the 2x2 feature map"),
     ],
 )

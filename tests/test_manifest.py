@@ -119,7 +119,7 @@ def test_a_version_6_bundle_reads_as_the_camera_exposure_and_may_not_name_one(fo
     manifest = _manifest(folder)
     assert load_bundle(folder).input.exposure == "frame_mean"  # what an export writes now
     manifest["format_version"] = 6
-    del manifest["memory"]["score"]["border"]  # a version-7 field (below)
+    del manifest["memory"]["score"]["border"]  # a version-8 field (the next test)
     _write(folder, manifest)  # version 6 with the version-7 field: refused, naming it
     assert "'exposure'" in _one_line_bundle_error(lambda: load_bundle(folder), "input/exposure")
     for key in ("exposure", "exposure_target"):

@@ -549,7 +549,21 @@ def test_local_scores_leave_the_border_cells_out_and_keep_them_in_the_map() -> N
     assert float(frame_score(x, recall, MemoryConfig(score="top_k_density", score_cells=1))[0]) == (
         pytest.approx(2.0)
     )
-    assert float(frame_score(x, recall, config)[0]) < 2.0
+    inner = MemoryConfig(score="top_k_density", score_cells=1, score_border=1)
+    assert float(frame_score(x, recall, inner)[0]) < 2.0  # the novel edge cell is not scored
+    # nearest_cell: the same border on its novelty map (every cell of x is a memory cell but one)
+    cells = x.reshape(6, -1).T[None].float()  # (1, h w, C): the memory holds x's own cells
+    cells[0, 3] = -cells[0, 3]  # so cell (0, 3) of x is the only novel one
+    nearest = MemoryConfig(score="nearest_cell", score_cells=1, cell_channels=6, score_border=1)
+    projection = torch.eye(6)
+    score, novelty = frame_score(x.float(), recall.float(), nearest, cells, projection)
+    assert float(score) == pytest.approx(0.0, abs=1e-5)  # every inner cell is in the memory
+    every = MemoryConfig(score="nearest_cell", score_cells=1, cell_channels=6)
+    edge = float(novelty[0, 3])
+    assert edge > 0.1 and float(novelty.max()) == edge  # the one novel cell, on the edge
+    assert float(frame_score(x.float(), recall.float(), every, cells, projection)[0]) == pytest.approx(edge)
+    with pytest.raises(ValueError, match="a score border is for the local score modes, not global"):
+        MemoryConfig(score="global", score_border=1)
     with pytest.raises(ValueError, match="score border 3 leaves no cell of the 5x6 feature map"):
         frame_score(x, recall, MemoryConfig(score="top_k_density", score_border=3))
     with pytest.raises(ValueError, match="score border must be >= 0"):

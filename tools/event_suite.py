@@ -18,8 +18,8 @@ per method the mean over the tune rows (what settings are chosen on) and over th
 (what they are reported on) - and ``OUT/suite.json`` with the same numbers.
 
 Several folders are several draws of the same kind of sequences (``python -m vismem.tools.sequences
---seed S`` for each): one draw has a handful of labelled things, so one false event or miss moves a
-mean by 10 % or more. Each sequence is then named ``FOLDER/NAME`` (the folder's own name) and
+--seed S`` for each): one draw has 17 tune and 10 held-out things, so one missed thing moves a
+found share by 6-10 %. Each sequence is then named ``FOLDER/NAME`` (the folder's own name) and
 written to ``OUT/FOLDER/NAME/``, and the means are over every folder's sequences of a role.
 """
 
@@ -142,7 +142,7 @@ def read_draws(folders: list[Path]) -> list[SuiteSequence]:
             "its own name (it names the draw's rows and output folders)"
         )
     return [
-        replace(spec, name=f"{name}/{spec.name}")
+        replace(spec, name=f"{name}/{spec.name}", notes=tuple(f"{name}/{note}" for note in spec.notes))
         for folder, name in zip(folders, names, strict=True)
         for spec in read_sequences(folder)
     ]

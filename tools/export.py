@@ -26,6 +26,7 @@ from vismem.tools.cli import NumberRange, OneLineParser, seed_value
 #: Memory cubes: each is a backbone feature map (EfficientNet-Lite0 at 256 px: 80 KB), so 10000 is
 #: most of a gigabyte of memory, far beyond the paper's N = 100.
 MEMORY_SIZE = NumberRange(int, 1, 10_000)
+SCORE_BORDER = NumberRange(int, 0)  # its upper bound is the feature map's (MemoryConfig.scored_cells)
 #: gamma_r, gamma_w: finite and at most the live parameters' INT_READ_RATE / INT_WRITE_RATE maximum
 #: (a float32 in the bundle; 1e300 would become inf). The lower bound, > 0, is MemoryConfig's own.
 RATE = NumberRange(float, *RATE_RANGE)  # gamma_r, gamma_w: the range MemoryConfig holds them to
@@ -138,7 +139,7 @@ def build_parser(prog: str | None = None) -> argparse.ArgumentParser:
     )
     parser.add_argument(
         "--score-border",
-        type=int,
+        type=SCORE_BORDER,
         default=memory.score_border,
         metavar="B",
         help="the local scores leave out the B cells next to each edge of the map, where a moving "
