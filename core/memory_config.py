@@ -14,7 +14,6 @@ __all__ = [
     "ScoreMode",
     "SCORE_MODES",
     "DEFAULT_SCORE",
-    "DEFAULT_SCORE_BORDER",
     "DEFAULT_MEMORY",
     "max_score_border",
     "PAPER_SCORE",
@@ -72,12 +71,6 @@ SCORE_MODES: dict[str, ScoreMode] = {
 #: What ``vismem export`` writes unless told otherwise: top-k density ties the paper's global score
 #: on hard cuts and beats it where new things are small, at the same cost (docs/results.md).
 DEFAULT_SCORE = "top_k_density"
-#: The border of cells the local scores leave out unless told otherwise: none. Leaving out one (a
-#: moving camera brings ground in and out there, the read's circular shift lines them up with the
-#: cube's opposite edge, a thing crossing the edge is half-seen) found more and fired less on the
-#: constructed sequences, but made the README demo fire on a learned frame (docs/results.md
-#: section 4), so it is ``vismem export --score-border 1``'s choice to make.
-DEFAULT_SCORE_BORDER = 0
 #: The paper's score, the reference module's default.
 PAPER_SCORE = "global"
 #: gamma_r and gamma_w: what an export, a bundle and a ground station (INT_READ_RATE, INT_WRITE_RATE)
@@ -125,6 +118,8 @@ class MemoryConfig:
     score: str = PAPER_SCORE
     score_cells: int = 2
     cell_channels: int = 64
+    #: Every cell by default: a border of 1 found more and fired less on the constructed sequences,
+    #: but made the README demo fire on a learned frame (docs/results.md section 4).
     score_border: int = 0
 
     def __post_init__(self) -> None:
@@ -194,6 +189,6 @@ class MemoryConfig:
         return ", ".join(parts) or "ours"
 
 
-#: The memory ``vismem export`` writes unless told otherwise: the defaults above, in the paper's
-#: hyper-parameters.
-DEFAULT_MEMORY = MemoryConfig(score=DEFAULT_SCORE, score_border=DEFAULT_SCORE_BORDER)
+#: The memory ``vismem export`` writes unless told otherwise: the paper's hyper-parameters with
+#: ``DEFAULT_SCORE``.
+DEFAULT_MEMORY = MemoryConfig(score=DEFAULT_SCORE)
