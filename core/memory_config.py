@@ -159,6 +159,17 @@ class MemoryConfig:
         """
         return min(self.cell_channels, int(feature_channels))
 
+    def score_key(self, feature_channels: int) -> str:
+        """What sets the interest score's scale: the mode and, for the local modes, the cells averaged,
+        the border left out and the nearest-cell channels. A calibration or a tuned threshold records
+        it: made under one key, it is on another scale under any other, so it is not carried over."""
+        if not self.mode.local:
+            return self.score
+        key = f"{self.score} top-{self.score_cells}"
+        if self.score == "nearest_cell":
+            key += f" {self.cells_channels(feature_channels)} channels"
+        return f"{key} border {self.score_border}"
+
     @property
     def read_variant(self) -> str:
         """The read's name in a manifest."""

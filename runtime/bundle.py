@@ -343,6 +343,12 @@ class Bundle:
     portability: Portability
 
     @property
+    def score_key(self) -> str:
+        """The score's scale (``MemoryConfig.score_key``), which a calibration or a tuned threshold
+        must match."""
+        return self.memory.score_key(self.feature_shape[0])
+
+    @property
     def signatures(self) -> dict[str, tuple[tuple[str, ...], tuple[str, ...]]]:
         """The graphs' input and output names for this bundle's score mode."""
         return graph_signatures(self.memory.score)

@@ -122,7 +122,7 @@ class ScoreCalibration:
     run whose event signal differs from ``signal`` replays them through its own (``signal_of``).
     """
 
-    score_mode: str
+    score_key: str  # the scale it was measured on (``Bundle.score_key``)
     signal: str
     score: Distribution
     signal_distribution: Distribution
@@ -134,11 +134,11 @@ class ScoreCalibration:
 
     @classmethod
     def of(
-        cls, score_mode: str, signal: str, scores: Sequence[float], signals: Sequence[float]
+        cls, score_key: str, signal: str, scores: Sequence[float], signals: Sequence[float]
     ) -> ScoreCalibration:
         """The calibration of held-out frames' raw ``scores`` and event ``signals`` (one each per frame)."""
         return cls(
-            score_mode,
+            score_key,
             signal,
             Distribution.of(scores),
             Distribution.of(signals),
@@ -163,16 +163,17 @@ class ScoreCalibration:
         try:
             if not isinstance(data, dict):
                 raise ValueError("it must be an object")
-            for name in ("score_mode", "signal"):
-                if not isinstance(data.get(name), str):
-                    raise ValueError(f"{name} must be a string")
+            # states from before the score key recorded the mode alone, a key no bundle has now
+            key = data.get("score_key", data.get("score_mode"))
+            if not isinstance(key, str) or not isinstance(data.get("signal"), str):
+                raise ValueError("score_key and signal must be strings")
             scores = data.get("scores", [])
             if not isinstance(scores, list) or not all(
                 isinstance(s, (int, float)) and not isinstance(s, bool) and math.isfinite(s) for s in scores
             ):
                 raise ValueError("scores must be a list of finite numbers")
             return cls(
-                data["score_mode"],
+                key,
                 data["signal"],
                 Distribution.from_dict(data.get("score")),
                 Distribution.from_dict(data.get("signal_distribution")),

@@ -326,7 +326,7 @@ def calibrate(
         float(memory.observe(_as_feature(x, shape, position)).score) for position, x in enumerate(features)
     ]
     signal = signal or EventSignal()
-    return ScoreCalibration.of(bundle.memory.score, signal.name, scores, signal.replay(scores))
+    return ScoreCalibration.of(bundle.score_key, signal.name, scores, signal.replay(scores))
 
 
 @dataclass

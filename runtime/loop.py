@@ -119,7 +119,7 @@ class LoopOptions:
     history_frames: int = DEFAULT_HISTORY  # the online threshold's (and the z-score's) history
     threshold_rule: str = DEFAULT_THRESHOLD_RULE  # how calibration and history combine (THRESHOLD_RULES)
     warmup_frames: int = DEFAULT_WARMUP  # no events before this many frames without a calibration
-    calibration: ScoreCalibration | None = None  # from the state ('vismem learn'); its mode must match
+    calibration: ScoreCalibration | None = None  # from the state ('vismem learn'); its score key must match
     min_gap_s: float = 1.0
     budget_per_minute: int | None = None
     rank_top_k: int = 1
@@ -221,8 +221,9 @@ def event_signal(options: LoopOptions) -> EventSignal:
     return EventSignal(options.signal, options.smoothing_frames, options.history_frames)
 
 
-def build_detector(options: LoopOptions, score_mode: str) -> EventDetector:
-    """The loop's event detector from its options; a calibration of another score mode is not used."""
+def build_detector(options: LoopOptions, score_key: str) -> EventDetector:
+    """The loop's event detector from its options; a calibration of another score (``Bundle.score_key``)
+    is not used."""
     policy: EventPolicy
     if options.policy == "rank":
         policy = RankPolicy(
@@ -237,11 +238,11 @@ def build_detector(options: LoopOptions, score_mode: str) -> EventDetector:
             0.0, min_gap_s=options.min_gap_s, budget_per_minute=options.budget_per_minute
         )
     calibration = options.calibration
-    if calibration is not None and calibration.score_mode != score_mode:
+    if calibration is not None and calibration.score_key != score_key:
         _LOG.warning(
             "the state's calibration is of the %s score, this bundle scores %s: not used",
-            calibration.score_mode,
-            score_mode,
+            calibration.score_key,
+            score_key,
         )
         calibration = None
     return EventDetector(
@@ -275,7 +276,7 @@ class OnlineLoop:
             self.bundle, providers, threads, int8=self.options.int8, fp16=self.options.fp16
         )
         self.memory = memory or MemoryEngine(self.bundle, self.bundle.initial_state(), providers, threads)
-        self.detector = build_detector(self.options, self.bundle.memory.score)
+        self.detector = build_detector(self.options, self.bundle.score_key)
         self.latency = LatencyStats()
         self.listeners: list[FrameListener] = []
         self.frames = 0
@@ -415,7 +416,7 @@ class OnlineLoop:
         """Derive the threshold from this preflight calibration from the next frame on (before
         the first frame: a calibration made after the loop was built, as eval's preflight rows do)."""
         self.options = replace(self.options, calibration=calibration)
-        self.detector = build_detector(self.options, self.bundle.memory.score)
+        self.detector = build_detector(self.options, self.bundle.score_key)
 
     def prepare_reset(self) -> None:
         """Load the bundle's initial memory into RAM now, so that even the first ``reset_memory``

@@ -934,8 +934,9 @@ def test_signed_link_accepts_the_right_key_end_to_end_and_rejects_others(
 
 
 def test_a_threshold_tuned_for_another_score_mode_is_not_restored(small_bundle: Path) -> None:
-    """States from before score modes (scored the paper's way) or from another mode keep their other
-    tuned parameters, but their INT_THRESHOLD is on another scale: the threshold is derived instead."""
+    """States from before score modes (scored the paper's way), from before the score key (the mode
+    alone) or from another score keep their other tuned parameters, but their INT_THRESHOLD is on
+    another scale: the threshold is derived instead."""
     from vismem.tools.run import build_parser, live_parameters, loop_options
 
     args = build_parser().parse_args(["--bundle", str(small_bundle), "--source", "x.mp4"])
@@ -945,13 +946,16 @@ def test_a_threshold_tuned_for_another_score_mode_is_not_restored(small_bundle: 
     for saved, threshold in (
         ({"params": tuned}, None),
         ({"score": "global", "params": tuned}, None),
-        ({"score": "top_k_density", "params": tuned}, 0.3),
+        ({"score": "top_k_density", "params": tuned}, None),
+        ({"score": "top_k_density top-3 border 0", "params": tuned}, None),
+        ({"score": bundle.score_key, "params": tuned}, 0.3),
     ):
         printed: list[str] = []
         loop = OnlineLoop(bundle, options=loop_options(args))
         live_parameters(loop, args, saved, out=printed.append)
         assert loop.detector.threshold == pytest.approx(threshold) and loop.memory.writing_rate == 2.5, saved
         assert loop.detector.threshold_source == ("explicit" if threshold else "adaptive")
-        assert any("INT_THRESHOLD was tuned for the global score" in line for line in printed) == (
-            threshold != 0.3
-        )
+        assert any(
+            f"INT_THRESHOLD was tuned for the {saved.get('score', 'global')} score" in line
+            for line in printed
+        ) == (threshold != 0.3)

@@ -647,6 +647,41 @@ def test_a_fixed_threshold_survives_a_resume(small_bundle: Path, tmp_path: Path)
     assert outcome.loop.detector.threshold_source == "adaptive" and outcome.loop.detector.k == 8.0
 
 
+def test_a_calibration_of_another_score_scale_is_not_used(small_bundle: Path) -> None:
+    """A calibration records the score key it was measured on: another mode, number of cells or border
+    puts the score on another scale (a border of 1 about a third lower), so its threshold is not used;
+    states from before the key recorded the mode alone, which matches no bundle's key."""
+    from dataclasses import replace
+
+    from vismem.runtime.calibration import CALIBRATION_KEY, ScoreCalibration
+
+    bundle = load_bundle(small_bundle)
+    channels = bundle.feature_shape[0]
+    assert bundle.score_key == bundle.memory.score_key(channels)
+    held_out = [0.1, 0.12, 0.11, 0.13, 0.1, 0.12]
+    others = [
+        replace(bundle.memory, score_border=1 - bundle.memory.score_border),
+        replace(bundle.memory, score_cells=bundle.memory.score_cells + 1),
+        replace(bundle.memory, score="global", score_border=0),
+        replace(bundle.memory, score="nearest_cell"),
+    ]
+    keys = {config.score_key(channels) for config in others}
+    assert len(keys) == len(others) and bundle.score_key not in keys
+    for key in keys:
+        loop = OnlineLoop(
+            bundle, options=LoopOptions(calibration=ScoreCalibration.of(key, "rise", held_out, held_out))
+        )
+        assert loop.detector.calibration is None and loop.detector.threshold_source == "adaptive", key
+    same = ScoreCalibration.of(bundle.score_key, "rise", held_out, held_out)
+    assert OnlineLoop(bundle, options=LoopOptions(calibration=same)).detector.calibration == same
+    # an entry from before the key: its mode alone, read back but matching nothing
+    legacy = {name: value for name, value in same.to_extra().items() if name != "score_key"}
+    legacy["score_mode"] = bundle.memory.score
+    older = ScoreCalibration.from_extra({CALIBRATION_KEY: legacy})
+    assert older is not None and older.score_key == bundle.memory.score
+    assert OnlineLoop(bundle, options=LoopOptions(calibration=older)).detector.calibration is None
+
+
 def test_a_memory_reset_drops_the_calibration_and_the_policy_state(small_bundle: Path) -> None:
     """The calibration was measured on the learned memory, gone after MAV_CMD_USER_1: the threshold
     adapts online again (warm-up included), the policy is armed with no gap history, and the
@@ -657,7 +692,7 @@ def test_a_memory_reset_drops_the_calibration_and_the_policy_state(small_bundle:
 
     bundle = load_bundle(small_bundle)
     held_out = [0.1, 0.12, 0.11, 0.13, 0.1, 0.12]
-    calibration = ScoreCalibration.of(bundle.memory.score, "score", held_out, held_out)
+    calibration = ScoreCalibration.of(bundle.score_key, "score", held_out, held_out)
     options = LoopOptions(signal="score", smoothing_frames=1, calibration=calibration, min_gap_s=100.0)
     loop = OnlineLoop(bundle, options=options)
     params = LiveParameters(loop)

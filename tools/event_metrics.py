@@ -200,11 +200,11 @@ def policy_events(levels: np.ndarray, times: np.ndarray, options: LoopOptions, t
 
 
 def detector_events(
-    scores: Sequence[float] | np.ndarray, times: np.ndarray, options: LoopOptions, score_mode: str
+    scores: Sequence[float] | np.ndarray, times: np.ndarray, options: LoopOptions, score_key: str
 ) -> list[int]:
     """The frames the loop's own event detector (``build_detector``: signal, threshold rule,
     calibration, gap, budget) fires on for these raw scores."""
-    detector = build_detector(options, score_mode)
+    detector = build_detector(options, score_key)
     return [
         i
         for i, (t, score) in enumerate(zip(times, scores))

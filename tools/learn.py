@@ -189,14 +189,14 @@ def _starting_state(bundle: Bundle, state_path: Path, fresh: bool) -> tuple[Memo
 
 
 def _learned_extra(
-    previous: dict, score: str, calibration: ScoreCalibration | None
+    previous: dict, score_key: str, calibration: ScoreCalibration | None
 ) -> tuple[dict, str | None]:
     """The learned state's metadata, and a line when an earlier calibration is dropped or replaced.
 
     Continuing from an existing state keeps its live-tuned parameters (``EXTRA_KEY``, which a run
     saved from MAVLink PARAM_SETs); the calibration is always this preflight's, or none.
     """
-    extra: dict = {"score": score}
+    extra: dict = {"score": score_key}
     if EXTRA_KEY in previous:
         extra[EXTRA_KEY] = previous[EXTRA_KEY]
     if calibration is not None:
@@ -286,7 +286,7 @@ def main(argv: list[str] | None = None, prog: str | None = None) -> int:
     report.encode_seconds = encode_seconds
     learned = memory.state()  # with the held-out frames written, as a flight over them would leave it
     calibration = preflight.calibration
-    extra, note = _learned_extra(state.extra, bundle.memory.score, calibration)
+    extra, note = _learned_extra(state.extra, bundle.score_key, calibration)
     if note:
         print(note)
     if calibration is not None:

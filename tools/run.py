@@ -346,14 +346,14 @@ def live_parameters(loop: OnlineLoop, args: argparse.Namespace, saved: dict, out
     except ValueError as error:
         raise VismemError(f"--score-rate / --geotag-max-age: {error}") from None
     stored = saved.get(EXTRA_KEY) if isinstance(saved, dict) else None
-    # A threshold tuned for another score mode is on another scale (states from before score
-    # modes existed were all scored the paper's way): the bundle's own default applies instead.
-    saved_mode = saved.get("score", PAPER_SCORE) if isinstance(saved, dict) else PAPER_SCORE
-    if isinstance(stored, dict) and "INT_THRESHOLD" in stored and saved_mode != loop.bundle.memory.score:
+    # A threshold tuned for another score (Bundle.score_key) is on another scale (states from before
+    # score modes existed were all scored the paper's way): the bundle's own default applies instead.
+    saved_key = saved.get("score", PAPER_SCORE) if isinstance(saved, dict) else PAPER_SCORE
+    if isinstance(stored, dict) and "INT_THRESHOLD" in stored and saved_key != loop.bundle.score_key:
         stored = {name: value for name, value in stored.items() if name != "INT_THRESHOLD"}
         out(
-            f"parameters: the state's INT_THRESHOLD was tuned for the {saved_mode} score, this bundle scores "
-            f"{loop.bundle.memory.score}: not restored"
+            f"parameters: the state's INT_THRESHOLD was tuned for the {saved_key} score, this bundle scores "
+            f"{loop.bundle.score_key}: not restored"
         )
     if isinstance(stored, dict):
         overridden = _overridden(args)
@@ -489,13 +489,13 @@ def state_calibration(state: MemoryState, out=print) -> ScoreCalibration | None:
 
 
 def checkpoint_extra(loop: OnlineLoop, params: LiveParameters) -> dict:
-    """The metadata saved with each checkpoint: frames, score mode, the live parameters (a threshold
+    """The metadata saved with each checkpoint: frames, score key, the live parameters (a threshold
     only where it was fixed: a derived one is derived again on resume) and the calibration (none
     once the memory was reset: ``OnlineLoop.reset_memory`` drops it)."""
     values = params.values()
     if loop.detector.threshold_source != "explicit":
         values.pop("INT_THRESHOLD", None)
-    extra = {"frames": loop.frames, "score": loop.bundle.memory.score, EXTRA_KEY: values}
+    extra = {"frames": loop.frames, "score": loop.bundle.score_key, EXTRA_KEY: values}
     calibration = loop.detector.calibration
     if calibration is not None:
         extra[CALIBRATION_KEY] = calibration.to_extra()
