@@ -6,16 +6,27 @@ through the bundle's exported graphs - nothing is trained, the encoder stays fro
 memory has no learnable parameters - so the online loop (``vismem run --state FILE``) starts
 from a memory to which these scenes are already familiar, i.e. scored low.
 
-The procedure (docs/design.md section 2), per epoch and per image, in order:
+The procedure (docs/design.md section 2), per epoch:
 
-1. **write** the image's feature ``x`` into the memory (the ``write`` graph);
-2. **read** it back (the ``read`` graph), giving the recalled feature ``f`` and its score.
+1. **write** every image's feature ``x`` into the memory (the ``write`` graph), in order;
+2. **read** every image back (the ``read`` graph) from the memory as the epoch left it, giving the
+   recalled feature ``f`` and its score.
+
+The memory this returns is the one the mission starts from, so the error is how *that* memory
+recalls each learned image, not the read straight after each write. Footage is runs of alike
+frames: each goes to the cube its predecessor went to and replaces most of it (the tangent write
+is sparse), so a read straight after each write recalls every frame perfectly while the end of
+the epoch may have lost the early frames of a run. Measured on bikes.mp4 frames 0-23 (the README
+demo): judged straight after each write, learning stopped at an epoch whose memory scored frame 2
+at 0.36; judged at the epoch's end it learns on, to 0.05 at most. (Writing in a shuffled order
+instead gives each frame a cube of its own, 80 of the 100 for an 80-frame preflight, and the
+flight then fired more false events: docs/results.md section 4.)
 
 The epoch's **read-back error** is a relative mean squared error::
 
     error = mean_i ||x_i - f_i||^2 / mean_i ||x_i||^2
 
-(mean over the epoch's images of the MSE between ``x`` and ``f``, divided by the mean of
+(mean over the learned images of the MSE between ``x`` and ``f``, divided by the mean of
 ``x^2`` over the same images). It is scale-free - 0 is perfect recall, 1 is as large as the
 features themselves, whatever the backbone's feature magnitude - and, because the features
 do not change between epochs, the denominator is a constant: stopping on it is stopping on the
@@ -33,11 +44,10 @@ at ``max_epochs``. "Improved" means lower than the best so far by more than a re
 float32 precision and changes are rounding noise).
 
 The error is not monotone in the epochs - a write can move a cube that another image relied
-on (measured on bikes.mp4: 0.22, 0.012, 0.022, 0.0014, 4e-5, 8e-4, ...) - so the memory is
-snapshotted (``MemoryEngine.state()``) whenever an epoch sets a new best, and at the end the
-engine is loaded with the state at the end of the **best** epoch, not the last one. The
-result - what ``memory.state()`` returns afterwards and ``vismem learn`` saves - is therefore
-the memory that recalled the images best.
+on - so the memory is snapshotted (``MemoryEngine.state()``) whenever an epoch sets a new best,
+and at the end the engine is loaded with the state at the end of the **best** epoch, not the last
+one. The result - what ``memory.state()`` returns afterwards and ``vismem learn`` saves - is
+therefore the memory that recalled the images best.
 
 **Holdout and calibration.** ``vismem learn`` holds out the last part of the frames it is given
 (``split_holdout``, :data:`DEFAULT_HOLDOUT` of them), learns on the rest, then runs the held-out
@@ -157,13 +167,15 @@ def short_term_learning(
     tolerance: float = TOLERANCE,
     floor: float = FLOOR,
 ) -> LearnReport:
-    """Write then read every feature, for epochs, until the read-back error stops improving.
+    """Write every feature, then read every one back, for epochs, until the read-back error stops
+    improving.
 
     ``features`` are the frozen encoder's outputs, (1, C, h, w) or (C, h, w) each, in the
-    order they are written. ``memory`` starts from whatever it holds (the bundle's initial
-    memory or an earlier learned state) and ends holding the best epoch's memory (module
-    docstring). ``progress(total, label)``, if given, makes one bar per epoch; ``on_epoch`` is
-    called after each epoch with its :class:`EpochResult` (the command line prints it).
+    order they are written. ``memory`` starts from
+    whatever it holds (the bundle's initial memory or an earlier learned state) and ends holding
+    the best epoch's memory (module docstring). ``progress(total, label)``, if given, makes one bar
+    per epoch over its writes; ``on_epoch`` is called after each epoch with its :class:`EpochResult`
+    (the command line prints it).
     """
     if max_epochs < 1:
         raise VismemError(f"the epoch limit must be >= 1, got {max_epochs}")
@@ -222,21 +234,26 @@ def short_term_learning(
 
 
 def _epoch(memory: MemoryEngine, batch: list[np.ndarray], energy: float, bar) -> tuple[float, float]:
-    """One pass: write then read each feature; the relative read-back error and the mean score."""
-    squared = 0.0
-    score_sum = 0.0
+    """One pass (module docstring): write each feature in order, then read each back from the memory
+    as the pass left it; the relative read-back error and the mean score."""
     try:
-        for done, x in enumerate(batch, 1):
+        for x in batch:
             memory.write(x)
+            if bar is not None:
+                bar.update()
+        squared = 0.0
+        score_sum = 0.0
+        for x in batch:
             recalled = memory.read(x)
             squared += float(np.mean(np.square(x - recalled.readout, dtype=np.float64)))
             score_sum += recalled.score
-            if bar is not None:
-                bar.update(error=squared / done / energy)
+        error = squared / len(batch) / energy
+        if bar is not None:
+            bar.update(0, error=error)
     finally:
         if bar is not None:
             bar.close()
-    return squared / len(batch) / energy, score_sum / len(batch)
+    return error, score_sum / len(batch)
 
 
 def _expected_count(

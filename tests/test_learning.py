@@ -127,6 +127,25 @@ def test_error_falls_and_early_stopping_keeps_the_best_epoch(bundle, segment) ->
         np.testing.assert_allclose(learned.usage, expected.usage, atol=1e-6)
 
 
+def test_the_kept_memory_is_judged_by_its_own_recall_of_every_frame(bundle, video) -> None:
+    """Footage is runs of alike frames: each write mostly replaces its predecessor's cube, so a read
+    straight after each write recalls every frame while the epoch's end has lost early ones. The
+    error is the end-of-epoch memory's recall, and learning goes on until that memory knows every
+    learned frame (judged straight after each write: frame 2 left at 0.10, the mean 0.027)."""
+    features = encode_frames(bundle, video, frame_range=(0, 16))
+    report, memory = learn(bundle, features)
+    recalled = [memory.read(x) for x in features]
+    scores = np.array([read.score for read in recalled])
+    print("recall scores:", np.round(scores, 4), "epochs", report.epochs, "best", report.best_epoch)
+    assert scores.max() < 0.06 and scores.mean() < 0.015
+    squared = np.mean(
+        [np.mean(np.square(x - read.readout, dtype=np.float64)) for x, read in zip(features, recalled)]
+    )
+    energy = np.mean([np.mean(np.square(x, dtype=np.float64)) for x in features])
+    assert report.best_error == pytest.approx(squared / energy, rel=1e-6)
+    assert report.scores[report.best_epoch - 1] == pytest.approx(scores.mean(), rel=1e-5, abs=1e-9)
+
+
 def test_patience(bundle, segment) -> None:
     impatient, _ = learn(bundle, segment, max_epochs=20, patience=1)
     patient, _ = learn(bundle, segment, max_epochs=20, patience=3)
