@@ -559,10 +559,12 @@ DEFAULT_REARM = 0.5
 REARM_OFF = -1.0
 #: The largest threshold one may fix (--threshold, INT_THRESHOLD), for every signal kind.
 THRESHOLD_MAX = 1000.0
-#: The pooled rule's MAD is at least this share of the held-out frames' MAD: the flight may turn out
-#: calmer than the preflight and the threshold follows it down, but a stretch of frames the memory
-#: learned (a take-off over the preflight scene) rises by ~0 and would put it on the median.
-POOLED_MIN_MAD_SHARE = 0.5
+#: The pooled rule's MAD is at least this share of the held-out frames' MAD. At 1 the flight can show
+#: that uninteresting frames vary more than the preflight's did, never less: a calm stretch, or the
+#: frames the memory learned (a take-off over the preflight scene, rising by ~0), would otherwise
+#: pull the threshold down onto the flight's own small rises. Chosen on the tune sequences
+#: (docs/results.md section 4: 0.5 found a few more things at twice the false events).
+POOLED_MIN_MAD_SHARE = 1.0
 #: How a preflight calibration and the recent history make the derived threshold (--threshold-rule);
 #: without a calibration both are the recent history's median + k x MAD after the warm-up.
 THRESHOLD_RULES = {

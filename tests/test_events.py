@@ -508,9 +508,9 @@ def test_the_pooled_rule_is_median_plus_k_mad_of_held_out_and_history_together()
     assert "pooled with the last 100 frames" in detector.describe()
 
 
-def test_the_pooled_rule_keeps_half_the_held_out_mad_over_learned_frames() -> None:
+def test_the_pooled_rule_keeps_the_held_out_mad_over_learned_frames() -> None:
     """A flight that starts on the frames the memory learned rises by ~0: the pooled MAD would go to
-    the floor and any noise would fire; it stays at half the held-out MAD, and a thing still fires."""
+    the floor and any noise would fire; it stays at the held-out MAD, and a thing still fires."""
     held_out = _quiet(6, seed=3, spread=0.05)
     calibration = ScoreCalibration.of("top_k_density", "rise", held_out, EventSignal("rise").replay(held_out))
     learned = [1e-7 * (1 + (i % 3)) for i in range(30)]  # ~0, as replayed learned frames score
@@ -520,7 +520,8 @@ def test_the_pooled_rule_keeps_half_the_held_out_mad_over_learned_frames() -> No
     events, _ = _detect(detector, flight)
     assert events == [50]
     floor = POOLED_MIN_MAD_SHARE * calibration.signal_distribution.mad
-    assert detector.threshold >= 7.0 * floor and "at least 0.5 x the held-out one" in detector.describe()
+    assert POOLED_MIN_MAD_SHARE == 1.0 and detector.threshold >= 7.0 * floor
+    assert "the MAD at least 1 x the held-out one" in detector.describe()
 
 
 def test_the_pooled_rule_without_kept_scores_is_the_raise_rule() -> None:
