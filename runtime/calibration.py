@@ -163,7 +163,7 @@ class ScoreCalibration:
         try:
             if not isinstance(data, dict):
                 raise ValueError("it must be an object")
-            # states from before the score key recorded the mode alone, a key no bundle has now
+            # states from before the score key recorded the mode alone: no local-mode bundle's key
             key = data.get("score_key", data.get("score_mode"))
             if not isinstance(key, str) or not isinstance(data.get("signal"), str):
                 raise ValueError("score_key and signal must be strings")

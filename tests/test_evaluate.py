@@ -13,6 +13,7 @@ import pytest
 from media import sample_video
 
 from vismem.core.errors import VismemError
+from vismem.runtime.bundle import load_bundle
 from vismem.runtime.loop import LoopOptions
 from vismem.tools import evaluate, event_metrics, metrics
 from vismem.tools import labels as label_files
@@ -398,7 +399,8 @@ def test_detector_flags_reach_the_loop_and_its_events(small_bundle: Path, tmp_pa
         signal="max", smoothing_frames=2, threshold_k=2.5, rearm=0.25, min_gap_s=0.4, budget_per_minute=7
     )
     times = np.arange(80) / 25.0
-    expected = event_metrics.detector_events(columns["top-2 density"], times, options, "top_k_density")
+    key = load_bundle(small_bundle).score_key
+    expected = event_metrics.detector_events(columns["top-2 density"], times, options, key)
     assert outcome.result["events"]["top-2 density"] == expected
-    default = event_metrics.detector_events(columns["top-2 density"], times, LoopOptions(), "top_k_density")
+    default = event_metrics.detector_events(columns["top-2 density"], times, LoopOptions(), key)
     assert expected != default  # the flags changed what fired

@@ -113,9 +113,9 @@ def test_error_falls_and_early_stopping_keeps_the_best_epoch(bundle, segment) ->
     assert [e.epoch for e in epochs] == list(range(1, report.epochs + 1))
     assert [e.best for e in epochs].count(True) >= 2 and epochs[report.best_epoch - 1].best
     assert not any(e.best for e in epochs[report.best_epoch :])
-    # One bar per epoch, each over all images.
+    # One bar per epoch, each over every image's write and read.
     assert [bar["label"] for bar in progress.bars] == [f"epoch {e}/20" for e in range(1, report.epochs + 1)]
-    assert all(bar["count"] == bar["total"] == 20 and bar["closed"] for bar in progress.bars)
+    assert all(bar["count"] == bar["total"] == 40 and bar["closed"] for bar in progress.bars)
     # The engine ends holding the best epoch's memory, not the last one's: rerunning exactly
     # up to the best epoch gives the same state.
     if report.best_epoch != report.epochs:
@@ -196,8 +196,8 @@ def test_learned_scene_becomes_uninteresting_and_another_scene_does_not(bundle, 
     print(f"frame 100: {other_learned:.3f} (initial memory {other_initial:.3f})")
     for after, before in zip(learned_scores, initial_scores):
         assert after < 0.5 * before  # learning made the scene uninteresting
-    # A different scene stays interesting: well above every learned frame (measured: 0.91
-    # against at most 0.32; N = 20 cubes hold 30 images, so not every one is recalled exactly).
+    # A different scene stays interesting: well above every learned frame (N = 20 cubes hold 30
+    # images, so not every one is recalled exactly).
     assert other_learned > 2 * max(learned_scores)
     assert other_learned > 0.5 * other_initial
 
@@ -455,6 +455,39 @@ def test_learning_on_keeps_tuned_params_and_says_when_a_calibration_goes(
     ]
     state = load_state(state_path)
     assert state.extra["params"] == tuned and ScoreCalibration.from_extra(state.extra).frames == 6
+
+
+def test_learning_on_leaves_out_a_threshold_tuned_for_another_score(
+    small_bundle, video, tmp_path, capsys
+) -> None:
+    """A state saved under another score key (here from before the key: the mode alone) keeps its
+    other tuned params, but its fixed INT_THRESHOLD is on another scale: the learned state, saved
+    under this bundle's key, must not carry it on as if it were this score's."""
+    state_path = tmp_path / "learned.npz"
+    args = ["learn", "--bundle", str(small_bundle), "--source", str(video), "--frames", ":30"]
+    args += ["--state", str(state_path), "--epochs", "1", "--quiet"]
+    assert cli_main(args) == 0
+    learned = load_state(state_path)
+    bundle = load_bundle(small_bundle)
+    assert learned.extra["score"] == bundle.score_key != bundle.memory.score
+    tuned = {"INT_THRESHOLD": 0.3, "INT_REARM": 0.7}
+    save_state(
+        state_path,
+        MemoryState(
+            learned.memory,
+            extra={**learned.extra, "score": bundle.memory.score, "params": tuned},
+            usage_complement=learned.usage_complement,
+        ),
+    )
+    capsys.readouterr()
+    assert cli_main(args) == 0
+    out = capsys.readouterr().out
+    assert (
+        f"INT_THRESHOLD was tuned for the {bundle.memory.score} score, this bundle scores {bundle.score_key}"
+        in out
+    )
+    state = load_state(state_path)
+    assert state.extra["score"] == bundle.score_key and state.extra["params"] == {"INT_REARM": 0.7}
 
 
 def test_the_demo_steps_give_the_five_cuts_of_bikes(

@@ -650,7 +650,7 @@ def test_a_fixed_threshold_survives_a_resume(small_bundle: Path, tmp_path: Path)
 def test_a_calibration_of_another_score_scale_is_not_used(small_bundle: Path) -> None:
     """A calibration records the score key it was measured on: another mode, number of cells or border
     puts the score on another scale (a border of 1 about a third lower), so its threshold is not used;
-    states from before the key recorded the mode alone, which matches no bundle's key."""
+    states from before the key recorded the mode alone, which matches no local-mode bundle's key."""
     from dataclasses import replace
 
     from vismem.runtime.calibration import CALIBRATION_KEY, ScoreCalibration
@@ -674,12 +674,25 @@ def test_a_calibration_of_another_score_scale_is_not_used(small_bundle: Path) ->
         assert loop.detector.calibration is None and loop.detector.threshold_source == "adaptive", key
     same = ScoreCalibration.of(bundle.score_key, "rise", held_out, held_out)
     assert OnlineLoop(bundle, options=LoopOptions(calibration=same)).detector.calibration == same
-    # an entry from before the key: its mode alone, read back but matching nothing
+    # an entry from before the key: its mode alone, read back but matching no local-mode key
     legacy = {name: value for name, value in same.to_extra().items() if name != "score_key"}
     legacy["score_mode"] = bundle.memory.score
     older = ScoreCalibration.from_extra({CALIBRATION_KEY: legacy})
     assert older is not None and older.score_key == bundle.memory.score
     assert OnlineLoop(bundle, options=LoopOptions(calibration=older)).detector.calibration is None
+
+
+def test_a_global_calibration_from_before_the_key_is_still_used(small_score_bundles: dict[str, Path]) -> None:
+    """The global score has no cells or border: its key is its mode, so an older state's entry fits."""
+    from vismem.runtime.calibration import CALIBRATION_KEY, ScoreCalibration
+
+    bundle = load_bundle(small_score_bundles["global"])
+    assert bundle.score_key == "global"
+    held_out = [0.01, 0.012, 0.011, 0.013, 0.01, 0.012]
+    entry = ScoreCalibration.of("global", "rise", held_out, held_out).to_extra()
+    entry["score_mode"] = entry.pop("score_key")
+    older = ScoreCalibration.from_extra({CALIBRATION_KEY: entry})
+    assert OnlineLoop(bundle, options=LoopOptions(calibration=older)).detector.calibration == older
 
 
 def test_a_memory_reset_drops_the_calibration_and_the_policy_state(small_bundle: Path) -> None:

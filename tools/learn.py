@@ -47,7 +47,7 @@ from vismem.runtime.mavlink_params import EXTRA_KEY
 from vismem.runtime.persistence import StateStore
 from vismem.runtime.state import MemoryState, save_state
 from vismem.tools.cli import NumberRange, OneLineParser, positive_int, thread_count
-from vismem.tools.run import add_dft_argument, placement_line
+from vismem.tools.run import add_dft_argument, placement_line, tuned_parameters
 
 #: --holdout: a share of the frames, below 1 (something must be left to learn on).
 HOLDOUT = NumberRange(float, 0.0, 0.9)
@@ -191,17 +191,19 @@ def _starting_state(bundle: Bundle, state_path: Path, fresh: bool) -> tuple[Memo
 def _learned_extra(
     previous: dict, score_key: str, calibration: ScoreCalibration | None
 ) -> tuple[dict, str | None]:
-    """The learned state's metadata, and a line when an earlier calibration is dropped or replaced.
+    """The learned state's metadata, and a line when a tuned threshold is left out or an earlier
+    calibration is dropped or replaced.
 
     Continuing from an existing state keeps its live-tuned parameters (``EXTRA_KEY``, which a run
-    saved from MAVLink PARAM_SETs); the calibration is always this preflight's, or none.
+    saved from MAVLink PARAM_SETs), less an INT_THRESHOLD tuned for another score
+    (``tuned_parameters``); the calibration is always this preflight's, or none.
     """
     extra: dict = {"score": score_key}
-    if EXTRA_KEY in previous:
-        extra[EXTRA_KEY] = previous[EXTRA_KEY]
+    params, note = tuned_parameters(previous, score_key)  # saved under this key: no stale threshold
+    if params is not None:
+        extra[EXTRA_KEY] = params
     if calibration is not None:
         extra[CALIBRATION_KEY] = calibration.to_extra()
-    note = None
     if CALIBRATION_KEY in previous:
         try:
             earlier = ScoreCalibration.from_extra(previous)
@@ -210,9 +212,10 @@ def _learned_extra(
         what = f" ({earlier.frames} held-out frames)" if earlier is not None else ""
         earlier_text = f"the earlier calibration{what}"
         if calibration is None:
-            note = f"dropping {earlier_text}: this run calibrates on no held-out frames"
+            dropped = f"dropping {earlier_text}: this run calibrates on no held-out frames"
         else:
-            note = f"replacing {earlier_text} with this run's ({calibration.frames} held-out frames)"
+            dropped = f"replacing {earlier_text} with this run's ({calibration.frames} held-out frames)"
+        note = f"{note}; {dropped}" if note else dropped
     return extra, note
 
 

@@ -334,6 +334,23 @@ def _overridden(args: argparse.Namespace) -> set[str]:
     }
 
 
+def tuned_parameters(saved: dict, score_key: str) -> tuple[dict | None, str | None]:
+    """The live-tuned parameters a state's extra keeps (None if none), less an INT_THRESHOLD tuned for
+    another score than ``score_key`` (``Bundle.score_key``: on another scale; states from before
+    score modes were scored the paper's way), and a line saying so when it is left out."""
+    stored = saved.get(EXTRA_KEY) if isinstance(saved, dict) else None
+    if not isinstance(stored, dict):
+        return None, None
+    saved_key = saved.get("score", PAPER_SCORE)
+    if "INT_THRESHOLD" not in stored or saved_key == score_key:
+        return stored, None
+    kept = {name: value for name, value in stored.items() if name != "INT_THRESHOLD"}
+    return kept, (
+        f"the state's INT_THRESHOLD was tuned for the {saved_key} score, this bundle scores {score_key}: "
+        "not restored"
+    )
+
+
 def live_parameters(loop: OnlineLoop, args: argparse.Namespace, saved: dict, out=print) -> LiveParameters:
     """The loop's tunable parameters: from the flags, then the values tuned live in an earlier run
     (persisted in the state's extra) unless a flag overrides them."""
@@ -345,17 +362,10 @@ def live_parameters(loop: OnlineLoop, args: argparse.Namespace, saved: dict, out
         )
     except ValueError as error:
         raise VismemError(f"--score-rate / --geotag-max-age: {error}") from None
-    stored = saved.get(EXTRA_KEY) if isinstance(saved, dict) else None
-    # A threshold tuned for another score (Bundle.score_key) is on another scale (states from before
-    # score modes existed were all scored the paper's way): the bundle's own default applies instead.
-    saved_key = saved.get("score", PAPER_SCORE) if isinstance(saved, dict) else PAPER_SCORE
-    if isinstance(stored, dict) and "INT_THRESHOLD" in stored and saved_key != loop.bundle.score_key:
-        stored = {name: value for name, value in stored.items() if name != "INT_THRESHOLD"}
-        out(
-            f"parameters: the state's INT_THRESHOLD was tuned for the {saved_key} score, this bundle scores "
-            f"{loop.bundle.score_key}: not restored"
-        )
-    if isinstance(stored, dict):
+    stored, note = tuned_parameters(saved, loop.bundle.score_key)
+    if note:
+        out(f"parameters: {note}")
+    if stored is not None:
         overridden = _overridden(args)
         kept = {name: value for name, value in stored.items() if name not in overridden}
         current = params.values()
