@@ -258,7 +258,8 @@ class VisualMemory(nn.Module):
     """The memory M (N, C, h, w) and usage u (N,), with the paper's read, write and score.
 
     Online learning calls ``read`` then ``score`` then ``write`` for each frame (no leakage
-    from the frame into its own score); short-term learning writes then reads.
+    from the frame into its own score); short-term learning writes every image, then reads them
+    all back.
 
     ``usage_complement`` (1 - u) is the state the write works on: its update
     1 - u' = (1 - w)(1 - u) is exact in float32 where u itself rounds to 1, and the usage

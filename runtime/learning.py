@@ -16,11 +16,8 @@ The memory this returns is the one the mission starts from, so the error is how 
 recalls each learned image, not the read straight after each write. Footage is runs of alike
 frames: each goes to the cube its predecessor went to and replaces most of it (the tangent write
 is sparse), so a read straight after each write recalls every frame perfectly while the end of
-the epoch may have lost the early frames of a run. Measured on bikes.mp4 frames 0-23 (the README
-demo): judged straight after each write, learning stopped at an epoch whose memory scored frame 2
-at 0.36; judged at the epoch's end it learns on, to 0.05 at most. (Writing in a shuffled order
-instead gives each frame a cube of its own, 80 of the 100 for an 80-frame preflight, and the
-flight then fired more false events: docs/results.md section 4.)
+the epoch may have lost the early frames of a run, and learning judged that way stops too soon
+(docs/results.md section 4 has the README demo's case, and why the order stays the footage's).
 
 The epoch's **read-back error** is a relative mean squared error::
 
@@ -170,12 +167,11 @@ def short_term_learning(
     """Write every feature, then read every one back, for epochs, until the read-back error stops
     improving.
 
-    ``features`` are the frozen encoder's outputs, (1, C, h, w) or (C, h, w) each, in the
-    order they are written. ``memory`` starts from
-    whatever it holds (the bundle's initial memory or an earlier learned state) and ends holding
-    the best epoch's memory (module docstring). ``progress(total, label)``, if given, makes one bar
-    per epoch over its writes; ``on_epoch`` is called after each epoch with its :class:`EpochResult`
-    (the command line prints it).
+    ``features`` are the frozen encoder's outputs, (1, C, h, w) or (C, h, w) each, in the order
+    they are written. ``memory`` starts from whatever it holds (the bundle's initial memory or an
+    earlier learned state) and ends holding the best epoch's memory (module docstring).
+    ``progress(total, label)``, if given, makes one bar per epoch over its writes and reads;
+    ``on_epoch`` is called after each epoch with its :class:`EpochResult` (the command line prints it).
     """
     if max_epochs < 1:
         raise VismemError(f"the epoch limit must be >= 1, got {max_epochs}")
@@ -206,7 +202,8 @@ def short_term_learning(
     stale = 0
     for epoch in range(1, max_epochs + 1):
         epoch_start = time.perf_counter()
-        bar = progress(len(batch), f"epoch {epoch}/{max_epochs}") if progress is not None else None
+        # one bar step per write and per read
+        bar = progress(2 * len(batch), f"epoch {epoch}/{max_epochs}") if progress is not None else None
         error, score = _epoch(memory, batch, energy, bar)
         if not math.isfinite(error):
             raise VismemError(
@@ -247,6 +244,8 @@ def _epoch(memory: MemoryEngine, batch: list[np.ndarray], energy: float, bar) ->
             recalled = memory.read(x)
             squared += float(np.mean(np.square(x - recalled.readout, dtype=np.float64)))
             score_sum += recalled.score
+            if bar is not None:
+                bar.update()
         error = squared / len(batch) / energy
         if bar is not None:
             bar.update(0, error=error)
