@@ -16,6 +16,7 @@ __all__ = [
     "DEFAULT_SCORE",
     "DEFAULT_MEMORY",
     "max_score_border",
+    "default_score_border",
     "PAPER_SCORE",
     "READ_VARIANTS",
     "WRITE_VARIANTS",
@@ -118,8 +119,7 @@ class MemoryConfig:
     score: str = PAPER_SCORE
     score_cells: int = 2
     cell_channels: int = 64
-    #: Every cell by default: a border of 1 found more and fired less on the constructed sequences,
-    #: but made the README demo fire on a learned frame (docs/results.md section 4).
+    #: 0 (every cell) in the paper's configuration; an export's default is ``default_score_border``.
     score_border: int = 0
 
     def __post_init__(self) -> None:
@@ -201,5 +201,18 @@ class MemoryConfig:
 
 
 #: The memory ``vismem export`` writes unless told otherwise: the paper's hyper-parameters with
-#: ``DEFAULT_SCORE``.
-DEFAULT_MEMORY = MemoryConfig(score=DEFAULT_SCORE)
+#: ``DEFAULT_SCORE``, leaving out a border of one cell: on the constructed sequences the inner cells
+#: found more things and fired fewer false events than every cell (docs/results.md section 4).
+DEFAULT_MEMORY = MemoryConfig(score=DEFAULT_SCORE, score_border=1)
+
+
+def default_score_border(score: str, height: int, width: int) -> int:
+    """The border an export leaves out where none is given: 0 for the global score; for the local
+    modes DEFAULT_MEMORY's, narrowed until at least half of an (h, w) map's cells stay scored (an
+    8 x 8 map keeps its inner 6 x 6; a 4 x 4 map would keep 4 of 16 cells, and keeps them all)."""
+    if not score_mode(score).local:
+        return 0
+    border = DEFAULT_MEMORY.score_border
+    while border and 2 * max(0, height - 2 * border) * max(0, width - 2 * border) < height * width:
+        border -= 1
+    return border

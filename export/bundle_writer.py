@@ -12,7 +12,7 @@ import json
 import os
 import shutil
 import tempfile
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -21,7 +21,7 @@ import torch
 
 from vismem import __version__
 from vismem.core.errors import VismemError
-from vismem.core.memory_config import DEFAULT_MEMORY
+from vismem.core.memory_config import DEFAULT_MEMORY, default_score_border
 from vismem.export.memory_graphs import apply_write_graph
 from vismem.export.onnx_export import (
     DEFAULT_OPSET,
@@ -51,7 +51,8 @@ class ExportOptions:
     weights: Path | None = None
     input_width: int = 256
     input_height: int = 256
-    memory: MemoryConfig = DEFAULT_MEMORY
+    #: None: DEFAULT_MEMORY with the default score border for the feature map (``default_memory``).
+    memory: MemoryConfig | None = None
     opset: int = DEFAULT_OPSET
     seed: int = 0
     parity_frames: list[np.ndarray] | None = None
@@ -183,6 +184,12 @@ def build_manifest(options: ExportOptions, feature_shape: tuple[int, int, int], 
     }
 
 
+def default_memory(height: int, width: int) -> MemoryConfig:
+    """The memory an export writes unless told otherwise, for an (h, w) feature map: DEFAULT_MEMORY with
+    its score border narrowed by ``default_score_border``."""
+    return replace(DEFAULT_MEMORY, score_border=default_score_border(DEFAULT_MEMORY.score, height, width))
+
+
 def write_bundle(options: ExportOptions, progress=print) -> tuple[Path, ParityReport]:
     """Export, verify and publish a bundle at ``options.out``; raises VismemError on any failure.
 
@@ -195,6 +202,8 @@ def write_bundle(options: ExportOptions, progress=print) -> tuple[Path, ParityRe
         )
     except ValueError as error:
         raise VismemError(str(error)) from None
+    if options.memory is None:
+        options = replace(options, memory=default_memory(*feature_shape[1:]))
     try:
         options.memory.scored_cells(*feature_shape[1:])
     except ValueError as error:

@@ -114,10 +114,27 @@ def test_default_bundle_contents(default_bundle: Path) -> None:
     assert manifest["memory"]["score"] == {
         "mode": "top_k_density",
         "cells": 2,
-        "border": 0,
+        "border": 1,
         "event_threshold": 0.4,
     }
-    assert bundle.memory.score_border == 0
+    assert bundle.memory.score_border == 1  # the inner 6 x 6 of the 8 x 8 map
+
+
+def test_the_default_score_border_leaves_at_least_half_the_map() -> None:
+    """The export's default border: 1 on the 8 x 8 map of 256 px; narrowed where it would leave fewer
+    than half the cells (a 4 x 4 map at 128 px would score 4 of 16), and none for the global score,
+    which has no cells."""
+    from vismem.core.memory_config import DEFAULT_MEMORY, default_score_border
+
+    assert DEFAULT_MEMORY.score_border == 1
+    borders = {size: default_score_border("top_k_density", size, size) for size in range(1, 12)}
+    assert borders == {size: int(size >= 7) for size in range(1, 12)}
+    assert (
+        default_score_border("nearest_cell", 8, 10) == 1 and default_score_border("top_k_density", 8, 4) == 0
+    )
+    assert default_score_border("global", 8, 8) == 0
+    for size, border in borders.items():  # always a border the export accepts
+        assert 2 * (size - 2 * border) ** 2 >= size * size
 
 
 def test_nearest_cell_bundle_carries_its_projection(

@@ -16,10 +16,11 @@ from vismem.core.memory_config import (
     SCORE_MODES,
     WRITE_VARIANTS,
     MemoryConfig,
+    default_score_border,
 )
 from vismem.export.bundle_writer import ExportOptions, write_bundle
 from vismem.export.onnx_export import DEFAULT_OPSET
-from vismem.models.encoders import DEFAULT_ENCODER, ENCODERS
+from vismem.models.encoders import DEFAULT_ENCODER, ENCODERS, encoder_info
 from vismem.runtime.bundle import DEFAULT_EXPOSURE, EXPOSURE_MODES
 from vismem.tools.cli import NumberRange, OneLineParser, seed_value
 
@@ -140,11 +141,10 @@ def build_parser(prog: str | None = None) -> argparse.ArgumentParser:
     parser.add_argument(
         "--score-border",
         type=SCORE_BORDER,
-        default=memory.score_border,
         metavar="B",
         help="the local scores leave out the B cells next to each edge of the map, where a moving "
-        f"camera brings ground in and out and a thing is half-seen (default {memory.score_border}; "
-        "0 = every cell)",
+        f"camera brings ground in and out and a thing is half-seen (default {memory.score_border} "
+        "where that leaves at least half the cells, else 0; 0 = every cell)",
     )
     parser.add_argument(
         "--cell-channels",
@@ -199,8 +199,14 @@ def main(argv: list[str] | None = None, prog: str | None = None) -> int:
         raise VismemError("--int8 needs --calibration SRC: frames that look like the mission's")
     if args.checkpoint is not None and not args.checkpoint.is_file():
         raise VismemError(f"--checkpoint {args.checkpoint}: file not found")
-    config = _memory_config(args)
     width, height = args.input_size or (ExportOptions.input_width, ExportOptions.input_height)
+    if args.score_border is None:
+        try:
+            feature_shape = encoder_info(args.backbone).feature_shape(width, height)
+        except ValueError as error:
+            raise VismemError(str(error)) from None
+        args.score_border = default_score_border(args.score, *feature_shape[1:])
+    config = _memory_config(args)
     options = ExportOptions(
         out=args.out,
         backbone=args.backbone,
