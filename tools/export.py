@@ -144,7 +144,7 @@ def build_parser(prog: str | None = None) -> argparse.ArgumentParser:
         metavar="B",
         help="the local scores leave out the B cells next to each edge of the map, where a moving "
         f"camera brings ground in and out and a thing is half-seen (default {memory.score_border} "
-        "where that leaves at least half the cells, else 0; 0 = every cell)",
+        "where that leaves at least half the cells, else 0, and 0 for --score global; 0 = every cell)",
     )
     parser.add_argument(
         "--cell-channels",

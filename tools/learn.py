@@ -199,8 +199,9 @@ def _learned_extra(
     (``tuned_parameters``); the calibration is always this preflight's, or none.
     """
     extra: dict = {"score": score_key}
-    params, note = tuned_parameters(previous, score_key)  # saved under this key: no stale threshold
-    if params is not None:
+    params, stale = tuned_parameters(previous, score_key)  # saved under this key: no stale threshold
+    note = f"{stale}: left out of the learned state" if stale else None
+    if params:
         extra[EXTRA_KEY] = params
     if calibration is not None:
         extra[CALIBRATION_KEY] = calibration.to_extra()

@@ -337,7 +337,7 @@ def _overridden(args: argparse.Namespace) -> set[str]:
 def tuned_parameters(saved: dict, score_key: str) -> tuple[dict | None, str | None]:
     """The live-tuned parameters a state's extra keeps (None if none), less an INT_THRESHOLD tuned for
     another score than ``score_key`` (``Bundle.score_key``: on another scale; states from before
-    score modes were scored the paper's way), and a line saying so when it is left out."""
+    score modes were scored the paper's way), and what it was tuned for when it is left out."""
     stored = saved.get(EXTRA_KEY) if isinstance(saved, dict) else None
     if not isinstance(stored, dict):
         return None, None
@@ -345,9 +345,9 @@ def tuned_parameters(saved: dict, score_key: str) -> tuple[dict | None, str | No
     if "INT_THRESHOLD" not in stored or saved_key == score_key:
         return stored, None
     kept = {name: value for name, value in stored.items() if name != "INT_THRESHOLD"}
-    return kept, (
-        f"the state's INT_THRESHOLD was tuned for the {saved_key} score, this bundle scores {score_key}: "
-        "not restored"
+    return (
+        kept,
+        f"the state's INT_THRESHOLD was tuned for the {saved_key} score, this bundle scores {score_key}",
     )
 
 
@@ -364,7 +364,7 @@ def live_parameters(loop: OnlineLoop, args: argparse.Namespace, saved: dict, out
         raise VismemError(f"--score-rate / --geotag-max-age: {error}") from None
     stored, note = tuned_parameters(saved, loop.bundle.score_key)
     if note:
-        out(f"parameters: {note}")
+        out(f"parameters: {note}: not restored")
     if stored is not None:
         overridden = _overridden(args)
         kept = {name: value for name, value in stored.items() if name not in overridden}
