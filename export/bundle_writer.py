@@ -184,6 +184,14 @@ def build_manifest(options: ExportOptions, feature_shape: tuple[int, int, int], 
     }
 
 
+def export_feature_shape(backbone: str, width: int, height: int) -> tuple[int, int, int]:
+    """The feature shape (C, h, w) ``backbone`` gives at this input size; a one-line VismemError if none."""
+    try:
+        return encoder_info(backbone).feature_shape(width, height)
+    except ValueError as error:
+        raise VismemError(str(error)) from None
+
+
 def default_memory(height: int, width: int) -> MemoryConfig:
     """The memory an export writes unless told otherwise, for an (h, w) feature map: DEFAULT_MEMORY with
     its score border narrowed by ``default_score_border``."""
@@ -196,12 +204,7 @@ def write_bundle(options: ExportOptions, progress=print) -> tuple[Path, ParityRe
     Everything is written into a staging folder beside ``out``, checked against PyTorch, sealed
     with its hashes and only then moved into place: a failed export leaves nothing behind.
     """
-    try:
-        feature_shape = encoder_info(options.backbone).feature_shape(
-            options.input_width, options.input_height
-        )
-    except ValueError as error:
-        raise VismemError(str(error)) from None
+    feature_shape = export_feature_shape(options.backbone, options.input_width, options.input_height)
     if options.memory is None:
         options = replace(options, memory=default_memory(*feature_shape[1:]))
     try:

@@ -18,9 +18,9 @@ from vismem.core.memory_config import (
     MemoryConfig,
     default_score_border,
 )
-from vismem.export.bundle_writer import ExportOptions, write_bundle
+from vismem.export.bundle_writer import ExportOptions, export_feature_shape, write_bundle
 from vismem.export.onnx_export import DEFAULT_OPSET
-from vismem.models.encoders import DEFAULT_ENCODER, ENCODERS, encoder_info
+from vismem.models.encoders import DEFAULT_ENCODER, ENCODERS
 from vismem.runtime.bundle import DEFAULT_EXPOSURE, EXPOSURE_MODES
 from vismem.tools.cli import NumberRange, OneLineParser, seed_value
 
@@ -201,10 +201,7 @@ def main(argv: list[str] | None = None, prog: str | None = None) -> int:
         raise VismemError(f"--checkpoint {args.checkpoint}: file not found")
     width, height = args.input_size or (ExportOptions.input_width, ExportOptions.input_height)
     if args.score_border is None:
-        try:
-            feature_shape = encoder_info(args.backbone).feature_shape(width, height)
-        except ValueError as error:
-            raise VismemError(str(error)) from None
+        feature_shape = export_feature_shape(args.backbone, width, height)
         args.score_border = default_score_border(args.score, *feature_shape[1:])
     config = _memory_config(args)
     options = ExportOptions(
