@@ -348,6 +348,13 @@ class Bundle:
         must match."""
         return self.memory.score_key(self.feature_shape[0])
 
+    def scored_cells(self, score_map: np.ndarray) -> np.ndarray:
+        """The cells of a read's (h, w) score map inside the score border (``MemoryConfig.scored_cells``:
+        those the local scores average over; every cell for the global score): what a per-cell event
+        signal looks at."""
+        rows, cols = self.memory.scored_cells(*np.shape(score_map))
+        return np.asarray(score_map)[rows, cols]
+
     @property
     def signatures(self) -> dict[str, tuple[tuple[str, ...], tuple[str, ...]]]:
         """The graphs' input and output names for this bundle's score mode."""

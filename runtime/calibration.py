@@ -38,16 +38,19 @@ __all__ = [
     "MAD_FLOOR",
     "QUANTILES",
     "MAX_KEPT_SCORES",
+    "MAX_KEPT_CELL_VALUES",
     "Distribution",
     "ScoreCalibration",
     "RunningDistribution",
     "robust_threshold",
+    "read_cell_maps",
+    "CellMap",
 ]
 
 #: Where the calibration lives in a memory state's ``extra`` metadata.
 CALIBRATION_KEY = "calibration"
 #: The multiple of the MAD above the median that a frame's signal must reach to be an event.
-DEFAULT_K = 7.0
+DEFAULT_K = 10.0
 #: Smallest MAD the rule uses, relative to max(1, |median|): a flat history (a still test pattern)
 #: must not put the threshold on the median itself, where every frame would fire.
 MAD_FLOOR = 1e-6
@@ -56,6 +59,9 @@ QUANTILES = (0.05, 0.25, 0.75, 0.9, 0.95, 0.99)
 #: At most this many held-out raw scores are kept in the state (the last ones): the run replays them
 #: through its own event signal when its settings differ from the ones calibrated.
 MAX_KEPT_SCORES = 2000
+#: At most this many held-out cell values are kept (the scored cells of the last frames, as many
+#: frames as fit): what a run replays a per-cell event signal (``cell_rise``) over.
+MAX_KEPT_CELL_VALUES = 20_000
 
 
 def robust_threshold(median: float, mad: float, k: float) -> float:
@@ -113,13 +119,23 @@ class Distribution:
         return cls(frames, *(float(numbers[n]) for n in ("median", "mad", "maximum")), dict(quantiles))
 
 
+#: One frame's scored cells as a calibration keeps them: rows of float32 values (as Python floats).
+CellMap = tuple[tuple[float, ...], ...]
+
+
+def _cell_map(cells: Any) -> CellMap:
+    return tuple(tuple(row) for row in np.asarray(cells, dtype=np.float32).tolist())
+
+
 @dataclass(frozen=True)
 class ScoreCalibration:
     """How held-out preflight frames scored online: the raw score's distribution and the event
     signal's (``signal`` names the signal and its settings, ``EventSignal.name``).
 
     ``scores`` are the held-out raw scores themselves (the last MAX_KEPT_SCORES), in order, so a
-    run whose event signal differs from ``signal`` replays them through its own (``signal_of``).
+    run whose event signal differs from ``signal`` replays them through its own; ``cell_maps`` the
+    scored cells of the last of those frames (``Bundle.scored_cells``, as many as
+    MAX_KEPT_CELL_VALUES allows), for a per-cell signal.
     """
 
     score_key: str  # the scale it was measured on (``Bundle.score_key``)
@@ -127,6 +143,7 @@ class ScoreCalibration:
     score: Distribution
     signal_distribution: Distribution
     scores: tuple[float, ...] = ()
+    cell_maps: tuple[CellMap, ...] = ()  # the scored cells of the last frames, rows of float32 values
 
     @property
     def frames(self) -> int:
@@ -134,21 +151,34 @@ class ScoreCalibration:
 
     @classmethod
     def of(
-        cls, score_key: str, signal: str, scores: Sequence[float], signals: Sequence[float]
+        cls,
+        score_key: str,
+        signal: str,
+        scores: Sequence[float],
+        signals: Sequence[float],
+        cell_maps: Sequence[np.ndarray] = (),
     ) -> ScoreCalibration:
-        """The calibration of held-out frames' raw ``scores`` and event ``signals`` (one each per frame)."""
+        """The calibration of held-out frames' raw ``scores`` and event ``signals`` (one each per
+        frame), with their scored ``cell_maps`` where given."""
+        kept_scores = list(scores)[-MAX_KEPT_SCORES:]
+        maps = list(cell_maps)
+        if maps:  # the last frames' cells, never more frames than scores kept
+            per_map = max(1, int(np.size(maps[-1])))
+            maps = maps[-min(len(kept_scores), max(1, MAX_KEPT_CELL_VALUES // per_map)) :]
         return cls(
             score_key,
             signal,
             Distribution.of(scores),
             Distribution.of(signals),
-            tuple(float(s) for s in list(scores)[-MAX_KEPT_SCORES:]),
+            tuple(float(s) for s in kept_scores),
+            tuple(_cell_map(m) for m in maps),
         )
 
     def to_extra(self) -> dict[str, Any]:
         """The JSON object stored under ``extra[CALIBRATION_KEY]``."""
         data = asdict(self)
         data["scores"] = list(self.scores)
+        data["cell_maps"] = [[list(row) for row in cells] for cells in self.cell_maps]
         return data
 
     @classmethod
@@ -178,9 +208,29 @@ class ScoreCalibration:
                 Distribution.from_dict(data.get("score")),
                 Distribution.from_dict(data.get("signal_distribution")),
                 tuple(float(s) for s in scores),
+                read_cell_maps(data.get("cell_maps", []), len(scores)),
             )
         except ValueError as error:
             raise StateError(f"the state's score calibration is unusable: {error}") from None
+
+
+def read_cell_maps(data: Any, frames: int) -> tuple[CellMap, ...]:
+    """Cell maps read back from JSON: a list of at most ``frames`` equal-shaped 2-D lists of finite
+    numbers (a calibration's, or a logged pass's); anything else is a one-line ValueError."""
+    if not isinstance(data, list) or len(data) > frames:
+        raise ValueError(f"cell_maps must be a list of at most {frames} maps (one per score)")
+    maps = []
+    for entry in data:
+        try:
+            cells = np.array(entry, dtype=np.float32)
+        except (TypeError, ValueError):
+            raise ValueError("cell_maps must hold 2-D lists of numbers") from None
+        if cells.ndim != 2 or cells.size == 0 or not np.all(np.isfinite(cells)):
+            raise ValueError(f"cell_maps must hold non-empty 2-D maps of finite numbers, got {cells.shape}")
+        if maps and cells.shape != maps[0].shape:
+            raise ValueError(f"cell_maps must all have one shape, got {maps[0].shape} and {cells.shape}")
+        maps.append(cells)
+    return tuple(_cell_map(cells) for cells in maps)
 
 
 class RunningDistribution:

@@ -1,7 +1,8 @@
 """From raw interest scores to events: the event signal, its threshold and the policies that pick
 event frames.
 
-The online loop hands every frame's raw score to one :class:`EventDetector`, which turns it into
+The online loop hands every frame's raw score and scored cells (the score map inside the score
+border) to one :class:`EventDetector`, which turns them into
 the *event signal* (:class:`EventSignal`, the ``level`` of the per-frame log; its kinds are
 :data:`SIGNAL_KINDS`), keeps the threshold (explicit, derived from a preflight calibration, or
 adapted online from the recent history: ``vismem.runtime.calibration``) and asks an
@@ -29,9 +30,12 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Protocol, runtime_checkable
 
+import numpy as np
+
 from vismem.runtime.calibration import (
     DEFAULT_K,
     MAD_FLOOR,
+    CellMap,
     Distribution,
     RunningDistribution,
     ScoreCalibration,
@@ -45,6 +49,7 @@ __all__ = [
     "RankPolicy",
     "BUDGET_WINDOW_S",
     "SIGNAL_KINDS",
+    "MAP_SIGNAL_KINDS",
     "EventSignal",
     "EventDetector",
     "THRESHOLD_RULES",
@@ -544,11 +549,18 @@ SIGNAL_KINDS: dict[str, str] = {
     "zscore": "(score - median) / MAD of the scores of the previous H frames (robust z-score)",
     "onset": "score - median of the scores of the previous H frames (the rise above the recent baseline)",
     "rise": "score - the previous frame's score (the rise from one frame to the next)",
+    "cell_rise": "the mean of the C largest rises of a scored cell of the score map from the previous "
+    "frame (a new thing lights up its own cells; the top cells' mean may move elsewhere)",
 }
+#: The kinds computed from the per-cell score map (a frame given without one counts as a one-cell
+#: map of its score: ``cell_rise`` is then ``rise``).
+MAP_SIGNAL_KINDS = ("cell_rise",)
 #: The event signal the loop uses unless told otherwise (docs/results.md: chosen by measurement), and
 #: the K of the kinds that have one (``mean``, ``max``, ``min``).
-DEFAULT_SIGNAL = "rise"
+DEFAULT_SIGNAL = "cell_rise"
 DEFAULT_SIGNAL_FRAMES = 3
+#: The C of ``cell_rise``: the mean of this many cells' rises (chosen on the tune sequences).
+DEFAULT_SIGNAL_CELLS = 3
 #: Frames of history the robust z-score and the online threshold look back over.
 DEFAULT_HISTORY = 100
 #: Without a calibration, no event before this many frames of history (the online threshold's warm-up).
@@ -578,25 +590,34 @@ DEFAULT_THRESHOLD_RULE = "pooled"
 
 
 class EventSignal:
-    """The event signal of one kind (:data:`SIGNAL_KINDS`): ``update(score)`` -> the frame's level.
+    """The event signal of one kind (:data:`SIGNAL_KINDS`): ``update(score, cells)`` -> the frame's level.
 
     ``frames`` is the K of ``mean``, ``max`` and ``min`` (1: those three are the raw score; the
     other kinds ignore it); ``history`` the H of ``zscore`` and ``onset``, whose first frame (no
-    history yet) reads 0, as does ``rise``'s.
+    history yet) reads 0, as do ``rise``'s and ``cell_rise``'s; ``cells`` the C of ``cell_rise``.
+    ``cell_rise`` takes the frame's scored cells (the score map inside the bundle's score border,
+    ``Bundle.scored_cells``); where a frame has none its score is a one-cell map, and a frame whose
+    map has another shape than the previous one's reads 0.
     Causal: a frame's level depends on it and earlier scores only.
     """
 
     def __init__(
-        self, kind: str = DEFAULT_SIGNAL, frames: int = DEFAULT_SIGNAL_FRAMES, history: int = DEFAULT_HISTORY
+        self,
+        kind: str = DEFAULT_SIGNAL,
+        frames: int = DEFAULT_SIGNAL_FRAMES,
+        history: int = DEFAULT_HISTORY,
+        cells: int = DEFAULT_SIGNAL_CELLS,
     ) -> None:
         if kind not in SIGNAL_KINDS:
             raise ValueError(f"event signal must be one of {', '.join(SIGNAL_KINDS)}, got {kind!r}")
         self.kind = kind
         self._frames = _int("frames", frames, 1)
         self._history = _int("history", history, 2)
+        self._cells = _int("cells", cells, 1)
         self._mean = LevelSmoother(self._frames)
         self._recent: deque[float] = deque(maxlen=self._frames)
         self._past = RunningDistribution(self._history)
+        self._previous_cells: np.ndarray | None = None
 
     @property
     def frames(self) -> int:
@@ -607,17 +628,31 @@ class EventSignal:
         return self._history
 
     @property
+    def cells(self) -> int:
+        return self._cells
+
+    @property
+    def uses_cells(self) -> bool:
+        """Whether the level comes from the per-cell score map (:data:`MAP_SIGNAL_KINDS`)."""
+        return self.kind in MAP_SIGNAL_KINDS
+
+    @property
     def name(self) -> str:
-        """The kind with its window, as a calibration records it: "max2", "mean3", "zscore100", "score"."""
+        """The kind with its window, as a calibration records it: "max2", "mean3", "zscore100",
+        "cell_rise3", "score"."""
         if self.kind in ("zscore", "onset"):
             return f"{self.kind}{self._history}"
         if self.kind == "rise":
             return "rise"
+        if self.kind == "cell_rise":
+            return f"cell_rise{self._cells}"
         return "score" if self.kind == "score" or self._frames == 1 else f"{self.kind}{self._frames}"
 
-    def update(self, score: float) -> float:
-        """Add one raw score and return the frame's level."""
+    def update(self, score: float, cells: np.ndarray | None = None) -> float:
+        """Add one raw score (and the frame's scored cells) and return the frame's level."""
         value = _finite_float("score", score)
+        if self.kind == "cell_rise":
+            return self._cell_rise(value, cells)
         if self.kind == "mean":
             return self._mean.update(value)
         if self.kind in ("zscore", "onset"):
@@ -640,16 +675,39 @@ class EventSignal:
             return min(self._recent)
         return value
 
-    def replay(self, scores: Sequence[float]) -> list[float]:
-        """The levels a fresh signal of these settings gives ``scores`` (this one is not touched)."""
-        fresh = EventSignal(self.kind, self._frames, self._history)
-        return [fresh.update(score) for score in scores]
+    def _cell_rise(self, score: float, cells: np.ndarray | None) -> float:
+        try:
+            current = np.array([score] if cells is None else cells, dtype=np.float64).ravel()
+        except (TypeError, ValueError):
+            raise ValueError(f"the scored cells must be numbers, got {type(cells).__name__}") from None
+        if current.size == 0 or not np.all(np.isfinite(current)):
+            raise ValueError(
+                f"the scored cells must be finite numbers, at least one: got {current.size} values, "
+                f"{int(np.sum(~np.isfinite(current)))} not finite"
+            )
+        previous, self._previous_cells = self._previous_cells, current
+        if previous is None or previous.shape != current.shape:
+            return 0.0
+        rises = current - previous
+        top = min(self._cells, rises.size)
+        return float(np.partition(rises, rises.size - top)[-top:].mean())
+
+    def replay(self, scores: Sequence[float], cells: Sequence[np.ndarray] | None = None) -> list[float]:
+        """The levels a fresh signal of these settings gives ``scores`` (with each frame's scored
+        ``cells`` where given); this one is not touched."""
+        if cells is not None and len(cells) != len(scores):
+            raise ValueError(f"{len(scores)} scores but {len(cells)} score maps")
+        fresh = EventSignal(self.kind, self._frames, self._history, self._cells)
+        if cells is None:
+            return [fresh.update(score) for score in scores]
+        return [fresh.update(score, frame_cells) for score, frame_cells in zip(scores, cells)]
 
     def reset(self) -> None:
         """Forget all scores (after the memory was reset)."""
         self._mean.reset()
         self._recent.clear()
         self._past.clear()
+        self._previous_cells = None
 
 
 @dataclass(frozen=True)
@@ -777,8 +835,9 @@ class EventDetector:
             )
         self.calibration = calibration
         self._reference = self._reference_of(calibration)
-        if rule == "pooled" and self._reference is not None and calibration.scores:
-            self._past.reference = self.signal.replay(calibration.scores)
+        replayable = self._replayable(calibration)
+        if rule == "pooled" and self._reference is not None and replayable:
+            self._past.reference = self.signal.replay(*replayable)
         self._explicit: float | None = None
         self.threshold_origin = ""
         if threshold is not None:
@@ -790,9 +849,24 @@ class EventDetector:
             return None
         if calibration.signal == self.signal.name:
             return calibration.signal_distribution
-        if not calibration.scores:
+        replayable = self._replayable(calibration)
+        if not replayable:
             return None
-        return Distribution.of(self.signal.replay(calibration.scores))
+        return Distribution.of(self.signal.replay(*replayable))
+
+    def _replayable(
+        self, calibration: ScoreCalibration | None
+    ) -> tuple[Sequence[float]] | tuple[Sequence[float], Sequence[CellMap]] | None:
+        """The held-out frames this signal can be replayed over: their scores, and their scored
+        cells where the signal needs them (None: the calibration kept too little)."""
+        if calibration is None or not calibration.scores:
+            return None
+        if not self.signal.uses_cells:
+            return (calibration.scores,)
+        kept = len(calibration.cell_maps)
+        if not kept:
+            return None
+        return calibration.scores[-kept:], calibration.cell_maps
 
     # -- parameters ------------------------------------------------------------------------
     @property
@@ -886,9 +960,10 @@ class EventDetector:
         median = self._past.median()
         return median, max(self._past.mad(median), POOLED_MIN_MAD_SHARE * self._reference.mad)
 
-    def update(self, frame_index: int, t: float, score: float) -> Decision:
-        """One frame, in order: its event signal, and whether the policy makes it an event."""
-        level = self.signal.update(score)
+    def update(self, frame_index: int, t: float, score: float, cells: np.ndarray | None = None) -> Decision:
+        """One frame, in order (with its scored cells, which ``cell_rise`` needs): its event signal,
+        and whether the policy makes it an event."""
+        level = self.signal.update(score, cells)
         threshold, baseline = self._threshold_and_baseline()
         if not self.uses_threshold:
             reason = self.policy.decide(frame_index, t, level)

@@ -338,11 +338,14 @@ def calibrate(
     if not features:
         raise VismemError("a calibration needs at least one held-out frame")
     shape = tuple(bundle.feature_shape)
-    scores = [
-        float(memory.observe(_as_feature(x, shape, position)).score) for position, x in enumerate(features)
-    ]
+    scores: list[float] = []
+    cells: list[np.ndarray] = []
+    for position, x in enumerate(features):
+        read = memory.observe(_as_feature(x, shape, position))
+        scores.append(float(read.score))
+        cells.append(bundle.scored_cells(read.score_map))
     signal = signal or EventSignal()
-    return ScoreCalibration.of(bundle.score_key, signal.name, scores, signal.replay(scores))
+    return ScoreCalibration.of(bundle.score_key, signal.name, scores, signal.replay(scores, cells), cells)
 
 
 @dataclass

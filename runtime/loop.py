@@ -44,6 +44,7 @@ from vismem.runtime.events import (
     DEFAULT_HISTORY,
     DEFAULT_REARM,
     DEFAULT_SIGNAL,
+    DEFAULT_SIGNAL_CELLS,
     DEFAULT_SIGNAL_FRAMES,
     DEFAULT_THRESHOLD_RULE,
     DEFAULT_WARMUP,
@@ -112,6 +113,7 @@ class LoopOptions:
 
     smoothing_frames: int = DEFAULT_SIGNAL_FRAMES  # the K of the event signal (events.SIGNAL_KINDS)
     signal: str = DEFAULT_SIGNAL  # the event signal's kind
+    signal_cells: int = DEFAULT_SIGNAL_CELLS  # the C of the cell_rise signal
     policy: str = "threshold"  # or "rank"
     threshold: float | None = None  # an explicit threshold; None: median + k MAD (calibration or online)
     threshold_k: float = DEFAULT_K
@@ -217,13 +219,14 @@ class RequestQueue:
 
 
 def event_signal(options: LoopOptions) -> EventSignal:
-    """The event signal the loop computes from its raw scores (kind, K and history of ``options``)."""
-    return EventSignal(options.signal, options.smoothing_frames, options.history_frames)
+    """The event signal the loop computes from each frame's raw score and scored cells (kind, K,
+    history and C of ``options``)."""
+    return EventSignal(options.signal, options.smoothing_frames, options.history_frames, options.signal_cells)
 
 
 def build_detector(options: LoopOptions, score_key: str) -> EventDetector:
-    """The loop's event detector from its options; a calibration of another score (``Bundle.score_key``)
-    is not used."""
+    """The loop's event detector from its options; a calibration of another score (``Bundle.score_key``),
+    or one this signal cannot be replayed over, is not used (each said in a warning)."""
     policy: EventPolicy
     if options.policy == "rank":
         policy = RankPolicy(
@@ -245,7 +248,7 @@ def build_detector(options: LoopOptions, score_key: str) -> EventDetector:
             score_key,
         )
         calibration = None
-    return EventDetector(
+    detector = EventDetector(
         policy,
         event_signal(options),
         threshold=options.threshold,
@@ -256,6 +259,15 @@ def build_detector(options: LoopOptions, score_key: str) -> EventDetector:
         warmup=options.warmup_frames,
         rule=options.threshold_rule,
     )
+    if calibration is not None and detector.threshold_source == "adaptive":
+        _LOG.warning(
+            "the state's calibration of the %s signal kept too little to replay through the %s signal "
+            "(a per-cell signal needs the held-out frames' score maps): not used, 'vismem learn' again "
+            "records them",
+            calibration.signal,
+            detector.signal.name,
+        )
+    return detector
 
 
 class OnlineLoop:
@@ -342,7 +354,8 @@ class OnlineLoop:
         else:
             read = self.memory.read(feature)
         stepped = time.perf_counter()
-        decision = self.detector.update(frame.index, frame.t, read.score)
+        cells = self.bundle.scored_cells(read.score_map)
+        decision = self.detector.update(frame.index, frame.t, read.score, cells)
         latency = {
             "preprocess_ms": 1e3 * (prepared - start),
             "encoder_ms": 1e3 * (encoded - prepared),

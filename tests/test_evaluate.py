@@ -13,8 +13,11 @@ import pytest
 from media import sample_video
 
 from vismem.core.errors import VismemError
+from vismem.core.sources import open_source
 from vismem.runtime.bundle import load_bundle
-from vismem.runtime.loop import LoopOptions
+from vismem.runtime.engine import MemoryEngine
+from vismem.runtime.events import EventSignal
+from vismem.runtime.loop import LoopOptions, OnlineLoop
 from vismem.tools import evaluate, event_metrics, metrics
 from vismem.tools import labels as label_files
 from vismem.tools.cli import main as cli
@@ -62,6 +65,12 @@ def bikes_eval(
             "--learn-epochs",
             "4",
             "--no-short-term",
+            # a signal of the raw score alone (the default, cell_rise, needs the score maps, which
+            # scores.csv does not hold), so that the tests can replay the loop's detector from the CSV
+            "--event-signal",
+            "rise",
+            "--threshold-k",
+            "7",
         ]
     )
     result = evaluate.run_evaluation(args, out=printed.append)
@@ -150,15 +159,33 @@ def test_vismem_eval_command_no_online_without_plots(small_bundle: Path, tmp_pat
     result = json.loads((tmp_path / "out" / "metrics.json").read_text())
     assert result["frames"] == 100 and result["labels"] == [30, 76]
     assert not (tmp_path / "out" / "timeline.png").exists()
-    # --signal level: every row, ablation and baselines too, is ranked on the loop's event signal
-    # (the default rise) of its raw scores, not on a running mean
+    # --signal level: every row, ablation and baselines too, is ranked on the loop's event signal,
+    # not on a running mean: the default cell_rise of the memory's scored cells for the bundle's rows
+    # (by hand: the loop again, and the read-only memory of the ablation), the rise of the score for
+    # the baselines, which have no cells
     with open(tmp_path / "out" / "scores.csv", newline="") as handle:
         columns = {column[0]: np.array(column[1:], dtype=float) for column in zip(*csv.reader(handle))}
     rows = {row["method"]: row for row in result["methods"]}
-    for name in ("top-2 density w/o online", "frame difference", "random"):
-        levels = event_metrics.signal_levels(columns[name], LoopOptions())
-        want = metrics.evaluate_scores(name, levels, np.array([30, 76]), tolerance=1).auc_roc
-        assert rows[name]["auc_roc"] == pytest.approx(want, abs=1e-12), name
+    bundle = load_bundle(small_bundle)
+    loop, frozen = OnlineLoop(bundle), MemoryEngine(bundle, bundle.initial_state())
+    source = open_source(str(sample_video()))
+    loop_levels, frozen_cells = [], []
+    for frame, _ in zip(source, range(100)):
+        loop_levels.append(loop.process(frame).level)
+        frozen_cells.append(bundle.scored_cells(frozen.read(loop.recent_features[-1]).score_map))
+    source.close()
+    loop.close()
+    frozen_levels = EventSignal().replay(list(columns["top-2 density w/o online"]), frozen_cells)
+    assert not np.allclose(frozen_levels, EventSignal("rise").replay(columns["top-2 density w/o online"]))
+    by_hand = {
+        "top-2 density": loop_levels,
+        "top-2 density w/o online": frozen_levels,
+        "frame difference": EventSignal("rise").replay(columns["frame difference"]),
+        "random": EventSignal("rise").replay(columns["random"]),
+    }
+    for name, levels in by_hand.items():
+        want = metrics.evaluate_scores(name, np.asarray(levels), np.array([30, 76]), tolerance=1).auc_roc
+        assert rows[name]["auc_roc"] == pytest.approx(want, abs=1e-9), name
 
 
 def test_usage_errors_are_one_line(small_bundle: Path, tmp_path: Path, capsys) -> None:
@@ -284,7 +311,8 @@ def test_loop_events_replay_and_frame_difference_matches_their_rate(bikes_eval) 
         columns = list(zip(*csv.reader(handle)))
     scores = {column[0]: np.array(column[1:], dtype=float) for column in columns}
     times = np.arange(250) / 25.0
-    options = LoopOptions(min_gap_s=1.0)  # the eval's defaults: no calibration, the online threshold
+    # the fixture's settings: no calibration, the online threshold
+    options = LoopOptions(min_gap_s=1.0, signal="rise", threshold_k=7.0)
     # The loop's events are its own detector on the same raw scores (here as the CSV has them).
     replayed = event_metrics.detector_events(scores["ours"], times, options, "global")
     assert replayed == result["events"]["ours"]
@@ -402,5 +430,5 @@ def test_detector_flags_reach_the_loop_and_its_events(small_bundle: Path, tmp_pa
     key = load_bundle(small_bundle).score_key
     expected = event_metrics.detector_events(columns["top-2 density"], times, options, key)
     assert outcome.result["events"]["top-2 density"] == expected
-    default = event_metrics.detector_events(columns["top-2 density"], times, LoopOptions(), key)
+    default = event_metrics.detector_events(columns["top-2 density"], times, LoopOptions(signal="rise"), key)
     assert expected != default  # the flags changed what fired

@@ -6,6 +6,7 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+import numpy as np
 import pytest
 from media import sample_video
 
@@ -48,12 +49,15 @@ def test_the_pass_calibrates_caches_and_replays_the_same_rows(small_bundle, labe
     assert "calibration: 6 held-out frames" in capsys.readouterr().out
     # with a calibration, each threshold rule is a candidate mode
     assert {row["mode"] for row in first["rows"]} == {"bundle", "pooled", "raise", "adaptive"}
+    # every candidate signal is swept, the per-cell ones over the cells the pass logged
+    assert {row["signal"] for row in first["rows"]} == {c.signal(20).name for c in event_sweep.SIGNALS}
+    assert len(scored.cells) == 40 and np.shape(scored.cells[0]) == (4, 4)
     # Every row's counts are the event-stream rule's over its own replayed events.
     fps = 1.0 / event_sweep.frame_step(scored.times)
     for row in first["rows"]:
         kind = row["signal"]
-        match = next(spec for spec in event_sweep.SIGNALS if event_sweep.EventSignal(*spec, 20).name == kind)
-        signal = event_sweep.EventSignal(*match, 20)
+        match = next(candidate for candidate in event_sweep.SIGNALS if candidate.signal(20).name == kind)
+        signal = match.signal(20)
         _, events = event_sweep.replay(
             scored, signal, row["mode"], row["k"], row["rearm"], event_sweep.LoopOptions.min_gap_s
         )

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 from dataclasses import replace
 
 import numpy as np
@@ -305,8 +306,12 @@ def test_rank_policy_is_fast_for_large_windows() -> None:
 # ---------------------------------------------------------------------------------------------
 # EventSignal and EventDetector
 
+from vismem.core.errors import StateError  # noqa: E402
 from vismem.runtime.calibration import (  # noqa: E402
+    CALIBRATION_KEY,
     MAD_FLOOR,
+    MAX_KEPT_CELL_VALUES,
+    MAX_KEPT_SCORES,
     Distribution,
     RunningDistribution,
     ScoreCalibration,
@@ -317,6 +322,7 @@ from vismem.runtime.events import (  # noqa: E402
     EventDetector,
     EventSignal,
 )
+from vismem.runtime.loop import LoopOptions, build_detector  # noqa: E402
 
 
 def _quiet(n: int, seed: int = 0, level: float = 0.1, spread: float = 0.01) -> list[float]:
@@ -352,6 +358,135 @@ def test_signals_against_numpy() -> None:
     for kind, expected in want.items():
         got = EventSignal(kind, 3, 20).replay(scores)
         np.testing.assert_allclose(got, expected, rtol=1e-12, atol=1e-12, err_msg=kind)
+
+
+def _maps(n: int, seed: int = 0, shape: tuple[int, int] = (6, 6)) -> np.ndarray:
+    return 0.1 + 0.05 * np.random.default_rng(seed).random((n, *shape))
+
+
+def test_cell_rise_is_the_mean_of_the_largest_cell_rises() -> None:
+    """Against float64 by hand: 0 on the first frame, then the mean of the C largest per-cell rises
+    (C capped at the cells there are); a new map shape starts afresh; no map is a one-cell map."""
+    maps = _maps(40, seed=5)
+    maps[20, 2, 3] += 0.6  # a thing lights up one cell
+    scores = maps.reshape(40, -1).max(1)
+    flat = maps.reshape(40, -1)
+    for cells in (1, 3, 36, 50):
+        want = [0.0] + [np.sort(b - a)[-min(cells, 36) :].mean() for a, b in zip(flat[:-1], flat[1:])]
+        signal = EventSignal("cell_rise", cells=cells)
+        got = [signal.update(score, cell_map) for score, cell_map in zip(scores, maps)]
+        np.testing.assert_allclose(got, want, rtol=1e-12, atol=1e-12, err_msg=str(cells))
+        assert signal.replay(scores, list(maps)) == got  # replay is a fresh signal, this one untouched
+    signal = EventSignal("cell_rise")
+    assert (signal.name, signal.uses_cells, EventSignal("rise").uses_cells) == ("cell_rise3", True, False)
+    levels = signal.replay(scores, list(maps))
+    assert int(np.argmax(levels)) == 20  # the frame the cell lit up
+    # without maps each score is a one-cell map: the rise of the score
+    assert signal.replay(scores) == pytest.approx(EventSignal("rise").replay(scores), abs=1e-15)
+    signal.update(0.2, maps[0])
+    assert signal.update(0.2, maps[1, :4, :4]) == 0.0  # another shape: no previous frame to rise from
+    signal.reset()
+    assert signal.update(0.2, maps[2]) == 0.0
+    with pytest.raises(ValueError, match="scored cells must be finite"):
+        signal.update(0.2, np.full((6, 6), np.nan))
+    with pytest.raises(ValueError, match="40 scores but 3 score maps"):
+        signal.replay(scores, list(maps[:3]))
+    with pytest.raises(ValueError, match="cells must be >= 1"):
+        EventSignal("cell_rise", cells=0)
+
+
+def test_a_cell_signal_pools_the_calibrations_cell_maps() -> None:
+    """The pooled rule replays the held-out frames' kept cells through the run's cell signal; a
+    calibration that kept no cells is the raise rule (its distribution) or, of another signal, none."""
+    held_maps = _maps(20, seed=1)
+    held = list(held_maps.reshape(20, -1).max(1))
+    signal = EventSignal("cell_rise")
+    reference = np.asarray(signal.replay(held, list(held_maps)))
+    calibration = ScoreCalibration.of("k", signal.name, held, list(reference), list(held_maps))
+    assert len(calibration.cell_maps) == 20 and np.shape(calibration.cell_maps[0]) == (6, 6)
+    detector = EventDetector(ThresholdPolicy(0.0), EventSignal("cell_rise"), k=10.0, calibration=calibration)
+    assert detector.threshold == pytest.approx(_robust(reference, 10.0), rel=1e-6)
+    flight = _maps(60, seed=2)
+    flight[30, 1, 1] += 0.8
+    events = [
+        i
+        for i, cell_map in enumerate(flight)
+        if detector.update(i, i / 10, float(cell_map.max()), cell_map).event
+    ]
+    assert events == [30]
+    # another cell count replays the kept cells; without them only the same signal's distribution is used
+    other = EventDetector(ThresholdPolicy(0.0), EventSignal("cell_rise", cells=1), calibration=calibration)
+    assert other.threshold_source == "calibration"
+    no_cells = replace(calibration, cell_maps=())
+    same = EventDetector(ThresholdPolicy(0.0), EventSignal("cell_rise"), k=10.0, calibration=no_cells)
+    assert same.threshold == pytest.approx(calibration.signal_distribution.threshold(10.0))
+    assert (
+        EventDetector(
+            ThresholdPolicy(0.0), EventSignal("cell_rise", cells=1), calibration=no_cells
+        ).threshold_source
+        == "adaptive"
+    )
+
+
+def test_a_calibrations_cell_maps_round_trip_and_bad_ones_are_one_line() -> None:
+    held_maps = _maps(8, seed=3, shape=(3, 4))
+    held = list(held_maps.reshape(8, -1).mean(1))
+    calibration = ScoreCalibration.of(
+        "k", "cell_rise3", held, EventSignal("cell_rise").replay(held, list(held_maps)), list(held_maps)
+    )
+    extra = json.loads(json.dumps({CALIBRATION_KEY: calibration.to_extra()}))
+    assert ScoreCalibration.from_extra(extra) == calibration
+    np.testing.assert_array_equal(np.array(calibration.cell_maps), held_maps.astype(np.float32))
+    legacy = {CALIBRATION_KEY: {k: v for k, v in calibration.to_extra().items() if k != "cell_maps"}}
+    assert ScoreCalibration.from_extra(legacy).cell_maps == ()  # a state from before the cells
+    for bad, message in (
+        ([[[0.1, np.nan]]] * 8, "finite"),
+        ([[[0.1, 0.2]], [[0.1]]], "one shape"),
+        ([[[0.1]]] * 9, "at most 8 maps"),
+        ([[0.1, 0.2]], "2-D"),
+        ("cells", "at most 8 maps"),
+    ):
+        damaged = json.loads(json.dumps({CALIBRATION_KEY: calibration.to_extra()}))
+        damaged[CALIBRATION_KEY]["cell_maps"] = bad
+        with pytest.raises(StateError, match=message) as error:
+            ScoreCalibration.from_extra(damaged)
+        assert "\n" not in str(error.value)
+    # a long holdout keeps the last frames' cells, at most MAX_KEPT_CELL_VALUES values and never more
+    # frames than the scores kept; the replay pairs them with the last scores
+    many = _maps(3000, seed=4, shape=(6, 6))
+    scores = list(many.reshape(3000, -1).max(1))
+    kept = ScoreCalibration.of("k", "cell_rise3", scores, scores, list(many))
+    assert len(kept.cell_maps) == MAX_KEPT_CELL_VALUES // 36 and len(kept.scores) == MAX_KEPT_SCORES
+    np.testing.assert_array_equal(np.array(kept.cell_maps[-1]), many[-1].astype(np.float32))
+    small = _maps(3000, seed=5, shape=(2, 2))
+    scores = list(small.reshape(3000, -1).max(1))
+    kept = ScoreCalibration.of("k", "other", scores, scores, list(small))
+    assert len(kept.cell_maps) == len(kept.scores) == MAX_KEPT_SCORES  # 2000 maps, not 5000
+    assert ScoreCalibration.from_extra(json.loads(json.dumps({CALIBRATION_KEY: kept.to_extra()}))) == kept
+    detector = EventDetector(
+        ThresholdPolicy(0.0), EventSignal("cell_rise", cells=2), k=10.0, calibration=kept
+    )
+    flat = small[-MAX_KEPT_SCORES:].astype(np.float32).astype(np.float64).reshape(MAX_KEPT_SCORES, 4)
+    by_hand = np.r_[0.0, [np.sort(b - a)[-2:].mean() for a, b in zip(flat[:-1], flat[1:])]]
+    assert detector.threshold == pytest.approx(_robust(by_hand, 10.0), rel=1e-9)
+
+
+def test_a_calibration_the_signal_cannot_replay_is_not_used_and_said(caplog) -> None:
+    """A state from before the per-cell signal: its calibration of the rise kept no score maps, so
+    the default signal cannot be replayed over it; the run adapts online and says why."""
+    held = _quiet(20, seed=2)
+    old = ScoreCalibration.of("key", "rise", held, EventSignal("rise").replay(held))
+    with caplog.at_level("WARNING"):
+        detector = build_detector(LoopOptions(calibration=old), "key")
+    assert detector.calibration == old and detector.threshold_source == "adaptive"
+    assert (
+        "calibration of the rise signal kept too little to replay through the cell_rise3 signal"
+        in caplog.text
+    )
+    caplog.clear()
+    with caplog.at_level("WARNING"):
+        rise = build_detector(LoopOptions(calibration=old, signal="rise"), "key")
+    assert rise.threshold_source == "calibration" and caplog.text == ""
 
 
 def test_running_distribution_matches_numpy() -> None:

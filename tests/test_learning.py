@@ -393,10 +393,15 @@ def test_learn_calibrates_on_held_out_frames_and_the_run_derives_its_threshold(
     features = encode_frames(bundle, video, frame_range=(0, 30))
     memory = MemoryEngine(bundle, bundle.initial_state())
     short_term_learning(bundle, memory, features[:24])
-    scores = np.array([memory.observe(x).score for x in features[24:]], dtype=np.float64)
+    reads = [memory.observe(x) for x in features[24:]]
+    scores = np.array([read.score for read in reads], dtype=np.float64)
     np.testing.assert_allclose(calibration.scores, scores, rtol=1e-5, atol=1e-6)
     np.testing.assert_allclose(state.memory, memory.state().memory, rtol=1e-5, atol=1e-6)  # writes kept
-    rises = np.diff(np.asarray(calibration.scores), prepend=calibration.scores[0])
+    # the default signal, cell_rise: the mean of the 3 largest per-cell rises (every cell of the 4x4
+    # map is scored at 128 px), 0 for the first frame; the kept maps are those cells
+    maps = np.array(calibration.cell_maps, dtype=np.float64).reshape(6, -1)
+    np.testing.assert_allclose(maps, [read.score_map.ravel() for read in reads], rtol=1e-5, atol=1e-6)
+    rises = np.r_[0.0, [np.sort(b - a)[-3:].mean() for a, b in zip(maps[:-1], maps[1:])]]
     want = np.median(rises) + DEFAULT_K * np.median(np.abs(rises - np.median(rises)))
     assert calibration.signal_distribution.threshold(DEFAULT_K) == pytest.approx(want, rel=1e-12)
 
@@ -488,6 +493,7 @@ def test_learning_on_leaves_out_a_threshold_tuned_for_another_score(
     )
     state = load_state(state_path)
     assert state.extra["score"] == bundle.score_key and state.extra["params"] == {"INT_REARM": 0.7}
+    assert state.extra["signal"] == "rise"  # kept with them: tuned before the signal was recorded
 
 
 def test_the_demo_steps_give_the_five_cuts_of_bikes(

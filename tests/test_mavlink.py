@@ -40,6 +40,7 @@ from vismem.core.sources import Frame, FrameSource, open_source  # noqa: E402
 from vismem.runtime.bundle import load_bundle  # noqa: E402
 from vismem.runtime.calibration import DEFAULT_K  # noqa: E402
 from vismem.runtime.engine import MemoryEngine  # noqa: E402
+from vismem.runtime.events import EventSignal  # noqa: E402
 from vismem.runtime.inference import FeatureExtractor  # noqa: E402
 from vismem.runtime.loop import LoopOptions, OnlineLoop  # noqa: E402
 from vismem.runtime.mavlink import (  # noqa: E402
@@ -933,6 +934,35 @@ def test_signed_link_accepts_the_right_key_end_to_end_and_rejects_others(
     assert "signed" in out
 
 
+def test_a_threshold_and_k_tuned_on_another_event_signal_are_not_restored(small_bundle: Path) -> None:
+    """INT_THRESHOLD and INT_THR_K are on the event signal's scale: tuned on another signal (states from
+    before the signal was recorded were tuned on the rise, the default then) they are left out, said
+    in one line, and the run derives its threshold at its own k; the other tuned parameters stay."""
+    from vismem.tools.run import build_parser, checkpoint_extra, live_parameters, loop_options
+
+    args = build_parser().parse_args(["--bundle", str(small_bundle), "--source", "x.mp4"])
+    bundle = load_bundle(small_bundle)
+    tuned = {"INT_THRESHOLD": 0.3, "INT_THR_K": 7.0, "INT_WRITE_RATE": 2.5}
+    for saved, restored in (
+        ({"score": bundle.score_key, "params": tuned}, False),
+        ({"score": bundle.score_key, "signal": "rise", "params": tuned}, False),
+        ({"score": bundle.score_key, "signal": "cell_rise3", "params": tuned}, True),
+    ):
+        printed: list[str] = []
+        loop = OnlineLoop(bundle, options=loop_options(args))
+        assert loop.detector.signal.name == "cell_rise3"
+        params = live_parameters(loop, args, saved, out=printed.append)
+        assert loop.memory.writing_rate == 2.5, saved
+        if restored:
+            assert loop.detector.threshold == pytest.approx(0.3) and loop.detector.k == 7.0
+        else:
+            assert loop.detector.threshold_source == "adaptive" and loop.detector.k == DEFAULT_K
+            line = "parameters: the state's INT_THRESHOLD and INT_THR_K were tuned on the rise signal, "
+            assert f"{line}this run's is cell_rise3: not restored" in printed, printed
+        # what the run saves records the signal its parameters are tuned on
+        assert checkpoint_extra(loop, params)["signal"] == "cell_rise3"
+
+
 def test_a_threshold_tuned_for_another_score_mode_is_not_restored(small_bundle: Path) -> None:
     """States from before score modes (scored the paper's way), from before the score key (the mode
     alone) or from another score keep their other tuned parameters, but their INT_THRESHOLD is on
@@ -943,12 +973,13 @@ def test_a_threshold_tuned_for_another_score_mode_is_not_restored(small_bundle: 
     bundle = load_bundle(small_bundle)
     assert bundle.memory.score == "top_k_density"
     tuned = {"INT_THRESHOLD": 0.3, "INT_WRITE_RATE": 2.5}
+    signal = EventSignal().name  # tuned on this run's signal (the next test: another signal)
     for saved, threshold in (
-        ({"params": tuned}, None),
-        ({"score": "global", "params": tuned}, None),
-        ({"score": "top_k_density", "params": tuned}, None),
-        ({"score": "top_k_density top-3 border 0", "params": tuned}, None),
-        ({"score": bundle.score_key, "params": tuned}, 0.3),
+        ({"signal": signal, "params": tuned}, None),
+        ({"score": "global", "signal": signal, "params": tuned}, None),
+        ({"score": "top_k_density", "signal": signal, "params": tuned}, None),
+        ({"score": "top_k_density top-3 border 0", "signal": signal, "params": tuned}, None),
+        ({"score": bundle.score_key, "signal": signal, "params": tuned}, 0.3),
     ):
         printed: list[str] = []
         loop = OnlineLoop(bundle, options=loop_options(args))

@@ -724,3 +724,40 @@ def test_a_memory_reset_drops_the_calibration_and_the_policy_state(small_bundle:
     # a fresh policy: armed, and no 100 s gap left over from the event at frame 0
     assert loop.detector.policy.armed and loop.detector.policy.decide(3, frames[2].t + 0.1, 1e3)
     assert CALIBRATION_KEY not in checkpoint_extra(loop, params)
+
+
+def test_the_loops_cell_rise_is_over_the_scored_cells_of_each_read(small_bundle: Path) -> None:
+    """The default event signal, by hand from what the loop read: the mean of the 3 largest rises of
+    the cells inside the score border (here a border of 1 on the 4x4 map: its inner 2x2), 0 first."""
+    from dataclasses import replace
+
+    bundle = load_bundle(small_bundle)
+    # the border of the signal only: the graphs were exported with border 0 and score every cell
+    bundle = replace(bundle, memory=replace(bundle.memory, score_border=1))
+
+    class Recorder:
+        def __init__(self) -> None:
+            self.maps: list[np.ndarray] = []
+            self.levels: list[float] = []
+
+        def on_frame(self, result) -> None:
+            self.maps.append(np.array(result.score_map, dtype=np.float64))
+            self.levels.append(result.level)
+
+    recorder = Recorder()
+    loop = OnlineLoop(bundle, options=LoopOptions())
+    loop.listeners.append(recorder)
+    assert loop.detector.signal.name == "cell_rise3"
+    source = open_source(str(sample_video()))
+    try:
+        for frame, _ in zip(source, range(40)):
+            loop.process(frame)
+    finally:
+        source.close()
+        loop.close()
+    inner = np.array(recorder.maps)[:, 1:3, 1:3].reshape(40, 4)
+    want = [0.0] + [np.sort(b - a)[-3:].mean() for a, b in zip(inner[:-1], inner[1:])]
+    np.testing.assert_allclose(recorder.levels, want, rtol=1e-12, atol=1e-12)
+    whole = np.array(recorder.maps).reshape(40, 16)
+    every_cell = [0.0] + [np.sort(b - a)[-3:].mean() for a, b in zip(whole[:-1], whole[1:])]
+    assert not np.allclose(recorder.levels, every_cell)  # the border cells were left out

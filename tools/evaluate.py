@@ -113,13 +113,15 @@ FRAME_DIFFERENCE = "frame difference"  # the naive baseline's name in every tabl
 
 @dataclass
 class Series:
-    """One method's per-frame scores and how long each took."""
+    """One method's per-frame scores, how long each took and, for a bundle's series, each frame's
+    scored cells (``Bundle.scored_cells``: what a per-cell event signal is computed from)."""
 
     name: str
     kind: str  # "method", "ablation", "baseline"
     bundle: str | None = None
     scores: list[float] = field(default_factory=list)
     ms: list[float] = field(default_factory=list)
+    cells: list[np.ndarray] = field(default_factory=list)  # none for the baselines
 
 
 @dataclass(frozen=True)
@@ -259,6 +261,7 @@ class _BundleRun:
     def process(self, frame: Frame) -> None:
         result = self.loop.process(frame)
         self.main.scores.append(result.score)
+        self.main.cells.append(self.bundle.scored_cells(result.score_map))
         self.main.ms.append(result.latency_ms["total_ms"])
         self.levels.append(result.level)
         if result.event:
@@ -268,6 +271,7 @@ class _BundleRun:
             began = time.perf_counter()
             read = memory.observe(feature) if online else memory.read(feature)
             series.scores.append(read.score)
+            series.cells.append(self.bundle.scored_cells(read.score_map))
             series.ms.append(1e3 * (time.perf_counter() - began))
 
     def series(self) -> list[Series]:
@@ -362,7 +366,7 @@ def evaluate_video(args: argparse.Namespace, out=print) -> VideoEvaluation:
     if args.signal == "level":  # every row through its run's event signal (baselines: the first run's)
         owner = {id(item): run.loop.options for run in runs for item in run.series()}
         signals = [
-            signal_levels(sig, owner.get(id(item), runs[0].loop.options))
+            signal_levels(sig, owner.get(id(item), runs[0].loop.options), item.cells or None)
             for item, sig in zip(series, signals)
         ]
     evaluations = _evaluate(series, signals, labels, args)
@@ -583,6 +587,7 @@ def _settings(args: argparse.Namespace) -> dict:
         "ties": "pessimistic",
         "smooth": args.smooth,
         "event_signal": args.event_signal,
+        "event_cells": args.event_cells,
         "threshold": args.threshold,
         "threshold_k": args.threshold_k,
         "threshold_rule": args.threshold_rule,

@@ -172,9 +172,14 @@ def event_stream(
 # ------------------------------------------------------------------ the matched-rate baseline
 
 
-def signal_levels(scores: Sequence[float] | np.ndarray, options: LoopOptions) -> np.ndarray:
-    """The event signal the loop would compute from these raw scores (``runtime.loop.event_signal``)."""
-    return np.asarray(event_signal(options).replay([float(score) for score in scores]), dtype=np.float64)
+def signal_levels(
+    scores: Sequence[float] | np.ndarray, options: LoopOptions, cells: Sequence[np.ndarray] | None = None
+) -> np.ndarray:
+    """The event signal the loop would compute from these raw scores and each frame's scored
+    ``cells`` (``runtime.loop.event_signal``). A series without cells (a baseline: frame difference,
+    random) is one cell per frame, its value, so a per-cell signal is its rise."""
+    levels = event_signal(options).replay([float(score) for score in scores], cells)
+    return np.asarray(levels, dtype=np.float64)
 
 
 def policy_events(levels: np.ndarray, times: np.ndarray, options: LoopOptions, threshold: float) -> list[int]:
@@ -200,15 +205,25 @@ def policy_events(levels: np.ndarray, times: np.ndarray, options: LoopOptions, t
 
 
 def detector_events(
-    scores: Sequence[float] | np.ndarray, times: np.ndarray, options: LoopOptions, score_key: str
+    scores: Sequence[float] | np.ndarray,
+    times: np.ndarray,
+    options: LoopOptions,
+    score_key: str,
+    cells: Sequence[np.ndarray] | None = None,
 ) -> list[int]:
     """The frames the loop's own event detector (``build_detector``: signal, threshold rule,
-    calibration, gap, budget) fires on for these raw scores."""
+    calibration, gap, budget) fires on for these raw scores, and each frame's scored ``cells``
+    (``Bundle.scored_cells``), which a per-cell signal (``cell_rise``) needs."""
     detector = build_detector(options, score_key)
+    if detector.signal.uses_cells and cells is None:
+        raise MetricError(
+            f"the {detector.signal.name} signal needs each frame's scored cells, not the scores alone"
+        )
+    per_frame = [None] * len(scores) if cells is None else cells
     return [
         i
-        for i, (t, score) in enumerate(zip(times, scores))
-        if detector.update(i, float(t), float(score)).event
+        for i, (t, score, frame_cells) in enumerate(zip(times, scores, per_frame))
+        if detector.update(i, float(t), float(score), frame_cells).event
     ]
 
 

@@ -4,8 +4,8 @@
 
 One online pass: short-term learning on the ``--preflight`` frames of VIDEO with their last
 ``--holdout`` held out and calibrated, as ``vismem learn`` does (``runtime.learning``), then the
-real :class:`~vismem.runtime.loop.OnlineLoop` over every frame of VIDEO. The raw scores it logs
-are all a detector sees (events never change the memory), so every candidate
+real :class:`~vismem.runtime.loop.OnlineLoop` over every frame of VIDEO. The raw scores and
+scored cells it logs are all a detector sees (events never change the memory), so every candidate
 :class:`~vismem.runtime.events.EventDetector` - signal kind and window, hysteresis, threshold
 from the calibration by each threshold rule (``runtime.events.THRESHOLD_RULES``) or adapted
 online, k - is then replayed over them exactly as the loop
@@ -28,7 +28,7 @@ from __future__ import annotations
 import argparse
 import json
 import sys
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -38,10 +38,12 @@ from vismem.core.errors import VismemError
 from vismem.core.files import write_atomic
 from vismem.core.sources import open_source
 from vismem.runtime.bundle import load_bundle
-from vismem.runtime.calibration import CALIBRATION_KEY, ScoreCalibration
+from vismem.runtime.calibration import CALIBRATION_KEY, CellMap, ScoreCalibration, read_cell_maps
 from vismem.runtime.engine import MemoryEngine
 from vismem.runtime.events import (
+    DEFAULT_SIGNAL_CELLS,
     DEFAULT_THRESHOLD_RULE,
+    MAP_SIGNAL_KINDS,
     THRESHOLD_RULES,
     EventDetector,
     EventSignal,
@@ -57,20 +59,38 @@ from vismem.tools.labels import read_labels
 from vismem.tools.learn import HOLDOUT, parse_frames
 from vismem.tools.run import MIN_GAP_S
 
-#: The candidate event signals: (kind, K). mean 3 is the former level, max 2/3 keep the rise
-#: timely, min 2 is a two-frame debounce, zscore the robust z-score against the last ``--history``
-#: scores (H, default ``DEFAULT_HISTORY`` = 20; the loop's own history is ``LoopOptions.history_frames``).
+
+@dataclass(frozen=True)
+class Candidate:
+    """One candidate event signal: its kind, the K of mean/max/min, the C of cell_rise."""
+
+    kind: str
+    frames: int = 1
+    cells: int = DEFAULT_SIGNAL_CELLS
+
+    def signal(self, history: int) -> EventSignal:
+        """A fresh signal of this candidate (each replay needs its own: a signal keeps a window)."""
+        return EventSignal(self.kind, self.frames, history, self.cells)
+
+
+#: The candidate event signals. mean 3 is the former level, max 2/3 keep the rise timely, min 2 is a
+#: two-frame debounce, zscore the robust z-score against the last ``--history`` scores (H, default
+#: ``DEFAULT_HISTORY`` = 20; the loop's own history is ``LoopOptions.history_frames``), cell_rise the
+#: mean of the C largest per-cell rises.
 SIGNALS = (
-    ("mean", 3),
-    ("score", 1),
-    ("max", 2),
-    ("max", 3),
-    ("min", 2),
-    ("zscore", 1),
-    ("onset", 1),
-    ("rise", 1),
+    Candidate("mean", 3),
+    Candidate("score"),
+    Candidate("max", 2),
+    Candidate("max", 3),
+    Candidate("min", 2),
+    Candidate("zscore"),
+    Candidate("onset"),
+    Candidate("rise"),
+    Candidate("cell_rise", cells=2),
+    Candidate("cell_rise", cells=3),
+    Candidate("cell_rise", cells=4),
 )
-KS = (2.0, 3.0, 4.0, 5.0, 6.0, 7.0, 8.0, 12.0, 16.0, 24.0)
+KS = (2.0, 3.0, 4.0, 5.0, 6.0, 7.0, 8.0, 10.0, 12.0, 16.0, 24.0)
 REARMS = (None, 0.5)
 DELTAS = (1.0, 2.0, 3.0)
 DEFAULT_HISTORY = 20
@@ -78,7 +98,9 @@ DEFAULT_HISTORY = 20
 
 @dataclass
 class Scored:
-    """What the online pass gave: per-frame raw scores, times, the frame difference, the calibration.
+    """What the online pass gave: per-frame raw scores, times, the frame difference, the calibration
+    and each frame's scored cells (``Bundle.scored_cells``; none in a file from before them, where
+    the cell_rise candidates are left out).
 
     Saved as the ``--scores`` file (``to_json``) and read back from it (``read``)."""
 
@@ -87,6 +109,7 @@ class Scored:
     difference: list[float]
     calibration: ScoreCalibration | None
     bundle_threshold: float
+    cells: list[CellMap | np.ndarray] = field(default_factory=list)
 
     def to_json(self) -> dict[str, Any]:
         saved: dict[str, Any] = {
@@ -94,6 +117,7 @@ class Scored:
             "times": self.times,
             "difference": self.difference,
             "bundle_threshold": self.bundle_threshold,
+            "cells": [np.asarray(cells).tolist() for cells in self.cells],
         }
         if self.calibration is not None:
             saved[CALIBRATION_KEY] = self.calibration.to_extra()
@@ -132,7 +156,22 @@ class Scored:
             calibration = ScoreCalibration.from_extra(saved)
         except VismemError as error:
             raise VismemError(f"--scores {path}: {error}") from None
-        return cls(series["scores"], series["times"], series["difference"], calibration, float(threshold))
+        cells = _read_cells(saved.get("cells", []), len(series["scores"]), path)
+        return cls(
+            series["scores"], series["times"], series["difference"], calibration, float(threshold), cells
+        )
+
+
+def _read_cells(saved: Any, frames: int, path: str | Path) -> list[CellMap]:
+    """A ``--scores`` file's per-frame scored cells: none, or one finite 2-D map per frame."""
+    if saved == []:
+        return []
+    if isinstance(saved, list) and len(saved) != frames:
+        raise VismemError(f"--scores {path}: 'cells' needs one map per frame ({frames}), not {len(saved)}")
+    try:
+        return list(read_cell_maps(saved, frames))
+    except ValueError as error:
+        raise VismemError(f"--scores {path}: 'cells': {error}") from None
 
 
 @dataclass
@@ -171,6 +210,7 @@ def online_pass(args: argparse.Namespace) -> Scored:
                 break
             result = loop.process(frame)
             scored.scores.append(result.score)
+            scored.cells.append(bundle.scored_cells(result.score_map))
             scored.times.append(frame.t)
             scored.difference.append(frame_difference(previous, frame.image))
             previous = frame.image
@@ -195,8 +235,9 @@ def replay(scored: Scored, signal: EventSignal, mode: str, k: float, rearm, min_
         rule=mode if calibrated else DEFAULT_THRESHOLD_RULE,
     )
     levels, events = [], []
-    for index, (t, score) in enumerate(zip(scored.times, scored.scores)):
-        decision = detector.update(index, t, score)
+    cells = scored.cells if signal.uses_cells else [None] * len(scored.scores)
+    for index, (t, score, frame_cells) in enumerate(zip(scored.times, scored.scores, cells)):
+        decision = detector.update(index, t, score, frame_cells)
         levels.append(decision.signal)
         if decision.event:
             events.append(index)
@@ -224,12 +265,14 @@ def candidate_rows(scored: Scored, labels: np.ndarray, args: argparse.Namespace)
     frames, fps = len(scored.scores), 1.0 / frame_step(scored.times)
     modes = ["bundle"] + (list(THRESHOLD_RULES) if scored.calibration is not None else []) + ["adaptive"]
     rows = []
-    for kind, frames_k in SIGNALS:
+    for candidate in SIGNALS:
+        if candidate.kind in MAP_SIGNAL_KINDS and not scored.cells:
+            continue  # a --scores file from before the cells were kept
         signal_auc = None
         for mode in modes:
             for rearm in REARMS:
                 for k in KS if mode != "bundle" else (0.0,):
-                    signal = EventSignal(kind, frames_k, args.history)  # a fresh one: it keeps a window
+                    signal = candidate.signal(args.history)
                     levels, events = replay(scored, signal, mode, k, rearm, args.min_gap)
                     if signal_auc is None:
                         signal_auc = metrics.auc_op(levels, labels, DELTAS)

@@ -47,7 +47,7 @@ from vismem.runtime.mavlink_params import EXTRA_KEY
 from vismem.runtime.persistence import StateStore
 from vismem.runtime.state import MemoryState, save_state
 from vismem.tools.cli import NumberRange, OneLineParser, positive_int, thread_count
-from vismem.tools.run import add_dft_argument, placement_line, tuned_parameters
+from vismem.tools.run import LEGACY_TUNED_SIGNAL, add_dft_argument, placement_line, tuned_parameters
 
 #: --holdout: a share of the frames, below 1 (something must be left to learn on).
 HOLDOUT = NumberRange(float, 0.0, 0.9)
@@ -202,7 +202,8 @@ def _learned_extra(
     params, stale = tuned_parameters(previous, score_key)  # saved under this key: no stale threshold
     note = f"{stale}: left out of the learned state" if stale else None
     if params:
-        extra[EXTRA_KEY] = params
+        extra[EXTRA_KEY] = params  # with the signal they were tuned on, which the run checks
+        extra["signal"] = previous.get("signal", LEGACY_TUNED_SIGNAL)
     if calibration is not None:
         extra[CALIBRATION_KEY] = calibration.to_extra()
     if CALIBRATION_KEY in previous:

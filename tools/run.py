@@ -75,6 +75,14 @@ def add_detector_arguments(parser: argparse.ArgumentParser) -> None:
     )
     add_smoothing_argument(parser)
     parser.add_argument(
+        "--event-cells",
+        type=positive_int,
+        default=LoopOptions.signal_cells,
+        metavar="C",
+        help=f"C of the --event-signal cell_rise: the mean of the C largest per-cell rises (default "
+        f"{LoopOptions.signal_cells})",
+    )
+    parser.add_argument(
         "--threshold",
         type=THRESHOLD,
         help=f"a fixed threshold on the event signal, 0 to {THRESHOLD.high:g} (default: median + k x MAD of "
@@ -124,6 +132,7 @@ def detector_options(args: argparse.Namespace, options: LoopOptions | None = Non
         options or LoopOptions(),
         signal=args.event_signal,
         smoothing_frames=args.smooth,
+        signal_cells=args.event_cells,
         threshold=args.threshold,
         threshold_k=args.threshold_k,
         threshold_rule=args.threshold_rule,
@@ -334,14 +343,32 @@ def _overridden(args: argparse.Namespace) -> set[str]:
     }
 
 
-def tuned_parameters(saved: dict, score_key: str) -> tuple[dict | None, str | None]:
+#: The event signal that live-tuned parameters saved before the signal was recorded were tuned on
+#: (the default then).
+LEGACY_TUNED_SIGNAL = "rise"
+#: The live parameters on the event signal's scale: tuned for another signal, they are not restored.
+SIGNAL_SCALE_PARAMS = ("INT_THRESHOLD", "INT_THR_K")
+
+
+def tuned_parameters(
+    saved: dict, score_key: str, signal: str | None = None
+) -> tuple[dict | None, str | None]:
     """The live-tuned parameters a state's extra keeps (None if none), less an INT_THRESHOLD tuned for
     another score than ``score_key`` (``Bundle.score_key``: on another scale; states from before
-    score modes were scored the paper's way), and what it was tuned for when it is left out."""
+    score modes were scored the paper's way) and, where ``signal`` is given, less INT_THRESHOLD and
+    INT_THR_K tuned on another event signal (``EventSignal.name``; states from before it was
+    recorded: LEGACY_TUNED_SIGNAL); and what was left out, in words."""
     stored = saved.get(EXTRA_KEY) if isinstance(saved, dict) else None
     if not isinstance(stored, dict):
         return None, None
     saved_key = saved.get("score", PAPER_SCORE)
+    saved_signal = saved.get("signal", LEGACY_TUNED_SIGNAL)
+    if signal is not None and saved_signal != signal and any(n in stored for n in SIGNAL_SCALE_PARAMS):
+        left_out = [name for name in SIGNAL_SCALE_PARAMS if name in stored]
+        kept = {name: value for name, value in stored.items() if name not in SIGNAL_SCALE_PARAMS}
+        verb = "was" if len(left_out) == 1 else "were"
+        names = " and ".join(left_out)
+        return kept, f"the state's {names} {verb} tuned on the {saved_signal} signal, this run's is {signal}"
     if "INT_THRESHOLD" not in stored or saved_key == score_key:
         return stored, None
     kept = {name: value for name, value in stored.items() if name != "INT_THRESHOLD"}
@@ -362,7 +389,7 @@ def live_parameters(loop: OnlineLoop, args: argparse.Namespace, saved: dict, out
         )
     except ValueError as error:
         raise VismemError(f"--score-rate / --geotag-max-age: {error}") from None
-    stored, note = tuned_parameters(saved, loop.bundle.score_key)
+    stored, note = tuned_parameters(saved, loop.bundle.score_key, loop.detector.signal.name)
     if note:
         out(f"parameters: {note}: not restored")
     if stored is not None:
@@ -499,13 +526,19 @@ def state_calibration(state: MemoryState, out=print) -> ScoreCalibration | None:
 
 
 def checkpoint_extra(loop: OnlineLoop, params: LiveParameters) -> dict:
-    """The metadata saved with each checkpoint: frames, score key, the live parameters (a threshold
+    """The metadata saved with each checkpoint: frames, score key, the event signal the live
+    parameters are tuned on, the live parameters (a threshold
     only where it was fixed: a derived one is derived again on resume) and the calibration (none
     once the memory was reset: ``OnlineLoop.reset_memory`` drops it)."""
     values = params.values()
     if loop.detector.threshold_source != "explicit":
         values.pop("INT_THRESHOLD", None)
-    extra = {"frames": loop.frames, "score": loop.bundle.score_key, EXTRA_KEY: values}
+    extra = {
+        "frames": loop.frames,
+        "score": loop.bundle.score_key,
+        "signal": loop.detector.signal.name,
+        EXTRA_KEY: values,
+    }
     calibration = loop.detector.calibration
     if calibration is not None:
         extra[CALIBRATION_KEY] = calibration.to_extra()
