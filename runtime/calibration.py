@@ -162,6 +162,8 @@ class ScoreCalibration:
         frame), with their scored ``cell_maps`` where given."""
         kept_scores = list(scores)[-MAX_KEPT_SCORES:]
         maps = list(cell_maps)
+        if maps and len(maps) != len(scores):
+            raise ValueError(f"{len(scores)} held-out scores but {len(maps)} cell maps: one each, or no maps")
         if maps:  # the last frames' cells, never more frames than scores kept
             per_map = max(1, int(np.size(maps[-1])))
             maps = maps[-min(len(kept_scores), max(1, MAX_KEPT_CELL_VALUES // per_map)) :]
@@ -178,7 +180,8 @@ class ScoreCalibration:
         """The JSON object stored under ``extra[CALIBRATION_KEY]``."""
         data = asdict(self)
         data["scores"] = list(self.scores)
-        data["cell_maps"] = [[list(row) for row in cells] for cells in self.cell_maps]
+        # float32 values at their shortest decimals (they read back as the same float32)
+        data["cell_maps"] = [[[float(str(np.float32(v))) for v in row] for row in m] for m in self.cell_maps]
         return data
 
     @classmethod
@@ -221,12 +224,21 @@ def read_cell_maps(data: Any, frames: int) -> tuple[CellMap, ...]:
         raise ValueError(f"cell_maps must be a list of at most {frames} maps (one per score)")
     maps = []
     for entry in data:
+        rows = entry if isinstance(entry, list) else None
+        if not rows or not all(isinstance(row, list) and row for row in rows):
+            raise ValueError("cell_maps must hold non-empty 2-D lists of numbers")
+        if not all(isinstance(v, (int, float)) and not isinstance(v, bool) for row in rows for v in row):
+            raise ValueError("cell_maps must hold numbers only")
         try:
-            cells = np.array(entry, dtype=np.float32)
-        except (TypeError, ValueError):
-            raise ValueError("cell_maps must hold 2-D lists of numbers") from None
-        if cells.ndim != 2 or cells.size == 0 or not np.all(np.isfinite(cells)):
-            raise ValueError(f"cell_maps must hold non-empty 2-D maps of finite numbers, got {cells.shape}")
+            cells = np.array(rows, dtype=np.float64)
+        except ValueError:
+            raise ValueError("cell_maps must hold 2-D lists of numbers, each row as long") from None
+        if (
+            cells.ndim != 2
+            or not np.all(np.isfinite(cells))
+            or np.abs(cells).max() > np.finfo(np.float32).max
+        ):
+            raise ValueError("cell_maps must hold finite float32 numbers in rows of one length")
         if maps and cells.shape != maps[0].shape:
             raise ValueError(f"cell_maps must all have one shape, got {maps[0].shape} and {cells.shape}")
         maps.append(cells)

@@ -648,7 +648,7 @@ class EventSignal:
             return f"cell_rise{self._cells}"
         return "score" if self.kind == "score" or self._frames == 1 else f"{self.kind}{self._frames}"
 
-    def update(self, score: float, cells: np.ndarray | None = None) -> float:
+    def update(self, score: float, cells: np.ndarray | CellMap | None = None) -> float:
         """Add one raw score (and the frame's scored cells) and return the frame's level."""
         value = _finite_float("score", score)
         if self.kind == "cell_rise":
@@ -675,7 +675,7 @@ class EventSignal:
             return min(self._recent)
         return value
 
-    def _cell_rise(self, score: float, cells: np.ndarray | None) -> float:
+    def _cell_rise(self, score: float, cells: np.ndarray | CellMap | None) -> float:
         try:
             current = np.array([score] if cells is None else cells, dtype=np.float64).ravel()
         except (TypeError, ValueError):
@@ -692,7 +692,9 @@ class EventSignal:
         top = min(self._cells, rises.size)
         return float(np.partition(rises, rises.size - top)[-top:].mean())
 
-    def replay(self, scores: Sequence[float], cells: Sequence[np.ndarray] | None = None) -> list[float]:
+    def replay(
+        self, scores: Sequence[float], cells: Sequence[np.ndarray | CellMap] | None = None
+    ) -> list[float]:
         """The levels a fresh signal of these settings gives ``scores`` (with each frame's scored
         ``cells`` where given); this one is not touched."""
         if cells is not None and len(cells) != len(scores):
@@ -960,7 +962,9 @@ class EventDetector:
         median = self._past.median()
         return median, max(self._past.mad(median), POOLED_MIN_MAD_SHARE * self._reference.mad)
 
-    def update(self, frame_index: int, t: float, score: float, cells: np.ndarray | None = None) -> Decision:
+    def update(
+        self, frame_index: int, t: float, score: float, cells: np.ndarray | CellMap | None = None
+    ) -> Decision:
         """One frame, in order (with its scored cells, which ``cell_rise`` needs): its event signal,
         and whether the policy makes it an event."""
         level = self.signal.update(score, cells)
@@ -1015,10 +1019,13 @@ class EventDetector:
                 f"{ref.mad:.4g} of {signal} from {ref.frames} held-out preflight frames (raised to median + "
                 f"{self._k:g} x MAD of the last {self._past.window} frames where that is higher)"
             )
+        if self.calibration is None:
+            why = "no preflight calibration: 'vismem learn' records one"
+        else:
+            why = f"the preflight calibration of {self.calibration.signal} cannot be replayed through it"
         return (
             f"threshold adaptive: median + {self._k:g} x MAD of {signal} over the last {self._past.window} "
-            f"frames, no events in the first {self.warmup} (no preflight calibration: 'vismem learn' "
-            "records one)"
+            f"frames, no events in the first {self.warmup} ({why})"
         )
 
     def __repr__(self) -> str:

@@ -260,12 +260,13 @@ def build_detector(options: LoopOptions, score_key: str) -> EventDetector:
         rule=options.threshold_rule,
     )
     if calibration is not None and detector.threshold_source == "adaptive":
+        needs = "score maps" if detector.signal.uses_cells else "scores"
         _LOG.warning(
             "the state's calibration of the %s signal kept too little to replay through the %s signal "
-            "(a per-cell signal needs the held-out frames' score maps): not used, 'vismem learn' again "
-            "records them",
+            "(the held-out frames' %s): not used, 'vismem learn' again records them",
             calibration.signal,
             detector.signal.name,
+            needs,
         )
     return detector
 

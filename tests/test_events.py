@@ -437,6 +437,9 @@ def test_a_calibrations_cell_maps_round_trip_and_bad_ones_are_one_line() -> None
     extra = json.loads(json.dumps({CALIBRATION_KEY: calibration.to_extra()}))
     assert ScoreCalibration.from_extra(extra) == calibration
     np.testing.assert_array_equal(np.array(calibration.cell_maps), held_maps.astype(np.float32))
+    assert calibration.to_extra()["cell_maps"][0][0][0] == float(str(np.float32(held_maps[0, 0, 0])))
+    with pytest.raises(ValueError, match="8 held-out scores but 3 cell maps"):
+        ScoreCalibration.of("k", "cell_rise3", held, held, list(held_maps[:3]))
     legacy = {CALIBRATION_KEY: {k: v for k, v in calibration.to_extra().items() if k != "cell_maps"}}
     assert ScoreCalibration.from_extra(legacy).cell_maps == ()  # a state from before the cells
     for bad, message in (
@@ -445,6 +448,10 @@ def test_a_calibrations_cell_maps_round_trip_and_bad_ones_are_one_line() -> None
         ([[[0.1]]] * 9, "at most 8 maps"),
         ([[0.1, 0.2]], "2-D"),
         ("cells", "at most 8 maps"),
+        ([[[True, 0.1]]], "numbers only"),
+        ([[["0.1"]]], "numbers only"),
+        ([[[0.1, 0.2], [0.1]]], "each row as long"),
+        ([[[1e40]]], "float32"),
     ):
         damaged = json.loads(json.dumps({CALIBRATION_KEY: calibration.to_extra()}))
         damaged[CALIBRATION_KEY]["cell_maps"] = bad
@@ -479,6 +486,7 @@ def test_a_calibration_the_signal_cannot_replay_is_not_used_and_said(caplog) -> 
     with caplog.at_level("WARNING"):
         detector = build_detector(LoopOptions(calibration=old), "key")
     assert detector.calibration == old and detector.threshold_source == "adaptive"
+    assert "the preflight calibration of rise cannot be replayed through it" in detector.describe()
     assert (
         "calibration of the rise signal kept too little to replay through the cell_rise3 signal"
         in caplog.text

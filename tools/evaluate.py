@@ -36,7 +36,8 @@ It writes metrics.json, scores.csv and online_precision.png.
 Metrics (``vismem.tools.metrics``): AUC-OP at delta = 1, 2, 3, 4 with a frame tolerance
 (``--tolerance``, default 1), precision at K and AUC-ROC. The signal scored is the raw
 per-frame score (``--signal level`` scores the loop's event signal instead - ``--event-signal``,
-``--smooth`` - computed the same causal way from every row's scores, baselines included).
+``--smooth``, ``--event-cells`` - computed the same causal way from every row's scores and scored
+cells, baselines included: with no cells, a per-cell signal is their rise).
 
 Writes to ``--out`` (default ``runs/eval``): ``metrics.json`` (the table, the curves, each
 label's share of AUC-OP, the event stream under ``event_stream``, the settings, the median ms
@@ -780,8 +781,8 @@ def evaluate_recorded_run(args: argparse.Namespace, out=print) -> dict:
     seeded random baseline; writes metrics.json, scores.csv and (unless --no-plots) the curves.
 
     ``--signal level`` takes the level the run recorded (its own event signal); the random row
-    goes through the event signal of the detector flags (``--event-signal``, ``--smooth``), as
-    in the bundle mode."""
+    goes through the event signal of the detector flags (``--event-signal``, ``--smooth``,
+    ``--event-cells``), as in the bundle mode."""
     labels_all = read_labels(args.labels)
     signal, log = recorded_signal(args.run, args.signal, args.max_frames)
     frames = signal.size

@@ -64,7 +64,7 @@ def add_smoothing_argument(parser: argparse.ArgumentParser) -> None:
 
 def add_detector_arguments(parser: argparse.ArgumentParser) -> None:
     """The event detector's flags (runtime.events.EventDetector), one set for ``vismem run``,
-    ``vismem demo`` and ``vismem eval``: the event signal and its K, the threshold (fixed, or
+    ``vismem demo`` and ``vismem eval``: the event signal and its K and C, the threshold (fixed, or
     median + k MAD), the hysteresis, the gap and the budget. :func:`detector_options` reads them."""
     parser.add_argument(
         "--event-signal",
