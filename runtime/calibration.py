@@ -25,7 +25,8 @@ import bisect
 import math
 from collections import deque
 from collections.abc import Iterable, Sequence
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
+from functools import cached_property
 from typing import Any
 
 import numpy as np
@@ -162,9 +163,9 @@ class ScoreCalibration:
         frame), with their scored ``cell_maps`` where given."""
         kept_scores = list(scores)[-MAX_KEPT_SCORES:]
         maps = list(cell_maps)
-        if maps and len(maps) != len(scores):
-            raise ValueError(f"{len(scores)} held-out scores but {len(maps)} cell maps: one each, or no maps")
         if maps:  # the last frames' cells, never more frames than scores kept
+            if len(maps) != len(scores):
+                raise ValueError(f"{len(scores)} held-out scores but {len(maps)} cell maps, not one each")
             per_map = max(1, int(np.size(maps[-1])))
             maps = maps[-min(len(kept_scores), max(1, MAX_KEPT_CELL_VALUES // per_map)) :]
         return cls(
@@ -178,7 +179,13 @@ class ScoreCalibration:
 
     def to_extra(self) -> dict[str, Any]:
         """The JSON object stored under ``extra[CALIBRATION_KEY]``."""
-        data = asdict(self)
+        return dict(self._extra)
+
+    @cached_property
+    def _extra(self) -> dict[str, Any]:
+        """``to_extra``'s object, built once: a run saves it with every checkpoint, and the cell maps'
+        shortest decimals cost tens of ms for a long holdout."""
+        data = asdict(replace(self, cell_maps=()))
         data["scores"] = list(self.scores)
         # float32 values at their shortest decimals (they read back as the same float32)
         data["cell_maps"] = [[[float(str(np.float32(v))) for v in row] for row in m] for m in self.cell_maps]
@@ -233,12 +240,8 @@ def read_cell_maps(data: Any, frames: int) -> tuple[CellMap, ...]:
             cells = np.array(rows, dtype=np.float64)
         except ValueError:
             raise ValueError("cell_maps must hold 2-D lists of numbers, each row as long") from None
-        if (
-            cells.ndim != 2
-            or not np.all(np.isfinite(cells))
-            or np.abs(cells).max() > np.finfo(np.float32).max
-        ):
-            raise ValueError("cell_maps must hold finite float32 numbers in rows of one length")
+        if not np.all(np.abs(cells) <= np.finfo(np.float32).max):  # NaN fails the comparison too
+            raise ValueError("cell_maps must hold finite numbers within float32's range")
         if maps and cells.shape != maps[0].shape:
             raise ValueError(f"cell_maps must all have one shape, got {maps[0].shape} and {cells.shape}")
         maps.append(cells)

@@ -836,39 +836,37 @@ class EventDetector:
                 "without a calibration no event would ever fire"
             )
         self.calibration = calibration
-        self._reference = self._reference_of(calibration)
-        replayable = self._replayable(calibration)
-        if rule == "pooled" and self._reference is not None and replayable:
-            self._past.reference = self.signal.replay(*replayable)
+        replayed = self._replayed(calibration)
+        self._reference = self._reference_of(calibration, replayed)
+        if rule == "pooled" and self._reference is not None and replayed is not None:
+            self._past.reference = replayed
         self._explicit: float | None = None
         self.threshold_origin = ""
         if threshold is not None:
             self.set_threshold(threshold, "given")
 
-    def _reference_of(self, calibration: ScoreCalibration | None) -> Distribution | None:
-        """The calibration's distribution of this detector's signal (replayed if it recorded another)."""
+    def _reference_of(
+        self, calibration: ScoreCalibration | None, replayed: list[float] | None
+    ) -> Distribution | None:
+        """The calibration's distribution of this detector's signal (of the ``replayed`` levels if it
+        recorded another signal)."""
         if calibration is None:
             return None
         if calibration.signal == self.signal.name:
             return calibration.signal_distribution
-        replayable = self._replayable(calibration)
-        if not replayable:
-            return None
-        return Distribution.of(self.signal.replay(*replayable))
+        return Distribution.of(replayed) if replayed is not None else None
 
-    def _replayable(
-        self, calibration: ScoreCalibration | None
-    ) -> tuple[Sequence[float]] | tuple[Sequence[float], Sequence[CellMap]] | None:
-        """The held-out frames this signal can be replayed over: their scores, and their scored
-        cells where the signal needs them (None: the calibration kept too little)."""
+    def _replayed(self, calibration: ScoreCalibration | None) -> list[float] | None:
+        """The calibration's held-out frames through this signal: their kept scores, and their kept
+        scored cells where the signal needs them (None: the calibration kept too little)."""
         if calibration is None or not calibration.scores:
             return None
         if not self.signal.uses_cells:
-            return (calibration.scores,)
+            return self.signal.replay(calibration.scores)
         kept = len(calibration.cell_maps)
         if not kept:
             return None
-        return calibration.scores[-kept:], calibration.cell_maps
+        return self.signal.replay(calibration.scores[-kept:], calibration.cell_maps)
 
     # -- parameters ------------------------------------------------------------------------
     @property
