@@ -51,7 +51,7 @@ __all__ = [
 #: Where the calibration lives in a memory state's ``extra`` metadata.
 CALIBRATION_KEY = "calibration"
 #: The multiple of the MAD above the median that a frame's signal must reach to be an event.
-DEFAULT_K = 10.0
+DEFAULT_K = 8.5
 #: Smallest MAD the rule uses, relative to max(1, |median|): a flat history (a still test pattern)
 #: must not put the threshold on the median itself, where every frame would fire.
 MAD_FLOOR = 1e-6
@@ -61,7 +61,7 @@ QUANTILES = (0.05, 0.25, 0.75, 0.9, 0.95, 0.99)
 #: through its own event signal when its settings differ from the ones calibrated.
 MAX_KEPT_SCORES = 2000
 #: At most this many held-out cell values are kept (the scored cells of the last frames, as many
-#: frames as fit): what a run replays a per-cell event signal (``cell_rise``) over.
+#: frames as fit): what a run replays a per-cell event signal (``local_rise``, ``cell_rise``) over.
 MAX_KEPT_CELL_VALUES = 20_000
 
 

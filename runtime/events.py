@@ -50,6 +50,8 @@ __all__ = [
     "BUDGET_WINDOW_S",
     "SIGNAL_KINDS",
     "MAP_SIGNAL_KINDS",
+    "LOCAL_RISE_MIN_SIDE",
+    "local_rises",
     "EventSignal",
     "EventDetector",
     "THRESHOLD_RULES",
@@ -551,16 +553,24 @@ SIGNAL_KINDS: dict[str, str] = {
     "rise": "score - the previous frame's score (the rise from one frame to the next)",
     "cell_rise": "the mean of the C largest rises of a scored cell of the score map from the previous "
     "frame (a new thing lights up its own cells; the top cells' mean may move elsewhere)",
+    "local_rise": "the mean of the C largest local rises of the scored cells: a cell's score less the "
+    "highest of its 3x3 neighbourhood the frame before, less the median local rise of its side of the "
+    "scored cells where it is on one (a shake moves content by part of a cell; a camera move brings "
+    "new ground in along a whole side; a new thing lights up a few cells of its own)",
 }
 #: The kinds computed from the per-cell score map (a frame given without one counts as a one-cell
-#: map of its score: ``cell_rise`` is then ``rise``).
-MAP_SIGNAL_KINDS = ("cell_rise",)
+#: map of its score: ``cell_rise`` and ``local_rise`` are then ``rise``).
+MAP_SIGNAL_KINDS = ("cell_rise", "local_rise")
 #: The event signal the loop uses unless told otherwise (docs/results.md: chosen by measurement), and
 #: the K of the kinds that have one (``mean``, ``max``, ``min``).
-DEFAULT_SIGNAL = "cell_rise"
+DEFAULT_SIGNAL = "local_rise"
 DEFAULT_SIGNAL_FRAMES = 3
-#: The C of ``cell_rise``: the mean of this many cells' rises (chosen on the tune sequences).
-DEFAULT_SIGNAL_CELLS = 3
+#: The C of ``cell_rise`` and ``local_rise``: the mean of this many cells' rises (chosen on the tune
+#: sequences with the default signal).
+DEFAULT_SIGNAL_CELLS = 4
+#: ``local_rise`` takes a side's median rise off only where a side has this many cells or more (the
+#: scored cells at least this many rows and columns): on a smaller map every cell is on a side.
+LOCAL_RISE_MIN_SIDE = 3
 #: Frames of history the robust z-score and the online threshold look back over.
 DEFAULT_HISTORY = 100
 #: Without a calibration, no event before this many frames of history (the online threshold's warm-up).
@@ -589,15 +599,71 @@ THRESHOLD_RULES = {
 DEFAULT_THRESHOLD_RULE = "pooled"
 
 
+def _cell_map_of(score: float, cells: np.ndarray | CellMap | None) -> np.ndarray:
+    """A frame's scored cells as a 2-D float64 map (no cells: the score as a one-cell map)."""
+    try:
+        current = np.array([[score]] if cells is None else cells, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise ValueError(f"the scored cells must be numbers, got {type(cells).__name__}") from None
+    if current.ndim > 2:
+        raise ValueError(f"the scored cells must be a 2-D map, got {current.ndim} dimensions")
+    current = current.reshape((1,) * (2 - current.ndim) + current.shape)
+    if current.size == 0 or not np.all(np.isfinite(current)):
+        raise ValueError(
+            f"the scored cells must be finite numbers, at least one: got {current.size} values, "
+            f"{int(np.sum(~np.isfinite(current)))} not finite"
+        )
+    return current
+
+
+def _median(values: np.ndarray) -> float:
+    """The median of a few values (np.median's, without its overhead on a side of a small map)."""
+    ordered = np.sort(values)
+    middle = ordered.size // 2
+    return float(ordered[middle] if ordered.size % 2 else (ordered[middle - 1] + ordered[middle]) / 2)
+
+
+#: The four sides of a 2-D map: the first and last row, the first and last column.
+_SIDES = (np.s_[0, :], np.s_[-1, :], np.s_[:, 0], np.s_[:, -1])
+
+
+def local_rises(previous: np.ndarray, current: np.ndarray) -> np.ndarray:
+    """Each scored cell's local rise (``local_rise``, :data:`SIGNAL_KINDS`), two 2-D maps of one shape.
+
+    A cell's rise is over the highest cell of its 3x3 neighbourhood in ``previous`` (the cells
+    there are): content that a shake or the camera moved in from a neighbouring cell is no rise.
+    Where the map has at least :data:`LOCAL_RISE_MIN_SIDE` rows and columns, a cell on a side (the
+    first or last row or column) loses the positive part of that side's median rise (a corner the
+    larger of its two): new ground coming in along the whole side is the view moving, while a
+    thing at the edge lights up a few of its cells and keeps its rise.
+    """
+    rows, columns = current.shape
+    across = previous.copy()  # the 3x3 maximum, separably: along each row, then down each column
+    np.maximum(across[:, 1:], previous[:, :-1], out=across[:, 1:])
+    np.maximum(across[:, :-1], previous[:, 1:], out=across[:, :-1])
+    highest = across.copy()
+    np.maximum(highest[1:], across[:-1], out=highest[1:])
+    np.maximum(highest[:-1], across[1:], out=highest[:-1])
+    rises = current - highest
+    if min(rows, columns) < LOCAL_RISE_MIN_SIDE:
+        return rises
+    medians = [max(0.0, _median(rises[side])) for side in _SIDES]
+    taken = np.zeros_like(rises)
+    for side, median in zip(_SIDES, medians):
+        np.maximum(taken[side], median, out=taken[side])
+    return rises - taken
+
+
 class EventSignal:
     """The event signal of one kind (:data:`SIGNAL_KINDS`): ``update(score, cells)`` -> the frame's level.
 
     ``frames`` is the K of ``mean``, ``max`` and ``min`` (1: those three are the raw score; the
     other kinds ignore it); ``history`` the H of ``zscore`` and ``onset``, whose first frame (no
-    history yet) reads 0, as do ``rise``'s and ``cell_rise``'s; ``cells`` the C of ``cell_rise``.
-    ``cell_rise`` takes the frame's scored cells (the score map inside the bundle's score border,
-    ``Bundle.scored_cells``); where a frame has none its score is a one-cell map, and a frame whose
-    map has another shape than the previous one's reads 0.
+    history yet) reads 0, as do those of ``rise`` and the per-cell kinds; ``cells`` the C of the
+    per-cell kinds (:data:`MAP_SIGNAL_KINDS`). These take the frame's scored cells (the score map
+    inside the bundle's score border, ``Bundle.scored_cells``, a 2-D map); where a frame has none
+    its score is a one-cell map, and a frame whose map has another shape than the previous one's
+    reads 0.
     Causal: a frame's level depends on it and earlier scores only.
     """
 
@@ -639,20 +705,20 @@ class EventSignal:
     @property
     def name(self) -> str:
         """The kind with its window, as a calibration records it: "max2", "mean3", "zscore100",
-        "cell_rise3", "score"."""
+        "cell_rise3", "local_rise4", "score"."""
         if self.kind in ("zscore", "onset"):
             return f"{self.kind}{self._history}"
         if self.kind == "rise":
             return "rise"
-        if self.kind == "cell_rise":
-            return f"cell_rise{self._cells}"
+        if self.uses_cells:
+            return f"{self.kind}{self._cells}"
         return "score" if self.kind == "score" or self._frames == 1 else f"{self.kind}{self._frames}"
 
     def update(self, score: float, cells: np.ndarray | CellMap | None = None) -> float:
         """Add one raw score (and the frame's scored cells) and return the frame's level."""
         value = _finite_float("score", score)
-        if self.kind == "cell_rise":
-            return self._cell_rise(value, cells)
+        if self.uses_cells:
+            return self._map_rise(value, cells)
         if self.kind == "mean":
             return self._mean.update(value)
         if self.kind in ("zscore", "onset"):
@@ -675,22 +741,16 @@ class EventSignal:
             return min(self._recent)
         return value
 
-    def _cell_rise(self, score: float, cells: np.ndarray | CellMap | None) -> float:
-        try:
-            current = np.array([score] if cells is None else cells, dtype=np.float64).ravel()
-        except (TypeError, ValueError):
-            raise ValueError(f"the scored cells must be numbers, got {type(cells).__name__}") from None
-        if current.size == 0 or not np.all(np.isfinite(current)):
-            raise ValueError(
-                f"the scored cells must be finite numbers, at least one: got {current.size} values, "
-                f"{int(np.sum(~np.isfinite(current)))} not finite"
-            )
+    def _map_rise(self, score: float, cells: np.ndarray | CellMap | None) -> float:
+        """``cell_rise`` or ``local_rise`` of this frame's scored cells (its score: a one-cell map)."""
+        current = _cell_map_of(score, cells)
         previous, self._previous_cells = self._previous_cells, current
         if previous is None or previous.shape != current.shape:
             return 0.0
-        rises = current - previous
-        top = min(self._cells, rises.size)
-        return float(np.partition(rises, rises.size - top)[-top:].mean())
+        rises = current - previous if self.kind == "cell_rise" else local_rises(previous, current)
+        flat = rises.ravel()
+        top = min(self._cells, flat.size)
+        return float(np.partition(flat, flat.size - top)[-top:].mean())
 
     def replay(
         self, scores: Sequence[float], cells: Sequence[np.ndarray | CellMap] | None = None
@@ -963,7 +1023,7 @@ class EventDetector:
     def update(
         self, frame_index: int, t: float, score: float, cells: np.ndarray | CellMap | None = None
     ) -> Decision:
-        """One frame, in order (with its scored cells, which ``cell_rise`` needs): its event signal,
+        """One frame, in order (with its scored cells, which the per-cell signals need): its event signal,
         and whether the policy makes it an event."""
         level = self.signal.update(score, cells)
         threshold, baseline = self._threshold_and_baseline()

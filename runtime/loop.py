@@ -113,7 +113,7 @@ class LoopOptions:
 
     smoothing_frames: int = DEFAULT_SIGNAL_FRAMES  # the K of the event signal (events.SIGNAL_KINDS)
     signal: str = DEFAULT_SIGNAL  # the event signal's kind
-    signal_cells: int = DEFAULT_SIGNAL_CELLS  # the C of the cell_rise signal
+    signal_cells: int = DEFAULT_SIGNAL_CELLS  # the C of the per-cell signals (local_rise, cell_rise)
     policy: str = "threshold"  # or "rank"
     threshold: float | None = None  # an explicit threshold; None: median + k MAD (calibration or online)
     threshold_k: float = DEFAULT_K

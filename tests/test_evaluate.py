@@ -160,7 +160,7 @@ def test_vismem_eval_command_no_online_without_plots(small_bundle: Path, tmp_pat
     assert result["frames"] == 100 and result["labels"] == [30, 76]
     assert not (tmp_path / "out" / "timeline.png").exists()
     # --signal level: every row, ablation and baselines too, is ranked on the loop's event signal,
-    # not on a running mean: the default cell_rise of the memory's scored cells for the bundle's rows
+    # not on a running mean: the default local_rise of the memory's scored cells for the bundle's rows
     # (by hand: the loop again, and the read-only memory of the ablation), the rise of the score for
     # the baselines, which have no cells
     with open(tmp_path / "out" / "scores.csv", newline="") as handle:

@@ -7,6 +7,7 @@ from dataclasses import replace
 
 import numpy as np
 import pytest
+from signal_oracle import local_rise_levels
 
 from vismem.runtime.events import BUDGET_WINDOW_S, EventPolicy, LevelSmoother, RankPolicy, ThresholdPolicy
 
@@ -377,7 +378,7 @@ def test_cell_rise_is_the_mean_of_the_largest_cell_rises() -> None:
         got = [signal.update(score, cell_map) for score, cell_map in zip(scores, maps)]
         np.testing.assert_allclose(got, want, rtol=1e-12, atol=1e-12, err_msg=str(cells))
         assert signal.replay(scores, list(maps)) == got  # replay is a fresh signal, this one untouched
-    signal = EventSignal("cell_rise")
+    signal = EventSignal("cell_rise", cells=3)
     assert (signal.name, signal.uses_cells, EventSignal("rise").uses_cells) == ("cell_rise3", True, False)
     levels = signal.replay(scores, list(maps))
     assert int(np.argmax(levels)) == 20  # the frame the cell lit up
@@ -393,6 +394,48 @@ def test_cell_rise_is_the_mean_of_the_largest_cell_rises() -> None:
         signal.replay(scores, list(maps[:3]))
     with pytest.raises(ValueError, match="cells must be >= 1"):
         EventSignal("cell_rise", cells=0)
+
+
+def test_local_rise_against_float64_by_hand() -> None:
+    """The default signal, against the cell-by-cell oracle, on maps where a thing lights up a middle
+    cell, a thing an edge cell, new ground a whole side, and a shake moves a bright cell over."""
+    maps = _maps(40, seed=7)
+    maps[10, 2, 3] += 0.6  # a thing in the middle
+    maps[15, 0, 2] += 0.6  # a thing on the top side
+    maps[20, :, 5] += 0.6  # new ground along the right side
+    maps[25, 3, 3] += 0.7  # a bright cell ...
+    maps[26, 3, 4] += 0.7  # ... that a shake moves one cell over
+    scores = maps.reshape(40, -1).max(1)
+    for cells in (1, 4, 36, 50):
+        signal = EventSignal("local_rise", cells=cells)
+        got = [signal.update(score, cell_map) for score, cell_map in zip(scores, maps)]
+        np.testing.assert_allclose(got, local_rise_levels(maps, cells), rtol=1e-12, atol=1e-12)
+        assert signal.replay(scores, list(maps)) == got
+    signal = EventSignal()
+    assert (signal.kind, signal.name, signal.uses_cells) == ("local_rise", "local_rise4", True)
+    ones = EventSignal("local_rise", cells=1).replay(scores, list(maps))
+    plain = EventSignal("cell_rise", cells=1).replay(scores, list(maps))
+    for frame in (10, 15):  # a thing keeps its rise, in the middle as on a side
+        assert ones[frame] == pytest.approx(plain[frame], abs=0.06) and ones[frame] > 0.5
+    assert plain[20] > 0.5 and ones[20] < 0.06  # a whole side coming in is the view moving
+    assert plain[26] > 0.5 and ones[26] < 0.06  # content moved in from a neighbour is no rise
+    # maps too small for sides (fewer than 3 rows or columns) keep every cell's local rise; a 1-D
+    # map is one row; no map is a one-cell map, whose local rise is the rise of the score
+    for small in (maps[:, 1:3, 1:3], maps[:, 2:4, :]):
+        got = EventSignal("local_rise", cells=2).replay(list(scores), list(small))
+        np.testing.assert_allclose(got, local_rise_levels(small, 2), rtol=1e-12, atol=1e-12)
+    row = maps[:, 2, :]
+    np.testing.assert_allclose(
+        EventSignal("local_rise", cells=2).replay(list(scores), list(row)),
+        local_rise_levels(row[:, None, :], 2),
+        rtol=1e-12,
+        atol=1e-12,
+    )
+    assert signal.replay(scores) == pytest.approx(EventSignal("rise").replay(scores), abs=1e-15)
+    with pytest.raises(ValueError, match="must be a 2-D map, got 3 dimensions"):
+        signal.update(0.2, np.zeros((2, 2, 2)))
+    with pytest.raises(ValueError, match="scored cells must be numbers"):
+        signal.update(0.2, [["a"]])
 
 
 def test_a_cell_signal_pools_the_calibrations_cell_maps() -> None:
@@ -488,7 +531,7 @@ def test_a_calibration_the_signal_cannot_replay_is_not_used_and_said(caplog) -> 
     assert detector.calibration == old and detector.threshold_source == "adaptive"
     assert "the preflight calibration of rise cannot be replayed through it" in detector.describe()
     assert (
-        "calibration of the rise signal kept too little to replay through the cell_rise3 signal"
+        f"calibration of the rise signal kept too little to replay through the {EventSignal().name} signal"
         in caplog.text
     )
     caplog.clear()

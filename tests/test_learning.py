@@ -15,13 +15,14 @@ import cv2
 import numpy as np
 import pytest
 from media import sample_video
+from signal_oracle import local_rise_levels
 
 from vismem.core.errors import VismemError
 from vismem.core.progress import ProgressBar
 from vismem.runtime.bundle import load_bundle
 from vismem.runtime.calibration import DEFAULT_K, ScoreCalibration
 from vismem.runtime.engine import MemoryEngine
-from vismem.runtime.events import DEFAULT_WARMUP, EventSignal
+from vismem.runtime.events import DEFAULT_SIGNAL_CELLS, DEFAULT_WARMUP, EventSignal
 from vismem.runtime.learning import (
     EpochResult,
     LearnReport,
@@ -397,11 +398,11 @@ def test_learn_calibrates_on_held_out_frames_and_the_run_derives_its_threshold(
     scores = np.array([read.score for read in reads], dtype=np.float64)
     np.testing.assert_allclose(calibration.scores, scores, rtol=1e-5, atol=1e-6)
     np.testing.assert_allclose(state.memory, memory.state().memory, rtol=1e-5, atol=1e-6)  # writes kept
-    # the default signal, cell_rise: the mean of the 3 largest per-cell rises (every cell of the 4x4
+    # the default signal, local_rise: the mean of the 4 largest local rises (every cell of the 4x4
     # map is scored at 128 px), 0 for the first frame; the kept maps are those cells
-    maps = np.array(calibration.cell_maps, dtype=np.float64).reshape(6, -1)
-    np.testing.assert_allclose(maps, [read.score_map.ravel() for read in reads], rtol=1e-5, atol=1e-6)
-    rises = np.r_[0.0, [np.sort(b - a)[-3:].mean() for a, b in zip(maps[:-1], maps[1:])]]
+    maps = np.array(calibration.cell_maps, dtype=np.float64)
+    np.testing.assert_allclose(maps, [read.score_map for read in reads], rtol=1e-5, atol=1e-6)
+    rises = np.array(local_rise_levels(maps, DEFAULT_SIGNAL_CELLS))
     want = np.median(rises) + DEFAULT_K * np.median(np.abs(rises - np.median(rises)))
     assert calibration.signal_distribution.threshold(DEFAULT_K) == pytest.approx(want, rel=1e-12)
 

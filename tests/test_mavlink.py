@@ -946,11 +946,11 @@ def test_a_threshold_and_k_tuned_on_another_event_signal_are_not_restored(small_
     for saved, restored in (
         ({"score": bundle.score_key, "params": tuned}, False),
         ({"score": bundle.score_key, "signal": "rise", "params": tuned}, False),
-        ({"score": bundle.score_key, "signal": "cell_rise3", "params": tuned}, True),
+        ({"score": bundle.score_key, "signal": EventSignal().name, "params": tuned}, True),
     ):
         printed: list[str] = []
         loop = OnlineLoop(bundle, options=loop_options(args))
-        assert loop.detector.signal.name == "cell_rise3"
+        assert loop.detector.signal.name == EventSignal().name
         params = live_parameters(loop, args, saved, out=printed.append)
         assert loop.memory.writing_rate == 2.5, saved
         if restored:
@@ -958,9 +958,9 @@ def test_a_threshold_and_k_tuned_on_another_event_signal_are_not_restored(small_
         else:
             assert loop.detector.threshold_source == "adaptive" and loop.detector.k == DEFAULT_K
             line = "parameters: the state's INT_THRESHOLD and INT_THR_K were tuned on the rise signal, "
-            assert f"{line}this run's is cell_rise3: not restored" in printed, printed
+            assert f"{line}this run's is {EventSignal().name}: not restored" in printed, printed
         # what the run saves records the signal its parameters are tuned on
-        assert checkpoint_extra(loop, params)["signal"] == "cell_rise3"
+        assert checkpoint_extra(loop, params)["signal"] == EventSignal().name
 
 
 def test_a_threshold_tuned_for_another_score_mode_is_not_restored(small_bundle: Path) -> None:

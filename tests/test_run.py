@@ -14,6 +14,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 from media import Streamer, free_port, needs_ffmpeg, sample_video
+from signal_oracle import local_rise_levels
 
 from vismem.core.errors import VismemError
 from vismem.core.sources import open_source
@@ -727,8 +728,9 @@ def test_a_memory_reset_drops_the_calibration_and_the_policy_state(small_bundle:
 
 
 def test_the_loops_cell_rise_is_over_the_scored_cells_of_each_read(small_bundle: Path) -> None:
-    """The default event signal, by hand from what the loop read: the mean of the 3 largest rises of
-    the cells inside the score border (here a border of 1 on the 4x4 map: its inner 2x2), 0 first."""
+    """The default event signal, by hand from what the loop read: the mean of the 4 largest local
+    rises of the cells inside the score border (here a border of 1 on the 4x4 map: its inner 2x2,
+    too small for sides), 0 first."""
     from dataclasses import replace
 
     bundle = load_bundle(small_bundle)
@@ -747,7 +749,7 @@ def test_the_loops_cell_rise_is_over_the_scored_cells_of_each_read(small_bundle:
     recorder = Recorder()
     loop = OnlineLoop(bundle, options=LoopOptions())
     loop.listeners.append(recorder)
-    assert loop.detector.signal.name == "cell_rise3"
+    assert loop.detector.signal.name == "local_rise4"
     source = open_source(str(sample_video()))
     try:
         for frame, _ in zip(source, range(40)):
@@ -755,8 +757,8 @@ def test_the_loops_cell_rise_is_over_the_scored_cells_of_each_read(small_bundle:
     finally:
         source.close()
         loop.close()
-    inner = np.array(recorder.maps)[:, 1:3, 1:3].reshape(40, 4)
-    want = [0.0] + [np.sort(b - a)[-3:].mean() for a, b in zip(inner[:-1], inner[1:])]
+    inner = np.array(recorder.maps)[:, 1:3, 1:3]
+    want = local_rise_levels(inner, 4)
     np.testing.assert_allclose(recorder.levels, want, rtol=1e-12, atol=1e-12)
     whole = np.array(recorder.maps).reshape(40, 16)
     every_cell = [0.0] + [np.sort(b - a)[-3:].mean() for a, b in zip(whole[:-1], whole[1:])]

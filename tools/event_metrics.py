@@ -213,7 +213,7 @@ def detector_events(
 ) -> list[int]:
     """The frames the loop's own event detector (``build_detector``: signal, threshold rule,
     calibration, gap, budget) fires on for these raw scores, and each frame's scored ``cells``
-    (``Bundle.scored_cells``), which a per-cell signal (``cell_rise``) needs."""
+    (``Bundle.scored_cells``), which a per-cell signal (``local_rise``, ``cell_rise``) needs."""
     detector = build_detector(options, score_key)
     if detector.signal.uses_cells and cells is None:
         raise MetricError(

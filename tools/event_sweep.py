@@ -62,7 +62,7 @@ from vismem.tools.run import MIN_GAP_S
 
 @dataclass(frozen=True)
 class Candidate:
-    """One candidate event signal: its kind, the K of mean/max/min, the C of cell_rise."""
+    """One candidate event signal: its kind, the K of mean/max/min, the C of the per-cell kinds."""
 
     kind: str
     frames: int = 1
@@ -76,7 +76,8 @@ class Candidate:
 #: The candidate event signals. mean 3 is the former level, max 2/3 keep the rise timely, min 2 is a
 #: two-frame debounce, zscore the robust z-score against the last ``--history`` scores (H, default
 #: ``DEFAULT_HISTORY`` = 20; the loop's own history is ``LoopOptions.history_frames``), cell_rise the
-#: mean of the C largest per-cell rises.
+#: mean of the C largest per-cell rises, local_rise that of the C largest local rises (over the 3x3
+#: neighbourhood the frame before, less the side's median rise).
 SIGNALS = (
     Candidate("mean", 3),
     Candidate("score"),
@@ -89,8 +90,11 @@ SIGNALS = (
     Candidate("cell_rise", cells=2),
     Candidate("cell_rise", cells=3),
     Candidate("cell_rise", cells=4),
+    Candidate("local_rise", cells=3),
+    Candidate("local_rise", cells=4),
+    Candidate("local_rise", cells=5),
 )
-KS = (2.0, 3.0, 4.0, 5.0, 6.0, 7.0, 8.0, 10.0, 12.0, 16.0, 24.0)
+KS = (2.0, 3.0, 4.0, 5.0, 6.0, 7.0, 8.0, 8.5, 10.0, 12.0, 16.0, 24.0)
 REARMS = (None, 0.5)
 DELTAS = (1.0, 2.0, 3.0)
 DEFAULT_HISTORY = 20
@@ -100,7 +104,7 @@ DEFAULT_HISTORY = 20
 class Scored:
     """What the online pass gave: per-frame raw scores, times, the frame difference, the calibration
     and each frame's scored cells (``Bundle.scored_cells``; none in a file from before them, where
-    the cell_rise candidates are left out).
+    the per-cell candidates are left out).
 
     Saved as the ``--scores`` file (``to_json``) and read back from it (``read``)."""
 
