@@ -554,9 +554,10 @@ SIGNAL_KINDS: dict[str, str] = {
     "cell_rise": "the mean of the C largest rises of a scored cell of the score map from the previous "
     "frame (a new thing lights up its own cells; the top cells' mean may move elsewhere)",
     "local_rise": "the mean of the C largest local rises of the scored cells: a cell's score less the "
-    "highest of its 3x3 neighbourhood the frame before, less the median local rise of its side of the "
-    "scored cells where it is on one (a shake moves content by part of a cell; a camera move brings "
-    "new ground in along a whole side; a new thing lights up a few cells of its own)",
+    "highest of its 3x3 neighbourhood the frame before, less the positive part of the median local rise "
+    "of its side of the scored cells where it is on one, on maps of at least 3x3 (a shake moves content "
+    "by part of a cell; a camera move brings new ground in along a whole side; a new thing lights up a "
+    "few cells of its own)",
 }
 #: The kinds computed from the per-cell score map (a frame given without one counts as a one-cell
 #: map of its score: ``cell_rise`` and ``local_rise`` are then ``rise``).
@@ -637,6 +638,11 @@ def local_rises(previous: np.ndarray, current: np.ndarray) -> np.ndarray:
     larger of its two): new ground coming in along the whole side is the view moving, while a
     thing at the edge lights up a few of its cells and keeps its rise.
     """
+    previous, current = np.asarray(previous, np.float64), np.asarray(current, np.float64)
+    if current.ndim != 2 or previous.shape != current.shape:
+        raise ValueError(
+            f"local rises need two 2-D maps of one shape, got {previous.shape} and {current.shape}"
+        )
     rows, columns = current.shape
     across = previous.copy()  # the 3x3 maximum, separably: along each row, then down each column
     np.maximum(across[:, 1:], previous[:, :-1], out=across[:, 1:])

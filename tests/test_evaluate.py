@@ -65,7 +65,7 @@ def bikes_eval(
             "--learn-epochs",
             "4",
             "--no-short-term",
-            # a signal of the raw score alone (the default, cell_rise, needs the score maps, which
+            # a signal of the raw score alone (the default, local_rise, needs the score maps, which
             # scores.csv does not hold), so that the tests can replay the loop's detector from the CSV
             "--event-signal",
             "rise",

@@ -7,7 +7,7 @@ from dataclasses import replace
 
 import numpy as np
 import pytest
-from signal_oracle import local_rise_levels
+from signal_oracle import cell_rise_levels, local_rise_levels
 
 from vismem.runtime.events import BUDGET_WINDOW_S, EventPolicy, LevelSmoother, RankPolicy, ThresholdPolicy
 
@@ -310,6 +310,7 @@ def test_rank_policy_is_fast_for_large_windows() -> None:
 from vismem.core.errors import StateError  # noqa: E402
 from vismem.runtime.calibration import (  # noqa: E402
     CALIBRATION_KEY,
+    DEFAULT_K,
     MAD_FLOOR,
     MAX_KEPT_CELL_VALUES,
     MAX_KEPT_SCORES,
@@ -371,9 +372,8 @@ def test_cell_rise_is_the_mean_of_the_largest_cell_rises() -> None:
     maps = _maps(40, seed=5)
     maps[20, 2, 3] += 0.6  # a thing lights up one cell
     scores = maps.reshape(40, -1).max(1)
-    flat = maps.reshape(40, -1)
     for cells in (1, 3, 36, 50):
-        want = [0.0] + [np.sort(b - a)[-min(cells, 36) :].mean() for a, b in zip(flat[:-1], flat[1:])]
+        want = cell_rise_levels(maps, cells)
         signal = EventSignal("cell_rise", cells=cells)
         got = [signal.update(score, cell_map) for score, cell_map in zip(scores, maps)]
         np.testing.assert_allclose(got, want, rtol=1e-12, atol=1e-12, err_msg=str(cells))
@@ -419,11 +419,21 @@ def test_local_rise_against_float64_by_hand() -> None:
         assert ones[frame] == pytest.approx(plain[frame], abs=0.06) and ones[frame] > 0.5
     assert plain[20] > 0.5 and ones[20] < 0.06  # a whole side coming in is the view moving
     assert plain[26] > 0.5 and ones[26] < 0.06  # content moved in from a neighbour is no rise
-    # maps too small for sides (fewer than 3 rows or columns) keep every cell's local rise; a 1-D
-    # map is one row; no map is a one-cell map, whose local rise is the rise of the score
-    for small in (maps[:, 1:3, 1:3], maps[:, 2:4, :]):
-        got = EventSignal("local_rise", cells=2).replay(list(scores), list(small))
-        np.testing.assert_allclose(got, local_rise_levels(small, 2), rtol=1e-12, atol=1e-12)
+    # maps of other shapes, with sides (3 rows and columns or more) and without
+    for shape in ((3, 3), (3, 6), (6, 3), (2, 2), (2, 6), (6, 1)):
+        other = _maps(30, seed=9, shape=shape)
+        other[12, shape[0] // 2, shape[1] // 2] += 0.5
+        other[20, 0, :] += 0.5
+        got = EventSignal("local_rise", cells=2).replay(list(other.reshape(30, -1).max(1)), list(other))
+        np.testing.assert_allclose(
+            got, local_rise_levels(other, 2), rtol=1e-12, atol=1e-12, err_msg=str(shape)
+        )
+    # a whole side coming in: no rise where the map has sides (3 x 3), a rise where it has none (2 x 3)
+    for rows, rise in ((3, 0.0), (2, 0.5)):
+        flat, top = np.full((rows, 3), 0.1), np.full((rows, 3), 0.1)
+        top[0] += 0.5
+        assert EventSignal("local_rise", cells=1).replay([0.1, 0.6], [flat, top])[1] == pytest.approx(rise)
+    # a 1-D map is one row; no map is a one-cell map, whose local rise is the rise of the score
     row = maps[:, 2, :]
     np.testing.assert_allclose(
         EventSignal("local_rise", cells=2).replay(list(scores), list(row)),
@@ -471,11 +481,33 @@ def test_a_cell_signal_pools_the_calibrations_cell_maps() -> None:
     )
 
 
+def test_a_cell_rise_calibration_is_replayed_through_the_local_rise() -> None:
+    """A state learned when cell_rise was the default kept its held-out frames' scored cells: the
+    default detector replays them through local_rise and derives its threshold from that."""
+    held_maps = _maps(20, seed=8)
+    held = list(held_maps.reshape(20, -1).max(1))
+    former = EventSignal("cell_rise", cells=3)
+    saved = ScoreCalibration.of(
+        "key", former.name, held, former.replay(held, list(held_maps)), list(held_maps)
+    )
+    calibration = ScoreCalibration.from_extra(json.loads(json.dumps({CALIBRATION_KEY: saved.to_extra()})))
+    detector = build_detector(LoopOptions(calibration=calibration), "key")
+    assert (detector.signal.name, detector.threshold_source) == ("local_rise4", "calibration")
+    kept = np.array(calibration.cell_maps, dtype=np.float64)
+    want = _robust(np.array(local_rise_levels(kept, 4)), DEFAULT_K)
+    assert detector.threshold == pytest.approx(want, rel=1e-9)
+    assert want != pytest.approx(calibration.signal_distribution.threshold(DEFAULT_K))  # not cell_rise's
+
+
 def test_a_calibrations_cell_maps_round_trip_and_bad_ones_are_one_line() -> None:
     held_maps = _maps(8, seed=3, shape=(3, 4))
     held = list(held_maps.reshape(8, -1).mean(1))
     calibration = ScoreCalibration.of(
-        "k", "cell_rise3", held, EventSignal("cell_rise").replay(held, list(held_maps)), list(held_maps)
+        "k",
+        "cell_rise3",
+        held,
+        EventSignal("cell_rise", cells=3).replay(held, list(held_maps)),
+        list(held_maps),
     )
     extra = json.loads(json.dumps({CALIBRATION_KEY: calibration.to_extra()}))
     assert ScoreCalibration.from_extra(extra) == calibration
@@ -516,9 +548,8 @@ def test_a_calibrations_cell_maps_round_trip_and_bad_ones_are_one_line() -> None
     detector = EventDetector(
         ThresholdPolicy(0.0), EventSignal("cell_rise", cells=2), k=10.0, calibration=kept
     )
-    flat = small[-MAX_KEPT_SCORES:].astype(np.float32).astype(np.float64).reshape(MAX_KEPT_SCORES, 4)
-    by_hand = np.r_[0.0, [np.sort(b - a)[-2:].mean() for a, b in zip(flat[:-1], flat[1:])]]
-    assert detector.threshold == pytest.approx(_robust(by_hand, 10.0), rel=1e-9)
+    by_hand = cell_rise_levels(small[-MAX_KEPT_SCORES:].astype(np.float32).astype(np.float64), 2)
+    assert detector.threshold == pytest.approx(_robust(np.array(by_hand), 10.0), rel=1e-9)
 
 
 def test_a_calibration_the_signal_cannot_replay_is_not_used_and_said(caplog) -> None:

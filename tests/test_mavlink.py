@@ -946,6 +946,7 @@ def test_a_threshold_and_k_tuned_on_another_event_signal_are_not_restored(small_
     for saved, restored in (
         ({"score": bundle.score_key, "params": tuned}, False),
         ({"score": bundle.score_key, "signal": "rise", "params": tuned}, False),
+        ({"score": bundle.score_key, "signal": "cell_rise3", "params": tuned}, False),
         ({"score": bundle.score_key, "signal": EventSignal().name, "params": tuned}, True),
     ):
         printed: list[str] = []
@@ -957,7 +958,10 @@ def test_a_threshold_and_k_tuned_on_another_event_signal_are_not_restored(small_
             assert loop.detector.threshold == pytest.approx(0.3) and loop.detector.k == 7.0
         else:
             assert loop.detector.threshold_source == "adaptive" and loop.detector.k == DEFAULT_K
-            line = "parameters: the state's INT_THRESHOLD and INT_THR_K were tuned on the rise signal, "
+            tuned_on = saved.get("signal", "rise")  # a state from before the record: the rise
+            line = (
+                f"parameters: the state's INT_THRESHOLD and INT_THR_K were tuned on the {tuned_on} signal, "
+            )
             assert f"{line}this run's is {EventSignal().name}: not restored" in printed, printed
         # what the run saves records the signal its parameters are tuned on
         assert checkpoint_extra(loop, params)["signal"] == EventSignal().name

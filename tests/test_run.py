@@ -727,7 +727,7 @@ def test_a_memory_reset_drops_the_calibration_and_the_policy_state(small_bundle:
     assert CALIBRATION_KEY not in checkpoint_extra(loop, params)
 
 
-def test_the_loops_cell_rise_is_over_the_scored_cells_of_each_read(small_bundle: Path) -> None:
+def test_the_loops_event_signal_is_over_the_scored_cells_of_each_read(small_bundle: Path) -> None:
     """The default event signal, by hand from what the loop read: the mean of the 4 largest local
     rises of the cells inside the score border (here a border of 1 on the 4x4 map: its inner 2x2,
     too small for sides), 0 first."""
@@ -760,6 +760,5 @@ def test_the_loops_cell_rise_is_over_the_scored_cells_of_each_read(small_bundle:
     inner = np.array(recorder.maps)[:, 1:3, 1:3]
     want = local_rise_levels(inner, 4)
     np.testing.assert_allclose(recorder.levels, want, rtol=1e-12, atol=1e-12)
-    whole = np.array(recorder.maps).reshape(40, 16)
-    every_cell = [0.0] + [np.sort(b - a)[-3:].mean() for a, b in zip(whole[:-1], whole[1:])]
+    every_cell = local_rise_levels(np.array(recorder.maps), 4)
     assert not np.allclose(recorder.levels, every_cell)  # the border cells were left out

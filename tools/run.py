@@ -79,8 +79,8 @@ def add_detector_arguments(parser: argparse.ArgumentParser) -> None:
         type=positive_int,
         default=LoopOptions.signal_cells,
         metavar="C",
-        help=f"C of the per-cell event signals (local_rise, cell_rise): the mean of the C largest "
-        f"per-cell rises (default {LoopOptions.signal_cells})",
+        help=f"C of the per-cell event signals: the mean of the C largest local rises (local_rise) or "
+        f"per-cell rises (cell_rise) (default {LoopOptions.signal_cells})",
     )
     parser.add_argument(
         "--threshold",
