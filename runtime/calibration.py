@@ -45,13 +45,14 @@ __all__ = [
     "RunningDistribution",
     "robust_threshold",
     "read_cell_maps",
+    "runs_of_last",
     "CellMap",
 ]
 
 #: Where the calibration lives in a memory state's ``extra`` metadata.
 CALIBRATION_KEY = "calibration"
 #: The multiple of the MAD above the median that a frame's signal must reach to be an event.
-DEFAULT_K = 8.5
+DEFAULT_K = 10.5
 #: Smallest MAD the rule uses, relative to max(1, |median|): a flat history (a still test pattern)
 #: must not put the threshold on the median itself, where every frame would fire.
 MAD_FLOOR = 1e-6
@@ -136,7 +137,9 @@ class ScoreCalibration:
     ``scores`` are the held-out raw scores themselves (the last MAX_KEPT_SCORES), in order, so a
     run whose event signal differs from ``signal`` replays them through its own; ``cell_maps`` the
     scored cells of the last of those frames (``Bundle.scored_cells``, as many as
-    MAX_KEPT_CELL_VALUES allows), for a per-cell signal.
+    MAX_KEPT_CELL_VALUES allows), for a per-cell signal. ``runs`` are the lengths of the held-out
+    runs of consecutive frames, in order, over all of them (each fold of ``vismem learn`` is one;
+    empty: one run): a signal that compares a frame with the one before starts afresh at each.
     """
 
     score_key: str  # the scale it was measured on (``Bundle.score_key``)
@@ -145,10 +148,18 @@ class ScoreCalibration:
     signal_distribution: Distribution
     scores: tuple[float, ...] = ()
     cell_maps: tuple[CellMap, ...] = ()  # the scored cells of the last frames, rows of float32 values
+    runs: tuple[int, ...] = ()  # lengths of the runs of consecutive held-out frames (empty: one run)
+
+    def __post_init__(self) -> None:
+        check_runs(self.runs, self.score.frames)
 
     @property
     def frames(self) -> int:
         return self.score.frames
+
+    def kept_runs(self, kept: int) -> tuple[int, ...]:
+        """The run lengths over the last ``kept`` held-out frames (what ``scores`` or ``cell_maps`` keep)."""
+        return runs_of_last(self.runs or (self.frames,), kept)
 
     @classmethod
     def of(
@@ -158,9 +169,10 @@ class ScoreCalibration:
         scores: Sequence[float],
         signals: Sequence[float],
         cell_maps: Sequence[np.ndarray] = (),
+        runs: Sequence[int] = (),
     ) -> ScoreCalibration:
         """The calibration of held-out frames' raw ``scores`` and event ``signals`` (one each per
-        frame), with their scored ``cell_maps`` where given."""
+        frame), with their scored ``cell_maps`` where given, in ``runs`` of consecutive frames."""
         kept_scores = list(scores)[-MAX_KEPT_SCORES:]
         maps = list(cell_maps)
         if maps:  # the last frames' cells, never more frames than scores kept
@@ -175,6 +187,7 @@ class ScoreCalibration:
             Distribution.of(signals),
             tuple(float(s) for s in kept_scores),
             tuple(_cell_map(m) for m in maps),
+            tuple(runs) if len(runs) > 1 else (),
         )
 
     def to_extra(self) -> dict[str, Any]:
@@ -187,6 +200,7 @@ class ScoreCalibration:
         shortest decimals cost tens of ms for a long holdout."""
         data = asdict(replace(self, cell_maps=()))
         data["scores"] = list(self.scores)
+        data["runs"] = list(self.runs)
         # float32 values at their shortest decimals (they read back as the same float32)
         data["cell_maps"] = [[[float(str(np.float32(v))) for v in row] for row in m] for m in self.cell_maps]
         return data
@@ -219,9 +233,41 @@ class ScoreCalibration:
                 Distribution.from_dict(data.get("signal_distribution")),
                 tuple(float(s) for s in scores),
                 read_cell_maps(data.get("cell_maps", []), len(scores)),
+                read_runs(data.get("runs", [])),
             )
         except ValueError as error:
             raise StateError(f"the state's score calibration is unusable: {error}") from None
+
+
+def check_runs(runs: Sequence[int], frames: int) -> None:
+    """Run lengths must be positive whole numbers that add up to ``frames`` (none: one run);
+    anything else is a one-line ValueError."""
+    if not runs:
+        return
+    if not all(isinstance(n, int) and not isinstance(n, bool) and n > 0 for n in runs):
+        raise ValueError(f"runs must be positive whole numbers, got {list(runs)!r}")
+    if sum(runs) != frames:
+        raise ValueError(f"runs must add up to the {frames} held-out frames, got {sum(runs)}")
+
+
+def read_runs(data: Any) -> tuple[int, ...]:
+    """Run lengths read back from JSON (a list of positive whole numbers; checked against the frames
+    by the calibration)."""
+    if not isinstance(data, list):
+        raise ValueError(f"runs must be a list of positive whole numbers, got {data!r}")
+    check_runs(data, sum(n for n in data if isinstance(n, int) and not isinstance(n, bool)))
+    return tuple(data) if len(data) > 1 else ()
+
+
+def runs_of_last(runs: Sequence[int], kept: int) -> tuple[int, ...]:
+    """The lengths of ``runs`` over their last ``kept`` frames (the first runs cut or dropped)."""
+    out: list[int] = []
+    for length in reversed(runs):
+        if kept <= 0:
+            break
+        out.append(min(length, kept))
+        kept -= length
+    return tuple(reversed(out))
 
 
 def read_cell_maps(data: Any, frames: int) -> tuple[CellMap, ...]:

@@ -704,6 +704,12 @@ class EventSignal:
         return self._cells
 
     @property
+    def compares_earlier(self) -> bool:
+        """Whether a frame's level compares it with earlier ones, so the first frame's 0 is no level
+        at all (``rise``, ``zscore``, ``onset`` and the per-cell kinds)."""
+        return self.kind in ("rise", "zscore", "onset", *MAP_SIGNAL_KINDS)
+
+    @property
     def uses_cells(self) -> bool:
         """Whether the level comes from the per-cell score map (:data:`MAP_SIGNAL_KINDS`)."""
         return self.kind in MAP_SIGNAL_KINDS
@@ -759,16 +765,47 @@ class EventSignal:
         return float(np.partition(flat, flat.size - top)[-top:].mean())
 
     def replay(
-        self, scores: Sequence[float], cells: Sequence[np.ndarray | CellMap] | None = None
+        self,
+        scores: Sequence[float],
+        cells: Sequence[np.ndarray | CellMap] | None = None,
+        runs: Sequence[int] = (),
     ) -> list[float]:
         """The levels a fresh signal of these settings gives ``scores`` (with each frame's scored
-        ``cells`` where given); this one is not touched."""
+        ``cells`` where given), starting afresh at each of the ``runs`` of consecutive frames (their
+        lengths; none: one run); this one is not touched."""
         if cells is not None and len(cells) != len(scores):
             raise ValueError(f"{len(scores)} scores but {len(cells)} score maps")
-        fresh = EventSignal(self.kind, self._frames, self._history, self._cells)
-        if cells is None:
-            return [fresh.update(score) for score in scores]
-        return [fresh.update(score, frame_cells) for score, frame_cells in zip(scores, cells)]
+        if runs and sum(runs) != len(scores):
+            raise ValueError(f"runs of {sum(runs)} frames for {len(scores)} scores")
+        levels: list[float] = []
+        start = 0
+        for length in runs or (len(scores),):
+            fresh = EventSignal(self.kind, self._frames, self._history, self._cells)
+            stop = start + length
+            if cells is None:
+                levels += [fresh.update(score) for score in scores[start:stop]]
+            else:
+                levels += [fresh.update(s, c) for s, c in zip(scores[start:stop], cells[start:stop])]
+            start = stop
+        return levels
+
+    def calibration_levels(
+        self,
+        scores: Sequence[float],
+        cells: Sequence[np.ndarray | CellMap] | None = None,
+        runs: Sequence[int] = (),
+    ) -> list[float]:
+        """The levels a threshold is calibrated on: :meth:`replay`'s, less the first frame of each
+        run where that frame has nothing earlier to compare with (:attr:`compares_earlier`): its 0
+        is not a measurement, and a calibration of several short runs would count one per run."""
+        levels = self.replay(scores, cells, runs)
+        if not self.compares_earlier:
+            return levels
+        firsts, start = set(), 0
+        for length in runs or (len(scores),):
+            firsts.add(start)
+            start += length
+        return [level for position, level in enumerate(levels) if position not in firsts]
 
     def reset(self) -> None:
         """Forget all scores (after the memory was reset)."""
@@ -928,11 +965,16 @@ class EventDetector:
         if calibration is None or not calibration.scores:
             return None
         if not self.signal.uses_cells:
-            return self.signal.replay(calibration.scores)
-        kept = len(calibration.cell_maps)
-        if not kept:
-            return None
-        return self.signal.replay(calibration.scores[-kept:], calibration.cell_maps)
+            scores = calibration.scores
+            levels = self.signal.calibration_levels(scores, runs=calibration.kept_runs(len(scores)))
+        else:
+            kept = len(calibration.cell_maps)
+            if not kept:
+                return None
+            levels = self.signal.calibration_levels(
+                calibration.scores[-kept:], calibration.cell_maps, calibration.kept_runs(kept)
+            )
+        return levels or None
 
     # -- parameters ------------------------------------------------------------------------
     @property
@@ -1072,7 +1114,7 @@ class EventDetector:
             threshold = robust_threshold(median, mad, self._k)
             return (
                 f"threshold {threshold:.4g} = median {median:.4g} + {self._k:g} x "
-                f"MAD {mad:.4g} of {signal} over {len(self._past.reference)} held-out preflight frames, "
+                f"MAD {mad:.4g} of {signal} over {self.calibration.frames} held-out preflight frames, "
                 f"pooled with the last {self._past.window} frames as they come (the MAD at least "
                 f"{POOLED_MIN_MAD_SHARE:g} x the held-out one)"
             )

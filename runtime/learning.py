@@ -53,7 +53,11 @@ one frame at a time, in order) and records how they scored - the raw scores and 
 signal's distribution, a :class:`~vismem.runtime.calibration.ScoreCalibration` - in the saved
 state. ``vismem run`` derives its threshold from it (median + k x MAD), the same on every score
 mode and scene. The held-out frames stay written into the memory, as a flight over them would
-have left it.
+have left it. Before that, blocks of the same size before the last one are held out in turn
+(``fold_blocks``, up to :data:`DEFAULT_FOLDS` blocks in all): for each, the frames before it are
+learned, it is scored the same way and added to the calibration, and the memory goes back to
+where it started, so the memory kept is the one a single holdout gives and the MAD is taken over
+all the blocks.
 """
 
 from __future__ import annotations
@@ -84,6 +88,8 @@ FLOOR = 1e-10
 DEFAULT_HOLDOUT = 0.2
 #: Fewer held-out frames than this give no calibration (a median and MAD of a few frames say little).
 MIN_HOLDOUT_FRAMES = 5
+#: How many disjoint blocks of the holdout's size ``vismem learn`` holds out in turn (``fold_blocks``).
+DEFAULT_FOLDS = 4
 
 
 class Progress(Protocol):
@@ -329,6 +335,34 @@ def split_holdout(features: list[np.ndarray], fraction: float = DEFAULT_HOLDOUT)
     return list(features[:-held]), list(features[-held:])
 
 
+def _held_out_run(
+    bundle: Bundle, memory: MemoryEngine, features: list[np.ndarray]
+) -> tuple[list[float], list[np.ndarray]]:
+    """Each of ``features`` through the online step, in order (read, score, then write, as the loop
+    does): their raw scores and scored cells; the memory keeps the writes."""
+    shape = tuple(bundle.feature_shape)
+    scores: list[float] = []
+    cells: list[np.ndarray] = []
+    for position, x in enumerate(features):
+        read = memory.observe(_as_feature(x, shape, position))
+        scores.append(float(read.score))
+        cells.append(bundle.scored_cells(read.score_map))
+    return scores, cells
+
+
+def _calibration_of(
+    bundle: Bundle, runs: list[tuple[list[float], list[np.ndarray]]], signal: EventSignal | None
+) -> ScoreCalibration:
+    """One calibration of several held-out runs (scores and scored cells each), the signal replayed
+    afresh at the start of each (``EventSignal.calibration_levels``)."""
+    scores = [score for run_scores, _ in runs for score in run_scores]
+    cells = [frame for _, run_cells in runs for frame in run_cells]
+    lengths = [len(run_scores) for run_scores, _ in runs]
+    signal = signal or EventSignal()
+    levels = signal.calibration_levels(scores, cells, lengths)
+    return ScoreCalibration.of(bundle.score_key, signal.name, scores, levels, cells, lengths)
+
+
 def calibrate(
     bundle: Bundle, memory: MemoryEngine, features: list[np.ndarray], signal: EventSignal | None = None
 ) -> ScoreCalibration:
@@ -337,15 +371,21 @@ def calibrate(
     None); the memory keeps the writes."""
     if not features:
         raise VismemError("a calibration needs at least one held-out frame")
-    shape = tuple(bundle.feature_shape)
-    scores: list[float] = []
-    cells: list[np.ndarray] = []
-    for position, x in enumerate(features):
-        read = memory.observe(_as_feature(x, shape, position))
-        scores.append(float(read.score))
-        cells.append(bundle.scored_cells(read.score_map))
-    signal = signal or EventSignal()
-    return ScoreCalibration.of(bundle.score_key, signal.name, scores, signal.replay(scores, cells), cells)
+    return _calibration_of(bundle, [_held_out_run(bundle, memory, features)], signal)
+
+
+def fold_blocks(frames: int, fraction: float = DEFAULT_HOLDOUT, folds: int = DEFAULT_FOLDS) -> list[range]:
+    """The held-out blocks of a preflight of ``frames`` frames, in order: up to ``folds`` disjoint
+    runs of ``split_holdout``'s size, the last one ending at the last frame, each with at least as
+    many frames before it to learn on (as many as fit; the last one always; none where
+    ``split_holdout`` holds nothing out)."""
+    if isinstance(folds, bool) or not isinstance(folds, int) or folds < 1:
+        raise VismemError(f"the calibration folds must be a whole number >= 1, got {folds!r}")
+    held = round(fraction * frames) if 0.0 <= fraction < 1.0 else 0
+    if held < MIN_HOLDOUT_FRAMES or held >= frames:
+        return []
+    count = max(1, min(folds, frames // held - 1))
+    return [range(frames - held * (count - i), frames - held * (count - i - 1)) for i in range(count)]
 
 
 @dataclass
@@ -355,7 +395,9 @@ class PreflightLearning:
 
     report: LearnReport
     calibration: ScoreCalibration | None
-    held_out: int
+    held_out: int  # frames, over all folds
+    folds: int = 1
+    fold_seconds: float = 0.0  # learning and scoring the folds before the last
 
 
 def preflight_learning(
@@ -364,12 +406,36 @@ def preflight_learning(
     features: list[np.ndarray],
     holdout: float = DEFAULT_HOLDOUT,
     signal: EventSignal | None = None,
+    folds: int = DEFAULT_FOLDS,
     **learning: Any,
 ) -> PreflightLearning:
     """``vismem learn``'s preflight step: learn the first frames of ``features`` (paper V-B;
     ``learning`` goes to :func:`short_term_learning`), then run the last ``holdout`` of them
-    through the online step and record their distribution (:func:`calibrate`)."""
+    through the online step and record their distribution, with that of the blocks before them
+    (``folds`` in all, :func:`fold_blocks`), each scored the same way after learning the frames
+    before it from the same start, then undone.
+
+    Why: the threshold is median + k x MAD of the held-out frames' signal, and the MAD of one short
+    block varies far more from one draw of a sequence to the next than the flight's own spread
+    does; more blocks give a steadier MAD. Each block is learned on what came before it alone, as a
+    flight meets its frames (a block with learned frames on both sides reads as better known than
+    any flight frame). The memory kept is the one a single block gives."""
     learn, held_out = split_holdout(features, holdout)
+    blocks = fold_blocks(len(features), holdout, folds) if held_out else []
+    runs: list[tuple[list[float], list[np.ndarray]]] = []
+    began = time.perf_counter()
+    if len(blocks) > 1:
+        start = memory.state()
+        quiet = {key: value for key, value in learning.items() if key not in ("progress", "on_epoch")}
+        for block in blocks[:-1]:
+            short_term_learning(bundle, memory, features[: block.start], **quiet)
+            runs.append(_held_out_run(bundle, memory, features[block.start : block.stop]))
+            memory.load(start)
+    fold_seconds = time.perf_counter() - began
     report = short_term_learning(bundle, memory, learn, **learning)
-    calibration = calibrate(bundle, memory, held_out, signal) if held_out else None
-    return PreflightLearning(report, calibration, len(held_out))
+    calibration = None
+    if held_out:
+        runs.append(_held_out_run(bundle, memory, held_out))
+        calibration = _calibration_of(bundle, runs, signal)
+    held = sum(len(scores) for scores, _ in runs)
+    return PreflightLearning(report, calibration, held, len(runs), fold_seconds)

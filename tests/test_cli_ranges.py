@@ -62,6 +62,7 @@ REFUSED = [
     (LEARN + ["--limit", "0"], "--limit must be >= 1, got 0"),
     (LEARN + ["--epochs", "-1"], "--epochs must be >= 1, got -1"),
     (LEARN + ["--patience", "0"], "--patience must be >= 1, got 0"),
+    (LEARN + ["--calibration-folds", "0"], "--calibration-folds must be >= 1, got 0"),
     (LEARN + ["--threads", "0"], "--threads must be >= 1 and <= 1024, got 0"),
     (EVAL + ["--learn-epochs", "0"], "--learn-epochs must be >= 1, got 0"),
     (EVAL + ["--delta", "1", "nan"], "--delta must be a finite number, got nan"),

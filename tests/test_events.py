@@ -454,7 +454,8 @@ def test_a_cell_signal_pools_the_calibrations_cell_maps() -> None:
     held_maps = _maps(20, seed=1)
     held = list(held_maps.reshape(20, -1).max(1))
     signal = EventSignal("cell_rise")
-    reference = np.asarray(signal.replay(held, list(held_maps)))
+    reference = np.asarray(signal.calibration_levels(held, list(held_maps)))
+    assert reference.tolist() == signal.replay(held, list(held_maps))[1:]  # frame 0's 0 is no level
     calibration = ScoreCalibration.of("k", signal.name, held, list(reference), list(held_maps))
     assert len(calibration.cell_maps) == 20 and np.shape(calibration.cell_maps[0]) == (6, 6)
     detector = EventDetector(ThresholdPolicy(0.0), EventSignal("cell_rise"), k=10.0, calibration=calibration)
@@ -488,13 +489,13 @@ def test_a_cell_rise_calibration_is_replayed_through_the_local_rise() -> None:
     held = list(held_maps.reshape(20, -1).max(1))
     former = EventSignal("cell_rise", cells=3)
     saved = ScoreCalibration.of(
-        "key", former.name, held, former.replay(held, list(held_maps)), list(held_maps)
+        "key", former.name, held, former.calibration_levels(held, list(held_maps)), list(held_maps)
     )
     calibration = ScoreCalibration.from_extra(json.loads(json.dumps({CALIBRATION_KEY: saved.to_extra()})))
     detector = build_detector(LoopOptions(calibration=calibration), "key")
     assert (detector.signal.name, detector.threshold_source) == ("local_rise4", "calibration")
     kept = np.array(calibration.cell_maps, dtype=np.float64)
-    want = _robust(np.array(local_rise_levels(kept, 4)), DEFAULT_K)
+    want = _robust(np.array(local_rise_levels(kept, 4)[1:]), DEFAULT_K)
     assert detector.threshold == pytest.approx(want, rel=1e-9)
     assert want != pytest.approx(calibration.signal_distribution.threshold(DEFAULT_K))  # not cell_rise's
 
@@ -506,7 +507,7 @@ def test_a_calibrations_cell_maps_round_trip_and_bad_ones_are_one_line() -> None
         "k",
         "cell_rise3",
         held,
-        EventSignal("cell_rise", cells=3).replay(held, list(held_maps)),
+        EventSignal("cell_rise", cells=3).calibration_levels(held, list(held_maps)),
         list(held_maps),
     )
     extra = json.loads(json.dumps({CALIBRATION_KEY: calibration.to_extra()}))
@@ -548,15 +549,75 @@ def test_a_calibrations_cell_maps_round_trip_and_bad_ones_are_one_line() -> None
     detector = EventDetector(
         ThresholdPolicy(0.0), EventSignal("cell_rise", cells=2), k=10.0, calibration=kept
     )
-    by_hand = cell_rise_levels(small[-MAX_KEPT_SCORES:].astype(np.float32).astype(np.float64), 2)
+    by_hand = cell_rise_levels(small[-MAX_KEPT_SCORES:].astype(np.float32).astype(np.float64), 2)[1:]
     assert detector.threshold == pytest.approx(_robust(np.array(by_hand), 10.0), rel=1e-9)
+
+
+def test_a_calibration_of_several_runs_replays_each_afresh() -> None:
+    """The folds of ``vismem learn`` are runs of consecutive frames: a per-cell signal starts again
+    at each (its first frame is 0, never a rise from the last frame of the run before), in the
+    calibration, in its JSON round trip and when another signal replays its kept cells."""
+    maps = _maps(15, seed=11).astype(np.float32).astype(np.float64)  # as a calibration keeps them
+    scores = list(maps.reshape(15, -1).max(1))
+    runs = (5, 4, 6)
+    signal = EventSignal()
+    levels = signal.replay(scores, list(maps), runs)
+    by_hand = (
+        local_rise_levels(maps[:5], 4) + local_rise_levels(maps[5:9], 4) + local_rise_levels(maps[9:], 4)
+    )
+    np.testing.assert_allclose(levels, by_hand, rtol=1e-9, atol=1e-12)
+    assert levels != pytest.approx(signal.replay(scores, list(maps)))  # not one run
+    # each run's first frame reads 0, no level: the calibration leaves those out
+    measured = [level for i, level in enumerate(by_hand) if i not in (0, 5, 9)]
+    np.testing.assert_allclose(signal.calibration_levels(scores, list(maps), runs), measured, rtol=1e-9)
+    levels = signal.calibration_levels(scores, list(maps), runs)
+    calibration = ScoreCalibration.of("key", signal.name, scores, levels, list(maps), runs)
+    assert calibration.runs == runs and calibration.kept_runs(15) == runs
+    assert calibration.kept_runs(12) == (2, 4, 6) and calibration.kept_runs(6) == (6,)
+    extra = json.loads(json.dumps({CALIBRATION_KEY: calibration.to_extra()}))
+    assert ScoreCalibration.from_extra(extra) == calibration
+    detector = build_detector(LoopOptions(calibration=calibration), "key")
+    assert detector.threshold == pytest.approx(_robust(np.array(measured), DEFAULT_K), rel=1e-9)
+    assert "over 15 held-out preflight frames" in detector.describe()
+    # another signal replays the kept cells run by run
+    other = EventDetector(ThresholdPolicy(0.0), EventSignal("cell_rise", cells=2), calibration=calibration)
+    cells = np.array(calibration.cell_maps, dtype=np.float64)
+    want = (
+        cell_rise_levels(cells[:5], 2)[1:]
+        + cell_rise_levels(cells[5:9], 2)[1:]
+        + cell_rise_levels(cells[9:], 2)[1:]
+    )
+    assert other.threshold == pytest.approx(_robust(np.array(want), DEFAULT_K), rel=1e-9)
+    # one run is stored as none, and a state from before the runs is one run
+    single = ScoreCalibration.of(
+        "key", signal.name, scores, signal.replay(scores, list(maps)), list(maps), [15]
+    )
+    assert single.runs == () and single.kept_runs(15) == (15,)
+    legacy = {CALIBRATION_KEY: {k: v for k, v in single.to_extra().items() if k != "runs"}}
+    assert ScoreCalibration.from_extra(legacy) == single
+    with pytest.raises(ValueError, match="runs of 14 frames for 15 scores"):
+        signal.replay(scores, list(maps), (5, 9))
+    with pytest.raises(ValueError, match="add up to the 15 held-out frames, got 14"):
+        ScoreCalibration.of("key", signal.name, scores, levels, list(maps), (5, 9))
+    for bad, message in (
+        ([5, 4, 5], "add up to the 15"),
+        ([5, 0, 10], "positive"),
+        ([5, 4.5, 5.5], "positive"),
+        ("5,10", "list"),
+        ([True, 14], "positive"),
+    ):
+        damaged = json.loads(json.dumps(extra))
+        damaged[CALIBRATION_KEY]["runs"] = bad
+        with pytest.raises(StateError, match=message) as error:
+            ScoreCalibration.from_extra(damaged)
+        assert "\n" not in str(error.value)
 
 
 def test_a_calibration_the_signal_cannot_replay_is_not_used_and_said(caplog) -> None:
     """A state from before the per-cell signal: its calibration of the rise kept no score maps, so
     the default signal cannot be replayed over it; the run adapts online and says why."""
     held = _quiet(20, seed=2)
-    old = ScoreCalibration.of("key", "rise", held, EventSignal("rise").replay(held))
+    old = ScoreCalibration.of("key", "rise", held, EventSignal("rise").calibration_levels(held))
     with caplog.at_level("WARNING"):
         detector = build_detector(LoopOptions(calibration=old), "key")
     assert detector.calibration == old and detector.threshold_source == "adaptive"
@@ -643,8 +704,10 @@ def test_gap_and_budget_still_hold() -> None:
 def test_calibrated_threshold_is_median_plus_k_mad_of_the_held_out_signal() -> None:
     held_out = _quiet(40, seed=5, spread=0.03)
     signal = EventSignal("rise")
-    calibration = ScoreCalibration.of("top_k_density", signal.name, held_out, signal.replay(held_out))
-    levels = np.diff(np.asarray(held_out, dtype=np.float64), prepend=held_out[0])
+    calibration = ScoreCalibration.of(
+        "top_k_density", signal.name, held_out, signal.calibration_levels(held_out)
+    )
+    levels = np.diff(np.asarray(held_out, dtype=np.float64))  # no rise at the first frame
     want = np.median(levels) + 4.0 * np.median(np.abs(levels - np.median(levels)))
     detector = EventDetector(ThresholdPolicy(0.0), EventSignal("rise"), k=4.0, calibration=calibration)
     assert detector.threshold_source == "calibration" and detector.threshold == pytest.approx(want, rel=1e-12)
@@ -706,11 +769,13 @@ def _robust(values: np.ndarray, k: float) -> float:
 
 def test_the_pooled_rule_is_median_plus_k_mad_of_held_out_and_history_together() -> None:
     held_out = _quiet(20, seed=3, spread=0.02)
-    calibration = ScoreCalibration.of("top_k_density", "rise", held_out, EventSignal("rise").replay(held_out))
+    calibration = ScoreCalibration.of(
+        "top_k_density", "rise", held_out, EventSignal("rise").calibration_levels(held_out)
+    )
     flight = _quiet(30, seed=4, spread=0.02) + [0.9] + _quiet(150, seed=6, spread=0.02)
     detector = EventDetector(ThresholdPolicy(0.0), EventSignal("rise"), k=7.0, calibration=calibration)
     assert detector.rule == "pooled" and detector.threshold_source == "calibration"
-    reference = np.diff(np.asarray(held_out, dtype=np.float64), prepend=held_out[0])
+    reference = np.diff(np.asarray(held_out, dtype=np.float64))  # no rise at the first frame
     held_mad = np.median(np.abs(reference - np.median(reference)))
     assert detector.threshold == pytest.approx(_robust(reference, 7.0), rel=1e-12)  # frame 0: held-out only
     levels = np.asarray(EventSignal("rise").replay(flight))
@@ -729,7 +794,9 @@ def test_the_pooled_rule_keeps_the_held_out_mad_over_learned_frames() -> None:
     """A flight that starts on the frames the memory learned rises by ~0: the pooled MAD would go to
     the floor and any noise would fire; it stays at the held-out MAD, and a thing still fires."""
     held_out = _quiet(6, seed=3, spread=0.05)
-    calibration = ScoreCalibration.of("top_k_density", "rise", held_out, EventSignal("rise").replay(held_out))
+    calibration = ScoreCalibration.of(
+        "top_k_density", "rise", held_out, EventSignal("rise").calibration_levels(held_out)
+    )
     learned = [1e-7 * (1 + (i % 3)) for i in range(30)]  # ~0, as replayed learned frames score
     noise = list(0.05 + 0.01 * np.random.default_rng(8).random(20))
     flight = learned + noise + [0.9] + noise

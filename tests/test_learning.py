@@ -27,7 +27,9 @@ from vismem.runtime.learning import (
     EpochResult,
     LearnReport,
     encode_frames,
+    fold_blocks,
     improved,
+    preflight_learning,
     short_term_learning,
     split_holdout,
 )
@@ -376,33 +378,87 @@ def test_split_holdout() -> None:
         split_holdout(features, 1.0)
 
 
+def test_fold_blocks() -> None:
+    """Disjoint blocks of split_holdout's size, in order, the last one split_holdout's own, each with
+    at least a block's worth of frames before it to learn on."""
+    assert fold_blocks(100) == [range(20, 40), range(40, 60), range(60, 80), range(80, 100)]
+    assert fold_blocks(100, 0.2, 2) == [range(60, 80), range(80, 100)]
+    assert fold_blocks(100, 0.2, 1) == [range(80, 100)]
+    assert fold_blocks(100, 0.3) == [range(40, 70), range(70, 100)]  # as many as fit
+    assert fold_blocks(100, 0.6) == [range(40, 100)]  # the last block always
+    assert fold_blocks(27) == [range(7, 12), range(12, 17), range(17, 22), range(22, 27)]
+    features = [np.full((1, 1), i) for i in range(27)]
+    assert [int(x[0, 0]) for x in split_holdout(features)[1]] == list(fold_blocks(27)[-1])
+    assert fold_blocks(10) == [] and fold_blocks(100, 0.0) == []  # nothing held out
+    for bad in (0, -1, 2.5, True):
+        with pytest.raises(VismemError, match="calibration folds must be a whole number >= 1"):
+            fold_blocks(100, 0.2, bad)
+
+
+def test_calibration_folds_keep_the_memory_of_one_block(bundle, video) -> None:
+    """The blocks before the last are scored after learning the frames before each, from the memory
+    preflight_learning started from, and undone: the memory kept is the one a single block gives,
+    bit for bit, and the calibration's last run is that block's; learning that continues a state
+    starts each fold there."""
+    features = encode_frames(bundle, video, frame_range=(0, 30))
+    start = MemoryEngine(bundle, bundle.initial_state())
+    short_term_learning(bundle, start, encode_frames(bundle, video, frame_range=(100, 110)), max_epochs=2)
+    earlier = start.state()
+    one = MemoryEngine(bundle, earlier)
+    single = preflight_learning(bundle, one, features, folds=1, max_epochs=3)
+    many = MemoryEngine(bundle, earlier)
+    four = preflight_learning(bundle, many, features, folds=4, max_epochs=3)
+    np.testing.assert_array_equal(many.state().memory, one.state().memory)
+    np.testing.assert_array_equal(many.state().usage_complement, one.state().usage_complement)
+    assert (single.folds, single.held_out, single.calibration.runs) == (1, 6, ())
+    assert (four.folds, four.held_out, four.calibration.runs) == (4, 24, (6,) * 4)
+    assert four.calibration.scores[-6:] == single.calibration.scores
+    assert four.fold_seconds > 0 and single.fold_seconds < four.fold_seconds
+    # the first block, by hand: frames 0-5 learned from the earlier state, then 6-11 read before write
+    by_hand = MemoryEngine(bundle, earlier)
+    short_term_learning(bundle, by_hand, features[:6], max_epochs=3)
+    scores = [by_hand.observe(x).score for x in features[6:12]]
+    np.testing.assert_allclose(four.calibration.scores[:6], scores, rtol=1e-6, atol=1e-7)
+
+
 def test_learn_calibrates_on_held_out_frames_and_the_run_derives_its_threshold(
     small_bundle, bundle, video, tmp_path, capsys
 ) -> None:
-    """`vismem learn` on bikes frames :30 holds out 24-29, calibrates on them (a real state file with
+    """`vismem learn` on bikes frames :30 holds out 24-29 and, in turn, the three blocks of 6 before
+    them, each after learning the frames before it, calibrates on all 24 (a real state file with
     its checksum), and `vismem run` from that state derives median + k MAD from it: no event at
     frame 0 (the scene preflight covered), the cut at frame 30 is one."""
     state_path = tmp_path / "learned.npz"
     learn_args = ["learn", "--bundle", str(small_bundle), "--source", str(video), "--frames", ":30"]
     assert cli_main([*learn_args, "--state", str(state_path), "--quiet"]) == 0
-    assert "calibrated on 6 held-out frames" in capsys.readouterr().out
+    assert "calibrated on 24 held-out frames in 4 folds" in capsys.readouterr().out
     state = load_state(state_path)  # checksum verified
     calibration = ScoreCalibration.from_extra(state.extra)
-    assert calibration is not None and calibration.frames == 6 and calibration.signal == EventSignal().name
+    assert calibration is not None and calibration.frames == 24 and calibration.signal == EventSignal().name
+    assert calibration.runs == (6, 6, 6, 6)
 
-    # The same by hand: learn on frames 0-23, then read-before-write frames 24-29.
+    # The same by hand: each block of 6 from frame 6 on, read before write after learning the
+    # frames before it from the initial memory; the memory kept is the last block's.
     features = encode_frames(bundle, video, frame_range=(0, 30))
-    memory = MemoryEngine(bundle, bundle.initial_state())
-    short_term_learning(bundle, memory, features[:24])
-    reads = [memory.observe(x) for x in features[24:]]
-    scores = np.array([read.score for read in reads], dtype=np.float64)
+    reads = []
+    for start in range(6, 30, 6):
+        memory = MemoryEngine(bundle, bundle.initial_state())
+        short_term_learning(bundle, memory, features[:start])
+        reads.append([memory.observe(x) for x in features[start : start + 6]])
+    scores = np.array([read.score for block in reads for read in block], dtype=np.float64)
     np.testing.assert_allclose(calibration.scores, scores, rtol=1e-5, atol=1e-6)
     np.testing.assert_allclose(state.memory, memory.state().memory, rtol=1e-5, atol=1e-6)  # writes kept
     # the default signal, local_rise: the mean of the 4 largest local rises (every cell of the 4x4
-    # map is scored at 128 px), 0 for the first frame; the kept maps are those cells
+    # map is scored at 128 px), none at each block's first frame (nothing before it to rise from);
+    # the kept maps are those cells
     maps = np.array(calibration.cell_maps, dtype=np.float64)
-    np.testing.assert_allclose(maps, [read.score_map for read in reads], rtol=1e-5, atol=1e-6)
-    rises = np.array(local_rise_levels(maps, DEFAULT_SIGNAL_CELLS))
+    np.testing.assert_allclose(
+        maps, [read.score_map for block in reads for read in block], rtol=1e-5, atol=1e-6
+    )
+    rises = np.concatenate(
+        [local_rise_levels(maps[i : i + 6], DEFAULT_SIGNAL_CELLS)[1:] for i in range(0, 24, 6)]
+    )
+    assert calibration.signal_distribution.frames == 20
     want = np.median(rises) + DEFAULT_K * np.median(np.abs(rises - np.median(rises)))
     assert calibration.signal_distribution.threshold(DEFAULT_K) == pytest.approx(want, rel=1e-12)
 
@@ -411,7 +467,7 @@ def test_learn_calibrates_on_held_out_frames_and_the_run_derives_its_threshold(
     assert cli_main([*run_args, "--max-frames", "41", "--log", str(log), "--quiet"]) == 0
     printed = capsys.readouterr().out
     assert f"threshold {want:.4g} = median {np.median(rises):.4g} + {DEFAULT_K:g} x MAD" in printed
-    assert "over 6 held-out preflight frames, pooled with the last 100 frames" in printed
+    assert "over 24 held-out preflight frames, pooled with the last 100 frames" in printed
     events = [record.frame for record in read_records(log).frames if record.event]
     assert 0 not in events and 30 in events
     # the checkpoints keep the calibration, and no derived threshold is saved as a fixed one
@@ -426,10 +482,11 @@ def test_learning_on_keeps_tuned_params_and_says_when_a_calibration_goes(
     small_bundle, video, tmp_path, capsys
 ) -> None:
     """Continuing from a state a run saved: its live-tuned params stay; an earlier calibration that
-    --holdout 0 drops, or a new one replaces, is said in one line."""
+    --holdout 0 drops, or a new one replaces, is said in one line (one block held out:
+    --calibration-folds 1)."""
     state_path = tmp_path / "learned.npz"
     args = ["learn", "--bundle", str(small_bundle), "--source", str(video), "--frames", ":30"]
-    args += ["--state", str(state_path), "--epochs", "1", "--quiet"]
+    args += ["--state", str(state_path), "--epochs", "1", "--quiet", "--calibration-folds", "1"]
     assert cli_main(args) == 0
     capsys.readouterr()
     learned = load_state(state_path)

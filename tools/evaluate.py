@@ -169,6 +169,17 @@ class PreflightResult:
     report: LearnReport
     threshold: float | None  # the loop's event threshold after the step (None: still warming up)
     held_out: int  # frames the calibration was made from (0: none, the threshold adapts online)
+    folds: int = 1  # held-out blocks they came in (``runtime.learning.fold_blocks``)
+    fold_seconds: float = 0.0  # learning and scoring the blocks before the last
+
+    def describe(self) -> str:
+        """What was learned and held out, in words (the line eval prints)."""
+        text = _learned(self.report)
+        if self.held_out:
+            text += f"; calibrated on {self.held_out} held-out frames"
+            if self.folds > 1:
+                text += f" in {self.folds} folds ({self.fold_seconds:.1f} s)"
+        return text
 
     def as_dict(self) -> dict:
         return {
@@ -180,6 +191,8 @@ class PreflightResult:
             "seconds": round(self.report.seconds, 2),
             "threshold": self.threshold,
             "held_out": self.held_out,
+            "folds": self.folds,
+            "fold_seconds": round(self.fold_seconds, 2),
         }
 
 
@@ -200,7 +213,14 @@ def _preflight(
     )
     if learned.calibration is not None:
         loop.use_calibration(learned.calibration)
-    return PreflightResult(footage, learned.report, loop.detector.threshold, learned.held_out)
+    return PreflightResult(
+        footage,
+        learned.report,
+        loop.detector.threshold,
+        learned.held_out,
+        learned.folds,
+        learned.fold_seconds,
+    )
 
 
 class _BundleRun:
@@ -241,7 +261,7 @@ class _BundleRun:
             )
         if preflight is not None:
             self.preflight = _preflight(self.bundle, memory, self.loop, preflight, args.learn_epochs)
-            out(f"{name}: preflight learning on {preflight.describe()}: {_learned(self.preflight.report)}")
+            out(f"{name}: preflight learning on {preflight.describe()}: {self.preflight.describe()}")
         self.main = Series(name, "method", str(bundle_dir))
         self.variants: list[tuple[Series, MemoryEngine, bool]] = []
         if preflight is None:

@@ -9,10 +9,13 @@ until the read-back error has not improved for ``--patience`` epochs (3, as in t
 
 The last ``--holdout`` of the frames (default 20 %) are not learned on: after learning they run
 through the online step, read before write as ``vismem run`` would, and how they scored is saved
-in FILE as its score calibration. ``vismem run --state FILE`` derives its event threshold from
-it: median + k x MAD of the held-out frames' event signal, whatever the score mode or the scene.
-With fewer than 5 held-out frames (or ``--holdout 0``) no calibration is written and the run's
-threshold adapts online.
+in FILE as its score calibration. Before that, the blocks of that size before them are held out
+in turn (``--calibration-folds``, default 4 blocks in all, as many as fit): each is scored the same
+way after learning the frames before it, then that learning is undone, and the calibration takes
+all of them: a steadier MAD than one block gives.
+``vismem run --state FILE`` derives its event threshold from it: median + k x MAD of the held-out
+frames' event signal, whatever the score mode or the scene. With fewer than 5 held-out frames (or
+``--holdout 0``) no calibration is written and the run's threshold adapts online.
 
 If FILE already holds a state of this bundle, learning continues from it (so scenes can be
 added over several runs); ``--fresh`` starts from the bundle's initial memory instead.
@@ -36,10 +39,12 @@ from vismem.runtime.calibration import CALIBRATION_KEY, DEFAULT_K, ScoreCalibrat
 from vismem.runtime.engine import PROVIDER_ALIASES, MemoryEngine
 from vismem.runtime.inference import FeatureExtractor
 from vismem.runtime.learning import (
+    DEFAULT_FOLDS,
     DEFAULT_HOLDOUT,
     MIN_HOLDOUT_FRAMES,
     EpochResult,
     encode_frames,
+    fold_blocks,
     preflight_learning,
     split_holdout,
 )
@@ -117,6 +122,15 @@ def build_parser(prog: str | None = None) -> argparse.ArgumentParser:
         metavar="FRACTION",
         help=f"hold out the last FRACTION of the frames, 0 to 0.9, and calibrate the run's threshold on "
         f"them (default {DEFAULT_HOLDOUT:g}; 0: no calibration)",
+    )
+    parser.add_argument(
+        "--calibration-folds",
+        type=positive_int,
+        default=DEFAULT_FOLDS,
+        metavar="F",
+        help=f"hold out F blocks of that size in turn, each scored after learning the frames before it, "
+        f"and calibrate on all of them: a steadier MAD (default {DEFAULT_FOLDS}, as many as fit; 1: the "
+        "last block alone; the memory saved is the last block's either way)",
     )
     parser.add_argument(
         "--epochs", type=positive_int, default=20, metavar="E", help="epoch limit (default 20)"
@@ -276,12 +290,17 @@ def main(argv: list[str] | None = None, prog: str | None = None) -> int:
 
     held = len(split_holdout(features, args.holdout)[1])
     if held:
-        say(f"holding out the last {held} of {len(features)} images for the calibration")
+        blocks = len(fold_blocks(len(features), args.holdout, args.calibration_folds))
+        more = blocks - 1
+        folds = f", and {more} more block{'s' if more > 1 else ''} of {held} before them in turn"
+        folds = folds if more else ""
+        say(f"holding out the last {held} of {len(features)} images for the calibration{folds}")
     preflight = preflight_learning(
         bundle,
         memory,
         features,
         args.holdout,
+        folds=args.calibration_folds,
         max_epochs=args.epochs,
         patience=args.patience,
         progress=progress,
@@ -289,6 +308,7 @@ def main(argv: list[str] | None = None, prog: str | None = None) -> int:
     )
     report = preflight.report
     report.encode_seconds = encode_seconds
+    folds_s = preflight.fold_seconds
     learned = memory.state()  # with the held-out frames written, as a flight over them would leave it
     calibration = preflight.calibration
     extra, note = _learned_extra(state.extra, bundle.score_key, calibration)
@@ -297,7 +317,9 @@ def main(argv: list[str] | None = None, prog: str | None = None) -> int:
     if calibration is not None:
         scores = calibration.score
         print(
-            f"calibrated on {calibration.frames} held-out frames: score median {scores.median:.4g}, MAD "
+            f"calibrated on {calibration.frames} held-out frames"
+            f"{f' in {preflight.folds} folds' if preflight.folds > 1 else ''}: "
+            f"score median {scores.median:.4g}, MAD "
             f"{scores.mad:.4g}, max {scores.maximum:.4g}; 'vismem run' threshold at its first frame "
             f"{calibration.signal_distribution.threshold(DEFAULT_K):.4g} on the {calibration.signal} signal "
             f"(median + {DEFAULT_K:g} x MAD; then pooled with the flight's frames)"
@@ -313,8 +335,9 @@ def main(argv: list[str] | None = None, prog: str | None = None) -> int:
     print(
         f"learned {report.images} image{'s' if report.images != 1 else ''} in {report.epochs} "
         f"epoch{'s' if report.epochs != 1 else ''} ({report.reason}); best epoch {report.best_epoch}, "
-        f"read-back error {report.best_error:.4g}; {report.seconds + encode_seconds:.1f} s "
-        f"(encoding {encode_seconds:.1f} s, learning {report.seconds:.1f} s)"
+        f"read-back error {report.best_error:.4g}; {report.seconds + encode_seconds + folds_s:.1f} s "
+        f"(encoding {encode_seconds:.1f} s, learning {report.seconds:.1f} s"
+        f"{f', the calibration folds before the last {folds_s:.1f} s' if preflight.folds > 1 else ''})"
     )
     print(f"wrote state {state_path}")
     return 0
