@@ -54,7 +54,8 @@ signal's distribution, a :class:`~vismem.runtime.calibration.ScoreCalibration` -
 state. ``vismem run`` derives its threshold from it (median + k x MAD), the same on every score
 mode and scene. The held-out frames stay written into the memory, as a flight over them would
 have left it. Before that, blocks of the same size before the last one are held out in turn
-(``fold_blocks``, up to :data:`DEFAULT_FOLDS` blocks in all): for each, the frames before it are
+(``fold_blocks``, up to :data:`DEFAULT_FOLDS` blocks in all, as many as it takes to hold out
+:data:`CALIBRATION_FRAMES`): for each, the frames before it are
 learned, it is scored the same way and added to the calibration, and the memory goes back to
 where it started, so the memory kept is the one a single holdout gives and the MAD is taken over
 all the blocks.
@@ -90,6 +91,9 @@ DEFAULT_HOLDOUT = 0.2
 MIN_HOLDOUT_FRAMES = 5
 #: How many disjoint blocks of the holdout's size ``vismem learn`` holds out in turn (``fold_blocks``).
 DEFAULT_FOLDS = 4
+#: The held-out frames the blocks aim for: the MAD of one block of 20 varied far more from one draw of
+#: a sequence to the next than that of 80 (docs/results.md section 4); a longer block needs fewer.
+CALIBRATION_FRAMES = 80
 
 
 class Progress(Protocol):
@@ -375,16 +379,16 @@ def calibrate(
 
 
 def fold_blocks(frames: int, fraction: float = DEFAULT_HOLDOUT, folds: int = DEFAULT_FOLDS) -> list[range]:
-    """The held-out blocks of a preflight of ``frames`` frames, in order: up to ``folds`` disjoint
-    runs of ``split_holdout``'s size, the last one ending at the last frame, each with at least as
-    many frames before it to learn on (as many as fit; the last one always; none where
-    ``split_holdout`` holds nothing out)."""
+    """The held-out blocks of a preflight of ``frames`` frames, in order: disjoint runs of
+    ``split_holdout``'s size, the last one ending at the last frame, each with at least as many
+    frames before it to learn on; up to ``folds`` of them, and no more than it takes to hold out
+    :data:`CALIBRATION_FRAMES` (the last one always; none where ``split_holdout`` holds nothing out)."""
     if isinstance(folds, bool) or not isinstance(folds, int) or folds < 1:
         raise VismemError(f"the calibration folds must be a whole number >= 1, got {folds!r}")
     held = round(fraction * frames) if 0.0 <= fraction < 1.0 else 0
     if held < MIN_HOLDOUT_FRAMES or held >= frames:
         return []
-    count = max(1, min(folds, frames // held - 1))
+    count = max(1, min(folds, frames // held - 1, math.ceil(CALIBRATION_FRAMES / held)))
     return [range(frames - held * (count - i), frames - held * (count - i - 1)) for i in range(count)]
 
 

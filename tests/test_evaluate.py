@@ -355,11 +355,14 @@ def test_preflight_rows_learn_the_footage_first(small_bundle: Path, tmp_path: Pa
     methods = [row["method"] for row in outcome.result["methods"]]
     assert methods == [name, twin, "frame difference", "random"]
     saved = json.loads((tmp_path / "out" / "metrics.json").read_text())
-    # 30 frames: the first 24 learned, the last 20 % (6) held out for the threshold's calibration.
-    assert saved["preflight"][twin]["images"] == 24 and saved["preflight"][twin]["held_out"] == 6
-    assert saved["preflight"][twin]["frames"] == [0, 30]
+    # 30 frames: the first 24 learned, the last 20 % (6) held out for the threshold's calibration,
+    # and in turn the three blocks of 6 before them (each after learning the frames before it)
+    preflight = saved["preflight"][twin]
+    assert preflight["images"] == 24 and (preflight["held_out"], preflight["folds"]) == (24, 4)
+    assert preflight["frames"] == [0, 30] and preflight["fold_seconds"] > 0
     assert name not in saved["preflight"]
-    assert any(line.startswith(f"{twin}: preflight learning on ") for line in printed)
+    line = next(line for line in printed if line.startswith(f"{twin}: preflight learning on "))
+    assert "; calibrated on 24 held-out frames in 4 folds (" in line
     # The same frames, a memory that has seen the first 30: those frames score lower after preflight.
     with open(tmp_path / "out" / "scores.csv", newline="") as handle:
         columns = {column[0]: np.array(column[1:], dtype=float) for column in zip(*csv.reader(handle))}

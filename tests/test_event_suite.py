@@ -80,8 +80,9 @@ def test_rows_are_the_per_sequence_metrics(suite) -> None:
         assert metrics["frames"] == 120 and metrics["labels"] == LABELS[row["sequence"]]
     held = json.loads((out / "hover_moving" / "metrics.json").read_text())
     preflight = held["preflight"]["top-2 density + preflight"]
-    # 40 frames of footage: the first 32 learned, the last 8 held out for the threshold's calibration.
-    assert (preflight["images"], preflight["held_out"]) == (32, 8)
+    # 40 frames of footage: the first 32 learned, the last 8 held out for the threshold's calibration,
+    # with the three blocks of 8 before them in turn
+    assert (preflight["images"], preflight["held_out"], preflight["folds"]) == (32, 32, 4)
     assert not json.loads((out / "aerial_survey" / "metrics.json").read_text())["preflight"]
 
 

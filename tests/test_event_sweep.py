@@ -44,9 +44,11 @@ def test_the_pass_calibrates_caches_and_replays_the_same_rows(small_bundle, labe
     first = json.loads(rows_json.read_text())
     scored = event_sweep.Scored.read(scores)
     assert len(scored.scores) == len(scored.times) == len(scored.difference) == 40
-    # preflight_learning's split: 30 frames, the last 6 held out for the calibration
-    assert scored.calibration is not None and scored.calibration.frames == 6
-    assert "calibration: 6 held-out frames" in capsys.readouterr().out
+    # preflight_learning's split: 30 frames, the last 6 held out for the calibration, and in turn
+    # the three blocks of 6 before them
+    assert scored.calibration is not None and scored.calibration.frames == 24
+    assert scored.calibration.runs == (6, 6, 6, 6)
+    assert "calibration: 24 held-out frames" in capsys.readouterr().out
     # with a calibration, each threshold rule is a candidate mode
     assert {row["mode"] for row in first["rows"]} == {"bundle", "pooled", "raise", "adaptive"}
     # every candidate signal is swept, the per-cell ones over the cells the pass logged

@@ -380,12 +380,14 @@ def test_split_holdout() -> None:
 
 def test_fold_blocks() -> None:
     """Disjoint blocks of split_holdout's size, in order, the last one split_holdout's own, each with
-    at least a block's worth of frames before it to learn on."""
+    at least a block's worth of frames before it to learn on, as many as 80 held-out frames take."""
     assert fold_blocks(100) == [range(20, 40), range(40, 60), range(60, 80), range(80, 100)]
     assert fold_blocks(100, 0.2, 2) == [range(60, 80), range(80, 100)]
     assert fold_blocks(100, 0.2, 1) == [range(80, 100)]
     assert fold_blocks(100, 0.3) == [range(40, 70), range(70, 100)]  # as many as fit
     assert fold_blocks(100, 0.6) == [range(40, 100)]  # the last block always
+    assert fold_blocks(150) == [range(60, 90), range(90, 120), range(120, 150)]  # 80 frames in 3 blocks
+    assert fold_blocks(912) == [range(730, 912)]  # one block of 182 holds out enough
     assert fold_blocks(27) == [range(7, 12), range(12, 17), range(17, 22), range(22, 27)]
     features = [np.full((1, 1), i) for i in range(27)]
     assert [int(x[0, 0]) for x in split_holdout(features)[1]] == list(fold_blocks(27)[-1])

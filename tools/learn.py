@@ -10,9 +10,9 @@ until the read-back error has not improved for ``--patience`` epochs (3, as in t
 The last ``--holdout`` of the frames (default 20 %) are not learned on: after learning they run
 through the online step, read before write as ``vismem run`` would, and how they scored is saved
 in FILE as its score calibration. Before that, the blocks of that size before them are held out
-in turn (``--calibration-folds``, default 4 blocks in all, as many as fit): each is scored the same
-way after learning the frames before it, then that learning is undone, and the calibration takes
-all of them: a steadier MAD than one block gives.
+in turn (``--calibration-folds``, up to 4 blocks in all, as many as fit and 80 held-out frames
+take): each is scored the same way after learning the frames before it, then that learning is
+undone, and the calibration takes all of them: a steadier MAD than one block gives.
 ``vismem run --state FILE`` derives its event threshold from it: median + k x MAD of the held-out
 frames' event signal, whatever the score mode or the scene. With fewer than 5 held-out frames (or
 ``--holdout 0``) no calibration is written and the run's threshold adapts online.
@@ -39,6 +39,7 @@ from vismem.runtime.calibration import CALIBRATION_KEY, DEFAULT_K, ScoreCalibrat
 from vismem.runtime.engine import PROVIDER_ALIASES, MemoryEngine
 from vismem.runtime.inference import FeatureExtractor
 from vismem.runtime.learning import (
+    CALIBRATION_FRAMES,
     DEFAULT_FOLDS,
     DEFAULT_HOLDOUT,
     MIN_HOLDOUT_FRAMES,
@@ -128,9 +129,10 @@ def build_parser(prog: str | None = None) -> argparse.ArgumentParser:
         type=positive_int,
         default=DEFAULT_FOLDS,
         metavar="F",
-        help=f"hold out F blocks of that size in turn, each scored after learning the frames before it, "
-        f"and calibrate on all of them: a steadier MAD (default {DEFAULT_FOLDS}, as many as fit; 1: the "
-        "last block alone; the memory saved is the last block's either way)",
+        help=f"hold out up to F blocks of that size in turn, each scored after learning the frames before "
+        f"it, and calibrate on all of them: a steadier MAD (default {DEFAULT_FOLDS}: as many as fit and "
+        f"{CALIBRATION_FRAMES} held-out frames take; 1: the last block alone; the memory saved is the "
+        "last block's either way)",
     )
     parser.add_argument(
         "--epochs", type=positive_int, default=20, metavar="E", help="epoch limit (default 20)"
