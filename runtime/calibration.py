@@ -12,8 +12,8 @@ read back by ``vismem run``. The run's threshold is then
 of the event signal (MAD: the median absolute deviation from the median, unscaled), which is
 scale-free across score modes and scenes. By default the values are the held-out frames' signal
 pooled with the recent history (:class:`RunningDistribution`: the last ``history`` signal values
-before the frame, with the held-out ones as its fixed ``reference``): 20 held-out frames alone give
-a noisy MAD, and the flight's own spread counts as soon as it is seen. Without a calibration the
+before the frame, with the held-out ones as its fixed ``reference``): a few held-out frames alone
+give a noisy MAD, and the flight's own spread counts as soon as it is seen. Without a calibration the
 recent history is the whole rule (``runtime.events.EventDetector``, which also keeps the former
 rule, the calibration's threshold raised by the history's). ``k`` is :data:`DEFAULT_K`, chosen by
 measurement on the labelled tune sequences (``vismem eval --sequences``; docs/results.md section 4).
@@ -46,6 +46,7 @@ __all__ = [
     "robust_threshold",
     "read_cell_maps",
     "runs_of_last",
+    "check_runs",
     "CellMap",
 ]
 
@@ -152,6 +153,8 @@ class ScoreCalibration:
 
     def __post_init__(self) -> None:
         check_runs(self.runs, self.score.frames)
+        if len(self.runs) == 1:  # one run is no runs: the form every older state has
+            object.__setattr__(self, "runs", ())
 
     @property
     def frames(self) -> int:
@@ -187,7 +190,7 @@ class ScoreCalibration:
             Distribution.of(signals),
             tuple(float(s) for s in kept_scores),
             tuple(_cell_map(m) for m in maps),
-            tuple(runs) if len(runs) > 1 else (),
+            tuple(runs),
         )
 
     def to_extra(self) -> dict[str, Any]:
@@ -226,6 +229,9 @@ class ScoreCalibration:
                 isinstance(s, (int, float)) and not isinstance(s, bool) and math.isfinite(s) for s in scores
             ):
                 raise ValueError("scores must be a list of finite numbers")
+            frames = Distribution.from_dict(data.get("score")).frames
+            if len(scores) > frames:
+                raise ValueError(f"{len(scores)} scores kept for {frames} held-out frames")
             return cls(
                 key,
                 data["signal"],
@@ -245,7 +251,8 @@ def check_runs(runs: Sequence[int], frames: int) -> None:
     if not runs:
         return
     if not all(isinstance(n, int) and not isinstance(n, bool) and n > 0 for n in runs):
-        raise ValueError(f"runs must be positive whole numbers, got {list(runs)!r}")
+        shown = f"{list(runs)[:8]!r}"[:-1] + (", ...]" if len(runs) > 8 else "]")
+        raise ValueError(f"runs must be positive whole numbers, got {shown}")
     if sum(runs) != frames:
         raise ValueError(f"runs must add up to the {frames} held-out frames, got {sum(runs)}")
 
@@ -256,7 +263,7 @@ def read_runs(data: Any) -> tuple[int, ...]:
     if not isinstance(data, list):
         raise ValueError(f"runs must be a list of positive whole numbers, got {data!r}")
     check_runs(data, sum(n for n in data if isinstance(n, int) and not isinstance(n, bool)))
-    return tuple(data) if len(data) > 1 else ()
+    return tuple(data)
 
 
 def runs_of_last(runs: Sequence[int], kept: int) -> tuple[int, ...]:

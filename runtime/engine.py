@@ -543,6 +543,22 @@ class MemoryEngine:
         self.keep_initial()
         self._memory.refill(self._initial)
 
+    def checkpoint(self) -> ResidentMemory:
+        """A copy of the memory as the graphs hold it, which :meth:`restore` puts back exactly in every
+        DFT lowering (``state`` and ``load`` go through the float32 spatial state, which the matmul
+        lowering's float32 spectrum does not round-trip bit for bit)."""
+        snapshot = self._memory.snapshot()
+        return ResidentMemory(
+            snapshot.spectrum.copy(),
+            snapshot.sqnorm.copy(),
+            snapshot.usage_complement.copy(),
+            None if snapshot.cells is None else snapshot.cells.copy(),
+        )
+
+    def restore(self, checkpoint: ResidentMemory) -> None:
+        """Put a :meth:`checkpoint` of this engine back in place (a copy into the bound buffers)."""
+        self._memory.refill(checkpoint)
+
     def state(self) -> MemoryState:
         """The current memory as a canonical spatial state (a copy; from the device if it lives there)."""
         return from_resident(self._memory.snapshot(), self.bundle.feature_shape)

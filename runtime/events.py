@@ -39,6 +39,7 @@ from vismem.runtime.calibration import (
     Distribution,
     RunningDistribution,
     ScoreCalibration,
+    check_runs,
     robust_threshold,
 )
 
@@ -775,8 +776,7 @@ class EventSignal:
         lengths; none: one run); this one is not touched."""
         if cells is not None and len(cells) != len(scores):
             raise ValueError(f"{len(scores)} scores but {len(cells)} score maps")
-        if runs and sum(runs) != len(scores):
-            raise ValueError(f"runs of {sum(runs)} frames for {len(scores)} scores")
+        check_runs(runs, len(scores))
         levels: list[float] = []
         start = 0
         for length in runs or (len(scores),):
@@ -1122,8 +1122,9 @@ class EventDetector:
             ref = self._reference
             return (
                 f"threshold {ref.threshold(self._k):.4g} = median {ref.median:.4g} + {self._k:g} x MAD "
-                f"{ref.mad:.4g} of {signal} from {ref.frames} held-out preflight frames (raised to median + "
-                f"{self._k:g} x MAD of the last {self._past.window} frames where that is higher)"
+                f"{ref.mad:.4g} of {signal} from {self.calibration.frames} held-out preflight frames "
+                f"(raised to median + {self._k:g} x MAD of the last {self._past.window} frames where that "
+                "is higher)"
             )
         if self.calibration is None:
             why = "no preflight calibration: 'vismem learn' records one"

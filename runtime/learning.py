@@ -48,8 +48,8 @@ therefore the memory that recalled the images best.
 
 **Holdout and calibration.** ``vismem learn`` holds out the last part of the frames it is given
 (``split_holdout``, :data:`DEFAULT_HOLDOUT` of them), learns on the rest, then runs the held-out
-frames through the online step exactly as the loop would (``calibrate``: read, score, then write,
-one frame at a time, in order) and records how they scored - the raw scores and the event
+frames through the online step exactly as the loop would (read, score, then write, one frame at
+a time, in order) and records how they scored - the raw scores and the event
 signal's distribution, a :class:`~vismem.runtime.calibration.ScoreCalibration` - in the saved
 state. ``vismem run`` derives its threshold from it (median + k x MAD), the same on every score
 mode and scene. The held-out frames stay written into the memory, as a flight over them would
@@ -364,6 +364,11 @@ def _calibration_of(
     lengths = [len(run_scores) for run_scores, _ in runs]
     signal = signal or EventSignal()
     levels = signal.calibration_levels(scores, cells, lengths)
+    if not levels:
+        raise VismemError(
+            f"the {signal.name} signal compares a frame with the one before: a calibration needs at "
+            f"least 2 held-out frames in a row, got runs of {lengths}"
+        )
     return ScoreCalibration.of(bundle.score_key, signal.name, scores, levels, cells, lengths)
 
 
@@ -400,8 +405,8 @@ class PreflightLearning:
     report: LearnReport
     calibration: ScoreCalibration | None
     held_out: int  # frames, over all folds
-    folds: int = 1
-    fold_seconds: float = 0.0  # learning and scoring the folds before the last
+    folds: int = 0  # held-out blocks (0: none held out)
+    fold_seconds: float = 0.0  # learning and scoring the blocks before the last
 
 
 def preflight_learning(
@@ -429,12 +434,15 @@ def preflight_learning(
     runs: list[tuple[list[float], list[np.ndarray]]] = []
     began = time.perf_counter()
     if len(blocks) > 1:
-        start = memory.state()
+        start = memory.checkpoint()  # exact in every lowering, unlike state() and load()
         quiet = {key: value for key, value in learning.items() if key not in ("progress", "on_epoch")}
-        for block in blocks[:-1]:
-            short_term_learning(bundle, memory, features[: block.start], **quiet)
-            runs.append(_held_out_run(bundle, memory, features[block.start : block.stop]))
-            memory.load(start)
+        try:
+            for block in blocks[:-1]:
+                short_term_learning(bundle, memory, features[: block.start], **quiet)
+                runs.append(_held_out_run(bundle, memory, features[block.start : block.stop]))
+                memory.restore(start)
+        finally:
+            memory.restore(start)
     fold_seconds = time.perf_counter() - began
     report = short_term_learning(bundle, memory, learn, **learning)
     calibration = None

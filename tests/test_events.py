@@ -595,11 +595,22 @@ def test_a_calibration_of_several_runs_replays_each_afresh() -> None:
     assert single.runs == () and single.kept_runs(15) == (15,)
     legacy = {CALIBRATION_KEY: {k: v for k, v in single.to_extra().items() if k != "runs"}}
     assert ScoreCalibration.from_extra(legacy) == single
-    with pytest.raises(ValueError, match="runs of 14 frames for 15 scores"):
+    with pytest.raises(ValueError, match="runs must add up to the 15 held-out frames, got 14"):
         signal.replay(scores, list(maps), (5, 9))
     with pytest.raises(ValueError, match="add up to the 15 held-out frames, got 14"):
         ScoreCalibration.of("key", signal.name, scores, levels, list(maps), (5, 9))
+    with pytest.raises(ValueError, match="add up to the 15 held-out frames, got 3"):
+        ScoreCalibration.of("key", signal.name, scores, levels, list(maps), (3,))  # one run is checked too
+    with pytest.raises(ValueError, match="positive"):
+        signal.replay(scores, list(maps), (16, -1))
+    # a signal that does not compare with earlier frames keeps every frame's level
+    assert EventSignal("score").calibration_levels(scores, runs=runs) == pytest.approx(scores)
+    too_many = json.loads(json.dumps(extra))
+    too_many[CALIBRATION_KEY]["scores"] *= 2
+    with pytest.raises(StateError, match="30 scores kept for 15 held-out frames"):
+        ScoreCalibration.from_extra(too_many)
     for bad, message in (
+        ([3], "add up to the 15 held-out frames, got 3"),
         ([5, 4, 5], "add up to the 15"),
         ([5, 0, 10], "positive"),
         ([5, 4.5, 5.5], "positive"),

@@ -26,6 +26,7 @@ from vismem.runtime.events import DEFAULT_SIGNAL_CELLS, DEFAULT_WARMUP, EventSig
 from vismem.runtime.learning import (
     EpochResult,
     LearnReport,
+    calibrate,
     encode_frames,
     fold_blocks,
     improved,
@@ -368,6 +369,15 @@ def test_progress_bar_in_a_log_writes_periodic_lines_only_for_long_jobs() -> Non
 # ------------------------------------------------------------------------------------ calibration
 
 
+def test_a_calibration_needs_two_frames_in_a_row(bundle, video) -> None:
+    """The default signal compares a frame with the one before: one held-out frame gives no level,
+    and the calibration says so in one line."""
+    memory = MemoryEngine(bundle, bundle.initial_state())
+    features = encode_frames(bundle, video, frame_range=(0, 1))
+    with pytest.raises(VismemError, match="at least 2 held-out frames in a row, got runs of \\[1\\]"):
+        calibrate(bundle, memory, features)
+
+
 def test_split_holdout() -> None:
     features = [np.full((1, 1), i) for i in range(30)]
     learn_on, held = split_holdout(features, 0.2)
@@ -397,18 +407,22 @@ def test_fold_blocks() -> None:
             fold_blocks(100, 0.2, bad)
 
 
-def test_calibration_folds_keep_the_memory_of_one_block(bundle, video) -> None:
+@pytest.mark.parametrize("dft", ["op", "matmul"])
+def test_calibration_folds_keep_the_memory_of_one_block(bundle, video, dft) -> None:
     """The blocks before the last are scored after learning the frames before each, from the memory
     preflight_learning started from, and undone: the memory kept is the one a single block gives,
-    bit for bit, and the calibration's last run is that block's; learning that continues a state
-    starts each fold there."""
+    bit for bit in both DFT lowerings (the matmul one's float32 spectrum does not survive a trip
+    through the spatial state), and the calibration's last run is that block's; learning that
+    continues a state starts each fold there."""
     features = encode_frames(bundle, video, frame_range=(0, 30))
-    start = MemoryEngine(bundle, bundle.initial_state())
+    start = MemoryEngine(bundle, bundle.initial_state(), dft=dft)
     short_term_learning(bundle, start, encode_frames(bundle, video, frame_range=(100, 110)), max_epochs=2)
-    earlier = start.state()
-    one = MemoryEngine(bundle, earlier)
+    earlier = start.checkpoint()
+    one = MemoryEngine(bundle, bundle.initial_state(), dft=dft)
+    one.restore(earlier)
     single = preflight_learning(bundle, one, features, folds=1, max_epochs=3)
-    many = MemoryEngine(bundle, earlier)
+    many = MemoryEngine(bundle, bundle.initial_state(), dft=dft)
+    many.restore(earlier)
     four = preflight_learning(bundle, many, features, folds=4, max_epochs=3)
     np.testing.assert_array_equal(many.state().memory, one.state().memory)
     np.testing.assert_array_equal(many.state().usage_complement, one.state().usage_complement)
@@ -417,7 +431,8 @@ def test_calibration_folds_keep_the_memory_of_one_block(bundle, video) -> None:
     assert four.calibration.scores[-6:] == single.calibration.scores
     assert four.fold_seconds > 0 and single.fold_seconds < four.fold_seconds
     # the first block, by hand: frames 0-5 learned from the earlier state, then 6-11 read before write
-    by_hand = MemoryEngine(bundle, earlier)
+    by_hand = MemoryEngine(bundle, bundle.initial_state(), dft=dft)
+    by_hand.restore(earlier)
     short_term_learning(bundle, by_hand, features[:6], max_epochs=3)
     scores = [by_hand.observe(x).score for x in features[6:12]]
     np.testing.assert_allclose(four.calibration.scores[:6], scores, rtol=1e-6, atol=1e-7)

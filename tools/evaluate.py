@@ -169,7 +169,7 @@ class PreflightResult:
     report: LearnReport
     threshold: float | None  # the loop's event threshold after the step (None: still warming up)
     held_out: int  # frames the calibration was made from (0: none, the threshold adapts online)
-    folds: int = 1  # held-out blocks they came in (``runtime.learning.fold_blocks``)
+    folds: int = 0  # held-out blocks they came in (``runtime.learning.fold_blocks``; 0: none)
     fold_seconds: float = 0.0  # learning and scoring the blocks before the last
 
     def describe(self) -> str:

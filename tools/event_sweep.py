@@ -94,7 +94,7 @@ SIGNALS = (
     Candidate("local_rise", cells=4),
     Candidate("local_rise", cells=5),
 )
-KS = (2.0, 3.0, 4.0, 5.0, 6.0, 7.0, 8.0, 8.5, 10.0, 12.0, 16.0, 24.0)
+KS = (2.0, 3.0, 4.0, 5.0, 6.0, 7.0, 8.0, 8.5, 10.0, 10.5, 12.0, 16.0, 24.0)
 REARMS = (None, 0.5)
 DELTAS = (1.0, 2.0, 3.0)
 DEFAULT_HISTORY = 20

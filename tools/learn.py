@@ -10,9 +10,10 @@ until the read-back error has not improved for ``--patience`` epochs (3, as in t
 The last ``--holdout`` of the frames (default 20 %) are not learned on: after learning they run
 through the online step, read before write as ``vismem run`` would, and how they scored is saved
 in FILE as its score calibration. Before that, the blocks of that size before them are held out
-in turn (``--calibration-folds``, up to 4 blocks in all, as many as fit and 80 held-out frames
-take): each is scored the same way after learning the frames before it, then that learning is
-undone, and the calibration takes all of them: a steadier MAD than one block gives.
+in turn (``--calibration-folds F``, up to F blocks in all, 4 by default, as many as fit and 80
+held-out frames take): each is scored the same way after learning the frames before it, then
+that learning is undone, and the calibration takes all of them: a steadier MAD than one block
+gives.
 ``vismem run --state FILE`` derives its event threshold from it: median + k x MAD of the held-out
 frames' event signal, whatever the score mode or the scene. With fewer than 5 held-out frames (or
 ``--holdout 0``) no calibration is written and the run's threshold adapts online.
