@@ -45,7 +45,6 @@ __all__ = [
     "RunningDistribution",
     "robust_threshold",
     "read_cell_maps",
-    "runs_of_last",
     "check_runs",
     "CellMap",
 ]
@@ -161,8 +160,15 @@ class ScoreCalibration:
         return self.score.frames
 
     def kept_runs(self, kept: int) -> tuple[int, ...]:
-        """The run lengths over the last ``kept`` held-out frames (what ``scores`` or ``cell_maps`` keep)."""
-        return runs_of_last(self.runs or (self.frames,), kept)
+        """The run lengths over the last ``kept`` held-out frames (what ``scores`` or ``cell_maps``
+        keep): the first runs cut or dropped."""
+        out: list[int] = []
+        for length in reversed(self.runs or (self.frames,)):
+            if kept <= 0:
+                break
+            out.append(min(length, kept))
+            kept -= length
+        return tuple(reversed(out))
 
     @classmethod
     def of(
@@ -258,23 +264,11 @@ def check_runs(runs: Sequence[int], frames: int) -> None:
 
 
 def read_runs(data: Any) -> tuple[int, ...]:
-    """Run lengths read back from JSON (a list of positive whole numbers; checked against the frames
-    by the calibration)."""
+    """Run lengths read back from JSON: a list (its values are checked by the calibration,
+    :func:`check_runs`)."""
     if not isinstance(data, list):
         raise ValueError(f"runs must be a list of positive whole numbers, got {data!r}")
-    check_runs(data, sum(n for n in data if isinstance(n, int) and not isinstance(n, bool)))
     return tuple(data)
-
-
-def runs_of_last(runs: Sequence[int], kept: int) -> tuple[int, ...]:
-    """The lengths of ``runs`` over their last ``kept`` frames (the first runs cut or dropped)."""
-    out: list[int] = []
-    for length in reversed(runs):
-        if kept <= 0:
-            break
-        out.append(min(length, kept))
-        kept -= length
-    return tuple(reversed(out))
 
 
 def read_cell_maps(data: Any, frames: int) -> tuple[CellMap, ...]:

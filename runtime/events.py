@@ -28,6 +28,7 @@ import numbers
 from collections import deque
 from collections.abc import Sequence
 from dataclasses import dataclass
+from itertools import accumulate
 from typing import Protocol, runtime_checkable
 
 import numpy as np
@@ -801,10 +802,7 @@ class EventSignal:
         levels = self.replay(scores, cells, runs)
         if not self.compares_earlier:
             return levels
-        firsts, start = set(), 0
-        for length in runs or (len(scores),):
-            firsts.add(start)
-            start += length
+        firsts = set(accumulate(runs or (len(scores),), initial=0))
         return [level for position, level in enumerate(levels) if position not in firsts]
 
     def reset(self) -> None:

@@ -327,14 +327,19 @@ def encode_frames(
     return features
 
 
-def split_holdout(features: list[np.ndarray], fraction: float = DEFAULT_HOLDOUT) -> tuple[list, list]:
-    """(frames to learn on, frames held out): the last ``round(fraction * n)`` are held out.
-
-    Fewer than MIN_HOLDOUT_FRAMES held out, or nothing left to learn on, and nothing is held out."""
+def holdout_size(frames: int, fraction: float = DEFAULT_HOLDOUT) -> int:
+    """How many of ``frames`` frames are held out: ``round(fraction * frames)``, or 0 where that is
+    fewer than MIN_HOLDOUT_FRAMES or leaves nothing to learn on."""
     if not 0.0 <= fraction < 1.0:
         raise VismemError(f"the holdout must be a fraction in [0, 1), got {fraction}")
-    held = round(fraction * len(features))
-    if held < MIN_HOLDOUT_FRAMES or held >= len(features):
+    held = round(fraction * frames)
+    return 0 if held < MIN_HOLDOUT_FRAMES or held >= frames else held
+
+
+def split_holdout(features: list[np.ndarray], fraction: float = DEFAULT_HOLDOUT) -> tuple[list, list]:
+    """(frames to learn on, frames held out): the last :func:`holdout_size` of them."""
+    held = holdout_size(len(features), fraction)
+    if not held:
         return list(features), []
     return list(features[:-held]), list(features[-held:])
 
@@ -390,8 +395,8 @@ def fold_blocks(frames: int, fraction: float = DEFAULT_HOLDOUT, folds: int = DEF
     :data:`CALIBRATION_FRAMES` (the last one always; none where ``split_holdout`` holds nothing out)."""
     if isinstance(folds, bool) or not isinstance(folds, int) or folds < 1:
         raise VismemError(f"the calibration folds must be a whole number >= 1, got {folds!r}")
-    held = round(fraction * frames) if 0.0 <= fraction < 1.0 else 0
-    if held < MIN_HOLDOUT_FRAMES or held >= frames:
+    held = holdout_size(frames, fraction)
+    if not held:
         return []
     count = max(1, min(folds, frames // held - 1, math.ceil(CALIBRATION_FRAMES / held)))
     return [range(frames - held * (count - i), frames - held * (count - i - 1)) for i in range(count)]
@@ -404,9 +409,19 @@ class PreflightLearning:
 
     report: LearnReport
     calibration: ScoreCalibration | None
-    held_out: int  # frames, over all folds
-    folds: int = 0  # held-out blocks (0: none held out)
     fold_seconds: float = 0.0  # learning and scoring the blocks before the last
+
+    @property
+    def held_out(self) -> int:
+        """Frames held out, over all blocks (0: none)."""
+        return self.calibration.frames if self.calibration is not None else 0
+
+    @property
+    def folds(self) -> int:
+        """Held-out blocks (0: none held out)."""
+        if self.calibration is None:
+            return 0
+        return len(self.calibration.runs) or 1
 
 
 def preflight_learning(
@@ -427,8 +442,7 @@ def preflight_learning(
     Why: the threshold is median + k x MAD of the held-out frames' signal, and the MAD of one short
     block varies far more from one draw of a sequence to the next than the flight's own spread
     does; more blocks give a steadier MAD. Each block is learned on what came before it alone, as a
-    flight meets its frames (a block with learned frames on both sides reads as better known than
-    any flight frame). The memory kept is the one a single block gives."""
+    flight meets its frames. The memory kept is the one a single block gives."""
     learn, held_out = split_holdout(features, holdout)
     blocks = fold_blocks(len(features), holdout, folds) if held_out else []
     runs: list[tuple[list[float], list[np.ndarray]]] = []
@@ -436,18 +450,16 @@ def preflight_learning(
     if len(blocks) > 1:
         start = memory.checkpoint()  # exact in every lowering, unlike state() and load()
         quiet = {key: value for key, value in learning.items() if key not in ("progress", "on_epoch")}
-        try:
-            for block in blocks[:-1]:
+        for block in blocks[:-1]:
+            try:
                 short_term_learning(bundle, memory, features[: block.start], **quiet)
                 runs.append(_held_out_run(bundle, memory, features[block.start : block.stop]))
+            finally:
                 memory.restore(start)
-        finally:
-            memory.restore(start)
     fold_seconds = time.perf_counter() - began
     report = short_term_learning(bundle, memory, learn, **learning)
     calibration = None
     if held_out:
         runs.append(_held_out_run(bundle, memory, held_out))
         calibration = _calibration_of(bundle, runs, signal)
-    held = sum(len(scores) for scores, _ in runs)
-    return PreflightLearning(report, calibration, held, len(runs), fold_seconds)
+    return PreflightLearning(report, calibration, fold_seconds)

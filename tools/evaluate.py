@@ -77,6 +77,7 @@ from vismem.runtime.engine import MemoryEngine
 from vismem.runtime.learning import (
     DEFAULT_HOLDOUT,
     LearnReport,
+    PreflightLearning,
     encode_frames,
     preflight_learning,
     short_term_learning,
@@ -166,33 +167,32 @@ class PreflightResult:
     """What the preflight step did to a run's memory (and, where it sets one, its threshold)."""
 
     footage: PreflightFootage
-    report: LearnReport
+    learning: PreflightLearning  # what was learned and the calibration it made
     threshold: float | None  # the loop's event threshold after the step (None: still warming up)
-    held_out: int  # frames the calibration was made from (0: none, the threshold adapts online)
-    folds: int = 0  # held-out blocks they came in (``runtime.learning.fold_blocks``; 0: none)
-    fold_seconds: float = 0.0  # learning and scoring the blocks before the last
 
     def describe(self) -> str:
         """What was learned and held out, in words (the line eval prints)."""
-        text = _learned(self.report)
-        if self.held_out:
-            text += f"; calibrated on {self.held_out} held-out frames"
-            if self.folds > 1:
-                text += f" in {self.folds} folds ({self.fold_seconds:.1f} s)"
+        learning = self.learning
+        text = _learned(learning.report)
+        if learning.held_out:
+            text += f"; calibrated on {learning.held_out} held-out frames"
+            if learning.folds > 1:
+                text += f" in {learning.folds} folds ({learning.fold_seconds:.1f} s)"
         return text
 
     def as_dict(self) -> dict:
+        report = self.learning.report
         return {
             "footage": self.footage.path,
             "frames": list(self.footage.frames) if self.footage.frames else None,
-            "images": self.report.images,
-            "epochs": self.report.epochs,
-            "best_error": self.report.best_error,
-            "seconds": round(self.report.seconds, 2),
+            "images": report.images,
+            "epochs": report.epochs,
+            "best_error": report.best_error,
+            "seconds": round(report.seconds, 2),
             "threshold": self.threshold,
-            "held_out": self.held_out,
-            "folds": self.folds,
-            "fold_seconds": round(self.fold_seconds, 2),
+            "held_out": self.learning.held_out,
+            "folds": self.learning.folds,
+            "fold_seconds": round(self.learning.fold_seconds, 2),
         }
 
 
@@ -213,14 +213,7 @@ def _preflight(
     )
     if learned.calibration is not None:
         loop.use_calibration(learned.calibration)
-    return PreflightResult(
-        footage,
-        learned.report,
-        loop.detector.threshold,
-        learned.held_out,
-        learned.folds,
-        learned.fold_seconds,
-    )
+    return PreflightResult(footage, learned, loop.detector.threshold)
 
 
 class _BundleRun:
