@@ -444,7 +444,7 @@ def preflight_learning(
     does; more blocks give a steadier MAD. Each block is learned on what came before it alone, as a
     flight meets its frames. The memory kept is the one a single block gives."""
     learn, held_out = split_holdout(features, holdout)
-    blocks = fold_blocks(len(features), holdout, folds) if held_out else []
+    blocks = fold_blocks(len(features), holdout, folds)  # none where nothing is held out
     runs: list[tuple[list[float], list[np.ndarray]]] = []
     began = time.perf_counter()
     if len(blocks) > 1:

@@ -47,8 +47,8 @@ from vismem.runtime.learning import (
     EpochResult,
     encode_frames,
     fold_blocks,
+    holdout_size,
     preflight_learning,
-    split_holdout,
 )
 from vismem.runtime.mavlink_params import EXTRA_KEY
 from vismem.runtime.persistence import StateStore
@@ -291,7 +291,7 @@ def main(argv: list[str] | None = None, prog: str | None = None) -> int:
             f"mean score {result.score:.4g}"
         )
 
-    held = len(split_holdout(features, args.holdout)[1])
+    held = holdout_size(len(features), args.holdout)
     if held:
         blocks = len(fold_blocks(len(features), args.holdout, args.calibration_folds))
         more = blocks - 1
