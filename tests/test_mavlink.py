@@ -477,15 +477,6 @@ def test_dead_absent_or_slow_peers_never_slow_the_scoring(small_bundle: Path, cl
                 times.append(time.perf_counter() - started)
                 assert result.event
             if link:
-                # an absent peer's first open fails on the receiver's own thread, which a loaded
-                # machine may not have run yet when the 60 frames are done: wait for it (bounded)
-                deadline = time.monotonic() + 5
-                while (
-                    name.startswith("absent")
-                    and link.counters()["open_failures"] < 1
-                    and time.monotonic() < deadline
-                ):
-                    time.sleep(0.05)
                 counters[name] = link.counters()
                 link.close()
             medians.setdefault(name, []).append(1e3 * float(np.median(times)))

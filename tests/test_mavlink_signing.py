@@ -58,23 +58,15 @@ def test_only_a_signed_autopilot_names_the_vehicle_and_feeds_its_position(
     wrong = Peer(f"udpout:127.0.0.1:{port}", sysid=65, compid=1, key=load_key("a wrong key"))
     autopilot = None
     try:
-        # The receiver opens its socket on its own thread, so a datagram sent straight after start()
-        # can arrive before it listens: spoof until one is counted, then count the next ten.
-        deadline = time.monotonic() + 10
-        while link.counters()["untrusted_heartbeats"] == 0 and time.monotonic() < deadline:
-            _spoof_heartbeat(unsigned)
-            time.sleep(0.05)
-        listening = link.counters()["untrusted_heartbeats"]
-        assert listening > 0, "the link never heard an unsigned heartbeat"
         for _ in range(5):
             _spoof_heartbeat(unsigned)
             _spoof_heartbeat(wrong)
             unsigned.mav.global_position_int_send(0, 10, 20, 30, 40, 0, 0, 0, 0)
             time.sleep(0.05)
         deadline = time.monotonic() + 3
-        while link.counters()["untrusted_heartbeats"] < listening + 10 and time.monotonic() < deadline:
+        while link.counters()["untrusted_heartbeats"] < 10 and time.monotonic() < deadline:
             time.sleep(0.05)
-        assert link.counters()["untrusted_heartbeats"] >= listening + 10  # unsigned and wrong-key alike
+        assert link.counters()["untrusted_heartbeats"] >= 10
         assert loop.vehicle.system_id is None and link.transport.sysid == transport.DEFAULT_SYSID
         autopilot = start_autopilot(
             f"udpout:127.0.0.1:{port}", [], tmp_path / "autopilot.jsonl", key=KEY, lifetime=30

@@ -69,6 +69,7 @@ _SIGNING_UNITS_PER_S = 100_000
 _STALE_STREAM = 60 * _SIGNING_UNITS_PER_S  # a new stream more than a minute behind is a replay
 _SIGNING_STAMP = struct.Struct("<IH")  # the 48-bit timestamp of a signature block
 SIGNING_SAVE_S = 30.0  # the signing guide asks for at least once a minute
+FIRST_OPEN_WAIT_S = 2.0  # start() waits at most this long for the receiver's first open attempt
 _NETWORK = ("udpin:", "udpout:", "udp:", "udpbcast:", "tcp:", "tcpin:")
 
 
@@ -339,6 +340,7 @@ class Transport:
         self._signing_save_failed = False
         self._conn: Any = None
         self._connected = threading.Event()
+        self._first_open_tried = threading.Event()
         self._stop = threading.Event()
         self._closing = threading.Event()
         self._threads: list[threading.Thread] = []
@@ -346,7 +348,10 @@ class Transport:
 
     def start(self, on_message: Callable[[Any], None], on_idle: Callable[[float], None]) -> None:
         """Start both threads; the receiver calls ``on_message(message)`` for each message and
-        ``on_idle(now)`` after each and whenever the link is quiet."""
+        ``on_idle(now)`` after each and whenever the link is quiet. Returns once the receiver has
+        tried to open the link (at most :data:`FIRST_OPEN_WAIT_S`): a datagram link then listens, so
+        what a peer sends straight away is not lost to a socket not yet bound, and an absent peer
+        has been tried and counted."""
         for name, target, args in (
             ("mavlink-receive", self._receive_loop, (on_message, on_idle)),
             ("mavlink-send", self._send_loop, ()),
@@ -354,6 +359,7 @@ class Transport:
             thread = threading.Thread(target=target, args=args, name=name, daemon=True)
             thread.start()
             self._threads.append(thread)
+        self._first_open_tried.wait(FIRST_OPEN_WAIT_S)
 
     def send(self, message: Any) -> None:
         """Queue a message for the sender thread (any thread; never blocks, drops the oldest when full)."""
@@ -485,11 +491,13 @@ class Transport:
                 )
                 self._open_error = message
             self.stats["open_failures"] += 1
+            self._first_open_tried.set()
             return now + self.options.reconnect_s
         if self._open_error is not None:
             _LOG.warning("MAVLink link %s is open", self.options.url)
         self._open_error = None
         self._connected.set()
+        self._first_open_tried.set()
         return next_open
 
     def _lost(self, conn: Any, error: Exception) -> float:
