@@ -35,6 +35,7 @@ manifest's values and can be changed between frames (``MemoryEngine.reading_rate
 from __future__ import annotations
 
 import logging
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -569,12 +570,17 @@ class MemoryEngine:
         return self._ortvalue(np.asarray(feature, dtype=np.float32))
 
     def _run(
-        self, graph: str, feature: np.ndarray | ort.OrtValue, commit: bool = False
+        self,
+        graph: str,
+        feature: np.ndarray | ort.OrtValue,
+        commit: bool = False,
+        before_commit: Callable[[dict[str, np.ndarray]], None] | None = None,
     ) -> dict[str, np.ndarray]:
         """One graph run with the state and rates bound by name; the outputs that come to the host, by name.
 
         ``commit``: the run is a write, whose result replaces the memory (kept on the device in
-        device residency: its written cubes are then not among the returned outputs).
+        device residency: its written cubes are then not among the returned outputs);
+        ``before_commit(outputs)`` runs first, while the memory is still the one the graph read.
         """
         session = self._sessions[graph]
         inputs, outputs = self._signatures[graph]
@@ -592,6 +598,8 @@ class MemoryEngine:
         values = dict(zip(outputs, binding.get_outputs()))
         arrays = {name: value.numpy() for name, value in values.items() if name not in kept}
         if commit:
+            if before_commit is not None:
+                before_commit(arrays)
             # host residency keeps no output on the device: the host arrays are all the write needs
             self._memory.commit({**values, **arrays} if kept else arrays)
         return arrays
@@ -620,13 +628,25 @@ class MemoryEngine:
         """Write one feature into the memory; returns the writing vector w (N,)."""
         return self._run("write", feature, commit=True)["write_weights"]
 
-    def observe(self, feature: np.ndarray | ort.OrtValue) -> ReadResult:
+    def observe(
+        self,
+        feature: np.ndarray | ort.OrtValue,
+        before_write: Callable[[ReadResult], None] | None = None,
+    ) -> ReadResult:
         """Online learning for one frame in the fused step graph: read and score, then write.
 
         Returns the read, computed before the write (paper section V-C); ``written`` holds the
-        writing vector.
+        writing vector. ``before_write(read)`` runs between the two, while the memory is still the
+        one the frame was read against: what it reads (:meth:`read`) does not see this frame.
         """
-        outputs = self._run("step", feature, commit=True)
-        read = self._read_output(outputs)
-        read.written = outputs["write_weights"]
-        return read
+        held: list[ReadResult] = []
+
+        def hand_over(outputs: dict[str, np.ndarray]) -> None:
+            read = self._read_output(outputs)
+            read.written = outputs["write_weights"]
+            held.append(read)
+            if before_write is not None:
+                before_write(read)
+
+        self._run("step", feature, commit=True, before_commit=hand_over)
+        return held[0]

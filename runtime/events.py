@@ -26,7 +26,7 @@ import bisect
 import math
 import numbers
 from collections import deque
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from itertools import accumulate
 from typing import Protocol, runtime_checkable
@@ -356,14 +356,25 @@ class ThresholdPolicy:
         lambda self: self._gate.budget_per_minute, lambda self, v: setattr(self._gate, "budget_per_minute", v)
     )
 
-    def decide(self, frame_index: int, t: float, level: float) -> str | None:
-        """Return ``"threshold"`` when this frame is an event, else None."""
+    def decide(
+        self, frame_index: int, t: float, level: float, confirm: Callable[[], bool] | None = None
+    ) -> str | None:
+        """Return ``"threshold"`` when this frame is an event, else None.
+
+        ``confirm()`` is asked only for a frame that would fire; False makes it no event, as if its
+        level had stayed below the threshold for the gap, the budget and the hysteresis.
+        """
         frame_index, t = _position(frame_index, t)
         level = _level(level)
         self._gate.observe(frame_index, t)
         if self._off is not None and level < self._off:
             self._armed = True
-        if level >= self._threshold and self.armed and self._gate.allows(frame_index, t):
+        if (
+            level >= self._threshold
+            and self.armed
+            and self._gate.allows(frame_index, t)
+            and (confirm is None or confirm())
+        ):
             self._gate.fire(frame_index, t)
             self._armed = False
             return self.reason
@@ -692,6 +703,7 @@ class EventSignal:
         self._recent: deque[float] = deque(maxlen=self._frames)
         self._past = RunningDistribution(self._history)
         self._previous_cells: np.ndarray | None = None
+        self._before_last: np.ndarray | None = None  # the map the last frame's level compared with
 
     @property
     def frames(self) -> int:
@@ -758,7 +770,18 @@ class EventSignal:
     def _map_rise(self, score: float, cells: np.ndarray | CellMap | None) -> float:
         """``cell_rise`` or ``local_rise`` of this frame's scored cells (its score: a one-cell map)."""
         current = _cell_map_of(score, cells)
-        previous, self._previous_cells = self._previous_cells, current
+        self._before_last = self._previous_cells
+        self._previous_cells = current
+        return self._rise_level(self._before_last, current)
+
+    def relevel(self, cells: np.ndarray) -> float:
+        """The level the last frame would have had with ``cells`` in place of its scored cells, against
+        the same earlier frame (a per-cell kind only; the signal is not changed)."""
+        if not self.uses_cells:
+            raise ValueError(f"the {self.kind} event signal has no score map to relevel")
+        return self._rise_level(self._before_last, np.asarray(cells, np.float64))
+
+    def _rise_level(self, previous: np.ndarray | None, current: np.ndarray) -> float:
         if previous is None or previous.shape != current.shape:
             return 0.0
         rises = current - previous if self.kind == "cell_rise" else local_rises(previous, current)
@@ -811,16 +834,20 @@ class EventSignal:
         self._recent.clear()
         self._past.clear()
         self._previous_cells = None
+        self._before_last = None
 
 
 @dataclass(frozen=True)
 class Decision:
     """What the detector made of one frame: its event signal (the log's ``level``), the reason the
-    policy fired (None: not an event) and the threshold in effect (None: rank policy or warm-up)."""
+    policy fired (None: not an event) and the threshold in effect (None: rank policy or warm-up);
+    ``recalled``: the level the turned recall gave a frame that would have fired (None: not asked),
+    which vetoed it if below the threshold."""
 
     signal: float
     reason: str | None
     threshold: float | None = None
+    recalled: float | None = None
 
     @property
     def event(self) -> bool:
@@ -1067,12 +1094,24 @@ class EventDetector:
         return median, max(self._past.mad(median), POOLED_MIN_MAD_SHARE * self._reference.mad)
 
     def update(
-        self, frame_index: int, t: float, score: float, cells: np.ndarray | CellMap | None = None
+        self,
+        frame_index: int,
+        t: float,
+        score: float,
+        cells: np.ndarray | CellMap | None = None,
+        recall: Callable[[], np.ndarray] | None = None,
     ) -> Decision:
         """One frame, in order (with its scored cells, which the per-cell signals need): its event signal,
-        and whether the policy makes it an event."""
+        and whether the policy makes it an event.
+
+        ``recall()``, asked only when the threshold policy would fire on a per-cell signal, gives each
+        scored cell's novelty when the frame is read turned (the loop's turned recall): the frame fires
+        only if its level, each cell at the lower of the two, still reaches the threshold. The level
+        logged and learned by the threshold stays the frame's own.
+        """
         level = self.signal.update(score, cells)
         threshold, baseline = self._threshold_and_baseline()
+        recalled: list[float] = []
         if not self.uses_threshold:
             reason = self.policy.decide(frame_index, t, level)
         elif threshold is None:
@@ -1084,9 +1123,20 @@ class EventDetector:
                 self.policy.off_threshold = None
             else:
                 self.policy.off_threshold = min(threshold, baseline + self._rearm * (threshold - baseline))
-            reason = self.policy.decide(frame_index, t, level)
+            confirm = None
+            if recall is not None and self.signal.uses_cells:
+                own = _cell_map_of(score, cells)
+
+                def confirm() -> bool:
+                    turned = np.asarray(recall(), np.float64)
+                    if turned.shape != own.shape:
+                        raise ValueError(f"the turned recall gave a {turned.shape} map for {own.shape} cells")
+                    recalled.append(self.signal.relevel(np.minimum(own, turned)))
+                    return recalled[0] >= threshold
+
+            reason = self.policy.decide(frame_index, t, level, confirm)
         self._past.add(level)
-        return Decision(level, reason, threshold)
+        return Decision(level, reason, threshold, recalled[0] if recalled else None)
 
     def reset(self) -> None:
         """Start afresh (the memory was reset to the bundle's initial one): the signal's history,

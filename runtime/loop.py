@@ -39,7 +39,7 @@ from vismem.core.errors import VismemError
 from vismem.core.sources import Frame, FrameSource
 from vismem.runtime.bundle import Bundle, load_bundle
 from vismem.runtime.calibration import DEFAULT_K, ScoreCalibration
-from vismem.runtime.engine import MemoryEngine
+from vismem.runtime.engine import MemoryEngine, ReadResult
 from vismem.runtime.events import (
     DEFAULT_HISTORY,
     DEFAULT_REARM,
@@ -48,6 +48,7 @@ from vismem.runtime.events import (
     DEFAULT_SIGNAL_FRAMES,
     DEFAULT_THRESHOLD_RULE,
     DEFAULT_WARMUP,
+    Decision,
     EventDetector,
     EventPolicy,
     EventSignal,
@@ -134,6 +135,7 @@ class LoopOptions:
     int8: bool = False
     fp16: bool = False  # the encoder's TensorRT engine in FP16 (FeatureExtractor(fp16=True))
     recent_frames: int = 25  # features kept for "mark the current scene uninteresting"
+    turned_recall: str = "off"  # veto a frame about to fire that the memory recalls turned (TURNED_RECALL)
     realtime: bool = False  # pace files and folders at their frame rate (replays, ground-station tests)
 
 
@@ -271,6 +273,12 @@ def build_detector(options: LoopOptions, score_key: str) -> EventDetector:
     return detector
 
 
+#: The turned recall's turns by name (``--turned-recall``), in quarter turns: the half turn recalls a
+#: thing seen from the opposite heading, the quarter turns every right-angled heading (on an oblong
+#: input the half turn alone: a quarter turn would change its shape).
+TURNED_RECALL = {"off": (), "half": (2,), "quarters": (1, 2, 3)}
+
+
 class OnlineLoop:
     """One bundle, one memory, frames from any source; ``process`` one frame or ``run`` a source."""
 
@@ -350,18 +358,36 @@ class OnlineLoop:
         prepared = time.perf_counter()
         feature = self.extractor.encode(image)
         encoded = time.perf_counter()
+        recall_s: list[float] = []
+        recall = None
+        if self.turns():
+
+            def recall() -> np.ndarray:
+                began = time.perf_counter()
+                cells = self.turned_cells(image)
+                recall_s.append(time.perf_counter() - began)
+                return cells
+
+        decisions: list[Decision] = []
+
+        def decide(read: ReadResult) -> None:  # before the write: the recall must not see this frame
+            cells = self.bundle.scored_cells(read.score_map)
+            decisions.append(self.detector.update(frame.index, frame.t, read.score, cells, recall))
+
         if self.options.online_writes:
-            read = self.memory.observe(feature)
+            read = self.memory.observe(feature, before_write=decide)
         else:
             read = self.memory.read(feature)
+            decide(read)
+        decision = decisions[0]
         stepped = time.perf_counter()
-        cells = self.bundle.scored_cells(read.score_map)
-        decision = self.detector.update(frame.index, frame.t, read.score, cells)
         latency = {
             "preprocess_ms": 1e3 * (prepared - start),
             "encoder_ms": 1e3 * (encoded - prepared),
-            "memory_ms": 1e3 * (stepped - encoded),
+            "memory_ms": 1e3 * (stepped - encoded - sum(recall_s)),
         }
+        if self.turns():
+            latency["recall_ms"] = 1e3 * sum(recall_s)
         self.recent_features.append(feature)  # the extractor hands out a new array each frame: no copy needed
         geotag = self.vehicle.geotag() if self.vehicle is not None else None
         result = FrameResult(
@@ -390,6 +416,35 @@ class OnlineLoop:
                 _LOG.exception("frame listener %r failed", listener)
         self._record(result)
         return result
+
+    def turns(self) -> tuple[int, ...]:
+        """The quarter turns of the turned recall on this bundle's input (TURNED_RECALL; none: off)."""
+        turns = TURNED_RECALL[self.options.turned_recall]
+        spec = self.bundle.input
+        return turns if spec.height == spec.width else tuple(q for q in turns if q == 2)
+
+    def describe_turns(self) -> str:
+        """The turned recall's turns in degrees, and what it applies to, in a few words."""
+        degrees = ", ".join(f"{90 * quarters}" for quarters in self.turns())
+        applies = self.detector.uses_threshold and self.detector.signal.uses_cells
+        return f"{degrees} degrees" + (
+            "" if applies else "; not used: it needs the threshold policy and a per-cell signal"
+        )
+
+    def turned_cells(self, image: np.ndarray) -> np.ndarray:
+        """Each scored cell's novelty when the preprocessed ``image`` is read turned: the lowest over
+        the turns (:meth:`turns`), each turned map turned back onto the frame's cells.
+
+        The memory recalls under translation only (paper section IV); a thing seen before from
+        another heading (the vehicle yawed, or the thing turned) is no new thing. Read only: the
+        memory is not changed.
+        """
+        maps = []
+        for quarters in self.turns():
+            turned = np.ascontiguousarray(np.rot90(image, quarters, axes=(-2, -1)))
+            score_map = self.memory.read(self.extractor.encode(turned)).score_map
+            maps.append(self.bundle.scored_cells(np.rot90(score_map, -quarters)))
+        return np.min(maps, axis=0)
 
     # ------------------------------------------------------------------ requests from other threads
 

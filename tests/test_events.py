@@ -931,3 +931,69 @@ def test_a_detector_reset_forgets_the_calibration_and_the_policy() -> None:
     assert _detect(explicit, [0.9])[0] == [0]
     explicit.reset()
     assert explicit.threshold == 0.5 and _detect(explicit, [0.9])[0] == [0]  # no gap left over
+
+
+def test_a_crossing_the_confirmation_refuses_is_no_event_and_leaves_the_policy_armed() -> None:
+    """``confirm`` is asked only for a frame that would fire; a refusal neither disarms the hysteresis
+    nor starts the gap, so the next frame that is confirmed fires."""
+    asked: list[int] = []
+
+    def refuse_first(frame: int) -> bool:
+        asked.append(frame)
+        return frame != 1
+
+    policy = ThresholdPolicy(0.5, min_gap_s=10.0, off_threshold=0.2)
+    fired = [
+        policy.decide(i, float(i), level, lambda i=i: refuse_first(i))
+        for i, level in enumerate([0.1, 0.9, 0.9, 0.9, 0.1, 0.9])
+    ]
+    assert fired == [None, None, "threshold", None, None, None]
+    assert asked == [1, 2]  # below the threshold, disarmed or in the gap: never asked
+
+
+def test_the_turned_recall_vetoes_a_frame_the_memory_recalls_turned() -> None:
+    """The detector asks ``recall`` only when the threshold policy would fire on a per-cell signal; the
+    frame fires only if its level, each cell at the lower of its own and the recalled novelty, still
+    reaches the threshold (the float64 oracle of local_rise over that map); the logged level is the
+    frame's own."""
+    maps = _maps(6, seed=3)
+    maps[3, 2, 2] += 0.8  # a thing lights up a middle cell at frame 3
+    maps[5, 1, 4] += 0.8  # and another at frame 5
+    scores = maps.reshape(6, -1).max(1)
+    seen = maps[3].copy()
+    seen[2, 2] = maps[2, 2, 2]  # read turned, frame 3's thing is one the memory has seen
+    recalled = {3: seen, 5: maps[5] + 0.1}  # frame 5's thing is new under every turn
+    asked: list[int] = []
+
+    def recall(frame: int) -> np.ndarray:
+        asked.append(frame)
+        return recalled[frame]
+
+    detector = EventDetector(ThresholdPolicy(0.0), EventSignal("local_rise", cells=1), threshold=0.4)
+    decisions = [
+        detector.update(i, float(i), score, cell_map, lambda i=i: recall(i))
+        for i, (score, cell_map) in enumerate(zip(scores, maps))
+    ]
+    own = local_rise_levels(maps, 1)
+    assert [d.signal for d in decisions] == pytest.approx(own, abs=1e-12)
+    assert [d.event for d in decisions] == [False, False, False, False, False, True]
+    assert asked == [3, 5]
+    assert decisions[3].recalled == pytest.approx(
+        local_rise_levels(np.stack([maps[2], seen]), 1)[1], abs=1e-12
+    )
+    assert decisions[3].recalled < 0.4 <= decisions[3].signal
+    assert decisions[5].recalled == pytest.approx(own[5], abs=1e-12)  # its own map is the lower one
+    assert decisions[4].recalled is None
+    # the signal itself is untouched: the next frame compares with frame 3's own map
+    assert EventSignal("local_rise", cells=1).replay(list(scores), list(maps)) == pytest.approx(
+        own, abs=1e-12
+    )
+    # a recalled map of another shape is a clear error, not a broadcast
+    wrong = EventDetector(ThresholdPolicy(0.0), EventSignal("local_rise", cells=1), threshold=0.4)
+    for i in range(3):
+        wrong.update(i, float(i), scores[i], maps[i])
+    with pytest.raises(ValueError, match="turned recall gave a \\(2, 2\\) map"):
+        wrong.update(3, 3.0, scores[3], maps[3], lambda: np.zeros((2, 2)))
+    # a signal without a map is never rechecked
+    plain = EventDetector(ThresholdPolicy(0.0), EventSignal("score"), threshold=0.4)
+    assert plain.update(0, 0.0, 0.9, None, lambda: pytest.fail("asked")).event

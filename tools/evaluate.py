@@ -608,6 +608,7 @@ def _settings(args: argparse.Namespace) -> dict:
         "rearm": args.rearm,
         "min_gap_s": args.min_gap,
         "budget_per_minute": args.budget,
+        "turned_recall": args.turned_recall,
         "seed": args.seed,
     }
 

@@ -17,7 +17,7 @@ from vismem.runtime.calibration import CALIBRATION_KEY, ScoreCalibration
 from vismem.runtime.engine import DFT_CHOICES, MemoryEngine
 from vismem.runtime.events import DETECTOR_PARAMS, SIGNAL_KINDS, THRESHOLD_RULES
 from vismem.runtime.inference import fp16_cosine_line
-from vismem.runtime.loop import LoopOptions, OnlineLoop
+from vismem.runtime.loop import TURNED_RECALL, LoopOptions, OnlineLoop
 from vismem.runtime.mavlink_params import EXTRA_KEY, PARAM_RANGES, LiveParameters
 from vismem.runtime.outputs import format_summary
 from vismem.runtime.persistence import Checkpointer, StateStore, install_signal_handlers
@@ -124,6 +124,15 @@ def add_detector_arguments(parser: argparse.ArgumentParser) -> None:
         metavar="N",
         help="at most N events in any 60 s, up to 1000 (default and 0: no limit; INT_BUDGET)",
     )
+    parser.add_argument(
+        "--turned-recall",
+        choices=tuple(TURNED_RECALL),
+        default=LoopOptions.turned_recall,
+        help="before a frame fires, read it turned (half: by 180 degrees; quarters: by 90, 180 and 270, "
+        "the half turn alone on a non-square input) against the memory; it fires only if, each cell at "
+        "the lower novelty, it still reaches the threshold: a thing seen from another heading is not new "
+        f"(the threshold policy and the per-cell signals; default {LoopOptions.turned_recall})",
+    )
 
 
 def detector_options(args: argparse.Namespace, options: LoopOptions | None = None) -> LoopOptions:
@@ -139,6 +148,7 @@ def detector_options(args: argparse.Namespace, options: LoopOptions | None = Non
         rearm=_REARM_PARAM.attribute_value(args.rearm),
         min_gap_s=args.min_gap,
         budget_per_minute=args.budget,
+        turned_recall=args.turned_recall,
     )
 
 
@@ -476,6 +486,8 @@ def run_session(args: argparse.Namespace, source_spec: str | FrameSource, out=pr
         out(fp16_cosine_line(loop.extractor, args.threads))
     params = live_parameters(loop, args, state.extra, out)
     out(loop.detector.describe())
+    if loop.turns():
+        out(f"turned recall: a frame about to fire is read turned too ({loop.describe_turns()})")
     link = start_mavlink(loop, params, link_options, out)
     checkpointer = (
         Checkpointer(
