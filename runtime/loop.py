@@ -293,6 +293,10 @@ class OnlineLoop:
     ) -> None:
         self.bundle = bundle if isinstance(bundle, Bundle) else load_bundle(bundle)
         self.options = options or LoopOptions()
+        if self.options.turned_recall not in TURNED_RECALL:
+            raise ValueError(
+                f"turned recall must be one of {', '.join(TURNED_RECALL)}, got {self.options.turned_recall!r}"
+            )
         self.extractor = FeatureExtractor(
             self.bundle, providers, threads, int8=self.options.int8, fp16=self.options.fp16
         )
@@ -435,7 +439,7 @@ class OnlineLoop:
         """Each scored cell's novelty when the preprocessed ``image`` is read turned: the lowest over
         the turns (:meth:`turns`), each turned map turned back onto the frame's cells.
 
-        The memory recalls under translation only (paper section IV); a thing seen before from
+        The memory recalls under translation only (paper section IV-B); a thing seen before from
         another heading (the vehicle yawed, or the thing turned) is no new thing. Read only: the
         memory is not changed.
         """

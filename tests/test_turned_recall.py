@@ -7,6 +7,7 @@ from pathlib import Path
 
 import cv2
 import numpy as np
+import pytest
 from skimage import data
 
 from vismem.core.sources import Frame
@@ -93,3 +94,5 @@ def test_the_turned_recall_is_a_run_flag(small_bundle: Path, tmp_path: Path, cap
     )
     rank = OnlineLoop(small_bundle, options=LoopOptions(policy="rank", turned_recall="half"), threads=1)
     assert rank.describe_turns().endswith("not used: it needs the threshold policy and a per-cell signal")
+    with pytest.raises(ValueError, match="turned recall must be one of off, half, quarters, got 'sideways'"):
+        OnlineLoop(small_bundle, options=LoopOptions(turned_recall="sideways"))
