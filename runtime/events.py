@@ -774,12 +774,17 @@ class EventSignal:
         self._previous_cells = current
         return self._rise_level(self._before_last, current)
 
-    def relevel(self, cells: np.ndarray) -> float:
-        """The level the last frame would have had with ``cells`` in place of its scored cells, against
-        the same earlier frame (a per-cell kind only; the signal is not changed)."""
-        if not self.uses_cells:
+    def relevel_lower(self, cells: np.ndarray) -> float:
+        """The level the last frame would have had with each of its scored cells at the lower of its
+        own and ``cells`` (a map of its shape), against the same earlier frame (a per-cell kind only;
+        the signal is not changed)."""
+        own = self._previous_cells
+        if not self.uses_cells or own is None:
             raise ValueError(f"the {self.kind} event signal has no score map to relevel")
-        return self._rise_level(self._before_last, np.asarray(cells, np.float64))
+        lower = np.asarray(cells, np.float64)
+        if lower.shape != own.shape:
+            raise ValueError(f"the turned recall gave a {lower.shape} map for {own.shape} cells")
+        return self._rise_level(self._before_last, np.minimum(own, lower))
 
     def _rise_level(self, previous: np.ndarray | None, current: np.ndarray) -> float:
         if previous is None or previous.shape != current.shape:
@@ -1125,13 +1130,9 @@ class EventDetector:
                 self.policy.off_threshold = min(threshold, baseline + self._rearm * (threshold - baseline))
             confirm = None
             if recall is not None and self.signal.uses_cells:
-                own = _cell_map_of(score, cells)
 
                 def confirm() -> bool:
-                    turned = np.asarray(recall(), np.float64)
-                    if turned.shape != own.shape:
-                        raise ValueError(f"the turned recall gave a {turned.shape} map for {own.shape} cells")
-                    recalled.append(self.signal.relevel(np.minimum(own, turned)))
+                    recalled.append(self.signal.relevel_lower(recall()))
                     return recalled[0] >= threshold
 
             reason = self.policy.decide(frame_index, t, level, confirm)

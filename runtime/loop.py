@@ -302,6 +302,9 @@ class OnlineLoop:
         )
         self.memory = memory or MemoryEngine(self.bundle, self.bundle.initial_state(), providers, threads)
         self.detector = build_detector(self.options, self.bundle.score_key)
+        spec, turns = self.bundle.input, TURNED_RECALL[self.options.turned_recall]
+        # the bundle and the option are fixed for the run: the turns are worked out once, not per frame
+        self._turns = turns if spec.height == spec.width else tuple(q for q in turns if q == 2)
         self.latency = LatencyStats()
         self.listeners: list[FrameListener] = []
         self.frames = 0
@@ -364,7 +367,7 @@ class OnlineLoop:
         encoded = time.perf_counter()
         recall_s: list[float] = []
         recall = None
-        if self.turns():
+        if self._turns:
 
             def recall() -> np.ndarray:
                 began = time.perf_counter()
@@ -390,7 +393,7 @@ class OnlineLoop:
             "encoder_ms": 1e3 * (encoded - prepared),
             "memory_ms": 1e3 * (stepped - encoded - sum(recall_s)),
         }
-        if self.turns():
+        if self._turns:
             latency["recall_ms"] = 1e3 * sum(recall_s)
         self.recent_features.append(feature)  # the extractor hands out a new array each frame: no copy needed
         geotag = self.vehicle.geotag() if self.vehicle is not None else None
@@ -423,9 +426,7 @@ class OnlineLoop:
 
     def turns(self) -> tuple[int, ...]:
         """The quarter turns of the turned recall on this bundle's input (TURNED_RECALL; none: off)."""
-        turns = TURNED_RECALL[self.options.turned_recall]
-        spec = self.bundle.input
-        return turns if spec.height == spec.width else tuple(q for q in turns if q == 2)
+        return self._turns
 
     def describe_turns(self) -> str:
         """The turned recall's turns in degrees, and what it applies to, in a few words."""
